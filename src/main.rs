@@ -1,1 +1,222 @@
-fn main() {}
+//! The `geogs` command line. Each subcommand is a thin shell over the library; errors are
+//! printed once here, as `error: …` with exit status 2.
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use anyhow::{Context, Result};
+use clap::{Args, Parser, Subcommand};
+
+use geogs::eval::ate::{ate, rpe, AlignMode, AteOptions, DeltaUnit, PoseRelation, RpeOptions};
+use geogs::trajectory::{Trajectory, TrajectoryFormat};
+
+#[derive(Parser)]
+#[command(
+    name = "geogs",
+    version,
+    about = "Online 3D Gaussian Splatting SLAM (GeoGS-SLAM)"
+)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Evaluate trajectories (ATE, RPE) and renders (PSNR, SSIM).
+    #[command(subcommand)]
+    Eval(EvalCommand),
+    /// Inspect datasets.
+    #[command(subcommand)]
+    Dataset(DatasetCommand),
+    /// Convert a trajectory between TUM, KITTI, Open3D .log and JSON.
+    Convert {
+        input: PathBuf,
+        output: PathBuf,
+        /// Input format (default: from the extension; .txt is TUM).
+        #[arg(long)]
+        from: Option<TrajectoryFormat>,
+        /// Output format (default: from the extension).
+        #[arg(long)]
+        to: Option<TrajectoryFormat>,
+    },
+}
+
+#[derive(Args)]
+struct TrajectoryPair {
+    /// Reference (ground-truth) trajectory.
+    #[arg(long = "ref")]
+    reference: PathBuf,
+    /// Estimated trajectory.
+    #[arg(long)]
+    est: PathBuf,
+    /// File format of both (default: from the extension; .txt is TUM).
+    #[arg(long)]
+    format: Option<TrajectoryFormat>,
+    /// Largest timestamp difference for association, seconds (evo's --t_max_diff).
+    #[arg(long, default_value_t = 0.01)]
+    max_dt: f64,
+    /// Offset added to the estimate's timestamps, seconds (evo's --t_offset).
+    #[arg(long, default_value_t = 0.0)]
+    offset: f64,
+    /// Print one JSON object instead of a table.
+    #[arg(long)]
+    json: bool,
+}
+
+impl TrajectoryPair {
+    fn load(&self) -> Result<(Trajectory, Trajectory)> {
+        let f = |p: &PathBuf| {
+            self.format
+                .unwrap_or_else(|| TrajectoryFormat::from_path(p))
+        };
+        let r = Trajectory::read(&self.reference, f(&self.reference))?;
+        let e = Trajectory::read(&self.est, f(&self.est))?;
+        Ok((r, e))
+    }
+}
+
+#[derive(Subcommand)]
+enum EvalCommand {
+    /// Absolute trajectory error of the translation part, as `evo_ape … -as`.
+    Ate {
+        #[command(flatten)]
+        pair: TrajectoryPair,
+        /// Alignment of the estimate onto the reference.
+        #[arg(long, value_enum, default_value_t = AlignMode::Sim3)]
+        align: AlignMode,
+    },
+    /// Relative pose error over consecutive pairs, as `evo_rpe`.
+    Rpe {
+        #[command(flatten)]
+        pair: TrajectoryPair,
+        #[arg(long, value_enum, default_value_t = AlignMode::None)]
+        align: AlignMode,
+        #[arg(long, default_value_t = 1.0)]
+        delta: f64,
+        #[arg(long, value_enum, default_value_t = DeltaUnit::Frames)]
+        delta_unit: DeltaUnit,
+        #[arg(long, value_enum, default_value_t = PoseRelation::TransPart)]
+        relation: PoseRelation,
+        /// Pick pose pairs along the reference's path (default: the estimate's, as evo).
+        #[arg(long)]
+        pairs_from_reference: bool,
+    },
+}
+
+#[derive(Subcommand)]
+enum DatasetCommand {}
+
+fn print_stats(title: &str, s: &geogs::eval::ate::ErrorStats, extra: &[(&str, String)]) {
+    println!("{title}");
+    for (k, v) in extra {
+        println!("  {k:<8} {v}");
+    }
+    for (k, v) in [
+        ("rmse", s.rmse),
+        ("mean", s.mean),
+        ("median", s.median),
+        ("std", s.std),
+        ("min", s.min),
+        ("max", s.max),
+        ("sse", s.sse),
+    ] {
+        println!("  {k:<8} {v:.6}");
+    }
+}
+
+fn run(cli: Cli) -> Result<()> {
+    match cli.command {
+        Command::Eval(EvalCommand::Ate { pair, align }) => {
+            let (r, e) = pair.load()?;
+            let opts = AteOptions {
+                align,
+                max_dt: pair.max_dt,
+                offset: pair.offset,
+            };
+            let res = ate(&r, &e, &opts)?;
+            if pair.json {
+                println!("{}", serde_json::to_string(&res)?);
+            } else {
+                print_stats(
+                    "ATE (translation, m)",
+                    &res.stats,
+                    &[
+                        (
+                            "matched",
+                            format!(
+                                "{} of {}/{}",
+                                res.matched, res.reference_poses, res.estimate_poses
+                            ),
+                        ),
+                        ("align", format!("{:?}", res.align).to_lowercase()),
+                        ("scale", format!("{:.6}", res.scale)),
+                    ],
+                );
+            }
+        }
+        Command::Eval(EvalCommand::Rpe {
+            pair,
+            align,
+            delta,
+            delta_unit,
+            relation,
+            pairs_from_reference,
+        }) => {
+            let (r, e) = pair.load()?;
+            let opts = RpeOptions {
+                delta,
+                unit: delta_unit,
+                relation,
+                align,
+                max_dt: pair.max_dt,
+                offset: pair.offset,
+                pairs_from_reference,
+            };
+            let res = rpe(&r, &e, &opts)?;
+            if pair.json {
+                println!("{}", serde_json::to_string(&res)?);
+            } else {
+                let unit = if relation == PoseRelation::AngleDeg {
+                    "deg"
+                } else {
+                    "m"
+                };
+                print_stats(
+                    &format!("RPE ({relation:?}, {unit})"),
+                    &res.stats,
+                    &[
+                        ("pairs", res.pairs.to_string()),
+                        ("scale", format!("{:.6}", res.scale)),
+                    ],
+                );
+            }
+        }
+        Command::Dataset(cmd) => match cmd {},
+        Command::Convert {
+            input,
+            output,
+            from,
+            to,
+        } => {
+            let from = from.unwrap_or_else(|| TrajectoryFormat::from_path(&input));
+            let to = to.unwrap_or_else(|| TrajectoryFormat::from_path(&output));
+            let t = Trajectory::read(&input, from)?;
+            t.write(&output, to)
+                .with_context(|| format!("cannot write {}", output.display()))?;
+            eprintln!("wrote {} poses to {}", t.len(), output.display());
+        }
+    }
+    Ok(())
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    match run(cli) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            ExitCode::from(2)
+        }
+    }
+}

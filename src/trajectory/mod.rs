@@ -41,6 +41,8 @@ pub enum TrajectoryFormat {
     Log,
     /// `{"poses":[{"timestamp":…, "position":[x,y,z], "quaternion_xyzw":[…]}]}`.
     Json,
+    /// EuRoC / ASL CSV: `timestamp_ns, px, py, pz, qw, qx, qy, qz, …` (read only).
+    Euroc,
 }
 
 impl TrajectoryFormat {
@@ -50,6 +52,7 @@ impl TrajectoryFormat {
             Some("log") => Self::Log,
             Some("json") => Self::Json,
             Some("kitti") => Self::Kitti,
+            Some("csv") => Self::Euroc,
             _ => Self::Tum,
         }
     }
@@ -63,6 +66,7 @@ impl std::str::FromStr for TrajectoryFormat {
             "kitti" => Ok(Self::Kitti),
             "log" | "open3d" => Ok(Self::Log),
             "json" => Ok(Self::Json),
+            "euroc" | "csv" => Ok(Self::Euroc),
             other => Err(TrajectoryError::UnknownFormat(other.to_owned())),
         }
     }
@@ -152,13 +156,15 @@ impl Trajectory {
             TrajectoryFormat::Kitti => parse_kitti(text),
             TrajectoryFormat::Log => parse_log(text),
             TrajectoryFormat::Json => parse_json(text).map_err(|m| (0, m)),
+            TrajectoryFormat::Euroc => parse_euroc(text),
         }
     }
 
+    /// Serialises in `format`; EuRoC, a ground-truth format, is written as TUM.
     pub fn to_string(&self, format: TrajectoryFormat) -> String {
         let mut out = String::new();
         match format {
-            TrajectoryFormat::Tum => {
+            TrajectoryFormat::Tum | TrajectoryFormat::Euroc => {
                 out.push_str("# timestamp tx ty tz qx qy qz qw\n");
                 for (t, p) in self.timestamps.iter().zip(&self.poses_wc) {
                     let q =
@@ -337,6 +343,36 @@ fn parse_log(text: &str) -> Result<Trajectory, (usize, String)> {
     Ok(traj)
 }
 
+fn parse_euroc(text: &str) -> Result<Trajectory, (usize, String)> {
+    let mut traj = Trajectory {
+        has_timestamps: true,
+        ..Default::default()
+    };
+    for (i, line) in text.lines().enumerate() {
+        let Some(v) = numbers(line) else { continue };
+        let v = v.map_err(|m| (i + 1, m))?;
+        if v.len() < 8 {
+            return Err((
+                i + 1,
+                format!(
+                    "expected at least 8 values (t_ns p q_wxyz), found {}",
+                    v.len()
+                ),
+            ));
+        }
+        let q = DQuat::from_xyzw(v[5], v[6], v[7], v[4]);
+        if !(q.length() > 1e-9) {
+            return Err((i + 1, "quaternion is zero".into()));
+        }
+        traj.timestamps.push(v[0] * 1e-9);
+        traj.poses_wc.push(DAffine3::from_rotation_translation(
+            q.normalize(),
+            DVec3::new(v[1], v[2], v[3]),
+        ));
+    }
+    Ok(traj)
+}
+
 fn parse_json(text: &str) -> Result<Trajectory, String> {
     #[derive(serde::Deserialize)]
     struct Pose {
@@ -423,6 +459,17 @@ mod tests {
             .unwrap_err();
         assert_eq!(err.0, 2);
         assert!(Trajectory::parse("1 0 0 0 0 0 0 0\n", TrajectoryFormat::Tum).is_err());
+    }
+
+    #[test]
+    fn euroc_csv_is_read_with_wxyz_and_nanoseconds() {
+        let text = "#timestamp, p_x, p_y, p_z, q_w, q_x, q_y, q_z, v_x\n1403715524907143168,0.5,2.0,0.9,0.0,1.0,0.0,0.0,0.1\n";
+        let t = Trajectory::parse(text, TrajectoryFormat::Euroc).unwrap();
+        assert!((t.timestamps[0] - 1403715524.907143168).abs() < 1e-6);
+        // q = (w 0, x 1): a half turn about x.
+        let r = DMat3::from(t.poses_wc[0].matrix3);
+        assert!((r.y_axis - DVec3::new(0.0, -1.0, 0.0)).length() < 1e-12);
+        assert_eq!(t.poses_wc[0].translation, DVec3::new(0.5, 2.0, 0.9));
     }
 
     #[test]

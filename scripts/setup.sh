@@ -1,0 +1,28 @@
+#!/usr/bin/env bash
+# Installs what GeoGS's tests and demo need on a fresh Debian machine with Rust, once:
+#   - a Vulkan driver (Mesa lavapipe) when the machine has none, for the wgpu kernels;
+#   - .venv with onnxruntime (the ONNX Runtime library `ort` loads) and the reference
+#     implementations the cross-check tests use (evo, scikit-image).
+# Safe to re-run: every step is skipped when already done.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+
+need_vulkan=1
+for d in /usr/share/vulkan/icd.d /etc/vulkan/icd.d; do
+  if compgen -G "$d/*.json" >/dev/null; then need_vulkan=0; fi
+done
+if [ "$need_vulkan" = 1 ] || ! ldconfig -p | grep -q libvulkan.so.1; then
+  echo "setup: installing Mesa Vulkan drivers (lavapipe)"
+  SUDO=""; [ "$(id -u)" -ne 0 ] && SUDO="sudo"
+  $SUDO apt-get update -qq
+  DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq mesa-vulkan-drivers libvulkan1 >/dev/null
+fi
+
+stamp=.venv/.requirements-dev.txt
+if [ ! -f "$stamp" ] || ! cmp -s requirements-dev.txt "$stamp"; then
+  echo "setup: creating .venv (onnxruntime, evo, scikit-image)"
+  python3 -m venv .venv
+  .venv/bin/pip install -q --disable-pip-version-check --upgrade pip
+  .venv/bin/pip install -q --disable-pip-version-check -r requirements-dev.txt
+  cp requirements-dev.txt "$stamp"
+fi

@@ -2,6 +2,9 @@
 //!
 //! Modules follow DESIGN.md; data flows frames → `dataset`/service → pipeline → results.
 
+// `!(x > 0.0)` is how this crate rejects NaN along with non-positive values; keep it.
+#![allow(clippy::neg_cmp_op_on_partial_ord)]
+
 pub mod dataset;
 pub mod eval;
 pub mod geometry;

@@ -7,7 +7,9 @@ use std::process::ExitCode;
 use anyhow::{Context, Result};
 use clap::{Args, Parser, Subcommand};
 
+use geogs::dataset::{info as dataset_info, open, DatasetKind, OpenOptions};
 use geogs::eval::ate::{ate, rpe, AlignMode, AteOptions, DeltaUnit, PoseRelation, RpeOptions};
+use geogs::eval::image_metrics::{evaluate_folders, evaluate_pair, ImageReport};
 use geogs::trajectory::{Trajectory, TrajectoryFormat};
 
 #[derive(Parser)]
@@ -102,10 +104,30 @@ enum EvalCommand {
         #[arg(long)]
         pairs_from_reference: bool,
     },
+    /// PSNR and SSIM of rendered images against references (folders matched by file name,
+    /// or two single images).
+    Images {
+        #[arg(long = "ref")]
+        reference: PathBuf,
+        #[arg(long)]
+        est: PathBuf,
+        #[arg(long)]
+        json: bool,
+    },
 }
 
 #[derive(Subcommand)]
-enum DatasetCommand {}
+enum DatasetCommand {
+    /// Kind, frame count, resolution, and whether depth, intrinsics and poses are present.
+    Info {
+        path: PathBuf,
+        /// Force the layout instead of detecting it.
+        #[arg(long)]
+        kind: Option<DatasetKind>,
+        #[arg(long)]
+        json: bool,
+    },
+}
 
 fn print_stats(title: &str, s: &geogs::eval::ate::ErrorStats, extra: &[(&str, String)]) {
     println!("{title}");
@@ -192,7 +214,35 @@ fn run(cli: Cli) -> Result<()> {
                 );
             }
         }
-        Command::Dataset(cmd) => match cmd {},
+        Command::Eval(EvalCommand::Images {
+            reference,
+            est,
+            json,
+        }) => {
+            let report = if reference.is_dir() {
+                evaluate_folders(&reference, &est)?
+            } else {
+                ImageReport::from_scores(vec![evaluate_pair(&reference, &est)?])
+            };
+            if json {
+                println!("{}", serde_json::to_string(&report)?);
+            } else {
+                println!("{}", report.to_string().trim_end());
+            }
+        }
+        Command::Dataset(DatasetCommand::Info { path, kind, json }) => {
+            let opts = OpenOptions {
+                kind,
+                ..Default::default()
+            };
+            let ds = open(&path, &opts)?;
+            let info = dataset_info(ds.as_ref())?;
+            if json {
+                println!("{}", serde_json::to_string(&info)?);
+            } else {
+                println!("{}", info.to_string().trim_end());
+            }
+        }
         Command::Convert {
             input,
             output,

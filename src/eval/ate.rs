@@ -166,7 +166,7 @@ fn apply(alignment: &Sim3, poses: &[DAffine3]) -> Vec<DAffine3> {
     poses
         .iter()
         .map(|p| {
-            let m: DMat3 = p.matrix3.into();
+            let m: DMat3 = p.matrix3;
             let t: DVec3 = p.translation;
             DAffine3::from_mat3_translation(
                 r * m,
@@ -301,8 +301,8 @@ fn id_pairs(poses: &[DAffine3], delta: f64, unit: DeltaUnit) -> Vec<(usize, usiz
 
 /// evo's SE(3) inverse: transpose of the stored rotation block (no re-orthonormalisation).
 fn inv(p: &DAffine3) -> DAffine3 {
-    let rt = DMat3::from(p.matrix3).transpose();
-    DAffine3::from_mat3_translation(rt, -(rt * DVec3::from(p.translation)))
+    let rt = p.matrix3.transpose();
+    DAffine3::from_mat3_translation(rt, -(rt * p.translation))
 }
 
 /// Relative pose error (evo's RPE): `E = (Q_i⁻¹ Q_j)⁻¹ (P_i⁻¹ P_j)` over consecutive pairs.
@@ -341,7 +341,7 @@ pub fn rpe(
                 PoseRelation::TransPart => err.translation.length(),
                 PoseRelation::AngleDeg => {
                     // evo's so3_log_angle: arccos((trace − 1)/2), clamped.
-                    let m = DMat3::from(err.matrix3);
+                    let m = err.matrix3;
                     let c = ((m.x_axis.x + m.y_axis.y + m.z_axis.z - 1.0) / 2.0).clamp(-1.0, 1.0);
                     c.acos().to_degrees()
                 }

@@ -80,7 +80,7 @@ impl Se3 {
     }
 
     pub fn from_affine(a: &DAffine3) -> Self {
-        Self::from_rotation_matrix(a.matrix3.into(), a.translation.into())
+        Self::from_rotation_matrix(a.matrix3, a.translation)
     }
 
     pub fn from_mat4(m: &DMat4) -> Self {

@@ -465,9 +465,9 @@ mod tests {
     fn euroc_csv_is_read_with_wxyz_and_nanoseconds() {
         let text = "#timestamp, p_x, p_y, p_z, q_w, q_x, q_y, q_z, v_x\n1403715524907143168,0.5,2.0,0.9,0.0,1.0,0.0,0.0,0.1\n";
         let t = Trajectory::parse(text, TrajectoryFormat::Euroc).unwrap();
-        assert!((t.timestamps[0] - 1403715524.907143168).abs() < 1e-6);
+        assert!((t.timestamps[0] - 1_403_715_524.907_143).abs() < 1e-6);
         // q = (w 0, x 1): a half turn about x.
-        let r = DMat3::from(t.poses_wc[0].matrix3);
+        let r = t.poses_wc[0].matrix3;
         assert!((r.y_axis - DVec3::new(0.0, -1.0, 0.0)).length() < 1e-12);
         assert_eq!(t.poses_wc[0].translation, DVec3::new(0.5, 2.0, 0.9));
     }

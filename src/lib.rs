@@ -9,4 +9,5 @@ pub mod dataset;
 pub mod eval;
 pub mod geometry;
 pub mod image;
+pub mod splat;
 pub mod trajectory;

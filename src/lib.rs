@@ -8,6 +8,7 @@
 pub mod dataset;
 pub mod eval;
 pub mod geometry;
+pub mod gpu;
 pub mod image;
 pub mod splat;
 pub mod trajectory;

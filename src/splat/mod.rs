@@ -1,1 +1,12 @@
+//! Gaussian splatting: the map, the differentiable rasterizer, losses, Adam, and the f64 CPU
+//! reference that the GPU kernels are tested against.
+
+pub mod map;
+pub mod raster;
 pub mod reference;
+
+pub use map::{Gaussian, GaussianMap, NUM_PARAMS};
+pub use raster::{Camera, Rasterizer, RenderOutput};
+
+#[cfg(test)]
+mod tests;

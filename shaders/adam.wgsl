@@ -1,0 +1,51 @@
+// Adam on the Gaussian parameters (Kingma & Ba, with bias correction), one learning rate per
+// parameter component (the groups of the map: means, scales, rotations, colours, opacities).
+// Non-finite gradients are treated as zero so one bad pixel cannot poison the map.
+//
+// Bindings:
+//   0 params  uniform AdamParams
+//   1 values  storage rw  f32[NUM_PARAMS * capacity]  (component-major, common.wgsl)
+//   2 grads   storage read f32[NUM_PARAMS * capacity]
+//   3 m       storage rw  f32[NUM_PARAMS * capacity]  first moment
+//   4 v       storage rw  f32[NUM_PARAMS * capacity]  second moment
+
+struct AdamParams {
+    lr: array<vec4<f32>, 4>,   // lr[c / 4][c % 4] for component c < NUM_PARAMS
+    count: u32,
+    capacity: u32,
+    beta1: f32,
+    beta2: f32,
+    bias1: f32,                // 1 − β1^t
+    bias2: f32,                // 1 − β2^t
+    eps: f32,
+    _pad: u32,
+}
+
+@group(0) @binding(0) var<uniform> ap: AdamParams;
+@group(0) @binding(1) var<storage, read_write> values: array<f32>;
+@group(0) @binding(2) var<storage, read> grads: array<f32>;
+@group(0) @binding(3) var<storage, read_write> m1: array<f32>;
+@group(0) @binding(4) var<storage, read_write> m2: array<f32>;
+
+@compute @workgroup_size(256)
+fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let e = linear_id(gid, nwg, 256u);
+    let c = e / ap.capacity;
+    let i = e % ap.capacity;
+    if (c >= NUM_PARAMS || i >= ap.count) {
+        return;
+    }
+    let lr = ap.lr[c / 4u][c % 4u];
+    if (lr == 0.0) {
+        return;
+    }
+    var g = grads[e];
+    if (!is_finite(g)) {
+        g = 0.0;
+    }
+    let m = ap.beta1 * m1[e] + (1.0 - ap.beta1) * g;
+    let v = ap.beta2 * m2[e] + (1.0 - ap.beta2) * g * g;
+    m1[e] = m;
+    m2[e] = v;
+    values[e] = values[e] - lr * (m / ap.bias1) / (sqrt(v / ap.bias2) + ap.eps);
+}

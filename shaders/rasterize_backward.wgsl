@@ -1,0 +1,152 @@
+// Backward rasterization: per-tile replay, back to front, of what rasterize.wgsl blended.
+//
+// Each intersection owns one gradient slot; this kernel writes the sum over the tile's pixels
+// of that Gaussian's gradient into its slot, with a fixed-order reduction in workgroup memory
+// (deterministic and free of float atomics). project_backward.wgsl then sums each Gaussian's
+// slots, also in a fixed order.
+//
+// Bindings:
+//   0 camera        uniform Camera
+//   1 ranges        storage read  u32[2 * tiles]
+//   2 sorted_vals   storage read  u32[M]      unsorted entry index = slot index
+//   3 isect_gid     storage read  u32[M]
+//   4 projected     storage read  vec4<f32>[3 N]
+//   5 final_t       storage read  f32[H * W]
+//   6 last_contrib  storage read  u32[H * W]
+//   7 v_render      storage read  f32[4 * H * W]  dL/d(r, g, b, depth) per pixel, planar
+//   8 slots         storage rw    f32[SLOT_STRIDE * M]
+//
+// With T_i the transmittance in front of entry i and S_i = Σ_{k>i} c_k α_k T_k + T_final·bg:
+//   ∂C/∂c_i = α_i T_i,  ∂C/∂α_i = c_i T_i − S_i / (1 − α_i)   (likewise for depth, bg = 0),
+// and T_i is recovered back to front as T_{i+1} / (1 − α_i).
+
+@group(0) @binding(0) var<uniform> cam: Camera;
+@group(0) @binding(1) var<storage, read> ranges: array<u32>;
+@group(0) @binding(2) var<storage, read> sorted_vals: array<u32>;
+@group(0) @binding(3) var<storage, read> isect_gid: array<u32>;
+@group(0) @binding(4) var<storage, read> projected: array<vec4<f32>>;
+@group(0) @binding(5) var<storage, read> final_t: array<f32>;
+@group(0) @binding(6) var<storage, read> last_contrib: array<u32>;
+@group(0) @binding(7) var<storage, read> v_render: array<f32>;
+@group(0) @binding(8) var<storage, read_write> slots: array<f32>;
+
+const BATCH: u32 = 64u;
+
+var<workgroup> s_xy_z_o: array<vec4<f32>, BATCH>;
+var<workgroup> s_conic: array<vec4<f32>, BATCH>;
+var<workgroup> s_color: array<vec4<f32>, BATCH>;
+var<workgroup> s_slot: array<u32, BATCH>;
+var<workgroup> red: array<f32, 2560>;   // SLOT_STRIDE × 256 per-pixel contributions
+var<workgroup> red2: array<f32, 160>;   // SLOT_STRIDE × 16 partial sums
+
+@compute @workgroup_size(16, 16, 1)
+fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_id) lid3: vec3<u32>,
+        @builtin(local_invocation_index) lid: u32) {
+    let tile = wid.y * cam.tile_bounds.x + wid.x;
+    let px = wid.x * TILE_SIZE + lid3.x;
+    let py = wid.y * TILE_SIZE + lid3.y;
+    let inside = px < cam.img_size.x && py < cam.img_size.y;
+    let pix = vec2<f32>(f32(px) + 0.5, f32(py) + 0.5);
+    let start = ranges[2u * tile];
+    let end = max(ranges[2u * tile + 1u], start);
+
+    let hw = cam.img_size.x * cam.img_size.y;
+    var t = 1.0;
+    var last = 0u;
+    var v_c = vec3<f32>(0.0);
+    var v_d = 0.0;
+    if (inside) {
+        let p = py * cam.img_size.x + px;
+        t = final_t[p];
+        last = last_contrib[p];
+        v_c = vec3<f32>(v_render[p], v_render[hw + p], v_render[2u * hw + p]);
+        v_d = v_render[3u * hw + p];
+    }
+    var acc_c = t * cam.background.xyz;
+    var acc_d = 0.0;
+
+    var batch_end = end;
+    while (batch_end > start) {
+        let batch_start = select(start, batch_end - BATCH, batch_end - start > BATCH);
+        let n = batch_end - batch_start;
+        workgroupBarrier();
+        if (lid < n) {
+            let e = batch_start + lid;
+            let slot = sorted_vals[e];
+            let g = isect_gid[slot];
+            s_xy_z_o[lid] = projected[PROJ_STRIDE * g];
+            s_conic[lid] = projected[PROJ_STRIDE * g + 1u];
+            s_color[lid] = projected[PROJ_STRIDE * g + 2u];
+            s_slot[lid] = slot;
+        }
+        workgroupBarrier();
+        for (var jj = 0u; jj < n; jj++) {
+            let j = n - 1u - jj;
+            var g_xy = vec2<f32>(0.0);
+            var g_conic = vec3<f32>(0.0);
+            var g_color = vec3<f32>(0.0);
+            var g_o = 0.0;
+            var g_z = 0.0;
+            let pos = batch_start + j - start;
+            if (inside && pos < last) {
+                let xyzo = s_xy_z_o[j];
+                let con = s_conic[j].xyz;
+                let d = pix - xyzo.xy;
+                let power = 0.5 * (con.x * d.x * d.x + con.z * d.y * d.y) + con.y * d.x * d.y;
+                let gauss = exp(-power);
+                let raw_alpha = xyzo.w * gauss;
+                let alpha = min(ALPHA_MAX, raw_alpha);
+                if (power >= 0.0 && alpha >= ALPHA_MIN) {
+                    let one_minus = 1.0 - alpha;
+                    t = t / one_minus;
+                    let w = alpha * t;
+                    let c = s_color[j].xyz;
+                    g_color = w * v_c;
+                    g_z = w * v_d;
+                    let inv = 1.0 / one_minus;
+                    let v_alpha = dot(c * t - acc_c * inv, v_c) + (xyzo.z * t - acc_d * inv) * v_d;
+                    acc_c += c * w;
+                    acc_d += xyzo.z * w;
+                    if (raw_alpha < ALPHA_MAX) {
+                        g_o = v_alpha * gauss;
+                        // ∂α/∂power = −α
+                        let v_power = -v_alpha * alpha;
+                        g_conic = v_power * vec3<f32>(0.5 * d.x * d.x, d.x * d.y, 0.5 * d.y * d.y);
+                        // d = pix − mean: ∂power/∂mean = −(A dx + B dy, B dx + C dy)
+                        g_xy = -v_power * vec2<f32>(con.x * d.x + con.y * d.y, con.y * d.x + con.z * d.y);
+                    }
+                }
+            }
+            red[lid] = g_xy.x;
+            red[256u + lid] = g_xy.y;
+            red[512u + lid] = g_conic.x;
+            red[768u + lid] = g_conic.y;
+            red[1024u + lid] = g_conic.z;
+            red[1280u + lid] = g_color.x;
+            red[1536u + lid] = g_color.y;
+            red[1792u + lid] = g_color.z;
+            red[2048u + lid] = g_o;
+            red[2304u + lid] = g_z;
+            workgroupBarrier();
+            if (lid < 160u) {
+                let comp = lid / 16u;
+                let part = lid % 16u;
+                let base = comp * 256u + part * 16u;
+                var sum = 0.0;
+                for (var k = 0u; k < 16u; k++) {
+                    sum += red[base + k];
+                }
+                red2[lid] = sum;
+            }
+            workgroupBarrier();
+            if (lid < SLOT_STRIDE) {
+                var sum = 0.0;
+                for (var k = 0u; k < 16u; k++) {
+                    sum += red2[lid * 16u + k];
+                }
+                slots[SLOT_STRIDE * s_slot[j] + lid] = sum;
+            }
+        }
+        batch_end = batch_start;
+    }
+}

@@ -1,0 +1,315 @@
+//! The wgpu device shared by all GPU stages, buffer helpers and WGSL loading.
+//!
+//! Runs on any Vulkan/Metal/DX12 adapter and on Mesa lavapipe. Optional features (float
+//! atomics) are requested only when the adapter has them; every stage has a path without them.
+
+use std::sync::Arc;
+
+use wgpu::util::DeviceExt;
+
+mod reduce;
+mod scan;
+mod sort;
+
+pub use reduce::Reduce;
+pub use scan::Scan;
+pub use sort::{bits_for, RadixSort, Sorted};
+
+#[derive(Debug, thiserror::Error)]
+pub enum GpuError {
+    #[error("no GPU adapter found (on a machine without a GPU install mesa-vulkan-drivers for lavapipe): {0}")]
+    NoAdapter(String),
+    #[error("cannot open the GPU device: {0}")]
+    Device(String),
+    #[error("GPU wait failed: {0}")]
+    Poll(String),
+    #[error("GPU buffer map failed: {0}")]
+    Map(String),
+    #[error("GPU validation error: {0}")]
+    Validation(String),
+}
+
+/// Options for picking the adapter.
+#[derive(Clone, Debug, Default)]
+pub struct GpuOptions {
+    /// Ignore float atomics even when the adapter offers them (to test the fallback path).
+    pub disable_float_atomics: bool,
+}
+
+/// A device and queue plus what the stages need to know about the adapter.
+pub struct GpuContext {
+    pub device: wgpu::Device,
+    pub queue: wgpu::Queue,
+    pub adapter_info: wgpu::AdapterInfo,
+    /// `SHADER_FLOAT32_ATOMIC` is enabled on the device.
+    pub float_atomics: bool,
+    pub limits: wgpu::Limits,
+}
+
+impl GpuContext {
+    pub fn new(opts: &GpuOptions) -> Result<Arc<Self>, GpuError> {
+        pollster::block_on(Self::new_async(opts))
+    }
+
+    async fn new_async(opts: &GpuOptions) -> Result<Arc<Self>, GpuError> {
+        let instance = wgpu::Instance::new(
+            wgpu::InstanceDescriptor {
+                // Vulkan/Metal/DX12 only: the GL backend adds nothing here and probes displays.
+                backends: wgpu::Backends::PRIMARY,
+                ..wgpu::InstanceDescriptor::new_without_display_handle()
+            }
+            .with_env(),
+        );
+        let adapter = instance
+            .request_adapter(&wgpu::RequestAdapterOptions {
+                power_preference: wgpu::PowerPreference::HighPerformance,
+                ..Default::default()
+            })
+            .await
+            .map_err(|e| GpuError::NoAdapter(e.to_string()))?;
+        let info = adapter.get_info();
+        let float_atomics = !opts.disable_float_atomics
+            && adapter
+                .features()
+                .contains(wgpu::Features::SHADER_FLOAT32_ATOMIC);
+        let mut features = wgpu::Features::empty();
+        if float_atomics {
+            features |= wgpu::Features::SHADER_FLOAT32_ATOMIC;
+        }
+        // Take the adapter's buffer and workgroup limits: maps of a few million Gaussians need
+        // more than WebGPU's 128 MiB default binding size.
+        let al = adapter.limits();
+        let limits = wgpu::Limits {
+            max_storage_buffer_binding_size: al.max_storage_buffer_binding_size,
+            max_buffer_size: al.max_buffer_size,
+            max_storage_buffers_per_shader_stage: al.max_storage_buffers_per_shader_stage.min(16),
+            max_compute_workgroup_storage_size: al.max_compute_workgroup_storage_size,
+            max_compute_workgroups_per_dimension: al.max_compute_workgroups_per_dimension,
+            ..wgpu::Limits::default()
+        };
+        let (device, queue) = adapter
+            .request_device(&wgpu::DeviceDescriptor {
+                label: Some("geogs"),
+                required_features: features,
+                required_limits: limits.clone(),
+                ..Default::default()
+            })
+            .await
+            .map_err(|e| GpuError::Device(e.to_string()))?;
+        Ok(Arc::new(Self {
+            device,
+            queue,
+            adapter_info: info,
+            float_atomics,
+            limits,
+        }))
+    }
+
+    /// A one-line description of the adapter, for benchmark output.
+    pub fn adapter_name(&self) -> String {
+        format!(
+            "{} ({:?}, {})",
+            self.adapter_info.name, self.adapter_info.backend, self.adapter_info.driver_info
+        )
+    }
+
+    pub fn storage_buffer(&self, label: &str, bytes: u64) -> wgpu::Buffer {
+        self.device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some(label),
+            size: bytes.max(16).next_multiple_of(4),
+            usage: wgpu::BufferUsages::STORAGE
+                | wgpu::BufferUsages::COPY_SRC
+                | wgpu::BufferUsages::COPY_DST,
+            mapped_at_creation: false,
+        })
+    }
+
+    pub fn storage_buffer_init<T: bytemuck::Pod>(&self, label: &str, data: &[T]) -> wgpu::Buffer {
+        if data.is_empty() {
+            return self.storage_buffer(label, 16);
+        }
+        self.device
+            .create_buffer_init(&wgpu::util::BufferInitDescriptor {
+                label: Some(label),
+                contents: bytemuck::cast_slice(data),
+                usage: wgpu::BufferUsages::STORAGE
+                    | wgpu::BufferUsages::COPY_SRC
+                    | wgpu::BufferUsages::COPY_DST,
+            })
+    }
+
+    pub fn uniform_buffer<T: bytemuck::Pod>(&self, label: &str, value: &T) -> wgpu::Buffer {
+        self.device
+            .create_buffer_init(&wgpu::util::BufferInitDescriptor {
+                label: Some(label),
+                contents: bytemuck::bytes_of(value),
+                usage: wgpu::BufferUsages::UNIFORM | wgpu::BufferUsages::COPY_DST,
+            })
+    }
+
+    /// Copies `count` elements of `buffer` back to the CPU (waits for the GPU).
+    pub fn read_buffer<T: bytemuck::Pod>(
+        &self,
+        buffer: &wgpu::Buffer,
+        count: usize,
+    ) -> Result<Vec<T>, GpuError> {
+        let bytes = (count * std::mem::size_of::<T>()) as u64;
+        if bytes == 0 {
+            return Ok(Vec::new());
+        }
+        let staging = self.device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some("readback"),
+            size: bytes.next_multiple_of(4),
+            usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
+            mapped_at_creation: false,
+        });
+        let mut enc = self.device.create_command_encoder(&Default::default());
+        enc.copy_buffer_to_buffer(buffer, 0, &staging, 0, bytes.next_multiple_of(4));
+        self.queue.submit([enc.finish()]);
+        let slice = staging.slice(..);
+        let (tx, rx) = std::sync::mpsc::channel();
+        slice.map_async(wgpu::MapMode::Read, move |r| {
+            let _ = tx.send(r);
+        });
+        self.device
+            .poll(wgpu::PollType::wait_indefinitely())
+            .map_err(|e| GpuError::Poll(e.to_string()))?;
+        rx.recv()
+            .map_err(|e| GpuError::Map(e.to_string()))?
+            .map_err(|e| GpuError::Map(e.to_string()))?;
+        let data = slice
+            .get_mapped_range()
+            .map_err(|e| GpuError::Map(e.to_string()))?;
+        let out = bytemuck::cast_slice::<u8, T>(&data[..bytes as usize]).to_vec();
+        drop(data);
+        staging.unmap();
+        Ok(out)
+    }
+
+    /// Blocks until all submitted work is done (for timing).
+    pub fn wait(&self) -> Result<(), GpuError> {
+        self.device
+            .poll(wgpu::PollType::wait_indefinitely())
+            .map(|_| ())
+            .map_err(|e| GpuError::Poll(e.to_string()))
+    }
+
+    /// Compiles one compute entry point of a WGSL stage (prefixed with the shared helpers) with
+    /// a layout derived from the shader.
+    pub fn compute_pipeline(
+        &self,
+        label: &str,
+        source: &str,
+        entry: &str,
+    ) -> wgpu::ComputePipeline {
+        let module = self
+            .device
+            .create_shader_module(wgpu::ShaderModuleDescriptor {
+                label: Some(label),
+                source: wgpu::ShaderSource::Wgsl(source.into()),
+            });
+        self.device
+            .create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
+                label: Some(label),
+                layout: None,
+                module: &module,
+                entry_point: Some(entry),
+                compilation_options: Default::default(),
+                cache: None,
+            })
+    }
+
+    /// A bind group for group 0 of `pipeline` with `buffers` at bindings 0, 1, 2, ….
+    pub fn bind(
+        &self,
+        pipeline: &wgpu::ComputePipeline,
+        buffers: &[&wgpu::Buffer],
+    ) -> wgpu::BindGroup {
+        let entries: Vec<(u32, &wgpu::Buffer)> = buffers
+            .iter()
+            .enumerate()
+            .map(|(i, b)| (i as u32, *b))
+            .collect();
+        self.bind_at(pipeline, &entries)
+    }
+
+    /// A bind group for group 0 of `pipeline` with explicit binding numbers (entry points of one
+    /// WGSL file that use different subsets of its bindings).
+    pub fn bind_at(
+        &self,
+        pipeline: &wgpu::ComputePipeline,
+        buffers: &[(u32, &wgpu::Buffer)],
+    ) -> wgpu::BindGroup {
+        let entries: Vec<wgpu::BindGroupEntry> = buffers
+            .iter()
+            .map(|(i, b)| wgpu::BindGroupEntry {
+                binding: *i,
+                resource: b.as_entire_binding(),
+            })
+            .collect();
+        self.device.create_bind_group(&wgpu::BindGroupDescriptor {
+            label: None,
+            layout: &pipeline.get_bind_group_layout(0),
+            entries: &entries,
+        })
+    }
+}
+
+/// Records one dispatch of `pipeline` with `bind_group` over `groups` workgroups, splitting
+/// large 1-D counts into 2-D grids (shaders rebuild the linear id from `num_workgroups`).
+pub fn dispatch(
+    enc: &mut wgpu::CommandEncoder,
+    pipeline: &wgpu::ComputePipeline,
+    bind_group: &wgpu::BindGroup,
+    groups: (u32, u32, u32),
+) {
+    if groups.0 == 0 || groups.1 == 0 || groups.2 == 0 {
+        return;
+    }
+    let mut pass = enc.begin_compute_pass(&wgpu::ComputePassDescriptor {
+        label: None,
+        timestamp_writes: None,
+    });
+    pass.set_pipeline(pipeline);
+    pass.set_bind_group(0, bind_group, &[]);
+    pass.dispatch_workgroups(groups.0, groups.1, groups.2);
+}
+
+/// Workgroup grid for `n` items at `per_group` items per workgroup, as a 2-D grid when the
+/// count exceeds the 65535 per-dimension limit.
+pub fn grid_1d(n: u32, per_group: u32) -> (u32, u32, u32) {
+    let groups = n.div_ceil(per_group);
+    if groups <= 65535 {
+        (groups, 1, 1)
+    } else {
+        let y = groups.div_ceil(65535);
+        (groups.div_ceil(y), y, 1)
+    }
+}
+
+/// Shared WGSL prepended to every stage.
+pub const COMMON_WGSL: &str = include_str!("../../shaders/common.wgsl");
+
+/// A stage's WGSL with the shared helpers in front.
+pub fn with_common(stage: &str) -> String {
+    format!("{COMMON_WGSL}\n{stage}")
+}
+
+#[cfg(test)]
+pub(crate) mod test_util {
+    use super::*;
+
+    /// The test GPU, or `None` with a message when the machine has no adapter at all.
+    pub fn gpu(opts: &GpuOptions) -> Option<Arc<GpuContext>> {
+        match GpuContext::new(opts) {
+            Ok(g) => Some(g),
+            Err(e) => {
+                if std::env::var("GEOGS_REQUIRE_GPU").as_deref() == Ok("1") {
+                    panic!("GEOGS_REQUIRE_GPU=1 but {e}");
+                }
+                eprintln!("skipping: {e}");
+                None
+            }
+        }
+    }
+}

@@ -1,0 +1,76 @@
+//! Deterministic column sums of an f32 table on the GPU (`shaders/reduce.wgsl`).
+
+use super::{dispatch, grid_1d, with_common, GpuContext};
+
+const BLOCK: u32 = 256;
+
+/// Stage: sums the first `cols` columns of a `rows × stride` table.
+pub struct Reduce {
+    pipeline: wgpu::ComputePipeline,
+}
+
+impl Reduce {
+    pub fn new(ctx: &GpuContext) -> Self {
+        let src = with_common(include_str!("../../shaders/reduce.wgsl"));
+        Self {
+            pipeline: ctx.compute_pipeline("reduce", &src, "main"),
+        }
+    }
+
+    /// Records the reduction; the returned buffer's first `cols` floats will be the sums.
+    pub fn encode(
+        &self,
+        ctx: &GpuContext,
+        enc: &mut wgpu::CommandEncoder,
+        input: &wgpu::Buffer,
+        rows: u32,
+        stride: u32,
+        cols: u32,
+    ) -> wgpu::Buffer {
+        let blocks = rows.div_ceil(BLOCK).max(1);
+        let out = ctx.storage_buffer("reduce_out", (blocks * stride) as u64 * 4);
+        let params = ctx.uniform_buffer("reduce_params", &[rows, stride, cols, 0]);
+        let bg = ctx.bind(&self.pipeline, &[&params, input, &out]);
+        dispatch(enc, &self.pipeline, &bg, grid_1d(blocks, 1));
+        if blocks == 1 {
+            out
+        } else {
+            self.encode(ctx, enc, &out, blocks, stride, cols)
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::gpu::test_util::gpu;
+
+    #[test]
+    fn column_sums_match_cpu() {
+        let Some(ctx) = gpu(&Default::default()) else {
+            return;
+        };
+        let reduce = Reduce::new(&ctx);
+        for rows in [1u32, 255, 256, 70_000] {
+            let stride = 8u32;
+            let data: Vec<f32> = (0..rows * stride)
+                .map(|i| ((i % 13) as f32 - 6.0) * 0.25)
+                .collect();
+            let buf = ctx.storage_buffer_init("t", &data);
+            let mut enc = ctx.device.create_command_encoder(&Default::default());
+            let out = reduce.encode(&ctx, &mut enc, &buf, rows, stride, 6);
+            ctx.queue.submit([enc.finish()]);
+            let got: Vec<f32> = ctx.read_buffer(&out, 6).unwrap();
+            for c in 0..6 {
+                let want: f64 = (0..rows)
+                    .map(|r| data[(r * stride + c) as usize] as f64)
+                    .sum();
+                assert!(
+                    (got[c as usize] as f64 - want).abs() < 1e-3,
+                    "rows={rows} c={c}: {} vs {want}",
+                    got[c as usize]
+                );
+            }
+        }
+    }
+}

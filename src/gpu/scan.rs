@@ -1,0 +1,81 @@
+//! Exclusive prefix sum of u32 on the GPU (`shaders/scan.wgsl`).
+
+use super::{dispatch, with_common, GpuContext};
+
+const BLOCK: u32 = 256;
+
+/// Stage: in-place exclusive scan of `data[..n]`; also yields the total.
+pub struct Scan {
+    blocks: wgpu::ComputePipeline,
+    add: wgpu::ComputePipeline,
+}
+
+impl Scan {
+    pub fn new(ctx: &GpuContext) -> Self {
+        let src = with_common(include_str!("../../shaders/scan.wgsl"));
+        Self {
+            blocks: ctx.compute_pipeline("scan_blocks", &src, "scan_blocks"),
+            add: ctx.compute_pipeline("scan_add", &src, "add_offsets"),
+        }
+    }
+
+    /// Records the scan; returns a buffer whose first u32 will hold Σ data[..n].
+    pub fn encode(
+        &self,
+        ctx: &GpuContext,
+        enc: &mut wgpu::CommandEncoder,
+        data: &wgpu::Buffer,
+        n: u32,
+    ) -> wgpu::Buffer {
+        let blocks = n.div_ceil(BLOCK).max(1);
+        let sums = ctx.storage_buffer("scan_sums", blocks as u64 * 4);
+        let params = ctx.uniform_buffer("scan_params", &[n, 0, 0, 0]);
+        if n == 0 {
+            return sums;
+        }
+        let grid = super::grid_1d(blocks, 1);
+        let bg = ctx.bind(&self.blocks, &[&params, data, &sums]);
+        dispatch(enc, &self.blocks, &bg, grid);
+        if blocks == 1 {
+            return sums;
+        }
+        let total = self.encode(ctx, enc, &sums, blocks);
+        let bg = ctx.bind(&self.add, &[&params, data, &sums]);
+        dispatch(enc, &self.add, &bg, grid);
+        total
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::gpu::test_util::gpu;
+
+    #[test]
+    fn scan_matches_cpu_at_block_edges() {
+        let Some(ctx) = gpu(&Default::default()) else {
+            return;
+        };
+        let scan = Scan::new(&ctx);
+        for n in [0u32, 1, 255, 256, 257, 1000, 65_536 + 17, 300_001] {
+            let data: Vec<u32> = (0..n)
+                .map(|i| (i.wrapping_mul(2_654_435_761) >> 28) % 7)
+                .collect();
+            let buf = ctx.storage_buffer_init("data", &data);
+            let mut enc = ctx.device.create_command_encoder(&Default::default());
+            let total = scan.encode(&ctx, &mut enc, &buf, n);
+            ctx.queue.submit([enc.finish()]);
+            let got: Vec<u32> = ctx.read_buffer(&buf, n as usize).unwrap();
+            let mut acc = 0u32;
+            for (i, &x) in data.iter().enumerate() {
+                assert_eq!(got[i], acc, "n={n} i={i}");
+                acc += x;
+            }
+            assert_eq!(
+                ctx.read_buffer::<u32>(&total, 1).unwrap()[0],
+                acc,
+                "total n={n}"
+            );
+        }
+    }
+}

@@ -1,0 +1,373 @@
+//! The differentiable tile rasterizer (forward and backward), as a chain of WGSL stages:
+//! project → depth sort → prefix sum of tile counts → intersections → stable tile sort →
+//! tile ranges → rasterize; backward replays tiles back to front and then chains through the
+//! projection to the raw parameters and the camera pose.
+
+use std::sync::Arc;
+
+use crate::geometry::{PinholeIntrinsics, Se3};
+use crate::gpu::{
+    bits_for, dispatch, grid_1d, with_common, GpuContext, GpuError, RadixSort, Reduce, Scan, Sorted,
+};
+
+use super::map::GaussianMap;
+
+pub const TILE_SIZE: u32 = 16;
+/// Planes of the forward output: r, g, b, depth, alpha.
+pub const RENDER_PLANES: u32 = 5;
+/// Planes of the backward input: dL/d r, g, b, depth.
+pub const GRAD_PLANES: u32 = 4;
+const SLOT_STRIDE: u64 = 10;
+
+/// A view to render: pose `T_cw`, intrinsics (their width/height is the image size) and the
+/// background colour composited behind the Gaussians.
+#[derive(Clone, Copy, Debug)]
+pub struct Camera {
+    pub t_cw: Se3,
+    pub intrinsics: PinholeIntrinsics,
+    pub background: [f32; 3],
+}
+
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct CameraUniform {
+    viewmat: [f32; 16],
+    focal: [f32; 2],
+    principal: [f32; 2],
+    img_size: [u32; 2],
+    tile_bounds: [u32; 2],
+    background: [f32; 4],
+    clamp_lim: [f32; 2],
+    num_gaussians: u32,
+    capacity: u32,
+}
+
+impl Camera {
+    pub fn width(&self) -> u32 {
+        self.intrinsics.width
+    }
+
+    pub fn height(&self) -> u32 {
+        self.intrinsics.height
+    }
+
+    pub fn tiles(&self) -> (u32, u32) {
+        (
+            self.width().div_ceil(TILE_SIZE),
+            self.height().div_ceil(TILE_SIZE),
+        )
+    }
+
+    fn uniform(&self, num_gaussians: u32, capacity: u32) -> CameraUniform {
+        let k = &self.intrinsics;
+        let m = self.t_cw.to_mat4().as_mat4();
+        let (tx, ty) = self.tiles();
+        CameraUniform {
+            viewmat: m.to_cols_array(),
+            focal: [k.fx as f32, k.fy as f32],
+            principal: [k.cx as f32, k.cy as f32],
+            img_size: [k.width, k.height],
+            tile_bounds: [tx, ty],
+            background: [
+                self.background[0],
+                self.background[1],
+                self.background[2],
+                0.0,
+            ],
+            // 3DGS clamps x/z and y/z to 1.3× the half field of view when building J.
+            clamp_lim: [
+                (1.3 * 0.5 * k.width as f64 / k.fx) as f32,
+                (1.3 * 0.5 * k.height as f64 / k.fy) as f32,
+            ],
+            num_gaussians,
+            capacity,
+        }
+    }
+}
+
+/// What a forward pass produced: the image planes plus everything the backward pass replays.
+pub struct RenderOutput {
+    pub width: u32,
+    pub height: u32,
+    /// Planar f32: r, g, b, depth, alpha (`RENDER_PLANES × H × W`).
+    pub render: wgpu::Buffer,
+    pub final_t: wgpu::Buffer,
+    pub last_contrib: wgpu::Buffer,
+    pub num_intersections: u32,
+    pub num_gaussians: u32,
+    camera: wgpu::Buffer,
+    projected: wgpu::Buffer,
+    tile_counts: wgpu::Buffer,
+    gaussian_offset: wgpu::Buffer,
+    sorted_vals: wgpu::Buffer,
+    isect_gid: wgpu::Buffer,
+    ranges: wgpu::Buffer,
+    tiles: (u32, u32),
+}
+
+impl RenderOutput {
+    /// Reads the planes back (r, g, b, depth, alpha), for export and tests.
+    pub fn read(&self, ctx: &GpuContext) -> Result<Vec<f32>, GpuError> {
+        ctx.read_buffer(
+            &self.render,
+            (RENDER_PLANES * self.width * self.height) as usize,
+        )
+    }
+}
+
+/// Stage set of the rasterizer; build once per device.
+pub struct Rasterizer {
+    ctx: Arc<GpuContext>,
+    project: wgpu::ComputePipeline,
+    gather: wgpu::ComputePipeline,
+    map: wgpu::ComputePipeline,
+    ranges: wgpu::ComputePipeline,
+    raster: wgpu::ComputePipeline,
+    raster_bwd: wgpu::ComputePipeline,
+    project_bwd: wgpu::ComputePipeline,
+    sort: RadixSort,
+    scan: Scan,
+    reduce: Reduce,
+}
+
+impl Rasterizer {
+    pub fn new(ctx: Arc<GpuContext>) -> Self {
+        let isect = with_common(include_str!("../../shaders/intersections.wgsl"));
+        Self {
+            project: ctx.compute_pipeline(
+                "project",
+                &with_common(include_str!("../../shaders/project_forward.wgsl")),
+                "main",
+            ),
+            gather: ctx.compute_pipeline("gather_counts", &isect, "gather_counts"),
+            map: ctx.compute_pipeline("map_intersections", &isect, "map_intersections"),
+            ranges: ctx.compute_pipeline("tile_ranges", &isect, "tile_ranges"),
+            raster: ctx.compute_pipeline(
+                "rasterize",
+                &with_common(include_str!("../../shaders/rasterize.wgsl")),
+                "main",
+            ),
+            raster_bwd: ctx.compute_pipeline(
+                "rasterize_backward",
+                &with_common(include_str!("../../shaders/rasterize_backward.wgsl")),
+                "main",
+            ),
+            project_bwd: ctx.compute_pipeline(
+                "project_backward",
+                &with_common(include_str!("../../shaders/project_backward.wgsl")),
+                "main",
+            ),
+            sort: RadixSort::new(&ctx),
+            scan: Scan::new(&ctx),
+            reduce: Reduce::new(&ctx),
+            ctx,
+        }
+    }
+
+    pub fn context(&self) -> &Arc<GpuContext> {
+        &self.ctx
+    }
+
+    /// Renders `map` from `camera`. Waits once for the GPU, to size the intersection list.
+    pub fn forward(&self, map: &GaussianMap, camera: &Camera) -> Result<RenderOutput, GpuError> {
+        let ctx = &*self.ctx;
+        let (w, h) = (camera.width(), camera.height());
+        let n = map.len() as u32;
+        let (tiles_x, tiles_y) = camera.tiles();
+        let num_tiles = tiles_x * tiles_y;
+        let cam = ctx.uniform_buffer("camera", &camera.uniform(n, map.capacity()));
+        let n64 = n.max(1) as u64;
+        let projected = ctx.storage_buffer("projected", n64 * 48);
+        let tile_rect = ctx.storage_buffer("tile_rect", n64 * 8);
+        let tile_counts = ctx.storage_buffer("tile_counts", n64 * 4);
+        let depth_keys = ctx.storage_buffer("depth_keys", n64 * 4);
+        let depth_ids = ctx.storage_buffer("depth_ids", n64 * 4);
+        let keys_scratch = ctx.storage_buffer("depth_keys_scratch", n64 * 4);
+        let ids_scratch = ctx.storage_buffer("depth_ids_scratch", n64 * 4);
+        let offsets = ctx.storage_buffer("offsets", n64 * 4);
+        let gaussian_offset = ctx.storage_buffer("gaussian_offset", n64 * 4);
+
+        let mut enc = ctx.device.create_command_encoder(&Default::default());
+        let bg = ctx.bind(
+            &self.project,
+            &[
+                &cam,
+                &map.params,
+                &projected,
+                &tile_rect,
+                &tile_counts,
+                &depth_keys,
+                &depth_ids,
+            ],
+        );
+        dispatch(&mut enc, &self.project, &bg, grid_1d(n, 256));
+        let sorted_ids = match self.sort.encode(
+            ctx,
+            &mut enc,
+            &depth_keys,
+            &depth_ids,
+            &keys_scratch,
+            &ids_scratch,
+            n,
+            32,
+        ) {
+            Sorted::Input => &depth_ids,
+            Sorted::Scratch => &ids_scratch,
+        };
+        let iparams = ctx.uniform_buffer("isect_params", &[n, 0u32, tiles_x, num_tiles]);
+        let bg = ctx.bind_at(
+            &self.gather,
+            &[
+                (0, &iparams),
+                (1, sorted_ids),
+                (2, &tile_counts),
+                (3, &offsets),
+            ],
+        );
+        dispatch(&mut enc, &self.gather, &bg, grid_1d(n, 256));
+        let total = self.scan.encode(ctx, &mut enc, &offsets, n);
+        ctx.queue.submit([enc.finish()]);
+        let m = if n == 0 {
+            0
+        } else {
+            ctx.read_buffer::<u32>(&total, 1)?[0]
+        };
+
+        let m64 = m.max(1) as u64;
+        let isect_keys = ctx.storage_buffer("isect_keys", m64 * 4);
+        let isect_vals = ctx.storage_buffer("isect_vals", m64 * 4);
+        let isect_gid = ctx.storage_buffer("isect_gid", m64 * 4);
+        let keys_scratch = ctx.storage_buffer("isect_keys_scratch", m64 * 4);
+        let vals_scratch = ctx.storage_buffer("isect_vals_scratch", m64 * 4);
+        let ranges = ctx.storage_buffer("ranges", num_tiles as u64 * 8);
+        let hw = (w * h) as u64;
+        let render = ctx.storage_buffer("render", RENDER_PLANES as u64 * hw * 4);
+        let final_t = ctx.storage_buffer("final_t", hw * 4);
+        let last_contrib = ctx.storage_buffer("last_contrib", hw * 4);
+
+        let mut enc = ctx.device.create_command_encoder(&Default::default());
+        let iparams = ctx.uniform_buffer("isect_params", &[n, m, tiles_x, num_tiles]);
+        let bg = ctx.bind_at(
+            &self.map,
+            &[
+                (0, &iparams),
+                (1, sorted_ids),
+                (2, &tile_counts),
+                (3, &offsets),
+                (4, &tile_rect),
+                (5, &isect_keys),
+                (6, &isect_vals),
+                (7, &isect_gid),
+                (8, &gaussian_offset),
+            ],
+        );
+        dispatch(&mut enc, &self.map, &bg, grid_1d(n, 256));
+        let tile_bits = bits_for(num_tiles.saturating_sub(1));
+        let (sorted_keys, sorted_vals) = match self.sort.encode(
+            ctx,
+            &mut enc,
+            &isect_keys,
+            &isect_vals,
+            &keys_scratch,
+            &vals_scratch,
+            m,
+            tile_bits,
+        ) {
+            Sorted::Input => (isect_keys, isect_vals),
+            Sorted::Scratch => (keys_scratch, vals_scratch),
+        };
+        let bg = ctx.bind_at(
+            &self.ranges,
+            &[(0, &iparams), (1, &sorted_keys), (2, &ranges)],
+        );
+        dispatch(&mut enc, &self.ranges, &bg, grid_1d(m, 256));
+        let bg = ctx.bind(
+            &self.raster,
+            &[
+                &cam,
+                &ranges,
+                &sorted_vals,
+                &isect_gid,
+                &projected,
+                &render,
+                &final_t,
+                &last_contrib,
+            ],
+        );
+        dispatch(&mut enc, &self.raster, &bg, (tiles_x, tiles_y, 1));
+        ctx.queue.submit([enc.finish()]);
+
+        Ok(RenderOutput {
+            width: w,
+            height: h,
+            render,
+            final_t,
+            last_contrib,
+            num_intersections: m,
+            num_gaussians: n,
+            camera: cam,
+            projected,
+            tile_counts,
+            gaussian_offset,
+            sorted_vals,
+            isect_gid,
+            ranges,
+            tiles: (tiles_x, tiles_y),
+        })
+    }
+
+    /// Records the backward pass for `v_render` (planar dL/d r, g, b, depth). Adds the parameter
+    /// gradients into the map's gradient table and returns a buffer whose first six floats will
+    /// be dL/d(ρ, θ) of this view's `T_cw` (left perturbation `T ← Exp(δ)·T`).
+    pub fn backward(
+        &self,
+        enc: &mut wgpu::CommandEncoder,
+        map: &GaussianMap,
+        fwd: &RenderOutput,
+        v_render: &wgpu::Buffer,
+    ) -> wgpu::Buffer {
+        let ctx = &*self.ctx;
+        assert_eq!(
+            fwd.num_gaussians as usize,
+            map.len(),
+            "map changed between forward and backward"
+        );
+        let n = fwd.num_gaussians;
+        let slots = ctx.storage_buffer(
+            "slots",
+            SLOT_STRIDE * fwd.num_intersections.max(1) as u64 * 4,
+        );
+        let pose_partials = ctx.storage_buffer("pose_partials", 8 * n.max(1) as u64 * 4);
+        let bg = ctx.bind(
+            &self.raster_bwd,
+            &[
+                &fwd.camera,
+                &fwd.ranges,
+                &fwd.sorted_vals,
+                &fwd.isect_gid,
+                &fwd.projected,
+                &fwd.final_t,
+                &fwd.last_contrib,
+                v_render,
+                &slots,
+            ],
+        );
+        if fwd.num_intersections > 0 {
+            dispatch(enc, &self.raster_bwd, &bg, (fwd.tiles.0, fwd.tiles.1, 1));
+        }
+        let bg = ctx.bind(
+            &self.project_bwd,
+            &[
+                &fwd.camera,
+                &map.params,
+                &fwd.tile_counts,
+                &fwd.gaussian_offset,
+                &slots,
+                &map.grads,
+                &pose_partials,
+            ],
+        );
+        dispatch(enc, &self.project_bwd, &bg, grid_1d(n, 256));
+        self.reduce.encode(ctx, enc, &pose_partials, n.max(1), 8, 6)
+    }
+}

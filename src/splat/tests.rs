@@ -1,0 +1,294 @@
+//! GPU kernels against the f64 CPU reference (`reference.rs`): forward outputs per pixel,
+//! gradients against central finite differences, on several random scenes, on whichever adapter
+//! the machine has (lavapipe in CI), with and without float atomics.
+
+use std::sync::Arc;
+
+use crate::geometry::{PinholeIntrinsics, Se3};
+use crate::gpu::test_util::gpu;
+use crate::gpu::{GpuContext, GpuOptions};
+
+use super::map::{Gaussian, GaussianMap};
+use super::raster::{Camera, Rasterizer, GRAD_PLANES};
+use super::reference::{self as r, RefGaussians};
+
+/// Deterministic pseudo-random numbers in [0, 1).
+pub(crate) struct Lcg(u64);
+
+impl Lcg {
+    pub fn new(seed: u64) -> Self {
+        Self(
+            seed.wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407),
+        )
+    }
+    pub fn next(&mut self) -> f64 {
+        self.0 = self
+            .0
+            .wrapping_mul(6364136223846793005)
+            .wrapping_add(1442695040888963407);
+        (self.0 >> 11) as f64 / (1u64 << 53) as f64
+    }
+    pub fn range(&mut self, lo: f64, hi: f64) -> f64 {
+        lo + (hi - lo) * self.next()
+    }
+}
+
+pub(crate) fn intrinsics(w: u32, h: u32) -> PinholeIntrinsics {
+    PinholeIntrinsics::new(
+        0.9 * w as f64,
+        0.9 * w as f64,
+        0.52 * w as f64,
+        0.47 * h as f64,
+        w,
+        h,
+    )
+}
+
+/// `n` Gaussians in front of a camera at `t_cw`, sized a few pixels at 64×48.
+pub(crate) fn random_scene(seed: u64, n: usize, t_cw: &Se3) -> Vec<Gaussian> {
+    let mut rng = Lcg::new(seed);
+    let t_wc = t_cw.inverse();
+    (0..n)
+        .map(|_| {
+            let z = rng.range(1.5, 4.0);
+            let p_c = glam::DVec3::new(rng.range(-0.6, 0.6) * z, rng.range(-0.45, 0.45) * z, z);
+            let p_w = t_wc.transform_point(p_c);
+            Gaussian {
+                mean: p_w.as_vec3().to_array(),
+                log_scale: [
+                    rng.range(-3.6, -2.2) as f32,
+                    rng.range(-3.6, -2.2) as f32,
+                    rng.range(-3.6, -2.2) as f32,
+                ],
+                rotation: [
+                    rng.range(-1.0, 1.0) as f32,
+                    rng.range(-1.0, 1.0) as f32,
+                    rng.range(-1.0, 1.0) as f32,
+                    rng.range(0.2, 1.0) as f32,
+                ],
+                color: [rng.next() as f32, rng.next() as f32, rng.next() as f32],
+                opacity_logit: rng.range(-1.0, 2.5) as f32,
+            }
+        })
+        .collect()
+}
+
+pub(crate) fn to_ref(g: &[Gaussian]) -> RefGaussians {
+    let mut out = RefGaussians::default();
+    for x in g {
+        let f = |a: &[f32]| -> Vec<f64> { a.iter().map(|v| *v as f64).collect() };
+        let m = f(&x.mean);
+        let s = f(&x.log_scale);
+        let q = f(&x.rotation);
+        let c = f(&x.color);
+        out.push(
+            [m[0], m[1], m[2]],
+            [s[0], s[1], s[2]],
+            [q[0], q[1], q[2], q[3]],
+            [c[0], c[1], c[2]],
+            x.opacity_logit as f64,
+        );
+    }
+    out
+}
+
+pub(crate) fn pose(seed: u64) -> Se3 {
+    let mut rng = Lcg::new(seed ^ 0xabc);
+    Se3::exp([
+        rng.range(-0.3, 0.3),
+        rng.range(-0.3, 0.3),
+        rng.range(-0.3, 0.3),
+        rng.range(-0.2, 0.2),
+        rng.range(-0.2, 0.2),
+        rng.range(-0.2, 0.2),
+    ])
+}
+
+fn setup(ctx: &Arc<GpuContext>, gaussians: &[Gaussian]) -> (Rasterizer, GaussianMap) {
+    let mut map = GaussianMap::new(ctx.clone(), gaussians.len() as u32);
+    map.add(gaussians, 0);
+    (Rasterizer::new(ctx.clone()), map)
+}
+
+const BG: [f32; 3] = [0.2, 0.1, 0.3];
+
+#[test]
+fn forward_matches_reference_on_random_scenes() {
+    let Some(ctx) = gpu(&Default::default()) else {
+        return;
+    };
+    for (seed, n, w, h) in [
+        (1u64, 300usize, 64u32, 48u32),
+        (2, 150, 37, 29),
+        (3, 600, 64, 48),
+    ] {
+        let t_cw = pose(seed);
+        let k = intrinsics(w, h);
+        let gs = random_scene(seed, n, &t_cw);
+        let (raster, map) = setup(&ctx, &gs);
+        let cam = Camera {
+            t_cw,
+            intrinsics: k,
+            background: BG,
+        };
+        let out = raster.forward(&map, &cam).unwrap();
+        let got = out.read(&ctx).unwrap();
+        let want = r::render(&to_ref(&gs), &t_cw, &k, BG.map(|v| v as f64));
+        let hw = (w * h) as usize;
+        let mut max_err = 0.0f64;
+        let mut compared = 0;
+        for p in 0..hw {
+            if want.near_cutoff[p] {
+                continue;
+            }
+            compared += 1;
+            for c in 0..3 {
+                max_err = max_err.max((got[c * hw + p] as f64 - want.color[p][c]).abs());
+            }
+            max_err = max_err.max((got[3 * hw + p] as f64 - want.depth[p]).abs());
+            max_err = max_err.max((got[4 * hw + p] as f64 - want.alpha[p]).abs());
+        }
+        assert!(
+            compared > hw * 9 / 10,
+            "too many pixels near a cut-off: {compared}/{hw}"
+        );
+        assert!(
+            max_err < 1e-4,
+            "seed {seed}: max per-pixel error {max_err:e}"
+        );
+        assert!(out.num_intersections > 0);
+    }
+}
+
+/// Relative-to-scale comparison of one gradient group.
+fn check_group(name: &str, got: &[f64], want: &[f64], rtol: f64) {
+    let scale = want.iter().fold(0.0f64, |m, v| m.max(v.abs())).max(1e-8);
+    let worst = got
+        .iter()
+        .zip(want)
+        .map(|(g, w)| (g - w).abs() / scale)
+        .fold(0.0f64, f64::max);
+    eprintln!("{name}: scale {scale:.3e}, worst error/scale {worst:.2e}");
+    for (i, (g, w)) in got.iter().zip(want).enumerate() {
+        let err = (g - w).abs();
+        assert!(
+            err <= rtol * scale,
+            "{name}[{i}]: gpu {g:e} vs fd {w:e} (scale {scale:e})"
+        );
+    }
+}
+
+fn backward_matches_fd(opts: GpuOptions) {
+    let Some(ctx) = gpu(&opts) else { return };
+    for (seed, n) in [(11u64, 40usize), (12, 60), (13, 30)] {
+        let (w, h) = (40u32, 32u32);
+        let t_cw = pose(seed);
+        let k = intrinsics(w, h);
+        let mut gs = random_scene(seed, n, &t_cw);
+        if seed == 13 {
+            // Large Gaussians beyond 3DGS's frustum clamp (|x/z| > 1.3·tan(fov/2)) whose
+            // footprint still reaches the image: J uses the clamped coordinates.
+            for (i, side) in [-1.0f64, 1.0, 1.0].into_iter().enumerate() {
+                let z = 2.0 + i as f64 * 0.37;
+                let p_c = glam::DVec3::new(side * 0.85 * z, 0.1 * side * z, z);
+                gs.push(Gaussian {
+                    mean: t_cw.inverse().transform_point(p_c).as_vec3().to_array(),
+                    log_scale: [-0.7, -1.2, -0.9],
+                    rotation: [0.2, -0.3, 0.1, 0.9],
+                    color: [0.9, 0.4 * i as f32, 0.1],
+                    opacity_logit: 0.5,
+                });
+            }
+        }
+        let rg = to_ref(&gs);
+        if seed == 13 {
+            let clamped = r::project(&rg, &t_cw, &k)
+                .iter()
+                .flatten()
+                .filter(|p| p.clamped[0])
+                .count();
+            assert!(clamped >= 2, "the clamp case must be exercised ({clamped})");
+        }
+        let bg = BG.map(|v| v as f64);
+        let img = r::render(&rg, &t_cw, &k, bg);
+        let hw = (w * h) as usize;
+        let mut rng = Lcg::new(seed + 100);
+        let mut v_color = vec![[0.0; 3]; hw];
+        let mut v_depth = vec![0.0; hw];
+        for p in 0..hw {
+            if !img.near_cutoff[p] {
+                v_color[p] = [
+                    rng.range(-1.0, 1.0),
+                    rng.range(-1.0, 1.0),
+                    rng.range(-1.0, 1.0),
+                ];
+                v_depth[p] = rng.range(-0.3, 0.3);
+            }
+        }
+        let fd = r::fd_gradients(&rg, &t_cw, &k, bg, &v_color, &v_depth, None, 1e-6);
+
+        let (raster, map) = setup(&ctx, &gs);
+        let cam = Camera {
+            t_cw,
+            intrinsics: k,
+            background: BG,
+        };
+        let fwd = raster.forward(&map, &cam).unwrap();
+        let mut planes = vec![0f32; GRAD_PLANES as usize * hw];
+        for p in 0..hw {
+            for c in 0..3 {
+                planes[c * hw + p] = v_color[p][c] as f32;
+            }
+            planes[3 * hw + p] = v_depth[p] as f32;
+        }
+        let v_render = ctx.storage_buffer_init("v_render", &planes);
+        let mut enc = ctx.device.create_command_encoder(&Default::default());
+        map.clear_grads(&mut enc);
+        let pose_buf = raster.backward(&mut enc, &map, &fwd, &v_render);
+        ctx.queue.submit([enc.finish()]);
+        let grads = map.read_grads().unwrap();
+        let v_pose: Vec<f32> = ctx.read_buffer(&pose_buf, 6).unwrap();
+
+        let flat = |f: &dyn Fn(&Gaussian) -> Vec<f32>| -> Vec<f64> {
+            grads.iter().flat_map(|g| f(g)).map(|v| v as f64).collect()
+        };
+        check_group(
+            "mean",
+            &flat(&|g| g.mean.to_vec()),
+            &fd.means.concat(),
+            1e-4,
+        );
+        check_group(
+            "log_scale",
+            &flat(&|g| g.log_scale.to_vec()),
+            &fd.log_scales.concat(),
+            1e-4,
+        );
+        check_group(
+            "quat",
+            &flat(&|g| g.rotation.to_vec()),
+            &fd.quats.concat(),
+            1e-4,
+        );
+        check_group(
+            "color",
+            &flat(&|g| g.color.to_vec()),
+            &fd.colors.concat(),
+            1e-4,
+        );
+        check_group(
+            "opacity",
+            &flat(&|g| vec![g.opacity_logit]),
+            &fd.opacity_logits,
+            1e-4,
+        );
+        let vp: Vec<f64> = v_pose.iter().map(|v| *v as f64).collect();
+        check_group("pose", &vp, &fd.pose, 1e-4);
+    }
+}
+
+#[test]
+fn backward_matches_finite_differences() {
+    backward_matches_fd(GpuOptions::default());
+}

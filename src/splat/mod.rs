@@ -1,7 +1,9 @@
 //! Gaussian splatting: the map, the differentiable rasterizer, losses, Adam, and the f64 CPU
 //! reference that the GPU kernels are tested against.
 
+pub mod loss;
 pub mod map;
+pub mod optim;
 pub mod raster;
 pub mod reference;
 

@@ -1,0 +1,456 @@
+//! The training objective on the GPU (`shaders/loss.wgsl`, paper Eq. 9 per view) and the image
+//! pyramid (`shaders/pyramid.wgsl`) used for coarse-to-fine optimisation.
+
+use std::sync::Arc;
+
+use crate::gpu::{dispatch, grid_1d, with_common, GpuContext, GpuError, Reduce};
+use crate::image::DepthImage;
+
+use super::raster::GRAD_PLANES;
+
+/// Weights of `w_l1·L1 + w_ssim·(1 − SSIM) + w_depth·L1_depth`. Defaults: the reference code's
+/// 0.8 / 0.2 photometric split (3DGS's λ = 0.2) and its initial depth weight 0.01.
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct LossWeights {
+    pub l1: f32,
+    pub ssim: f32,
+    pub depth: f32,
+}
+
+impl Default for LossWeights {
+    fn default() -> Self {
+        Self {
+            l1: 0.8,
+            ssim: 0.2,
+            depth: 0.01,
+        }
+    }
+}
+
+/// A target view on the GPU: planar r, g, b, depth (0 = no measurement) at one resolution.
+pub struct Target {
+    pub width: u32,
+    pub height: u32,
+    pub planes: wgpu::Buffer,
+    pub valid_depth: u32,
+}
+
+impl Target {
+    /// Uploads an RGB image (8-bit) and optional depth in metres of the same size.
+    pub fn upload(ctx: &GpuContext, rgb: &::image::RgbImage, depth: Option<&DepthImage>) -> Self {
+        let (w, h) = rgb.dimensions();
+        let hw = (w * h) as usize;
+        let mut planes = vec![0f32; 4 * hw];
+        for (p, px) in rgb.pixels().enumerate() {
+            for c in 0..3 {
+                planes[c * hw + p] = px[c] as f32 / 255.0;
+            }
+        }
+        let mut valid = 0;
+        if let Some(d) = depth {
+            assert_eq!((d.width, d.height), (w, h), "depth and colour sizes differ");
+            for (p, &z) in d.data.iter().enumerate() {
+                if z.is_finite() && z > 0.0 {
+                    planes[3 * hw + p] = z;
+                    valid += 1;
+                }
+            }
+        }
+        Self {
+            width: w,
+            height: h,
+            planes: ctx.storage_buffer_init("target", &planes),
+            valid_depth: valid,
+        }
+    }
+
+    /// From planar f32 data (r, g, b, depth), for tests and synthetic targets.
+    pub fn from_planes(ctx: &GpuContext, width: u32, height: u32, planes: &[f32]) -> Self {
+        let hw = (width * height) as usize;
+        assert_eq!(planes.len(), 4 * hw);
+        let valid = planes[3 * hw..].iter().filter(|z| **z > 0.0).count() as u32;
+        Self {
+            width,
+            height,
+            planes: ctx.storage_buffer_init("target", planes),
+            valid_depth: valid,
+        }
+    }
+}
+
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct LossUniform {
+    width: u32,
+    height: u32,
+    planes: u32,
+    _pad0: u32,
+    w_l1: f32,
+    w_ssim: f32,
+    w_depth: f32,
+    inv_valid_depth: f32,
+    exp_a: f32,
+    b: f32,
+    _pad1: [f32; 2],
+    window: [f32; 12],
+}
+
+/// 11 normalised Gaussian taps, σ = 1.5 (3DGS's SSIM window).
+fn ssim_window() -> [f32; 12] {
+    let mut w = [0f32; 12];
+    let taps: Vec<f64> = (0..11)
+        .map(|t| (-((t as f64 - 5.0).powi(2)) / (2.0 * 1.5 * 1.5)).exp())
+        .collect();
+    let sum: f64 = taps.iter().sum();
+    for (i, t) in taps.iter().enumerate() {
+        w[i] = (t / sum) as f32;
+    }
+    w
+}
+
+/// Result buffers of one view's loss: the gradient image for the rasterizer's backward pass and
+/// three sums (loss, dL/da, dL/db) that stay on the GPU until read.
+pub struct LossOutput {
+    pub v_render: wgpu::Buffer,
+    pub sums: wgpu::Buffer,
+}
+
+impl LossOutput {
+    /// (loss, dL/da, dL/db); waits for the GPU.
+    pub fn read(&self, ctx: &GpuContext) -> Result<[f32; 3], GpuError> {
+        let v: Vec<f32> = ctx.read_buffer(&self.sums, 3)?;
+        Ok([v[0], v[1], v[2]])
+    }
+}
+
+/// Stage: the objective and its gradient w.r.t. the rendered colour and depth, for a view with
+/// affine exposure `x = e^a·C + b`.
+pub struct LossStage {
+    ctx: Arc<GpuContext>,
+    prepare: wgpu::ComputePipeline,
+    blur_h: wgpu::ComputePipeline,
+    blur_v: wgpu::ComputePipeline,
+    ssim_terms: wgpu::ComputePipeline,
+    gradient: wgpu::ComputePipeline,
+    reduce: Reduce,
+}
+
+impl LossStage {
+    pub fn new(ctx: Arc<GpuContext>) -> Self {
+        let src = with_common(include_str!("../../shaders/loss.wgsl"));
+        Self {
+            prepare: ctx.compute_pipeline("loss_prepare", &src, "prepare"),
+            blur_h: ctx.compute_pipeline("loss_blur_h", &src, "blur_h"),
+            blur_v: ctx.compute_pipeline("loss_blur_v", &src, "blur_v"),
+            ssim_terms: ctx.compute_pipeline("loss_ssim_terms", &src, "ssim_terms"),
+            gradient: ctx.compute_pipeline("loss_gradient", &src, "gradient"),
+            reduce: Reduce::new(&ctx),
+            ctx,
+        }
+    }
+
+    fn uniform(
+        &self,
+        t: &Target,
+        planes: u32,
+        w: &LossWeights,
+        exposure: (f32, f32),
+    ) -> wgpu::Buffer {
+        let u = LossUniform {
+            width: t.width,
+            height: t.height,
+            planes,
+            _pad0: 0,
+            w_l1: w.l1,
+            w_ssim: w.ssim,
+            w_depth: w.depth,
+            inv_valid_depth: if t.valid_depth > 0 {
+                1.0 / t.valid_depth as f32
+            } else {
+                0.0
+            },
+            exp_a: exposure.0.exp(),
+            b: exposure.1,
+            _pad1: [0.0; 2],
+            window: ssim_window(),
+        };
+        self.ctx.uniform_buffer("loss_params", &u)
+    }
+
+    fn blur(
+        &self,
+        enc: &mut wgpu::CommandEncoder,
+        t: &Target,
+        w: &LossWeights,
+        input: &wgpu::Buffer,
+        planes: u32,
+    ) -> wgpu::Buffer {
+        let ctx = &*self.ctx;
+        let hw = (t.width * t.height) as u64;
+        let u = self.uniform(t, planes, w, (0.0, 0.0));
+        let mid = ctx.storage_buffer("blur_mid", planes as u64 * hw * 4);
+        let out = ctx.storage_buffer("blur_out", planes as u64 * hw * 4);
+        let grid = grid_1d(planes * t.width * t.height, 256);
+        let bg = ctx.bind_at(&self.blur_h, &[(0, &u), (1, input), (3, &mid)]);
+        dispatch(enc, &self.blur_h, &bg, grid);
+        let bg = ctx.bind_at(&self.blur_v, &[(0, &u), (1, &mid), (3, &out)]);
+        dispatch(enc, &self.blur_v, &bg, grid);
+        out
+    }
+
+    /// Records the loss of `render` (the rasterizer's planar output, r g b depth …, at the
+    /// target's size) against `target`.
+    pub fn encode(
+        &self,
+        enc: &mut wgpu::CommandEncoder,
+        render: &wgpu::Buffer,
+        target: &Target,
+        weights: &LossWeights,
+        exposure: (f32, f32),
+    ) -> LossOutput {
+        let ctx = &*self.ctx;
+        let hw = (target.width * target.height) as u64;
+        let u = self.uniform(target, 0, weights, exposure);
+        let grid = grid_1d(target.width * target.height, 256);
+        let maps = ctx.storage_buffer("ssim_maps", 15 * hw * 4);
+        let bg = ctx.bind_at(
+            &self.prepare,
+            &[(0, &u), (1, render), (2, &target.planes), (3, &maps)],
+        );
+        dispatch(enc, &self.prepare, &bg, grid);
+        let blurred = self.blur(enc, target, weights, &maps, 15);
+        let partials = ctx.storage_buffer("ssim_partials", 9 * hw * 4);
+        let pixel_terms = ctx.storage_buffer("pixel_terms", 3 * hw * 4);
+        let bg = ctx.bind_at(
+            &self.ssim_terms,
+            &[
+                (0, &u),
+                (1, render),
+                (2, &target.planes),
+                (3, &blurred),
+                (4, &partials),
+                (5, &pixel_terms),
+            ],
+        );
+        dispatch(enc, &self.ssim_terms, &bg, grid);
+        let blurred_partials = self.blur(enc, target, weights, &partials, 9);
+        let v_render = ctx.storage_buffer("v_render", GRAD_PLANES as u64 * hw * 4);
+        let bg = ctx.bind_at(
+            &self.gradient,
+            &[
+                (0, &u),
+                (1, render),
+                (2, &target.planes),
+                (3, &blurred_partials),
+                (4, &v_render),
+                (5, &pixel_terms),
+            ],
+        );
+        dispatch(enc, &self.gradient, &bg, grid);
+        let sums = self
+            .reduce
+            .encode(ctx, enc, &pixel_terms, (hw as u32).max(1), 3, 3);
+        LossOutput { v_render, sums }
+    }
+}
+
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct PyramidUniform {
+    in_w: u32,
+    in_h: u32,
+    out_w: u32,
+    out_h: u32,
+    planes: u32,
+    depth_from: u32,
+    _pad: [u32; 2],
+}
+
+/// Stage: 2× downsampling of targets (colour by 2×2 mean, depth by the mean of valid samples).
+pub struct PyramidStage {
+    ctx: Arc<GpuContext>,
+    pipeline: wgpu::ComputePipeline,
+}
+
+impl PyramidStage {
+    pub fn new(ctx: Arc<GpuContext>) -> Self {
+        let src = with_common(include_str!("../../shaders/pyramid.wgsl"));
+        Self {
+            pipeline: ctx.compute_pipeline("pyramid", &src, "main"),
+            ctx,
+        }
+    }
+
+    /// Levels 0..levels of `target`: level l is downsampled by 2ˡ (sizes halve, rounding down,
+    /// never below 1). Valid-depth counts are computed on the GPU side's CPU mirror once.
+    pub fn build(&self, target: Target, levels: usize) -> Result<Vec<Target>, GpuError> {
+        let ctx = &*self.ctx;
+        let mut out = vec![target];
+        for _ in 1..levels {
+            let prev = out.last().unwrap();
+            let (w, h) = ((prev.width / 2).max(1), (prev.height / 2).max(1));
+            let u = ctx.uniform_buffer(
+                "pyramid_params",
+                &PyramidUniform {
+                    in_w: prev.width,
+                    in_h: prev.height,
+                    out_w: w,
+                    out_h: h,
+                    planes: 4,
+                    depth_from: 3,
+                    _pad: [0; 2],
+                },
+            );
+            let planes = ctx.storage_buffer("pyramid_level", 4 * (w * h) as u64 * 4);
+            let mut enc = ctx.device.create_command_encoder(&Default::default());
+            let bg = ctx.bind(&self.pipeline, &[&u, &prev.planes, &planes]);
+            dispatch(&mut enc, &self.pipeline, &bg, grid_1d(4 * w * h, 256));
+            ctx.queue.submit([enc.finish()]);
+            // The depth term normalises by the number of valid pixels: count them once here
+            // (targets are built once per keyframe, not per iteration).
+            let hw = (w * h) as usize;
+            let data: Vec<f32> = ctx.read_buffer(&planes, 4 * hw)?;
+            let valid = data[3 * hw..].iter().filter(|z| **z > 0.0).count() as u32;
+            out.push(Target {
+                width: w,
+                height: h,
+                planes,
+                valid_depth: valid,
+            });
+        }
+        Ok(out)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::gpu::test_util::gpu;
+    use crate::splat::reference as r;
+    use crate::splat::tests::Lcg;
+
+    #[test]
+    fn loss_and_gradient_match_reference_with_exposure() {
+        let Some(ctx) = gpu(&Default::default()) else {
+            return;
+        };
+        let stage = LossStage::new(ctx.clone());
+        for (seed, w, h, exposure) in [
+            (1u64, 37u32, 29u32, (0.0f32, 0.0f32)),
+            (2, 24, 16, (0.3, -0.05)),
+            (3, 13, 11, (-0.2, 0.1)),
+        ] {
+            let hw = (w * h) as usize;
+            let mut rng = Lcg::new(seed);
+            let mut render = vec![0f32; 5 * hw];
+            let mut target = vec![0f32; 4 * hw];
+            for v in render.iter_mut().take(3 * hw) {
+                *v = rng.next() as f32;
+            }
+            for v in target.iter_mut().take(3 * hw) {
+                *v = rng.next() as f32;
+            }
+            for p in 0..hw {
+                render[3 * hw + p] = rng.range(0.5, 3.0) as f32;
+                target[3 * hw + p] = if rng.next() < 0.2 {
+                    0.0
+                } else {
+                    rng.range(0.5, 3.0) as f32
+                };
+            }
+            let weights = LossWeights {
+                l1: 0.8,
+                ssim: 0.2,
+                depth: 0.3,
+            };
+            let t = Target::from_planes(&ctx, w, h, &target);
+            let rb = ctx.storage_buffer_init("render", &render);
+            let mut enc = ctx.device.create_command_encoder(&Default::default());
+            let out = stage.encode(&mut enc, &rb, &t, &weights, exposure);
+            ctx.queue.submit([enc.finish()]);
+            let [loss, v_a, v_b] = out.read(&ctx).unwrap();
+            let v: Vec<f32> = ctx.read_buffer(&out.v_render, 4 * hw).unwrap();
+
+            let (ea, b) = ((exposure.0 as f64).exp(), exposure.1 as f64);
+            let c: Vec<[f64; 3]> = (0..hw)
+                .map(|p| std::array::from_fn(|k| render[k * hw + p] as f64))
+                .collect();
+            let x: Vec<[f64; 3]> = c.iter().map(|px| px.map(|v| ea * v + b)).collect();
+            let y: Vec<[f64; 3]> = (0..hw)
+                .map(|p| std::array::from_fn(|k| target[k * hw + p] as f64))
+                .collect();
+            let d: Vec<f64> = (0..hw).map(|p| render[3 * hw + p] as f64).collect();
+            let dt: Vec<f64> = (0..hw).map(|p| target[3 * hw + p] as f64).collect();
+            let rw = r::LossWeights {
+                l1: 0.8,
+                ssim: 0.2,
+                depth: 0.3,
+            };
+            let terms = r::loss_terms(&x, &y, &d, &dt, w as usize, h as usize, rw);
+            let grads = r::loss_gradients(&x, &y, &d, &dt, w as usize, h as usize, rw);
+            assert!(
+                (loss as f64 - terms.total).abs() < 1e-5,
+                "loss {loss} vs {}",
+                terms.total
+            );
+            let scale = grads
+                .color
+                .iter()
+                .flatten()
+                .fold(0.0f64, |m, g| m.max(g.abs()));
+            let (mut ref_a, mut ref_b) = (0.0, 0.0);
+            for p in 0..hw {
+                for k in 0..3 {
+                    let want = grads.color[p][k] * ea;
+                    assert!(
+                        (v[k * hw + p] as f64 - want).abs() < 1e-4 * scale,
+                        "v_color[{p}][{k}]"
+                    );
+                    ref_a += grads.color[p][k] * ea * c[p][k];
+                    ref_b += grads.color[p][k];
+                }
+                assert!(
+                    (v[3 * hw + p] as f64 - grads.depth[p]).abs() < 1e-7,
+                    "v_depth[{p}]"
+                );
+            }
+            assert!(
+                (v_a as f64 - ref_a).abs() < 1e-4 * ref_a.abs().max(1e-2),
+                "dL/da {v_a} vs {ref_a}"
+            );
+            assert!(
+                (v_b as f64 - ref_b).abs() < 1e-4 * ref_b.abs().max(1e-2),
+                "dL/db {v_b} vs {ref_b}"
+            );
+        }
+    }
+
+    #[test]
+    fn pyramid_halves_colour_and_keeps_depth_holes_out() {
+        let Some(ctx) = gpu(&Default::default()) else {
+            return;
+        };
+        let stage = PyramidStage::new(ctx.clone());
+        let (w, h) = (5u32, 3u32);
+        let hw = 15;
+        let mut planes = vec![0f32; 4 * hw];
+        for p in 0..hw {
+            planes[p] = p as f32;
+            planes[hw + p] = 1.0;
+            planes[2 * hw + p] = 0.5;
+            planes[3 * hw + p] = if p % 2 == 0 { 2.0 } else { 0.0 };
+        }
+        let levels = stage
+            .build(Target::from_planes(&ctx, w, h, &planes), 3)
+            .unwrap();
+        assert_eq!((levels[1].width, levels[1].height), (2, 1));
+        assert_eq!((levels[2].width, levels[2].height), (1, 1));
+        let l1: Vec<f32> = ctx.read_buffer(&levels[1].planes, 8).unwrap();
+        // Red of output (0,0) averages pixels 0, 1, 5, 6.
+        assert_eq!(l1[0], (0.0 + 1.0 + 5.0 + 6.0) / 4.0);
+        assert_eq!(l1[2], 1.0);
+        // Depth averages only the valid samples (value 2 wherever present).
+        assert_eq!(l1[6], 2.0);
+        assert_eq!(levels[1].valid_depth, 2);
+    }
+}

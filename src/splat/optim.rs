@@ -1,0 +1,290 @@
+//! Adam for the map on the GPU (`shaders/adam.wgsl`) and a small CPU Adam for the per-view
+//! pose and exposure, which are a handful of floats.
+
+use std::sync::Arc;
+
+use crate::geometry::Se3;
+use crate::gpu::{dispatch, grid_1d, with_common, GpuContext};
+
+use super::map::{GaussianMap, NUM_PARAMS};
+
+/// Learning rates per parameter group. Defaults are 3DGS's (means 1.6e-4 scaled by the scene,
+/// here the reference code's 5e-5; scales 5e-3; rotations 1e-3; colour (f_dc) 2.5e-3;
+/// opacity 5e-2).
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct LearningRates {
+    pub mean: f32,
+    pub log_scale: f32,
+    pub rotation: f32,
+    pub color: f32,
+    pub opacity: f32,
+}
+
+impl Default for LearningRates {
+    fn default() -> Self {
+        Self {
+            mean: 5e-5,
+            log_scale: 5e-3,
+            rotation: 1e-3,
+            color: 2.5e-3,
+            opacity: 5e-2,
+        }
+    }
+}
+
+impl LearningRates {
+    fn per_component(&self) -> [f32; 16] {
+        let mut lr = [0f32; 16];
+        lr[0..3].fill(self.mean);
+        lr[3..6].fill(self.log_scale);
+        lr[6..10].fill(self.rotation);
+        lr[10..13].fill(self.color);
+        lr[13] = self.opacity;
+        lr
+    }
+}
+
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct AdamUniform {
+    lr: [f32; 16],
+    count: u32,
+    capacity: u32,
+    beta1: f32,
+    beta2: f32,
+    bias1: f32,
+    bias2: f32,
+    eps: f32,
+    _pad: u32,
+}
+
+/// Stage: one Adam update of every Gaussian parameter from the accumulated gradients.
+pub struct Adam {
+    ctx: Arc<GpuContext>,
+    pipeline: wgpu::ComputePipeline,
+    pub lr: LearningRates,
+    pub beta1: f32,
+    pub beta2: f32,
+    /// 3DGS uses 1e-15: gradients of far-away Gaussians are tiny but must still move them.
+    pub eps: f32,
+    step: u32,
+}
+
+impl Adam {
+    pub fn new(ctx: Arc<GpuContext>, lr: LearningRates) -> Self {
+        let src = with_common(include_str!("../../shaders/adam.wgsl"));
+        Self {
+            pipeline: ctx.compute_pipeline("adam", &src, "main"),
+            ctx,
+            lr,
+            beta1: 0.9,
+            beta2: 0.999,
+            eps: 1e-15,
+            step: 0,
+        }
+    }
+
+    pub fn steps(&self) -> u32 {
+        self.step
+    }
+
+    /// Records one update of `map` from `map`'s gradient table.
+    pub fn encode(&mut self, enc: &mut wgpu::CommandEncoder, map: &GaussianMap) {
+        self.step += 1;
+        let t = self.step as f64;
+        let u = AdamUniform {
+            lr: self.lr.per_component(),
+            count: map.len() as u32,
+            capacity: map.capacity(),
+            beta1: self.beta1,
+            beta2: self.beta2,
+            bias1: (1.0 - (self.beta1 as f64).powf(t)) as f32,
+            bias2: (1.0 - (self.beta2 as f64).powf(t)) as f32,
+            eps: self.eps,
+            _pad: 0,
+        };
+        let ctx = &*self.ctx;
+        let params = ctx.uniform_buffer("adam_params", &u);
+        let bg = ctx.bind(
+            &self.pipeline,
+            &[&params, &map.params, &map.grads, &map.adam_m, &map.adam_v],
+        );
+        dispatch(
+            enc,
+            &self.pipeline,
+            &bg,
+            grid_1d(NUM_PARAMS as u32 * map.capacity(), 256),
+        );
+    }
+}
+
+/// Adam on a small vector on the CPU (pose tangent, exposure).
+#[derive(Clone, Debug)]
+pub struct CpuAdam<const N: usize> {
+    pub lr: [f64; N],
+    m: [f64; N],
+    v: [f64; N],
+    step: u32,
+}
+
+impl<const N: usize> CpuAdam<N> {
+    pub fn new(lr: [f64; N]) -> Self {
+        Self {
+            lr,
+            m: [0.0; N],
+            v: [0.0; N],
+            step: 0,
+        }
+    }
+
+    /// The Adam increment for `grad` (to be subtracted), skipping non-finite gradients.
+    pub fn delta(&mut self, grad: [f64; N]) -> [f64; N] {
+        const B1: f64 = 0.9;
+        const B2: f64 = 0.999;
+        self.step += 1;
+        let t = self.step as f64;
+        let mut out = [0.0; N];
+        for i in 0..N {
+            let g = if grad[i].is_finite() { grad[i] } else { 0.0 };
+            self.m[i] = B1 * self.m[i] + (1.0 - B1) * g;
+            self.v[i] = B2 * self.v[i] + (1.0 - B2) * g * g;
+            let mh = self.m[i] / (1.0 - B1.powf(t));
+            let vh = self.v[i] / (1.0 - B2.powf(t));
+            out[i] = self.lr[i] * mh / (vh.sqrt() + 1e-15);
+        }
+        out
+    }
+}
+
+/// Per-view camera refinement: `T_cw ← Exp(−Δ)·T_cw` with Δ from Adam on dL/d(ρ, θ), and the
+/// affine exposure (a, b). Defaults: MonoGS's pose rates are per component; the reference code
+/// uses 1e-4 for the pose and 5e-4 for exposure.
+#[derive(Clone, Debug)]
+pub struct ViewOptimizer {
+    pose: CpuAdam<6>,
+    exposure: CpuAdam<2>,
+}
+
+impl ViewOptimizer {
+    pub fn new(pose_lr: f64, exposure_lr: f64) -> Self {
+        Self {
+            pose: CpuAdam::new([pose_lr; 6]),
+            exposure: CpuAdam::new([exposure_lr; 2]),
+        }
+    }
+
+    pub fn step_pose(&mut self, t_cw: &Se3, grad: [f64; 6]) -> Se3 {
+        let d = self.pose.delta(grad);
+        Se3::exp(d.map(|x| -x)) * *t_cw
+    }
+
+    pub fn step_exposure(&mut self, exposure: (f32, f32), grad: [f64; 2]) -> (f32, f32) {
+        let d = self.exposure.delta(grad);
+        (exposure.0 - d[0] as f32, exposure.1 - d[1] as f32)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::gpu::test_util::gpu;
+    use crate::splat::Gaussian;
+
+    #[test]
+    fn gpu_adam_matches_cpu_adam_and_ignores_nan() {
+        let Some(ctx) = gpu(&Default::default()) else {
+            return;
+        };
+        let n = 300;
+        let gs: Vec<Gaussian> = (0..n)
+            .map(|i| {
+                let f = i as f32 * 0.01;
+                Gaussian {
+                    mean: [f, -f, 1.0],
+                    log_scale: [-2.0; 3],
+                    rotation: [0.0, 0.0, 0.0, 1.0],
+                    color: [0.5; 3],
+                    opacity_logit: 0.0,
+                }
+            })
+            .collect();
+        let mut map = GaussianMap::new(ctx.clone(), 256);
+        map.add(&gs, 0);
+        let lr = LearningRates {
+            mean: 0.1,
+            log_scale: 0.01,
+            rotation: 0.001,
+            color: 0.02,
+            opacity: 0.3,
+        };
+        let mut adam = Adam::new(ctx.clone(), lr);
+        let per = lr.per_component();
+        let mut cpu: Vec<CpuAdam<14>> = (0..n)
+            .map(|_| CpuAdam::new(std::array::from_fn(|c| per[c] as f64)))
+            .collect();
+        let mut expect: Vec<[f64; 14]> =
+            gs.iter().map(|g| g.to_array().map(|v| v as f64)).collect();
+        let cap = map.capacity() as usize;
+        for step in 0..3 {
+            let mut grads = vec![0f32; NUM_PARAMS * cap];
+            for i in 0..n {
+                for c in 0..NUM_PARAMS {
+                    grads[c * cap + i] = ((i * 7 + c * 3 + step) % 11) as f32 - 5.0;
+                }
+            }
+            grads[5 * cap + 7] = f32::NAN;
+            ctx.queue
+                .write_buffer(&map.grads, 0, bytemuck::cast_slice(&grads));
+            let mut enc = ctx.device.create_command_encoder(&Default::default());
+            adam.encode(&mut enc, &map);
+            ctx.queue.submit([enc.finish()]);
+            for i in 0..n {
+                let g: [f64; 14] = std::array::from_fn(|c| grads[c * cap + i] as f64);
+                let d = cpu[i].delta(g);
+                for c in 0..NUM_PARAMS {
+                    expect[i][c] -= d[c];
+                }
+            }
+        }
+        let got = map.read().unwrap();
+        for i in 0..n {
+            let a = got[i].to_array();
+            for c in 0..NUM_PARAMS {
+                assert!(
+                    (a[c] as f64 - expect[i][c]).abs() < 1e-5,
+                    "i={i} c={c}: {} vs {}",
+                    a[c],
+                    expect[i][c]
+                );
+                assert!(a[c].is_finite());
+            }
+        }
+    }
+
+    #[test]
+    fn view_optimizer_descends() {
+        // Minimise ‖t‖² of a pose's translation through the left-perturbation gradient.
+        let mut opt = ViewOptimizer::new(0.05, 0.05);
+        let mut t = Se3::exp([0.5, -0.3, 0.2, 0.1, 0.0, 0.0]);
+        let start = t.translation.length();
+        for _ in 0..100 {
+            // L = ½‖t‖²; with T ← Exp(δ)T, t ← t + ρ + θ × t, so ∂L/∂ρ = t, ∂L/∂θ = t × t = 0.
+            let g = [
+                t.translation.x,
+                t.translation.y,
+                t.translation.z,
+                0.0,
+                0.0,
+                0.0,
+            ];
+            t = opt.step_pose(&t, g);
+        }
+        assert!(
+            t.translation.length() < 0.1 * start,
+            "{}",
+            t.translation.length()
+        );
+        let e = opt.step_exposure((0.0, 0.0), [1.0, -1.0]);
+        assert!(e.0 < 0.0 && e.1 > 0.0);
+    }
+}

@@ -31,6 +31,8 @@ enum Command {
     /// Inspect datasets.
     #[command(subcommand)]
     Dataset(DatasetCommand),
+    /// Fit a Gaussian map to one image from a fixed camera; writes render.png and map.ply.
+    Fit(FitArgs),
     /// Convert a trajectory between TUM, KITTI, Open3D .log and JSON.
     Convert {
         input: PathBuf,
@@ -42,6 +44,140 @@ enum Command {
         #[arg(long)]
         to: Option<TrajectoryFormat>,
     },
+}
+
+#[derive(Args)]
+struct FitArgs {
+    image: PathBuf,
+    /// Depth image (16-bit PNG) for initialisation and the geometric loss; else a plane at 2 m.
+    #[arg(long)]
+    depth: Option<PathBuf>,
+    /// Depth units per metre (TUM 5000, ICL-NUIM/Open3D 1000, Replica 6553.5).
+    #[arg(long, default_value_t = 1000.0)]
+    depth_scale: f64,
+    /// fx,fy,cx,cy at the image's own resolution (default: fx = fy = width, centred).
+    #[arg(long)]
+    intrinsics: Option<String>,
+    /// Resize to WxH before fitting (intrinsics are scaled to match).
+    #[arg(long)]
+    size: Option<String>,
+    #[arg(long, default_value_t = 500)]
+    iters: usize,
+    #[arg(long, default_value_t = 30_000)]
+    gaussians: usize,
+    #[arg(long, default_value = "out/fit")]
+    out: PathBuf,
+    #[arg(long)]
+    json: bool,
+}
+
+fn parse_size(s: &str) -> Result<(u32, u32)> {
+    let (w, h) = s
+        .split_once(['x', 'X'])
+        .with_context(|| format!("--size '{s}': expected WxH, e.g. 320x240"))?;
+    let w: u32 = w
+        .trim()
+        .parse()
+        .with_context(|| format!("--size '{s}': bad width"))?;
+    let h: u32 = h
+        .trim()
+        .parse()
+        .with_context(|| format!("--size '{s}': bad height"))?;
+    anyhow::ensure!(
+        w > 0 && h > 0 && w <= 8192 && h <= 8192,
+        "--size '{s}': each side must be 1..8192"
+    );
+    Ok((w, h))
+}
+
+fn fit(args: FitArgs) -> Result<()> {
+    use geogs::geometry::PinholeIntrinsics;
+    use geogs::image::{load_depth, load_rgb, DepthImage};
+    let rgb = load_rgb(&args.image)?;
+    let (w0, h0) = rgb.dimensions();
+    let k0 = match &args.intrinsics {
+        Some(s) => PinholeIntrinsics::parse_fxfycxcy(s, w0, h0).map_err(anyhow::Error::msg)?,
+        None => PinholeIntrinsics::new(
+            w0 as f64,
+            w0 as f64,
+            w0 as f64 / 2.0,
+            h0 as f64 / 2.0,
+            w0,
+            h0,
+        ),
+    };
+    let (w, h) = match &args.size {
+        Some(s) => parse_size(s)?,
+        None => (w0, h0),
+    };
+    let k = k0.scaled_to(w, h);
+    let rgb = if (w, h) == (w0, h0) {
+        rgb
+    } else {
+        ::image::imageops::resize(&rgb, w, h, ::image::imageops::FilterType::Triangle)
+    };
+    let (depth, use_depth) = match &args.depth {
+        Some(p) => {
+            let d = load_depth(p, args.depth_scale)?;
+            anyhow::ensure!(
+                (d.width, d.height) == (w0, h0),
+                "depth {} is {}x{} but the image is {w0}x{h0}",
+                p.display(),
+                d.width,
+                d.height
+            );
+            // Nearest-neighbour resampling: averaging depth across edges invents surfaces.
+            let data = (0..w * h)
+                .map(|p| {
+                    let (x, y) = (p % w, p / w);
+                    let sx = ((x as f64 + 0.5) * w0 as f64 / w as f64) as u32;
+                    let sy = ((y as f64 + 0.5) * h0 as f64 / h as f64) as u32;
+                    d.get(sx.min(w0 - 1), sy.min(h0 - 1))
+                })
+                .collect();
+            (DepthImage::new(w, h, data), true)
+        }
+        None => (DepthImage::new(w, h, vec![2.0; (w * h) as usize]), false),
+    };
+    let ctx = geogs::gpu::GpuContext::new(&Default::default())?;
+    let opts = geogs::splat::fit::FitOptions {
+        iterations: args.iters,
+        gaussians: args.gaussians,
+        ..Default::default()
+    };
+    let fit = geogs::splat::fit::fit_image(ctx, &rgb, &depth, &k, use_depth, &opts)?;
+    std::fs::create_dir_all(&args.out)
+        .with_context(|| format!("cannot create {}", args.out.display()))?;
+    let render_path = args.out.join("render.png");
+    fit.render
+        .save(&render_path)
+        .with_context(|| format!("cannot write {}", render_path.display()))?;
+    let ply_path = args.out.join("map.ply");
+    geogs::splat::ply::save_ply(&ply_path, &fit.gaussians)
+        .with_context(|| format!("cannot write {}", ply_path.display()))?;
+    let r = &fit.report;
+    if args.json {
+        println!(
+            "{}",
+            serde_json::json!({"psnr": r.psnr, "ssim": r.ssim, "gaussians": r.gaussians, "ms_per_iter": r.ms_per_iter,
+                "iterations": r.iterations, "final_loss": r.final_loss, "adapter": r.adapter})
+        );
+    } else {
+        println!(
+            "fit {}x{} with {} Gaussians, {} iterations on {}\n  PSNR {:.2} dB  SSIM {:.4}  {:.1} ms/iter\n  wrote {} and {}",
+            w,
+            h,
+            r.gaussians,
+            r.iterations,
+            r.adapter,
+            r.psnr,
+            r.ssim,
+            r.ms_per_iter,
+            render_path.display(),
+            ply_path.display()
+        );
+    }
+    Ok(())
 }
 
 #[derive(Args)]
@@ -243,6 +379,7 @@ fn run(cli: Cli) -> Result<()> {
                 println!("{}", info.to_string().trim_end());
             }
         }
+        Command::Fit(args) => fit(args)?,
         Command::Convert {
             input,
             output,

@@ -186,6 +186,55 @@ impl GpuContext {
         Ok(out)
     }
 
+    /// Reads the first `count` f32 of each buffer with a single wait: the few scalars an
+    /// optimisation step needs (losses, pose and exposure gradients).
+    pub fn read_scalars(
+        &self,
+        buffers: &[(&wgpu::Buffer, usize)],
+    ) -> Result<Vec<Vec<f32>>, GpuError> {
+        let total: u64 = buffers.iter().map(|(_, n)| (*n as u64) * 4).sum();
+        if total == 0 {
+            return Ok(buffers.iter().map(|_| Vec::new()).collect());
+        }
+        let staging = self.device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some("scalars"),
+            size: total,
+            usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
+            mapped_at_creation: false,
+        });
+        let mut enc = self.device.create_command_encoder(&Default::default());
+        let mut off = 0;
+        for (b, n) in buffers {
+            enc.copy_buffer_to_buffer(b, 0, &staging, off, *n as u64 * 4);
+            off += *n as u64 * 4;
+        }
+        self.queue.submit([enc.finish()]);
+        let slice = staging.slice(..);
+        let (tx, rx) = std::sync::mpsc::channel();
+        slice.map_async(wgpu::MapMode::Read, move |r| {
+            let _ = tx.send(r);
+        });
+        self.device
+            .poll(wgpu::PollType::wait_indefinitely())
+            .map_err(|e| GpuError::Poll(e.to_string()))?;
+        rx.recv()
+            .map_err(|e| GpuError::Map(e.to_string()))?
+            .map_err(|e| GpuError::Map(e.to_string()))?;
+        let data = slice
+            .get_mapped_range()
+            .map_err(|e| GpuError::Map(e.to_string()))?;
+        let all: &[f32] = bytemuck::cast_slice(&data);
+        let mut out = Vec::with_capacity(buffers.len());
+        let mut i = 0;
+        for (_, n) in buffers {
+            out.push(all[i..i + n].to_vec());
+            i += n;
+        }
+        drop(data);
+        staging.unmap();
+        Ok(out)
+    }
+
     /// Blocks until all submitted work is done (for timing).
     pub fn wait(&self) -> Result<(), GpuError> {
         self.device

@@ -1,0 +1,141 @@
+//! One optimisation step of the map (and optionally each view's pose and exposure) over a set
+//! of views: the joint photometric + geometric objective of paper Eq. 9, coarse to fine.
+//! Per step the GPU is waited on once per view (to size its intersection list) and once at
+//! the end for a few scalars; images never leave the GPU.
+
+use std::sync::Arc;
+
+use crate::gpu::{GpuContext, GpuError};
+
+use super::loss::{LossStage, LossWeights, PyramidStage, Target};
+use super::map::GaussianMap;
+use super::optim::{Adam, LearningRates, ViewOptimizer};
+use super::raster::{Camera, Rasterizer};
+
+/// A training view: camera at full resolution, its target pyramid (level l is 2ˡ smaller),
+/// the affine exposure (a, b) and what may be optimised.
+pub struct View {
+    pub camera: Camera,
+    pub pyramid: Vec<Target>,
+    pub exposure: (f32, f32),
+    pub optimize_pose: bool,
+    pub optimize_exposure: bool,
+    optimizer: ViewOptimizer,
+}
+
+impl View {
+    /// Defaults from the reference code: pose lr 1e-4, exposure lr 5e-4.
+    pub fn new(camera: Camera, pyramid: Vec<Target>) -> Self {
+        Self {
+            camera,
+            pyramid,
+            exposure: (0.0, 0.0),
+            optimize_pose: false,
+            optimize_exposure: false,
+            optimizer: ViewOptimizer::new(1e-4, 5e-4),
+        }
+    }
+
+    pub fn with_learning_rates(mut self, pose: f64, exposure: f64) -> Self {
+        self.optimizer = ViewOptimizer::new(pose, exposure);
+        self
+    }
+
+    /// The camera at pyramid level `level` (intrinsics scaled to that level's size).
+    pub fn camera_at(&self, level: usize) -> Camera {
+        let level = level.min(self.pyramid.len() - 1);
+        let t = &self.pyramid[level];
+        Camera {
+            intrinsics: self.camera.intrinsics.scaled_to(t.width, t.height),
+            ..self.camera
+        }
+    }
+}
+
+/// What one step measured.
+#[derive(Clone, Debug, Default, serde::Serialize)]
+pub struct StepStats {
+    /// Loss per view, before this step's update.
+    pub losses: Vec<f32>,
+    pub intersections: u64,
+}
+
+/// The stages of an optimisation step, built once per device.
+pub struct Trainer {
+    ctx: Arc<GpuContext>,
+    pub raster: Rasterizer,
+    pub loss: LossStage,
+    pub pyramid: PyramidStage,
+    pub adam: Adam,
+}
+
+impl Trainer {
+    pub fn new(ctx: Arc<GpuContext>, lr: LearningRates) -> Self {
+        Self {
+            raster: Rasterizer::new(ctx.clone()),
+            loss: LossStage::new(ctx.clone()),
+            pyramid: PyramidStage::new(ctx.clone()),
+            adam: Adam::new(ctx.clone(), lr),
+            ctx,
+        }
+    }
+
+    /// Builds a `levels`-level pyramid for a target.
+    pub fn pyramid(&self, target: Target, levels: usize) -> Result<Vec<Target>, GpuError> {
+        self.pyramid.build(target, levels.max(1))
+    }
+
+    /// Forward + loss + backward for every view at pyramid `level`, then one Adam update of the
+    /// map and of the views' poses/exposures that are optimised.
+    pub fn step(
+        &mut self,
+        map: &GaussianMap,
+        views: &mut [View],
+        level: usize,
+        weights: &LossWeights,
+    ) -> Result<StepStats, GpuError> {
+        let ctx = self.ctx.clone();
+        let mut enc = ctx.device.create_command_encoder(&Default::default());
+        map.clear_grads(&mut enc);
+        ctx.queue.submit([enc.finish()]);
+        let mut results = Vec::with_capacity(views.len());
+        let mut intersections = 0u64;
+        for view in views.iter() {
+            let camera = view.camera_at(level);
+            let target = &view.pyramid[level.min(view.pyramid.len() - 1)];
+            let fwd = self.raster.forward(map, &camera)?;
+            intersections += fwd.num_intersections as u64;
+            let mut enc = ctx.device.create_command_encoder(&Default::default());
+            let loss = self
+                .loss
+                .encode(&mut enc, &fwd.render, target, weights, view.exposure);
+            let pose = self.raster.backward(&mut enc, map, &fwd, &loss.v_render);
+            ctx.queue.submit([enc.finish()]);
+            results.push((loss.sums, pose));
+        }
+        let mut enc = ctx.device.create_command_encoder(&Default::default());
+        self.adam.encode(&mut enc, map);
+        ctx.queue.submit([enc.finish()]);
+        let wanted: Vec<(&wgpu::Buffer, usize)> =
+            results.iter().flat_map(|(l, p)| [(l, 3), (p, 6)]).collect();
+        let scalars = ctx.read_scalars(&wanted)?;
+        let mut stats = StepStats {
+            losses: Vec::with_capacity(views.len()),
+            intersections,
+        };
+        for (v, pair) in views.iter_mut().zip(scalars.chunks(2)) {
+            let (sums, pose) = (&pair[0], &pair[1]);
+            stats.losses.push(sums[0]);
+            if v.optimize_pose {
+                let g: [f64; 6] = std::array::from_fn(|k| pose[k] as f64);
+                v.camera.t_cw = v.optimizer.step_pose(&v.camera.t_cw, g);
+            }
+            if v.optimize_exposure {
+                v.exposure = v
+                    .optimizer
+                    .step_exposure(v.exposure, [sums[1] as f64, sums[2] as f64]);
+            }
+        }
+        Ok(stats)
+    }
+}

@@ -15,7 +15,8 @@ const NUM_PARAMS: u32 = 14u;
 
 // Projected Gaussian, three vec4 per Gaussian:
 //   [0] = (mean2d.x, mean2d.y, depth z, opacity)
-//   [1] = (conic A, conic B, conic C, unused)      power = ½(A dx² + C dy²) + B dx dy
+//   [1] = (conic A, conic B, conic C, ln(255·o))   power = ½(A dx² + C dy²) + B dx dy;
+//         beyond power > ln(255·o), α < 1/255: kernels skip the exp there
 //   [2] = (r, g, b, unused)
 const PROJ_STRIDE: u32 = 3u;
 

@@ -90,10 +90,19 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
     let j1 = vec3<f32>(0.0, fy * rz, -fy * vc * rz);
     let cj0 = cov_c * j0;
     let cj1 = cov_c * j1;
-    let a = dot(j0, cj0) + COV_DILATION;
-    let b = dot(j0, cj1);
-    let c = dot(j1, cj1) + COV_DILATION;
-    let inv_det = 1.0 / (a * c - b * b);
+    // Σ' = (J W M)(J W M)ᵀ + 0.3 I from the rows r0, r1 of J W M; its determinant as
+    // |r0 × r1|² + 0.3 (|r0|² + |r1|²) + 0.09 (Cauchy–Binet) has no cancellation, unlike
+    // a·c − b², which loses all precision for needle-like Gaussians in f32.
+    let r0 = transpose(wm) * j0;
+    let r1 = transpose(wm) * j1;
+    let a0 = dot(r0, r0);
+    let c0 = dot(r1, r1);
+    let a = a0 + COV_DILATION;
+    let b = dot(r0, r1);
+    let c = c0 + COV_DILATION;
+    let rx = cross(r0, r1);
+    let det = dot(rx, rx) + COV_DILATION * (a0 + c0) + COV_DILATION * COV_DILATION;
+    let inv_det = 1.0 / det;
     let qa = c * inv_det;
     let qb = -b * inv_det;
     let qc = a * inv_det;

@@ -68,7 +68,6 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
     let m = mat3x3<f32>(r[0] * s.x, r[1] * s.y, r[2] * s.z);
     let w = mat3x3<f32>(cam.viewmat[0].xyz, cam.viewmat[1].xyz, cam.viewmat[2].xyz);
     let wm = w * m;
-    let cov_c = wm * transpose(wm);
 
     let rz = 1.0 / p.z;
     let uc = clamp(p.x * rz, -cam.clamp_lim.x, cam.clamp_lim.x);
@@ -78,12 +77,18 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
     // J (2×3) as two rows.
     let j0 = vec3<f32>(fx * rz, 0.0, -fx * uc * rz);
     let j1 = vec3<f32>(0.0, fy * rz, -fy * vc * rz);
-    let cj0 = cov_c * j0;
-    let cj1 = cov_c * j1;
-    let a = dot(j0, cj0) + COV_DILATION;
-    let b = dot(j0, cj1);
-    let c = dot(j1, cj1) + COV_DILATION;
-    let det = a * c - b * b;
+    // Σ' = (J W M)(J W M)ᵀ + 0.3 I from the rows r0, r1 of J W M; its determinant as
+    // |r0 × r1|² + 0.3 (|r0|² + |r1|²) + 0.09 (Cauchy–Binet) has no cancellation, unlike
+    // a·c − b², which loses all precision for needle-like Gaussians in f32.
+    let r0 = transpose(wm) * j0;
+    let r1 = transpose(wm) * j1;
+    let a0 = dot(r0, r0);
+    let c0 = dot(r1, r1);
+    let a = a0 + COV_DILATION;
+    let b = dot(r0, r1);
+    let c = c0 + COV_DILATION;
+    let rx = cross(r0, r1);
+    let det = dot(rx, rx) + COV_DILATION * (a0 + c0) + COV_DILATION * COV_DILATION;
     if (!(det > 0.0) || !is_finite(det)) {
         cull(i);
         return;
@@ -109,7 +114,7 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
     let count = u32(tmax.x - tmin.x + 1) * u32(tmax.y - tmin.y + 1);
 
     projected[PROJ_STRIDE * i] = vec4<f32>(mean2d, p.z, opacity);
-    projected[PROJ_STRIDE * i + 1u] = vec4<f32>(conic, 0.0);
+    projected[PROJ_STRIDE * i + 1u] = vec4<f32>(conic, 0.5 * k);
     projected[PROJ_STRIDE * i + 2u] = vec4<f32>(color, 0.0);
     tile_rect[2u * i] = u32(tmin.x) | (u32(tmin.y) << 16u);
     tile_rect[2u * i + 1u] = u32(tmax.x) | (u32(tmax.y) << 16u);

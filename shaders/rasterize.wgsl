@@ -77,10 +77,11 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_id) lid
         let n = min(256u, end - batch);
         for (var j = 0u; j < n && !done; j++) {
             let xyzo = s_xy_z_o[j];
-            let con = s_conic[j].xyz;
+            let con4 = s_conic[j];
+            let con = con4.xyz;
             let d = pix - xyzo.xy;
             let power = 0.5 * (con.x * d.x * d.x + con.z * d.y * d.y) + con.y * d.x * d.y;
-            if (power < 0.0) {
+            if (power < 0.0 || power > con4.w) {
                 continue;
             }
             let alpha = min(ALPHA_MAX, xyzo.w * exp(-power));

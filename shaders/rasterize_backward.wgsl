@@ -90,13 +90,18 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_id) lid
             let pos = batch_start + j - start;
             if (inside && pos < last) {
                 let xyzo = s_xy_z_o[j];
-                let con = s_conic[j].xyz;
+                let con4 = s_conic[j];
+                let con = con4.xyz;
                 let d = pix - xyzo.xy;
                 let power = 0.5 * (con.x * d.x * d.x + con.z * d.y * d.y) + con.y * d.x * d.y;
-                let gauss = exp(-power);
+                // The same skip tests as the forward pass, in the same order.
+                var gauss = 0.0;
+                if (power >= 0.0 && power <= con4.w) {
+                    gauss = exp(-power);
+                }
                 let raw_alpha = xyzo.w * gauss;
                 let alpha = min(ALPHA_MAX, raw_alpha);
-                if (power >= 0.0 && alpha >= ALPHA_MIN) {
+                if (power >= 0.0 && power <= con4.w && alpha >= ALPHA_MIN) {
                     let one_minus = 1.0 - alpha;
                     t = t / one_minus;
                     let w = alpha * t;

@@ -5,6 +5,7 @@
 // `!(x > 0.0)` is how this crate rejects NaN along with non-positive values; keep it.
 #![allow(clippy::neg_cmp_op_on_partial_ord)]
 
+pub mod bench;
 pub mod dataset;
 pub mod eval;
 pub mod geometry;

@@ -31,6 +31,9 @@ enum Command {
     /// Inspect datasets.
     #[command(subcommand)]
     Dataset(DatasetCommand),
+    /// Benchmarks (print figures; record them in BENCHMARKS.md).
+    #[command(subcommand)]
+    Bench(BenchCommand),
     /// Fit a Gaussian map to one image from a fixed camera; writes render.png and map.ply.
     Fit(FitArgs),
     /// Convert a trajectory between TUM, KITTI, Open3D .log and JSON.
@@ -43,6 +46,27 @@ enum Command {
         /// Output format (default: from the extension).
         #[arg(long)]
         to: Option<TrajectoryFormat>,
+    },
+}
+
+#[derive(Subcommand)]
+enum BenchCommand {
+    /// Forward, backward and full-step times at 320×240 and 640×480 with ~50k and ~200k
+    /// Gaussians initialised from a real frame.
+    Raster {
+        /// ICL-NUIM / Open3D folder with image/00000.jpg and depth/00000.png.
+        #[arg(long, default_value = "../shared/data/icl_livingroom1")]
+        data: PathBuf,
+        #[arg(long, default_value_t = 5)]
+        repeats: usize,
+        /// Only these cases, as WxH:N (e.g. 320x240:50000); default: the four standard ones.
+        #[arg(long = "case")]
+        cases: Vec<String>,
+        /// Ignore float atomics even if the adapter has them.
+        #[arg(long)]
+        no_float_atomics: bool,
+        #[arg(long)]
+        json: bool,
     },
 }
 
@@ -380,6 +404,45 @@ fn run(cli: Cli) -> Result<()> {
             }
         }
         Command::Fit(args) => fit(args)?,
+        Command::Bench(BenchCommand::Raster {
+            data,
+            repeats,
+            cases,
+            no_float_atomics,
+            json,
+        }) => {
+            let cases: Vec<(u32, u32, usize)> = if cases.is_empty() {
+                vec![
+                    (320, 240, 50_000),
+                    (320, 240, 200_000),
+                    (640, 480, 50_000),
+                    (640, 480, 200_000),
+                ]
+            } else {
+                cases
+                    .iter()
+                    .map(|c| {
+                        let (size, n) = c
+                            .split_once(':')
+                            .with_context(|| format!("--case '{c}': expected WxH:N"))?;
+                        let (w, h) = parse_size(size)?;
+                        let n: usize = n
+                            .parse()
+                            .with_context(|| format!("--case '{c}': bad count"))?;
+                        Ok((w, h, n))
+                    })
+                    .collect::<Result<_>>()?
+            };
+            let ctx = geogs::gpu::GpuContext::new(&geogs::gpu::GpuOptions {
+                disable_float_atomics: no_float_atomics,
+            })?;
+            let report = geogs::bench::raster(ctx, &data, repeats.max(1), &cases)?;
+            if json {
+                println!("{}", serde_json::to_string(&report)?);
+            } else {
+                print!("{report}");
+            }
+        }
         Command::Convert {
             input,
             output,

@@ -101,7 +101,7 @@ mod tests {
                     if i < 512 {
                         5 & mask
                     } else {
-                        (i.wrapping_mul(2_654_435_761) >> 7) % 97 * 44_000_011 & mask
+                        ((i.wrapping_mul(2_654_435_761) >> 7) % 97 * 44_000_011) & mask
                     }
                 })
                 .collect();

@@ -123,7 +123,9 @@ pub struct Rasterizer {
     map: wgpu::ComputePipeline,
     ranges: wgpu::ComputePipeline,
     raster: wgpu::ComputePipeline,
+    /// Deterministic slot reduction, or the float-atomic variant where the adapter has it.
     raster_bwd: wgpu::ComputePipeline,
+    atomic_backward: bool,
     project_bwd: wgpu::ComputePipeline,
     sort: RadixSort,
     scan: Scan,
@@ -147,11 +149,20 @@ impl Rasterizer {
                 &with_common(include_str!("../../shaders/rasterize.wgsl")),
                 "main",
             ),
-            raster_bwd: ctx.compute_pipeline(
-                "rasterize_backward",
-                &with_common(include_str!("../../shaders/rasterize_backward.wgsl")),
-                "main",
-            ),
+            raster_bwd: if ctx.float_atomics {
+                ctx.compute_pipeline(
+                    "rasterize_backward_atomic",
+                    &with_common(include_str!("../../shaders/rasterize_backward_atomic.wgsl")),
+                    "main",
+                )
+            } else {
+                ctx.compute_pipeline(
+                    "rasterize_backward",
+                    &with_common(include_str!("../../shaders/rasterize_backward.wgsl")),
+                    "main",
+                )
+            },
+            atomic_backward: ctx.float_atomics,
             project_bwd: ctx.compute_pipeline(
                 "project_backward",
                 &with_common(include_str!("../../shaders/project_backward.wgsl")),
@@ -353,6 +364,9 @@ impl Rasterizer {
             ],
         );
         if fwd.num_intersections > 0 {
+            if self.atomic_backward {
+                enc.clear_buffer(&slots, 0, None);
+            }
             dispatch(enc, &self.raster_bwd, &bg, (fwd.tiles.0, fwd.tiles.1, 1));
         }
         let bg = ctx.bind(

@@ -251,7 +251,7 @@ fn backward_matches_fd(opts: GpuOptions) {
         let v_pose: Vec<f32> = ctx.read_buffer(&pose_buf, 6).unwrap();
 
         let flat = |f: &dyn Fn(&Gaussian) -> Vec<f32>| -> Vec<f64> {
-            grads.iter().flat_map(|g| f(g)).map(|v| v as f64).collect()
+            grads.iter().flat_map(f).map(|v| v as f64).collect()
         };
         check_group(
             "mean",
@@ -290,5 +290,189 @@ fn backward_matches_fd(opts: GpuOptions) {
 
 #[test]
 fn backward_matches_finite_differences() {
+    // Float atomics where the adapter has them (lavapipe does).
     backward_matches_fd(GpuOptions::default());
+}
+
+#[test]
+fn backward_without_float_atomics_matches_finite_differences() {
+    backward_matches_fd(GpuOptions {
+        disable_float_atomics: true,
+    });
+}
+
+/// Renders on the GPU and compares with the reference over non-cut-off pixels; returns the
+/// GPU planes. Also runs the backward pass with a unit gradient and checks everything is finite.
+fn render_and_compare(
+    ctx: &Arc<GpuContext>,
+    gs: &[Gaussian],
+    t_cw: Se3,
+    k: PinholeIntrinsics,
+) -> Vec<f32> {
+    let (raster, map) = setup(ctx, gs);
+    let cam = Camera {
+        t_cw,
+        intrinsics: k,
+        background: BG,
+    };
+    let fwd = raster.forward(&map, &cam).unwrap();
+    let got = fwd.read(ctx).unwrap();
+    assert!(got.iter().all(|v| v.is_finite()), "non-finite render");
+    let want = r::render(&to_ref(gs), &t_cw, &k, BG.map(|v| v as f64));
+    let hw = (k.width * k.height) as usize;
+    for p in 0..hw {
+        if want.near_cutoff[p] {
+            continue;
+        }
+        for c in 0..3 {
+            let e = (got[c * hw + p] as f64 - want.color[p][c]).abs();
+            assert!(
+                e < 1e-4,
+                "pixel {p} channel {c}: {} vs {}",
+                got[c * hw + p],
+                want.color[p][c]
+            );
+        }
+        assert!(
+            (got[3 * hw + p] as f64 - want.depth[p]).abs() < 1e-4 * want.depth[p].abs().max(1.0)
+        );
+    }
+    let ones = vec![1f32; GRAD_PLANES as usize * hw];
+    let v_render = ctx.storage_buffer_init("v", &ones);
+    let mut enc = ctx.device.create_command_encoder(&Default::default());
+    map.clear_grads(&mut enc);
+    let pose = raster.backward(&mut enc, &map, &fwd, &v_render);
+    ctx.queue.submit([enc.finish()]);
+    if !gs.is_empty() {
+        let grads = map.read_grads().unwrap();
+        assert!(
+            grads
+                .iter()
+                .all(|g| g.to_array().iter().all(|v| v.is_finite())),
+            "non-finite gradient"
+        );
+    }
+    let pose: Vec<f32> = ctx.read_buffer(&pose, 6).unwrap();
+    assert!(
+        pose.iter().all(|v| v.is_finite()),
+        "non-finite pose gradient {pose:?}"
+    );
+    got
+}
+
+#[test]
+fn empty_map_renders_background() {
+    let Some(ctx) = gpu(&Default::default()) else {
+        return;
+    };
+    let k = intrinsics(20, 10);
+    let got = render_and_compare(&ctx, &[], Se3::IDENTITY, k);
+    let hw = 200;
+    assert!(got[..hw].iter().all(|v| *v == BG[0]));
+    assert!(got[4 * hw..].iter().all(|v| *v == 0.0), "alpha is zero");
+}
+
+#[test]
+fn degenerate_gaussians_are_culled_without_nan() {
+    let Some(ctx) = gpu(&Default::default()) else {
+        return;
+    };
+    let k = intrinsics(32, 24);
+    let t_cw = Se3::IDENTITY;
+    let mut gs = random_scene(5, 40, &t_cw);
+    let base = gs[0];
+    let with = |f: &dyn Fn(&mut Gaussian)| {
+        let mut g = base;
+        f(&mut g);
+        g
+    };
+    gs.extend([
+        with(&|g| g.mean = [0.0, 0.0, -1.0]),  // behind the camera
+        with(&|g| g.mean = [0.1, 0.1, 0.0]),   // on the camera plane
+        with(&|g| g.mean = [0.0, 0.0, 0.005]), // inside the near plane
+        with(&|g| g.mean[0] = f32::NAN),
+        with(&|g| g.log_scale = [f32::INFINITY, 0.0, 0.0]),
+        with(&|g| g.log_scale = [-40.0, -40.0, -40.0]), // vanishing: a dilated point
+        with(&|g| g.rotation = [0.0; 4]),               // zero quaternion
+        with(&|g| g.rotation = [f32::NAN, 0.0, 0.0, 1.0]),
+        with(&|g| g.color = [f32::NAN, 0.0, 0.0]),
+        with(&|g| g.opacity_logit = -30.0), // never reaches 1/255
+        with(&|g| g.opacity_logit = f32::NAN),
+        with(&|g| g.log_scale = [3.0, -30.0, -30.0]), // needle
+    ]);
+    render_and_compare(&ctx, &gs, t_cw, k);
+    // A covariance beyond f32's range is culled on the GPU (the f64 reference still draws it),
+    // so only finiteness is checked with it in the scene.
+    gs.push(with(&|g| g.log_scale = [60.0, 60.0, 60.0]));
+    let (raster, map) = setup(&ctx, &gs);
+    let fwd = raster
+        .forward(
+            &map,
+            &Camera {
+                t_cw,
+                intrinsics: k,
+                background: BG,
+            },
+        )
+        .unwrap();
+    assert!(fwd.read(&ctx).unwrap().iter().all(|v| v.is_finite()));
+}
+
+#[test]
+fn ten_thousand_gaussians_in_one_tile() {
+    let Some(ctx) = gpu(&Default::default()) else {
+        return;
+    };
+    let k = intrinsics(16, 16);
+    let mut rng = Lcg::new(99);
+    let gs: Vec<Gaussian> = (0..10_000)
+        .map(|_| {
+            let z = rng.range(1.0, 5.0);
+            Gaussian {
+                mean: [
+                    (rng.range(-0.3, 0.3) * z) as f32,
+                    (rng.range(-0.3, 0.3) * z) as f32,
+                    z as f32,
+                ],
+                log_scale: [rng.range(-4.0, -3.0) as f32; 3],
+                rotation: [0.0, 0.0, 0.0, 1.0],
+                color: [rng.next() as f32, rng.next() as f32, rng.next() as f32],
+                // Faint, so that pixels do not saturate after a few Gaussians.
+                opacity_logit: rng.range(-5.0, -4.0) as f32,
+            }
+        })
+        .collect();
+    let (raster, map) = setup(&ctx, &gs);
+    let fwd = raster
+        .forward(
+            &map,
+            &Camera {
+                t_cw: Se3::IDENTITY,
+                intrinsics: k,
+                background: BG,
+            },
+        )
+        .unwrap();
+    assert!(fwd.num_intersections >= 9_000, "{}", fwd.num_intersections);
+    drop((raster, map));
+    render_and_compare(&ctx, &gs, Se3::IDENTITY, k);
+}
+
+#[test]
+fn tiny_and_odd_image_sizes() {
+    let Some(ctx) = gpu(&Default::default()) else {
+        return;
+    };
+    for (w, h) in [(1u32, 1u32), (1, 37), (41, 1), (17, 13), (33, 31)] {
+        let k = intrinsics(w, h);
+        let t_cw = pose(w as u64 * 100 + h as u64);
+        // A few large Gaussians so that even a 1×1 image is covered.
+        let mut gs = random_scene(w as u64 + 7 * h as u64, 60, &t_cw);
+        for g in &mut gs {
+            for s in &mut g.log_scale {
+                *s += 1.0;
+            }
+        }
+        render_and_compare(&ctx, &gs, t_cw, k);
+    }
 }

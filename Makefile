@@ -16,9 +16,9 @@ run: setup
 	./target/release/geogs eval images --ref $(FIXTURE)/image/00000.png --est $(FIXTURE)/image/00001.png
 
 # The whole test suite. Cross-checks against evo/scikit-image and ../shared/data must run here,
-# not skip: the REQUIRE variables turn a missing reference into a failure.
+# not skip: the REQUIRE variables turn a missing reference or GPU (lavapipe counts) into a failure.
 test: setup
-	GEOGS_REQUIRE_CROSSCHECK=1 cargo test
+	GEOGS_REQUIRE_CROSSCHECK=1 GEOGS_REQUIRE_GPU=1 cargo test
 
 lint:
 	cargo fmt --check

@@ -1,7 +1,7 @@
 // Forward rasterization of 16×16 tiles: front-to-back α-blending of each tile's depth-ordered
 // intersections (paper Eq. 3 for colour and depth).
 //
-// One workgroup per tile, one invocation per pixel; intersections are staged through
+// One workgroup per tile, one invocation per two pixels; intersections are staged through
 // workgroup memory in batches of 256.
 //
 // Bindings:
@@ -34,14 +34,19 @@ var<workgroup> s_color: array<vec4<f32>, 256>;
 var<workgroup> done_count: atomic<u32>;
 var<workgroup> all_done: u32;
 
-@compute @workgroup_size(16, 16, 1)
+// Each invocation shades two pixels of the tile, rows y and y + 8: on SIMD-on-CPU drivers
+// (lavapipe) this halves the per-invocation loop and shared-memory overhead per pixel.
+@compute @workgroup_size(16, 8, 1)
 fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_id) lid3: vec3<u32>,
         @builtin(local_invocation_index) lid: u32) {
     let tile = wid.y * cam.tile_bounds.x + wid.x;
     let px = wid.x * TILE_SIZE + lid3.x;
-    let py = wid.y * TILE_SIZE + lid3.y;
-    let inside = px < cam.img_size.x && py < cam.img_size.y;
-    let pix = vec2<f32>(f32(px) + 0.5, f32(py) + 0.5);
+    let py0 = wid.y * TILE_SIZE + lid3.y;
+    let py1 = py0 + 8u;
+    let inside0 = px < cam.img_size.x && py0 < cam.img_size.y;
+    let inside1 = px < cam.img_size.x && py1 < cam.img_size.y;
+    let pixf0 = vec2<f32>(f32(px) + 0.5, f32(py0) + 0.5);
+    let pixf1 = vec2<f32>(f32(px) + 0.5, f32(py1) + 0.5);
     let start = ranges[2u * tile];
     let end = max(ranges[2u * tile + 1u], start);
 
@@ -49,68 +54,104 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_id) lid
         atomicStore(&done_count, 0u);
     }
     workgroupBarrier();
-    var done = !inside;
-    if (done) {
+    var done0 = !inside0;
+    var done1 = !inside1;
+    if (done0 && done1) {
         atomicAdd(&done_count, 1u);
     }
 
-    var t = 1.0;
-    var color = vec3<f32>(0.0);
-    var depth = 0.0;
-    var last = 0u;
+    var t0 = 1.0;
+    var t1 = 1.0;
+    var color0 = vec3<f32>(0.0);
+    var color1 = vec3<f32>(0.0);
+    var depth0 = 0.0;
+    var depth1 = 0.0;
+    var last0 = 0u;
+    var last1 = 0u;
     for (var batch = start; batch < end; batch += 256u) {
         workgroupBarrier();
         if (lid == 0u) {
-            all_done = select(0u, 1u, atomicLoad(&done_count) == 256u);
+            all_done = select(0u, 1u, atomicLoad(&done_count) == 128u);
         }
         if (workgroupUniformLoad(&all_done) == 1u) {
             break;
         }
-        let e = batch + lid;
-        if (e < end) {
-            let g = isect_gid[sorted_vals[e]];
-            s_xy_z_o[lid] = projected[PROJ_STRIDE * g];
-            s_conic[lid] = projected[PROJ_STRIDE * g + 1u];
-            s_color[lid] = projected[PROJ_STRIDE * g + 2u];
+        for (var k = lid; k < 256u; k += 128u) {
+            let e = batch + k;
+            if (e < end) {
+                let g = isect_gid[sorted_vals[e]];
+                s_xy_z_o[k] = projected[PROJ_STRIDE * g];
+                s_conic[k] = projected[PROJ_STRIDE * g + 1u];
+                s_color[k] = projected[PROJ_STRIDE * g + 2u];
+            }
         }
         workgroupBarrier();
         let n = min(256u, end - batch);
-        for (var j = 0u; j < n && !done; j++) {
+        for (var j = 0u; j < n; j++) {
+            if (done0 && done1) {
+                continue;
+            }
             let xyzo = s_xy_z_o[j];
             let con4 = s_conic[j];
-            let con = con4.xyz;
-            let d = pix - xyzo.xy;
-            let power = 0.5 * (con.x * d.x * d.x + con.z * d.y * d.y) + con.y * d.x * d.y;
-            if (power < 0.0 || power > con4.w) {
-                continue;
+            let c = s_color[j].xyz;
+            if (!done0) {
+                let d = pixf0 - xyzo.xy;
+                let power = 0.5 * (con4.x * d.x * d.x + con4.z * d.y * d.y) + con4.y * d.x * d.y;
+                if (power >= 0.0 && power <= con4.w) {
+                    let alpha = min(ALPHA_MAX, xyzo.w * exp(-power));
+                    if (alpha >= ALPHA_MIN) {
+                        let test_t = t0 * (1.0 - alpha);
+                        if (test_t < T_MIN) {
+                            done0 = true;
+                        } else {
+                            let w = alpha * t0;
+                            color0 += c * w;
+                            depth0 += xyzo.z * w;
+                            t0 = test_t;
+                            last0 = batch - start + j + 1u;
+                        }
+                    }
+                }
             }
-            let alpha = min(ALPHA_MAX, xyzo.w * exp(-power));
-            if (alpha < ALPHA_MIN) {
-                continue;
+            if (!done1) {
+                let d = pixf1 - xyzo.xy;
+                let power = 0.5 * (con4.x * d.x * d.x + con4.z * d.y * d.y) + con4.y * d.x * d.y;
+                if (power >= 0.0 && power <= con4.w) {
+                    let alpha = min(ALPHA_MAX, xyzo.w * exp(-power));
+                    if (alpha >= ALPHA_MIN) {
+                        let test_t = t1 * (1.0 - alpha);
+                        if (test_t < T_MIN) {
+                            done1 = true;
+                        } else {
+                            let w = alpha * t1;
+                            color1 += c * w;
+                            depth1 += xyzo.z * w;
+                            t1 = test_t;
+                            last1 = batch - start + j + 1u;
+                        }
+                    }
+                }
             }
-            let test_t = t * (1.0 - alpha);
-            if (test_t < T_MIN) {
-                done = true;
+            if (done0 && done1) {
                 atomicAdd(&done_count, 1u);
-                break;
             }
-            let w = alpha * t;
-            color += s_color[j].xyz * w;
-            depth += xyzo.z * w;
-            t = test_t;
-            last = batch - start + j + 1u;
         }
     }
-    if (inside) {
-        let hw = cam.img_size.x * cam.img_size.y;
-        let p = py * cam.img_size.x + px;
-        let c = color + t * cam.background.xyz;
-        render[p] = c.x;
-        render[hw + p] = c.y;
-        render[2u * hw + p] = c.z;
-        render[3u * hw + p] = depth;
-        render[4u * hw + p] = 1.0 - t;
-        final_t[p] = t;
-        last_contrib[p] = last;
+    let hw = cam.img_size.x * cam.img_size.y;
+    if (inside0) {
+        write_pixel(py0 * cam.img_size.x + px, hw, color0 + t0 * cam.background.xyz, depth0, t0, last0);
     }
+    if (inside1) {
+        write_pixel(py1 * cam.img_size.x + px, hw, color1 + t1 * cam.background.xyz, depth1, t1, last1);
+    }
+}
+
+fn write_pixel(p: u32, hw: u32, c: vec3<f32>, depth: f32, t: f32, last: u32) {
+    render[p] = c.x;
+    render[hw + p] = c.y;
+    render[2u * hw + p] = c.z;
+    render[3u * hw + p] = depth;
+    render[4u * hw + p] = 1.0 - t;
+    final_t[p] = t;
+    last_contrib[p] = last;
 }

@@ -34,6 +34,7 @@ pub struct RasterCase {
 pub struct RasterBench {
     pub adapter: String,
     pub float_atomics: bool,
+    pub subgroups: bool,
     pub frame: String,
     pub cases: Vec<RasterCase>,
 }
@@ -136,6 +137,7 @@ pub fn raster(
     Ok(RasterBench {
         adapter: ctx.adapter_name(),
         float_atomics: ctx.float_atomics,
+        subgroups: ctx.subgroups,
         frame: rgb_path.display().to_string(),
         cases: out,
     })

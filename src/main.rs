@@ -65,6 +65,9 @@ enum BenchCommand {
         /// Ignore float atomics even if the adapter has them.
         #[arg(long)]
         no_float_atomics: bool,
+        /// Use subgroup reductions in the backward pass even on a CPU adapter.
+        #[arg(long)]
+        force_subgroups: bool,
         #[arg(long)]
         json: bool,
     },
@@ -409,6 +412,7 @@ fn run(cli: Cli) -> Result<()> {
             repeats,
             cases,
             no_float_atomics,
+            force_subgroups,
             json,
         }) => {
             let cases: Vec<(u32, u32, usize)> = if cases.is_empty() {
@@ -435,6 +439,8 @@ fn run(cli: Cli) -> Result<()> {
             };
             let ctx = geogs::gpu::GpuContext::new(&geogs::gpu::GpuOptions {
                 disable_float_atomics: no_float_atomics,
+                disable_subgroups: false,
+                force_subgroups,
             })?;
             let report = geogs::bench::raster(ctx, &data, repeats.max(1), &cases)?;
             if json {

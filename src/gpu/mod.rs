@@ -34,6 +34,11 @@ pub enum GpuError {
 pub struct GpuOptions {
     /// Ignore float atomics even when the adapter offers them (to test the fallback path).
     pub disable_float_atomics: bool,
+    /// Ignore subgroup operations even when the adapter offers them.
+    pub disable_subgroups: bool,
+    /// Use subgroup reductions even on CPU adapters, where they measured slower (lavapipe:
+    /// backward 380–450 ms vs 300–390 ms with plain float atomics, BENCHMARKS.md).
+    pub force_subgroups: bool,
 }
 
 /// A device and queue plus what the stages need to know about the adapter.
@@ -43,6 +48,8 @@ pub struct GpuContext {
     pub adapter_info: wgpu::AdapterInfo,
     /// `SHADER_FLOAT32_ATOMIC` is enabled on the device.
     pub float_atomics: bool,
+    /// `SUBGROUP` is enabled on the device and worth using: not on CPU adapters unless forced.
+    pub subgroups: bool,
     pub limits: wgpu::Limits,
 }
 
@@ -72,9 +79,15 @@ impl GpuContext {
             && adapter
                 .features()
                 .contains(wgpu::Features::SHADER_FLOAT32_ATOMIC);
+        let subgroups = !opts.disable_subgroups
+            && adapter.features().contains(wgpu::Features::SUBGROUP)
+            && (info.device_type != wgpu::DeviceType::Cpu || opts.force_subgroups);
         let mut features = wgpu::Features::empty();
         if float_atomics {
             features |= wgpu::Features::SHADER_FLOAT32_ATOMIC;
+        }
+        if subgroups {
+            features |= wgpu::Features::SUBGROUP;
         }
         // Take the adapter's buffer and workgroup limits: maps of a few million Gaussians need
         // more than WebGPU's 128 MiB default binding size.
@@ -101,6 +114,7 @@ impl GpuContext {
             queue,
             adapter_info: info,
             float_atomics,
+            subgroups,
             limits,
         }))
     }

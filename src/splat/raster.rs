@@ -149,18 +149,24 @@ impl Rasterizer {
                 &with_common(include_str!("../../shaders/rasterize.wgsl")),
                 "main",
             ),
-            raster_bwd: if ctx.float_atomics {
-                ctx.compute_pipeline(
+            raster_bwd: match (ctx.float_atomics, ctx.subgroups) {
+                (true, true) => ctx.compute_pipeline(
+                    "rasterize_backward_subgroup",
+                    &with_common(include_str!(
+                        "../../shaders/rasterize_backward_subgroup.wgsl"
+                    )),
+                    "main",
+                ),
+                (true, false) => ctx.compute_pipeline(
                     "rasterize_backward_atomic",
                     &with_common(include_str!("../../shaders/rasterize_backward_atomic.wgsl")),
                     "main",
-                )
-            } else {
-                ctx.compute_pipeline(
+                ),
+                _ => ctx.compute_pipeline(
                     "rasterize_backward",
                     &with_common(include_str!("../../shaders/rasterize_backward.wgsl")),
                     "main",
-                )
+                ),
             },
             atomic_backward: ctx.float_atomics,
             project_bwd: ctx.compute_pipeline(

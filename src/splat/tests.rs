@@ -181,6 +181,12 @@ fn check_group(name: &str, got: &[f64], want: &[f64], rtol: f64) {
 
 fn backward_matches_fd(opts: GpuOptions) {
     let Some(ctx) = gpu(&opts) else { return };
+    eprintln!(
+        "adapter {}: float atomics {}, subgroups {}",
+        ctx.adapter_name(),
+        ctx.float_atomics,
+        ctx.subgroups
+    );
     for (seed, n) in [(11u64, 40usize), (12, 60), (13, 30)] {
         let (w, h) = (40u32, 32u32);
         let t_cw = pose(seed);
@@ -288,16 +294,27 @@ fn backward_matches_fd(opts: GpuOptions) {
     }
 }
 
+// The three backward variants: float atomics (lavapipe's default), subgroup sums + float
+// atomics (real GPUs' default; forced here), and the deterministic reduction for adapters
+// without float atomics.
 #[test]
 fn backward_matches_finite_differences() {
-    // Float atomics where the adapter has them (lavapipe does).
     backward_matches_fd(GpuOptions::default());
+}
+
+#[test]
+fn backward_with_subgroups_matches_finite_differences() {
+    backward_matches_fd(GpuOptions {
+        force_subgroups: true,
+        ..Default::default()
+    });
 }
 
 #[test]
 fn backward_without_float_atomics_matches_finite_differences() {
     backward_matches_fd(GpuOptions {
         disable_float_atomics: true,
+        ..Default::default()
     });
 }
 

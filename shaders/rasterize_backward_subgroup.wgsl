@@ -1,0 +1,141 @@
+// Backward rasterization, float-atomic + subgroup variant (adapters with both
+// SHADER_FLOAT32_ATOMIC and SUBGROUP; wgpu's native subgroup builtins need no enable directive).
+//
+// As rasterize_backward_atomic.wgsl, but the contributions of a subgroup's pixels are first
+// summed with subgroupAdd and one lane adds them: a subgroup-width fewer atomics.
+//
+// Same replay as rasterize_backward.wgsl, but each pixel adds its non-zero contribution to the
+// intersection's gradient slot with atomicAdd instead of a workgroup reduction, which removes
+// two barriers per intersection. Slots must be zeroed first. Summation order within a slot may
+// vary between runs on hardware that schedules atomics freely; the fallback is deterministic.
+//
+// Bindings: as rasterize_backward.wgsl, with 8 slots as atomic<f32>.
+
+@group(0) @binding(0) var<uniform> cam: Camera;
+@group(0) @binding(1) var<storage, read> ranges: array<u32>;
+@group(0) @binding(2) var<storage, read> sorted_vals: array<u32>;
+@group(0) @binding(3) var<storage, read> isect_gid: array<u32>;
+@group(0) @binding(4) var<storage, read> projected: array<vec4<f32>>;
+@group(0) @binding(5) var<storage, read> final_t: array<f32>;
+@group(0) @binding(6) var<storage, read> last_contrib: array<u32>;
+@group(0) @binding(7) var<storage, read> v_render: array<f32>;
+@group(0) @binding(8) var<storage, read_write> slots: array<atomic<f32>>;
+
+const BATCH: u32 = 256u;
+
+var<workgroup> s_xy_z_o: array<vec4<f32>, BATCH>;
+var<workgroup> s_conic: array<vec4<f32>, BATCH>;
+var<workgroup> s_color: array<vec4<f32>, BATCH>;
+var<workgroup> s_slot: array<u32, BATCH>;
+
+// One-dimensional workgroup: naga allows subgroup builtins only there; pixels are row-major.
+@compute @workgroup_size(256)
+fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) lid: u32,
+        @builtin(subgroup_invocation_id) sg_lane: u32) {
+    let lid3 = vec2<u32>(lid % TILE_SIZE, lid / TILE_SIZE);
+    let tile = wid.y * cam.tile_bounds.x + wid.x;
+    let px = wid.x * TILE_SIZE + lid3.x;
+    let py = wid.y * TILE_SIZE + lid3.y;
+    let inside = px < cam.img_size.x && py < cam.img_size.y;
+    let pix = vec2<f32>(f32(px) + 0.5, f32(py) + 0.5);
+    let start = ranges[2u * tile];
+    let end = max(ranges[2u * tile + 1u], start);
+
+    let hw = cam.img_size.x * cam.img_size.y;
+    var t = 1.0;
+    var last = 0u;
+    var v_c = vec3<f32>(0.0);
+    var v_d = 0.0;
+    if (inside) {
+        let p = py * cam.img_size.x + px;
+        t = final_t[p];
+        last = last_contrib[p];
+        v_c = vec3<f32>(v_render[p], v_render[hw + p], v_render[2u * hw + p]);
+        v_d = v_render[3u * hw + p];
+    }
+    var acc_c = t * cam.background.xyz;
+    var acc_d = 0.0;
+
+    var batch_end = end;
+    while (batch_end > start) {
+        let batch_start = select(start, batch_end - BATCH, batch_end - start > BATCH);
+        let n = batch_end - batch_start;
+        workgroupBarrier();
+        if (lid < n) {
+            let e = batch_start + lid;
+            let slot = sorted_vals[e];
+            let g = isect_gid[slot];
+            s_xy_z_o[lid] = projected[PROJ_STRIDE * g];
+            s_conic[lid] = projected[PROJ_STRIDE * g + 1u];
+            s_color[lid] = projected[PROJ_STRIDE * g + 2u];
+            s_slot[lid] = slot;
+        }
+        workgroupBarrier();
+        for (var jj = 0u; jj < n; jj++) {
+            let j = n - 1u - jj;
+            var g_xy = vec2<f32>(0.0);
+            var g_conic = vec3<f32>(0.0);
+            var g_color = vec3<f32>(0.0);
+            var g_o = 0.0;
+            var g_z = 0.0;
+            var contributed = false;
+            let pos = batch_start + j - start;
+            if (inside && pos < last) {
+                let xyzo = s_xy_z_o[j];
+                let con4 = s_conic[j];
+                let con = con4.xyz;
+                let d = pix - xyzo.xy;
+                let power = 0.5 * (con.x * d.x * d.x + con.z * d.y * d.y) + con.y * d.x * d.y;
+                // The same skip tests as the forward pass, in the same order.
+                var gauss = 0.0;
+                if (power >= 0.0 && power <= con4.w) {
+                    gauss = exp(-power);
+                }
+                let raw_alpha = xyzo.w * gauss;
+                let alpha = min(ALPHA_MAX, raw_alpha);
+                if (power >= 0.0 && power <= con4.w && alpha >= ALPHA_MIN) {
+                    contributed = true;
+                    let one_minus = 1.0 - alpha;
+                    t = t / one_minus;
+                    let w = alpha * t;
+                    let c = s_color[j].xyz;
+                    g_color = w * v_c;
+                    g_z = w * v_d;
+                    let inv = 1.0 / one_minus;
+                    let v_alpha = dot(c * t - acc_c * inv, v_c) + (xyzo.z * t - acc_d * inv) * v_d;
+                    acc_c += c * w;
+                    acc_d += xyzo.z * w;
+                    if (raw_alpha < ALPHA_MAX) {
+                        g_o = v_alpha * gauss;
+                        // ∂α/∂power = −α
+                        let v_power = -v_alpha * alpha;
+                        g_conic = v_power * vec3<f32>(0.5 * d.x * d.x, d.x * d.y, 0.5 * d.y * d.y);
+                        // d = pix − mean: ∂power/∂mean = −(A dx + B dy, B dx + C dy)
+                        g_xy = -v_power * vec2<f32>(con.x * d.x + con.y * d.y, con.y * d.x + con.z * d.y);
+                    }
+                }
+            }
+            if (subgroupAny(contributed)) {
+                let xy = vec2<f32>(subgroupAdd(g_xy.x), subgroupAdd(g_xy.y));
+                let conic = vec3<f32>(subgroupAdd(g_conic.x), subgroupAdd(g_conic.y), subgroupAdd(g_conic.z));
+                let color = vec3<f32>(subgroupAdd(g_color.x), subgroupAdd(g_color.y), subgroupAdd(g_color.z));
+                let o = subgroupAdd(g_o);
+                let z = subgroupAdd(g_z);
+                if (sg_lane == 0u) {
+                    let base = SLOT_STRIDE * s_slot[j];
+                    atomicAdd(&slots[base], xy.x);
+                    atomicAdd(&slots[base + 1u], xy.y);
+                    atomicAdd(&slots[base + 2u], conic.x);
+                    atomicAdd(&slots[base + 3u], conic.y);
+                    atomicAdd(&slots[base + 4u], conic.z);
+                    atomicAdd(&slots[base + 5u], color.x);
+                    atomicAdd(&slots[base + 6u], color.y);
+                    atomicAdd(&slots[base + 7u], color.z);
+                    atomicAdd(&slots[base + 8u], o);
+                    atomicAdd(&slots[base + 9u], z);
+                }
+            }
+        }
+        batch_end = batch_start;
+    }
+}

@@ -7,14 +7,18 @@
 // per pixel, ∂ΣS/∂x(p) = [G∗∂S/∂μx](p) + 2x(p)·[G∗∂S/∂E_xx](p) + y(p)·[G∗∂S/∂E_xy](p);
 // the zero-padded symmetric filter is its own adjoint.
 //
+// Four passes; each vertical blur is fused into the pass that consumes it, and the products
+// into the first horizontal blur, so no intermediate is written twice.
 // All images are planar f32 (plane k at k·H·W). Entry points and their bindings:
-//   prepare     1 render (5 planes: r g b depth alpha), 2 target (4 planes: r g b depth),
-//               3 maps (15 planes: per channel x, y, x², y², xy)
-//   blur_h/v    1 input (K planes), 2 output (K planes)       K = params.planes
-//   ssim_terms  1 render, 2 target, 3 blurred maps (15), 4 partials (9 planes: per channel
-//               ∂S/∂μx, ∂S/∂E_xx, ∂S/∂E_xy), 5 pixel_terms (3 per pixel: loss, e_a, e_b)
-//   gradient    1 render, 2 target, 3 blurred partials (9), 4 v_render (4 planes: d/d r g b
-//               depth), 5 pixel_terms (loss column already set; writes the exposure columns)
+//   blur_products  1 render (planes r g b depth …), 2 target (4 planes: r g b depth),
+//                  3 out: per channel the horizontal blur of x, y, x², y², xy (15 planes)
+//   ssim_terms     1 render, 2 target, 3 those 15 planes (blurred vertically here),
+//                  4 out: per channel ∂S/∂μx, ∂S/∂E_xx, ∂S/∂E_xy (9 planes),
+//                  5 pixel_terms (3 per pixel: loss, e_a, e_b; writes the loss column)
+//   blur_h         1 input (K planes), 3 output (K planes), K = params.planes
+//   gradient       1 render, 2 target, 3 the 9 partial planes blurred horizontally (blurred
+//                  vertically here), 4 v_render (4 planes: d/d r g b depth), 5 pixel_terms
+//                  (writes the exposure columns)
 // pixel_terms rows are summed by reduce.wgsl into (loss, dL/da, dL/db).
 
 struct LossParams {
@@ -30,7 +34,6 @@ struct LossParams {
     b: f32,
     _pad1: f32,
     _pad2: f32,
-    window: array<vec4<f32>, 3>,   // 11 normalised Gaussian taps, window[t / 4][t % 4]
 }
 
 const C1: f32 = 0.0001;   // (0.01 · 1)²
@@ -43,8 +46,10 @@ const C2: f32 = 0.0009;   // (0.03 · 1)²
 @group(0) @binding(4) var<storage, read_write> io4: array<f32>;
 @group(0) @binding(5) var<storage, read_write> io5: array<f32>;
 
+// SSIM_WINDOW (11 normalised Gaussian taps, σ = 1.5) is prepended by LossStage::new as a
+// constant: a constant array measured faster than a uniform one on lavapipe.
 fn tap(t: u32) -> f32 {
-    return lp.window[t / 4u][t % 4u];
+    return SSIM_WINDOW[t];
 }
 
 fn pixel_index(gid: vec3<u32>, nwg: vec3<u32>) -> u32 {
@@ -52,24 +57,40 @@ fn pixel_index(gid: vec3<u32>, nwg: vec3<u32>) -> u32 {
 }
 
 @compute @workgroup_size(256)
-fn prepare(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+fn blur_products(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
     let hw = lp.width * lp.height;
     let p = pixel_index(gid, nwg);
     if (p >= hw) {
         return;
     }
-    for (var c = 0u; c < 3u; c++) {
-        let x = lp.exp_a * in1[c * hw + p] + lp.b;
-        let y = in2[c * hw + p];
-        io3[(5u * c) * hw + p] = x;
-        io3[(5u * c + 1u) * hw + p] = y;
-        io3[(5u * c + 2u) * hw + p] = x * x;
-        io3[(5u * c + 3u) * hw + p] = y * y;
-        io3[(5u * c + 4u) * hw + p] = x * y;
+    let x = i32(p % lp.width);
+    let row = p - u32(x);
+    var acc: array<f32, 15>;
+    for (var k = 0u; k < 15u; k++) {
+        acc[k] = 0.0;
+    }
+    for (var t = 0u; t < 11u; t++) {
+        let xs = x + i32(t) - 5;
+        if (xs >= 0 && xs < i32(lp.width)) {
+            let q = row + u32(xs);
+            let w = tap(t);
+            for (var c = 0u; c < 3u; c++) {
+                let xv = lp.exp_a * in1[c * hw + q] + lp.b;
+                let yv = in2[c * hw + q];
+                acc[5u * c] += w * xv;
+                acc[5u * c + 1u] += w * yv;
+                acc[5u * c + 2u] += w * xv * xv;
+                acc[5u * c + 3u] += w * yv * yv;
+                acc[5u * c + 4u] += w * xv * yv;
+            }
+        }
+    }
+    for (var k = 0u; k < 15u; k++) {
+        io3[k * hw + p] = acc[k];
     }
 }
 
-// Separable blur, zero padding. `in1` → `io3` (the output binding is 3 for both passes).
+// Horizontal blur, zero padding: `in1` → `io3`.
 @compute @workgroup_size(256)
 fn blur_h(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
     let hw = lp.width * lp.height;
@@ -91,25 +112,18 @@ fn blur_h(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups
     io3[e] = sum;
 }
 
-@compute @workgroup_size(256)
-fn blur_v(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
-    let hw = lp.width * lp.height;
-    let e = pixel_index(gid, nwg);
-    if (e >= hw * lp.planes) {
-        return;
-    }
-    let k = e / hw;
-    let p = e % hw;
+// Vertical blur of plane k at pixel p (zero padding), reading `io3`.
+fn blur_v_at(k: u32, p: u32, hw: u32) -> f32 {
     let x = p % lp.width;
     let y = i32(p / lp.width);
     var sum = 0.0;
     for (var t = 0u; t < 11u; t++) {
         let ys = y + i32(t) - 5;
         if (ys >= 0 && ys < i32(lp.height)) {
-            sum += tap(t) * in1[k * hw + u32(ys) * lp.width + x];
+            sum += tap(t) * io3[k * hw + u32(ys) * lp.width + x];
         }
     }
-    io3[e] = sum;
+    return sum;
 }
 
 @compute @workgroup_size(256)
@@ -124,11 +138,11 @@ fn ssim_terms(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgr
     for (var c = 0u; c < 3u; c++) {
         let x = lp.exp_a * in1[c * hw + p] + lp.b;
         let y = in2[c * hw + p];
-        let mx = io3[(5u * c) * hw + p];
-        let my = io3[(5u * c + 1u) * hw + p];
-        let exx = io3[(5u * c + 2u) * hw + p];
-        let eyy = io3[(5u * c + 3u) * hw + p];
-        let exy = io3[(5u * c + 4u) * hw + p];
+        let mx = blur_v_at(5u * c, p, hw);
+        let my = blur_v_at(5u * c + 1u, p, hw);
+        let exx = blur_v_at(5u * c + 2u, p, hw);
+        let eyy = blur_v_at(5u * c + 3u, p, hw);
+        let exy = blur_v_at(5u * c + 4u, p, hw);
         let sxx = exx - mx * mx;
         let syy = eyy - my * my;
         let sxy = exy - mx * my;
@@ -168,9 +182,9 @@ fn gradient(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgrou
         let col = in1[c * hw + p];
         let x = lp.exp_a * col + lp.b;
         let y = in2[c * hw + p];
-        let b1 = io3[(3u * c) * hw + p];
-        let b2 = io3[(3u * c + 1u) * hw + p];
-        let b3 = io3[(3u * c + 2u) * hw + p];
+        let b1 = blur_v_at(3u * c, p, hw);
+        let b2 = blur_v_at(3u * c + 1u, p, hw);
+        let b3 = blur_v_at(3u * c + 2u, p, hw);
         let v_x = lp.w_l1 * sign(x - y) * inv_n - lp.w_ssim * inv_n * (b1 + 2.0 * x * b2 + y * b3);
         io4[c * hw + p] = v_x * lp.exp_a;
         e_a += v_x * lp.exp_a * col;

@@ -147,8 +147,8 @@ impl std::fmt::Display for RasterBench {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         writeln!(
             f,
-            "adapter: {} (float atomics: {})",
-            self.adapter, self.float_atomics
+            "adapter: {} (float atomics: {}, subgroup reductions: {})",
+            self.adapter, self.float_atomics, self.subgroups
         )?;
         writeln!(f, "frame:   {}", self.frame)?;
         writeln!(

@@ -92,12 +92,11 @@ struct LossUniform {
     exp_a: f32,
     b: f32,
     _pad1: [f32; 2],
-    window: [f32; 12],
 }
 
 /// 11 normalised Gaussian taps, σ = 1.5 (3DGS's SSIM window).
-fn ssim_window() -> [f32; 12] {
-    let mut w = [0f32; 12];
+fn ssim_window() -> [f32; 11] {
+    let mut w = [0f32; 11];
     let taps: Vec<f64> = (0..11)
         .map(|t| (-((t as f64 - 5.0).powi(2)) / (2.0 * 1.5 * 1.5)).exp())
         .collect();
@@ -127,9 +126,8 @@ impl LossOutput {
 /// affine exposure `x = e^a·C + b`.
 pub struct LossStage {
     ctx: Arc<GpuContext>,
-    prepare: wgpu::ComputePipeline,
+    blur_products: wgpu::ComputePipeline,
     blur_h: wgpu::ComputePipeline,
-    blur_v: wgpu::ComputePipeline,
     ssim_terms: wgpu::ComputePipeline,
     gradient: wgpu::ComputePipeline,
     reduce: Reduce,
@@ -137,11 +135,15 @@ pub struct LossStage {
 
 impl LossStage {
     pub fn new(ctx: Arc<GpuContext>) -> Self {
-        let src = with_common(include_str!("../../shaders/loss.wgsl"));
+        let taps: Vec<String> = ssim_window().iter().map(|w| format!("{w:e}")).collect();
+        let src = format!(
+            "const SSIM_WINDOW = array<f32, 11>({});\n{}",
+            taps.join(", "),
+            with_common(include_str!("../../shaders/loss.wgsl"))
+        );
         Self {
-            prepare: ctx.compute_pipeline("loss_prepare", &src, "prepare"),
+            blur_products: ctx.compute_pipeline("loss_blur_products", &src, "blur_products"),
             blur_h: ctx.compute_pipeline("loss_blur_h", &src, "blur_h"),
-            blur_v: ctx.compute_pipeline("loss_blur_v", &src, "blur_v"),
             ssim_terms: ctx.compute_pipeline("loss_ssim_terms", &src, "ssim_terms"),
             gradient: ctx.compute_pipeline("loss_gradient", &src, "gradient"),
             reduce: Reduce::new(&ctx),
@@ -172,12 +174,12 @@ impl LossStage {
             exp_a: exposure.0.exp(),
             b: exposure.1,
             _pad1: [0.0; 2],
-            window: ssim_window(),
         };
         self.ctx.uniform_buffer("loss_params", &u)
     }
 
-    fn blur(
+    /// Horizontal blur of `planes` planes (the vertical pass is fused into the consumer).
+    fn blur_h(
         &self,
         enc: &mut wgpu::CommandEncoder,
         t: &Target,
@@ -188,13 +190,14 @@ impl LossStage {
         let ctx = &*self.ctx;
         let hw = (t.width * t.height) as u64;
         let u = self.uniform(t, planes, w, (0.0, 0.0));
-        let mid = ctx.storage_buffer("blur_mid", planes as u64 * hw * 4);
         let out = ctx.storage_buffer("blur_out", planes as u64 * hw * 4);
-        let grid = grid_1d(planes * t.width * t.height, 256);
-        let bg = ctx.bind_at(&self.blur_h, &[(0, &u), (1, input), (3, &mid)]);
-        dispatch(enc, &self.blur_h, &bg, grid);
-        let bg = ctx.bind_at(&self.blur_v, &[(0, &u), (1, &mid), (3, &out)]);
-        dispatch(enc, &self.blur_v, &bg, grid);
+        let bg = ctx.bind_at(&self.blur_h, &[(0, &u), (1, input), (3, &out)]);
+        dispatch(
+            enc,
+            &self.blur_h,
+            &bg,
+            grid_1d(planes * t.width * t.height, 256),
+        );
         out
     }
 
@@ -212,13 +215,12 @@ impl LossStage {
         let hw = (target.width * target.height) as u64;
         let u = self.uniform(target, 0, weights, exposure);
         let grid = grid_1d(target.width * target.height, 256);
-        let maps = ctx.storage_buffer("ssim_maps", 15 * hw * 4);
+        let blurred = ctx.storage_buffer("ssim_maps", 15 * hw * 4);
         let bg = ctx.bind_at(
-            &self.prepare,
-            &[(0, &u), (1, render), (2, &target.planes), (3, &maps)],
+            &self.blur_products,
+            &[(0, &u), (1, render), (2, &target.planes), (3, &blurred)],
         );
-        dispatch(enc, &self.prepare, &bg, grid);
-        let blurred = self.blur(enc, target, weights, &maps, 15);
+        dispatch(enc, &self.blur_products, &bg, grid);
         let partials = ctx.storage_buffer("ssim_partials", 9 * hw * 4);
         let pixel_terms = ctx.storage_buffer("pixel_terms", 3 * hw * 4);
         let bg = ctx.bind_at(
@@ -233,7 +235,7 @@ impl LossStage {
             ],
         );
         dispatch(enc, &self.ssim_terms, &bg, grid);
-        let blurred_partials = self.blur(enc, target, weights, &partials, 9);
+        let blurred_partials = self.blur_h(enc, target, weights, &partials, 9);
         let v_render = ctx.storage_buffer("v_render", GRAD_PLANES as u64 * hw * 4);
         let bg = ctx.bind_at(
             &self.gradient,

@@ -40,7 +40,9 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
         return;
     }
     var g = grads[e];
-    if (!is_finite(g)) {
+    // Also reject gradients whose square overflows: an infinite second moment would freeze
+    // the parameter for good.
+    if (!is_finite(g) || !is_finite(g * g)) {
         g = 0.0;
     }
     let m = ap.beta1 * m1[e] + (1.0 - ap.beta1) * g;

@@ -173,12 +173,17 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
     let comm = cov_c * v_cov_c - v_cov_c * cov_c;
     let vee = vec3<f32>(comm[1][2], comm[2][0], comm[0][1]);
     let v_theta = cross(p, v_p) - 2.0 * vee;
-    pose_partials[8u * i] = v_p.x;
-    pose_partials[8u * i + 1u] = v_p.y;
-    pose_partials[8u * i + 2u] = v_p.z;
-    pose_partials[8u * i + 3u] = v_theta.x;
-    pose_partials[8u * i + 4u] = v_theta.y;
-    pose_partials[8u * i + 5u] = v_theta.z;
+    // One non-finite Gaussian must not poison the view's pose gradient.
+    let ok = is_finite(v_p.x) && is_finite(v_p.y) && is_finite(v_p.z) && is_finite(v_theta.x)
+        && is_finite(v_theta.y) && is_finite(v_theta.z);
+    if (ok) {
+        pose_partials[8u * i] = v_p.x;
+        pose_partials[8u * i + 1u] = v_p.y;
+        pose_partials[8u * i + 2u] = v_p.z;
+        pose_partials[8u * i + 3u] = v_theta.x;
+        pose_partials[8u * i + 4u] = v_theta.y;
+        pose_partials[8u * i + 5u] = v_theta.z;
+    }
 }
 
 fn outer(a: vec3<f32>, b: vec3<f32>) -> mat3x3<f32> {

@@ -1,6 +1,7 @@
-// One level of an image pyramid: 2× downsampling by averaging each 2×2 block (the last row or
-// column of an odd-sized image averages what exists). Depth planes average only valid (> 0)
-// samples, so holes do not bleed into measured depth.
+// One level of an image pyramid: 2× downsampling by averaging each 2×2 block. Sizes halve
+// rounding down (never below 1), so an odd last row or column is dropped and image coordinates
+// scale by exactly ½. Depth planes average only valid (> 0) samples, so holes do not bleed
+// into measured depth.
 //
 // Bindings:
 //   0 params  uniform PyramidParams

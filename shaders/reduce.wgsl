@@ -11,7 +11,7 @@ struct ReduceParams {
     rows: u32,
     stride: u32,
     cols: u32,
-    _pad: u32,
+    num_blocks: u32,   // a 2-D grid may launch a few surplus workgroups past this
 }
 
 @group(0) @binding(0) var<uniform> rp: ReduceParams;
@@ -38,7 +38,7 @@ fn main(@builtin(local_invocation_index) lid: u32, @builtin(workgroup_id) wid: v
             }
             workgroupBarrier();
         }
-        if (lid == 0u) {
+        if (lid == 0u && block < rp.num_blocks) {
             output[block * rp.stride + c] = buf[0];
         }
         workgroupBarrier();

@@ -8,7 +8,7 @@
 
 struct ScanParams {
     n: u32,
-    _pad0: u32,
+    num_blocks: u32,   // a 2-D grid may launch a few surplus workgroups past this
     _pad1: u32,
     _pad2: u32,
 }
@@ -43,7 +43,7 @@ fn scan_blocks(@builtin(local_invocation_index) lid: u32, @builtin(workgroup_id)
     if (idx < sp.n) {
         data[idx] = buf[lid] - x;
     }
-    if (lid == 255u) {
+    if (lid == 255u && block < sp.num_blocks) {
         block_sums[block] = buf[255];
     }
 }
@@ -53,7 +53,7 @@ fn add_offsets(@builtin(local_invocation_index) lid: u32, @builtin(workgroup_id)
                @builtin(num_workgroups) nwg: vec3<u32>) {
     let block = wid.y * nwg.x + wid.x;
     let idx = block * 256u + lid;
-    if (idx < sp.n) {
+    if (idx < sp.n && block < sp.num_blocks) {
         data[idx] = data[idx] + block_sums[block];
     }
 }

@@ -39,6 +39,7 @@ pub struct RasterBench {
     pub cases: Vec<RasterCase>,
 }
 
+/// Median of a non-empty sample (callers take at least one repeat).
 fn median(mut v: Vec<f64>) -> f64 {
     v.sort_by(f64::total_cmp);
     v[v.len() / 2]
@@ -63,6 +64,7 @@ pub fn raster(
     repeats: usize,
     cases: &[(u32, u32, usize)],
 ) -> Result<RasterBench> {
+    let repeats = repeats.max(1);
     let rgb_path = data.join("image/00000.jpg");
     let rgb0 = load_rgb(&rgb_path)
         .with_context(|| "the raster benchmark reads ICL-NUIM frame 0; pass --data")?;
@@ -74,10 +76,14 @@ pub fn raster(
         let depth = resize_depth(&depth0, w, h);
         let k = k0.scaled_to(w, h);
         let gs = init_from_rgbd(&rgb, &depth, &k, n, 1);
+        // Forward/backward are timed on a map that stays fixed; full steps (which update their
+        // map) run on a copy, so every repeat renders the same scene.
         let mut map = GaussianMap::new(ctx.clone(), n as u32);
         map.add(&gs, 0);
+        let mut step_map = GaussianMap::new(ctx.clone(), n as u32);
+        step_map.add(&gs, 0);
         let mut trainer = Trainer::new(ctx.clone(), LearningRates::default());
-        let pyramid = trainer.pyramid(Target::upload(&ctx, &rgb, Some(&depth)), 1)?;
+        let pyramid = trainer.pyramid(Target::upload(&ctx, &rgb, Some(&depth))?, 1)?;
         let camera = Camera {
             t_cw: Se3::IDENTITY,
             intrinsics: k,
@@ -86,7 +92,7 @@ pub fn raster(
         let mut views = vec![View::new(camera, pyramid)];
         let weights = LossWeights::default();
         // Warm-up: pipeline compilation happened at construction; one step settles allocations.
-        trainer.step(&map, &mut views, 0, &weights)?;
+        trainer.step(&step_map, &mut views, 0, &weights)?;
         let (mut fwd_t, mut bwd_t, mut loss_t, mut step_t) = (vec![], vec![], vec![], vec![]);
         let mut intersections = 0;
         for _ in 0..repeats {
@@ -113,13 +119,13 @@ pub fn raster(
             let mut enc = ctx.device.create_command_encoder(&Default::default());
             let _pose = trainer
                 .raster
-                .backward(&mut enc, &map, &fwd, &loss.v_render);
+                .backward(&mut enc, &map, &fwd, &loss.v_render)?;
             ctx.queue.submit([enc.finish()]);
             ctx.wait()?;
             bwd_t.push(t0.elapsed().as_secs_f64() * 1e3);
 
             let t0 = Instant::now();
-            trainer.step(&map, &mut views, 0, &weights)?;
+            trainer.step(&step_map, &mut views, 0, &weights)?;
             ctx.wait()?;
             step_t.push(t0.elapsed().as_secs_f64() * 1e3);
         }

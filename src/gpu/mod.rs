@@ -27,6 +27,8 @@ pub enum GpuError {
     Map(String),
     #[error("GPU validation error: {0}")]
     Validation(String),
+    #[error("invalid input: {0}")]
+    InvalidInput(String),
 }
 
 /// Options for picking the adapter.

@@ -29,7 +29,7 @@ impl Reduce {
     ) -> wgpu::Buffer {
         let blocks = rows.div_ceil(BLOCK).max(1);
         let out = ctx.storage_buffer("reduce_out", (blocks * stride) as u64 * 4);
-        let params = ctx.uniform_buffer("reduce_params", &[rows, stride, cols, 0]);
+        let params = ctx.uniform_buffer("reduce_params", &[rows, stride, cols, blocks]);
         let bg = ctx.bind(&self.pipeline, &[&params, input, &out]);
         dispatch(enc, &self.pipeline, &bg, grid_1d(blocks, 1));
         if blocks == 1 {

@@ -29,7 +29,7 @@ impl Scan {
     ) -> wgpu::Buffer {
         let blocks = n.div_ceil(BLOCK).max(1);
         let sums = ctx.storage_buffer("scan_sums", blocks as u64 * 4);
-        let params = ctx.uniform_buffer("scan_params", &[n, 0, 0, 0]);
+        let params = ctx.uniform_buffer("scan_params", &[n, blocks, 0, 0]);
         if n == 0 {
             return sums;
         }

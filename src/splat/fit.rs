@@ -34,9 +34,10 @@ impl XorShift {
     }
 }
 
-/// Up to `n` Gaussians at pixels of the image with valid depth, in the camera frame of
+/// `n` Gaussians at random pixels of the image with valid depth (none if there is none), in the camera frame of
 /// `T_cw = identity`: colour from the pixel, position by unprojection, an isotropic size of
 /// about one sample spacing (√(HW/n) pixels at that depth), opacity 0.5.
+/// Panics if `depth` and `rgb` differ in size.
 pub fn init_from_rgbd(
     rgb: &RgbImage,
     depth: &DepthImage,
@@ -45,6 +46,11 @@ pub fn init_from_rgbd(
     seed: u64,
 ) -> Vec<Gaussian> {
     let (w, h) = rgb.dimensions();
+    assert_eq!(
+        (depth.width, depth.height),
+        (w, h),
+        "depth and colour sizes differ"
+    );
     let valid: Vec<u32> = (0..w * h)
         .filter(|&p| depth.data[p as usize] > 0.0 && depth.data[p as usize].is_finite())
         .collect();
@@ -141,7 +147,7 @@ pub fn fit_image(
     let mut map = GaussianMap::new(ctx.clone(), gaussians.len() as u32);
     map.add(&gaussians, 0);
     let mut trainer = Trainer::new(ctx.clone(), opts.lr);
-    let target = Target::upload(&ctx, rgb, Some(depth));
+    let target = Target::upload(&ctx, rgb, Some(depth))?;
     let pyramid = trainer.pyramid(target, opts.levels)?;
     let camera = Camera {
         t_cw: Se3::IDENTITY,

@@ -37,7 +37,11 @@ pub struct Target {
 
 impl Target {
     /// Uploads an RGB image (8-bit) and optional depth in metres of the same size.
-    pub fn upload(ctx: &GpuContext, rgb: &::image::RgbImage, depth: Option<&DepthImage>) -> Self {
+    pub fn upload(
+        ctx: &GpuContext,
+        rgb: &::image::RgbImage,
+        depth: Option<&DepthImage>,
+    ) -> Result<Self, GpuError> {
         let (w, h) = rgb.dimensions();
         let hw = (w * h) as usize;
         let mut planes = vec![0f32; 4 * hw];
@@ -48,7 +52,12 @@ impl Target {
         }
         let mut valid = 0;
         if let Some(d) = depth {
-            assert_eq!((d.width, d.height), (w, h), "depth and colour sizes differ");
+            if (d.width, d.height) != (w, h) {
+                return Err(GpuError::InvalidInput(format!(
+                    "depth is {}x{} but colour is {w}x{h}",
+                    d.width, d.height
+                )));
+            }
             for (p, &z) in d.data.iter().enumerate() {
                 if z.is_finite() && z > 0.0 {
                     planes[3 * hw + p] = z;
@@ -56,12 +65,12 @@ impl Target {
                 }
             }
         }
-        Self {
+        Ok(Self {
             width: w,
             height: h,
             planes: ctx.storage_buffer_init("target", &planes),
             valid_depth: valid,
-        }
+        })
     }
 
     /// From planar f32 data (r, g, b, depth), for tests and synthetic targets.
@@ -284,7 +293,8 @@ impl PyramidStage {
     }
 
     /// Levels 0..levels of `target`: level l is downsampled by 2ˡ (sizes halve, rounding down,
-    /// never below 1). Valid-depth counts are computed on the GPU side's CPU mirror once.
+    /// never below 1, so coordinates scale by exactly 2⁻ˡ). Each level's valid-depth count is
+    /// read back once here, when the pyramid is built.
     pub fn build(&self, target: Target, levels: usize) -> Result<Vec<Target>, GpuError> {
         let ctx = &*self.ctx;
         let mut out = vec![target];

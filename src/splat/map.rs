@@ -57,6 +57,8 @@ pub struct GaussianMap {
     pub(crate) adam_m: wgpu::Buffer,
     pub(crate) adam_v: wgpu::Buffer,
     keyframe: Vec<u32>,
+    /// Bumped whenever buffers or indices change, so stale forward passes are detected.
+    generation: u64,
 }
 
 fn table(ctx: &GpuContext, label: &str, capacity: u32) -> wgpu::Buffer {
@@ -75,7 +77,14 @@ impl GaussianMap {
             capacity,
             len: 0,
             keyframe: Vec::new(),
+            generation: 0,
         }
+    }
+
+    /// Changes whenever Gaussians are added or removed or buffers are reallocated: a render
+    /// made before such a change must not be back-propagated into the map.
+    pub fn generation(&self) -> u64 {
+        self.generation
     }
 
     pub fn context(&self) -> &Arc<GpuContext> {
@@ -155,6 +164,7 @@ impl GaussianMap {
         self.keyframe
             .extend(std::iter::repeat_n(keyframe, gaussians.len()));
         self.len += n;
+        self.generation += 1;
     }
 
     fn read_table(&self, buf: &wgpu::Buffer) -> Result<Vec<f32>, GpuError> {
@@ -229,6 +239,7 @@ impl GaussianMap {
         }
         self.keyframe = keep.iter().map(|&i| self.keyframe[i]).collect();
         self.len = keep.len() as u32;
+        self.generation += 1;
         Ok(removed)
     }
 

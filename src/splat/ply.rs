@@ -78,6 +78,7 @@ pub fn read_ply(input: impl Read) -> Result<Vec<Gaussian>, PlyError> {
     let mut line = String::new();
     let mut count = None;
     let mut props: Vec<String> = Vec::new();
+    let mut in_vertex = false;
     r.read_line(&mut line)?;
     if line.trim() != "ply" {
         return Err(PlyError::Format("missing 'ply' magic".into()));
@@ -94,12 +95,25 @@ pub fn read_ply(input: impl Read) -> Result<Vec<Gaussian>, PlyError> {
                 return Err(PlyError::Format(format!("format {f} is not supported")))
             }
             ["element", "vertex", n] => {
+                if count.is_some() {
+                    return Err(PlyError::Format("two vertex elements".into()));
+                }
+                in_vertex = true;
                 count = Some(
                     n.parse::<usize>()
                         .map_err(|_| PlyError::Format(format!("bad vertex count {n}")))?,
                 )
             }
-            ["property", ty, name] => {
+            ["element", name, _] => {
+                // Data of an element before the vertices would shift where they start.
+                if count.is_none() {
+                    return Err(PlyError::Format(format!(
+                        "element {name} before vertex is not supported"
+                    )));
+                }
+                in_vertex = false;
+            }
+            ["property", ty, name] if in_vertex => {
                 if *ty != "float" {
                     return Err(PlyError::Format(format!(
                         "property {name} is {ty}, expected float"
@@ -123,8 +137,18 @@ pub fn read_ply(input: impl Read) -> Result<Vec<Gaussian>, PlyError> {
         .map(|p| idx(p))
         .collect::<Result<_, _>>()?;
     let stride = props.len();
-    let mut data = vec![0u8; count * stride * 4];
-    r.read_exact(&mut data)?;
+    // Read what the file holds rather than trusting the header's count for the allocation.
+    let bytes = count
+        .checked_mul(stride * 4)
+        .ok_or_else(|| PlyError::Format(format!("vertex count {count} is too large")))?;
+    let mut data = Vec::new();
+    r.take(bytes as u64).read_to_end(&mut data)?;
+    if data.len() != bytes {
+        return Err(PlyError::Format(format!(
+            "header promises {count} vertices ({bytes} bytes), file has {} bytes",
+            data.len()
+        )));
+    }
     let f = |row: usize, col: usize| {
         let o = (row * stride + col) * 4;
         f32::from_le_bytes([data[o], data[o + 1], data[o + 2], data[o + 3]])
@@ -182,5 +206,14 @@ mod tests {
         );
         assert_eq!(w, 0.9);
         assert!(read_ply(&b"nope"[..]).is_err());
+        // A header promising more vertices than the file holds is an error, not a panic.
+        let truncated = &bytes[..bytes.len() - 5];
+        assert!(read_ply(truncated)
+            .unwrap_err()
+            .to_string()
+            .contains("promises 3 vertices"));
+        let huge = String::from_utf8_lossy(&bytes[..header_len])
+            .replace("vertex 3", "vertex 99999999999999999");
+        assert!(read_ply(huge.as_bytes()).is_err());
     }
 }

@@ -95,6 +95,7 @@ pub struct RenderOutput {
     pub last_contrib: wgpu::Buffer,
     pub num_intersections: u32,
     pub num_gaussians: u32,
+    map_generation: u64,
     camera: wgpu::Buffer,
     projected: wgpu::Buffer,
     tile_counts: wgpu::Buffer,
@@ -250,6 +251,19 @@ impl Rasterizer {
             ctx.read_buffer::<u32>(&total, 1)?[0]
         };
 
+        // The largest buffers are per intersection (10 f32 gradient slots each); refuse
+        // cleanly instead of letting the allocation fail validation.
+        let limit = ctx
+            .limits
+            .max_storage_buffer_binding_size
+            .min(ctx.limits.max_buffer_size);
+        let largest = SLOT_STRIDE * 4 * m as u64;
+        if largest > limit {
+            return Err(GpuError::Validation(format!(
+                "{m} tile intersections need a {largest}-byte buffer; the adapter allows {limit} \
+                 (fewer or smaller Gaussians, or a smaller image)"
+            )));
+        }
         let m64 = m.max(1) as u64;
         let isect_keys = ctx.storage_buffer("isect_keys", m64 * 4);
         let isect_vals = ctx.storage_buffer("isect_vals", m64 * 4);
@@ -263,6 +277,8 @@ impl Rasterizer {
         let last_contrib = ctx.storage_buffer("last_contrib", hw * 4);
 
         let mut enc = ctx.device.create_command_encoder(&Default::default());
+        // Tiles without intersections keep [0, 0): cleared explicitly, not by allocation.
+        enc.clear_buffer(&ranges, 0, None);
         let iparams = ctx.uniform_buffer("isect_params", &[n, m, tiles_x, num_tiles]);
         let bg = ctx.bind_at(
             &self.map,
@@ -322,6 +338,7 @@ impl Rasterizer {
             last_contrib,
             num_intersections: m,
             num_gaussians: n,
+            map_generation: map.generation(),
             camera: cam,
             projected,
             tile_counts,
@@ -335,20 +352,21 @@ impl Rasterizer {
 
     /// Records the backward pass for `v_render` (planar dL/d r, g, b, depth). Adds the parameter
     /// gradients into the map's gradient table and returns a buffer whose first six floats will
-    /// be dL/d(ρ, θ) of this view's `T_cw` (left perturbation `T ← Exp(δ)·T`).
+    /// be dL/d(ρ, θ) of this view's `T_cw` (left perturbation `T ← Exp(δ)·T`). Submit `enc`
+    /// before changing the map. Fails if the map changed since `fwd` was rendered.
     pub fn backward(
         &self,
         enc: &mut wgpu::CommandEncoder,
         map: &GaussianMap,
         fwd: &RenderOutput,
         v_render: &wgpu::Buffer,
-    ) -> wgpu::Buffer {
+    ) -> Result<wgpu::Buffer, GpuError> {
         let ctx = &*self.ctx;
-        assert_eq!(
-            fwd.num_gaussians as usize,
-            map.len(),
-            "map changed between forward and backward"
-        );
+        if fwd.map_generation != map.generation() {
+            return Err(GpuError::Validation(
+                "the map changed between the forward and the backward pass".into(),
+            ));
+        }
         let n = fwd.num_gaussians;
         let slots = ctx.storage_buffer(
             "slots",
@@ -388,6 +406,6 @@ impl Rasterizer {
             ],
         );
         dispatch(enc, &self.project_bwd, &bg, grid_1d(n, 256));
-        self.reduce.encode(ctx, enc, &pose_partials, n.max(1), 8, 6)
+        Ok(self.reduce.encode(ctx, enc, &pose_partials, n.max(1), 8, 6))
     }
 }

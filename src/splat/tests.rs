@@ -251,7 +251,7 @@ fn backward_matches_fd(opts: GpuOptions) {
         let v_render = ctx.storage_buffer_init("v_render", &planes);
         let mut enc = ctx.device.create_command_encoder(&Default::default());
         map.clear_grads(&mut enc);
-        let pose_buf = raster.backward(&mut enc, &map, &fwd, &v_render);
+        let pose_buf = raster.backward(&mut enc, &map, &fwd, &v_render).unwrap();
         ctx.queue.submit([enc.finish()]);
         let grads = map.read_grads().unwrap();
         let v_pose: Vec<f32> = ctx.read_buffer(&pose_buf, 6).unwrap();
@@ -358,7 +358,7 @@ fn render_and_compare(
     let v_render = ctx.storage_buffer_init("v", &ones);
     let mut enc = ctx.device.create_command_encoder(&Default::default());
     map.clear_grads(&mut enc);
-    let pose = raster.backward(&mut enc, &map, &fwd, &v_render);
+    let pose = raster.backward(&mut enc, &map, &fwd, &v_render).unwrap();
     ctx.queue.submit([enc.finish()]);
     if !gs.is_empty() {
         let grads = map.read_grads().unwrap();
@@ -492,4 +492,56 @@ fn tiny_and_odd_image_sizes() {
         }
         render_and_compare(&ctx, &gs, t_cw, k);
     }
+}
+
+#[test]
+fn backward_refuses_a_render_of_a_changed_map() {
+    let Some(ctx) = gpu(&Default::default()) else {
+        return;
+    };
+    let k = intrinsics(16, 16);
+    let gs = random_scene(3, 20, &Se3::IDENTITY);
+    let (raster, mut map) = setup(&ctx, &gs);
+    let fwd = raster
+        .forward(
+            &map,
+            &Camera {
+                t_cw: Se3::IDENTITY,
+                intrinsics: k,
+                background: BG,
+            },
+        )
+        .unwrap();
+    map.add(&gs[..1], 1);
+    let mut mask = vec![false; map.len()];
+    mask[0] = true;
+    map.remove(&mask).unwrap();
+    let v = ctx.storage_buffer("v", 4 * 256 * 4);
+    let mut enc = ctx.device.create_command_encoder(&Default::default());
+    assert!(
+        raster.backward(&mut enc, &map, &fwd, &v).is_err(),
+        "same count, different map"
+    );
+}
+
+#[test]
+fn pyramid_levels_scale_intrinsics_by_powers_of_two() {
+    let Some(ctx) = gpu(&Default::default()) else {
+        return;
+    };
+    // 15×7: level 1 is 7×3 (the odd row and column dropped), coordinates scale by exactly ½.
+    let k = PinholeIntrinsics::new(20.0, 21.0, 7.5, 3.5, 15, 7);
+    let trainer = super::train::Trainer::new(ctx.clone(), Default::default());
+    let target = super::loss::Target::from_planes(&ctx, 15, 7, &vec![0.5; 4 * 105]);
+    let view = super::train::View::new(
+        Camera {
+            t_cw: Se3::IDENTITY,
+            intrinsics: k,
+            background: BG,
+        },
+        trainer.pyramid(target, 2).unwrap(),
+    );
+    let c = view.camera_at(1).intrinsics;
+    assert_eq!((c.width, c.height), (7, 3));
+    assert_eq!((c.fx, c.fy, c.cx, c.cy), (10.0, 10.5, 3.75, 1.75));
 }

@@ -5,6 +5,7 @@
 
 use std::sync::Arc;
 
+use crate::geometry::PinholeIntrinsics;
 use crate::gpu::{GpuContext, GpuError};
 
 use super::loss::{LossStage, LossWeights, PyramidStage, Target};
@@ -25,7 +26,12 @@ pub struct View {
 
 impl View {
     /// Defaults from the reference code: pose lr 1e-4, exposure lr 5e-4.
+    /// Panics on an empty pyramid (a view needs at least its full-resolution target).
     pub fn new(camera: Camera, pyramid: Vec<Target>) -> Self {
+        assert!(
+            !pyramid.is_empty(),
+            "a view needs at least one pyramid level"
+        );
         Self {
             camera,
             pyramid,
@@ -41,12 +47,22 @@ impl View {
         self
     }
 
-    /// The camera at pyramid level `level` (intrinsics scaled to that level's size).
+    /// The camera at pyramid level `level`. Level l averages 2ˡ×2ˡ blocks, so image
+    /// coordinates scale by exactly 2⁻ˡ even where odd sizes dropped a last row or column.
     pub fn camera_at(&self, level: usize) -> Camera {
         let level = level.min(self.pyramid.len() - 1);
         let t = &self.pyramid[level];
+        let s = 0.5f64.powi(level as i32);
+        let k = &self.camera.intrinsics;
         Camera {
-            intrinsics: self.camera.intrinsics.scaled_to(t.width, t.height),
+            intrinsics: PinholeIntrinsics::new(
+                k.fx * s,
+                k.fy * s,
+                k.cx * s,
+                k.cy * s,
+                t.width,
+                t.height,
+            ),
             ..self.camera
         }
     }
@@ -109,7 +125,7 @@ impl Trainer {
             let loss = self
                 .loss
                 .encode(&mut enc, &fwd.render, target, weights, view.exposure);
-            let pose = self.raster.backward(&mut enc, map, &fwd, &loss.v_render);
+            let pose = self.raster.backward(&mut enc, map, &fwd, &loss.v_render)?;
             ctx.queue.submit([enc.finish()]);
             results.push((loss.sums, pose));
         }

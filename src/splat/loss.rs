@@ -434,6 +434,23 @@ mod tests {
                 (v_b as f64 - ref_b).abs() < 1e-4 * ref_b.abs().max(1e-2),
                 "dL/db {v_b} vs {ref_b}"
             );
+            // And directly: central differences of the f64 loss in the exposure parameters.
+            let loss_at = |a: f64, b: f64| {
+                let x: Vec<[f64; 3]> = c.iter().map(|px| px.map(|v| a.exp() * v + b)).collect();
+                r::loss_terms(&x, &y, &d, &dt, w as usize, h as usize, rw).total
+            };
+            let (a0, b0) = (exposure.0 as f64, exposure.1 as f64);
+            let eps = 1e-6;
+            let fd_a = (loss_at(a0 + eps, b0) - loss_at(a0 - eps, b0)) / (2.0 * eps);
+            let fd_b = (loss_at(a0, b0 + eps) - loss_at(a0, b0 - eps)) / (2.0 * eps);
+            assert!(
+                (v_a as f64 - fd_a).abs() < 1e-3 * fd_a.abs().max(1e-2),
+                "dL/da {v_a} vs fd {fd_a}"
+            );
+            assert!(
+                (v_b as f64 - fd_b).abs() < 1e-3 * fd_b.abs().max(1e-2),
+                "dL/db {v_b} vs fd {fd_b}"
+            );
         }
     }
 

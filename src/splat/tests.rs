@@ -545,3 +545,78 @@ fn pyramid_levels_scale_intrinsics_by_powers_of_two() {
     assert_eq!((c.width, c.height), (7, 3));
     assert_eq!((c.fx, c.fy, c.cx, c.cy), (10.0, 10.5, 3.75, 1.75));
 }
+
+/// The joint objective over several views goes down under Adam, and pose refinement pulls a
+/// perturbed camera back towards the pose the targets were rendered from.
+#[test]
+fn multi_view_optimisation_reduces_loss_and_pose_error() {
+    let Some(ctx) = gpu(&Default::default()) else {
+        return;
+    };
+    use super::loss::{LossWeights, Target};
+    use super::train::{Trainer, View};
+    let k = intrinsics(48, 36);
+    let truth = random_scene(21, 250, &Se3::IDENTITY);
+    let poses = [Se3::IDENTITY, Se3::exp([0.05, -0.02, 0.0, 0.0, 0.03, 0.0])];
+    // Targets: renders of the true map.
+    let (raster, truth_map) = setup(&ctx, &truth);
+    let mut trainer = Trainer::new(
+        ctx.clone(),
+        super::optim::LearningRates {
+            color: 1e-2,
+            ..Default::default()
+        },
+    );
+    let mut views: Vec<View> = poses
+        .iter()
+        .map(|t_cw| {
+            let cam = Camera {
+                t_cw: *t_cw,
+                intrinsics: k,
+                background: BG,
+            };
+            let planes = raster
+                .forward(&truth_map, &cam)
+                .unwrap()
+                .read(&ctx)
+                .unwrap();
+            let hw = 48 * 36;
+            let target = Target::from_planes(&ctx, 48, 36, &planes[..4 * hw]);
+            View::new(cam, trainer.pyramid(target, 1).unwrap()).with_learning_rates(2e-3, 0.0)
+        })
+        .collect();
+    // Start from wrong colours and a perturbed second camera.
+    let mut start = truth.clone();
+    for g in &mut start {
+        g.color = [0.5, 0.5, 0.5];
+    }
+    let map = {
+        let mut m = GaussianMap::new(ctx.clone(), start.len() as u32);
+        m.add(&start, 0);
+        m
+    };
+    let true_pose = views[1].camera.t_cw;
+    views[1].camera.t_cw = Se3::exp([0.01, 0.01, -0.01, 0.0, 0.0, 0.0]) * true_pose;
+    views[1].optimize_pose = true;
+    let pose_err = |t: &Se3| (t.translation - true_pose.translation).length();
+    let err0 = pose_err(&views[1].camera.t_cw);
+    let weights = LossWeights {
+        depth: 0.0,
+        ..Default::default()
+    };
+    let first = trainer.step(&map, &mut views, 0, &weights).unwrap().losses;
+    let mut last = first.clone();
+    for _ in 0..60 {
+        last = trainer.step(&map, &mut views, 0, &weights).unwrap().losses;
+    }
+    for v in 0..2 {
+        assert!(
+            last[v] < 0.5 * first[v],
+            "view {v}: loss {} -> {}",
+            first[v],
+            last[v]
+        );
+    }
+    let err1 = pose_err(&views[1].camera.t_cw);
+    assert!(err1 < 0.7 * err0, "pose error {err0:.4} -> {err1:.4}");
+}

@@ -116,6 +116,28 @@ impl RenderOutput {
     }
 }
 
+/// Assembles one variant of the backward template: the part before the first `//#section`
+/// with its `//@DECLS`, `//@ENTRY` and `//@ACCUMULATE` markers replaced by the variant's
+/// sections.
+fn backward_variant(template: &str, variant: &str) -> String {
+    let (body, sections) = template
+        .split_once("//#section")
+        .expect("template has sections");
+    let sections = format!("//#section{sections}");
+    let section = |name: &str| -> String {
+        let tag = format!("//#section {variant}.{name}\n");
+        let start = sections
+            .find(&tag)
+            .unwrap_or_else(|| panic!("missing section {variant}.{name}"))
+            + tag.len();
+        let rest = &sections[start..];
+        rest[..rest.find("//#section").unwrap_or(rest.len())].to_string()
+    };
+    body.replace("//@DECLS\n", &section("decls"))
+        .replace("//@ENTRY\n", &section("entry"))
+        .replace("//@ACCUMULATE\n", &section("accumulate"))
+}
+
 /// Stage set of the rasterizer; build once per device.
 pub struct Rasterizer {
     ctx: Arc<GpuContext>,
@@ -150,24 +172,21 @@ impl Rasterizer {
                 &with_common(include_str!("../../shaders/rasterize.wgsl")),
                 "main",
             ),
-            raster_bwd: match (ctx.float_atomics, ctx.subgroups) {
-                (true, true) => ctx.compute_pipeline(
-                    "rasterize_backward_subgroup",
-                    &with_common(include_str!(
-                        "../../shaders/rasterize_backward_subgroup.wgsl"
-                    )),
+            raster_bwd: {
+                let variant = match (ctx.float_atomics, ctx.subgroups) {
+                    (true, true) => "subgroup",
+                    (true, false) => "atomic",
+                    _ => "slots",
+                };
+                let src = backward_variant(
+                    include_str!("../../shaders/rasterize_backward.wgsl"),
+                    variant,
+                );
+                ctx.compute_pipeline(
+                    &format!("rasterize_backward_{variant}"),
+                    &with_common(&src),
                     "main",
-                ),
-                (true, false) => ctx.compute_pipeline(
-                    "rasterize_backward_atomic",
-                    &with_common(include_str!("../../shaders/rasterize_backward_atomic.wgsl")),
-                    "main",
-                ),
-                _ => ctx.compute_pipeline(
-                    "rasterize_backward",
-                    &with_common(include_str!("../../shaders/rasterize_backward.wgsl")),
-                    "main",
-                ),
+                )
             },
             atomic_backward: ctx.float_atomics,
             project_bwd: ctx.compute_pipeline(
@@ -407,5 +426,23 @@ impl Rasterizer {
         );
         dispatch(enc, &self.project_bwd, &bg, grid_1d(n, 256));
         Ok(self.reduce.encode(ctx, enc, &pose_partials, n.max(1), 8, 6))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::backward_variant;
+
+    #[test]
+    fn backward_template_assembles_every_variant() {
+        let t = include_str!("../../shaders/rasterize_backward.wgsl");
+        for v in ["slots", "atomic", "subgroup"] {
+            let src = backward_variant(t, v);
+            assert!(!src.contains("//@") && !src.contains("//#section"), "{v}");
+            assert_eq!(src.matches("fn main(").count(), 1, "{v}");
+        }
+        assert!(backward_variant(t, "atomic").contains("atomicAdd(&slots"));
+        assert!(!backward_variant(t, "slots").contains("atomicAdd(&slots"));
+        assert!(backward_variant(t, "subgroup").contains("subgroupAdd"));
     }
 }

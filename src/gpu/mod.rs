@@ -163,24 +163,26 @@ impl GpuContext {
             })
     }
 
-    /// Copies `count` elements of `buffer` back to the CPU (waits for the GPU).
-    pub fn read_buffer<T: bytemuck::Pod>(
-        &self,
-        buffer: &wgpu::Buffer,
-        count: usize,
-    ) -> Result<Vec<T>, GpuError> {
-        let bytes = (count * std::mem::size_of::<T>()) as u64;
-        if bytes == 0 {
+    /// Copies byte ranges `(buffer, bytes)` into one staging buffer, back to back, and maps it
+    /// with a single wait.
+    fn read_ranges(&self, ranges: &[(&wgpu::Buffer, u64)]) -> Result<Vec<u8>, GpuError> {
+        let total: u64 = ranges.iter().map(|(_, n)| n.next_multiple_of(4)).sum();
+        if total == 0 {
             return Ok(Vec::new());
         }
         let staging = self.device.create_buffer(&wgpu::BufferDescriptor {
             label: Some("readback"),
-            size: bytes.next_multiple_of(4),
+            size: total,
             usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
             mapped_at_creation: false,
         });
         let mut enc = self.device.create_command_encoder(&Default::default());
-        enc.copy_buffer_to_buffer(buffer, 0, &staging, 0, bytes.next_multiple_of(4));
+        let mut off = 0;
+        for (b, n) in ranges {
+            let n = n.next_multiple_of(4);
+            enc.copy_buffer_to_buffer(b, 0, &staging, off, n);
+            off += n;
+        }
         self.queue.submit([enc.finish()]);
         let slice = staging.slice(..);
         let (tx, rx) = std::sync::mpsc::channel();
@@ -196,10 +198,21 @@ impl GpuContext {
         let data = slice
             .get_mapped_range()
             .map_err(|e| GpuError::Map(e.to_string()))?;
-        let out = bytemuck::cast_slice::<u8, T>(&data[..bytes as usize]).to_vec();
+        let out = data.to_vec();
         drop(data);
         staging.unmap();
         Ok(out)
+    }
+
+    /// Copies `count` elements of `buffer` back to the CPU (waits for the GPU).
+    pub fn read_buffer<T: bytemuck::Pod>(
+        &self,
+        buffer: &wgpu::Buffer,
+        count: usize,
+    ) -> Result<Vec<T>, GpuError> {
+        let bytes = count * std::mem::size_of::<T>();
+        let data = self.read_ranges(&[(buffer, bytes as u64)])?;
+        Ok(bytemuck::pod_collect_to_vec(&data[..bytes]))
     }
 
     /// Reads the first `count` f32 of each buffer with a single wait: the few scalars an
@@ -208,46 +221,16 @@ impl GpuContext {
         &self,
         buffers: &[(&wgpu::Buffer, usize)],
     ) -> Result<Vec<Vec<f32>>, GpuError> {
-        let total: u64 = buffers.iter().map(|(_, n)| (*n as u64) * 4).sum();
-        if total == 0 {
-            return Ok(buffers.iter().map(|_| Vec::new()).collect());
-        }
-        let staging = self.device.create_buffer(&wgpu::BufferDescriptor {
-            label: Some("scalars"),
-            size: total,
-            usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
-            mapped_at_creation: false,
-        });
-        let mut enc = self.device.create_command_encoder(&Default::default());
-        let mut off = 0;
-        for (b, n) in buffers {
-            enc.copy_buffer_to_buffer(b, 0, &staging, off, *n as u64 * 4);
-            off += *n as u64 * 4;
-        }
-        self.queue.submit([enc.finish()]);
-        let slice = staging.slice(..);
-        let (tx, rx) = std::sync::mpsc::channel();
-        slice.map_async(wgpu::MapMode::Read, move |r| {
-            let _ = tx.send(r);
-        });
-        self.device
-            .poll(wgpu::PollType::wait_indefinitely())
-            .map_err(|e| GpuError::Poll(e.to_string()))?;
-        rx.recv()
-            .map_err(|e| GpuError::Map(e.to_string()))?
-            .map_err(|e| GpuError::Map(e.to_string()))?;
-        let data = slice
-            .get_mapped_range()
-            .map_err(|e| GpuError::Map(e.to_string()))?;
-        let all: &[f32] = bytemuck::cast_slice(&data);
+        let ranges: Vec<(&wgpu::Buffer, u64)> =
+            buffers.iter().map(|(b, n)| (*b, *n as u64 * 4)).collect();
+        let data = self.read_ranges(&ranges)?;
+        let all: Vec<f32> = bytemuck::pod_collect_to_vec(&data);
         let mut out = Vec::with_capacity(buffers.len());
         let mut i = 0;
         for (_, n) in buffers {
             out.push(all[i..i + n].to_vec());
             i += n;
         }
-        drop(data);
-        staging.unmap();
         Ok(out)
     }
 

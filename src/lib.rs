@@ -6,6 +6,7 @@
 #![allow(clippy::neg_cmp_op_on_partial_ord)]
 
 pub mod bench;
+pub mod config;
 pub mod dataset;
 pub mod eval;
 pub mod geometry;

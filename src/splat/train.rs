@@ -5,6 +5,7 @@
 
 use std::sync::Arc;
 
+use crate::config::OptimConfig;
 use crate::geometry::PinholeIntrinsics;
 use crate::gpu::{GpuContext, GpuError};
 
@@ -25,7 +26,7 @@ pub struct View {
 }
 
 impl View {
-    /// Defaults from the reference code: pose lr 1e-4, exposure lr 5e-4.
+    /// Pose and exposure learning rates default to [`OptimConfig`]'s (reference code).
     /// Panics on an empty pyramid (a view needs at least its full-resolution target).
     pub fn new(camera: Camera, pyramid: Vec<Target>) -> Self {
         assert!(
@@ -38,7 +39,10 @@ impl View {
             exposure: (0.0, 0.0),
             optimize_pose: false,
             optimize_exposure: false,
-            optimizer: ViewOptimizer::new(1e-4, 5e-4),
+            optimizer: ViewOptimizer::new(
+                OptimConfig::default().pose_lr,
+                OptimConfig::default().exposure_lr,
+            ),
         }
     }
 

@@ -21,7 +21,14 @@ fi
 stamp=.venv/.requirements-dev.txt
 if [ ! -f "$stamp" ] || ! cmp -s requirements-dev.txt "$stamp"; then
   echo "setup: creating .venv (onnxruntime, evo, scikit-image)"
-  python3 -m venv .venv
+  if ! python3 -m venv .venv; then
+    # Debian's system Python ships venv separately.
+    SUDO=""; [ "$(id -u)" -ne 0 ] && SUDO="sudo"
+    $SUDO apt-get update -qq
+    DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq python3-venv >/dev/null
+    rm -rf .venv
+    python3 -m venv .venv
+  fi
   .venv/bin/pip install -q --disable-pip-version-check --upgrade pip
   .venv/bin/pip install -q --disable-pip-version-check -r requirements-dev.txt
   cp requirements-dev.txt "$stamp"

@@ -51,6 +51,49 @@ fn is_finite(x: f32) -> bool {
     return abs(x) <= 3.4028234e38;
 }
 
+// What project_forward and project_backward both evaluate for one Gaussian, in one place so
+// the backward pass differentiates exactly the arithmetic the forward pass drew with.
+struct Projection {
+    p: vec3<f32>,          // camera-frame mean
+    r: mat3x3<f32>,        // rotation of the normalised quaternion
+    scale: vec3<f32>,      // exp(log-scale)
+    wm: mat3x3<f32>,       // W·R·S (W: rotation of T_cw)
+    j0: vec3<f32>,         // rows of J, with 3DGS's clamp of x/z and y/z
+    j1: vec3<f32>,
+    uc: f32,               // clamped x/z and y/z
+    vc: f32,
+    cov2d: vec3<f32>,      // Σ' = (a, b, c), dilated
+    det: f32,
+    mean2d: vec2<f32>,
+}
+
+fn project_gaussian(c: Camera, mean: vec3<f32>, log_scale: vec3<f32>, qn: vec4<f32>) -> Projection {
+    var o: Projection;
+    o.p = (c.viewmat * vec4<f32>(mean, 1.0)).xyz;
+    o.r = quat_to_mat(qn);
+    o.scale = exp(log_scale);
+    let m = mat3x3<f32>(o.r[0] * o.scale.x, o.r[1] * o.scale.y, o.r[2] * o.scale.z);
+    let w = mat3x3<f32>(c.viewmat[0].xyz, c.viewmat[1].xyz, c.viewmat[2].xyz);
+    o.wm = w * m;
+    let rz = 1.0 / o.p.z;
+    o.uc = clamp(o.p.x * rz, -c.clamp_lim.x, c.clamp_lim.x);
+    o.vc = clamp(o.p.y * rz, -c.clamp_lim.y, c.clamp_lim.y);
+    o.j0 = vec3<f32>(c.focal.x * rz, 0.0, -c.focal.x * o.uc * rz);
+    o.j1 = vec3<f32>(0.0, c.focal.y * rz, -c.focal.y * o.vc * rz);
+    // Σ' = (J W M)(J W M)ᵀ + 0.3 I from the rows r0, r1 of J W M; its determinant as
+    // |r0 × r1|² + 0.3 (|r0|² + |r1|²) + 0.09 (Cauchy–Binet) has no cancellation, unlike
+    // a·c − b², which loses all precision for needle-like Gaussians in f32.
+    let r0 = transpose(o.wm) * o.j0;
+    let r1 = transpose(o.wm) * o.j1;
+    let a0 = dot(r0, r0);
+    let c0 = dot(r1, r1);
+    o.cov2d = vec3<f32>(a0 + COV_DILATION, dot(r0, r1), c0 + COV_DILATION);
+    let rx = cross(r0, r1);
+    o.det = dot(rx, rx) + COV_DILATION * (a0 + c0) + COV_DILATION * COV_DILATION;
+    o.mean2d = vec2<f32>(c.focal.x * o.p.x * rz + c.principal.x, c.focal.y * o.p.y * rz + c.principal.y);
+    return o;
+}
+
 // Rotation matrix of a unit quaternion (x, y, z, w).
 fn quat_to_mat(q: vec4<f32>) -> mat3x3<f32> {
     let x = q.x; let y = q.y; let z = q.z; let w = q.w;

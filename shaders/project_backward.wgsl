@@ -62,46 +62,37 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
     let v_opacity = s[8];
     let v_depth = s[9];
 
-    // Recompute the forward quantities (as project_forward.wgsl).
+    // Recompute the forward quantities (common.wgsl's project_gaussian, as the forward pass).
     let mean = vec3<f32>(param(0u, i), param(1u, i), param(2u, i));
     let log_scale = vec3<f32>(param(3u, i), param(4u, i), param(5u, i));
     let q_raw = vec4<f32>(param(6u, i), param(7u, i), param(8u, i), param(9u, i));
     let logit = param(13u, i);
-    let w = mat3x3<f32>(cam.viewmat[0].xyz, cam.viewmat[1].xyz, cam.viewmat[2].xyz);
-    let p = (cam.viewmat * vec4<f32>(mean, 1.0)).xyz;
     let q_len = length(q_raw);
     let qn = q_raw / q_len;
-    let r = quat_to_mat(qn);
-    let sc = exp(log_scale);
+    let pr = project_gaussian(cam, mean, log_scale, qn);
+    let w = mat3x3<f32>(cam.viewmat[0].xyz, cam.viewmat[1].xyz, cam.viewmat[2].xyz);
+    let p = pr.p;
+    let r = pr.r;
+    let sc = pr.scale;
     let m = mat3x3<f32>(r[0] * sc.x, r[1] * sc.y, r[2] * sc.z);
-    let wm = w * m;
+    let wm = pr.wm;
     let cov_c = wm * transpose(wm);
     let rz = 1.0 / p.z;
     let rz2 = rz * rz;
-    let u = p.x * rz;
-    let v = p.y * rz;
-    let uc = clamp(u, -cam.clamp_lim.x, cam.clamp_lim.x);
-    let vc = clamp(v, -cam.clamp_lim.y, cam.clamp_lim.y);
-    let u_free = select(0.0, 1.0, abs(u) < cam.clamp_lim.x);
-    let v_free = select(0.0, 1.0, abs(v) < cam.clamp_lim.y);
+    let u_free = select(0.0, 1.0, abs(p.x * rz) < cam.clamp_lim.x);
+    let v_free = select(0.0, 1.0, abs(p.y * rz) < cam.clamp_lim.y);
+    let uc = pr.uc;
+    let vc = pr.vc;
     let fx = cam.focal.x;
     let fy = cam.focal.y;
-    let j0 = vec3<f32>(fx * rz, 0.0, -fx * uc * rz);
-    let j1 = vec3<f32>(0.0, fy * rz, -fy * vc * rz);
+    let j0 = pr.j0;
+    let j1 = pr.j1;
     let cj0 = cov_c * j0;
     let cj1 = cov_c * j1;
-    // Σ' = (J W M)(J W M)ᵀ + 0.3 I from the rows r0, r1 of J W M; its determinant as
-    // |r0 × r1|² + 0.3 (|r0|² + |r1|²) + 0.09 (Cauchy–Binet) has no cancellation, unlike
-    // a·c − b², which loses all precision for needle-like Gaussians in f32.
-    let r0 = transpose(wm) * j0;
-    let r1 = transpose(wm) * j1;
-    let a0 = dot(r0, r0);
-    let c0 = dot(r1, r1);
-    let a = a0 + COV_DILATION;
-    let b = dot(r0, r1);
-    let c = c0 + COV_DILATION;
-    let rx = cross(r0, r1);
-    let det = dot(rx, rx) + COV_DILATION * (a0 + c0) + COV_DILATION * COV_DILATION;
+    let a = pr.cov2d.x;
+    let b = pr.cov2d.y;
+    let c = pr.cov2d.z;
+    let det = pr.det;
     let inv_det = 1.0 / det;
     let qa = c * inv_det;
     let qb = -b * inv_det;

@@ -49,8 +49,8 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
     let color = vec3<f32>(param(10u, i), param(11u, i), param(12u, i));
     let logit = param(13u, i);
 
-    let p = (cam.viewmat * vec4<f32>(mean, 1.0)).xyz;
     let q_len = length(q_raw);
+    let p = (cam.viewmat * vec4<f32>(mean, 1.0)).xyz;
     let finite = is_finite(p.x) && is_finite(p.y) && is_finite(p.z) && is_finite(log_scale.x)
         && is_finite(log_scale.y) && is_finite(log_scale.z) && is_finite(q_len)
         && is_finite(color.x) && is_finite(color.y) && is_finite(color.z) && is_finite(logit);
@@ -63,39 +63,18 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
         cull(i);
         return;
     }
-    let r = quat_to_mat(q_raw / q_len);
-    let s = exp(log_scale);
-    let m = mat3x3<f32>(r[0] * s.x, r[1] * s.y, r[2] * s.z);
-    let w = mat3x3<f32>(cam.viewmat[0].xyz, cam.viewmat[1].xyz, cam.viewmat[2].xyz);
-    let wm = w * m;
-
-    let rz = 1.0 / p.z;
-    let uc = clamp(p.x * rz, -cam.clamp_lim.x, cam.clamp_lim.x);
-    let vc = clamp(p.y * rz, -cam.clamp_lim.y, cam.clamp_lim.y);
-    let fx = cam.focal.x;
-    let fy = cam.focal.y;
-    // J (2×3) as two rows.
-    let j0 = vec3<f32>(fx * rz, 0.0, -fx * uc * rz);
-    let j1 = vec3<f32>(0.0, fy * rz, -fy * vc * rz);
-    // Σ' = (J W M)(J W M)ᵀ + 0.3 I from the rows r0, r1 of J W M; its determinant as
-    // |r0 × r1|² + 0.3 (|r0|² + |r1|²) + 0.09 (Cauchy–Binet) has no cancellation, unlike
-    // a·c − b², which loses all precision for needle-like Gaussians in f32.
-    let r0 = transpose(wm) * j0;
-    let r1 = transpose(wm) * j1;
-    let a0 = dot(r0, r0);
-    let c0 = dot(r1, r1);
-    let a = a0 + COV_DILATION;
-    let b = dot(r0, r1);
-    let c = c0 + COV_DILATION;
-    let rx = cross(r0, r1);
-    let det = dot(rx, rx) + COV_DILATION * (a0 + c0) + COV_DILATION * COV_DILATION;
+    let pr = project_gaussian(cam, mean, log_scale, q_raw / q_len);
+    let a = pr.cov2d.x;
+    let b = pr.cov2d.y;
+    let c = pr.cov2d.z;
+    let det = pr.det;
     if (!(det > 0.0) || !is_finite(det)) {
         cull(i);
         return;
     }
     let inv_det = 1.0 / det;
     let conic = vec3<f32>(c * inv_det, -b * inv_det, a * inv_det);
-    let mean2d = vec2<f32>(fx * p.x * rz + cam.principal.x, fy * p.y * rz + cam.principal.y);
+    let mean2d = pr.mean2d;
 
     // Half-extent of the ellipse o·exp(−½ dᵀ Σ'⁻¹ d) ≥ 1/255: √(2 ln(255 o) Σ'_kk) per axis.
     let k = 2.0 * log(255.0 * opacity);

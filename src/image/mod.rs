@@ -4,6 +4,8 @@ use std::path::{Path, PathBuf};
 
 use ::image::{DynamicImage, ImageReader, RgbImage};
 
+pub mod dog;
+
 #[derive(Debug, thiserror::Error)]
 pub enum ImageError {
     #[error("cannot read image {path}: {source}")]

@@ -12,5 +12,7 @@ pub mod eval;
 pub mod geometry;
 pub mod gpu;
 pub mod image;
+pub mod prior;
+pub mod slam;
 pub mod splat;
 pub mod trajectory;

@@ -1,0 +1,170 @@
+//! Geometric priors for a window of keyframes (paper §III-B): per frame a pose relative to the
+//! window's first frame, intrinsics, depth and a confidence map. The learned VGGT backend and the
+//! depth-sensor backend implement the same trait, so the pipeline does not care which runs.
+
+use ::image::RgbImage;
+
+use crate::geometry::{PinholeIntrinsics, Se3};
+use crate::image::DepthImage;
+
+#[derive(Debug, thiserror::Error, PartialEq)]
+pub enum PriorError {
+    #[error("frame {index} has no depth, which the depth-sensor prior needs (RGB-D input)")]
+    MissingDepth { index: usize },
+    #[error("frame {index} has no intrinsics, which the depth-sensor prior needs")]
+    MissingIntrinsics { index: usize },
+    #[error("frame {index}: depth is {depth_w}x{depth_h} but the image is {w}x{h}")]
+    SizeMismatch {
+        index: usize,
+        depth_w: u32,
+        depth_h: u32,
+        w: u32,
+        h: u32,
+    },
+    #[error("the window is empty")]
+    EmptyWindow,
+}
+
+/// One keyframe handed to a prior.
+#[derive(Clone, Copy)]
+pub struct PriorInput<'a> {
+    pub rgb: &'a RgbImage,
+    pub depth: Option<&'a DepthImage>,
+    pub intrinsics: Option<PinholeIntrinsics>,
+    /// The pipeline's current estimate of `T_cw` (tracking), used by priors that do not predict
+    /// poses themselves.
+    pub pose_guess: Option<Se3>,
+}
+
+/// What a prior predicts for one frame of the window.
+#[derive(Clone, Debug)]
+pub struct FramePrior {
+    /// `T_cw` of this frame relative to the window's first frame (whose entry is identity):
+    /// maps points from the first frame's camera into this frame's camera.
+    pub t_cw: Se3,
+    pub intrinsics: PinholeIntrinsics,
+    /// Depth in metres (0 where unknown) at the frame's resolution.
+    pub depth: DepthImage,
+    /// Per-pixel confidence (higher is better; 0 = no information), same size as `depth`.
+    pub confidence: Vec<f32>,
+}
+
+impl FramePrior {
+    /// The point map in this frame's camera coordinates at pixel (x, y), if its depth is known.
+    pub fn point(&self, x: u32, y: u32) -> Option<glam::DVec3> {
+        let z = self.depth.get(x, y);
+        (z.is_finite() && z > 0.0).then(|| {
+            self.intrinsics
+                .unproject(glam::DVec2::new(x as f64 + 0.5, y as f64 + 0.5), z as f64)
+        })
+    }
+}
+
+pub trait GeometryPrior: Send {
+    fn name(&self) -> &str;
+    /// Predicts all frames of a window; the first entry is the window's reference frame.
+    fn predict(&mut self, window: &[PriorInput<'_>]) -> Result<Vec<FramePrior>, PriorError>;
+}
+
+/// The depth-sensor prior: depth and intrinsics arrive with the frames (RGB-D clients, TUM,
+/// Replica, ICL-NUIM), confidence is 1 where depth is valid, and the relative poses come from the
+/// pipeline's tracking estimates (identity where there is none yet).
+#[derive(Default)]
+pub struct DepthSensorPrior;
+
+impl GeometryPrior for DepthSensorPrior {
+    fn name(&self) -> &str {
+        "depth-sensor"
+    }
+
+    fn predict(&mut self, window: &[PriorInput<'_>]) -> Result<Vec<FramePrior>, PriorError> {
+        let first = window.first().ok_or(PriorError::EmptyWindow)?;
+        let t_first = first.pose_guess.unwrap_or(Se3::IDENTITY);
+        window
+            .iter()
+            .enumerate()
+            .map(|(index, f)| {
+                let depth = f.depth.ok_or(PriorError::MissingDepth { index })?;
+                let k = f
+                    .intrinsics
+                    .ok_or(PriorError::MissingIntrinsics { index })?;
+                let (w, h) = f.rgb.dimensions();
+                if (depth.width, depth.height) != (w, h) {
+                    return Err(PriorError::SizeMismatch {
+                        index,
+                        depth_w: depth.width,
+                        depth_h: depth.height,
+                        w,
+                        h,
+                    });
+                }
+                let confidence = depth
+                    .data
+                    .iter()
+                    .map(|z| if z.is_finite() && *z > 0.0 { 1.0 } else { 0.0 })
+                    .collect();
+                // T_cw(i) relative to the first: T_i,first = T_cw(i) · T_cw(first)⁻¹.
+                let t_cw = f.pose_guess.unwrap_or(Se3::IDENTITY) * t_first.inverse();
+                Ok(FramePrior {
+                    t_cw,
+                    intrinsics: k.scaled_to(w, h),
+                    depth: depth.clone(),
+                    confidence,
+                })
+            })
+            .collect()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn depth_sensor_prior_checks_inputs_and_relates_poses() {
+        let rgb = RgbImage::new(4, 3);
+        let mut d = vec![2.0f32; 12];
+        d[5] = 0.0;
+        let depth = DepthImage::new(4, 3, d);
+        let k = PinholeIntrinsics::new(4.0, 4.0, 2.0, 1.5, 4, 3);
+        let a = Se3::exp([0.1, 0.0, 0.0, 0.0, 0.1, 0.0]);
+        let b = Se3::exp([0.3, -0.2, 0.1, 0.05, 0.0, 0.1]);
+        let input = |pose| PriorInput {
+            rgb: &rgb,
+            depth: Some(&depth),
+            intrinsics: Some(k),
+            pose_guess: Some(pose),
+        };
+        let out = DepthSensorPrior.predict(&[input(a), input(b)]).unwrap();
+        assert!(out[0].t_cw.translation.length() < 1e-12 && out[0].t_cw.angle() < 1e-12);
+        // Relative pose maps the first camera's points into the second's.
+        let p_w = glam::DVec3::new(0.2, 0.1, 3.0);
+        let p_second = out[1].t_cw.transform_point(a.transform_point(p_w));
+        assert!((p_second - b.transform_point(p_w)).length() < 1e-12);
+        assert_eq!(out[0].confidence[5], 0.0);
+        assert_eq!(out[0].confidence[4], 1.0);
+        assert!(out[0].point(1, 1).is_none() && out[0].point(0, 0).is_some());
+
+        let no_depth = PriorInput {
+            depth: None,
+            ..input(a)
+        };
+        assert_eq!(
+            DepthSensorPrior.predict(&[input(a), no_depth]).unwrap_err(),
+            PriorError::MissingDepth { index: 1 }
+        );
+        let small = DepthImage::new(2, 2, vec![1.0; 4]);
+        let wrong = PriorInput {
+            depth: Some(&small),
+            ..input(a)
+        };
+        assert!(matches!(
+            DepthSensorPrior.predict(&[wrong]),
+            Err(PriorError::SizeMismatch { .. })
+        ));
+        assert_eq!(
+            DepthSensorPrior.predict(&[]).unwrap_err(),
+            PriorError::EmptyWindow
+        );
+    }
+}

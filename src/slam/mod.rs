@@ -1,3 +1,5 @@
-//! The per-session SLAM pipeline (paper §III). So far: scale alignment between windows.
+//! The per-session SLAM pipeline (paper §III). So far: keyframe windows and the scale alignment
+//! between them.
 
 pub mod scale;
+pub mod window;

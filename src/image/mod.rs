@@ -5,6 +5,7 @@ use std::path::{Path, PathBuf};
 use ::image::{DynamicImage, ImageReader, RgbImage};
 
 pub mod dog;
+pub mod flow;
 
 #[derive(Debug, thiserror::Error)]
 pub enum ImageError {

@@ -2,4 +2,5 @@
 //! between them.
 
 pub mod scale;
+pub mod tracking;
 pub mod window;

@@ -14,4 +14,4 @@ pub use map::{Gaussian, GaussianMap, NUM_PARAMS};
 pub use raster::{Camera, Rasterizer, RenderOutput};
 
 #[cfg(test)]
-mod tests;
+pub(crate) mod tests;

@@ -114,6 +114,19 @@ impl Trainer {
         level: usize,
         weights: &LossWeights,
     ) -> Result<StepStats, GpuError> {
+        self.step_with(map, views, level, weights, true)
+    }
+
+    /// As [`Trainer::step`]; with `update_map = false` the map stays fixed and only the views'
+    /// poses and exposures move (rendering-based tracking).
+    pub fn step_with(
+        &mut self,
+        map: &GaussianMap,
+        views: &mut [View],
+        level: usize,
+        weights: &LossWeights,
+        update_map: bool,
+    ) -> Result<StepStats, GpuError> {
         let ctx = self.ctx.clone();
         let mut enc = ctx.device.create_command_encoder(&Default::default());
         map.clear_grads(&mut enc);
@@ -133,9 +146,11 @@ impl Trainer {
             ctx.queue.submit([enc.finish()]);
             results.push((loss.sums, pose));
         }
-        let mut enc = ctx.device.create_command_encoder(&Default::default());
-        self.adam.encode(&mut enc, map);
-        ctx.queue.submit([enc.finish()]);
+        if update_map {
+            let mut enc = ctx.device.create_command_encoder(&Default::default());
+            self.adam.encode(&mut enc, map);
+            ctx.queue.submit([enc.finish()]);
+        }
         let wanted: Vec<(&wgpu::Buffer, usize)> =
             results.iter().flat_map(|(l, p)| [(l, 3), (p, 6)]).collect();
         let scalars = ctx.read_scalars(&wanted)?;

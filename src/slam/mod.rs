@@ -1,6 +1,7 @@
 //! The per-session SLAM pipeline (paper §III). So far: keyframe windows and the scale alignment
 //! between them.
 
+pub mod expand;
 pub mod scale;
 pub mod tracking;
 pub mod window;

@@ -1,0 +1,359 @@
+//! Map expansion by direct primitive sampling (paper §III-C, after the on-the-fly NVS sampler):
+//! the placement probability P = clamp(8·(DoG(image) + DoG(depth) − DoG(render))) (image::dog,
+//! on the GPU) decides where a keyframe spawns Gaussians; colour comes from the pixel, position
+//! from the unprojected prior depth, scale from the distance and focal length.
+
+use std::sync::Arc;
+
+use ::image::RgbImage;
+use glam::DVec2;
+
+use crate::geometry::{PinholeIntrinsics, Se3};
+use crate::gpu::{GpuContext, GpuError};
+use crate::image::dog::{DogParams, DogStage};
+use crate::image::DepthImage;
+use crate::splat::loss::Target;
+use crate::splat::raster::{Camera, Rasterizer};
+use crate::splat::{Gaussian, GaussianMap};
+
+/// Sampling parameters; defaults from the reference code (DESIGN.md).
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(default)]
+pub struct ExpandParams {
+    pub dog: DogParams,
+    /// Initial opacity of a new Gaussian (reference code: 0.07).
+    pub initial_opacity: f32,
+    /// A sample is occluded (and rejected) where the map already renders with alpha above this
+    /// and its depth is in front of the sample by more than `occlusion_margin` (relative).
+    pub occlusion_alpha: f32,
+    pub occlusion_margin: f32,
+    /// Upper clamp of the size factor in pixels, as a fraction of the image width (reference
+    /// code: W/10).
+    pub max_size_fraction: f32,
+}
+
+impl Default for ExpandParams {
+    fn default() -> Self {
+        Self {
+            dog: DogParams::default(),
+            initial_opacity: 0.07,
+            occlusion_alpha: 0.5,
+            occlusion_margin: 0.05,
+            max_size_fraction: 0.1,
+        }
+    }
+}
+
+/// What the sampler needs of the current map's render from the keyframe's pose.
+pub struct RenderedView<'a> {
+    /// Σ zᵢαᵢTᵢ per pixel (the rasterizer's depth plane).
+    pub depth: &'a [f32],
+    pub alpha: &'a [f32],
+}
+
+/// Stateless hash → uniform [0, 1): the same keyframe always samples the same pixels.
+fn uniform(seed: u64, i: u64) -> f32 {
+    let mut x = seed ^ i.wrapping_mul(0x9E37_79B9_7F4A_7C15);
+    x ^= x >> 30;
+    x = x.wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    x ^= x >> 27;
+    x = x.wrapping_mul(0x94D0_49BB_1331_11EB);
+    x ^= x >> 31;
+    (x >> 40) as f32 / (1u64 << 24) as f32
+}
+
+/// New Gaussians where `uniform < P` at pixels with valid prior depth that the map does not
+/// already cover in front of them. The size follows the reference code,
+/// `clamp(1/√P, 1, W·max_size_fraction) · ‖X‖ / f` (paper: ‖X‖/f + ε), isotropic.
+#[allow(clippy::too_many_arguments)]
+pub fn sample_gaussians(
+    probability: &[f32],
+    rgb: &RgbImage,
+    depth: &DepthImage,
+    rendered: Option<&RenderedView<'_>>,
+    k: &PinholeIntrinsics,
+    t_cw: &Se3,
+    params: &ExpandParams,
+    seed: u64,
+) -> Vec<Gaussian> {
+    let (w, h) = rgb.dimensions();
+    let n = (w * h) as usize;
+    assert!(
+        probability.len() == n && depth.data.len() == n,
+        "probability, image and depth sizes differ"
+    );
+    let t_wc = t_cw.inverse();
+    let f = 0.5 * (k.fx + k.fy);
+    let logit = (params.initial_opacity / (1.0 - params.initial_opacity)).ln();
+    let mut out = Vec::new();
+    for p in 0..n {
+        let prob = probability[p];
+        let z = depth.data[p];
+        if !(prob > 0.0) || !(z > 0.0) || !z.is_finite() || uniform(seed, p as u64) >= prob {
+            continue;
+        }
+        if let Some(r) = rendered {
+            let a = r.alpha[p];
+            if a > params.occlusion_alpha && r.depth[p] / a < z * (1.0 - params.occlusion_margin) {
+                continue;
+            }
+        }
+        let (x, y) = ((p as u32 % w) as f64 + 0.5, (p as u32 / w) as f64 + 0.5);
+        let pc = k.unproject(DVec2::new(x, y), z as f64);
+        let size_px = (1.0 / (prob as f64).sqrt())
+            .clamp(1.0, (w as f64 * params.max_size_fraction as f64).max(1.0));
+        let s = (size_px * pc.length() / f).max(1e-6).ln() as f32;
+        let c = rgb.as_raw();
+        out.push(Gaussian {
+            mean: t_wc.transform_point(pc).as_vec3().to_array(),
+            log_scale: [s; 3],
+            rotation: [0.0, 0.0, 0.0, 1.0],
+            color: [
+                c[3 * p] as f32 / 255.0,
+                c[3 * p + 1] as f32 / 255.0,
+                c[3 * p + 2] as f32 / 255.0,
+            ],
+            opacity_logit: logit,
+        });
+    }
+    out
+}
+
+/// The GPU side of expansion for one keyframe: renders the map from the keyframe, computes P
+/// on the GPU, reads P and the render back once (per keyframe, not per iteration), samples and
+/// adds the new Gaussians tagged with `keyframe`. Returns how many were added.
+pub struct Expander {
+    ctx: Arc<GpuContext>,
+    dog: DogStage,
+    pub params: ExpandParams,
+}
+
+impl Expander {
+    pub fn new(ctx: Arc<GpuContext>, params: ExpandParams) -> Self {
+        Self {
+            dog: DogStage::new(ctx.clone()),
+            ctx,
+            params,
+        }
+    }
+
+    #[allow(clippy::too_many_arguments)]
+    pub fn expand(
+        &self,
+        raster: &Rasterizer,
+        map: &mut GaussianMap,
+        target: &Target,
+        rgb: &RgbImage,
+        depth: &DepthImage,
+        camera: &Camera,
+        keyframe: u32,
+    ) -> Result<usize, GpuError> {
+        let ctx = &*self.ctx;
+        let (w, h) = (target.width, target.height);
+        let fwd = raster.forward(map, camera)?;
+        let mut enc = ctx.device.create_command_encoder(&Default::default());
+        let prob = self.dog.encode_planes(
+            &mut enc,
+            &target.planes,
+            Some((&target.planes, 3)),
+            &fwd.render,
+            w,
+            h,
+            &self.params.dog,
+        );
+        ctx.queue.submit([enc.finish()]);
+        let hw = (w * h) as usize;
+        let p: Vec<f32> = ctx.read_buffer(&prob, hw)?;
+        let planes = fwd.read(ctx)?;
+        let rendered = RenderedView {
+            depth: &planes[3 * hw..4 * hw],
+            alpha: &planes[4 * hw..5 * hw],
+        };
+        let new = sample_gaussians(
+            &p,
+            rgb,
+            depth,
+            Some(&rendered),
+            &camera.intrinsics,
+            &camera.t_cw,
+            &self.params,
+            keyframe as u64,
+        );
+        map.add(&new, keyframe);
+        Ok(new.len())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::gpu::test_util::gpu;
+
+    fn frame(w: u32, h: u32) -> (RgbImage, DepthImage, PinholeIntrinsics) {
+        let rgb = RgbImage::from_fn(w, h, |x, y| {
+            ::image::Rgb([(x * 20) as u8, (y * 30) as u8, 90])
+        });
+        let depth = DepthImage::new(w, h, vec![2.0; (w * h) as usize]);
+        (
+            rgb,
+            depth,
+            PinholeIntrinsics::new(10.0, 10.0, w as f64 / 2.0, h as f64 / 2.0, w, h),
+        )
+    }
+
+    #[test]
+    fn certain_probability_spawns_everywhere_at_the_unprojected_point() {
+        let (rgb, depth, k) = frame(8, 6);
+        let t_cw = Se3::exp([0.1, 0.0, 0.0, 0.0, 0.2, 0.0]);
+        let p = vec![1.0; 48];
+        let g = sample_gaussians(
+            &p,
+            &rgb,
+            &depth,
+            None,
+            &k,
+            &t_cw,
+            &ExpandParams::default(),
+            3,
+        );
+        assert_eq!(g.len(), 48);
+        // Back into the camera: pixel (3, 2) sits at depth 2 on its ray.
+        let pc = t_cw.transform_point(glam::Vec3::from(g[2 * 8 + 3].mean).as_dvec3());
+        assert!((pc.z - 2.0).abs() < 1e-5);
+        assert!((k.project(pc).unwrap() - DVec2::new(3.5, 2.5)).length() < 1e-4);
+        assert_eq!(
+            g[2 * 8 + 3].color,
+            [60.0 / 255.0, 60.0 / 255.0, 90.0 / 255.0]
+        );
+        // P = 1: size factor 1 px at that distance.
+        let want = (pc.length() / 10.0).ln() as f32;
+        assert!(
+            (g[0].log_scale[0]
+                - (k.unproject(DVec2::new(0.5, 0.5), 2.0).length() / 10.0).ln() as f32)
+                .abs()
+                < 1e-5
+        );
+        assert!(g.iter().all(|x| x.log_scale[0] >= want - 1.0));
+        assert!((g[0].opacity() - 0.07).abs() < 1e-6);
+    }
+
+    #[test]
+    fn zero_probability_invalid_depth_and_occlusion_spawn_nothing() {
+        let (rgb, mut depth, k) = frame(8, 6);
+        let none = sample_gaussians(
+            &[0.0; 48],
+            &rgb,
+            &depth,
+            None,
+            &k,
+            &Se3::IDENTITY,
+            &Default::default(),
+            1,
+        );
+        assert!(none.is_empty());
+        depth.data.iter_mut().for_each(|z| *z = 0.0);
+        assert!(sample_gaussians(
+            &[1.0; 48],
+            &rgb,
+            &depth,
+            None,
+            &k,
+            &Se3::IDENTITY,
+            &Default::default(),
+            1
+        )
+        .is_empty());
+        let (_, depth, _) = frame(8, 6);
+        // The map already renders an opaque surface at 1 m, in front of the 2 m prior.
+        let (d, a) = (vec![1.0f32; 48], vec![1.0f32; 48]);
+        let r = RenderedView {
+            depth: &d,
+            alpha: &a,
+        };
+        assert!(sample_gaussians(
+            &[1.0; 48],
+            &rgb,
+            &depth,
+            Some(&r),
+            &k,
+            &Se3::IDENTITY,
+            &Default::default(),
+            1
+        )
+        .is_empty());
+        // …but not a surface behind it.
+        let far = vec![3.0f32; 48];
+        let r = RenderedView {
+            depth: &far,
+            alpha: &a,
+        };
+        assert_eq!(
+            sample_gaussians(
+                &[1.0; 48],
+                &rgb,
+                &depth,
+                Some(&r),
+                &k,
+                &Se3::IDENTITY,
+                &Default::default(),
+                1
+            )
+            .len(),
+            48
+        );
+    }
+
+    #[test]
+    fn expansion_on_the_gpu_fills_an_empty_map_then_adds_little() {
+        let Some(ctx) = gpu(&Default::default()) else {
+            return;
+        };
+        let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/icl_mini");
+        let rgb = crate::image::load_rgb(&dir.join("image/00000.png")).unwrap();
+        let depth = crate::image::load_depth(&dir.join("depth/00000.png"), 1000.0).unwrap();
+        let k = PinholeIntrinsics::new(131.25, 131.25, 79.875, 59.875, 160, 120);
+        let target = Target::upload(&ctx, &rgb, Some(&depth)).unwrap();
+        let raster = Rasterizer::new(ctx.clone());
+        let mut map = GaussianMap::new(ctx.clone(), 256);
+        let expander = Expander::new(ctx.clone(), ExpandParams::default());
+        let cam = Camera {
+            t_cw: Se3::IDENTITY,
+            intrinsics: k,
+            background: [0.0; 3],
+        };
+        let first = expander
+            .expand(&raster, &mut map, &target, &rgb, &depth, &cam, 0)
+            .unwrap();
+        assert!(first > 500, "{first} Gaussians from an empty map");
+        assert_eq!(map.len(), first);
+        assert!(map.keyframes().iter().all(|k| *k == 0));
+        // Once the map has been optimised to explain the view, the same view spawns far less:
+        // its render carries the image's structure, so DoG(render) cancels DoG(image).
+        let mut trainer = crate::splat::train::Trainer::new(
+            ctx.clone(),
+            crate::splat::optim::LearningRates {
+                opacity: 0.1,
+                color: 0.02,
+                ..Default::default()
+            },
+        );
+        let pyramid = trainer
+            .pyramid(Target::upload(&ctx, &rgb, Some(&depth)).unwrap(), 1)
+            .unwrap();
+        let mut views = vec![crate::splat::train::View::new(cam, pyramid)];
+        let weights = crate::splat::loss::LossWeights::default();
+        let before = trainer.step(&map, &mut views, 0, &weights).unwrap().losses[0];
+        let mut after = before;
+        for _ in 0..40 {
+            after = trainer.step(&map, &mut views, 0, &weights).unwrap().losses[0];
+        }
+        assert!(after < before, "{before} -> {after}");
+        let second = expander
+            .expand(&raster, &mut map, &target, &rgb, &depth, &cam, 1)
+            .unwrap();
+        eprintln!("expansion: {first} from an empty map, {second} after optimising (loss {before} -> {after})");
+        // Measured: 8979 then 3107; depth edges keep spawning (DoG(depth) is not cancelled).
+        assert!(second < first / 2, "{second} vs {first}");
+        assert_eq!(map.len(), first + second);
+    }
+}

@@ -110,3 +110,40 @@ fn bad_inputs_exit_2_and_name_the_file() {
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.contains("bad.txt:2"), "{err}");
 }
+
+#[test]
+fn embedded_pipeline_sample_is_a_complete_rgbd_sequence() {
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/icl_livingroom1_60");
+    let out = geogs(&["dataset", "info", dir.to_str().unwrap(), "--json"]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(v["frames"], 60);
+    assert_eq!(v["frames_with_pose"], 60);
+    assert_eq!(v["has_depth"], true);
+    assert_eq!(v["resolution"]["width"], 320);
+    // Its TUM copy of the reference trajectory is the same trajectory as the .log.
+    let tum = dir.join("open3d_trajectory.tum");
+    let log = dir.join("open3d_trajectory.log");
+    let out = geogs(&[
+        "eval",
+        "ate",
+        "--ref",
+        log.to_str().unwrap(),
+        "--est",
+        tum.to_str().unwrap(),
+        "--align",
+        "none",
+        "--json",
+    ]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert!(v["max"].as_f64().unwrap() < 1e-6, "{v}");
+}

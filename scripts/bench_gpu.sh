@@ -1,0 +1,12 @@
+#!/usr/bin/env bash
+# The device check for a machine with a real GPU (one short run; record its output in
+# BENCHMARKS.md with the machine it ran on). Needs ../shared/data beside the checkout.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+cargo build --release --quiet
+D=../shared/data
+./target/release/geogs bench raster --repeats 5 --json
+./target/release/geogs bench raster --repeats 5 --force-subgroups --json
+./target/release/geogs fit "$D/single_rgbd_frames/TUM_color.png" --depth "$D/single_rgbd_frames/TUM_depth.png" \
+    --depth-scale 5000 --intrinsics 525,525,319.5,239.5 --size 320x240 --iters 500 --gaussians 30000 \
+    --out out/fit_tum --json

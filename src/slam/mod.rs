@@ -2,6 +2,7 @@
 //! between them.
 
 pub mod expand;
+pub mod prune;
 pub mod scale;
 pub mod tracking;
 pub mod window;

@@ -31,6 +31,21 @@ enum Command {
     /// Inspect datasets.
     #[command(subcommand)]
     Dataset(DatasetCommand),
+    /// Run the SLAM pipeline over a dataset (default: the embedded 60-frame ICL-NUIM sample).
+    Run {
+        /// Dataset path, optionally prefixed `tum:`, `replica:`, `icl:` or `folder:`.
+        dataset: Option<String>,
+        #[arg(long, value_enum, default_value_t = geogs::slam::run::Preset::Fast)]
+        preset: geogs::slam::run::Preset,
+        #[arg(long, default_value_t = 1)]
+        stride: usize,
+        #[arg(long)]
+        limit: Option<usize>,
+        #[arg(long, default_value = "out/run")]
+        out: PathBuf,
+        #[arg(long)]
+        json: bool,
+    },
     /// Benchmarks (print figures; record them in BENCHMARKS.md).
     #[command(subcommand)]
     Bench(BenchCommand),
@@ -407,6 +422,69 @@ fn run(cli: Cli) -> Result<()> {
             }
         }
         Command::Fit(args) => fit(args)?,
+        Command::Run {
+            dataset,
+            preset,
+            stride,
+            limit,
+            out,
+            json,
+        } => {
+            let spec = dataset.unwrap_or_else(|| {
+                concat!(
+                    env!("CARGO_MANIFEST_DIR"),
+                    "/tests/fixtures/icl_livingroom1_60"
+                )
+                .to_string()
+            });
+            let (kind, path) = match spec.split_once(':') {
+                Some((k, p)) if ["tum", "replica", "icl", "folder"].contains(&k) => {
+                    let kind = if k == "folder" { "images" } else { k };
+                    (
+                        Some(kind.parse::<DatasetKind>().map_err(anyhow::Error::msg)?),
+                        PathBuf::from(p),
+                    )
+                }
+                _ => (None, PathBuf::from(&spec)),
+            };
+            let ds = open(
+                &path,
+                &OpenOptions {
+                    kind,
+                    stride,
+                    limit,
+                    ..Default::default()
+                },
+            )?;
+            let ctx = geogs::gpu::GpuContext::new(&Default::default())?;
+            let r = geogs::slam::run::run_dataset(ctx, ds.as_ref(), preset, &out)?;
+            if json {
+                println!("{}", serde_json::to_string(&r)?);
+            } else {
+                let s = &r.stages_ms_per_keyframe;
+                println!(
+                    "run {} ({} frames, {}x{}, preset {:?})",
+                    path.display(),
+                    r.frames,
+                    r.resolution[0],
+                    r.resolution[1],
+                    preset
+                );
+                println!("  keyframes      {}", r.keyframes);
+                println!("  gaussians      {}", r.gaussians);
+                match r.ate_rmse {
+                    Some(v) => println!("  ATE RMSE       {:.4} m (SE(3))", v),
+                    None => println!("  ATE RMSE       - (no reference poses)"),
+                }
+                println!("  keyframe PSNR  {:.2} dB  SSIM {:.4}", r.psnr, r.ssim);
+                println!("  wall           {:.1} s", r.wall_s);
+                println!(
+                    "  ms/keyframe    tracking {:.0}  keyframe selection {:.0}  map expansion {:.0}  joint optimization {:.0}",
+                    s.tracking_ms, s.keyframe_selection_ms, s.map_expansion_ms, s.joint_optimization_ms
+                );
+                println!("  wrote {}", out.display());
+            }
+        }
         Command::Bench(BenchCommand::Raster {
             data,
             repeats,

@@ -2,7 +2,9 @@
 //! between them.
 
 pub mod expand;
+pub mod pipeline;
 pub mod prune;
+pub mod run;
 pub mod scale;
 pub mod tracking;
 pub mod window;

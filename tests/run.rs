@@ -1,0 +1,69 @@
+//! `geogs run` on a few frames of the embedded sample: the output contract (files and
+//! metrics.json keys) and that the numbers are finite.
+
+use std::process::Command;
+
+#[test]
+fn run_writes_the_contracted_outputs() {
+    let out = tempfile::tempdir().unwrap();
+    let run = Command::new(env!("CARGO_BIN_EXE_geogs"))
+        .args(["run", "--limit", "4", "--json", "--out"])
+        .arg(out.path())
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&run.stderr);
+    if !run.status.success()
+        && stderr.contains("no GPU adapter")
+        && std::env::var("GEOGS_REQUIRE_GPU").as_deref() != Ok("1")
+    {
+        eprintln!("skipping: {stderr}");
+        return;
+    }
+    assert!(run.status.success(), "{stderr}");
+    let v: serde_json::Value = serde_json::from_slice(&run.stdout).unwrap();
+    eprintln!("run: {v}");
+    assert_eq!(v["frames"], 4);
+    assert!(v["keyframes"].as_u64().unwrap() >= 1);
+    assert!(v["gaussians"].as_u64().unwrap() > 0);
+    assert!(v["ate_rmse"].as_f64().unwrap().is_finite());
+    assert!(v["psnr"].as_f64().unwrap() > 10.0);
+    for stage in [
+        "tracking_ms",
+        "keyframe_selection_ms",
+        "map_expansion_ms",
+        "joint_optimization_ms",
+    ] {
+        assert!(
+            v["stages_ms_per_keyframe"][stage].as_f64().unwrap() >= 0.0,
+            "{stage}"
+        );
+    }
+    for f in [
+        "trajectory.tum",
+        "keyframes.tum",
+        "map.ply",
+        "metrics.json",
+        "renders/00000.png",
+    ] {
+        assert!(out.path().join(f).exists(), "{f} missing");
+    }
+    let traj = std::fs::read_to_string(out.path().join("trajectory.tum")).unwrap();
+    assert_eq!(traj.lines().filter(|l| !l.starts_with('#')).count(), 4);
+}
+
+#[test]
+fn run_rejects_a_dataset_without_depth() {
+    let dir =
+        std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/icl_mini/image");
+    let out = tempfile::tempdir().unwrap();
+    let run = Command::new(env!("CARGO_BIN_EXE_geogs"))
+        .arg("run")
+        .arg(format!("folder:{}", dir.display()))
+        .arg("--out")
+        .arg(out.path())
+        .output()
+        .unwrap();
+    assert_eq!(run.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&run.stderr);
+    assert!(err.contains("intrinsics") || err.contains("depth"), "{err}");
+}

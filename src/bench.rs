@@ -10,7 +10,7 @@ use anyhow::{Context, Result};
 
 use crate::geometry::{PinholeIntrinsics, Se3};
 use crate::gpu::GpuContext;
-use crate::image::{load_depth, load_rgb, DepthImage};
+use crate::image::{load_depth, load_rgb};
 use crate::splat::fit::init_from_rgbd;
 use crate::splat::loss::{LossWeights, Target};
 use crate::splat::optim::LearningRates;
@@ -45,18 +45,6 @@ fn median(mut v: Vec<f64>) -> f64 {
     v[v.len() / 2]
 }
 
-fn resize_depth(d: &DepthImage, w: u32, h: u32) -> DepthImage {
-    let data = (0..w * h)
-        .map(|p| {
-            let (x, y) = (p % w, p / w);
-            let sx = ((x as f64 + 0.5) * d.width as f64 / w as f64) as u32;
-            let sy = ((y as f64 + 0.5) * d.height as f64 / h as f64) as u32;
-            d.get(sx.min(d.width - 1), sy.min(d.height - 1))
-        })
-        .collect();
-    DepthImage::new(w, h, data)
-}
-
 /// Runs the benchmark on frame 0 of an ICL-NUIM/Open3D folder.
 pub fn raster(
     ctx: Arc<GpuContext>,
@@ -73,7 +61,7 @@ pub fn raster(
     let mut out = Vec::new();
     for &(w, h, n) in cases {
         let rgb = ::image::imageops::resize(&rgb0, w, h, ::image::imageops::FilterType::Triangle);
-        let depth = resize_depth(&depth0, w, h);
+        let depth = depth0.resize_nearest(w, h);
         let k = k0.scaled_to(w, h);
         let gs = init_from_rgbd(&rgb, &depth, &k, n, 1);
         // Forward/backward are timed on a map that stays fixed; full steps (which update their

@@ -168,16 +168,7 @@ fn fit(args: FitArgs) -> Result<()> {
                 d.width,
                 d.height
             );
-            // Nearest-neighbour resampling: averaging depth across edges invents surfaces.
-            let data = (0..w * h)
-                .map(|p| {
-                    let (x, y) = (p % w, p / w);
-                    let sx = ((x as f64 + 0.5) * w0 as f64 / w as f64) as u32;
-                    let sy = ((y as f64 + 0.5) * h0 as f64 / h as f64) as u32;
-                    d.get(sx.min(w0 - 1), sy.min(h0 - 1))
-                })
-                .collect();
-            (DepthImage::new(w, h, data), true)
+            (d.resize_nearest(w, h), true)
         }
         None => (DepthImage::new(w, h, vec![2.0; (w * h) as usize]), false),
     };

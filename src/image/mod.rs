@@ -51,6 +51,20 @@ impl DepthImage {
         self.data[(y * self.width + x) as usize]
     }
 
+    /// Nearest-neighbour resampling to `width × height` (pixel centres map to pixel centres):
+    /// averaging depth across an edge would invent surfaces that are not there.
+    pub fn resize_nearest(&self, width: u32, height: u32) -> DepthImage {
+        let data = (0..width * height)
+            .map(|p| {
+                let (x, y) = (p % width, p / width);
+                let sx = ((x as f64 + 0.5) * self.width as f64 / width as f64) as u32;
+                let sy = ((y as f64 + 0.5) * self.height as f64 / height as f64) as u32;
+                self.get(sx.min(self.width - 1), sy.min(self.height - 1))
+            })
+            .collect();
+        DepthImage::new(width, height, data)
+    }
+
     /// Fraction of pixels with a valid (positive, finite) depth.
     pub fn valid_fraction(&self) -> f64 {
         if self.data.is_empty() {

@@ -11,7 +11,6 @@ use crate::dataset::Dataset;
 use crate::eval::ate::{ate, AlignMode, AteOptions};
 use crate::eval::image_metrics::{psnr, ssim, ImageF64};
 use crate::gpu::GpuContext;
-use crate::image::DepthImage;
 use crate::trajectory::{Trajectory, TrajectoryFormat};
 
 use super::pipeline::{FrameInput, Pipeline, PipelineConfig, StageTimes};
@@ -39,18 +38,6 @@ pub struct RunReport {
     pub preset: Preset,
     pub resolution: [u32; 2],
     pub stages_ms_per_keyframe: StageTimes,
-}
-
-fn resize_depth(d: &DepthImage, w: u32, h: u32) -> DepthImage {
-    let data = (0..w * h)
-        .map(|p| {
-            let (x, y) = (p % w, p / w);
-            let sx = ((x as f64 + 0.5) * d.width as f64 / w as f64) as u32;
-            let sy = ((y as f64 + 0.5) * d.height as f64 / h as f64) as u32;
-            d.get(sx.min(d.width - 1), sy.min(d.height - 1))
-        })
-        .collect();
-    DepthImage::new(w, h, data)
 }
 
 /// Runs the pipeline over `ds` and writes the results into `out`.
@@ -91,7 +78,7 @@ pub fn run_dataset(
         } else {
             ::image::imageops::resize(&f.rgb, w, h, ::image::imageops::FilterType::Triangle)
         };
-        let depth = f.depth.as_ref().map(|d| resize_depth(d, w, h));
+        let depth = f.depth.as_ref().map(|d| d.resize_nearest(w, h));
         let r = pipeline
             .process(FrameInput {
                 timestamp: f.timestamp,

@@ -135,6 +135,16 @@ mod tests {
     use super::*;
 
     #[test]
+    fn nearest_resize_picks_block_centres_without_mixing() {
+        // 4×2 with a depth edge between columns 1 and 2; halving keeps 1 and 3 m, never 2 m.
+        let d = DepthImage::new(4, 2, vec![1.0, 1.0, 3.0, 3.0, 1.0, 1.0, 3.0, 3.0]);
+        assert_eq!(d.resize_nearest(2, 1).data, vec![1.0, 3.0]);
+        assert_eq!(d.resize_nearest(8, 4).data.len(), 32);
+        assert_eq!(d.resize_nearest(8, 4).get(3, 0), 1.0);
+        assert_eq!(d.resize_nearest(8, 4).get(4, 3), 3.0);
+    }
+
+    #[test]
     fn depth_round_trip_and_errors() {
         let dir = tempfile::tempdir().unwrap();
         let p = dir.path().join("d.png");

@@ -1,13 +1,22 @@
 //! The CLI contract other checks rely on: JSON keys, exit codes, messages naming bad inputs.
 
+mod common;
+
 use std::path::Path;
 use std::process::Command;
+
+use common::{geogs_cmd, run_json};
 
 fn geogs(args: &[&str]) -> std::process::Output {
     Command::new(env!("CARGO_BIN_EXE_geogs"))
         .args(args)
         .output()
         .unwrap()
+}
+
+/// Runs a CPU-only command that must succeed and print JSON.
+fn json(args: &[&str]) -> serde_json::Value {
+    run_json(geogs_cmd(args)).expect("needs no GPU")
 }
 
 fn fixture(rel: &str) -> String {
@@ -21,7 +30,7 @@ fn fixture(rel: &str) -> String {
 
 #[test]
 fn eval_ate_json_has_the_contract_keys() {
-    let out = geogs(&[
+    let v = json(&[
         "eval",
         "ate",
         "--ref",
@@ -34,12 +43,6 @@ fn eval_ate_json_has_the_contract_keys() {
         "se3",
         "--json",
     ]);
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     for key in ["rmse", "mean", "median", "max", "matched", "scale"] {
         assert!(v.get(key).is_some(), "missing {key} in {v}");
     }
@@ -52,20 +55,14 @@ fn eval_ate_json_has_the_contract_keys() {
 
 #[test]
 fn dataset_info_and_eval_images() {
-    let out = geogs(&["dataset", "info", &fixture(""), "--json"]);
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let v = json(&["dataset", "info", &fixture(""), "--json"]);
     assert_eq!(v["kind"], "icl");
     assert_eq!(v["frames"], 5);
     assert_eq!(v["has_depth"], true);
     assert_eq!(v["has_poses"], true);
     assert_eq!(v["resolution"]["width"], 160);
 
-    let out = geogs(&[
+    let v = json(&[
         "eval",
         "images",
         "--ref",
@@ -74,12 +71,6 @@ fn dataset_info_and_eval_images() {
         &fixture("image"),
         "--json",
     ]);
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     assert_eq!(v["count"], 5);
     assert_eq!(v["mean_ssim"], 1.0);
     assert!(
@@ -114,13 +105,7 @@ fn bad_inputs_exit_2_and_name_the_file() {
 #[test]
 fn embedded_pipeline_sample_is_a_complete_rgbd_sequence() {
     let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/icl_livingroom1_60");
-    let out = geogs(&["dataset", "info", dir.to_str().unwrap(), "--json"]);
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let v = json(&["dataset", "info", dir.to_str().unwrap(), "--json"]);
     assert_eq!(v["frames"], 60);
     assert_eq!(v["frames_with_pose"], 60);
     assert_eq!(v["has_depth"], true);
@@ -128,7 +113,7 @@ fn embedded_pipeline_sample_is_a_complete_rgbd_sequence() {
     // Its TUM copy of the reference trajectory is the same trajectory as the .log.
     let tum = dir.join("open3d_trajectory.tum");
     let log = dir.join("open3d_trajectory.log");
-    let out = geogs(&[
+    let v = json(&[
         "eval",
         "ate",
         "--ref",
@@ -139,11 +124,5 @@ fn embedded_pipeline_sample_is_a_complete_rgbd_sequence() {
         "none",
         "--json",
     ]);
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     assert!(v["max"].as_f64().unwrap() < 1e-6, "{v}");
 }

@@ -6,19 +6,10 @@ mod common;
 use std::path::Path;
 use std::process::Command;
 
-use common::{python_with, shared_data};
+use common::{geogs_cmd, python_with, run_json, shared_data};
 
 fn geogs_json(args: &[&str]) -> serde_json::Value {
-    let out = Command::new(env!("CARGO_BIN_EXE_geogs"))
-        .args(args)
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "geogs {args:?}: {}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    serde_json::from_slice(&out.stdout).unwrap()
+    run_json(geogs_cmd(args)).expect("eval needs no GPU")
 }
 
 fn evo_json(py: &Path, args: &[&str]) -> serde_json::Value {

@@ -1,43 +1,36 @@
 //! `geogs fit` end to end on a real frame (the bundled 160×120 ICL-NUIM fixture): the
 //! rasterizer, losses and Adam together must converge, and the outputs must be written.
 
+mod common;
+
 use std::path::Path;
 use std::process::Command;
+
+use common::run_json;
 
 #[test]
 fn fit_converges_on_a_real_frame() {
     let fx = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/icl_mini");
     let out = tempfile::tempdir().unwrap();
-    let run = Command::new(env!("CARGO_BIN_EXE_geogs"))
-        .args([
-            "fit",
-            fx.join("image/00000.png").to_str().unwrap(),
-            "--depth",
-        ])
-        .arg(fx.join("depth/00000.png"))
-        .args([
-            "--intrinsics",
-            "131.25,131.25,79.875,59.875",
-            "--iters",
-            "150",
-            "--gaussians",
-            "8000",
-            "--json",
-            "--out",
-        ])
-        .arg(out.path())
-        .output()
-        .unwrap();
-    let stderr = String::from_utf8_lossy(&run.stderr);
-    if !run.status.success()
-        && stderr.contains("no GPU adapter")
-        && std::env::var("GEOGS_REQUIRE_GPU").as_deref() != Ok("1")
-    {
-        eprintln!("skipping: {stderr}");
-        return;
-    }
-    assert!(run.status.success(), "{stderr}");
-    let v: serde_json::Value = serde_json::from_slice(&run.stdout).unwrap();
+    let mut cmd = Command::new(env!("CARGO_BIN_EXE_geogs"));
+    cmd.args([
+        "fit",
+        fx.join("image/00000.png").to_str().unwrap(),
+        "--depth",
+    ])
+    .arg(fx.join("depth/00000.png"))
+    .args([
+        "--intrinsics",
+        "131.25,131.25,79.875,59.875",
+        "--iters",
+        "150",
+        "--gaussians",
+        "8000",
+        "--json",
+        "--out",
+    ])
+    .arg(out.path());
+    let Some(v) = run_json(cmd) else { return };
     let psnr = v["psnr"].as_f64().unwrap();
     eprintln!("fit: {v}");
     assert!(psnr >= 35.0, "PSNR {psnr} after 150 iterations");

@@ -1,26 +1,18 @@
 //! `geogs run` on a few frames of the embedded sample: the output contract (files and
 //! metrics.json keys) and that the numbers are finite.
 
+mod common;
+
 use std::process::Command;
+
+use common::{geogs_cmd, run_json};
 
 #[test]
 fn run_writes_the_contracted_outputs() {
     let out = tempfile::tempdir().unwrap();
-    let run = Command::new(env!("CARGO_BIN_EXE_geogs"))
-        .args(["run", "--limit", "4", "--json", "--out"])
-        .arg(out.path())
-        .output()
-        .unwrap();
-    let stderr = String::from_utf8_lossy(&run.stderr);
-    if !run.status.success()
-        && stderr.contains("no GPU adapter")
-        && std::env::var("GEOGS_REQUIRE_GPU").as_deref() != Ok("1")
-    {
-        eprintln!("skipping: {stderr}");
-        return;
-    }
-    assert!(run.status.success(), "{stderr}");
-    let v: serde_json::Value = serde_json::from_slice(&run.stdout).unwrap();
+    let mut cmd = geogs_cmd(&["run", "--limit", "4", "--json", "--out"]);
+    cmd.arg(out.path());
+    let Some(v) = run_json(cmd) else { return };
     eprintln!("run: {v}");
     assert_eq!(v["frames"], 4);
     assert!(v["keyframes"].as_u64().unwrap() >= 1);

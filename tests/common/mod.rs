@@ -49,3 +49,25 @@ pub fn python_with(module: &str) -> Option<PathBuf> {
     );
     None
 }
+
+/// Runs a `geogs` command that prints one JSON object. `None` (with a message) when it failed
+/// only for want of a GPU adapter and `GEOGS_REQUIRE_GPU` is not set; any other failure panics
+/// with the command's stderr.
+pub fn run_json(mut cmd: Command) -> Option<serde_json::Value> {
+    let out = cmd.output().expect("cannot start geogs");
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    if !out.status.success() && stderr.contains("no GPU adapter") && !required("GEOGS_REQUIRE_GPU")
+    {
+        eprintln!("skipping: {stderr}");
+        return None;
+    }
+    assert!(out.status.success(), "{cmd:?}: {stderr}");
+    Some(serde_json::from_slice(&out.stdout).expect("geogs printed no JSON"))
+}
+
+/// `geogs` with `args`, for [`run_json`].
+pub fn geogs_cmd<S: AsRef<std::ffi::OsStr>>(args: &[S]) -> Command {
+    let mut c = Command::new(env!("CARGO_BIN_EXE_geogs"));
+    c.args(args);
+    c
+}

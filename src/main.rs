@@ -49,6 +49,10 @@ enum Command {
     /// Benchmarks (print figures; record them in BENCHMARKS.md).
     #[command(subcommand)]
     Bench(BenchCommand),
+    /// Run the reconstruction server (gRPC `geogs.v1.Reconstruction`, health, reflection).
+    Serve(ServeArgs),
+    /// Stream a dataset to a server as one session and print the per-frame results.
+    Stream(StreamArgs),
     /// Fit a Gaussian map to one image from a fixed camera; writes render.png and map.ply.
     Fit(FitArgs),
     /// Convert a trajectory between TUM, KITTI, Open3D .log and JSON.
@@ -413,6 +417,8 @@ fn run(cli: Cli) -> Result<()> {
             }
         }
         Command::Fit(args) => fit(args)?,
+        Command::Serve(args) => serve(args)?,
+        Command::Stream(args) => stream(args)?,
         Command::Run {
             dataset,
             preset,
@@ -421,34 +427,9 @@ fn run(cli: Cli) -> Result<()> {
             out,
             json,
         } => {
-            let spec = dataset.unwrap_or_else(|| {
-                concat!(
-                    env!("CARGO_MANIFEST_DIR"),
-                    "/tests/fixtures/icl_livingroom1_60"
-                )
-                .to_string()
-            });
-            let (kind, path) = match spec.split_once(':') {
-                Some((k, p)) if ["tum", "replica", "icl", "folder"].contains(&k) => {
-                    let kind = if k == "folder" { "images" } else { k };
-                    (
-                        Some(kind.parse::<DatasetKind>().map_err(anyhow::Error::msg)?),
-                        PathBuf::from(p),
-                    )
-                }
-                _ => (None, PathBuf::from(&spec)),
-            };
-            let ds = open(
-                &path,
-                &OpenOptions {
-                    kind,
-                    stride,
-                    limit,
-                    ..Default::default()
-                },
-            )?;
+            let (path, ds) = open_spec(dataset, stride, limit)?;
             let ctx = geogs::gpu::GpuContext::new(&Default::default())?;
-            let r = geogs::slam::run::run_dataset(ctx, ds.as_ref(), preset, &out)?;
+            let r = geogs::slam::run::run_dataset(ctx, &ds, preset, &out)?;
             if json {
                 println!("{}", serde_json::to_string(&r)?);
             } else {
@@ -473,6 +454,7 @@ fn run(cli: Cli) -> Result<()> {
                     "  ms/keyframe    tracking {:.0}  keyframe selection {:.0}  map expansion {:.0}  joint optimization {:.0}",
                     s.tracking_ms, s.keyframe_selection_ms, s.map_expansion_ms, s.joint_optimization_ms
                 );
+                println!("  final adjust.  {:.1} s", s.final_adjustment_ms / 1e3);
                 println!("  wrote {}", out.display());
             }
         }
@@ -533,6 +515,199 @@ fn run(cli: Cli) -> Result<()> {
         }
     }
     Ok(())
+}
+
+/// Opens a dataset named like `geogs run`'s argument (default: the embedded sample).
+fn open_spec(
+    dataset: Option<String>,
+    stride: usize,
+    limit: Option<usize>,
+) -> anyhow::Result<(PathBuf, geogs::dataset::SequenceDataset)> {
+    let spec = dataset.unwrap_or_else(|| {
+        concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/tests/fixtures/icl_livingroom1_60"
+        )
+        .to_string()
+    });
+    let (kind, path) = match spec.split_once(':') {
+        Some((k, p)) if ["tum", "replica", "icl", "folder"].contains(&k) => {
+            let kind = if k == "folder" { "images" } else { k };
+            (
+                Some(kind.parse::<DatasetKind>().map_err(anyhow::Error::msg)?),
+                PathBuf::from(p),
+            )
+        }
+        _ => (None, PathBuf::from(&spec)),
+    };
+    let ds = geogs::dataset::open_sequence(
+        &path,
+        &OpenOptions {
+            kind,
+            stride,
+            limit,
+            ..Default::default()
+        },
+    )?;
+    Ok((path, ds))
+}
+
+fn serve(args: ServeArgs) -> anyhow::Result<()> {
+    let ctx = geogs::gpu::GpuContext::new(&Default::default())?;
+    let cfg = geogs::service::ServiceConfig {
+        data_dir: args.data_dir,
+        max_sessions: args.max_sessions,
+        max_frame_bytes: args.max_frame_bytes,
+        max_frame_pixels: args.max_frame_pixels,
+        max_gaussians: args.max_gaussians,
+        idle_timeout: std::time::Duration::from_secs(args.idle_timeout_s),
+        queue_capacity: args.queue,
+        pipeline_override: match &args.pipeline_config {
+            Some(p) => Some(serde_json::from_str(&std::fs::read_to_string(p)?)?),
+            None => None,
+        },
+    };
+    std::fs::create_dir_all(&cfg.data_dir)?;
+    let rt = tokio::runtime::Runtime::new()?;
+    rt.block_on(async move {
+        let manager = geogs::service::SessionManager::new(ctx, cfg);
+        let (listener, addr) = geogs::service::bind(args.grpc).await?;
+        // One line on stdout that scripts and tests wait for.
+        println!("geogs serve: gRPC on {addr}");
+        let shutdown = async {
+            let ctrl_c = tokio::signal::ctrl_c();
+            let mut term =
+                tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate())
+                    .expect("SIGTERM handler");
+            tokio::select! {
+                _ = ctrl_c => {},
+                _ = term.recv() => {},
+            }
+            eprintln!("geogs serve: draining (finishing open sessions)");
+        };
+        geogs::service::serve_grpc(manager, listener, shutdown).await?;
+        anyhow::Ok(())
+    })
+}
+
+fn stream(args: StreamArgs) -> anyhow::Result<()> {
+    let (_, ds) = open_spec(args.dataset, args.stride, args.limit)?;
+    let opts = geogs::service::client::StreamOptions {
+        rate: args.rate,
+        preset: args.preset,
+        name: args.name.unwrap_or_default(),
+        close: !args.no_close,
+        ..Default::default()
+    };
+    let rt = tokio::runtime::Runtime::new()?;
+    let json = args.json;
+    let summary = rt.block_on(geogs::service::client::stream_dataset(
+        &args.server,
+        std::sync::Arc::new(ds),
+        &opts,
+        |r| {
+            if json {
+                return;
+            }
+            let p = r.pose.unwrap_or_default();
+            println!(
+                "frame {:4} t {:.3}  pos [{:+.4} {:+.4} {:+.4}]  {}{}  gaussians {}  queue {}  {:.0} ms",
+                r.sequence,
+                r.timestamp,
+                p.tx,
+                p.ty,
+                p.tz,
+                r.tracking,
+                if r.keyframe { "  KEYFRAME" } else { "" },
+                r.gaussians,
+                r.queue_depth,
+                r.processing_ms
+            );
+        },
+    ))?;
+    let fps = summary.results.len() as f64 / summary.wall_s.max(1e-9);
+    if json {
+        println!(
+            "{}",
+            serde_json::json!({
+                "session_id": summary.session_id,
+                "frames": summary.results.len(),
+                "keyframes": summary.results.iter().filter(|r| r.keyframe).count(),
+                "wall_s": summary.wall_s,
+                "fps": fps,
+                "gaussians": summary.session.gaussians,
+                "log_path": summary.session.log_path,
+            })
+        );
+    } else {
+        println!(
+            "session {}: {} frames, {} keyframes, {:.2} frames/s; outputs on the server under {}",
+            summary.session_id,
+            summary.results.len(),
+            summary.results.iter().filter(|r| r.keyframe).count(),
+            fps,
+            std::path::Path::new(&summary.session.log_path)
+                .parent()
+                .map(|p| p.display().to_string())
+                .unwrap_or_default()
+        );
+    }
+    Ok(())
+}
+
+#[derive(clap::Args)]
+struct ServeArgs {
+    /// gRPC listen address.
+    #[arg(long, default_value = "127.0.0.1:50051")]
+    grpc: std::net::SocketAddr,
+    /// Directory for the sessions' outputs (one folder per session).
+    #[arg(long, default_value = "sessions")]
+    data_dir: PathBuf,
+    #[arg(long, default_value_t = 16)]
+    max_sessions: usize,
+    /// Largest frame message, bytes.
+    #[arg(long, default_value_t = 32 << 20)]
+    max_frame_bytes: usize,
+    /// Largest image, pixels.
+    #[arg(long, default_value_t = 4096 * 4096)]
+    max_frame_pixels: u64,
+    #[arg(long, default_value_t = 4_000_000)]
+    max_gaussians: u64,
+    /// Seconds without frames before a session is closed.
+    #[arg(long, default_value_t = 600)]
+    idle_timeout_s: u64,
+    /// Frames a session may have queued for its worker.
+    #[arg(long, default_value_t = 8)]
+    queue: usize,
+    /// JSON pipeline configuration replacing the preset's (`slam::pipeline::PipelineConfig`).
+    #[arg(long)]
+    pipeline_config: Option<PathBuf>,
+}
+
+#[derive(clap::Args)]
+struct StreamArgs {
+    /// Dataset path as for `geogs run` (default: the embedded sample).
+    dataset: Option<String>,
+    /// Server URL.
+    #[arg(long, default_value = "http://127.0.0.1:50051")]
+    server: String,
+    /// Frames per second (default: as fast as the server acknowledges).
+    #[arg(long)]
+    rate: Option<f64>,
+    #[arg(long, value_enum, default_value_t = geogs::slam::run::Preset::Fast)]
+    preset: geogs::slam::run::Preset,
+    #[arg(long, default_value_t = 1)]
+    stride: usize,
+    #[arg(long)]
+    limit: Option<usize>,
+    #[arg(long)]
+    name: Option<String>,
+    /// Leave the session open at the end.
+    #[arg(long)]
+    no_close: bool,
+    /// One JSON summary line instead of per-frame lines.
+    #[arg(long)]
+    json: bool,
 }
 
 fn main() -> ExitCode {

@@ -119,6 +119,27 @@ pub fn sample_gaussians(
     out
 }
 
+/// The prior's depth for expansion, dense: pixels without a measurement (beyond the sensor's
+/// range, e.g. the view through a window, or dropouts) get the frame's far depth (the 99th
+/// percentile of its valid depths), so the map gets a backdrop there instead of nothing. The
+/// learned priors of the paper are dense too; the geometric loss still sees only measured
+/// pixels. A frame without any valid depth is returned as it is.
+pub fn fill_holes_far(depth: &DepthImage) -> DepthImage {
+    let valid = |d: &f32| d.is_finite() && *d > 0.0;
+    let mut v: Vec<f32> = depth.data.iter().copied().filter(valid).collect();
+    if v.is_empty() || v.len() == depth.data.len() {
+        return depth.clone();
+    }
+    let i = ((v.len() - 1) as f64 * 0.99).round() as usize;
+    let far = *v.select_nth_unstable_by(i, |a, b| a.total_cmp(b)).1;
+    let data = depth
+        .data
+        .iter()
+        .map(|d| if valid(d) { *d } else { far })
+        .collect();
+    DepthImage::new(depth.width, depth.height, data)
+}
+
 /// The GPU side of expansion for one keyframe: renders the map from the keyframe, computes P
 /// on the GPU, reads P and the render back once (per keyframe, not per iteration), samples and
 /// adds the new Gaussians tagged with `keyframe`. Returns how many were added.
@@ -355,5 +376,19 @@ mod tests {
         // Measured: 8979 then 3107; depth edges keep spawning (DoG(depth) is not cancelled).
         assert!(second < first / 2, "{second} vs {first}");
         assert_eq!(map.len(), first + second);
+    }
+
+    #[test]
+    fn holes_get_the_far_depth() {
+        let mut data: Vec<f32> = (1..=100).map(|v| v as f32 * 0.1).collect();
+        data[3] = 0.0;
+        data[7] = f32::NAN;
+        let d = DepthImage::new(10, 10, data.clone());
+        let f = fill_holes_far(&d);
+        assert_eq!(f.data[3], f.data[7]);
+        assert!((f.data[3] - 9.9).abs() < 0.11, "{}", f.data[3]);
+        assert_eq!(f.data[50], data[50]);
+        let empty = DepthImage::new(2, 1, vec![0.0, 0.0]);
+        assert_eq!(fill_holes_far(&empty), empty);
     }
 }

@@ -1,7 +1,8 @@
-//! The per-session SLAM pipeline (paper §III). So far: keyframe windows and the scale alignment
-//! between them.
+//! The per-session SLAM pipeline (paper §III): tracking, keyframe windows, scale alignment,
+//! map expansion, joint optimisation and pruning.
 
 pub mod expand;
+pub mod odometry;
 pub mod pipeline;
 pub mod prune;
 pub mod run;

@@ -17,7 +17,8 @@ use crate::splat::raster::Camera;
 use crate::splat::train::{Trainer, View};
 use crate::splat::GaussianMap;
 
-use super::expand::{ExpandParams, Expander};
+use super::expand::{fill_holes_far, ExpandParams, Expander};
+use super::odometry::{align, OdometryParams, RgbdImage};
 use super::prune::{prune, PruneParams};
 use super::tracking::{track, TrackingError};
 use super::window::SlidingWindows;
@@ -29,12 +30,20 @@ pub struct PipelineConfig {
     pub window: usize,
     /// Mean optical-flow displacement that makes a keyframe, at 640 px width (reference: 50).
     pub keyframe_threshold_px: f32,
-    /// Pose-only steps per tracked frame, and their Adam learning rate (MonoGS tracks with
-    /// 1e-3 translation / 3e-3 rotation; the reference code's 1e-4 is for the window's joint
-    /// refinement, too slow to follow frame-to-frame motion in a few dozen steps).
+    /// Dense alignment of each frame (Gauss–Newton on intensity and depth) against this
+    /// reference, from the constant-velocity prediction.
+    pub tracking_reference: TrackingReference,
+    pub odometry: OdometryParams,
+    /// Optional photometric pose-only Adam steps after the alignment, and their learning rate
+    /// (MonoGS tracks with 1e-3 translation / 3e-3 rotation). 0 = the alignment alone.
     pub tracking_iterations: usize,
     pub tracking_lr: f64,
     pub optim: OptimConfig,
+    /// Map-only steps over all keyframes when the session finishes (one keyframe per step,
+    /// every keyframe once per round, full resolution): keyframes of closed windows were last
+    /// optimised before later keyframes added Gaussians in front of them (MonoGS and
+    /// Photo-SLAM end with the same colour refinement). 0 = none.
+    pub final_iterations: usize,
     pub expand: ExpandParams,
     pub prune: PruneParams,
 }
@@ -44,9 +53,12 @@ impl Default for PipelineConfig {
         Self {
             window: 8,
             keyframe_threshold_px: 50.0,
-            tracking_iterations: 50,
-            tracking_lr: 2e-3,
+            tracking_reference: TrackingReference::Keyframe,
+            odometry: OdometryParams::default(),
+            tracking_iterations: 0,
+            tracking_lr: 1e-3,
             optim: OptimConfig::default(),
+            final_iterations: 0,
             expand: ExpandParams::default(),
             prune: PruneParams::default(),
         }
@@ -84,14 +96,42 @@ pub struct FrameInput {
     pub depth: Option<DepthImage>,
 }
 
+/// What a frame is aligned against.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum TrackingReference {
+    /// The last keyframe's sensor RGB-D at its jointly optimised pose (DVO-style
+    /// frame-to-keyframe). Measured on the embedded sample at 160×120 with 25 steps per
+    /// keyframe: ATE 6.0 mm, against 13.1 mm for `Model`, whose render is opaque over only
+    /// ~30 % of the view with 2.7 cm depth RMSE after so few steps.
+    Keyframe,
+    /// The map rendered at the constant-velocity prediction (frame-to-model, as GS SLAM
+    /// systems track); the better choice once the map is well converged (more steps per
+    /// keyframe, as `--preset paper`).
+    Model,
+}
+
+/// Where a frame's pose came from: the configured reference, the fallback against the
+/// previous frame (the reference covered too little of the view), or neither (the pose is the
+/// constant-velocity prediction; tracking is re-initialised from it).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum TrackingSource {
+    First,
+    Keyframe,
+    Model,
+    PreviousFrame,
+    Lost,
+}
+
 #[derive(Clone, Copy, Debug, serde::Serialize)]
 pub struct FrameOutput {
     pub index: usize,
     pub timestamp: f64,
     pub t_cw: Se3,
     pub keyframe: bool,
-    /// Tracking had to fall back to the last pose (diverged).
-    pub tracking_lost: bool,
+    /// How the pose was found.
+    pub tracking: TrackingSource,
 }
 
 /// Mean milliseconds per keyframe of the stages (named like the paper's Table III rows).
@@ -101,6 +141,8 @@ pub struct StageTimes {
     pub keyframe_selection_ms: f64,
     pub map_expansion_ms: f64,
     pub joint_optimization_ms: f64,
+    /// The final adjustment in total (not per keyframe).
+    pub final_adjustment_ms: f64,
 }
 
 struct KeyframeInfo {
@@ -121,6 +163,13 @@ pub struct Pipeline {
     views: Vec<View>,
     keyframes: Vec<KeyframeInfo>,
     frames: Vec<FrameOutput>,
+    /// Per frame: the keyframe it was tracked from (index into `views`) and its pose relative
+    /// to it, so that frames follow when the joint optimisation moves their keyframe.
+    anchors: Vec<(usize, Se3)>,
+    /// The previous frame's intensity and depth with its pose, for the tracking fallback.
+    previous: Option<(RgbdImage, Se3)>,
+    /// The last keyframe's intensity and depth (its pose is its view's).
+    keyframe_rgbd: Option<RgbdImage>,
     totals: StageTimes,
 }
 
@@ -135,6 +184,9 @@ impl Pipeline {
             views: Vec::new(),
             keyframes: Vec::new(),
             frames: Vec::new(),
+            anchors: Vec::new(),
+            previous: None,
+            keyframe_rgbd: None,
             totals: StageTimes::default(),
             ctx,
             cfg,
@@ -150,6 +202,8 @@ impl Pipeline {
         &self.intrinsics
     }
 
+    /// Every frame processed so far, with its current pose estimate (frames follow their
+    /// keyframe when the joint optimisation moves it).
     pub fn frames(&self) -> &[FrameOutput] {
         &self.frames
     }
@@ -171,6 +225,7 @@ impl Pipeline {
             keyframe_selection_ms: self.totals.keyframe_selection_ms / n,
             map_expansion_ms: self.totals.map_expansion_ms / n,
             joint_optimization_ms: self.totals.joint_optimization_ms / n,
+            final_adjustment_ms: self.totals.final_adjustment_ms,
         }
     }
 
@@ -214,7 +269,6 @@ impl Pipeline {
 
         // Pose: constant-velocity prediction, refined by rendering-based tracking.
         let t0 = Instant::now();
-        let last = self.frames.last().map(|f| f.t_cw);
         let predicted = match index {
             0 => Se3::IDENTITY,
             1 => self.frames[0].t_cw,
@@ -223,10 +277,16 @@ impl Pipeline {
                 (b * a.inverse()) * b
             }
         };
-        let mut view = View::new(self.camera(predicted), pyramid)
+        let current = RgbdImage::new(
+            w,
+            h,
+            crate::image::flow::GrayImage::from_rgb8(&frame.rgb).data,
+            depth.data.clone(),
+        );
+        let (pose, source) = self.track_frame(index, predicted, &current)?;
+        let mut view = View::new(self.camera(pose), pyramid)
             .with_learning_rates(self.cfg.tracking_lr, self.cfg.optim.exposure_lr);
-        let mut lost = false;
-        if index > 0 && !self.map.is_empty() {
+        if source != TrackingSource::First && self.cfg.tracking_iterations > 0 {
             match track(
                 &mut self.trainer,
                 &self.map,
@@ -235,11 +295,8 @@ impl Pipeline {
                 &self.cfg.optim.loss,
             ) {
                 Ok(r) => view.camera.t_cw = r.t_cw,
-                // Re-initialise from the last good pose rather than keep a broken one.
-                Err(TrackingError::Diverged) => {
-                    view.camera.t_cw = last.unwrap_or(Se3::IDENTITY);
-                    lost = true;
-                }
+                // Keep the alignment's pose rather than a broken refinement.
+                Err(TrackingError::Diverged) => view.camera.t_cw = pose,
                 Err(TrackingError::Gpu(e)) => return Err(e.into()),
             }
         }
@@ -253,13 +310,85 @@ impl Pipeline {
             timestamp: frame.timestamp,
             t_cw: view.camera.t_cw,
             keyframe: is_keyframe,
-            tracking_lost: lost,
+            tracking: source,
         };
         if is_keyframe {
             out.t_cw = self.add_keyframe(index, frame.timestamp, view, &frame.rgb, &depth)?;
+            self.keyframe_rgbd = Some(current.clone());
         }
+        self.previous = Some((current, out.t_cw));
+        let anchor = self.views.len() - 1;
+        self.anchors
+            .push((anchor, out.t_cw * self.views[anchor].camera.t_cw.inverse()));
         self.frames.push(out);
         Ok(out)
+    }
+
+    /// The frame's pose by dense alignment against the configured reference; if that covers
+    /// too little of the view, against the previous frame; else the prediction itself.
+    fn track_frame(
+        &self,
+        index: usize,
+        predicted: Se3,
+        current: &RgbdImage,
+    ) -> Result<(Se3, TrackingSource), PipelineError> {
+        if index == 0 {
+            return Ok((predicted, TrackingSource::First));
+        }
+        let k = &self.intrinsics;
+        let p = &self.cfg.odometry;
+        match self.cfg.tracking_reference {
+            TrackingReference::Keyframe => {
+                if let (Some(rgbd), Some(view)) = (&self.keyframe_rgbd, self.views.last()) {
+                    let t_ref = view.camera.t_cw;
+                    if let Ok(r) = align(rgbd, current, k, predicted * t_ref.inverse(), p) {
+                        return Ok((r.t_cur_ref * t_ref, TrackingSource::Keyframe));
+                    }
+                }
+            }
+            TrackingReference::Model if !self.map.is_empty() => {
+                let model = self.render_rgbd(&self.camera(predicted))?;
+                if let Ok(r) = align(&model, current, k, Se3::IDENTITY, p) {
+                    return Ok((r.t_cur_ref * predicted, TrackingSource::Model));
+                }
+            }
+            TrackingReference::Model => {}
+        }
+        if let Some((prev, t_prev)) = &self.previous {
+            // Start from the predicted motion relative to the previous frame.
+            let init = predicted * t_prev.inverse();
+            if let Ok(r) = align(prev, current, k, init, p) {
+                return Ok((r.t_cur_ref * *t_prev, TrackingSource::PreviousFrame));
+            }
+        }
+        Ok((predicted, TrackingSource::Lost))
+    }
+
+    /// The map rendered from `camera` as intensity and depth; depth only where the render is
+    /// nearly opaque (α > 0.95), normalised by α (the rasterizer's depth is Σ zᵢαᵢTᵢ).
+    fn render_rgbd(&self, camera: &Camera) -> Result<RgbdImage, GpuError> {
+        let planes = self
+            .trainer
+            .raster
+            .forward(&self.map, camera)?
+            .read(&self.ctx)?;
+        let (w, h) = (camera.width(), camera.height());
+        let hw = (w * h) as usize;
+        let c = |ch: usize, p: usize| planes[ch * hw + p].clamp(0.0, 1.0);
+        let intensity = (0..hw)
+            .map(|p| 0.299 * c(0, p) + 0.587 * c(1, p) + 0.114 * c(2, p))
+            .collect();
+        let depth = (0..hw)
+            .map(|p| {
+                let a = planes[4 * hw + p];
+                if a > 0.95 {
+                    planes[3 * hw + p] / a
+                } else {
+                    0.0
+                }
+            })
+            .collect();
+        Ok(RgbdImage::new(w, h, intensity, depth))
     }
 
     /// Expands the map from the keyframe, then optimises map and window poses together (the
@@ -280,7 +409,7 @@ impl Pipeline {
             &mut self.map,
             &view.pyramid[0],
             rgb,
-            depth,
+            &fill_holes_far(depth),
             &camera,
             kf,
         )?;
@@ -310,14 +439,65 @@ impl Pipeline {
         }
         let cams: Vec<Camera> = self.views[first..].iter().map(|v| v.camera).collect();
         prune(&mut self.map, &cams, &self.cfg.prune)?;
-        // Keyframe poses moved: keep the per-frame record in step.
-        for (info, v) in self.keyframes[first..].iter().zip(&self.views[first..]) {
-            if let Some(f) = self.frames.get_mut(info.frame) {
-                f.t_cw = v.camera.t_cw;
-            }
-        }
+        self.refresh_frame_poses(first);
         self.totals.joint_optimization_ms += t1.elapsed().as_secs_f64() * 1e3;
         Ok(self.views[kf as usize].camera.t_cw)
+    }
+
+    /// Re-derives the pose of every frame anchored at keyframe `first` or later from the
+    /// keyframe's current pose.
+    fn refresh_frame_poses(&mut self, first: usize) {
+        for (f, (kf, t_rel)) in self.frames.iter_mut().zip(&self.anchors) {
+            if *kf >= first {
+                f.t_cw = *t_rel * self.views[*kf].camera.t_cw;
+            }
+        }
+    }
+
+    /// Finishes the session: `final_iterations` map-only steps over the keyframes (poses stay
+    /// as they are), then pruning. Frames can still be processed afterwards.
+    pub fn finish(&mut self) -> Result<(), PipelineError> {
+        let n = self.views.len();
+        if n == 0 || self.map.is_empty() || self.cfg.final_iterations == 0 {
+            return Ok(());
+        }
+        let t0 = Instant::now();
+        let flags: Vec<bool> = self.views.iter().map(|v| v.optimize_pose).collect();
+        for v in &mut self.views {
+            v.optimize_pose = false;
+        }
+        // Each round visits every keyframe once, in an order shuffled by a fixed LCG so
+        // that runs are reproducible.
+        let mut order: Vec<usize> = (0..n).collect();
+        let mut state = 0x2545_f491_4f6c_dd1du64;
+        let mut result: Result<(), PipelineError> = Ok(());
+        for it in 0..self.cfg.final_iterations {
+            if it % n == 0 {
+                for i in (1..n).rev() {
+                    state = state
+                        .wrapping_mul(6_364_136_223_846_793_005)
+                        .wrapping_add(1_442_695_040_888_963_407);
+                    order.swap(i, ((state >> 33) % (i as u64 + 1)) as usize);
+                }
+            }
+            let k = order[it % n];
+            let weights = self.cfg.optim.loss;
+            if let Err(e) = self
+                .trainer
+                .step(&self.map, &mut self.views[k..k + 1], 0, &weights)
+            {
+                result = Err(e.into());
+                break;
+            }
+        }
+        for (v, f) in self.views.iter_mut().zip(flags) {
+            v.optimize_pose = f;
+        }
+        result?;
+        let cams: Vec<Camera> = self.views.iter().map(|v| v.camera).collect();
+        prune(&mut self.map, &cams, &self.cfg.prune)?;
+        self.totals.final_adjustment_ms += t0.elapsed().as_secs_f64() * 1e3;
+        Ok(())
     }
 
     /// Renders every keyframe from its current pose (RGB, clamped), for evaluation and export.
@@ -378,9 +558,10 @@ mod tests {
         let k = ds.intrinsics().unwrap().scaled_to(160, 120);
         let mut cfg = PipelineConfig::default();
         cfg.optim.iterations_per_keyframe = 25;
-        cfg.tracking_iterations = 15;
         cfg.keyframe_threshold_px = 20.0;
+        cfg.final_iterations = 20;
         let mut p = Pipeline::new(ctx, k, cfg);
+        let mut images = Vec::new();
         let mut reference = Vec::new();
         for i in 0..ds.len() {
             let f = ds.frame(i).unwrap();
@@ -389,13 +570,17 @@ mod tests {
             let out = p
                 .process(FrameInput {
                     timestamp: f.timestamp,
-                    rgb,
+                    rgb: rgb.clone(),
                     depth: Some(depth),
                 })
                 .unwrap();
+            if out.keyframe {
+                images.push(rgb);
+            }
             assert!(
-                out.t_cw.translation.is_finite() && !out.tracking_lost,
-                "frame {i}"
+                out.t_cw.translation.is_finite() && out.tracking != TrackingSource::Lost,
+                "frame {i}: {:?}",
+                out.tracking
             );
         }
         assert!(p.frames()[0].keyframe);
@@ -411,9 +596,30 @@ mod tests {
         eprintln!("pipeline: {} frames, {} keyframes, {} Gaussians, worst centre error {worst:.4} m, stages {:?}",
             p.frames().len(), p.keyframe_poses().len(), p.map().len(), p.stage_times());
         assert!(
-            worst < 0.05,
+            worst < 0.01,
             "camera centres drift {worst} m from the reference within 8 frames"
         );
+
+        // The final adjustment improves the keyframe renders and leaves the poses alone.
+        let mean_psnr = |p: &Pipeline| {
+            let renders = p.render_keyframes().unwrap();
+            let sum: f64 = renders
+                .iter()
+                .zip(&images)
+                .map(|((_, r), i)| {
+                    use crate::eval::image_metrics::{psnr, ImageF64};
+                    psnr(&ImageF64::from_rgb8(i), &ImageF64::from_rgb8(r))
+                })
+                .sum();
+            sum / renders.len() as f64
+        };
+        let before = mean_psnr(&p);
+        let poses: Vec<Se3> = p.frames().iter().map(|f| f.t_cw).collect();
+        p.finish().unwrap();
+        let after = mean_psnr(&p);
+        eprintln!("final adjustment: keyframe PSNR {before:.2} -> {after:.2} dB");
+        assert!(after > before + 0.2, "{before} -> {after}");
+        assert!(p.frames().iter().zip(&poses).all(|(f, t)| f.t_cw == *t));
 
         // Bad input is rejected and changes nothing.
         let n = p.frames().len();

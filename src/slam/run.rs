@@ -7,10 +7,14 @@ use std::time::Instant;
 
 use anyhow::{Context, Result};
 
+use ::image::RgbImage;
+
 use crate::dataset::Dataset;
 use crate::eval::ate::{ate, AlignMode, AteOptions};
 use crate::eval::image_metrics::{psnr, ssim, ImageF64};
+use crate::geometry::PinholeIntrinsics;
 use crate::gpu::GpuContext;
+use crate::image::DepthImage;
 use crate::trajectory::{Trajectory, TrajectoryFormat};
 
 use super::pipeline::{FrameInput, Pipeline, PipelineConfig, StageTimes};
@@ -18,10 +22,74 @@ use super::pipeline::{FrameInput, Pipeline, PipelineConfig, StageTimes};
 #[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum, serde::Serialize)]
 #[serde(rename_all = "lowercase")]
 pub enum Preset {
-    /// CPU-only machines: at most 160 px wide, 25 steps per keyframe, 15 per tracked frame.
+    /// CPU-only machines: at most 160 px wide, 50 steps per keyframe, 500 final-adjustment
+    /// steps.
     Fast,
     /// The paper's / reference code's settings at the dataset's resolution.
     Paper,
+}
+
+impl Preset {
+    /// The pipeline's configuration and working camera for frames taken with `k`.
+    pub fn configure(self, k: &PinholeIntrinsics) -> (PipelineConfig, PinholeIntrinsics) {
+        let mut cfg = PipelineConfig::default();
+        match self {
+            Preset::Fast => {
+                // Measured on icl_livingroom1 (BENCHMARKS.md): 25 steps per keyframe and no
+                // final adjustment give 26.1 dB; 50 and 500 give 29.9 dB.
+                cfg.optim.iterations_per_keyframe = 50;
+                cfg.final_iterations = 500;
+                let w = k.width.min(FAST_MAX_WIDTH);
+                let h = (k.height as f64 * w as f64 / k.width as f64).round() as u32;
+                (cfg, k.scaled_to(w, h))
+            }
+            Preset::Paper => (cfg, *k),
+        }
+    }
+}
+
+/// Writes a pipeline's results into `out`: `trajectory.tum` (every frame), `keyframes.tum`
+/// and `map.ply` (3DGS layout).
+pub fn write_outputs(pipeline: &Pipeline, out: &Path) -> Result<()> {
+    std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
+    let frames = pipeline.frames();
+    let times: Vec<f64> = frames.iter().map(|f| f.timestamp).collect();
+    let poses: Vec<_> = frames.iter().map(|f| f.t_cw).collect();
+    Trajectory::from_poses_cw(times, &poses)
+        .write(&out.join("trajectory.tum"), TrajectoryFormat::Tum)?;
+    let kfs = pipeline.keyframe_poses();
+    let kf_traj = Trajectory::from_poses_cw(
+        kfs.iter().map(|k| k.1).collect(),
+        &kfs.iter().map(|k| k.2).collect::<Vec<_>>(),
+    );
+    kf_traj.write(&out.join("keyframes.tum"), TrajectoryFormat::Tum)?;
+    crate::splat::ply::save_ply(&out.join("map.ply"), &pipeline.map().read()?)?;
+    Ok(())
+}
+
+/// Widest image the fast preset processes.
+pub const FAST_MAX_WIDTH: u32 = 160;
+
+/// Brings a frame to the working resolution `w × h`: colour with a triangle filter, depth by
+/// [`DepthImage::resize_area`] (which keeps the two aligned). The server and `geogs run` share
+/// this, so that a streamed session reproduces an offline run.
+pub fn prepare_frame(
+    timestamp: f64,
+    rgb: RgbImage,
+    depth: Option<DepthImage>,
+    w: u32,
+    h: u32,
+) -> FrameInput {
+    let rgb = if rgb.dimensions() == (w, h) {
+        rgb
+    } else {
+        ::image::imageops::resize(&rgb, w, h, ::image::imageops::FilterType::Triangle)
+    };
+    FrameInput {
+        timestamp,
+        rgb,
+        depth: depth.map(|d| d.resize_area(w, h)),
+    }
 }
 
 #[derive(Clone, Debug, serde::Serialize)]
@@ -51,61 +119,30 @@ pub fn run_dataset(
     let k0 = ds.intrinsics().context(
         "the depth-sensor pipeline needs intrinsics (a camera file, or a TUM sequence name)",
     )?;
-    let mut cfg = PipelineConfig::default();
-    let (w, h) = match preset {
-        Preset::Fast => {
-            cfg.optim.iterations_per_keyframe = 25;
-            cfg.tracking_iterations = 15;
-            if k0.width > 160 {
-                (
-                    160,
-                    (k0.height as f64 * 160.0 / k0.width as f64).round() as u32,
-                )
-            } else {
-                (k0.width, k0.height)
-            }
-        }
-        Preset::Paper => (k0.width, k0.height),
-    };
-    let k = k0.scaled_to(w, h);
+    let (cfg, k) = preset.configure(&k0);
+    let (w, h) = (k.width, k.height);
     let start = Instant::now();
     let mut pipeline = Pipeline::new(ctx, k, cfg);
     let mut images = Vec::new();
     for i in 0..ds.len() {
         let f = ds.frame(i)?;
-        let rgb = if f.rgb.dimensions() == (w, h) {
-            f.rgb
-        } else {
-            ::image::imageops::resize(&f.rgb, w, h, ::image::imageops::FilterType::Triangle)
-        };
-        let depth = f.depth.as_ref().map(|d| d.resize_nearest(w, h));
+        let input = prepare_frame(f.timestamp, f.rgb, f.depth, w, h);
+        let rgb = input.rgb.clone();
         let r = pipeline
-            .process(FrameInput {
-                timestamp: f.timestamp,
-                rgb: rgb.clone(),
-                depth,
-            })
+            .process(input)
             .with_context(|| format!("frame {i}"))?;
         if r.keyframe {
             images.push((i, rgb));
         }
     }
+    pipeline.finish().context("final adjustment")?;
     let wall_s = start.elapsed().as_secs_f64();
 
+    write_outputs(&pipeline, out)?;
     std::fs::create_dir_all(out.join("renders"))
         .with_context(|| format!("cannot create {}", out.display()))?;
     let frames = pipeline.frames();
-    let times: Vec<f64> = frames.iter().map(|f| f.timestamp).collect();
-    let poses: Vec<_> = frames.iter().map(|f| f.t_cw).collect();
-    Trajectory::from_poses_cw(times, &poses)
-        .write(&out.join("trajectory.tum"), TrajectoryFormat::Tum)?;
     let kfs = pipeline.keyframe_poses();
-    let kf_traj = Trajectory::from_poses_cw(
-        kfs.iter().map(|k| k.1).collect(),
-        &kfs.iter().map(|k| k.2).collect::<Vec<_>>(),
-    );
-    kf_traj.write(&out.join("keyframes.tum"), TrajectoryFormat::Tum)?;
-    crate::splat::ply::save_ply(&out.join("map.ply"), &pipeline.map().read()?)?;
 
     let (mut sum_psnr, mut sum_ssim) = (0.0, 0.0);
     let renders = pipeline.render_keyframes()?;

@@ -71,3 +71,19 @@ pub fn geogs_cmd<S: AsRef<std::ffi::OsStr>>(args: &[S]) -> Command {
     c.args(args);
     c
 }
+
+/// The GPU for in-process tests, or `None` (with a message) when the machine has no adapter
+/// and `GEOGS_REQUIRE_GPU` is not set.
+pub fn gpu() -> Option<std::sync::Arc<geogs::gpu::GpuContext>> {
+    match geogs::gpu::GpuContext::new(&Default::default()) {
+        Ok(g) => Some(g),
+        Err(e) => {
+            assert!(
+                !required("GEOGS_REQUIRE_GPU"),
+                "GEOGS_REQUIRE_GPU=1 but {e}"
+            );
+            eprintln!("skipping: {e}");
+            None
+        }
+    }
+}

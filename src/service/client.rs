@@ -1,0 +1,216 @@
+//! The Rust client behind `geogs stream`: creates a session, streams a dataset's frames (PNG
+//! colour, raw float depth: lossless, so the server sees exactly what `geogs run` would), reads
+//! one result per frame, and closes the session.
+
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use anyhow::{bail, Context, Result};
+use tokio::sync::{mpsc, Semaphore};
+use tokio_stream::wrappers::ReceiverStream;
+
+use crate::dataset::Dataset;
+use crate::slam::run::Preset;
+
+use super::proto;
+use super::proto::reconstruction_client::ReconstructionClient;
+
+#[derive(Clone, Debug)]
+pub struct StreamOptions {
+    /// Frames per second to send at; `None` = as fast as the server acknowledges.
+    pub rate: Option<f64>,
+    /// Frames sent ahead of the last acknowledged one when not rate-limited.
+    pub window: usize,
+    pub preset: Preset,
+    pub name: String,
+    /// Stop after this many frames without closing the session (to test reconnects).
+    pub stop_after: Option<usize>,
+    pub close: bool,
+}
+
+impl Default for StreamOptions {
+    fn default() -> Self {
+        Self {
+            rate: None,
+            window: 4,
+            preset: Preset::Fast,
+            name: String::new(),
+            stop_after: None,
+            close: true,
+        }
+    }
+}
+
+#[derive(Clone, Debug)]
+pub struct StreamSummary {
+    pub session_id: String,
+    pub session_token: String,
+    pub results: Vec<proto::FrameResult>,
+    pub wall_s: f64,
+    /// The session as the server reports it at the end (after closing, if asked).
+    pub session: proto::SessionInfo,
+}
+
+/// Encodes dataset frame `i` as a wire frame.
+pub fn encode_frame(ds: &dyn Dataset, i: usize) -> Result<proto::Frame> {
+    let f = ds.frame(i)?;
+    let mut png = Vec::new();
+    f.rgb
+        .write_to(
+            &mut std::io::Cursor::new(&mut png),
+            ::image::ImageFormat::Png,
+        )
+        .context("encoding PNG")?;
+    let depth = f.depth.as_ref().map(|d| proto::Depth {
+        data: Some(proto::depth::Data::RawF32(proto::RawDepthF32 {
+            width: d.width,
+            height: d.height,
+            data: d.data.iter().flat_map(|v| v.to_le_bytes()).collect(),
+        })),
+    });
+    let k = f.intrinsics.or(ds.intrinsics());
+    Ok(proto::Frame {
+        sequence: i as u64,
+        timestamp: f.timestamp,
+        image: Some(proto::Image {
+            data: Some(proto::image::Data::Encoded(png)),
+        }),
+        depth,
+        intrinsics: k.map(|k| proto::Intrinsics {
+            fx: k.fx,
+            fy: k.fy,
+            cx: k.cx,
+            cy: k.cy,
+            width: k.width,
+            height: k.height,
+        }),
+    })
+}
+
+/// Streams `ds` to the server at `url`; `on_result` sees every result as it arrives.
+pub async fn stream_dataset(
+    url: &str,
+    ds: Arc<dyn Dataset + Send + Sync>,
+    opts: &StreamOptions,
+    mut on_result: impl FnMut(&proto::FrameResult),
+) -> Result<StreamSummary> {
+    let mut client = ReconstructionClient::connect(url.to_string())
+        .await
+        .with_context(|| format!("cannot connect to {url}"))?
+        .max_decoding_message_size(64 << 20);
+    let request_id = format!("geogs-stream-{}-{}", std::process::id(), unique());
+    let created = client
+        .create_session(proto::CreateSessionRequest {
+            request_id,
+            preset: match opts.preset {
+                Preset::Fast => proto::Preset::Fast,
+                Preset::Paper => proto::Preset::Paper,
+            } as i32,
+            name: opts.name.clone(),
+            ..Default::default()
+        })
+        .await
+        .context("CreateSession")?
+        .into_inner();
+    let start = Instant::now();
+    let n = opts.stop_after.unwrap_or(ds.len()).min(ds.len());
+    let (tx, rx) = mpsc::channel(2);
+    let window = Arc::new(Semaphore::new(opts.window.max(1)));
+    let open = proto::StreamFramesRequest {
+        message: Some(proto::stream_frames_request::Message::Open(
+            proto::OpenStream {
+                session_id: created.session_id.clone(),
+                session_token: created.session_token.clone(),
+            },
+        )),
+    };
+    tx.send(open).await.ok();
+    let producer = {
+        let (ds, window, rate) = (ds.clone(), window.clone(), opts.rate);
+        tokio::spawn(async move {
+            for i in 0..n {
+                let t = Instant::now();
+                if rate.is_none() {
+                    match window.acquire().await {
+                        Ok(p) => p.forget(),
+                        Err(_) => break,
+                    }
+                }
+                let ds = ds.clone();
+                let frame =
+                    tokio::task::spawn_blocking(move || encode_frame(ds.as_ref(), i)).await??;
+                let msg = proto::StreamFramesRequest {
+                    message: Some(proto::stream_frames_request::Message::Frame(frame)),
+                };
+                if tx.send(msg).await.is_err() {
+                    break;
+                }
+                if let Some(r) = rate {
+                    let period = Duration::from_secs_f64(1.0 / r.max(1e-3));
+                    tokio::time::sleep(period.saturating_sub(t.elapsed())).await;
+                }
+            }
+            anyhow::Ok(())
+        })
+    };
+    let mut responses = client
+        .stream_frames(ReceiverStream::new(rx))
+        .await
+        .context("StreamFrames")?
+        .into_inner();
+    let mut results = Vec::with_capacity(n);
+    while results.len() < n {
+        match responses.message().await {
+            Ok(Some(m)) => match m.message {
+                Some(proto::stream_frames_response::Message::Result(r)) => {
+                    on_result(&r);
+                    results.push(r);
+                    window.add_permits(1);
+                }
+                Some(proto::stream_frames_response::Message::Opened(_)) | None => {}
+            },
+            Ok(None) => bail!(
+                "the server ended the stream after {} of {n} results",
+                results.len()
+            ),
+            Err(s) => bail!("frame {}: {}: {}", results.len(), s.code(), s.message()),
+        }
+    }
+    producer.await??;
+    drop(responses);
+    let session = if opts.close {
+        let mut req = tonic::Request::new(proto::CloseSessionRequest {
+            session_id: created.session_id.clone(),
+            session_token: created.session_token.clone(),
+        });
+        req.set_timeout(Duration::from_secs(3600));
+        client
+            .close_session(req)
+            .await
+            .context("CloseSession")?
+            .into_inner()
+    } else {
+        client
+            .get_session(proto::GetSessionRequest {
+                session_id: created.session_id.clone(),
+                session_token: created.session_token.clone(),
+            })
+            .await
+            .context("GetSession")?
+            .into_inner()
+    };
+    Ok(StreamSummary {
+        session_id: created.session_id,
+        session_token: created.session_token,
+        results,
+        wall_s: start.elapsed().as_secs_f64(),
+        session,
+    })
+}
+
+fn unique() -> u128 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map(|d| d.as_nanos())
+        .unwrap_or(0)
+}

@@ -1,0 +1,482 @@
+//! The `geogs.v1.Reconstruction` gRPC service over the [`SessionManager`]: wire messages in,
+//! decoded frames to sessions, results out; [`SessionError`]s become statuses here and only here.
+
+use std::sync::Arc;
+use std::time::Duration;
+
+use tokio::sync::mpsc;
+use tokio_stream::wrappers::ReceiverStream;
+use tonic::metadata::MetadataValue;
+use tonic::{Request, Response, Status, Streaming};
+
+use crate::geometry::PinholeIntrinsics;
+use crate::image::DepthImage;
+use crate::slam::pipeline::FrameInput;
+use crate::slam::run::Preset;
+
+use super::proto;
+use super::proto::reconstruction_server::Reconstruction;
+use super::session::{
+    validate_intrinsics, world_from_camera, DecodedFrame, FrameReport, SessionError,
+    SessionManager, SessionOptions, SessionSnapshot, SessionState,
+};
+
+/// Request metadata that may carry the session token on unary calls.
+pub const TOKEN_HEADER: &str = "x-session-token";
+/// Metadata naming the session, on responses (and accepted on requests) so a proxy can route.
+pub const SESSION_HEADER: &str = "x-session-id";
+
+impl From<SessionError> for Status {
+    fn from(e: SessionError) -> Self {
+        let msg = e.to_string();
+        match e {
+            SessionError::NotFound(_) => Status::not_found(msg),
+            SessionError::MissingToken => Status::unauthenticated(msg),
+            SessionError::WrongToken => Status::permission_denied(msg),
+            SessionError::Closed(_) => Status::failed_precondition(msg),
+            SessionError::InvalidArgument(_) => Status::invalid_argument(msg),
+            SessionError::ResourceExhausted(_) => Status::resource_exhausted(msg),
+            SessionError::Draining => Status::unavailable(msg),
+            SessionError::Failed(_) => Status::internal(msg),
+        }
+    }
+}
+
+pub struct ReconstructionService {
+    manager: Arc<SessionManager>,
+}
+
+impl ReconstructionService {
+    pub fn new(manager: Arc<SessionManager>) -> Self {
+        Self { manager }
+    }
+}
+
+fn intrinsics_from_proto(k: &proto::Intrinsics) -> PinholeIntrinsics {
+    PinholeIntrinsics::new(k.fx, k.fy, k.cx, k.cy, k.width, k.height)
+}
+
+fn intrinsics_to_proto(k: &PinholeIntrinsics) -> proto::Intrinsics {
+    proto::Intrinsics {
+        fx: k.fx,
+        fy: k.fy,
+        cx: k.cx,
+        cy: k.cy,
+        width: k.width,
+        height: k.height,
+    }
+}
+
+pub fn preset_from_proto(p: i32) -> Result<Option<Preset>, Status> {
+    match proto::Preset::try_from(p) {
+        Ok(proto::Preset::Unspecified) => Ok(None),
+        Ok(proto::Preset::Fast) => Ok(Some(Preset::Fast)),
+        Ok(proto::Preset::Paper) => Ok(Some(Preset::Paper)),
+        Err(_) => Err(Status::invalid_argument(format!("unknown preset {p}"))),
+    }
+}
+
+fn preset_to_proto(p: Preset) -> proto::Preset {
+    match p {
+        Preset::Fast => proto::Preset::Fast,
+        Preset::Paper => proto::Preset::Paper,
+    }
+}
+
+fn state_to_proto(s: SessionState) -> proto::SessionState {
+    match s {
+        SessionState::Created => proto::SessionState::Created,
+        SessionState::Active => proto::SessionState::Active,
+        SessionState::Closing => proto::SessionState::Closing,
+        SessionState::Closed => proto::SessionState::Closed,
+        SessionState::Failed => proto::SessionState::Failed,
+    }
+}
+
+pub fn info_to_proto(s: &SessionSnapshot) -> proto::SessionInfo {
+    proto::SessionInfo {
+        session_id: s.id.clone(),
+        request_id: s.request_id.clone(),
+        name: s.name.clone(),
+        state: state_to_proto(s.state) as i32,
+        prior: proto::Prior::DepthSensor as i32,
+        preset: preset_to_proto(s.preset) as i32,
+        intrinsics: s.intrinsics.as_ref().map(intrinsics_to_proto),
+        frames_received: s.frames_received,
+        frames_processed: s.frames_processed,
+        frames_dropped: s.frames_dropped,
+        keyframes: s.keyframes,
+        gaussians: s.gaussians,
+        created_at: s.created_at,
+        last_activity_at: s.last_activity_at,
+        log_path: s.dir.join("session.mcap").display().to_string(),
+        error: s.error.clone().unwrap_or_default(),
+        limits: Some(proto::SessionLimits {
+            max_gaussians: s.max_gaussians,
+            max_frame_bytes: s.max_frame_bytes as u64,
+            idle_timeout_s: s.idle_timeout.as_secs() as u32,
+        }),
+    }
+}
+
+fn result_to_proto(r: &FrameReport) -> proto::FrameResult {
+    let t_wc = world_from_camera(&r.output.t_cw);
+    let q = t_wc.rotation;
+    proto::FrameResult {
+        sequence: r.sequence,
+        timestamp: r.output.timestamp,
+        index: r.output.index as u64,
+        pose: Some(proto::Pose {
+            tx: t_wc.translation.x,
+            ty: t_wc.translation.y,
+            tz: t_wc.translation.z,
+            qx: q.x,
+            qy: q.y,
+            qz: q.z,
+            qw: q.w,
+        }),
+        keyframe: r.output.keyframe,
+        tracking: serde_json::to_value(r.output.tracking)
+            .ok()
+            .and_then(|v| v.as_str().map(str::to_string))
+            .unwrap_or_default(),
+        gaussians: r.gaussians,
+        queue_depth: r.queue_depth,
+        dropped: r.dropped,
+        processing_ms: r.processing_ms,
+    }
+}
+
+/// Decodes a wire frame (image and depth) into pipeline input at the client's resolution.
+/// Everything that can be checked without the session is checked here.
+pub fn decode_frame(f: proto::Frame, max_pixels: u64) -> Result<DecodedFrame, SessionError> {
+    let bad = |m: String| SessionError::InvalidArgument(m);
+    let intrinsics = f.intrinsics.as_ref().map(intrinsics_from_proto);
+    if let Some(k) = &intrinsics {
+        validate_intrinsics(k, max_pixels)?;
+    }
+    if !f.timestamp.is_finite() {
+        return Err(bad(format!("timestamp {} is not finite", f.timestamp)));
+    }
+    let check_size = |w: u32, h: u32| -> Result<(), SessionError> {
+        if w == 0 || h == 0 {
+            return Err(bad(format!("image size {w}x{h} is empty")));
+        }
+        if w as u64 * h as u64 > max_pixels {
+            return Err(SessionError::ResourceExhausted(format!(
+                "{w}x{h} exceeds the server's {max_pixels} pixels per frame"
+            )));
+        }
+        Ok(())
+    };
+    let rgb = match f.image.and_then(|i| i.data) {
+        None => return Err(bad("frame has no image".into())),
+        Some(proto::image::Data::Encoded(bytes)) => {
+            // Read the header first so an oversize image is refused before it is decoded.
+            let reader = ::image::ImageReader::new(std::io::Cursor::new(&bytes))
+                .with_guessed_format()
+                .map_err(|e| bad(format!("image: {e}")))?;
+            let (w, h) = reader
+                .into_dimensions()
+                .map_err(|e| bad(format!("image is not a decodable JPEG/PNG: {e}")))?;
+            check_size(w, h)?;
+            crate::image::decode_rgb(&bytes)
+                .map_err(|e| bad(format!("image is not a decodable JPEG/PNG: {e}")))?
+        }
+        Some(proto::image::Data::RawRgb8(raw)) => {
+            check_size(raw.width, raw.height)?;
+            let n = raw.width as usize * raw.height as usize * 3;
+            if raw.data.len() != n {
+                return Err(bad(format!(
+                    "raw RGB8 {}x{} needs {n} bytes, got {}",
+                    raw.width,
+                    raw.height,
+                    raw.data.len()
+                )));
+            }
+            ::image::RgbImage::from_raw(raw.width, raw.height, raw.data)
+                .expect("length checked above")
+        }
+    };
+    let depth = match f.depth.and_then(|d| d.data) {
+        None => None,
+        Some(proto::depth::Data::Png16(p)) => {
+            if !(p.scale > 0.0 && p.scale.is_finite()) {
+                return Err(bad(format!("depth scale {} must be positive", p.scale)));
+            }
+            let img = ::image::load_from_memory_with_format(&p.png, ::image::ImageFormat::Png)
+                .map_err(|e| bad(format!("depth is not a decodable 16-bit PNG: {e}")))?;
+            let img = img.into_luma16();
+            let (w, h) = img.dimensions();
+            check_size(w, h)?;
+            let s = 1.0 / p.scale;
+            let data = img
+                .into_raw()
+                .iter()
+                .map(|&v| (v as f64 * s) as f32)
+                .collect();
+            Some(DepthImage::new(w, h, data))
+        }
+        Some(proto::depth::Data::RawF32(raw)) => {
+            check_size(raw.width, raw.height)?;
+            let n = raw.width as usize * raw.height as usize;
+            if raw.data.len() != 4 * n {
+                return Err(bad(format!(
+                    "raw depth {}x{} needs {} bytes, got {}",
+                    raw.width,
+                    raw.height,
+                    4 * n,
+                    raw.data.len()
+                )));
+            }
+            let data = raw
+                .data
+                .chunks_exact(4)
+                .map(|b| {
+                    let v = f32::from_le_bytes([b[0], b[1], b[2], b[3]]);
+                    if v.is_finite() && v > 0.0 {
+                        v
+                    } else {
+                        0.0
+                    }
+                })
+                .collect();
+            Some(DepthImage::new(raw.width, raw.height, data))
+        }
+    };
+    Ok(DecodedFrame {
+        sequence: f.sequence,
+        input: FrameInput {
+            timestamp: f.timestamp,
+            rgb,
+            depth,
+        },
+        intrinsics,
+    })
+}
+
+fn token_from<T>(req: &Request<T>, in_message: &str) -> String {
+    if !in_message.is_empty() {
+        return in_message.to_string();
+    }
+    req.metadata()
+        .get(TOKEN_HEADER)
+        .and_then(|v| v.to_str().ok())
+        .unwrap_or_default()
+        .to_string()
+}
+
+fn with_session_header<T>(mut resp: Response<T>, id: &str) -> Response<T> {
+    if let Ok(v) = MetadataValue::try_from(id) {
+        resp.metadata_mut().insert(SESSION_HEADER, v);
+    }
+    resp
+}
+
+type ResultStream = ReceiverStream<Result<proto::StreamFramesResponse, Status>>;
+
+#[tonic::async_trait]
+impl Reconstruction for ReconstructionService {
+    async fn create_session(
+        &self,
+        request: Request<proto::CreateSessionRequest>,
+    ) -> Result<Response<proto::CreateSessionResponse>, Status> {
+        let r = request.into_inner();
+        match proto::Prior::try_from(r.prior) {
+            Ok(proto::Prior::Unspecified | proto::Prior::DepthSensor) => {}
+            Err(_) => {
+                return Err(Status::invalid_argument(format!(
+                    "unknown prior {}",
+                    r.prior
+                )))
+            }
+        }
+        let limits = r.limits.unwrap_or_default();
+        let opts = SessionOptions {
+            request_id: r.request_id,
+            name: r.name,
+            preset: preset_from_proto(r.preset)?,
+            intrinsics: r.intrinsics.as_ref().map(intrinsics_from_proto),
+            max_gaussians: Some(limits.max_gaussians),
+            max_frame_bytes: Some(limits.max_frame_bytes as usize),
+            idle_timeout: Some(Duration::from_secs(limits.idle_timeout_s as u64)),
+        };
+        let (session, _created) = self.manager.create(opts)?;
+        let resp = proto::CreateSessionResponse {
+            session_id: session.id.clone(),
+            session_token: session.token().to_string(),
+            session: Some(info_to_proto(&session.snapshot())),
+        };
+        Ok(with_session_header(Response::new(resp), &session.id))
+    }
+
+    type StreamFramesStream = ResultStream;
+
+    async fn stream_frames(
+        &self,
+        request: Request<Streaming<proto::StreamFramesRequest>>,
+    ) -> Result<Response<Self::StreamFramesStream>, Status> {
+        if self.manager.is_draining() {
+            return Err(SessionError::Draining.into());
+        }
+        let routed = request
+            .metadata()
+            .get(SESSION_HEADER)
+            .and_then(|v| v.to_str().ok())
+            .map(str::to_string);
+        let mut inbound = request.into_inner();
+        let first = inbound.message().await?.ok_or_else(|| {
+            Status::invalid_argument("empty stream: the first message must be `open`")
+        })?;
+        let open = match first.message {
+            Some(proto::stream_frames_request::Message::Open(o)) => o,
+            _ => {
+                return Err(Status::invalid_argument(
+                    "the first message of a stream must be `open` (naming the session)",
+                ))
+            }
+        };
+        if let Some(routed) = routed.filter(|r| *r != open.session_id) {
+            return Err(Status::invalid_argument(format!(
+                "x-session-id {routed} differs from the opened session {}",
+                open.session_id
+            )));
+        }
+        let session = self.manager.get(&open.session_id, &open.session_token)?;
+        let snap = session.snapshot();
+        if matches!(snap.state, SessionState::Closing | SessionState::Closed) {
+            return Err(SessionError::Closed(snap.id).into());
+        }
+        let (tx, rx) = mpsc::channel(64);
+        let opened = proto::StreamFramesResponse {
+            message: Some(proto::stream_frames_response::Message::Opened(
+                info_to_proto(&snap),
+            )),
+        };
+        let _ = tx.send(Ok(opened)).await;
+        let manager = self.manager.clone();
+        let id = session.id.clone();
+        let worker_session = session.clone();
+        tokio::spawn(async move {
+            let session = worker_session;
+            // Per-frame results come from the session's worker on this channel, in order.
+            let (reply_tx, mut reply_rx) = mpsc::channel::<Result<FrameReport, SessionError>>(64);
+            let out = tx.clone();
+            let forward = tokio::spawn(async move {
+                while let Some(r) = reply_rx.recv().await {
+                    let msg = r.map(|rep| proto::StreamFramesResponse {
+                        message: Some(proto::stream_frames_response::Message::Result(
+                            result_to_proto(&rep),
+                        )),
+                    });
+                    let failed = msg.is_err();
+                    if out.send(msg.map_err(Status::from)).await.is_err() || failed {
+                        break;
+                    }
+                }
+            });
+            let max_pixels = manager.config().max_frame_pixels;
+            loop {
+                let msg = match inbound.message().await {
+                    Ok(Some(m)) => m,
+                    // The client finished sending, or vanished: the session stays open.
+                    Ok(None) => break,
+                    // Over the decoding limit (tonic reports OUT_OF_RANGE): a frame too big.
+                    Err(s) if s.code() == tonic::Code::OutOfRange => {
+                        session.count_dropped();
+                        let msg = format!("frame message too large: {}", s.message());
+                        let _ = tx.send(Err(Status::resource_exhausted(msg))).await;
+                        break;
+                    }
+                    Err(_) => break,
+                };
+                if manager.is_draining() {
+                    let _ = tx.send(Err(SessionError::Draining.into())).await;
+                    break;
+                }
+                let frame = match msg.message {
+                    Some(proto::stream_frames_request::Message::Frame(f)) => f,
+                    _ => {
+                        session.count_dropped();
+                        let _ = tx
+                            .send(Err(Status::invalid_argument(
+                                "only the first message may be `open`; later ones are frames",
+                            )))
+                            .await;
+                        break;
+                    }
+                };
+                let size = prost::Message::encoded_len(&frame);
+                if size > session.max_frame_bytes() {
+                    session.count_dropped();
+                    let _ = tx
+                        .send(Err(Status::resource_exhausted(format!(
+                            "frame of {size} bytes exceeds the session's {} bytes",
+                            session.max_frame_bytes()
+                        ))))
+                        .await;
+                    break;
+                }
+                let decoded =
+                    tokio::task::spawn_blocking(move || decode_frame(frame, max_pixels)).await;
+                let decoded = match decoded {
+                    Ok(Ok(d)) => d,
+                    Ok(Err(e)) => {
+                        session.count_dropped();
+                        let _ = tx.send(Err(e.into())).await;
+                        break;
+                    }
+                    Err(e) => {
+                        let _ = tx.send(Err(Status::internal(e.to_string()))).await;
+                        break;
+                    }
+                };
+                if let Err(e) = session.submit(decoded, reply_tx.clone()).await {
+                    let _ = tx.send(Err(e.into())).await;
+                    break;
+                }
+            }
+            drop(reply_tx);
+            let _ = forward.await;
+        });
+        Ok(with_session_header(
+            Response::new(ReceiverStream::new(rx)),
+            &id,
+        ))
+    }
+
+    async fn get_session(
+        &self,
+        request: Request<proto::GetSessionRequest>,
+    ) -> Result<Response<proto::SessionInfo>, Status> {
+        let token = token_from(&request, &request.get_ref().session_token);
+        let id = request.into_inner().session_id;
+        let s = self.manager.get(&id, &token)?;
+        Ok(with_session_header(
+            Response::new(info_to_proto(&s.snapshot())),
+            &id,
+        ))
+    }
+
+    async fn list_sessions(
+        &self,
+        _request: Request<proto::ListSessionsRequest>,
+    ) -> Result<Response<proto::ListSessionsResponse>, Status> {
+        let sessions = self.manager.list().iter().map(info_to_proto).collect();
+        Ok(Response::new(proto::ListSessionsResponse { sessions }))
+    }
+
+    async fn close_session(
+        &self,
+        request: Request<proto::CloseSessionRequest>,
+    ) -> Result<Response<proto::SessionInfo>, Status> {
+        let token = token_from(&request, &request.get_ref().session_token);
+        let id = request.into_inner().session_id;
+        let s = self.manager.get(&id, &token)?;
+        s.close().await?;
+        Ok(with_session_header(
+            Response::new(info_to_proto(&s.snapshot())),
+            &id,
+        ))
+    }
+}

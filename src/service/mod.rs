@@ -1,0 +1,84 @@
+//! The streaming service: gRPC sessions (`geogs.v1.Reconstruction`, with `grpc.health.v1` and
+//! reflection), one pipeline worker per session on the shared GPU, and the Rust client behind
+//! `geogs stream`. Knows pipelines only through `slam`'s public API, nothing of kernels.
+
+pub mod client;
+pub mod grpc;
+pub mod session;
+
+use std::future::Future;
+use std::net::SocketAddr;
+use std::sync::Arc;
+use std::time::Duration;
+
+use tokio_stream::wrappers::TcpListenerStream;
+
+pub use session::{ServiceConfig, SessionManager};
+
+/// Generated from `proto/geogs/v1/geogs.proto` by build.rs.
+pub mod proto {
+    tonic::include_proto!("geogs.v1");
+
+    /// The encoded file descriptor set of `geogs.proto` (for reflection and MCAP schemas).
+    pub const FILE_DESCRIPTOR_SET: &[u8] =
+        include_bytes!(concat!(env!("OUT_DIR"), "/geogs_descriptor.bin"));
+}
+
+/// Serves the gRPC API on `listener` until `shutdown` resolves; then stops accepting
+/// sessions (UNAVAILABLE), finishes every open session and returns.
+pub async fn serve_grpc(
+    manager: Arc<SessionManager>,
+    listener: tokio::net::TcpListener,
+    shutdown: impl Future<Output = ()> + Send + 'static,
+) -> Result<(), tonic::transport::Error> {
+    let (reporter, health) = tonic_health::server::health_reporter();
+    reporter
+        .set_serving::<proto::reconstruction_server::ReconstructionServer<grpc::ReconstructionService>>()
+        .await;
+    let reflection = tonic_reflection::server::Builder::configure()
+        .register_encoded_file_descriptor_set(proto::FILE_DESCRIPTOR_SET)
+        .build_v1()
+        .expect("the embedded descriptor set is valid");
+    let max = manager.config().max_frame_bytes + 4096;
+    let api = proto::reconstruction_server::ReconstructionServer::new(
+        grpc::ReconstructionService::new(manager.clone()),
+    )
+    .max_decoding_message_size(max);
+
+    // Idle sessions are closed in the background.
+    let idle = {
+        let m = manager.clone();
+        tokio::spawn(async move {
+            let mut tick = tokio::time::interval(Duration::from_secs(5));
+            loop {
+                tick.tick().await;
+                m.close_idle().await;
+            }
+        })
+    };
+    let drain = {
+        let m = manager.clone();
+        async move {
+            shutdown.await;
+            reporter
+                .set_not_serving::<proto::reconstruction_server::ReconstructionServer<grpc::ReconstructionService>>()
+                .await;
+            m.shutdown().await;
+        }
+    };
+    let result = tonic::transport::Server::builder()
+        .add_service(health)
+        .add_service(reflection)
+        .add_service(api)
+        .serve_with_incoming_shutdown(TcpListenerStream::new(listener), drain)
+        .await;
+    idle.abort();
+    result
+}
+
+/// Binds `addr` (port 0 picks a free one) and returns the listener with its address.
+pub async fn bind(addr: SocketAddr) -> std::io::Result<(tokio::net::TcpListener, SocketAddr)> {
+    let l = tokio::net::TcpListener::bind(addr).await?;
+    let a = l.local_addr()?;
+    Ok((l, a))
+}

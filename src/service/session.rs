@@ -1,0 +1,690 @@
+//! Sessions: one [`Pipeline`] per session on its own worker thread, every session on the one
+//! shared GPU device. Frames reach a worker through a bounded queue; the gRPC side awaits room
+//! in it before reading the next message, so a slow session slows only its own client (HTTP/2
+//! flow control does the rest). Nothing here knows about gRPC: errors are [`SessionError`]s,
+//! mapped to statuses once in `service::grpc`.
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant, SystemTime};
+
+use tokio::sync::{mpsc, oneshot};
+
+use crate::geometry::{PinholeIntrinsics, Se3};
+use crate::gpu::GpuContext;
+use crate::slam::pipeline::{FrameInput, FrameOutput, Pipeline, PipelineConfig};
+use crate::slam::run::{prepare_frame, write_outputs, Preset};
+
+/// Server-wide limits and defaults (`geogs serve` flags).
+#[derive(Clone, Debug)]
+pub struct ServiceConfig {
+    /// Where each session's directory (log, trajectory, map) goes.
+    pub data_dir: PathBuf,
+    pub max_sessions: usize,
+    /// Largest frame message accepted, in bytes (also the gRPC decoding limit).
+    pub max_frame_bytes: usize,
+    /// Largest image accepted, in pixels.
+    pub max_frame_pixels: u64,
+    pub max_gaussians: u64,
+    pub idle_timeout: Duration,
+    /// Frames a session may have waiting for its worker.
+    pub queue_capacity: usize,
+    /// Replaces the preset's pipeline configuration (the working resolution still follows the
+    /// preset); for tests and tuning.
+    pub pipeline_override: Option<PipelineConfig>,
+}
+
+impl Default for ServiceConfig {
+    fn default() -> Self {
+        Self {
+            data_dir: PathBuf::from("sessions"),
+            max_sessions: 16,
+            max_frame_bytes: 32 << 20,
+            max_frame_pixels: 4096 * 4096,
+            max_gaussians: 4_000_000,
+            idle_timeout: Duration::from_secs(600),
+            queue_capacity: 8,
+            pipeline_override: None,
+        }
+    }
+}
+
+#[derive(Debug, thiserror::Error, Clone, PartialEq)]
+pub enum SessionError {
+    #[error("no session {0}")]
+    NotFound(String),
+    #[error("a session token is required")]
+    MissingToken,
+    #[error("wrong session token")]
+    WrongToken,
+    #[error("session {0} is closed")]
+    Closed(String),
+    #[error("{0}")]
+    InvalidArgument(String),
+    #[error("{0}")]
+    ResourceExhausted(String),
+    #[error("the server is shutting down")]
+    Draining,
+    #[error("session failed: {0}")]
+    Failed(String),
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum SessionState {
+    Created,
+    Active,
+    Closing,
+    Closed,
+    Failed,
+}
+
+/// What a client asks for when it creates a session.
+#[derive(Clone, Debug, Default)]
+pub struct SessionOptions {
+    pub request_id: String,
+    pub name: String,
+    pub preset: Option<Preset>,
+    pub intrinsics: Option<PinholeIntrinsics>,
+    /// Lower limits than the server's (`None` = the server's).
+    pub max_gaussians: Option<u64>,
+    pub max_frame_bytes: Option<usize>,
+    pub idle_timeout: Option<Duration>,
+}
+
+/// A decoded frame at the client's resolution, validated against the session.
+pub struct DecodedFrame {
+    pub sequence: u64,
+    pub input: FrameInput,
+    pub intrinsics: Option<PinholeIntrinsics>,
+}
+
+/// What the worker answers per frame.
+#[derive(Clone, Copy, Debug)]
+pub struct FrameReport {
+    pub sequence: u64,
+    pub output: FrameOutput,
+    pub gaussians: u64,
+    pub queue_depth: u32,
+    pub dropped: u64,
+    pub processing_ms: f64,
+}
+
+/// A snapshot of a session's state for listings.
+#[derive(Clone, Debug)]
+pub struct SessionSnapshot {
+    pub id: String,
+    pub request_id: String,
+    pub name: String,
+    pub state: SessionState,
+    pub preset: Preset,
+    pub intrinsics: Option<PinholeIntrinsics>,
+    pub frames_received: u64,
+    pub frames_processed: u64,
+    pub frames_dropped: u64,
+    pub keyframes: u64,
+    pub gaussians: u64,
+    pub created_at: f64,
+    pub last_activity_at: f64,
+    pub dir: PathBuf,
+    pub error: Option<String>,
+    pub max_gaussians: u64,
+    pub max_frame_bytes: usize,
+    pub idle_timeout: Duration,
+}
+
+pub type ReplySender = mpsc::Sender<Result<FrameReport, SessionError>>;
+
+enum Job {
+    Frame(DecodedFrame, ReplySender),
+    Close(oneshot::Sender<Result<(), SessionError>>),
+}
+
+struct Status {
+    state: SessionState,
+    intrinsics: Option<PinholeIntrinsics>,
+    frames_received: u64,
+    frames_processed: u64,
+    frames_dropped: u64,
+    keyframes: u64,
+    gaussians: u64,
+    last_sequence: Option<u64>,
+    last_activity: Instant,
+    last_activity_at: f64,
+    error: Option<String>,
+}
+
+pub struct Session {
+    pub id: String,
+    token: String,
+    request_id: String,
+    name: String,
+    preset: Preset,
+    created_at: f64,
+    dir: PathBuf,
+    max_gaussians: u64,
+    max_frame_bytes: usize,
+    idle_timeout: Duration,
+    status: Mutex<Status>,
+    queue: Mutex<Option<mpsc::Sender<Job>>>,
+    /// Serialises frame submission so that sequence checks and queue order agree.
+    submit: tokio::sync::Mutex<()>,
+}
+
+fn unix_now() -> f64 {
+    SystemTime::now()
+        .duration_since(SystemTime::UNIX_EPOCH)
+        .map(|d| d.as_secs_f64())
+        .unwrap_or(0.0)
+}
+
+/// 128 random bits as hex, from the OS.
+fn random_hex() -> String {
+    let mut b = [0u8; 16];
+    getrandom::fill(&mut b).expect("the OS random source is available");
+    b.iter().map(|x| format!("{x:02x}")).collect()
+}
+
+impl Session {
+    pub fn token(&self) -> &str {
+        &self.token
+    }
+
+    pub fn dir(&self) -> &Path {
+        &self.dir
+    }
+
+    pub fn max_frame_bytes(&self) -> usize {
+        self.max_frame_bytes
+    }
+
+    /// The camera the session's frames must have, once known.
+    pub fn intrinsics(&self) -> Option<PinholeIntrinsics> {
+        self.status.lock().unwrap().intrinsics
+    }
+
+    pub fn snapshot(&self) -> SessionSnapshot {
+        let s = self.status.lock().unwrap();
+        SessionSnapshot {
+            id: self.id.clone(),
+            request_id: self.request_id.clone(),
+            name: self.name.clone(),
+            state: s.state,
+            preset: self.preset,
+            intrinsics: s.intrinsics,
+            frames_received: s.frames_received,
+            frames_processed: s.frames_processed,
+            frames_dropped: s.frames_dropped,
+            keyframes: s.keyframes,
+            gaussians: s.gaussians,
+            created_at: self.created_at,
+            last_activity_at: s.last_activity_at,
+            dir: self.dir.clone(),
+            error: s.error.clone(),
+            max_gaussians: self.max_gaussians,
+            max_frame_bytes: self.max_frame_bytes,
+            idle_timeout: self.idle_timeout,
+        }
+    }
+
+    fn check_token(&self, token: &str) -> Result<(), SessionError> {
+        if token.is_empty() {
+            return Err(SessionError::MissingToken);
+        }
+        // Constant-time comparison: the token is a secret.
+        let (a, b) = (token.as_bytes(), self.token.as_bytes());
+        let diff =
+            a.len() != b.len() || a.iter().zip(b).fold(0u8, |acc, (x, y)| acc | (x ^ y)) != 0;
+        if diff {
+            return Err(SessionError::WrongToken);
+        }
+        Ok(())
+    }
+
+    /// Counts a frame the service refused before it reached the pipeline.
+    pub fn count_dropped(&self) {
+        let mut s = self.status.lock().unwrap();
+        s.frames_dropped += 1;
+    }
+
+    /// Checks a decoded frame against the session (state, camera, order, limits) and queues
+    /// it; waits while the queue is full. The answer arrives on `reply`.
+    pub async fn submit(
+        &self,
+        frame: DecodedFrame,
+        reply: ReplySender,
+    ) -> Result<(), SessionError> {
+        let _order = self.submit.lock().await;
+        {
+            let mut s = self.status.lock().unwrap();
+            let refuse = |s: &mut Status, e: SessionError| {
+                s.frames_dropped += 1;
+                Err(e)
+            };
+            match s.state {
+                SessionState::Closing | SessionState::Closed => {
+                    return Err(SessionError::Closed(self.id.clone()))
+                }
+                SessionState::Failed => {
+                    return Err(SessionError::Failed(s.error.clone().unwrap_or_default()))
+                }
+                _ => {}
+            }
+            let (w, h) = frame.input.rgb.dimensions();
+            let k =
+                match (s.intrinsics, frame.intrinsics) {
+                    (Some(k), Some(f)) if !same_camera(&k, &f) => {
+                        return refuse(
+                            &mut s,
+                            SessionError::InvalidArgument(format!(
+                                "frame intrinsics {f:?} differ from the session's {k:?}"
+                            )),
+                        );
+                    }
+                    (Some(k), _) | (None, Some(k)) => k,
+                    (None, None) => return refuse(
+                        &mut s,
+                        SessionError::InvalidArgument(
+                            "the session has no intrinsics yet: the first frame must carry them"
+                                .into(),
+                        ),
+                    ),
+                };
+            if (w, h) != (k.width, k.height) {
+                return refuse(
+                    &mut s,
+                    SessionError::InvalidArgument(format!(
+                        "image is {w}x{h}, the session's camera is {}x{}",
+                        k.width, k.height
+                    )),
+                );
+            }
+            match &frame.input.depth {
+                None => {
+                    return refuse(
+                        &mut s,
+                        SessionError::InvalidArgument(
+                            "depth is required (the session runs on the depth-sensor prior)".into(),
+                        ),
+                    )
+                }
+                Some(d) if (d.width, d.height) != (w, h) => {
+                    return refuse(
+                        &mut s,
+                        SessionError::InvalidArgument(format!(
+                            "depth is {}x{}, the image {w}x{h}",
+                            d.width, d.height
+                        )),
+                    )
+                }
+                _ => {}
+            }
+            if let Some(last) = s.last_sequence {
+                if frame.sequence <= last {
+                    return refuse(
+                        &mut s,
+                        SessionError::InvalidArgument(format!(
+                            "sequence {} does not follow {last}",
+                            frame.sequence
+                        )),
+                    );
+                }
+            }
+            if s.gaussians >= self.max_gaussians {
+                let msg = format!(
+                    "the map holds {} Gaussians, the session's limit is {}",
+                    s.gaussians, self.max_gaussians
+                );
+                return refuse(&mut s, SessionError::ResourceExhausted(msg));
+            }
+            s.intrinsics = Some(k);
+            s.last_sequence = Some(frame.sequence);
+            s.frames_received += 1;
+            s.state = SessionState::Active;
+            s.last_activity = Instant::now();
+            s.last_activity_at = unix_now();
+        }
+        let queue = self.queue.lock().unwrap().clone();
+        let queue = queue.ok_or_else(|| SessionError::Closed(self.id.clone()))?;
+        queue
+            .send(Job::Frame(frame, reply))
+            .await
+            .map_err(|_| SessionError::Closed(self.id.clone()))
+    }
+
+    /// Finishes the session: waits for queued frames, runs the final adjustment and writes
+    /// the outputs. Closing a closed session returns at once.
+    pub async fn close(&self) -> Result<(), SessionError> {
+        let queue = self.queue.lock().unwrap().take();
+        let Some(queue) = queue else {
+            return Ok(());
+        };
+        {
+            let mut s = self.status.lock().unwrap();
+            if s.state != SessionState::Failed {
+                s.state = SessionState::Closing;
+            }
+        }
+        let (tx, rx) = oneshot::channel();
+        if queue.send(Job::Close(tx)).await.is_err() {
+            return Err(SessionError::Failed(
+                "the session's worker has stopped".into(),
+            ));
+        }
+        rx.await
+            .unwrap_or_else(|_| Err(SessionError::Failed("the session's worker stopped".into())))
+    }
+
+    fn idle_for(&self) -> Duration {
+        self.status.lock().unwrap().last_activity.elapsed()
+    }
+}
+
+fn same_camera(a: &PinholeIntrinsics, b: &PinholeIntrinsics) -> bool {
+    let close = |x: f64, y: f64| (x - y).abs() <= 1e-6 * x.abs().max(1.0);
+    (a.width, a.height) == (b.width, b.height)
+        && close(a.fx, b.fx)
+        && close(a.fy, b.fy)
+        && close(a.cx, b.cx)
+        && close(a.cy, b.cy)
+}
+
+/// The pipeline side of a session, run on its own thread.
+struct Worker {
+    ctx: Arc<GpuContext>,
+    session: Arc<Session>,
+    config_override: Option<PipelineConfig>,
+    pipeline: Option<Pipeline>,
+}
+
+impl Worker {
+    fn run(mut self, mut rx: mpsc::Receiver<Job>) {
+        while let Some(job) = rx.blocking_recv() {
+            match job {
+                Job::Frame(frame, reply) => {
+                    let queued = rx.len() as u32;
+                    let result = self.process(frame, queued);
+                    // A client that went away just does not get its answer.
+                    let _ = reply.blocking_send(result);
+                }
+                Job::Close(reply) => {
+                    let _ = reply.send(self.finish());
+                    return;
+                }
+            }
+        }
+        // Every sender is gone without a close (server shutdown): finish what we have.
+        let _ = self.finish();
+    }
+
+    fn fail(&self, e: impl std::fmt::Display) -> SessionError {
+        let mut s = self.session.status.lock().unwrap();
+        s.state = SessionState::Failed;
+        s.error = Some(e.to_string());
+        SessionError::Failed(e.to_string())
+    }
+
+    fn process(&mut self, frame: DecodedFrame, queued: u32) -> Result<FrameReport, SessionError> {
+        let t0 = Instant::now();
+        if self.session.status.lock().unwrap().state == SessionState::Failed {
+            return Err(SessionError::Failed("the session failed earlier".into()));
+        }
+        let k = self
+            .session
+            .intrinsics()
+            .expect("submit() sets the camera before queueing");
+        let pipeline = self.pipeline.get_or_insert_with(|| {
+            let (mut cfg, work) = self.session.preset.configure(&k);
+            if let Some(o) = &self.config_override {
+                cfg = o.clone();
+            }
+            Pipeline::new(self.ctx.clone(), work, cfg)
+        });
+        let work = *pipeline.intrinsics();
+        let f = frame.input;
+        let input = prepare_frame(f.timestamp, f.rgb, f.depth, work.width, work.height);
+        match pipeline.process(input) {
+            Ok(output) => {
+                let mut s = self.session.status.lock().unwrap();
+                s.frames_processed += 1;
+                s.keyframes += output.keyframe as u64;
+                s.gaussians = pipeline.map().len() as u64;
+                Ok(FrameReport {
+                    sequence: frame.sequence,
+                    output,
+                    gaussians: s.gaussians,
+                    queue_depth: queued,
+                    dropped: s.frames_dropped,
+                    processing_ms: t0.elapsed().as_secs_f64() * 1e3,
+                })
+            }
+            Err(crate::slam::pipeline::PipelineError::Gpu(e)) => Err(self.fail(e)),
+            // Bad input the checks above did not catch: the pipeline left the session as it
+            // was.
+            Err(e) => {
+                self.session.count_dropped();
+                Err(SessionError::InvalidArgument(e.to_string()))
+            }
+        }
+    }
+
+    fn finish(&mut self) -> Result<(), SessionError> {
+        if let Some(p) = self.pipeline.as_mut() {
+            let failed = self.session.status.lock().unwrap().state == SessionState::Failed;
+            if !failed {
+                if let Err(e) = p.finish() {
+                    return Err(self.fail(e));
+                }
+            }
+            if let Err(e) = write_outputs(p, &self.session.dir) {
+                return Err(self.fail(format!("{e:#}")));
+            }
+            self.session.status.lock().unwrap().gaussians = p.map().len() as u64;
+        }
+        let mut s = self.session.status.lock().unwrap();
+        if s.state != SessionState::Failed {
+            s.state = SessionState::Closed;
+        }
+        Ok(())
+    }
+}
+
+/// All sessions of a server.
+pub struct SessionManager {
+    cfg: ServiceConfig,
+    ctx: Arc<GpuContext>,
+    sessions: Mutex<HashMap<String, Arc<Session>>>,
+    by_request: Mutex<HashMap<String, String>>,
+    draining: AtomicBool,
+}
+
+impl SessionManager {
+    pub fn new(ctx: Arc<GpuContext>, cfg: ServiceConfig) -> Arc<Self> {
+        Arc::new(Self {
+            cfg,
+            ctx,
+            sessions: Mutex::new(HashMap::new()),
+            by_request: Mutex::new(HashMap::new()),
+            draining: AtomicBool::new(false),
+        })
+    }
+
+    pub fn config(&self) -> &ServiceConfig {
+        &self.cfg
+    }
+
+    pub fn is_draining(&self) -> bool {
+        self.draining.load(Ordering::SeqCst)
+    }
+
+    /// Creates a session, or returns the one created earlier with the same request id
+    /// (`false` then).
+    pub fn create(&self, opts: SessionOptions) -> Result<(Arc<Session>, bool), SessionError> {
+        if self.is_draining() {
+            return Err(SessionError::Draining);
+        }
+        if opts.request_id.is_empty() {
+            return Err(SessionError::InvalidArgument(
+                "request_id is required (it makes CreateSession idempotent)".into(),
+            ));
+        }
+        if let Some(k) = &opts.intrinsics {
+            validate_intrinsics(k, self.cfg.max_frame_pixels)?;
+        }
+        let mut by_request = self.by_request.lock().unwrap();
+        let mut sessions = self.sessions.lock().unwrap();
+        if let Some(id) = by_request.get(&opts.request_id) {
+            if let Some(s) = sessions.get(id) {
+                return Ok((s.clone(), false));
+            }
+        }
+        let open = sessions
+            .values()
+            .filter(|s| {
+                !matches!(
+                    s.status.lock().unwrap().state,
+                    SessionState::Closed | SessionState::Failed
+                )
+            })
+            .count();
+        if open >= self.cfg.max_sessions {
+            return Err(SessionError::ResourceExhausted(format!(
+                "{open} sessions are open, the server's limit is {}",
+                self.cfg.max_sessions
+            )));
+        }
+        let id = random_hex();
+        let dir = self.cfg.data_dir.join(&id);
+        std::fs::create_dir_all(&dir)
+            .map_err(|e| SessionError::Failed(format!("cannot create {}: {e}", dir.display())))?;
+        let lower = |asked: Option<u64>, server: u64| {
+            asked.filter(|&a| a > 0).map_or(server, |a| a.min(server))
+        };
+        let (tx, rx) = mpsc::channel(self.cfg.queue_capacity.max(1));
+        let now = unix_now();
+        let session = Arc::new(Session {
+            token: random_hex(),
+            request_id: opts.request_id.clone(),
+            name: opts.name,
+            preset: opts.preset.unwrap_or(Preset::Fast),
+            created_at: now,
+            dir,
+            max_gaussians: lower(opts.max_gaussians, self.cfg.max_gaussians),
+            max_frame_bytes: lower(
+                opts.max_frame_bytes.map(|b| b as u64),
+                self.cfg.max_frame_bytes as u64,
+            ) as usize,
+            idle_timeout: opts
+                .idle_timeout
+                .filter(|t| !t.is_zero())
+                .map_or(self.cfg.idle_timeout, |t| t.min(self.cfg.idle_timeout)),
+            status: Mutex::new(Status {
+                state: SessionState::Created,
+                intrinsics: opts.intrinsics,
+                frames_received: 0,
+                frames_processed: 0,
+                frames_dropped: 0,
+                keyframes: 0,
+                gaussians: 0,
+                last_sequence: None,
+                last_activity: Instant::now(),
+                last_activity_at: now,
+                error: None,
+            }),
+            queue: Mutex::new(Some(tx)),
+            submit: tokio::sync::Mutex::new(()),
+            id: id.clone(),
+        });
+        let worker = Worker {
+            ctx: self.ctx.clone(),
+            session: session.clone(),
+            config_override: self.cfg.pipeline_override.clone(),
+            pipeline: None,
+        };
+        std::thread::Builder::new()
+            .name(format!("session-{}", &id[..8]))
+            .spawn(move || worker.run(rx))
+            .map_err(|e| SessionError::Failed(format!("cannot start the session's worker: {e}")))?;
+        sessions.insert(id.clone(), session.clone());
+        by_request.insert(opts.request_id, id);
+        Ok((session, true))
+    }
+
+    /// The session `id` if `token` is its token.
+    pub fn get(&self, id: &str, token: &str) -> Result<Arc<Session>, SessionError> {
+        let s = self
+            .sessions
+            .lock()
+            .unwrap()
+            .get(id)
+            .cloned()
+            .ok_or_else(|| SessionError::NotFound(id.to_string()))?;
+        s.check_token(token)?;
+        Ok(s)
+    }
+
+    pub fn list(&self) -> Vec<SessionSnapshot> {
+        let mut v: Vec<_> = self
+            .sessions
+            .lock()
+            .unwrap()
+            .values()
+            .map(|s| s.snapshot())
+            .collect();
+        v.sort_by(|a, b| a.created_at.total_cmp(&b.created_at));
+        v
+    }
+
+    /// Closes sessions idle for longer than their timeout; returns how many.
+    pub async fn close_idle(&self) -> usize {
+        let idle: Vec<Arc<Session>> = self
+            .sessions
+            .lock()
+            .unwrap()
+            .values()
+            .filter(|s| {
+                matches!(
+                    s.status.lock().unwrap().state,
+                    SessionState::Created | SessionState::Active
+                ) && s.idle_for() > s.idle_timeout
+            })
+            .cloned()
+            .collect();
+        for s in &idle {
+            let _ = s.close().await;
+        }
+        idle.len()
+    }
+
+    /// Stops accepting sessions and frames, then finishes every open session.
+    pub async fn shutdown(&self) {
+        self.draining.store(true, Ordering::SeqCst);
+        let all: Vec<Arc<Session>> = self.sessions.lock().unwrap().values().cloned().collect();
+        for s in all {
+            let _ = s.close().await;
+        }
+    }
+}
+
+/// Intrinsics a session can run on.
+pub fn validate_intrinsics(k: &PinholeIntrinsics, max_pixels: u64) -> Result<(), SessionError> {
+    let finite = [k.fx, k.fy, k.cx, k.cy].iter().all(|v| v.is_finite());
+    if !finite || k.fx <= 0.0 || k.fy <= 0.0 || k.width == 0 || k.height == 0 {
+        return Err(SessionError::InvalidArgument(format!(
+            "invalid intrinsics {k:?}: focal lengths must be positive and the size non-zero"
+        )));
+    }
+    if k.width as u64 * k.height as u64 > max_pixels {
+        return Err(SessionError::ResourceExhausted(format!(
+            "{}x{} exceeds the server's {max_pixels} pixels per frame",
+            k.width, k.height
+        )));
+    }
+    Ok(())
+}
+
+/// World-from-camera of a world→camera pose (the wire and TUM convention).
+pub fn world_from_camera(t_cw: &Se3) -> Se3 {
+    t_cw.inverse()
+}

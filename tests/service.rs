@@ -1,0 +1,475 @@
+//! The gRPC service over loopback, on lavapipe: concurrent sessions reproduce offline runs,
+//! bad input gets its status without harming other sessions, vanished clients leave the
+//! session usable.
+
+mod common;
+
+use std::net::SocketAddr;
+use std::path::PathBuf;
+use std::sync::Arc;
+
+use geogs::dataset::{open_sequence, Dataset, OpenOptions, SequenceDataset};
+use geogs::gpu::GpuContext;
+use geogs::service::client::{encode_frame, stream_dataset, StreamOptions};
+use geogs::service::proto::{self, reconstruction_client::ReconstructionClient};
+use geogs::service::{ServiceConfig, SessionManager};
+use geogs::slam::pipeline::{Pipeline, PipelineConfig};
+use geogs::slam::run::{prepare_frame, Preset};
+use tokio::sync::mpsc;
+use tokio_stream::wrappers::ReceiverStream;
+use tonic::Code;
+
+fn sample(limit: usize) -> SequenceDataset {
+    let dir = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/icl_livingroom1_60");
+    open_sequence(
+        &dir,
+        &OpenOptions {
+            limit: Some(limit),
+            ..Default::default()
+        },
+    )
+    .unwrap()
+}
+
+/// A small pipeline so that tests stay quick on lavapipe; keyframes every ~4 frames.
+fn test_pipeline() -> PipelineConfig {
+    let mut cfg = PipelineConfig::default();
+    cfg.optim.iterations_per_keyframe = 6;
+    cfg.final_iterations = 4;
+    cfg.keyframe_threshold_px = 20.0;
+    cfg
+}
+
+struct Server {
+    addr: SocketAddr,
+    data: tempfile::TempDir,
+    manager: Arc<SessionManager>,
+    stop: Option<tokio::sync::oneshot::Sender<()>>,
+    task: tokio::task::JoinHandle<()>,
+}
+
+impl Server {
+    async fn start(ctx: Arc<GpuContext>, tweak: impl FnOnce(&mut ServiceConfig)) -> Server {
+        let data = tempfile::tempdir().unwrap();
+        let mut cfg = ServiceConfig {
+            data_dir: data.path().to_path_buf(),
+            pipeline_override: Some(test_pipeline()),
+            ..Default::default()
+        };
+        tweak(&mut cfg);
+        let manager = SessionManager::new(ctx, cfg);
+        let (listener, addr) = geogs::service::bind("127.0.0.1:0".parse().unwrap())
+            .await
+            .unwrap();
+        let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
+        let m = manager.clone();
+        let task = tokio::spawn(async move {
+            geogs::service::serve_grpc(m, listener, async {
+                let _ = stopped.await;
+            })
+            .await
+            .unwrap();
+        });
+        Server {
+            addr,
+            data,
+            manager,
+            stop: Some(stop),
+            task,
+        }
+    }
+
+    fn url(&self) -> String {
+        format!("http://{}", self.addr)
+    }
+
+    async fn client(&self) -> ReconstructionClient<tonic::transport::Channel> {
+        ReconstructionClient::connect(self.url()).await.unwrap()
+    }
+
+    async fn stop(mut self) {
+        self.stop.take().unwrap().send(()).unwrap();
+        self.task.await.unwrap();
+    }
+}
+
+fn runtime() -> tokio::runtime::Runtime {
+    tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()
+        .unwrap()
+}
+
+#[test]
+fn three_concurrent_sessions_match_offline_runs() {
+    let Some(ctx) = common::gpu() else {
+        return;
+    };
+    let n = 6;
+    let ds: Arc<dyn Dataset + Send + Sync> = Arc::new(sample(n));
+    // Offline reference, processed frame by frame as the server does.
+    let reference = {
+        let k = ds.intrinsics().unwrap();
+        let (_, work) = Preset::Fast.configure(&k);
+        let mut p = Pipeline::new(ctx.clone(), work, test_pipeline());
+        let mut out = Vec::new();
+        for i in 0..ds.len() {
+            let f = ds.frame(i).unwrap();
+            let input = prepare_frame(f.timestamp, f.rgb, f.depth, work.width, work.height);
+            let o = p.process(input).unwrap();
+            out.push((o.keyframe, o.t_cw));
+        }
+        out
+    };
+    runtime().block_on(async {
+        let server = Server::start(ctx.clone(), |_| {}).await;
+        let url = server.url();
+        let runs: Vec<_> = (0..3)
+            .map(|i| {
+                let (url, ds) = (url.clone(), ds.clone());
+                tokio::spawn(async move {
+                    let opts = StreamOptions {
+                        name: format!("session {i}"),
+                        ..Default::default()
+                    };
+                    stream_dataset(&url, ds, &opts, |_| {}).await.unwrap()
+                })
+            })
+            .collect();
+        let mut ids = Vec::new();
+        for run in runs {
+            let summary = run.await.unwrap();
+            assert_eq!(summary.results.len(), n);
+            assert_eq!(
+                summary.session.state,
+                proto::SessionState::Closed as i32,
+                "{:?}",
+                summary.session
+            );
+            let mut worst_t = 0.0f64;
+            let mut worst_r = 0.0f64;
+            for (r, (kf, t_cw)) in summary.results.iter().zip(&reference) {
+                assert_eq!(r.keyframe, *kf, "frame {}: keyframe decision differs", r.sequence);
+                let p = r.pose.unwrap();
+                let q = glam::DQuat::from_xyzw(p.qx, p.qy, p.qz, p.qw);
+                let t_wc = geogs::geometry::Se3::new(q, glam::DVec3::new(p.tx, p.ty, p.tz));
+                let off = t_wc * *t_cw;
+                worst_t = worst_t.max(off.translation.length());
+                worst_r = worst_r.max(off.angle().to_degrees());
+            }
+            eprintln!(
+                "session {}: worst pose difference to the offline run {worst_t:.2e} m, {worst_r:.2e}°",
+                summary.session_id
+            );
+            // The same frames through the same pipeline: measured differences are at rounding
+            // level (2e-17 m on lavapipe). Float-atomic gradient sums may be order-dependent
+            // on other GPUs, so the bound is 1 mm / 0.05°, still far below the pipeline's own
+            // error against the reference (mm-level) and far above rounding.
+            assert!(worst_t < 1e-3 && worst_r < 0.05, "{worst_t} m, {worst_r}°");
+            let dir = server.data.path().join(&summary.session_id);
+            for f in ["trajectory.tum", "keyframes.tum", "map.ply"] {
+                assert!(dir.join(f).exists(), "{f} missing for {}", summary.session_id);
+            }
+            ids.push(summary.session_id);
+        }
+        let listed = server
+            .client()
+            .await
+            .list_sessions(proto::ListSessionsRequest {})
+            .await
+            .unwrap()
+            .into_inner();
+        assert_eq!(listed.sessions.len(), 3);
+        server.stop().await;
+    });
+}
+
+async fn create(
+    c: &mut ReconstructionClient<tonic::transport::Channel>,
+    request_id: &str,
+) -> proto::CreateSessionResponse {
+    c.create_session(proto::CreateSessionRequest {
+        request_id: request_id.into(),
+        ..Default::default()
+    })
+    .await
+    .unwrap()
+    .into_inner()
+}
+
+fn open_msg(id: &str, token: &str) -> proto::StreamFramesRequest {
+    proto::StreamFramesRequest {
+        message: Some(proto::stream_frames_request::Message::Open(
+            proto::OpenStream {
+                session_id: id.into(),
+                session_token: token.into(),
+            },
+        )),
+    }
+}
+
+fn frame_msg(f: proto::Frame) -> proto::StreamFramesRequest {
+    proto::StreamFramesRequest {
+        message: Some(proto::stream_frames_request::Message::Frame(f)),
+    }
+}
+
+/// Sends `msgs` on a new stream and returns the results before the stream ended, and the
+/// status it ended with (`None` = cleanly).
+async fn exchange(
+    c: &mut ReconstructionClient<tonic::transport::Channel>,
+    msgs: Vec<proto::StreamFramesRequest>,
+) -> (Vec<proto::FrameResult>, Option<tonic::Status>) {
+    let (tx, rx) = mpsc::channel(msgs.len() + 1);
+    for m in msgs {
+        tx.send(m).await.unwrap();
+    }
+    drop(tx);
+    let mut stream = match c.stream_frames(ReceiverStream::new(rx)).await {
+        Ok(s) => s.into_inner(),
+        Err(s) => return (Vec::new(), Some(s)),
+    };
+    let mut results = Vec::new();
+    loop {
+        match stream.message().await {
+            Ok(Some(m)) => {
+                if let Some(proto::stream_frames_response::Message::Result(r)) = m.message {
+                    results.push(r);
+                }
+            }
+            Ok(None) => return (results, None),
+            Err(s) => return (results, Some(s)),
+        }
+    }
+}
+
+#[test]
+fn bad_input_gets_its_status_and_other_sessions_go_on() {
+    let Some(ctx) = common::gpu() else {
+        return;
+    };
+    let ds = sample(3);
+    runtime().block_on(async {
+        let server = Server::start(ctx, |c| {
+            c.max_sessions = 3;
+            c.max_frame_bytes = 1 << 20;
+        })
+        .await;
+        let mut c = server.client().await;
+        let good = create(&mut c, "good").await;
+        // Idempotent: the same request id gives the same session and token.
+        let again = create(&mut c, "good").await;
+        assert_eq!(
+            (&again.session_id, &again.session_token),
+            (&good.session_id, &good.session_token)
+        );
+        let (id, token) = (good.session_id.clone(), good.session_token.clone());
+        let f0 = encode_frame(&ds, 0).unwrap();
+
+        let code = |r: Option<tonic::Status>| r.map(|s| s.code());
+        // Unknown session, missing and wrong tokens.
+        let (_, s) = exchange(&mut c, vec![open_msg("nope", &token)]).await;
+        assert_eq!(code(s), Some(Code::NotFound));
+        let (_, s) = exchange(&mut c, vec![open_msg(&id, "")]).await;
+        assert_eq!(code(s), Some(Code::Unauthenticated));
+        let (_, s) = exchange(&mut c, vec![open_msg(&id, "0123")]).await;
+        assert_eq!(code(s), Some(Code::PermissionDenied));
+        let err = c
+            .get_session(proto::GetSessionRequest {
+                session_id: id.clone(),
+                session_token: "wrong".into(),
+            })
+            .await
+            .unwrap_err();
+        assert_eq!(err.code(), Code::PermissionDenied);
+        // First message not an `open`.
+        let (_, s) = exchange(&mut c, vec![frame_msg(f0.clone())]).await;
+        assert_eq!(code(s), Some(Code::InvalidArgument));
+        // Undecodable image.
+        let mut corrupt = f0.clone();
+        corrupt.image = Some(proto::Image {
+            data: Some(proto::image::Data::Encoded(b"\x89PNG garbage".to_vec())),
+        });
+        let (_, s) = exchange(&mut c, vec![open_msg(&id, &token), frame_msg(corrupt)]).await;
+        let s = s.expect("a status");
+        assert_eq!(s.code(), Code::InvalidArgument, "{s:?}");
+        // Raw image of the wrong length, then of the wrong size for the camera.
+        let mut short = f0.clone();
+        short.image = Some(proto::Image {
+            data: Some(proto::image::Data::RawRgb8(proto::RawRgb8 {
+                width: 320,
+                height: 240,
+                data: vec![0; 100],
+            })),
+        });
+        let (_, s) = exchange(&mut c, vec![open_msg(&id, &token), frame_msg(short)]).await;
+        assert_eq!(code(s), Some(Code::InvalidArgument));
+        let mut small = f0.clone();
+        small.image = Some(proto::Image {
+            data: Some(proto::image::Data::RawRgb8(proto::RawRgb8 {
+                width: 10,
+                height: 10,
+                data: vec![0; 300],
+            })),
+        });
+        let (_, s) = exchange(&mut c, vec![open_msg(&id, &token), frame_msg(small)]).await;
+        assert_eq!(code(s), Some(Code::InvalidArgument));
+        // Missing depth.
+        let mut no_depth = f0.clone();
+        no_depth.depth = None;
+        let (_, s) = exchange(&mut c, vec![open_msg(&id, &token), frame_msg(no_depth)]).await;
+        assert_eq!(code(s), Some(Code::InvalidArgument));
+        // Oversize message (the session allows 1 MiB).
+        let mut big = f0.clone();
+        big.image = Some(proto::Image {
+            data: Some(proto::image::Data::Encoded(vec![0; 1 << 20])),
+        });
+        let (_, s) = exchange(&mut c, vec![open_msg(&id, &token), frame_msg(big)]).await;
+        assert_eq!(code(s), Some(Code::ResourceExhausted));
+
+        // None of it touched the session: good frames go through from sequence 0.
+        let frames: Vec<_> = (0..3)
+            .map(|i| frame_msg(encode_frame(&ds, i).unwrap()))
+            .collect();
+        let mut msgs = vec![open_msg(&id, &token)];
+        msgs.extend(frames);
+        let (results, s) = exchange(&mut c, msgs).await;
+        assert!(s.is_none(), "{s:?}");
+        assert_eq!(results.len(), 3);
+        assert!(results[0].keyframe);
+        // A repeated sequence number is refused.
+        let (_, s) = exchange(
+            &mut c,
+            vec![
+                open_msg(&id, &token),
+                frame_msg(encode_frame(&ds, 1).unwrap()),
+            ],
+        )
+        .await;
+        assert_eq!(code(s), Some(Code::InvalidArgument));
+        let info = c
+            .get_session(proto::GetSessionRequest {
+                session_id: id.clone(),
+                session_token: token.clone(),
+            })
+            .await
+            .unwrap()
+            .into_inner();
+        assert_eq!(info.frames_processed, 3);
+        // Corrupt, short, small, depthless, oversize, repeated: six refused frames.
+        assert_eq!(info.frames_dropped, 6, "{info:?}");
+
+        // Session limit: 3 open sessions at most.
+        create(&mut c, "second").await;
+        create(&mut c, "third").await;
+        let err = c
+            .create_session(proto::CreateSessionRequest {
+                request_id: "fourth".into(),
+                ..Default::default()
+            })
+            .await
+            .unwrap_err();
+        assert_eq!(err.code(), Code::ResourceExhausted);
+
+        // Closing finishes the session; later frames are refused.
+        let closed = c
+            .close_session(proto::CloseSessionRequest {
+                session_id: id.clone(),
+                session_token: token.clone(),
+            })
+            .await
+            .unwrap()
+            .into_inner();
+        assert_eq!(closed.state, proto::SessionState::Closed as i32);
+        let (_, s) = exchange(&mut c, vec![open_msg(&id, &token)]).await;
+        assert_eq!(code(s), Some(Code::FailedPrecondition));
+        // A closed session frees its slot.
+        create(&mut c, "fourth").await;
+
+        // Draining: new sessions are refused with UNAVAILABLE.
+        server.manager.shutdown().await;
+        let err = c
+            .create_session(proto::CreateSessionRequest {
+                request_id: "late".into(),
+                ..Default::default()
+            })
+            .await
+            .unwrap_err();
+        assert_eq!(err.code(), Code::Unavailable);
+        server.stop().await;
+    });
+}
+
+#[test]
+fn a_vanished_client_leaves_the_session_usable() {
+    let Some(ctx) = common::gpu() else {
+        return;
+    };
+    let ds: Arc<dyn Dataset + Send + Sync> = Arc::new(sample(5));
+    runtime().block_on(async {
+        let server = Server::start(ctx, |_| {}).await;
+        let mut c = server.client().await;
+        let s = create(&mut c, "vanish").await;
+        let (id, token) = (s.session_id.clone(), s.session_token.clone());
+        {
+            // Send two frames, read the first result and drop everything mid-stream.
+            let (tx, rx) = mpsc::channel(4);
+            tx.send(open_msg(&id, &token)).await.unwrap();
+            tx.send(frame_msg(encode_frame(ds.as_ref(), 0).unwrap()))
+                .await
+                .unwrap();
+            tx.send(frame_msg(encode_frame(ds.as_ref(), 1).unwrap()))
+                .await
+                .unwrap();
+            let mut stream = c
+                .stream_frames(ReceiverStream::new(rx))
+                .await
+                .unwrap()
+                .into_inner();
+            let mut got = 0;
+            while got < 1 {
+                if let Some(proto::stream_frames_response::Message::Result(_)) =
+                    stream.message().await.unwrap().unwrap().message
+                {
+                    got += 1;
+                }
+            }
+            drop(stream);
+            drop(tx);
+        }
+        // The server goes on serving: a fresh session streams fine, the old one resumes.
+        let other = stream_dataset(&server.url(), ds.clone(), &StreamOptions::default(), |_| {})
+            .await
+            .unwrap();
+        assert_eq!(other.results.len(), 5);
+        let mut msgs = vec![open_msg(&id, &token)];
+        for i in 2..5 {
+            msgs.push(frame_msg(encode_frame(ds.as_ref(), i).unwrap()));
+        }
+        let (results, status) = exchange(&mut c, msgs).await;
+        assert!(status.is_none(), "{status:?}");
+        assert_eq!(
+            results.iter().map(|r| r.sequence).collect::<Vec<_>>(),
+            vec![2, 3, 4]
+        );
+        assert_eq!(
+            results.last().unwrap().index,
+            4,
+            "both earlier frames were kept"
+        );
+        let closed = c
+            .close_session(proto::CloseSessionRequest {
+                session_id: id.clone(),
+                session_token: token.clone(),
+            })
+            .await
+            .unwrap()
+            .into_inner();
+        assert_eq!(closed.frames_processed, 5);
+        let traj =
+            std::fs::read_to_string(server.data.path().join(&id).join("trajectory.tum")).unwrap();
+        assert_eq!(traj.lines().filter(|l| !l.starts_with('#')).count(), 5);
+        server.stop().await;
+    });
+}

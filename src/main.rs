@@ -53,6 +53,15 @@ enum Command {
     Serve(ServeArgs),
     /// Stream a dataset to a server as one session and print the per-frame results.
     Stream(StreamArgs),
+    /// Re-run a session from its MCAP log (also a log cut short by a crash); writes what
+    /// `geogs run` writes.
+    Replay {
+        log: PathBuf,
+        #[arg(long, default_value = "out/replay")]
+        out: PathBuf,
+        #[arg(long)]
+        json: bool,
+    },
     /// Fit a Gaussian map to one image from a fixed camera; writes render.png and map.ply.
     Fit(FitArgs),
     /// Convert a trajectory between TUM, KITTI, Open3D .log and JSON.
@@ -419,6 +428,28 @@ fn run(cli: Cli) -> Result<()> {
         Command::Fit(args) => fit(args)?,
         Command::Serve(args) => serve(args)?,
         Command::Stream(args) => stream(args)?,
+        Command::Replay { log, out, json } => {
+            let ctx = geogs::gpu::GpuContext::new(&Default::default())?;
+            let r = geogs::service::replay::replay(ctx, &log, &out)?;
+            if json {
+                let mut v = serde_json::to_value(&r.report)?;
+                v["frames_in_log"] = r.frames_in_log.into();
+                v["log_complete"] = r.log_complete.into();
+                println!("{v}");
+            } else {
+                println!(
+                    "replay {}: {} frames in the log ({}), {} keyframes, {} Gaussians, keyframe PSNR {:.2} dB, {:.1} s; wrote {}",
+                    log.display(),
+                    r.frames_in_log,
+                    if r.log_complete { "complete" } else { "cut short, recovered up to the last complete chunk" },
+                    r.report.keyframes,
+                    r.report.gaussians,
+                    r.report.psnr,
+                    r.report.wall_s,
+                    out.display()
+                );
+            }
+        }
         Command::Run {
             dataset,
             preset,

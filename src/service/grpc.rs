@@ -109,7 +109,7 @@ pub fn info_to_proto(s: &SessionSnapshot) -> proto::SessionInfo {
         gaussians: s.gaussians,
         created_at: s.created_at,
         last_activity_at: s.last_activity_at,
-        log_path: s.dir.join("session.mcap").display().to_string(),
+        log_path: s.dir.join(super::session::LOG_FILE).display().to_string(),
         error: s.error.clone().unwrap_or_default(),
         limits: Some(proto::SessionLimits {
             max_gaussians: s.max_gaussians,
@@ -150,6 +150,22 @@ fn result_to_proto(r: &FrameReport) -> proto::FrameResult {
 /// Decodes a wire frame (image and depth) into pipeline input at the client's resolution.
 /// Everything that can be checked without the session is checked here.
 pub fn decode_frame(f: proto::Frame, max_pixels: u64) -> Result<DecodedFrame, SessionError> {
+    let decoded = decode_parts(&f, max_pixels)?;
+    Ok(DecodedFrame {
+        sequence: f.sequence,
+        input: FrameInput {
+            timestamp: f.timestamp,
+            rgb: decoded.0,
+            depth: decoded.1,
+        },
+        intrinsics: f.intrinsics.as_ref().map(intrinsics_from_proto),
+        wire: f,
+    })
+}
+
+type Parts = (::image::RgbImage, Option<DepthImage>);
+
+fn decode_parts(f: &proto::Frame, max_pixels: u64) -> Result<Parts, SessionError> {
     let bad = |m: String| SessionError::InvalidArgument(m);
     let intrinsics = f.intrinsics.as_ref().map(intrinsics_from_proto);
     if let Some(k) = &intrinsics {
@@ -169,18 +185,18 @@ pub fn decode_frame(f: proto::Frame, max_pixels: u64) -> Result<DecodedFrame, Se
         }
         Ok(())
     };
-    let rgb = match f.image.and_then(|i| i.data) {
+    let rgb = match f.image.as_ref().and_then(|i| i.data.as_ref()) {
         None => return Err(bad("frame has no image".into())),
         Some(proto::image::Data::Encoded(bytes)) => {
             // Read the header first so an oversize image is refused before it is decoded.
-            let reader = ::image::ImageReader::new(std::io::Cursor::new(&bytes))
+            let reader = ::image::ImageReader::new(std::io::Cursor::new(bytes))
                 .with_guessed_format()
                 .map_err(|e| bad(format!("image: {e}")))?;
             let (w, h) = reader
                 .into_dimensions()
                 .map_err(|e| bad(format!("image is not a decodable JPEG/PNG: {e}")))?;
             check_size(w, h)?;
-            crate::image::decode_rgb(&bytes)
+            crate::image::decode_rgb(bytes)
                 .map_err(|e| bad(format!("image is not a decodable JPEG/PNG: {e}")))?
         }
         Some(proto::image::Data::RawRgb8(raw)) => {
@@ -194,11 +210,11 @@ pub fn decode_frame(f: proto::Frame, max_pixels: u64) -> Result<DecodedFrame, Se
                     raw.data.len()
                 )));
             }
-            ::image::RgbImage::from_raw(raw.width, raw.height, raw.data)
+            ::image::RgbImage::from_raw(raw.width, raw.height, raw.data.clone())
                 .expect("length checked above")
         }
     };
-    let depth = match f.depth.and_then(|d| d.data) {
+    let depth = match f.depth.as_ref().and_then(|d| d.data.as_ref()) {
         None => None,
         Some(proto::depth::Data::Png16(p)) => {
             if !(p.scale > 0.0 && p.scale.is_finite()) {
@@ -244,15 +260,7 @@ pub fn decode_frame(f: proto::Frame, max_pixels: u64) -> Result<DecodedFrame, Se
             Some(DepthImage::new(raw.width, raw.height, data))
         }
     };
-    Ok(DecodedFrame {
-        sequence: f.sequence,
-        input: FrameInput {
-            timestamp: f.timestamp,
-            rgb,
-            depth,
-        },
-        intrinsics,
-    })
+    Ok((rgb, depth))
 }
 
 fn token_from<T>(req: &Request<T>, in_message: &str) -> String {

@@ -4,6 +4,8 @@
 
 pub mod client;
 pub mod grpc;
+pub mod recorder;
+pub mod replay;
 pub mod session;
 
 use std::future::Future;
@@ -18,6 +20,11 @@ pub use session::{ServiceConfig, SessionManager};
 /// Generated from `proto/geogs/v1/geogs.proto` by build.rs.
 pub mod proto {
     tonic::include_proto!("geogs.v1");
+
+    /// Foxglove's message schemas, for the MCAP session logs.
+    pub mod foxglove {
+        tonic::include_proto!("foxglove");
+    }
 
     /// The encoded file descriptor set of `geogs.proto` (for reflection and MCAP schemas).
     pub const FILE_DESCRIPTOR_SET: &[u8] =

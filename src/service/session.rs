@@ -17,6 +17,12 @@ use crate::gpu::GpuContext;
 use crate::slam::pipeline::{FrameInput, FrameOutput, Pipeline, PipelineConfig};
 use crate::slam::run::{prepare_frame, write_outputs, Preset};
 
+use super::proto::foxglove::log::Level;
+use super::recorder::Recorder;
+
+/// The session log's name inside the session's directory.
+pub const LOG_FILE: &str = "session.mcap";
+
 /// Server-wide limits and defaults (`geogs serve` flags).
 #[derive(Clone, Debug)]
 pub struct ServiceConfig {
@@ -98,6 +104,8 @@ pub struct DecodedFrame {
     pub sequence: u64,
     pub input: FrameInput,
     pub intrinsics: Option<PinholeIntrinsics>,
+    /// The message as received, for the session log.
+    pub wire: super::proto::Frame,
 }
 
 /// What the worker answers per frame.
@@ -137,7 +145,7 @@ pub struct SessionSnapshot {
 pub type ReplySender = mpsc::Sender<Result<FrameReport, SessionError>>;
 
 enum Job {
-    Frame(DecodedFrame, ReplySender),
+    Frame(Box<DecodedFrame>, ReplySender),
     Close(oneshot::Sender<Result<(), SessionError>>),
 }
 
@@ -348,7 +356,7 @@ impl Session {
         let queue = self.queue.lock().unwrap().clone();
         let queue = queue.ok_or_else(|| SessionError::Closed(self.id.clone()))?;
         queue
-            .send(Job::Frame(frame, reply))
+            .send(Job::Frame(Box::new(frame), reply))
             .await
             .map_err(|_| SessionError::Closed(self.id.clone()))
     }
@@ -396,15 +404,44 @@ struct Worker {
     session: Arc<Session>,
     config_override: Option<PipelineConfig>,
     pipeline: Option<Pipeline>,
+    recorder: Option<Recorder>,
 }
 
 impl Worker {
     fn run(mut self, mut rx: mpsc::Receiver<Job>) {
+        let record = serde_json::json!({
+            "session_id": self.session.id,
+            "request_id": self.session.request_id,
+            "name": self.session.name,
+            "preset": self.session.preset,
+            "intrinsics": self.session.intrinsics(),
+            "pipeline_config": self.config_override,
+            "created_at": self.session.created_at,
+        });
+        match Recorder::create(&self.session.dir.join(LOG_FILE), &record) {
+            Ok(r) => self.recorder = Some(r),
+            // Without a log the session would lose data on a crash: refuse to run it.
+            Err(e) => {
+                let e = self.fail(e);
+                while let Some(job) = rx.blocking_recv() {
+                    match job {
+                        Job::Frame(_, reply) => {
+                            let _ = reply.blocking_send(Err(e.clone()));
+                        }
+                        Job::Close(reply) => {
+                            let _ = reply.send(Err(e.clone()));
+                            return;
+                        }
+                    }
+                }
+                return;
+            }
+        }
         while let Some(job) = rx.blocking_recv() {
             match job {
                 Job::Frame(frame, reply) => {
                     let queued = rx.len() as u32;
-                    let result = self.process(frame, queued);
+                    let result = self.process(*frame, queued);
                     // A client that went away just does not get its answer.
                     let _ = reply.blocking_send(result);
                 }
@@ -442,10 +479,20 @@ impl Worker {
             Pipeline::new(self.ctx.clone(), work, cfg)
         });
         let work = *pipeline.intrinsics();
+        if let Some(rec) = self.recorder.as_mut() {
+            let raw = prost::Message::encode_to_vec(&frame.wire);
+            if let Err(e) = rec.frame_received(&raw, &frame.wire, frame.input.depth.as_ref(), &k) {
+                return Err(self.fail(e));
+            }
+        }
         let f = frame.input;
         let input = prepare_frame(f.timestamp, f.rgb, f.depth, work.width, work.height);
         match pipeline.process(input) {
             Ok(output) => {
+                if let Err(e) = self.record_result(&output) {
+                    return Err(self.fail(e));
+                }
+                let pipeline = self.pipeline.as_ref().expect("created above");
                 let mut s = self.session.status.lock().unwrap();
                 s.frames_processed += 1;
                 s.keyframes += output.keyframe as u64;
@@ -469,7 +516,57 @@ impl Worker {
         }
     }
 
+    /// Logs a processed frame: its pose; for a keyframe, the keyframes and the map.
+    fn record_result(&mut self, out: &FrameOutput) -> Result<(), Box<dyn std::error::Error>> {
+        let (Some(rec), Some(p)) = (self.recorder.as_mut(), self.pipeline.as_ref()) else {
+            return Ok(());
+        };
+        rec.frame_pose(out.timestamp, &out.t_cw)?;
+        if out.keyframe {
+            let kfs: Vec<Se3> = p.keyframe_poses().iter().map(|k| k.2).collect();
+            rec.keyframe(out.timestamp, &kfs, &p.map().read()?)?;
+            rec.log(
+                Level::Info,
+                &format!(
+                    "keyframe {} at frame {} ({} Gaussians)",
+                    kfs.len() - 1,
+                    out.index,
+                    p.map().len()
+                ),
+            )?;
+        }
+        if out.tracking == crate::slam::pipeline::TrackingSource::Lost {
+            rec.log(
+                Level::Warning,
+                &format!("frame {}: tracking lost, pose predicted", out.index),
+            )?;
+        }
+        // On disk before the frame is acknowledged, pose included.
+        rec.flush()?;
+        Ok(())
+    }
+
     fn finish(&mut self) -> Result<(), SessionError> {
+        let result = self.finish_pipeline();
+        if let Some(mut rec) = self.recorder.take() {
+            let msg = match &result {
+                Ok(()) => "session closed".to_string(),
+                Err(e) => format!("session ended with an error: {e}"),
+            };
+            let level = if result.is_ok() {
+                Level::Info
+            } else {
+                Level::Error
+            };
+            let logged = rec.log(level, &msg).and_then(|_| rec.finish());
+            if let Err(e) = logged {
+                return Err(self.fail(e));
+            }
+        }
+        result
+    }
+
+    fn finish_pipeline(&mut self) -> Result<(), SessionError> {
         if let Some(p) = self.pipeline.as_mut() {
             let failed = self.session.status.lock().unwrap().state == SessionState::Failed;
             if !failed {
@@ -601,6 +698,7 @@ impl SessionManager {
             session: session.clone(),
             config_override: self.cfg.pipeline_override.clone(),
             pipeline: None,
+            recorder: None,
         };
         std::thread::Builder::new()
             .name(format!("session-{}", &id[..8]))

@@ -19,7 +19,9 @@ use crate::trajectory::{Trajectory, TrajectoryFormat};
 
 use super::pipeline::{FrameInput, Pipeline, PipelineConfig, StageTimes};
 
-#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum, serde::Serialize)]
+#[derive(
+    Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum, serde::Serialize, serde::Deserialize,
+)]
 #[serde(rename_all = "lowercase")]
 pub enum Preset {
     /// CPU-only machines: at most 160 px wide, 50 steps per keyframe, 500 final-adjustment
@@ -120,12 +122,38 @@ pub fn run_dataset(
         "the depth-sensor pipeline needs intrinsics (a camera file, or a TUM sequence name)",
     )?;
     let (cfg, k) = preset.configure(&k0);
+    let frames = (0..ds.len()).map(|i| {
+        let f = ds.frame(i)?;
+        Ok(FrameInput {
+            timestamp: f.timestamp,
+            rgb: f.rgb,
+            depth: f.depth,
+        })
+    });
+    let reference: Vec<_> = (0..ds.len())
+        .filter_map(|i| ds.reference_pose_cw(i).map(|p| (i, p)))
+        .collect();
+    run_frames(ctx, cfg, k, frames, &reference, preset, out)
+}
+
+/// Runs a pipeline with configuration `cfg` on camera `k` (frames are brought to its size by
+/// [`prepare_frame`]) over `frames`, then finishes it and writes every output into `out`;
+/// `reference` (frame index, `T_cw`) gives the ATE when it has at least 3 poses.
+pub fn run_frames(
+    ctx: Arc<GpuContext>,
+    cfg: PipelineConfig,
+    k: PinholeIntrinsics,
+    frames: impl Iterator<Item = Result<FrameInput>>,
+    reference: &[(usize, crate::geometry::Se3)],
+    preset: Preset,
+    out: &Path,
+) -> Result<RunReport> {
     let (w, h) = (k.width, k.height);
     let start = Instant::now();
     let mut pipeline = Pipeline::new(ctx, k, cfg);
     let mut images = Vec::new();
-    for i in 0..ds.len() {
-        let f = ds.frame(i)?;
+    for (i, f) in frames.enumerate() {
+        let f = f?;
         let input = prepare_frame(f.timestamp, f.rgb, f.depth, w, h);
         let rgb = input.rgb.clone();
         let r = pipeline
@@ -135,6 +163,7 @@ pub fn run_dataset(
             images.push((i, rgb));
         }
     }
+    anyhow::ensure!(!pipeline.frames().is_empty(), "no frames to run on");
     pipeline.finish().context("final adjustment")?;
     let wall_s = start.elapsed().as_secs_f64();
 
@@ -154,9 +183,10 @@ pub fn run_dataset(
     }
     let n = renders.len().max(1) as f64;
 
-    // ATE against the reference poses, re-based so that both start at the first frame.
-    let reference: Vec<_> = (0..ds.len())
-        .filter_map(|i| ds.reference_pose_cw(i).map(|p| (i, p)))
+    // ATE against the reference poses (SE(3) alignment).
+    let reference: Vec<_> = reference
+        .iter()
+        .filter(|(i, _)| *i < frames.len())
         .collect();
     let ate_rmse = if reference.len() >= 3 {
         let r = Trajectory::from_poses_cw(

@@ -1,0 +1,57 @@
+//! `geogs replay`: re-runs a session from its MCAP log (the `/geogs/frames` channel, exactly
+//! as the server received them) with the session's preset and pipeline configuration, and
+//! writes what `geogs run` writes. Works on logs cut short by a crash.
+
+use std::path::Path;
+use std::sync::Arc;
+
+use anyhow::{Context, Result};
+
+use crate::gpu::GpuContext;
+use crate::slam::pipeline::PipelineConfig;
+use crate::slam::run::{run_frames, Preset, RunReport};
+
+use super::grpc::decode_frame;
+use super::recorder::read_frames;
+
+/// What a replay found in the log, besides the run's report.
+pub struct Replay {
+    pub frames_in_log: usize,
+    /// False when the log had no summary (the server was killed).
+    pub log_complete: bool,
+    pub report: RunReport,
+}
+
+pub fn replay(ctx: Arc<GpuContext>, log: &Path, out: &Path) -> Result<Replay> {
+    let l = read_frames(log)?;
+    let preset: Preset = serde_json::from_value(l.session["preset"].clone())
+        .context("the log's /geogs/session record has no valid preset")?;
+    let config: Option<PipelineConfig> =
+        serde_json::from_value(l.session["pipeline_config"].clone())
+            .context("the log's pipeline configuration does not parse")?;
+    let from_session: Option<crate::geometry::PinholeIntrinsics> =
+        serde_json::from_value(l.session["intrinsics"].clone()).unwrap_or(None);
+    let first = l.frames.first().context("the log holds no frames")?;
+    let k0 = first
+        .intrinsics
+        .as_ref()
+        .map(|k| crate::geometry::PinholeIntrinsics::new(k.fx, k.fy, k.cx, k.cy, k.width, k.height))
+        .or(from_session)
+        .context("neither the session nor its first frame has intrinsics")?;
+    let (mut cfg, k) = preset.configure(&k0);
+    if let Some(c) = config {
+        cfg = c;
+    }
+    let n = l.frames.len();
+    let frames = l.frames.into_iter().map(|f| {
+        let seq = f.sequence;
+        let d = decode_frame(f, u64::MAX).with_context(|| format!("frame {seq} in the log"))?;
+        anyhow::Ok(d.input)
+    });
+    let report = run_frames(ctx, cfg, k, frames, &[], preset, out)?;
+    Ok(Replay {
+        frames_in_log: n,
+        log_complete: l.complete,
+        report,
+    })
+}

@@ -1,0 +1,259 @@
+//! Session logs through a real `geogs serve` process: a closed session's MCAP is complete and
+//! readable by the Python MCAP library with Foxglove schemas; a server killed with SIGKILL
+//! mid-stream leaves a log that still opens, whose images decode, and from which
+//! `geogs replay` recovers every acknowledged frame.
+
+mod common;
+
+use std::io::{BufRead, BufReader};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::sync::Arc;
+
+use geogs::dataset::{open_sequence, Dataset, OpenOptions};
+use geogs::service::client::encode_frame;
+use geogs::service::proto::{self, reconstruction_client::ReconstructionClient};
+use geogs::slam::pipeline::PipelineConfig;
+use tokio::sync::mpsc;
+use tokio_stream::wrappers::ReceiverStream;
+
+struct Serve {
+    child: Child,
+    url: String,
+}
+
+/// Starts `geogs serve` on a free port with a small pipeline; `None` without a GPU.
+fn serve(data: &Path) -> Option<Serve> {
+    let mut cfg = PipelineConfig::default();
+    cfg.optim.iterations_per_keyframe = 4;
+    cfg.final_iterations = 2;
+    cfg.keyframe_threshold_px = 20.0;
+    let cfg_path = data.join("pipeline.json");
+    std::fs::write(&cfg_path, serde_json::to_string(&cfg).unwrap()).unwrap();
+    let mut child = Command::new(env!("CARGO_BIN_EXE_geogs"))
+        .args(["serve", "--grpc", "127.0.0.1:0", "--data-dir"])
+        .arg(data.join("sessions"))
+        .arg("--pipeline-config")
+        .arg(&cfg_path)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("cannot start geogs serve");
+    let mut line = String::new();
+    BufReader::new(child.stdout.take().unwrap())
+        .read_line(&mut line)
+        .unwrap();
+    let Some(addr) = line.trim().strip_prefix("geogs serve: gRPC on ") else {
+        let out = child.wait_with_output().unwrap();
+        let err = String::from_utf8_lossy(&out.stderr);
+        if err.contains("no GPU adapter")
+            && std::env::var("GEOGS_REQUIRE_GPU").as_deref() != Ok("1")
+        {
+            eprintln!("skipping: {err}");
+            return None;
+        }
+        panic!("geogs serve did not start: {line} {err}");
+    };
+    Some(Serve {
+        url: format!("http://{addr}"),
+        child,
+    })
+}
+
+fn python_summary(py: &Path, log: &Path) -> serde_json::Value {
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/crosscheck/read_mcap.py");
+    let out = Command::new(py).arg(script).arg(log).output().unwrap();
+    assert!(
+        out.status.success(),
+        "read_mcap.py: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    serde_json::from_slice(&out.stdout).unwrap()
+}
+
+fn open_msg(id: &str, token: &str) -> proto::StreamFramesRequest {
+    proto::StreamFramesRequest {
+        message: Some(proto::stream_frames_request::Message::Open(
+            proto::OpenStream {
+                session_id: id.into(),
+                session_token: token.into(),
+            },
+        )),
+    }
+}
+
+fn frame_msg(ds: &dyn Dataset, i: usize) -> proto::StreamFramesRequest {
+    proto::StreamFramesRequest {
+        message: Some(proto::stream_frames_request::Message::Frame(
+            encode_frame(ds, i).unwrap(),
+        )),
+    }
+}
+
+#[test]
+fn logs_survive_close_and_sigkill_and_replay() {
+    let Some(py) = common::python_with("mcap_protobuf") else {
+        return;
+    };
+    let tmp = tempfile::tempdir().unwrap();
+    let Some(mut server) = serve(tmp.path()) else {
+        return;
+    };
+    let dir = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/icl_livingroom1_60");
+    let ds: Arc<dyn Dataset + Send + Sync> = Arc::new(
+        open_sequence(
+            &dir,
+            &OpenOptions {
+                limit: Some(8),
+                ..Default::default()
+            },
+        )
+        .unwrap(),
+    );
+    let rt = tokio::runtime::Runtime::new().unwrap();
+    let sessions = tmp.path().join("sessions");
+
+    // 1. A session streamed and closed normally: a complete log.
+    let opts = geogs::service::client::StreamOptions {
+        stop_after: Some(4),
+        ..Default::default()
+    };
+    let closed = rt
+        .block_on(geogs::service::client::stream_dataset(
+            &server.url,
+            ds.clone(),
+            &opts,
+            |_| {},
+        ))
+        .unwrap();
+    let log = sessions.join(&closed.session_id).join("session.mcap");
+    let s = python_summary(&py, &log);
+    eprintln!("closed session log: {s}");
+    assert_eq!(s["summary"], true, "{s}");
+    for (topic, schema) in [
+        ("/camera/image", "foxglove.CompressedImage"),
+        ("/camera/depth", "foxglove.RawImage"),
+        ("/camera/calibration", "foxglove.CameraCalibration"),
+        ("/tf", "foxglove.FrameTransform"),
+        ("/camera/pose", "foxglove.PoseInFrame"),
+        ("/keyframes", "foxglove.PosesInFrame"),
+        ("/map/points", "foxglove.PointCloud"),
+        ("/log", "foxglove.Log"),
+        ("/geogs/frames", "geogs.v1.Frame"),
+    ] {
+        assert_eq!(s["schemas"][topic], schema, "{topic}: {s}");
+    }
+    assert_eq!(s["topics"]["/camera/image"], 4);
+    assert_eq!(s["topics"]["/camera/pose"], 4);
+    assert_eq!(s["images"][0]["format"], "png");
+    assert_eq!(s["images"][0]["size"], serde_json::json!([320, 240]));
+    // Replay of a complete log reproduces the session's frames.
+    let out = tmp.path().join("replay_closed");
+    let v = common::run_json(common::geogs_cmd(&[
+        "replay".as_ref(),
+        log.as_os_str(),
+        "--out".as_ref(),
+        out.as_os_str(),
+        "--json".as_ref(),
+    ]))
+    .unwrap();
+    assert_eq!(
+        (v["frames"].as_u64(), v["log_complete"].as_bool()),
+        (Some(4), Some(true))
+    );
+    let replayed = std::fs::read_to_string(out.join("trajectory.tum")).unwrap();
+    let served =
+        std::fs::read_to_string(sessions.join(&closed.session_id).join("trajectory.tum")).unwrap();
+    assert_eq!(
+        replayed, served,
+        "replay reproduces the session's trajectory"
+    );
+
+    // 2. A server killed mid-stream.
+    let (id, acked) = rt.block_on(async {
+        let mut c = ReconstructionClient::connect(server.url.clone())
+            .await
+            .unwrap();
+        let created = c
+            .create_session(proto::CreateSessionRequest {
+                request_id: "killed".into(),
+                ..Default::default()
+            })
+            .await
+            .unwrap()
+            .into_inner();
+        let (tx, rx) = mpsc::channel(16);
+        tx.send(open_msg(&created.session_id, &created.session_token))
+            .await
+            .unwrap();
+        for i in 0..8 {
+            tx.send(frame_msg(ds.as_ref(), i)).await.unwrap();
+        }
+        let mut stream = c
+            .stream_frames(ReceiverStream::new(rx))
+            .await
+            .unwrap()
+            .into_inner();
+        let mut acked = 0;
+        while acked < 3 {
+            if let Some(proto::stream_frames_response::Message::Result(_)) =
+                stream.message().await.unwrap().unwrap().message
+            {
+                acked += 1;
+            }
+        }
+        // SIGKILL while later frames are still being processed.
+        server.child.kill().unwrap();
+        server.child.wait().unwrap();
+        // Whatever else was acknowledged before the kill counts too.
+        while let Ok(Some(m)) = stream.message().await {
+            if let Some(proto::stream_frames_response::Message::Result(_)) = m.message {
+                acked += 1;
+            }
+        }
+        drop(tx);
+        (created.session_id, acked)
+    });
+    let log = sessions.join(&id).join("session.mcap");
+    let s = python_summary(&py, &log);
+    eprintln!("killed session log ({acked} frames acknowledged): {s}");
+    assert_eq!(
+        s["summary"], false,
+        "a killed writer leaves no summary: {s}"
+    );
+    let images = s["images"].as_array().unwrap();
+    assert!(
+        images.len() >= acked,
+        "{} images for {acked} acknowledged frames",
+        images.len()
+    );
+    assert!(images
+        .iter()
+        .all(|i| i["size"] == serde_json::json!([320, 240])));
+    let poses = s["topics"]["/camera/pose"].as_u64().unwrap() as usize;
+    assert!(
+        poses >= acked,
+        "{poses} poses for {acked} acknowledged frames"
+    );
+    let out = tmp.path().join("replay_killed");
+    let v = common::run_json(common::geogs_cmd(&[
+        "replay".as_ref(),
+        log.as_os_str(),
+        "--out".as_ref(),
+        out.as_os_str(),
+        "--json".as_ref(),
+    ]))
+    .unwrap();
+    assert_eq!(v["log_complete"], false);
+    let n = v["frames"].as_u64().unwrap() as usize;
+    assert!(
+        n >= acked,
+        "replay recovered {n} frames, {acked} were acknowledged"
+    );
+    let lines = std::fs::read_to_string(out.join("trajectory.tum"))
+        .unwrap()
+        .lines()
+        .filter(|l| !l.starts_with('#'))
+        .count();
+    assert_eq!(lines, n);
+}

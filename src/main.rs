@@ -656,7 +656,7 @@ fn stream(args: StreamArgs) -> anyhow::Result<()> {
             );
         },
     ))?;
-    let fps = summary.results.len() as f64 / summary.wall_s.max(1e-9);
+    let fps = summary.results.len() as f64 / summary.streaming_s.max(1e-9);
     if json {
         println!(
             "{}",
@@ -664,6 +664,7 @@ fn stream(args: StreamArgs) -> anyhow::Result<()> {
                 "session_id": summary.session_id,
                 "frames": summary.results.len(),
                 "keyframes": summary.results.iter().filter(|r| r.keyframe).count(),
+                "streaming_s": summary.streaming_s,
                 "wall_s": summary.wall_s,
                 "fps": fps,
                 "gaussians": summary.session.gaussians,

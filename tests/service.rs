@@ -10,7 +10,9 @@ use std::sync::Arc;
 
 use geogs::dataset::{open_sequence, Dataset, OpenOptions, SequenceDataset};
 use geogs::gpu::GpuContext;
-use geogs::service::client::{encode_frame, stream_dataset, StreamOptions};
+use geogs::service::client::{
+    encode_frame, frame_message, open_message, stream_dataset, StreamOptions,
+};
 use geogs::service::proto::{self, reconstruction_client::ReconstructionClient};
 use geogs::service::{ServiceConfig, SessionManager};
 use geogs::slam::pipeline::{Pipeline, PipelineConfig};
@@ -198,23 +200,6 @@ async fn create(
     .into_inner()
 }
 
-fn open_msg(id: &str, token: &str) -> proto::StreamFramesRequest {
-    proto::StreamFramesRequest {
-        message: Some(proto::stream_frames_request::Message::Open(
-            proto::OpenStream {
-                session_id: id.into(),
-                session_token: token.into(),
-            },
-        )),
-    }
-}
-
-fn frame_msg(f: proto::Frame) -> proto::StreamFramesRequest {
-    proto::StreamFramesRequest {
-        message: Some(proto::stream_frames_request::Message::Frame(f)),
-    }
-}
-
 /// Sends `msgs` on a new stream and returns the results before the stream ended, and the
 /// status it ended with (`None` = cleanly).
 async fn exchange(
@@ -257,6 +242,40 @@ fn bad_input_gets_its_status_and_other_sessions_go_on() {
         })
         .await;
         let mut c = server.client().await;
+        // Health reports the service as serving.
+        let mut health = tonic_health::pb::health_client::HealthClient::new(
+            tonic::transport::Channel::from_shared(server.url())
+                .unwrap()
+                .connect()
+                .await
+                .unwrap(),
+        );
+        let h = health
+            .check(tonic_health::pb::HealthCheckRequest {
+                service: "geogs.v1.Reconstruction".into(),
+            })
+            .await
+            .unwrap()
+            .into_inner();
+        assert_eq!(
+            h.status,
+            tonic_health::pb::health_check_response::ServingStatus::Serving as i32
+        );
+        // The session id comes back as metadata too, for proxies.
+        let resp = c
+            .create_session(proto::CreateSessionRequest {
+                request_id: "good".into(),
+                ..Default::default()
+            })
+            .await
+            .unwrap();
+        let header = resp
+            .metadata()
+            .get("x-session-id")
+            .unwrap()
+            .to_str()
+            .unwrap();
+        assert_eq!(header, resp.get_ref().session_id);
         let good = create(&mut c, "good").await;
         // Idempotent: the same request id gives the same session and token.
         let again = create(&mut c, "good").await;
@@ -269,11 +288,11 @@ fn bad_input_gets_its_status_and_other_sessions_go_on() {
 
         let code = |r: Option<tonic::Status>| r.map(|s| s.code());
         // Unknown session, missing and wrong tokens.
-        let (_, s) = exchange(&mut c, vec![open_msg("nope", &token)]).await;
+        let (_, s) = exchange(&mut c, vec![open_message("nope", &token)]).await;
         assert_eq!(code(s), Some(Code::NotFound));
-        let (_, s) = exchange(&mut c, vec![open_msg(&id, "")]).await;
+        let (_, s) = exchange(&mut c, vec![open_message(&id, "")]).await;
         assert_eq!(code(s), Some(Code::Unauthenticated));
-        let (_, s) = exchange(&mut c, vec![open_msg(&id, "0123")]).await;
+        let (_, s) = exchange(&mut c, vec![open_message(&id, "0123")]).await;
         assert_eq!(code(s), Some(Code::PermissionDenied));
         let err = c
             .get_session(proto::GetSessionRequest {
@@ -284,14 +303,18 @@ fn bad_input_gets_its_status_and_other_sessions_go_on() {
             .unwrap_err();
         assert_eq!(err.code(), Code::PermissionDenied);
         // First message not an `open`.
-        let (_, s) = exchange(&mut c, vec![frame_msg(f0.clone())]).await;
+        let (_, s) = exchange(&mut c, vec![frame_message(f0.clone())]).await;
         assert_eq!(code(s), Some(Code::InvalidArgument));
         // Undecodable image.
         let mut corrupt = f0.clone();
         corrupt.image = Some(proto::Image {
             data: Some(proto::image::Data::Encoded(b"\x89PNG garbage".to_vec())),
         });
-        let (_, s) = exchange(&mut c, vec![open_msg(&id, &token), frame_msg(corrupt)]).await;
+        let (_, s) = exchange(
+            &mut c,
+            vec![open_message(&id, &token), frame_message(corrupt)],
+        )
+        .await;
         let s = s.expect("a status");
         assert_eq!(s.code(), Code::InvalidArgument, "{s:?}");
         // Raw image of the wrong length, then of the wrong size for the camera.
@@ -303,7 +326,11 @@ fn bad_input_gets_its_status_and_other_sessions_go_on() {
                 data: vec![0; 100],
             })),
         });
-        let (_, s) = exchange(&mut c, vec![open_msg(&id, &token), frame_msg(short)]).await;
+        let (_, s) = exchange(
+            &mut c,
+            vec![open_message(&id, &token), frame_message(short)],
+        )
+        .await;
         assert_eq!(code(s), Some(Code::InvalidArgument));
         let mut small = f0.clone();
         small.image = Some(proto::Image {
@@ -313,26 +340,34 @@ fn bad_input_gets_its_status_and_other_sessions_go_on() {
                 data: vec![0; 300],
             })),
         });
-        let (_, s) = exchange(&mut c, vec![open_msg(&id, &token), frame_msg(small)]).await;
+        let (_, s) = exchange(
+            &mut c,
+            vec![open_message(&id, &token), frame_message(small)],
+        )
+        .await;
         assert_eq!(code(s), Some(Code::InvalidArgument));
         // Missing depth.
         let mut no_depth = f0.clone();
         no_depth.depth = None;
-        let (_, s) = exchange(&mut c, vec![open_msg(&id, &token), frame_msg(no_depth)]).await;
+        let (_, s) = exchange(
+            &mut c,
+            vec![open_message(&id, &token), frame_message(no_depth)],
+        )
+        .await;
         assert_eq!(code(s), Some(Code::InvalidArgument));
         // Oversize message (the session allows 1 MiB).
         let mut big = f0.clone();
         big.image = Some(proto::Image {
             data: Some(proto::image::Data::Encoded(vec![0; 1 << 20])),
         });
-        let (_, s) = exchange(&mut c, vec![open_msg(&id, &token), frame_msg(big)]).await;
+        let (_, s) = exchange(&mut c, vec![open_message(&id, &token), frame_message(big)]).await;
         assert_eq!(code(s), Some(Code::ResourceExhausted));
 
         // None of it touched the session: good frames go through from sequence 0.
         let frames: Vec<_> = (0..3)
-            .map(|i| frame_msg(encode_frame(&ds, i).unwrap()))
+            .map(|i| frame_message(encode_frame(&ds, i).unwrap()))
             .collect();
-        let mut msgs = vec![open_msg(&id, &token)];
+        let mut msgs = vec![open_message(&id, &token)];
         msgs.extend(frames);
         let (results, s) = exchange(&mut c, msgs).await;
         assert!(s.is_none(), "{s:?}");
@@ -342,8 +377,8 @@ fn bad_input_gets_its_status_and_other_sessions_go_on() {
         let (_, s) = exchange(
             &mut c,
             vec![
-                open_msg(&id, &token),
-                frame_msg(encode_frame(&ds, 1).unwrap()),
+                open_message(&id, &token),
+                frame_message(encode_frame(&ds, 1).unwrap()),
             ],
         )
         .await;
@@ -359,6 +394,53 @@ fn bad_input_gets_its_status_and_other_sessions_go_on() {
         assert_eq!(info.frames_processed, 3);
         // Corrupt, short, small, depthless, oversize, repeated: six refused frames.
         assert_eq!(info.frames_dropped, 6, "{info:?}");
+
+        // A session's Gaussian limit: the first frame's map already exceeds it, so the next
+        // frame is refused.
+        let small = c
+            .create_session(proto::CreateSessionRequest {
+                request_id: "small".into(),
+                limits: Some(proto::SessionLimits {
+                    max_gaussians: 10,
+                    idle_timeout_s: 1,
+                    ..Default::default()
+                }),
+                ..Default::default()
+            })
+            .await
+            .unwrap()
+            .into_inner();
+        let (sid, stoken) = (small.session_id.clone(), small.session_token.clone());
+        let (r, s) = exchange(
+            &mut c,
+            vec![open_message(&sid, &stoken), frame_message(f0.clone())],
+        )
+        .await;
+        assert!(
+            s.is_none() && r.len() == 1 && r[0].gaussians > 10,
+            "{r:?} {s:?}"
+        );
+        let (_, s) = exchange(
+            &mut c,
+            vec![
+                open_message(&sid, &stoken),
+                frame_message(encode_frame(&ds, 1).unwrap()),
+            ],
+        )
+        .await;
+        assert_eq!(code(s), Some(Code::ResourceExhausted));
+        // Its 1 s idle timeout closes it (the server checks every few seconds; here directly).
+        std::thread::sleep(std::time::Duration::from_millis(1100));
+        assert!(server.manager.close_idle().await >= 1);
+        let info = c
+            .get_session(proto::GetSessionRequest {
+                session_id: sid.clone(),
+                session_token: stoken.clone(),
+            })
+            .await
+            .unwrap()
+            .into_inner();
+        assert_eq!(info.state, proto::SessionState::Closed as i32);
 
         // Session limit: 3 open sessions at most.
         create(&mut c, "second").await;
@@ -382,7 +464,7 @@ fn bad_input_gets_its_status_and_other_sessions_go_on() {
             .unwrap()
             .into_inner();
         assert_eq!(closed.state, proto::SessionState::Closed as i32);
-        let (_, s) = exchange(&mut c, vec![open_msg(&id, &token)]).await;
+        let (_, s) = exchange(&mut c, vec![open_message(&id, &token)]).await;
         assert_eq!(code(s), Some(Code::FailedPrecondition));
         // A closed session frees its slot.
         create(&mut c, "fourth").await;
@@ -415,11 +497,11 @@ fn a_vanished_client_leaves_the_session_usable() {
         {
             // Send two frames, read the first result and drop everything mid-stream.
             let (tx, rx) = mpsc::channel(4);
-            tx.send(open_msg(&id, &token)).await.unwrap();
-            tx.send(frame_msg(encode_frame(ds.as_ref(), 0).unwrap()))
+            tx.send(open_message(&id, &token)).await.unwrap();
+            tx.send(frame_message(encode_frame(ds.as_ref(), 0).unwrap()))
                 .await
                 .unwrap();
-            tx.send(frame_msg(encode_frame(ds.as_ref(), 1).unwrap()))
+            tx.send(frame_message(encode_frame(ds.as_ref(), 1).unwrap()))
                 .await
                 .unwrap();
             let mut stream = c
@@ -443,9 +525,9 @@ fn a_vanished_client_leaves_the_session_usable() {
             .await
             .unwrap();
         assert_eq!(other.results.len(), 5);
-        let mut msgs = vec![open_msg(&id, &token)];
+        let mut msgs = vec![open_message(&id, &token)];
         for i in 2..5 {
-            msgs.push(frame_msg(encode_frame(ds.as_ref(), i).unwrap()));
+            msgs.push(frame_message(encode_frame(ds.as_ref(), i).unwrap()));
         }
         let (results, status) = exchange(&mut c, msgs).await;
         assert!(status.is_none(), "{status:?}");

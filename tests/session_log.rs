@@ -11,7 +11,7 @@ use std::process::{Child, Command, Stdio};
 use std::sync::Arc;
 
 use geogs::dataset::{open_sequence, Dataset, OpenOptions};
-use geogs::service::client::encode_frame;
+use geogs::service::client::{encode_frame, frame_message, open_message};
 use geogs::service::proto::{self, reconstruction_client::ReconstructionClient};
 use geogs::slam::pipeline::PipelineConfig;
 use tokio::sync::mpsc;
@@ -60,6 +60,18 @@ fn serve(data: &Path) -> Option<Serve> {
     })
 }
 
+/// `geogs replay LOG --out OUT --json`.
+fn replay(log: &Path, out: &Path) -> serde_json::Value {
+    let args = [
+        "replay".as_ref(),
+        log.as_os_str(),
+        "--out".as_ref(),
+        out.as_os_str(),
+        "--json".as_ref(),
+    ];
+    common::run_json(common::geogs_cmd(&args)).expect("the server ran, so a GPU exists")
+}
+
 fn python_summary(py: &Path, log: &Path) -> serde_json::Value {
     let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/crosscheck/read_mcap.py");
     let out = Command::new(py).arg(script).arg(log).output().unwrap();
@@ -69,25 +81,6 @@ fn python_summary(py: &Path, log: &Path) -> serde_json::Value {
         String::from_utf8_lossy(&out.stderr)
     );
     serde_json::from_slice(&out.stdout).unwrap()
-}
-
-fn open_msg(id: &str, token: &str) -> proto::StreamFramesRequest {
-    proto::StreamFramesRequest {
-        message: Some(proto::stream_frames_request::Message::Open(
-            proto::OpenStream {
-                session_id: id.into(),
-                session_token: token.into(),
-            },
-        )),
-    }
-}
-
-fn frame_msg(ds: &dyn Dataset, i: usize) -> proto::StreamFramesRequest {
-    proto::StreamFramesRequest {
-        message: Some(proto::stream_frames_request::Message::Frame(
-            encode_frame(ds, i).unwrap(),
-        )),
-    }
 }
 
 #[test]
@@ -149,14 +142,7 @@ fn logs_survive_close_and_sigkill_and_replay() {
     assert_eq!(s["images"][0]["size"], serde_json::json!([320, 240]));
     // Replay of a complete log reproduces the session's frames.
     let out = tmp.path().join("replay_closed");
-    let v = common::run_json(common::geogs_cmd(&[
-        "replay".as_ref(),
-        log.as_os_str(),
-        "--out".as_ref(),
-        out.as_os_str(),
-        "--json".as_ref(),
-    ]))
-    .unwrap();
+    let v = replay(&log, &out);
     assert_eq!(
         (v["frames"].as_u64(), v["log_complete"].as_bool()),
         (Some(4), Some(true))
@@ -183,11 +169,13 @@ fn logs_survive_close_and_sigkill_and_replay() {
             .unwrap()
             .into_inner();
         let (tx, rx) = mpsc::channel(16);
-        tx.send(open_msg(&created.session_id, &created.session_token))
+        tx.send(open_message(&created.session_id, &created.session_token))
             .await
             .unwrap();
         for i in 0..8 {
-            tx.send(frame_msg(ds.as_ref(), i)).await.unwrap();
+            tx.send(frame_message(encode_frame(ds.as_ref(), i).unwrap()))
+                .await
+                .unwrap();
         }
         let mut stream = c
             .stream_frames(ReceiverStream::new(rx))
@@ -236,14 +224,7 @@ fn logs_survive_close_and_sigkill_and_replay() {
         "{poses} poses for {acked} acknowledged frames"
     );
     let out = tmp.path().join("replay_killed");
-    let v = common::run_json(common::geogs_cmd(&[
-        "replay".as_ref(),
-        log.as_os_str(),
-        "--out".as_ref(),
-        out.as_os_str(),
-        "--json".as_ref(),
-    ]))
-    .unwrap();
+    let v = replay(&log, &out);
     assert_eq!(v["log_complete"], false);
     let n = v["frames"].as_u64().unwrap() as usize;
     assert!(

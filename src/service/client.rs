@@ -46,9 +46,31 @@ pub struct StreamSummary {
     pub session_id: String,
     pub session_token: String,
     pub results: Vec<proto::FrameResult>,
+    /// From the first frame sent to the last result (the sustained streaming rate's base).
+    pub streaming_s: f64,
+    /// Including the close (final adjustment and flushing on the server).
     pub wall_s: f64,
     /// The session as the server reports it at the end (after closing, if asked).
     pub session: proto::SessionInfo,
+}
+
+/// The first message of a stream: which session, with its token.
+pub fn open_message(session_id: &str, token: &str) -> proto::StreamFramesRequest {
+    proto::StreamFramesRequest {
+        message: Some(proto::stream_frames_request::Message::Open(
+            proto::OpenStream {
+                session_id: session_id.into(),
+                session_token: token.into(),
+            },
+        )),
+    }
+}
+
+/// A frame message.
+pub fn frame_message(frame: proto::Frame) -> proto::StreamFramesRequest {
+    proto::StreamFramesRequest {
+        message: Some(proto::stream_frames_request::Message::Frame(frame)),
+    }
 }
 
 /// Encodes dataset frame `i` as a wire frame.
@@ -76,14 +98,7 @@ pub fn encode_frame(ds: &dyn Dataset, i: usize) -> Result<proto::Frame> {
             data: Some(proto::image::Data::Encoded(png)),
         }),
         depth,
-        intrinsics: k.map(|k| proto::Intrinsics {
-            fx: k.fx,
-            fy: k.fy,
-            cx: k.cx,
-            cy: k.cy,
-            width: k.width,
-            height: k.height,
-        }),
+        intrinsics: k.as_ref().map(super::grpc::intrinsics_to_proto),
     })
 }
 
@@ -116,15 +131,9 @@ pub async fn stream_dataset(
     let n = opts.stop_after.unwrap_or(ds.len()).min(ds.len());
     let (tx, rx) = mpsc::channel(2);
     let window = Arc::new(Semaphore::new(opts.window.max(1)));
-    let open = proto::StreamFramesRequest {
-        message: Some(proto::stream_frames_request::Message::Open(
-            proto::OpenStream {
-                session_id: created.session_id.clone(),
-                session_token: created.session_token.clone(),
-            },
-        )),
-    };
-    tx.send(open).await.ok();
+    tx.send(open_message(&created.session_id, &created.session_token))
+        .await
+        .ok();
     let producer = {
         let (ds, window, rate) = (ds.clone(), window.clone(), opts.rate);
         tokio::spawn(async move {
@@ -139,10 +148,7 @@ pub async fn stream_dataset(
                 let ds = ds.clone();
                 let frame =
                     tokio::task::spawn_blocking(move || encode_frame(ds.as_ref(), i)).await??;
-                let msg = proto::StreamFramesRequest {
-                    message: Some(proto::stream_frames_request::Message::Frame(frame)),
-                };
-                if tx.send(msg).await.is_err() {
+                if tx.send(frame_message(frame)).await.is_err() {
                     break;
                 }
                 if let Some(r) = rate {
@@ -176,6 +182,7 @@ pub async fn stream_dataset(
             Err(s) => bail!("frame {}: {}: {}", results.len(), s.code(), s.message()),
         }
     }
+    let streaming_s = start.elapsed().as_secs_f64();
     producer.await??;
     drop(responses);
     let session = if opts.close {
@@ -203,6 +210,7 @@ pub async fn stream_dataset(
         session_id: created.session_id,
         session_token: created.session_token,
         results,
+        streaming_s,
         wall_s: start.elapsed().as_secs_f64(),
         session,
     })

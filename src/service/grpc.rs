@@ -56,7 +56,7 @@ fn intrinsics_from_proto(k: &proto::Intrinsics) -> PinholeIntrinsics {
     PinholeIntrinsics::new(k.fx, k.fy, k.cx, k.cy, k.width, k.height)
 }
 
-fn intrinsics_to_proto(k: &PinholeIntrinsics) -> proto::Intrinsics {
+pub fn intrinsics_to_proto(k: &PinholeIntrinsics) -> proto::Intrinsics {
     proto::Intrinsics {
         fx: k.fx,
         fy: k.fy,

@@ -643,5 +643,30 @@ mod tests {
             Err(PipelineError::MissingDepth { .. })
         ));
         assert_eq!((p.frames().len(), p.map().len()), (n, g));
+
+        // A frame whose depth is all invalid (sensor dropout) cannot be aligned: the pose is
+        // the constant-velocity prediction, flagged lost, and the map is untouched (no
+        // displacement, so not a keyframe). The next good frame tracks again.
+        let last = ds.frame(ds.len() - 1).unwrap();
+        let (rgb, depth) = half(&last.rgb, last.depth.as_ref().unwrap());
+        let blank = DepthImage::new(depth.width, depth.height, vec![f32::NAN; depth.data.len()]);
+        let out = p
+            .process(FrameInput {
+                timestamp: 10.0,
+                rgb: rgb.clone(),
+                depth: Some(blank),
+            })
+            .unwrap();
+        assert_eq!(out.tracking, TrackingSource::Lost);
+        assert!(out.t_cw.translation.is_finite() && !out.keyframe);
+        assert_eq!(p.map().len(), g);
+        let out = p
+            .process(FrameInput {
+                timestamp: 11.0,
+                rgb,
+                depth: Some(depth),
+            })
+            .unwrap();
+        assert_eq!(out.tracking, TrackingSource::Keyframe, "tracking recovers");
     }
 }

@@ -305,63 +305,49 @@ fn bad_input_gets_its_status_and_other_sessions_go_on() {
         // First message not an `open`.
         let (_, s) = exchange(&mut c, vec![frame_message(f0.clone())]).await;
         assert_eq!(code(s), Some(Code::InvalidArgument));
-        // Undecodable image.
-        let mut corrupt = f0.clone();
-        corrupt.image = Some(proto::Image {
-            data: Some(proto::image::Data::Encoded(b"\x89PNG garbage".to_vec())),
-        });
-        let (_, s) = exchange(
-            &mut c,
-            vec![open_message(&id, &token), frame_message(corrupt)],
-        )
-        .await;
-        let s = s.expect("a status");
-        assert_eq!(s.code(), Code::InvalidArgument, "{s:?}");
-        // Raw image of the wrong length, then of the wrong size for the camera.
-        let mut short = f0.clone();
-        short.image = Some(proto::Image {
-            data: Some(proto::image::Data::RawRgb8(proto::RawRgb8 {
-                width: 320,
-                height: 240,
-                data: vec![0; 100],
-            })),
-        });
-        let (_, s) = exchange(
-            &mut c,
-            vec![open_message(&id, &token), frame_message(short)],
-        )
-        .await;
-        assert_eq!(code(s), Some(Code::InvalidArgument));
-        let mut small = f0.clone();
-        small.image = Some(proto::Image {
-            data: Some(proto::image::Data::RawRgb8(proto::RawRgb8 {
-                width: 10,
-                height: 10,
-                data: vec![0; 300],
-            })),
-        });
-        let (_, s) = exchange(
-            &mut c,
-            vec![open_message(&id, &token), frame_message(small)],
-        )
-        .await;
-        assert_eq!(code(s), Some(Code::InvalidArgument));
-        // Missing depth.
+        // Bad frames, each on its own stream; each ends the stream with its status.
+        let with_image = |data: proto::image::Data| {
+            let mut f = f0.clone();
+            f.image = Some(proto::Image { data: Some(data) });
+            f
+        };
+        let raw = |width, height, len| {
+            with_image(proto::image::Data::RawRgb8(proto::RawRgb8 {
+                width,
+                height,
+                data: vec![0; len],
+            }))
+        };
         let mut no_depth = f0.clone();
         no_depth.depth = None;
-        let (_, s) = exchange(
-            &mut c,
-            vec![open_message(&id, &token), frame_message(no_depth)],
-        )
-        .await;
-        assert_eq!(code(s), Some(Code::InvalidArgument));
-        // Oversize message (the session allows 1 MiB).
-        let mut big = f0.clone();
-        big.image = Some(proto::Image {
-            data: Some(proto::image::Data::Encoded(vec![0; 1 << 20])),
-        });
-        let (_, s) = exchange(&mut c, vec![open_message(&id, &token), frame_message(big)]).await;
-        assert_eq!(code(s), Some(Code::ResourceExhausted));
+        let cases = [
+            (
+                "undecodable image",
+                with_image(proto::image::Data::Encoded(b"\x89PNG garbage".to_vec())),
+                Code::InvalidArgument,
+            ),
+            (
+                "raw image of the wrong length",
+                raw(320, 240, 100),
+                Code::InvalidArgument,
+            ),
+            (
+                "image of the wrong size",
+                raw(10, 10, 300),
+                Code::InvalidArgument,
+            ),
+            ("missing depth", no_depth, Code::InvalidArgument),
+            (
+                "oversize message (the session allows 1 MiB)",
+                with_image(proto::image::Data::Encoded(vec![0; 1 << 20])),
+                Code::ResourceExhausted,
+            ),
+        ];
+        for (what, frame, expected) in cases {
+            let msgs = vec![open_message(&id, &token), frame_message(frame)];
+            let (_, s) = exchange(&mut c, msgs).await;
+            assert_eq!(code(s.clone()), Some(expected), "{what}: {s:?}");
+        }
 
         // None of it touched the session: good frames go through from sequence 0.
         let frames: Vec<_> = (0..3)

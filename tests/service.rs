@@ -261,6 +261,34 @@ fn bad_input_gets_its_status_and_other_sessions_go_on() {
             h.status,
             tonic_health::pb::health_check_response::ServingStatus::Serving as i32
         );
+        // Reflection lists the service (what grpcurl and Postman use).
+        let channel = tonic::transport::Channel::from_shared(server.url())
+            .unwrap()
+            .connect()
+            .await
+            .unwrap();
+        {
+            use tonic_reflection::pb::v1::{
+                server_reflection_client::ServerReflectionClient,
+                server_reflection_request::MessageRequest,
+                server_reflection_response::MessageResponse, ServerReflectionRequest,
+            };
+            let req = ServerReflectionRequest {
+                host: String::new(),
+                message_request: Some(MessageRequest::ListServices(String::new())),
+            };
+            let mut r = ServerReflectionClient::new(channel.clone())
+                .server_reflection_info(tokio_stream::iter([req]))
+                .await
+                .unwrap()
+                .into_inner();
+            let msg = r.message().await.unwrap().unwrap().message_response;
+            let Some(MessageResponse::ListServicesResponse(list)) = msg else {
+                panic!("unexpected reflection answer {msg:?}");
+            };
+            let names: Vec<_> = list.service.iter().map(|s| s.name.as_str()).collect();
+            assert!(names.contains(&"geogs.v1.Reconstruction"), "{names:?}");
+        }
         // The session id comes back as metadata too, for proxies.
         let resp = c
             .create_session(proto::CreateSessionRequest {
@@ -388,7 +416,6 @@ fn bad_input_gets_its_status_and_other_sessions_go_on() {
                 request_id: "small".into(),
                 limits: Some(proto::SessionLimits {
                     max_gaussians: 10,
-                    idle_timeout_s: 1,
                     ..Default::default()
                 }),
                 ..Default::default()
@@ -415,18 +442,46 @@ fn bad_input_gets_its_status_and_other_sessions_go_on() {
         )
         .await;
         assert_eq!(code(s), Some(Code::ResourceExhausted));
-        // Its 1 s idle timeout closes it (the server checks every few seconds; here directly).
-        std::thread::sleep(std::time::Duration::from_millis(1100));
-        assert!(server.manager.close_idle().await >= 1);
-        let info = c
-            .get_session(proto::GetSessionRequest {
-                session_id: sid.clone(),
-                session_token: stoken.clone(),
+        // A 1 s idle timeout closes a session (the server looks every few seconds; the test
+        // also asks directly), which frees its slot.
+        let idle = c
+            .create_session(proto::CreateSessionRequest {
+                request_id: "idle".into(),
+                limits: Some(proto::SessionLimits {
+                    idle_timeout_s: 1,
+                    ..Default::default()
+                }),
+                ..Default::default()
             })
             .await
             .unwrap()
             .into_inner();
-        assert_eq!(info.state, proto::SessionState::Closed as i32);
+        std::thread::sleep(std::time::Duration::from_millis(1100));
+        server.manager.close_idle().await;
+        let mut state = 0;
+        for _ in 0..100 {
+            state = c
+                .get_session(proto::GetSessionRequest {
+                    session_id: idle.session_id.clone(),
+                    session_token: idle.session_token.clone(),
+                })
+                .await
+                .unwrap()
+                .into_inner()
+                .state;
+            if state == proto::SessionState::Closed as i32 {
+                break;
+            }
+            tokio::time::sleep(std::time::Duration::from_millis(100)).await;
+        }
+        assert_eq!(state, proto::SessionState::Closed as i32);
+        // The Gaussian-limited session is closed by hand, freeing its slot too.
+        c.close_session(proto::CloseSessionRequest {
+            session_id: sid.clone(),
+            session_token: stoken.clone(),
+        })
+        .await
+        .unwrap();
 
         // Session limit: 3 open sessions at most.
         create(&mut c, "second").await;

@@ -220,11 +220,22 @@ fn decode_parts(f: &proto::Frame, max_pixels: u64) -> Result<Parts, SessionError
             if !(p.scale > 0.0 && p.scale.is_finite()) {
                 return Err(bad(format!("depth scale {} must be positive", p.scale)));
             }
+            let reader = ::image::ImageReader::with_format(
+                std::io::Cursor::new(&p.png),
+                ::image::ImageFormat::Png,
+            );
+            let (w, h) = reader
+                .into_dimensions()
+                .map_err(|e| bad(format!("depth is not a decodable 16-bit PNG: {e}")))?;
+            check_size(w, h)?;
             let img = ::image::load_from_memory_with_format(&p.png, ::image::ImageFormat::Png)
                 .map_err(|e| bad(format!("depth is not a decodable 16-bit PNG: {e}")))?;
-            let img = img.into_luma16();
-            let (w, h) = img.dimensions();
-            check_size(w, h)?;
+            let ::image::DynamicImage::ImageLuma16(img) = img else {
+                return Err(bad(format!(
+                    "depth PNG must be 16-bit greyscale, got {:?}",
+                    img.color()
+                )));
+            };
             let s = 1.0 / p.scale;
             let data = img
                 .into_raw()
@@ -384,46 +395,40 @@ impl Reconstruction for ReconstructionService {
                 }
             });
             let max_pixels = manager.config().max_frame_pixels;
-            loop {
+            // The status a stream ends with is sent after the answers to every frame that was
+            // queued before it, so the client learns about all of them.
+            let ending: Option<Status> = loop {
                 let msg = match inbound.message().await {
                     Ok(Some(m)) => m,
                     // The client finished sending, or vanished: the session stays open.
-                    Ok(None) => break,
+                    Ok(None) => break None,
                     // Over the decoding limit (tonic reports OUT_OF_RANGE): a frame too big.
                     Err(s) if s.code() == tonic::Code::OutOfRange => {
                         session.count_dropped();
                         let msg = format!("frame message too large: {}", s.message());
-                        let _ = tx.send(Err(Status::resource_exhausted(msg))).await;
-                        break;
+                        break Some(Status::resource_exhausted(msg));
                     }
-                    Err(_) => break,
+                    Err(_) => break None,
                 };
                 if manager.is_draining() {
-                    let _ = tx.send(Err(SessionError::Draining.into())).await;
-                    break;
+                    break Some(SessionError::Draining.into());
                 }
                 let frame = match msg.message {
                     Some(proto::stream_frames_request::Message::Frame(f)) => f,
                     _ => {
                         session.count_dropped();
-                        let _ = tx
-                            .send(Err(Status::invalid_argument(
-                                "only the first message may be `open`; later ones are frames",
-                            )))
-                            .await;
-                        break;
+                        break Some(Status::invalid_argument(
+                            "only the first message may be `open`; later ones are frames",
+                        ));
                     }
                 };
                 let size = prost::Message::encoded_len(&frame);
                 if size > session.max_frame_bytes() {
                     session.count_dropped();
-                    let _ = tx
-                        .send(Err(Status::resource_exhausted(format!(
-                            "frame of {size} bytes exceeds the session's {} bytes",
-                            session.max_frame_bytes()
-                        ))))
-                        .await;
-                    break;
+                    break Some(Status::resource_exhausted(format!(
+                        "frame of {size} bytes exceeds the session's {} bytes",
+                        session.max_frame_bytes()
+                    )));
                 }
                 let decoded =
                     tokio::task::spawn_blocking(move || decode_frame(frame, max_pixels)).await;
@@ -431,21 +436,21 @@ impl Reconstruction for ReconstructionService {
                     Ok(Ok(d)) => d,
                     Ok(Err(e)) => {
                         session.count_dropped();
-                        let _ = tx.send(Err(e.into())).await;
-                        break;
+                        break Some(e.into());
                     }
                     Err(e) => {
-                        let _ = tx.send(Err(Status::internal(e.to_string()))).await;
-                        break;
+                        break Some(Status::internal(e.to_string()));
                     }
                 };
                 if let Err(e) = session.submit(decoded, reply_tx.clone()).await {
-                    let _ = tx.send(Err(e.into())).await;
-                    break;
+                    break Some(e.into());
                 }
-            }
+            };
             drop(reply_tx);
             let _ = forward.await;
+            if let Some(status) = ending {
+                let _ = tx.send(Err(status)).await;
+            }
         });
         Ok(with_session_header(
             Response::new(ReceiverStream::new(rx)),
@@ -486,5 +491,97 @@ impl Reconstruction for ReconstructionService {
             Response::new(info_to_proto(&s.snapshot())),
             &id,
         ))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn png<P: ::image::PixelWithColorType>(
+        img: &::image::ImageBuffer<P, Vec<P::Subpixel>>,
+    ) -> Vec<u8>
+    where
+        [P::Subpixel]: ::image::EncodableLayout,
+    {
+        let mut out = Vec::new();
+        img.write_to(
+            &mut std::io::Cursor::new(&mut out),
+            ::image::ImageFormat::Png,
+        )
+        .unwrap();
+        out
+    }
+
+    fn frame(depth: proto::depth::Data) -> proto::Frame {
+        proto::Frame {
+            image: Some(proto::Image {
+                data: Some(proto::image::Data::RawRgb8(proto::RawRgb8 {
+                    width: 4,
+                    height: 2,
+                    data: vec![7; 24],
+                })),
+            }),
+            depth: Some(proto::Depth { data: Some(depth) }),
+            ..Default::default()
+        }
+    }
+
+    #[test]
+    fn png16_depth_is_scaled_and_other_pngs_are_refused() {
+        let d16 = ::image::ImageBuffer::<::image::Luma<u16>, _>::from_raw(4, 2, vec![1000u16; 8])
+            .unwrap();
+        let ok = decode_frame(
+            frame(proto::depth::Data::Png16(proto::Png16Depth {
+                png: png(&d16),
+                scale: 500.0,
+            })),
+            1 << 20,
+        )
+        .unwrap();
+        assert_eq!(ok.input.depth.unwrap().data, vec![2.0; 8]);
+        // An 8-bit PNG would silently be widened ×257 by a generic conversion: refused.
+        let d8 = ::image::GrayImage::from_raw(4, 2, vec![10u8; 8]).unwrap();
+        let err = decode_frame(
+            frame(proto::depth::Data::Png16(proto::Png16Depth {
+                png: png(&d8),
+                scale: 1000.0,
+            })),
+            1 << 20,
+        )
+        .err()
+        .unwrap();
+        assert!(err.to_string().contains("16-bit"), "{err}");
+        // Oversize depth is refused from its header.
+        let big = ::image::ImageBuffer::<::image::Luma<u16>, _>::new(64, 64);
+        let err = decode_frame(
+            frame(proto::depth::Data::Png16(proto::Png16Depth {
+                png: png(&big),
+                scale: 1000.0,
+            })),
+            1000,
+        )
+        .err()
+        .unwrap();
+        assert!(matches!(err, SessionError::ResourceExhausted(_)), "{err}");
+    }
+
+    #[test]
+    fn degenerate_cameras_are_refused() {
+        let k = |w, h| PinholeIntrinsics::new(100.0, 100.0, w as f64 / 2.0, h as f64 / 2.0, w, h);
+        assert!(validate_intrinsics(&k(640, 480), 1 << 30).is_ok());
+        for (w, h) in [(4096, 12), (8, 8), (0, 10)] {
+            assert!(
+                matches!(
+                    validate_intrinsics(&k(w, h), 1 << 30),
+                    Err(SessionError::InvalidArgument(_))
+                ),
+                "{w}x{h}"
+            );
+        }
+        assert!(matches!(
+            validate_intrinsics(&k(640, 480), 1000),
+            Err(SessionError::ResourceExhausted(_))
+        ));
     }
 }

@@ -364,9 +364,22 @@ impl Session {
     /// Finishes the session: waits for queued frames, runs the final adjustment and writes
     /// the outputs. Closing a closed session returns at once.
     pub async fn close(&self) -> Result<(), SessionError> {
+        // No frame can be half-submitted while the queue goes away, and a second close waits
+        // for the first to finish (shutdown must not return while a session is finishing).
+        let _order = self.submit.lock().await;
         let queue = self.queue.lock().unwrap().take();
         let Some(queue) = queue else {
-            return Ok(());
+            return match self.status.lock().unwrap().state {
+                SessionState::Failed => Err(SessionError::Failed(
+                    self.status
+                        .lock()
+                        .unwrap()
+                        .error
+                        .clone()
+                        .unwrap_or_default(),
+                )),
+                _ => Ok(()),
+            };
         };
         {
             let mut s = self.status.lock().unwrap();
@@ -441,9 +454,15 @@ impl Worker {
             match job {
                 Job::Frame(frame, reply) => {
                     let queued = rx.len() as u32;
-                    let result = self.process(*frame, queued);
-                    // A client that went away just does not get its answer.
-                    let _ = reply.blocking_send(result);
+                    // A bug must fail this session only, not leave it "active" forever.
+                    let result = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+                        self.process(*frame, queued)
+                    }))
+                    .unwrap_or_else(|_| Err(self.fail("internal error while processing a frame")));
+                    // A client that went away just does not get its answer. Never block on a client that stops reading its answers (that would stall
+                    // closing and shutdown): past 64 unread answers, later ones are dropped;
+                    // the frames themselves are in the session and its log.
+                    let _ = reply.try_send(result);
                 }
                 Job::Close(reply) => {
                     let _ = reply.send(self.finish());
@@ -749,9 +768,7 @@ impl SessionManager {
             })
             .cloned()
             .collect();
-        for s in &idle {
-            let _ = s.close().await;
-        }
+        close_all(&idle).await;
         idle.len()
     }
 
@@ -759,18 +776,42 @@ impl SessionManager {
     pub async fn shutdown(&self) {
         self.draining.store(true, Ordering::SeqCst);
         let all: Vec<Arc<Session>> = self.sessions.lock().unwrap().values().cloned().collect();
-        for s in all {
-            let _ = s.close().await;
-        }
+        close_all(&all).await;
     }
 }
+
+/// Closes sessions concurrently (each finishes on its own worker).
+async fn close_all(sessions: &[Arc<Session>]) {
+    let tasks: Vec<_> = sessions
+        .iter()
+        .map(|s| {
+            let s = s.clone();
+            tokio::spawn(async move { s.close().await })
+        })
+        .collect();
+    for t in tasks {
+        let _ = t.await;
+    }
+}
+
+/// Shortest image side a session accepts.
+pub const MIN_SIDE: u32 = 16;
 
 /// Intrinsics a session can run on.
 pub fn validate_intrinsics(k: &PinholeIntrinsics, max_pixels: u64) -> Result<(), SessionError> {
     let finite = [k.fx, k.fy, k.cx, k.cy].iter().all(|v| v.is_finite());
-    if !finite || k.fx <= 0.0 || k.fy <= 0.0 || k.width == 0 || k.height == 0 {
+    if !finite || k.fx <= 0.0 || k.fy <= 0.0 || k.width < MIN_SIDE || k.height < MIN_SIDE {
         return Err(SessionError::InvalidArgument(format!(
-            "invalid intrinsics {k:?}: focal lengths must be positive and the size non-zero"
+            "invalid intrinsics {k:?}: focal lengths must be positive and both sides at least \
+             {MIN_SIDE} px"
+        )));
+    }
+    // The fast preset works at most 160 px wide; the other side must stay usable there.
+    let aspect = k.width.max(k.height) as f64 / k.width.min(k.height) as f64;
+    if aspect > 8.0 {
+        return Err(SessionError::InvalidArgument(format!(
+            "{}x{} is too elongated (aspect ratio above 8)",
+            k.width, k.height
         )));
     }
     if k.width as u64 * k.height as u64 > max_pixels {

@@ -381,12 +381,8 @@ pub fn align(
     let levels = p.iterations.len().max(1);
     let mut pyramid = Vec::with_capacity(levels);
     let (mut r, mut c) = (reference.clone(), current.clone());
+    let mut kl = *k;
     for l in 0..levels {
-        let kl = if l == 0 {
-            *k
-        } else {
-            k.scaled_to(r.width, r.height)
-        };
         let grad = gradients(&c);
         let next = (l + 1 < levels && r.width >= 16 && r.height >= 16).then(|| {
             (
@@ -401,14 +397,30 @@ pub fn align(
             k: kl,
         });
         match next {
-            Some((nr, nc)) => (r, c) = (nr, nc),
+            Some((nr, nc)) => {
+                // `half` drops an odd last row/column, so the origin stays and the camera
+                // halves exactly (continuous coordinates, pixel centres at +0.5).
+                kl = PinholeIntrinsics::new(
+                    kl.fx * 0.5,
+                    kl.fy * 0.5,
+                    kl.cx * 0.5,
+                    kl.cy * 0.5,
+                    nr.width,
+                    nr.height,
+                );
+                (r, c) = (nr, nc)
+            }
             None => break,
         }
     }
     let mut t = init;
-    let n_levels = pyramid.len();
     for (li, lv) in pyramid.iter().enumerate().rev() {
-        let iters = p.iterations.get(n_levels - 1 - li).copied().unwrap_or(5);
+        // Coarsest first, counted from the finest end when the pyramid came out shorter.
+        let iters = p
+            .iterations
+            .len()
+            .checked_sub(1 + li)
+            .map_or(5, |i| p.iterations[i]);
         for _ in 0..iters {
             let (hm, b, inliers, _) = normal_equations(lv, &t, p);
             if inliers < 10 {

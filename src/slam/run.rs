@@ -42,7 +42,7 @@ impl Preset {
                 cfg.optim.iterations_per_keyframe = 50;
                 cfg.final_iterations = 500;
                 let w = k.width.min(FAST_MAX_WIDTH);
-                let h = (k.height as f64 * w as f64 / k.width as f64).round() as u32;
+                let h = ((k.height as f64 * w as f64 / k.width as f64).round() as u32).max(1);
                 (cfg, k.scaled_to(w, h))
             }
             Preset::Paper => (cfg, *k),

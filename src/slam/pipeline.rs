@@ -101,13 +101,13 @@ pub struct FrameInput {
 #[serde(rename_all = "snake_case")]
 pub enum TrackingReference {
     /// The last keyframe's sensor RGB-D at its jointly optimised pose (DVO-style
-    /// frame-to-keyframe). Measured on the embedded sample at 160×120 with 25 steps per
-    /// keyframe: ATE 6.0 mm, against 13.1 mm for `Model`, whose render is opaque over only
-    /// ~30 % of the view with 2.7 cm depth RMSE after so few steps.
+    /// frame-to-keyframe). Measured on the embedded sample (60 frames, 160×120, 25 steps per
+    /// keyframe): ATE 2.3 mm, against 6.0 mm frame-to-frame and 13.1 mm for `Model`, whose
+    /// render is opaque over only ~30 % of the view with 2.7 cm depth RMSE after so few steps.
     Keyframe,
     /// The map rendered at the constant-velocity prediction (frame-to-model, as GS SLAM
-    /// systems track); the better choice once the map is well converged (more steps per
-    /// keyframe, as `--preset paper`).
+    /// systems track); expected to pay off once the map is well converged (`--preset paper`
+    /// on a GPU; not measured yet).
     Model,
 }
 
@@ -365,7 +365,7 @@ impl Pipeline {
     }
 
     /// The map rendered from `camera` as intensity and depth; depth only where the render is
-    /// nearly opaque (α > 0.95), normalised by α (the rasterizer's depth is Σ zᵢαᵢTᵢ).
+    /// mostly opaque (α > 0.5), normalised by α (the rasterizer's depth is Σ zᵢαᵢTᵢ).
     fn render_rgbd(&self, camera: &Camera) -> Result<RgbdImage, GpuError> {
         let planes = self
             .trainer
@@ -381,7 +381,7 @@ impl Pipeline {
         let depth = (0..hw)
             .map(|p| {
                 let a = planes[4 * hw + p];
-                if a > 0.95 {
+                if a > 0.5 {
                     planes[3 * hw + p] / a
                 } else {
                     0.0
@@ -668,5 +668,56 @@ mod tests {
             })
             .unwrap();
         assert_eq!(out.tracking, TrackingSource::Keyframe, "tracking recovers");
+    }
+
+    /// Frame-to-model tracking (against the map's render) follows the sample: every frame after
+    /// the first is aligned against the model, within centimetres of the reference.
+    #[test]
+    fn tracks_against_the_rendered_model() {
+        let Some(ctx) = gpu(&Default::default()) else {
+            return;
+        };
+        let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("tests/fixtures/icl_livingroom1_60");
+        let ds = open(
+            &dir,
+            &OpenOptions {
+                limit: Some(5),
+                ..Default::default()
+            },
+        )
+        .unwrap();
+        let k = ds.intrinsics().unwrap().scaled_to(160, 120);
+        let mut cfg = PipelineConfig::default();
+        cfg.optim.iterations_per_keyframe = 25;
+        cfg.tracking_reference = TrackingReference::Model;
+        let mut p = Pipeline::new(ctx, k, cfg);
+        let c0 = ds.frame(0).unwrap().reference_pose_cw.unwrap();
+        let mut worst = 0.0f64;
+        for i in 0..ds.len() {
+            let f = ds.frame(i).unwrap();
+            let (rgb, depth) = half(&f.rgb, f.depth.as_ref().unwrap());
+            let out = p
+                .process(FrameInput {
+                    timestamp: f.timestamp,
+                    rgb,
+                    depth: Some(depth),
+                })
+                .unwrap();
+            let expected = if i == 0 {
+                TrackingSource::First
+            } else {
+                TrackingSource::Model
+            };
+            assert_eq!(out.tracking, expected, "frame {i}");
+            let rf = (f.reference_pose_cw.unwrap() * c0.inverse())
+                .inverse()
+                .translation;
+            worst = worst.max((out.t_cw.inverse().translation - rf).length());
+        }
+        eprintln!("model tracking: worst centre error {worst:.4} m over 5 frames");
+        // Measured 2.4 cm: the render of a 25-step map is a poor reference (the default,
+        // `Keyframe`, stays within 3 mm over 8 frames above). The bound catches divergence.
+        assert!(worst < 0.05, "{worst} m");
     }
 }

@@ -540,24 +540,34 @@ mod tests {
         (small, DepthImage::new(w, h, data))
     }
 
+    /// The first `limit` frames of the embedded sample, its camera at 160×120, and a pipeline
+    /// configuration with 25 steps per keyframe (quick on lavapipe).
+    fn sample(
+        limit: usize,
+    ) -> (
+        Box<dyn crate::dataset::Dataset>,
+        PinholeIntrinsics,
+        PipelineConfig,
+    ) {
+        let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("tests/fixtures/icl_livingroom1_60");
+        let opts = OpenOptions {
+            limit: Some(limit),
+            ..Default::default()
+        };
+        let ds = open(&dir, &opts).unwrap();
+        let k = ds.intrinsics().unwrap().scaled_to(160, 120);
+        let mut cfg = PipelineConfig::default();
+        cfg.optim.iterations_per_keyframe = 25;
+        (ds, k, cfg)
+    }
+
     #[test]
     fn tracks_the_embedded_sample_and_rejects_bad_frames() {
         let Some(ctx) = gpu(&Default::default()) else {
             return;
         };
-        let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
-            .join("tests/fixtures/icl_livingroom1_60");
-        let ds = open(
-            &dir,
-            &OpenOptions {
-                limit: Some(8),
-                ..Default::default()
-            },
-        )
-        .unwrap();
-        let k = ds.intrinsics().unwrap().scaled_to(160, 120);
-        let mut cfg = PipelineConfig::default();
-        cfg.optim.iterations_per_keyframe = 25;
+        let (ds, k, mut cfg) = sample(8);
         cfg.keyframe_threshold_px = 20.0;
         cfg.final_iterations = 20;
         let mut p = Pipeline::new(ctx, k, cfg);
@@ -677,19 +687,7 @@ mod tests {
         let Some(ctx) = gpu(&Default::default()) else {
             return;
         };
-        let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
-            .join("tests/fixtures/icl_livingroom1_60");
-        let ds = open(
-            &dir,
-            &OpenOptions {
-                limit: Some(5),
-                ..Default::default()
-            },
-        )
-        .unwrap();
-        let k = ds.intrinsics().unwrap().scaled_to(160, 120);
-        let mut cfg = PipelineConfig::default();
-        cfg.optim.iterations_per_keyframe = 25;
+        let (ds, k, mut cfg) = sample(5);
         cfg.tracking_reference = TrackingReference::Model;
         let mut p = Pipeline::new(ctx, k, cfg);
         let c0 = ds.frame(0).unwrap().reference_pose_cw.unwrap();

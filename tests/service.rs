@@ -191,8 +191,18 @@ async fn create(
     c: &mut ReconstructionClient<tonic::transport::Channel>,
     request_id: &str,
 ) -> proto::CreateSessionResponse {
+    create_limited(c, request_id, proto::SessionLimits::default()).await
+}
+
+/// Creates a session with its own (lower) limits.
+async fn create_limited(
+    c: &mut ReconstructionClient<tonic::transport::Channel>,
+    request_id: &str,
+    limits: proto::SessionLimits,
+) -> proto::CreateSessionResponse {
     c.create_session(proto::CreateSessionRequest {
         request_id: request_id.into(),
+        limits: Some(limits),
         ..Default::default()
     })
     .await
@@ -411,18 +421,11 @@ fn bad_input_gets_its_status_and_other_sessions_go_on() {
 
         // A session's Gaussian limit: the first frame's map already exceeds it, so the next
         // frame is refused.
-        let small = c
-            .create_session(proto::CreateSessionRequest {
-                request_id: "small".into(),
-                limits: Some(proto::SessionLimits {
-                    max_gaussians: 10,
-                    ..Default::default()
-                }),
-                ..Default::default()
-            })
-            .await
-            .unwrap()
-            .into_inner();
+        let limits = proto::SessionLimits {
+            max_gaussians: 10,
+            ..Default::default()
+        };
+        let small = create_limited(&mut c, "small", limits).await;
         let (sid, stoken) = (small.session_id.clone(), small.session_token.clone());
         let (r, s) = exchange(
             &mut c,
@@ -444,18 +447,11 @@ fn bad_input_gets_its_status_and_other_sessions_go_on() {
         assert_eq!(code(s), Some(Code::ResourceExhausted));
         // A 1 s idle timeout closes a session (the server looks every few seconds; the test
         // also asks directly), which frees its slot.
-        let idle = c
-            .create_session(proto::CreateSessionRequest {
-                request_id: "idle".into(),
-                limits: Some(proto::SessionLimits {
-                    idle_timeout_s: 1,
-                    ..Default::default()
-                }),
-                ..Default::default()
-            })
-            .await
-            .unwrap()
-            .into_inner();
+        let limits = proto::SessionLimits {
+            idle_timeout_s: 1,
+            ..Default::default()
+        };
+        let idle = create_limited(&mut c, "idle", limits).await;
         std::thread::sleep(std::time::Duration::from_millis(1100));
         server.manager.close_idle().await;
         let mut state = 0;

@@ -187,6 +187,11 @@ fn three_concurrent_sessions_match_offline_runs() {
     });
 }
 
+/// A request id long enough for the server (it is a secret-equivalent), named for the test.
+fn rid(name: &str) -> String {
+    format!("test-request-id-{name}")
+}
+
 async fn create(
     c: &mut ReconstructionClient<tonic::transport::Channel>,
     request_id: &str,
@@ -201,7 +206,7 @@ async fn create_limited(
     limits: proto::SessionLimits,
 ) -> proto::CreateSessionResponse {
     c.create_session(proto::CreateSessionRequest {
-        request_id: request_id.into(),
+        request_id: rid(request_id),
         limits: Some(limits),
         ..Default::default()
     })
@@ -302,7 +307,7 @@ fn bad_input_gets_its_status_and_other_sessions_go_on() {
         // The session id comes back as metadata too, for proxies.
         let resp = c
             .create_session(proto::CreateSessionRequest {
-                request_id: "good".into(),
+                request_id: rid("good"),
                 ..Default::default()
             })
             .await
@@ -484,7 +489,7 @@ fn bad_input_gets_its_status_and_other_sessions_go_on() {
         create(&mut c, "third").await;
         let err = c
             .create_session(proto::CreateSessionRequest {
-                request_id: "fourth".into(),
+                request_id: rid("fourth"),
                 ..Default::default()
             })
             .await
@@ -510,7 +515,7 @@ fn bad_input_gets_its_status_and_other_sessions_go_on() {
         server.manager.shutdown().await;
         let err = c
             .create_session(proto::CreateSessionRequest {
-                request_id: "late".into(),
+                request_id: rid("late"),
                 ..Default::default()
             })
             .await
@@ -589,6 +594,131 @@ fn a_vanished_client_leaves_the_session_usable() {
         let traj =
             std::fs::read_to_string(server.data.path().join(&id).join("trajectory.tum")).unwrap();
         assert_eq!(traj.lines().filter(|l| !l.starts_with('#')).count(), 5);
+        server.stop().await;
+    });
+}
+
+/// Regression for the token theft through idempotency (issue 9, defect 1): listings carry no
+/// request id and no server path, a repeated request id with other parameters gets no token,
+/// guessable request ids and unbounded names are refused, and echoed input is cut short.
+#[test]
+fn listings_leak_no_secret_and_request_ids_are_checked() {
+    let Some(ctx) = common::gpu() else {
+        return;
+    };
+    runtime().block_on(async {
+        let server = Server::start(ctx, |_| {}).await;
+        let mut c = server.client().await;
+        let request_id = geogs::service::session::random_hex();
+        let created = c
+            .create_session(proto::CreateSessionRequest {
+                request_id: request_id.clone(),
+                name: "victim".into(),
+                ..Default::default()
+            })
+            .await
+            .unwrap()
+            .into_inner();
+        // The owner sees its request id and log path.
+        let own = created.session.clone().unwrap();
+        assert_eq!(own.request_id, request_id);
+        assert!(!own.log_path.is_empty());
+
+        // Anyone may list, but a listing holds nothing that returns a token.
+        let listed = c
+            .list_sessions(proto::ListSessionsRequest {})
+            .await
+            .unwrap()
+            .into_inner();
+        assert_eq!(listed.sessions.len(), 1);
+        let seen = &listed.sessions[0];
+        assert_eq!(seen.session_id, created.session_id);
+        assert_eq!(seen.name, "victim");
+        assert!(seen.request_id.is_empty(), "listed {:?}", seen.request_id);
+        assert!(seen.log_path.is_empty(), "listed {:?}", seen.log_path);
+        let err = c
+            .create_session(proto::CreateSessionRequest {
+                request_id: seen.request_id.clone(),
+                name: "victim".into(),
+                ..Default::default()
+            })
+            .await
+            .unwrap_err();
+        assert_eq!(err.code(), Code::InvalidArgument);
+
+        // The same request id with other parameters: refused, naming the difference, no token.
+        let err = c
+            .create_session(proto::CreateSessionRequest {
+                request_id: request_id.clone(),
+                name: "thief".into(),
+                ..Default::default()
+            })
+            .await
+            .unwrap_err();
+        assert_eq!(err.code(), Code::AlreadyExists);
+        assert!(err.message().contains("name"), "{}", err.message());
+        assert!(!err.message().contains(&created.session_token));
+        // The same parameters: the same session and token (idempotency still holds).
+        let again = c
+            .create_session(proto::CreateSessionRequest {
+                request_id: request_id.clone(),
+                name: "victim".into(),
+                ..Default::default()
+            })
+            .await
+            .unwrap()
+            .into_inner();
+        assert_eq!(again.session_id, created.session_id);
+        assert_eq!(again.session_token, created.session_token);
+
+        // Short (guessable) and oversize request ids, oversize names.
+        for (id, name) in [
+            ("1".to_string(), String::new()),
+            ("x".repeat(129), String::new()),
+            (rid("long-name"), "n".repeat(257)),
+        ] {
+            let err = c
+                .create_session(proto::CreateSessionRequest {
+                    request_id: id.clone(),
+                    name,
+                    ..Default::default()
+                })
+                .await
+                .unwrap_err();
+            assert_eq!(err.code(), Code::InvalidArgument, "{id:.20}");
+            assert!(err.message().len() < 200, "{}", err.message());
+        }
+
+        // A 1 MB session id is not echoed whole: NOT_FOUND, not RESOURCE_EXHAUSTED.
+        let huge = "s".repeat(1 << 20);
+        let err = c
+            .get_session(proto::GetSessionRequest {
+                session_id: huge,
+                session_token: "t".into(),
+            })
+            .await
+            .unwrap_err();
+        assert_eq!(err.code(), Code::NotFound);
+        assert!(err.message().len() < 200, "{} bytes", err.message().len());
+
+        // The session log names the request id only by its digest.
+        server
+            .manager
+            .get(&created.session_id, &created.session_token)
+            .unwrap()
+            .close()
+            .await
+            .unwrap();
+        let log = geogs::service::recorder::read_frames(
+            &server.data.path().join(&created.session_id).join("session.mcap"),
+        )
+        .unwrap();
+        assert!(log.session.get("request_id").is_none(), "{}", log.session);
+        assert_eq!(
+            log.session["request_id_sha256"],
+            geogs::service::session::sha256_hex(&request_id)
+        );
+        assert!(!log.session.to_string().contains(&request_id));
         server.stop().await;
     });
 }

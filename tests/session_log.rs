@@ -162,7 +162,7 @@ fn logs_survive_close_and_sigkill_and_replay() {
             .unwrap();
         let created = c
             .create_session(proto::CreateSessionRequest {
-                request_id: "killed".into(),
+                request_id: "test-request-id-killed".into(),
                 ..Default::default()
             })
             .await

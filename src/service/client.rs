@@ -113,7 +113,8 @@ pub async fn stream_dataset(
         .await
         .with_context(|| format!("cannot connect to {url}"))?
         .max_decoding_message_size(64 << 20);
-    let request_id = format!("geogs-stream-{}-{}", std::process::id(), unique());
+    // The request id returns the session's token: random, never derived from guessable state.
+    let request_id = super::session::random_hex();
     let created = client
         .create_session(proto::CreateSessionRequest {
             request_id,
@@ -216,9 +217,3 @@ pub async fn stream_dataset(
     })
 }
 
-fn unique() -> u128 {
-    std::time::SystemTime::now()
-        .duration_since(std::time::UNIX_EPOCH)
-        .map(|d| d.as_nanos())
-        .unwrap_or(0)
-}

@@ -38,6 +38,7 @@ impl From<SessionError> for Status {
             SessionError::ResourceExhausted(_) => Status::resource_exhausted(msg),
             SessionError::Draining => Status::unavailable(msg),
             SessionError::Failed(_) => Status::internal(msg),
+            SessionError::AlreadyExists(_) => Status::already_exists(msg),
         }
     }
 }
@@ -52,7 +53,8 @@ impl ReconstructionService {
     }
 }
 
-fn intrinsics_from_proto(k: &proto::Intrinsics) -> PinholeIntrinsics {
+/// The wire's convention is the library's (pixel centres at +0.5, the proto's header says so).
+pub fn intrinsics_from_proto(k: &proto::Intrinsics) -> PinholeIntrinsics {
     PinholeIntrinsics::new(k.fx, k.fy, k.cx, k.cy, k.width, k.height)
 }
 
@@ -93,10 +95,19 @@ fn state_to_proto(s: SessionState) -> proto::SessionState {
     }
 }
 
-pub fn info_to_proto(s: &SessionSnapshot) -> proto::SessionInfo {
+/// Who is shown a session: its owner (who presented the token) sees everything; an
+/// unauthenticated listing sees neither the request id (it returns the token) nor server paths.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Audience {
+    Owner,
+    Public,
+}
+
+pub fn info_to_proto(s: &SessionSnapshot, audience: Audience) -> proto::SessionInfo {
+    let owner = audience == Audience::Owner;
     proto::SessionInfo {
         session_id: s.id.clone(),
-        request_id: s.request_id.clone(),
+        request_id: if owner { s.request_id.clone() } else { String::new() },
         name: s.name.clone(),
         state: state_to_proto(s.state) as i32,
         prior: proto::Prior::DepthSensor as i32,
@@ -109,7 +120,11 @@ pub fn info_to_proto(s: &SessionSnapshot) -> proto::SessionInfo {
         gaussians: s.gaussians,
         created_at: s.created_at,
         last_activity_at: s.last_activity_at,
-        log_path: s.dir.join(super::session::LOG_FILE).display().to_string(),
+        log_path: if owner {
+            s.dir.join(super::session::LOG_FILE).display().to_string()
+        } else {
+            String::new()
+        },
         error: s.error.clone().unwrap_or_default(),
         limits: Some(proto::SessionLimits {
             max_gaussians: s.max_gaussians,
@@ -324,7 +339,7 @@ impl Reconstruction for ReconstructionService {
         let resp = proto::CreateSessionResponse {
             session_id: session.id.clone(),
             session_token: session.token().to_string(),
-            session: Some(info_to_proto(&session.snapshot())),
+            session: Some(info_to_proto(&session.snapshot(), Audience::Owner)),
         };
         Ok(with_session_header(Response::new(resp), &session.id))
     }
@@ -369,7 +384,7 @@ impl Reconstruction for ReconstructionService {
         let (tx, rx) = mpsc::channel(64);
         let opened = proto::StreamFramesResponse {
             message: Some(proto::stream_frames_response::Message::Opened(
-                info_to_proto(&snap),
+                info_to_proto(&snap, Audience::Owner),
             )),
         };
         let _ = tx.send(Ok(opened)).await;
@@ -466,7 +481,7 @@ impl Reconstruction for ReconstructionService {
         let id = request.into_inner().session_id;
         let s = self.manager.get(&id, &token)?;
         Ok(with_session_header(
-            Response::new(info_to_proto(&s.snapshot())),
+            Response::new(info_to_proto(&s.snapshot(), Audience::Owner)),
             &id,
         ))
     }
@@ -475,7 +490,9 @@ impl Reconstruction for ReconstructionService {
         &self,
         _request: Request<proto::ListSessionsRequest>,
     ) -> Result<Response<proto::ListSessionsResponse>, Status> {
-        let sessions = self.manager.list().iter().map(info_to_proto).collect();
+        let sessions = self.manager.list().iter()
+            .map(|s| info_to_proto(s, Audience::Public))
+            .collect();
         Ok(Response::new(proto::ListSessionsResponse { sessions }))
     }
 
@@ -488,7 +505,7 @@ impl Reconstruction for ReconstructionService {
         let s = self.manager.get(&id, &token)?;
         s.close().await?;
         Ok(with_session_header(
-            Response::new(info_to_proto(&s.snapshot())),
+            Response::new(info_to_proto(&s.snapshot(), Audience::Owner)),
             &id,
         ))
     }

@@ -30,7 +30,7 @@ use super::proto;
 use super::proto::foxglove as fg;
 
 /// JSON schema of the `/geogs/session` record (what `geogs replay` needs).
-const SESSION_JSON_SCHEMA: &str = r#"{"type":"object","properties":{"session_id":{"type":"string"},"request_id":{"type":"string"},"name":{"type":"string"},"preset":{"type":"string"},"intrinsics":{"type":["object","null"]},"pipeline_config":{"type":["object","null"]},"created_at":{"type":"number"}}}"#;
+const SESSION_JSON_SCHEMA: &str = r#"{"type":"object","properties":{"session_id":{"type":"string"},"request_id_sha256":{"type":"string"},"name":{"type":"string"},"preset":{"type":"string"},"intrinsics":{"type":["object","null"]},"pipeline_config":{"type":["object","null"]},"created_at":{"type":"number"}}}"#;
 
 /// Most Gaussian centres in one `/map/points` message.
 pub const MAX_CLOUD_POINTS: usize = 50_000;

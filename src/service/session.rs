@@ -59,7 +59,7 @@ impl Default for ServiceConfig {
 
 #[derive(Debug, thiserror::Error, Clone, PartialEq)]
 pub enum SessionError {
-    #[error("no session {0}")]
+    #[error("no session {}", echo(.0))]
     NotFound(String),
     #[error("a session token is required")]
     MissingToken,
@@ -75,7 +75,33 @@ pub enum SessionError {
     Draining,
     #[error("session failed: {0}")]
     Failed(String),
+    /// The request id was used before with other parameters (the difference is named).
+    #[error("{0}")]
+    AlreadyExists(String),
 }
+
+/// Longest client-chosen text echoed back in an error: a status message must stay far below
+/// the HTTP/2 metadata limit however long the input was.
+pub const MAX_ECHO: usize = 64;
+
+/// `s`, cut to [`MAX_ECHO`] bytes (at a character boundary) with the original length named.
+pub fn echo(s: &str) -> String {
+    if s.len() <= MAX_ECHO {
+        return s.to_string();
+    }
+    let mut end = MAX_ECHO;
+    while !s.is_char_boundary(end) {
+        end -= 1;
+    }
+    format!("{}… ({} bytes)", &s[..end], s.len())
+}
+
+/// A request id is a secret-equivalent (it returns the session's token), so it must be long
+/// enough not to be guessed: a UUID (36) or 32 hex digits fit.
+pub const MIN_REQUEST_ID_LEN: usize = 16;
+pub const MAX_REQUEST_ID_LEN: usize = 128;
+/// Session names are labels for listings, not documents.
+pub const MAX_NAME_LEN: usize = 256;
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum SessionState {
@@ -167,6 +193,9 @@ pub struct Session {
     pub id: String,
     token: String,
     request_id: String,
+    /// What the creator asked for, so that a repeated request id with other parameters is
+    /// refused instead of silently answered with this session.
+    requested: SessionOptions,
     name: String,
     preset: Preset,
     created_at: f64,
@@ -187,8 +216,17 @@ fn unix_now() -> f64 {
         .unwrap_or(0.0)
 }
 
+/// SHA-256 of `s` as hex: lets a log name a secret-equivalent without holding it.
+pub fn sha256_hex(s: &str) -> String {
+    use sha2::Digest;
+    sha2::Sha256::digest(s.as_bytes())
+        .iter()
+        .map(|x| format!("{x:02x}"))
+        .collect()
+}
+
 /// 128 random bits as hex, from the OS.
-fn random_hex() -> String {
+pub fn random_hex() -> String {
     let mut b = [0u8; 16];
     getrandom::fill(&mut b).expect("the OS random source is available");
     b.iter().map(|x| format!("{x:02x}")).collect()
@@ -424,7 +462,8 @@ impl Worker {
     fn run(mut self, mut rx: mpsc::Receiver<Job>) {
         let record = serde_json::json!({
             "session_id": self.session.id,
-            "request_id": self.session.request_id,
+            // The request id returns the token: the log keeps only its digest.
+            "request_id_sha256": sha256_hex(&self.session.request_id),
             "name": self.session.name,
             "preset": self.session.preset,
             "intrinsics": self.session.intrinsics(),
@@ -640,11 +679,7 @@ impl SessionManager {
         if self.is_draining() {
             return Err(SessionError::Draining);
         }
-        if opts.request_id.is_empty() {
-            return Err(SessionError::InvalidArgument(
-                "request_id is required (it makes CreateSession idempotent)".into(),
-            ));
-        }
+        validate_labels(&opts)?;
         if let Some(k) = &opts.intrinsics {
             validate_intrinsics(k, self.cfg.max_frame_pixels)?;
         }
@@ -652,6 +687,12 @@ impl SessionManager {
         let mut sessions = self.sessions.lock().unwrap();
         if let Some(id) = by_request.get(&opts.request_id) {
             if let Some(s) = sessions.get(id) {
+                if let Some(diff) = options_difference(&s.requested, &opts) {
+                    return Err(SessionError::AlreadyExists(format!(
+                        "request_id was used for a session with another {diff}; \
+                         use a new request_id for a new session"
+                    )));
+                }
                 return Ok((s.clone(), false));
             }
         }
@@ -682,6 +723,7 @@ impl SessionManager {
         let session = Arc::new(Session {
             token: random_hex(),
             request_id: opts.request_id.clone(),
+            requested: opts.clone(),
             name: opts.name,
             preset: opts.preset.unwrap_or(Preset::Fast),
             created_at: now,
@@ -798,6 +840,55 @@ async fn close_all(sessions: &[Arc<Session>]) {
 pub const MIN_SIDE: u32 = 16;
 
 /// Intrinsics a session can run on.
+/// Checks the client-chosen strings of a create request: a request id long enough to be a
+/// secret and short enough to store, a bounded name.
+fn validate_labels(opts: &SessionOptions) -> Result<(), SessionError> {
+    let n = opts.request_id.len();
+    if n == 0 {
+        return Err(SessionError::InvalidArgument(
+            "request_id is required (it makes CreateSession idempotent)".into(),
+        ));
+    }
+    if !(MIN_REQUEST_ID_LEN..=MAX_REQUEST_ID_LEN).contains(&n) {
+        return Err(SessionError::InvalidArgument(format!(
+            "request_id has {n} bytes; it must have {MIN_REQUEST_ID_LEN} to {MAX_REQUEST_ID_LEN} \
+             (it returns the session's token, so use a random UUID)"
+        )));
+    }
+    if opts.name.len() > MAX_NAME_LEN {
+        return Err(SessionError::InvalidArgument(format!(
+            "name has {} bytes, at most {MAX_NAME_LEN} are allowed",
+            opts.name.len()
+        )));
+    }
+    Ok(())
+}
+
+/// The first parameter in which a repeated create request differs from the original, if any.
+fn options_difference(first: &SessionOptions, again: &SessionOptions) -> Option<&'static str> {
+    if first.name != again.name {
+        return Some("name");
+    }
+    if first.preset.unwrap_or(Preset::Fast) != again.preset.unwrap_or(Preset::Fast) {
+        return Some("preset");
+    }
+    let same_k = match (&first.intrinsics, &again.intrinsics) {
+        (None, None) => true,
+        (Some(a), Some(b)) => a == b,
+        _ => false,
+    };
+    if !same_k {
+        return Some("camera (intrinsics)");
+    }
+    if first.max_gaussians != again.max_gaussians
+        || first.max_frame_bytes != again.max_frame_bytes
+        || first.idle_timeout != again.idle_timeout
+    {
+        return Some("set of limits");
+    }
+    None
+}
+
 pub fn validate_intrinsics(k: &PinholeIntrinsics, max_pixels: u64) -> Result<(), SessionError> {
     let finite = [k.fx, k.fy, k.cx, k.cy].iter().all(|v| v.is_finite());
     if !finite || k.fx <= 0.0 || k.fy <= 0.0 || k.width < MIN_SIDE || k.height < MIN_SIDE {

@@ -99,7 +99,8 @@ pub(crate) fn parse_open3d_camera(
             "focal lengths must be positive, got fx={fx} fy={fy}"
         )));
     }
-    Ok(Some(PinholeIntrinsics::new(fx, fy, cx, cy, w, h)))
+    // Open3D's matrix is OpenCV's (pixel centres at integers).
+    Ok(Some(PinholeIntrinsics::from_opencv(fx, fy, cx, cy, w, h)))
 }
 
 /// The first camera json in `root` (names with "camera" or "intrinsic" first). Such files must
@@ -293,7 +294,7 @@ mod tests {
         let k = ds.intrinsics().unwrap();
         assert_eq!(
             (k.fx, k.fy, k.cx, k.cy, k.width, k.height),
-            (5.25, 5.5, 3.5, 2.5, 8, 6)
+            (5.25, 5.5, 4.0, 3.0, 8, 6)
         );
         // The ground-truth-named log wins.
         assert!((ds.reference_pose_cw(3).unwrap().translation.x + 30.0).abs() < 1e-12);
@@ -317,7 +318,8 @@ mod tests {
     fn intrinsics_parsing() {
         let p = Path::new("cam.json");
         let k = parse_open3d_camera(p, CAMERA).unwrap().unwrap();
-        assert_eq!((k.fx, k.fy, k.cx, k.cy), (5.25, 5.5, 3.5, 2.5));
+        // OpenCV's principal point (3.5, 2.5) is the centre of the 8×6 image: (4, 3) here.
+        assert_eq!((k.fx, k.fy, k.cx, k.cy), (5.25, 5.5, 4.0, 3.0));
         assert!(parse_open3d_camera(p, r#"{"other": 1}"#).unwrap().is_none());
         for bad in [
             r#"{"width": 8, "height": 6, "intrinsic_matrix": [1, 2]}"#,

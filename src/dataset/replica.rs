@@ -14,7 +14,8 @@ pub(crate) const REPLICA_DEPTH_SCALE: f64 = 6553.5;
 
 /// NICE-SLAM's Replica camera (configs/Replica/replica.yaml).
 pub(crate) fn default_intrinsics() -> PinholeIntrinsics {
-    PinholeIntrinsics::new(600.0, 600.0, 599.5, 339.5, 1200, 680)
+    // OpenCV convention (599.5 = the centre of a 1200-wide image with centres at integers).
+    PinholeIntrinsics::from_opencv(600.0, 600.0, 599.5, 339.5, 1200, 680)
 }
 
 #[derive(serde::Deserialize)]
@@ -66,7 +67,7 @@ fn read_cam_params(root: &Path) -> Result<Option<(PinholeIntrinsics, Option<f64>
         });
     }
     Ok(Some((
-        PinholeIntrinsics::new(c.fx, c.fy, c.cx, c.cy, c.w, c.h),
+        PinholeIntrinsics::from_opencv(c.fx, c.fy, c.cx, c.cy, c.w, c.h),
         c.scale,
     )))
 }
@@ -252,7 +253,7 @@ mod tests {
         let k = ds.intrinsics().unwrap();
         assert_eq!(
             (k.fx, k.fy, k.cx, k.cy, k.width, k.height),
-            (6.0, 6.5, 5.5, 3.5, 12, 8)
+            (6.0, 6.5, 6.0, 4.0, 12, 8)
         );
         assert_eq!(ds.depth_scale(), Some(1000.0));
         let over = OpenOptions {

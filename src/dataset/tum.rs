@@ -25,7 +25,8 @@ pub(crate) fn freiburg_intrinsics(camera: u8) -> Option<PinholeIntrinsics> {
         3 => (535.4, 539.2, 320.1, 247.6),
         _ => return None,
     };
-    Some(PinholeIntrinsics::new(fx, fy, cx, cy, 640, 480))
+    // Published in the OpenCV convention (pixel centres at integers).
+    Some(PinholeIntrinsics::from_opencv(fx, fy, cx, cy, 640, 480))
 }
 
 /// Finds which Freiburg camera a text names: `freiburg1`..`freiburg3`, or `fr1`..`fr3` as a
@@ -241,7 +242,7 @@ mod tests {
         assert_eq!(freiburg_camera("frame_0001"), None);
         assert_eq!(freiburg_camera("office"), None);
         let k = freiburg_intrinsics(1).unwrap();
-        assert_eq!((k.fx, k.fy, k.cx, k.cy), (517.3, 516.5, 318.6, 255.3));
+        assert_eq!((k.fx, k.fy, k.cx, k.cy), (517.3, 516.5, 319.1, 255.8));
     }
 
     #[test]

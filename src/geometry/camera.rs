@@ -39,6 +39,20 @@ impl PinholeIntrinsics {
         }
     }
 
+    /// Intrinsics published in the OpenCV convention, with pixel centres at integer
+    /// coordinates (calibration tools, ICL-NUIM/Open3D, TUM and Replica files): the principal
+    /// point moves by +0.5 into this library's continuous convention. Every reader of a
+    /// camera file goes through here, so a prior or render at reference poses is not half a
+    /// pixel off.
+    pub fn from_opencv(fx: f64, fy: f64, cx: f64, cy: f64, width: u32, height: u32) -> Self {
+        Self::new(fx, fy, cx + 0.5, cy + 0.5, width, height)
+    }
+
+    /// The principal point in the OpenCV convention (the inverse of [`Self::from_opencv`]).
+    pub fn opencv_principal_point(&self) -> (f64, f64) {
+        (self.cx - 0.5, self.cy - 0.5)
+    }
+
     pub fn resolution(&self) -> Resolution {
         Resolution {
             width: self.width,
@@ -98,7 +112,8 @@ impl PinholeIntrinsics {
         )
     }
 
-    /// Parses `fx,fy,cx,cy`, the CLI's `--intrinsics` form.
+    /// Parses `fx,fy,cx,cy`, the CLI's `--intrinsics` form, in the OpenCV convention (as a
+    /// calibration gives it).
     pub fn parse_fxfycxcy(s: &str, width: u32, height: u32) -> Result<Self, String> {
         let v: Vec<f64> = s
             .split(',')
@@ -110,7 +125,7 @@ impl PinholeIntrinsics {
                 "intrinsics '{s}': expected fx,fy,cx,cy with positive finite focal lengths"
             ));
         }
-        Ok(Self::new(v[0], v[1], v[2], v[3], width, height))
+        Ok(Self::from_opencv(v[0], v[1], v[2], v[3], width, height))
     }
 }
 
@@ -148,10 +163,27 @@ mod tests {
         assert!((back.cx - k.cx).abs() < 1e-12 && (back.fy - k.fy).abs() < 1e-12);
     }
 
+    /// OpenCV puts pixel centres at integers: a point on the optical axis of a camera with
+    /// OpenCV cx = 319.5 on a 640-wide image lands on the image centre, 320 here.
+    #[test]
+    fn opencv_principal_points_move_half_a_pixel() {
+        let k = PinholeIntrinsics::from_opencv(481.2, 480.0, 319.5, 239.5, 640, 480);
+        let c = k.project(DVec3::new(0.0, 0.0, 2.0)).unwrap();
+        assert_eq!(c, DVec2::new(320.0, 240.0));
+        // A point that OpenCV projects to pixel (100, 50) (its centre) lands at the centre of
+        // the same pixel here, (100.5, 50.5).
+        let (fx, fy, cx, cy) = (481.2, 480.0, 319.5, 239.5);
+        let p = DVec3::new((100.0 - cx) / fx * 3.0, (50.0 - cy) / fy * 3.0, 3.0);
+        let uv = k.project(p).unwrap();
+        assert!((uv - DVec2::new(100.5, 50.5)).length() < 1e-12, "{uv}");
+        assert_eq!(k.opencv_principal_point(), (319.5, 239.5));
+    }
+
     #[test]
     fn parses_cli_form() {
         let k = PinholeIntrinsics::parse_fxfycxcy("535.4, 539.2,320.1,247.6", 640, 480).unwrap();
         assert_eq!(k.fy, 539.2);
+        assert_eq!(k.opencv_principal_point(), (320.1, 247.6));
         assert!(PinholeIntrinsics::parse_fxfycxcy("1,2,3", 1, 1).is_err());
         assert!(PinholeIntrinsics::parse_fxfycxcy("0,2,3,4", 1, 1).is_err());
         assert!(PinholeIntrinsics::parse_fxfycxcy("a,2,3,4", 1, 1).is_err());

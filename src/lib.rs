@@ -13,6 +13,7 @@ pub mod geometry;
 pub mod gpu;
 pub mod image;
 pub mod prior;
+pub mod rng;
 pub mod service;
 pub mod slam;
 pub mod splat;

@@ -45,6 +45,19 @@ enum Command {
         out: PathBuf,
         #[arg(long)]
         json: bool,
+        /// Geometric prior: `depth` (RGB-D, the default for datasets with depth) or, monocular,
+        /// `vggt:MODEL.onnx` (a VGGT export, see the README) or
+        /// `reference[:scale=S,trans=M,rot_deg=D,depth=F,seed=N]` (evaluation only: the
+        /// dataset's reference depth and poses, degraded and seeded).
+        #[arg(long, default_value = "depth")]
+        prior: geogs::slam::run::PriorSpec,
+        /// ONNX Runtime execution provider for `--prior vggt:…`.
+        #[arg(long, value_enum, default_value_t = geogs::prior::runtime::ExecutionProvider::Cpu)]
+        ort_provider: geogs::prior::runtime::ExecutionProvider,
+        /// JSON pipeline configuration replacing the preset's (`slam::pipeline::PipelineConfig`;
+        /// the working resolution still follows the preset).
+        #[arg(long)]
+        pipeline_config: Option<PathBuf>,
     },
     /// Benchmarks (print figures; record them in BENCHMARKS.md).
     #[command(subcommand)]
@@ -457,10 +470,30 @@ fn run(cli: Cli) -> Result<()> {
             limit,
             out,
             json,
+            prior,
+            ort_provider,
+            pipeline_config,
         } => {
             let (path, ds) = open_spec(dataset, stride, limit)?;
+            let config = match &pipeline_config {
+                Some(p) => Some(
+                    serde_json::from_str(
+                        &std::fs::read_to_string(p)
+                            .with_context(|| format!("cannot read {}", p.display()))?,
+                    )
+                    .with_context(|| format!("{} is no pipeline configuration", p.display()))?,
+                ),
+                None => None,
+            };
             let ctx = geogs::gpu::GpuContext::new(&Default::default())?;
-            let r = geogs::slam::run::run_dataset(ctx, &ds, preset, &out)?;
+            let ds = std::sync::Arc::new(ds);
+            let opts = geogs::slam::run::RunOptions {
+                preset,
+                prior,
+                provider: ort_provider,
+                config,
+            };
+            let r = geogs::slam::run::run_dataset(ctx, ds, &opts, &out)?;
             if json {
                 println!("{}", serde_json::to_string(&r)?);
             } else {
@@ -475,11 +508,33 @@ fn run(cli: Cli) -> Result<()> {
                 );
                 println!("  keyframes      {}", r.keyframes);
                 println!("  gaussians      {}", r.gaussians);
+                println!("  prior          {}", r.prior);
                 match r.ate_rmse {
-                    Some(v) => println!("  ATE RMSE       {:.4} m (SE(3))", v),
+                    Some(v) => println!("  ATE RMSE       {:.4} m ({})", v, r.ate_align),
                     None => println!("  ATE RMSE       - (no reference poses)"),
                 }
-                println!("  keyframe PSNR  {:.2} dB  SSIM {:.4}", r.psnr, r.ssim);
+                if let Some(v) = r.ate_rmse_prior_only {
+                    println!("  ATE prior only {v:.4} m (Sim(3), keyframes, before refinement)");
+                }
+                if let Some(v) = r.ate_rmse_all_frames {
+                    println!("  ATE all frames {v:.4} m (Sim(3))");
+                }
+                println!(
+                    "  keyframe PSNR  {:.2} dB  SSIM {:.4} (training views)",
+                    r.psnr, r.ssim
+                );
+                if let (Some(p), Some(s)) = (r.psnr_heldout, r.ssim_heldout) {
+                    println!(
+                        "  held-out PSNR  {p:.2} dB  SSIM {s:.4} ({} views)",
+                        r.heldout_views
+                    );
+                }
+                if let Some(p) = r.psnr_full_res {
+                    println!(
+                        "  full-res PSNR  {p:.2} dB (keyframes at {}x{})",
+                        r.full_resolution[0], r.full_resolution[1]
+                    );
+                }
                 println!("  wall           {:.1} s", r.wall_s);
                 println!(
                     "  ms/keyframe    tracking {:.0}  keyframe selection {:.0}  map expansion {:.0}  joint optimization {:.0}",
@@ -584,6 +639,17 @@ fn open_spec(
 }
 
 fn serve(args: ServeArgs) -> anyhow::Result<()> {
+    let mut vggt = None;
+    for m in &args.models {
+        match m.split_once('=') {
+            Some(("vggt", path)) => {
+                let model = geogs::prior::vggt::VggtModel::load(path.as_ref(), args.ort_provider)
+                    .with_context(|| format!("--model {m}"))?;
+                vggt = Some(std::sync::Arc::new(model));
+            }
+            _ => anyhow::bail!("--model {m}: expected vggt=PATH.onnx"),
+        }
+    }
     let ctx = geogs::gpu::GpuContext::new(&Default::default())?;
     let cfg = geogs::service::ServiceConfig {
         data_dir: args.data_dir,
@@ -597,6 +663,7 @@ fn serve(args: ServeArgs) -> anyhow::Result<()> {
             Some(p) => Some(serde_json::from_str(&std::fs::read_to_string(p)?)?),
             None => None,
         },
+        vggt,
     };
     std::fs::create_dir_all(&cfg.data_dir)?;
     let rt = tokio::runtime::Runtime::new()?;
@@ -714,6 +781,14 @@ struct ServeArgs {
     /// JSON pipeline configuration replacing the preset's (`slam::pipeline::PipelineConfig`).
     #[arg(long)]
     pipeline_config: Option<PathBuf>,
+    /// A model loaded once and shared by every session, as NAME=PATH; `vggt=MODEL.onnx`
+    /// enables monocular sessions (PRIOR_VGGT). Repeatable.
+    #[arg(long = "model", value_name = "NAME=PATH")]
+    models: Vec<String>,
+    /// ONNX Runtime execution provider for the models (a provider the library lacks is an
+    /// error, never a silent fallback).
+    #[arg(long, value_enum, default_value_t = geogs::prior::runtime::ExecutionProvider::Cpu)]
+    ort_provider: geogs::prior::runtime::ExecutionProvider,
 }
 
 #[derive(clap::Args)]

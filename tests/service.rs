@@ -710,7 +710,11 @@ fn listings_leak_no_secret_and_request_ids_are_checked() {
             .await
             .unwrap();
         let log = geogs::service::recorder::read_frames(
-            &server.data.path().join(&created.session_id).join("session.mcap"),
+            &server
+                .data
+                .path()
+                .join(&created.session_id)
+                .join("session.mcap"),
         )
         .unwrap();
         assert!(log.session.get("request_id").is_none(), "{}", log.session);
@@ -719,6 +723,125 @@ fn listings_leak_no_secret_and_request_ids_are_checked() {
             geogs::service::session::sha256_hex(&request_id)
         );
         assert!(!log.session.to_string().contains(&request_id));
+        server.stop().await;
+    });
+}
+
+/// A monocular session (PRIOR_VGGT, no depth, no intrinsics) on a test-built model with
+/// VGGT's contract: frames are answered (pending until their window's prior runs), close
+/// writes every frame's pose, and the log records the prior's depth and camera. A server
+/// without a model refuses such sessions with FAILED_PRECONDITION.
+#[test]
+fn monocular_session_runs_on_the_vggt_prior() {
+    let Some(ctx) = common::gpu() else {
+        return;
+    };
+    let dir = tempfile::tempdir().unwrap();
+    let Some(model) = common::tiny_vggt(dir.path(), "tiny.onnx", &[]) else {
+        return;
+    };
+    let model = Arc::new(geogs::prior::vggt::VggtModel::load(&model, Default::default()).unwrap());
+    let ds = sample(10);
+    runtime().block_on(async {
+        let bare = Server::start(ctx.clone(), |_| {}).await;
+        let err = bare
+            .client()
+            .await
+            .create_session(proto::CreateSessionRequest {
+                request_id: rid("monocular-refused"),
+                prior: proto::Prior::Vggt as i32,
+                ..Default::default()
+            })
+            .await
+            .unwrap_err();
+        assert_eq!(err.code(), Code::FailedPrecondition);
+        assert!(err.message().contains("--model vggt="), "{}", err.message());
+        bare.stop().await;
+
+        let server = Server::start(ctx, |c| {
+            c.vggt = Some(model);
+            let mut p = test_pipeline();
+            p.window = 2;
+            p.keyframe_threshold_px = 15.0;
+            c.pipeline_override = Some(p);
+        })
+        .await;
+        let mut c = server.client().await;
+        let created = c
+            .create_session(proto::CreateSessionRequest {
+                request_id: rid("monocular"),
+                prior: proto::Prior::Vggt as i32,
+                ..Default::default()
+            })
+            .await
+            .unwrap()
+            .into_inner();
+        assert_eq!(
+            created.session.as_ref().unwrap().prior,
+            proto::Prior::Vggt as i32
+        );
+        let mut msgs = vec![open_message(&created.session_id, &created.session_token)];
+        for i in 0..ds.len() {
+            let mut f = encode_frame(&ds, i).unwrap();
+            f.depth = None;
+            f.intrinsics = None;
+            msgs.push(frame_message(f));
+        }
+        let (results, status) = exchange(&mut c, msgs).await;
+        assert!(status.is_none(), "{status:?}");
+        assert_eq!(results.len(), ds.len());
+        let sources: Vec<&str> = results.iter().map(|r| r.tracking.as_str()).collect();
+        assert!(sources.contains(&"pending"), "{sources:?}");
+        assert!(sources.contains(&"prior"), "{sources:?}");
+        // A frame of another size is refused and changes nothing.
+        let mut small = encode_frame(&ds, 0).unwrap();
+        small.sequence = 100;
+        small.depth = None;
+        small.intrinsics = None;
+        small.image = Some(proto::Image {
+            data: Some(proto::image::Data::RawRgb8(proto::RawRgb8 {
+                width: 4,
+                height: 4,
+                data: vec![0; 48],
+            })),
+        });
+        let (_, status) = exchange(
+            &mut c,
+            vec![
+                open_message(&created.session_id, &created.session_token),
+                frame_message(small),
+            ],
+        )
+        .await;
+        assert_eq!(status.map(|s| s.code()), Some(Code::InvalidArgument));
+
+        let closed = c
+            .close_session(proto::CloseSessionRequest {
+                session_id: created.session_id.clone(),
+                session_token: created.session_token.clone(),
+            })
+            .await
+            .unwrap()
+            .into_inner();
+        assert_eq!(closed.state, proto::SessionState::Closed as i32);
+        assert!(closed.gaussians > 0);
+        let dir = server.data.path().join(&created.session_id);
+        let traj = std::fs::read_to_string(dir.join("trajectory.tum")).unwrap();
+        assert_eq!(
+            traj.lines().filter(|l| !l.starts_with('#')).count(),
+            ds.len()
+        );
+        // The log has the prior's depth and camera for every keyframe.
+        let bytes = std::fs::read(dir.join("session.mcap")).unwrap();
+        let mut topics = std::collections::HashMap::<String, usize>::new();
+        for m in mcap::MessageStream::new(&bytes).unwrap() {
+            *topics.entry(m.unwrap().channel.topic.clone()).or_default() += 1;
+        }
+        let keyframes = closed.keyframes as usize;
+        assert!(keyframes >= 2, "{closed:?}");
+        assert_eq!(topics.get("/prior/depth"), Some(&keyframes), "{topics:?}");
+        assert_eq!(topics.get("/prior/calibration"), Some(&keyframes));
+        assert!(!topics.contains_key("/camera/depth"));
         server.stop().await;
     });
 }

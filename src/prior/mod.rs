@@ -2,6 +2,10 @@
 //! window's first frame, intrinsics, depth and a confidence map. The learned VGGT backend and the
 //! depth-sensor backend implement the same trait, so the pipeline does not care which runs.
 
+pub mod reference;
+pub mod runtime;
+pub mod vggt;
+
 use ::image::RgbImage;
 
 use crate::geometry::{PinholeIntrinsics, Se3};
@@ -23,11 +27,18 @@ pub enum PriorError {
     },
     #[error("the window is empty")]
     EmptyWindow,
+    /// The model (or its runtime) failed or gave something unusable; the text says what.
+    #[error("{0}")]
+    Model(String),
 }
 
 /// One keyframe handed to a prior.
 #[derive(Clone, Copy)]
 pub struct PriorInput<'a> {
+    /// The frame's index in its session (0-based), which evaluation priors use to look up
+    /// the dataset's reference; learned priors ignore it.
+    pub frame: usize,
+    pub timestamp: f64,
     pub rgb: &'a RgbImage,
     pub depth: Option<&'a DepthImage>,
     pub intrinsics: Option<PinholeIntrinsics>,
@@ -130,6 +141,8 @@ mod tests {
         let a = Se3::exp([0.1, 0.0, 0.0, 0.0, 0.1, 0.0]);
         let b = Se3::exp([0.3, -0.2, 0.1, 0.05, 0.0, 0.1]);
         let input = |pose| PriorInput {
+            frame: 0,
+            timestamp: 0.0,
             rgb: &rgb,
             depth: Some(&depth),
             intrinsics: Some(k),

@@ -216,4 +216,3 @@ pub async fn stream_dataset(
         session,
     })
 }
-

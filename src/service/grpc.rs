@@ -18,7 +18,7 @@ use super::proto;
 use super::proto::reconstruction_server::Reconstruction;
 use super::session::{
     validate_intrinsics, world_from_camera, DecodedFrame, FrameReport, SessionError,
-    SessionManager, SessionOptions, SessionSnapshot, SessionState,
+    SessionManager, SessionOptions, SessionPrior, SessionSnapshot, SessionState,
 };
 
 /// Request metadata that may carry the session token on unary calls.
@@ -39,6 +39,7 @@ impl From<SessionError> for Status {
             SessionError::Draining => Status::unavailable(msg),
             SessionError::Failed(_) => Status::internal(msg),
             SessionError::AlreadyExists(_) => Status::already_exists(msg),
+            SessionError::FailedPrecondition(_) => Status::failed_precondition(msg),
         }
     }
 }
@@ -107,10 +108,17 @@ pub fn info_to_proto(s: &SessionSnapshot, audience: Audience) -> proto::SessionI
     let owner = audience == Audience::Owner;
     proto::SessionInfo {
         session_id: s.id.clone(),
-        request_id: if owner { s.request_id.clone() } else { String::new() },
+        request_id: if owner {
+            s.request_id.clone()
+        } else {
+            String::new()
+        },
         name: s.name.clone(),
         state: state_to_proto(s.state) as i32,
-        prior: proto::Prior::DepthSensor as i32,
+        prior: match s.prior {
+            SessionPrior::DepthSensor => proto::Prior::DepthSensor,
+            SessionPrior::Vggt => proto::Prior::Vggt,
+        } as i32,
         preset: preset_to_proto(s.preset) as i32,
         intrinsics: s.intrinsics.as_ref().map(intrinsics_to_proto),
         frames_received: s.frames_received,
@@ -316,19 +324,21 @@ impl Reconstruction for ReconstructionService {
         request: Request<proto::CreateSessionRequest>,
     ) -> Result<Response<proto::CreateSessionResponse>, Status> {
         let r = request.into_inner();
-        match proto::Prior::try_from(r.prior) {
-            Ok(proto::Prior::Unspecified | proto::Prior::DepthSensor) => {}
+        let prior = match proto::Prior::try_from(r.prior) {
+            Ok(proto::Prior::Unspecified | proto::Prior::DepthSensor) => SessionPrior::DepthSensor,
+            Ok(proto::Prior::Vggt) => SessionPrior::Vggt,
             Err(_) => {
                 return Err(Status::invalid_argument(format!(
                     "unknown prior {}",
                     r.prior
                 )))
             }
-        }
+        };
         let limits = r.limits.unwrap_or_default();
         let opts = SessionOptions {
             request_id: r.request_id,
             name: r.name,
+            prior,
             preset: preset_from_proto(r.preset)?,
             intrinsics: r.intrinsics.as_ref().map(intrinsics_from_proto),
             max_gaussians: Some(limits.max_gaussians),
@@ -490,7 +500,10 @@ impl Reconstruction for ReconstructionService {
         &self,
         _request: Request<proto::ListSessionsRequest>,
     ) -> Result<Response<proto::ListSessionsResponse>, Status> {
-        let sessions = self.manager.list().iter()
+        let sessions = self
+            .manager
+            .list()
+            .iter()
             .map(|s| info_to_proto(s, Audience::Public))
             .collect();
         Ok(Response::new(proto::ListSessionsResponse { sessions }))

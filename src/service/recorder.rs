@@ -11,6 +11,8 @@
 //! `foxglove.RawImage` for raw RGB8 on `/camera/image_raw`), `/camera/depth` (`RawImage`
 //! 32FC1, metres), `/camera/calibration` (`foxglove.CameraCalibration`), `/tf`
 //! (`foxglove.FrameTransform` world → camera), `/camera/pose` (`foxglove.PoseInFrame`),
+//! `/prior/depth` and `/prior/calibration` (monocular sessions: the prior's confident depth in
+//! the map's scale and the camera it gave, per keyframe),
 //! `/keyframes` (`foxglove.PosesInFrame`), `/map/points` (`foxglove.PointCloud` of Gaussian
 //! centres and colours after each keyframe, subsampled), `/log` (`foxglove.Log`),
 //! `/geogs/session` (JSON: preset, camera, pipeline configuration) and `/geogs/frames`
@@ -30,7 +32,7 @@ use super::proto;
 use super::proto::foxglove as fg;
 
 /// JSON schema of the `/geogs/session` record (what `geogs replay` needs).
-const SESSION_JSON_SCHEMA: &str = r#"{"type":"object","properties":{"session_id":{"type":"string"},"request_id_sha256":{"type":"string"},"name":{"type":"string"},"preset":{"type":"string"},"intrinsics":{"type":["object","null"]},"pipeline_config":{"type":["object","null"]},"created_at":{"type":"number"}}}"#;
+const SESSION_JSON_SCHEMA: &str = r#"{"type":"object","properties":{"session_id":{"type":"string"},"request_id_sha256":{"type":"string"},"name":{"type":"string"},"prior":{"type":"string"},"preset":{"type":"string"},"intrinsics":{"type":["object","null"]},"pipeline_config":{"type":["object","null"]},"created_at":{"type":"number"}}}"#;
 
 /// Most Gaussian centres in one `/map/points` message.
 pub const MAX_CLOUD_POINTS: usize = 50_000;
@@ -63,6 +65,8 @@ struct Channels {
     keyframes: u16,
     points: u16,
     log: u16,
+    prior_depth: u16,
+    prior_calibration: u16,
 }
 
 pub struct Recorder {
@@ -151,6 +155,12 @@ impl Recorder {
                 keyframes: channel(&mut w, "foxglove.PosesInFrame", "/keyframes")?,
                 points: channel(&mut w, "foxglove.PointCloud", "/map/points")?,
                 log: channel(&mut w, "foxglove.Log", "/log")?,
+                prior_depth: channel(&mut w, "foxglove.RawImage", "/prior/depth")?,
+                prior_calibration: channel(
+                    &mut w,
+                    "foxglove.CameraCalibration",
+                    "/prior/calibration",
+                )?,
             })
         })()
         .map_err(m)?;
@@ -203,7 +213,7 @@ impl Recorder {
         raw: &[u8],
         frame: &proto::Frame,
         depth: Option<&crate::image::DepthImage>,
-        k: &PinholeIntrinsics,
+        k: Option<&PinholeIntrinsics>,
     ) -> Result<(), RecorderError> {
         let t = now_ns();
         self.put(self.ch.frames, t, raw)?;
@@ -238,35 +248,36 @@ impl Recorder {
             None => {}
         }
         if let Some(d) = depth {
-            let msg = fg::RawImage {
-                timestamp: ts,
-                frame_id: CAMERA_FRAME.into(),
-                width: d.width,
-                height: d.height,
-                encoding: "32FC1".into(),
-                step: d.width * 4,
-                data: d.data.iter().flat_map(|v| v.to_le_bytes()).collect(),
-            };
-            self.put(self.ch.depth, t, &msg.encode_to_vec())?;
+            self.put(self.ch.depth, t, &depth_message(ts, d).encode_to_vec())?;
         }
-        if !self.calibrated {
-            // ROS/Foxglove put pixel centres at integers: cx − 0.5.
-            let (cx, cy) = (k.cx - 0.5, k.cy - 0.5);
-            let msg = fg::CameraCalibration {
-                timestamp: ts,
-                frame_id: CAMERA_FRAME.into(),
-                width: k.width,
-                height: k.height,
-                distortion_model: "plumb_bob".into(),
-                d: vec![0.0; 5],
-                k: vec![k.fx, 0.0, cx, 0.0, k.fy, cy, 0.0, 0.0, 1.0],
-                r: vec![1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0],
-                p: vec![k.fx, 0.0, cx, 0.0, 0.0, k.fy, cy, 0.0, 0.0, 0.0, 1.0, 0.0],
-            };
+        if let (false, Some(k)) = (self.calibrated, k) {
+            let msg = calibration_message(ts, k);
             self.put(self.ch.calibration, t, &msg.encode_to_vec())?;
             self.calibrated = true;
         }
         self.flush()
+    }
+
+    /// Records what a monocular session's prior predicted for one keyframe: its depth (in the
+    /// map's scale, confident pixels only) and the camera the pipeline uses.
+    pub fn prior(
+        &mut self,
+        timestamp: f64,
+        depth: &crate::image::DepthImage,
+        k: &PinholeIntrinsics,
+    ) -> Result<(), RecorderError> {
+        let t = now_ns();
+        let ts = stamp(timestamp);
+        self.put(
+            self.ch.prior_depth,
+            t,
+            &depth_message(ts, depth).encode_to_vec(),
+        )?;
+        self.put(
+            self.ch.prior_calibration,
+            t,
+            &calibration_message(ts, k).encode_to_vec(),
+        )
     }
 
     /// Records a processed frame's pose (world-from-camera) as a transform and a pose.
@@ -359,6 +370,37 @@ impl Recorder {
     pub fn finish(mut self) -> Result<(), RecorderError> {
         self.w.finish().map_err(|e| self.err(e))?;
         Ok(())
+    }
+}
+
+fn depth_message(ts: Option<prost_types::Timestamp>, d: &crate::image::DepthImage) -> fg::RawImage {
+    fg::RawImage {
+        timestamp: ts,
+        frame_id: CAMERA_FRAME.into(),
+        width: d.width,
+        height: d.height,
+        encoding: "32FC1".into(),
+        step: d.width * 4,
+        data: d.data.iter().flat_map(|v| v.to_le_bytes()).collect(),
+    }
+}
+
+fn calibration_message(
+    ts: Option<prost_types::Timestamp>,
+    k: &PinholeIntrinsics,
+) -> fg::CameraCalibration {
+    // ROS/Foxglove put pixel centres at integers: cx − 0.5.
+    let (cx, cy) = k.opencv_principal_point();
+    fg::CameraCalibration {
+        timestamp: ts,
+        frame_id: CAMERA_FRAME.into(),
+        width: k.width,
+        height: k.height,
+        distortion_model: "plumb_bob".into(),
+        d: vec![0.0; 5],
+        k: vec![k.fx, 0.0, cx, 0.0, k.fy, cy, 0.0, 0.0, 1.0],
+        r: vec![1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0],
+        p: vec![k.fx, 0.0, cx, 0.0, 0.0, k.fy, cy, 0.0, 0.0, 0.0, 1.0, 0.0],
     }
 }
 

@@ -9,7 +9,7 @@ use anyhow::{Context, Result};
 
 use crate::gpu::GpuContext;
 use crate::slam::pipeline::PipelineConfig;
-use crate::slam::run::{run_frames, Preset, RunReport};
+use crate::slam::run::{run_frames, Preset, RunReport, RunSetup};
 
 use super::grpc::decode_frame;
 use super::recorder::read_frames;
@@ -24,6 +24,16 @@ pub struct Replay {
 
 pub fn replay(ctx: Arc<GpuContext>, log: &Path, out: &Path) -> Result<Replay> {
     let l = read_frames(log)?;
+    if l.session["prior"]
+        .as_str()
+        .is_some_and(|p| p != "depth_sensor")
+    {
+        anyhow::bail!(
+            "{} is a monocular session's log (prior {}); replay re-runs RGB-D sessions only",
+            log.display(),
+            l.session["prior"]
+        );
+    }
     let preset: Preset = serde_json::from_value(l.session["preset"].clone())
         .context("the log's /geogs/session record has no valid preset")?;
     let config: Option<PipelineConfig> =
@@ -35,7 +45,7 @@ pub fn replay(ctx: Arc<GpuContext>, log: &Path, out: &Path) -> Result<Replay> {
     let k0 = first
         .intrinsics
         .as_ref()
-        .map(|k| crate::geometry::PinholeIntrinsics::new(k.fx, k.fy, k.cx, k.cy, k.width, k.height))
+        .map(super::grpc::intrinsics_from_proto)
         .or(from_session)
         .context("neither the session nor its first frame has intrinsics")?;
     let (mut cfg, k) = preset.configure(&k0);
@@ -48,7 +58,7 @@ pub fn replay(ctx: Arc<GpuContext>, log: &Path, out: &Path) -> Result<Replay> {
         let d = decode_frame(f, u64::MAX).with_context(|| format!("frame {seq} in the log"))?;
         anyhow::Ok(d.input)
     });
-    let report = run_frames(ctx, cfg, k, frames, &[], preset, out)?;
+    let report = run_frames(ctx, RunSetup::depth(cfg, k, preset), frames, &[], out)?;
     Ok(Replay {
         frames_in_log: n,
         log_complete: l.complete,

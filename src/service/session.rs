@@ -14,6 +14,7 @@ use tokio::sync::{mpsc, oneshot};
 
 use crate::geometry::{PinholeIntrinsics, Se3};
 use crate::gpu::GpuContext;
+use crate::prior::vggt::{VggtModel, VggtPrior};
 use crate::slam::pipeline::{FrameInput, FrameOutput, Pipeline, PipelineConfig};
 use crate::slam::run::{prepare_frame, write_outputs, Preset};
 
@@ -40,6 +41,9 @@ pub struct ServiceConfig {
     /// Replaces the preset's pipeline configuration (the working resolution still follows the
     /// preset); for tests and tuning.
     pub pipeline_override: Option<PipelineConfig>,
+    /// The VGGT model monocular sessions share (`--model vggt=PATH`); without it they are
+    /// refused.
+    pub vggt: Option<Arc<VggtModel>>,
 }
 
 impl Default for ServiceConfig {
@@ -53,6 +57,7 @@ impl Default for ServiceConfig {
             idle_timeout: Duration::from_secs(600),
             queue_capacity: 8,
             pipeline_override: None,
+            vggt: None,
         }
     }
 }
@@ -78,6 +83,26 @@ pub enum SessionError {
     /// The request id was used before with other parameters (the difference is named).
     #[error("{0}")]
     AlreadyExists(String),
+    /// The server cannot serve what was asked (e.g. a prior it has no model for).
+    #[error("{0}")]
+    FailedPrecondition(String),
+}
+
+/// What a frame was checked against (see `Session::check_camera`).
+enum Camera {
+    Known(PinholeIntrinsics),
+    Size(u32, u32),
+}
+
+/// Where a session's geometric prior comes from.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum SessionPrior {
+    /// RGB-D frames with known intrinsics.
+    #[default]
+    DepthSensor,
+    /// Monocular RGB: VGGT predicts poses, camera, depth and confidence per window.
+    Vggt,
 }
 
 /// Longest client-chosen text echoed back in an error: a status message must stay far below
@@ -117,6 +142,7 @@ pub enum SessionState {
 pub struct SessionOptions {
     pub request_id: String,
     pub name: String,
+    pub prior: SessionPrior,
     pub preset: Option<Preset>,
     pub intrinsics: Option<PinholeIntrinsics>,
     /// Lower limits than the server's (`None` = the server's).
@@ -151,6 +177,7 @@ pub struct SessionSnapshot {
     pub id: String,
     pub request_id: String,
     pub name: String,
+    pub prior: SessionPrior,
     pub state: SessionState,
     pub preset: Preset,
     pub intrinsics: Option<PinholeIntrinsics>,
@@ -178,6 +205,8 @@ enum Job {
 struct Status {
     state: SessionState,
     intrinsics: Option<PinholeIntrinsics>,
+    /// Monocular sessions: the size of the first frame, which every later one must have.
+    frame_size: Option<(u32, u32)>,
     frames_received: u64,
     frames_processed: u64,
     frames_dropped: u64,
@@ -256,6 +285,7 @@ impl Session {
             id: self.id.clone(),
             request_id: self.request_id.clone(),
             name: self.name.clone(),
+            prior: self.requested.prior,
             state: s.state,
             preset: self.preset,
             intrinsics: s.intrinsics,
@@ -317,55 +347,10 @@ impl Session {
                 }
                 _ => {}
             }
-            let (w, h) = frame.input.rgb.dimensions();
-            let k =
-                match (s.intrinsics, frame.intrinsics) {
-                    (Some(k), Some(f)) if !same_camera(&k, &f) => {
-                        return refuse(
-                            &mut s,
-                            SessionError::InvalidArgument(format!(
-                                "frame intrinsics {f:?} differ from the session's {k:?}"
-                            )),
-                        );
-                    }
-                    (Some(k), _) | (None, Some(k)) => k,
-                    (None, None) => return refuse(
-                        &mut s,
-                        SessionError::InvalidArgument(
-                            "the session has no intrinsics yet: the first frame must carry them"
-                                .into(),
-                        ),
-                    ),
-                };
-            if (w, h) != (k.width, k.height) {
-                return refuse(
-                    &mut s,
-                    SessionError::InvalidArgument(format!(
-                        "image is {w}x{h}, the session's camera is {}x{}",
-                        k.width, k.height
-                    )),
-                );
-            }
-            match &frame.input.depth {
-                None => {
-                    return refuse(
-                        &mut s,
-                        SessionError::InvalidArgument(
-                            "depth is required (the session runs on the depth-sensor prior)".into(),
-                        ),
-                    )
-                }
-                Some(d) if (d.width, d.height) != (w, h) => {
-                    return refuse(
-                        &mut s,
-                        SessionError::InvalidArgument(format!(
-                            "depth is {}x{}, the image {w}x{h}",
-                            d.width, d.height
-                        )),
-                    )
-                }
-                _ => {}
-            }
+            let camera = match self.check_camera(&s, &frame) {
+                Ok(c) => c,
+                Err(e) => return refuse(&mut s, e),
+            };
             if let Some(last) = s.last_sequence {
                 if frame.sequence <= last {
                     return refuse(
@@ -384,7 +369,10 @@ impl Session {
                 );
                 return refuse(&mut s, SessionError::ResourceExhausted(msg));
             }
-            s.intrinsics = Some(k);
+            match camera {
+                Camera::Known(k) => s.intrinsics = Some(k),
+                Camera::Size(w, h) => s.frame_size = Some((w, h)),
+            }
             s.last_sequence = Some(frame.sequence);
             s.frames_received += 1;
             s.state = SessionState::Active;
@@ -397,6 +385,50 @@ impl Session {
             .send(Job::Frame(Box::new(frame), reply))
             .await
             .map_err(|_| SessionError::Closed(self.id.clone()))
+    }
+
+    /// The camera a frame is checked against: RGB-D sessions need intrinsics (the session's,
+    /// or the first frame's) and depth of the image's size; monocular ones only one frame
+    /// size (the prior predicts depth and camera; any sent along are recorded, not used).
+    fn check_camera(&self, s: &Status, frame: &DecodedFrame) -> Result<Camera, SessionError> {
+        let (w, h) = frame.input.rgb.dimensions();
+        if self.requested.prior == SessionPrior::Vggt {
+            return match s.frame_size {
+                Some(size) if size != (w, h) => Err(SessionError::InvalidArgument(format!(
+                    "image is {w}x{h}, the session's frames are {}x{}",
+                    size.0, size.1
+                ))),
+                _ => Ok(Camera::Size(w, h)),
+            };
+        }
+        let k = match (s.intrinsics, frame.intrinsics) {
+            (Some(k), Some(f)) if !same_camera(&k, &f) => {
+                return Err(SessionError::InvalidArgument(format!(
+                    "frame intrinsics {f:?} differ from the session's {k:?}"
+                )));
+            }
+            (Some(k), _) | (None, Some(k)) => k,
+            (None, None) => {
+                return Err(SessionError::InvalidArgument(
+                    "the session has no intrinsics yet: the first frame must carry them".into(),
+                ))
+            }
+        };
+        if (w, h) != (k.width, k.height) {
+            return Err(SessionError::InvalidArgument(format!(
+                "image is {w}x{h}, the session's camera is {}x{}",
+                k.width, k.height
+            )));
+        }
+        match &frame.input.depth {
+            None => Err(SessionError::InvalidArgument(
+                "depth is required (the session runs on the depth-sensor prior)".into(),
+            )),
+            Some(d) if (d.width, d.height) != (w, h) => Err(SessionError::InvalidArgument(
+                format!("depth is {}x{}, the image {w}x{h}", d.width, d.height),
+            )),
+            _ => Ok(Camera::Known(k)),
+        }
     }
 
     /// Finishes the session: waits for queued frames, runs the final adjustment and writes
@@ -454,6 +486,7 @@ struct Worker {
     ctx: Arc<GpuContext>,
     session: Arc<Session>,
     config_override: Option<PipelineConfig>,
+    vggt: Option<Arc<VggtModel>>,
     pipeline: Option<Pipeline>,
     recorder: Option<Recorder>,
 }
@@ -466,6 +499,7 @@ impl Worker {
             "request_id_sha256": sha256_hex(&self.session.request_id),
             "name": self.session.name,
             "preset": self.session.preset,
+            "prior": self.session.requested.prior,
             "intrinsics": self.session.intrinsics(),
             "pipeline_config": self.config_override,
             "created_at": self.session.created_at,
@@ -525,21 +559,40 @@ impl Worker {
         if self.session.status.lock().unwrap().state == SessionState::Failed {
             return Err(SessionError::Failed("the session failed earlier".into()));
         }
-        let k = self
-            .session
-            .intrinsics()
-            .expect("submit() sets the camera before queueing");
-        let pipeline = self.pipeline.get_or_insert_with(|| {
-            let (mut cfg, work) = self.session.preset.configure(&k);
+        let k = self.session.intrinsics();
+        if self.pipeline.is_none() {
+            let preset = self.session.preset;
+            let (mut cfg, work, prior) = match (self.session.requested.prior, k) {
+                (SessionPrior::Vggt, _) => {
+                    let (w, h) = frame.input.rgb.dimensions();
+                    let (cfg, work) = preset.configure_size(w, h);
+                    let model = self.vggt.clone().expect("create() checks the model");
+                    (cfg, work, Some(VggtPrior::new(model)))
+                }
+                (SessionPrior::DepthSensor, Some(k)) => {
+                    let (cfg, work) = preset.configure(&k);
+                    (cfg, work, None)
+                }
+                (SessionPrior::DepthSensor, None) => {
+                    unreachable!("submit() sets the camera of RGB-D sessions before queueing")
+                }
+            };
             if let Some(o) = &self.config_override {
                 cfg = o.clone();
             }
-            Pipeline::new(self.ctx.clone(), work, cfg)
-        });
+            self.pipeline = Some(match prior {
+                Some(p) => {
+                    Pipeline::monocular(self.ctx.clone(), work.width, work.height, cfg, Box::new(p))
+                }
+                None => Pipeline::new(self.ctx.clone(), work, cfg),
+            });
+        }
+        let pipeline = self.pipeline.as_mut().expect("created above");
         let work = *pipeline.intrinsics();
         if let Some(rec) = self.recorder.as_mut() {
             let raw = prost::Message::encode_to_vec(&frame.wire);
-            if let Err(e) = rec.frame_received(&raw, &frame.wire, frame.input.depth.as_ref(), &k) {
+            let depth = frame.input.depth.as_ref();
+            if let Err(e) = rec.frame_received(&raw, &frame.wire, depth, k.as_ref()) {
                 return Err(self.fail(e));
             }
         }
@@ -576,9 +629,18 @@ impl Worker {
 
     /// Logs a processed frame: its pose; for a keyframe, the keyframes and the map.
     fn record_result(&mut self, out: &FrameOutput) -> Result<(), Box<dyn std::error::Error>> {
-        let (Some(rec), Some(p)) = (self.recorder.as_mut(), self.pipeline.as_ref()) else {
+        let (Some(rec), Some(p)) = (self.recorder.as_mut(), self.pipeline.as_mut()) else {
             return Ok(());
         };
+        for r in p.take_prior_records() {
+            rec.prior(r.timestamp, &r.depth, &r.intrinsics)?;
+        }
+        if out.tracking == crate::slam::pipeline::TrackingSource::Pending {
+            // No pose yet: it is logged once the window's prior has run (the trajectory
+            // written at close has every frame).
+            rec.flush()?;
+            return Ok(());
+        }
         rec.frame_pose(out.timestamp, &out.t_cw)?;
         if out.keyframe {
             let kfs: Vec<Se3> = p.keyframe_poses().iter().map(|k| k.2).collect();
@@ -680,6 +742,13 @@ impl SessionManager {
             return Err(SessionError::Draining);
         }
         validate_labels(&opts)?;
+        if opts.prior == SessionPrior::Vggt && self.cfg.vggt.is_none() {
+            return Err(SessionError::FailedPrecondition(
+                "this server has no VGGT model for monocular sessions (start it with \
+                 `geogs serve --model vggt=PATH.onnx`), so only PRIOR_DEPTH_SENSOR is available"
+                    .into(),
+            ));
+        }
         if let Some(k) = &opts.intrinsics {
             validate_intrinsics(k, self.cfg.max_frame_pixels)?;
         }
@@ -740,6 +809,7 @@ impl SessionManager {
             status: Mutex::new(Status {
                 state: SessionState::Created,
                 intrinsics: opts.intrinsics,
+                frame_size: None,
                 frames_received: 0,
                 frames_processed: 0,
                 frames_dropped: 0,
@@ -758,6 +828,7 @@ impl SessionManager {
             ctx: self.ctx.clone(),
             session: session.clone(),
             config_override: self.cfg.pipeline_override.clone(),
+            vggt: self.cfg.vggt.clone(),
             pipeline: None,
             recorder: None,
         };
@@ -868,6 +939,9 @@ fn validate_labels(opts: &SessionOptions) -> Result<(), SessionError> {
 fn options_difference(first: &SessionOptions, again: &SessionOptions) -> Option<&'static str> {
     if first.name != again.name {
         return Some("name");
+    }
+    if first.prior != again.prior {
+        return Some("prior");
     }
     if first.preset.unwrap_or(Preset::Fast) != again.preset.unwrap_or(Preset::Fast) {
         return Some("preset");

@@ -288,6 +288,9 @@ fn normal_equations(
             }
         }
     };
+    // Without a depth term (monocular frames: only the reference has depth) the alignment is
+    // photometric, as DVO's: the current frame's depth is neither needed nor read.
+    let photometric = p.depth_weight <= 0.0;
     let rw = lv.reference.width as usize;
     for yr in 0..lv.reference.height as usize {
         for xr in 0..rw {
@@ -303,6 +306,29 @@ fn normal_equations(
             let u = k.fx * xc.x / xc.z + k.cx;
             let v = k.fy * xc.y / xc.z + k.cy;
             let (xs, ys) = (u - 0.5, v - 0.5);
+            if photometric {
+                let Some(ic) = bilinear(&lv.current.intensity, w, h, xs, ys, false) else {
+                    continue;
+                };
+                let gix = bilinear(&lv.grad.ix, w, h, xs, ys, false).unwrap_or(0.0);
+                let giy = bilinear(&lv.grad.iy, w, h, xs, ys, false).unwrap_or(0.0);
+                let ri = ic - lv.reference.intensity[i] as f64;
+                let iz = 1.0 / xc.z;
+                let (gu, gv) = (gix * k.fx * iz, giy * k.fy * iz);
+                let gz = -(gu * xc.x + gv * xc.y) * iz;
+                // ∂r/∂δ = ∇I·dπ/dX·[I | −[X]×].
+                let ji = [
+                    gu,
+                    gv,
+                    gz,
+                    gz * xc.y - gv * xc.z,
+                    gu * xc.z - gz * xc.x,
+                    gv * xc.x - gu * xc.y,
+                ];
+                add(&ji, ri, huber_weight(ri, p.huber_intensity));
+                inliers += 1;
+                continue;
+            }
             let Some(dc) = bilinear(&lv.current.depth, w, h, xs, ys, true) else {
                 continue;
             };
@@ -516,6 +542,41 @@ mod tests {
             "frames too close to test"
         );
         assert!(dt < 0.003 && dr < 0.15, "error {dt} m, {dr}°");
+    }
+
+    /// Monocular tracking: only the reference has depth (the prior's); the current frame has
+    /// none, and `depth_weight = 0` aligns by intensity alone.
+    #[test]
+    fn aligns_photometrically_when_the_current_frame_has_no_depth() {
+        let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("tests/fixtures/icl_livingroom1_60");
+        let ds = open(&dir, &OpenOptions::default()).unwrap();
+        let (w, h) = (160, 120);
+        let k = ds.intrinsics().unwrap().scaled_to(w, h);
+        let (fa, fb) = (ds.frame(0).unwrap(), ds.frame(4).unwrap());
+        let a = rgbd(&fa, w, h);
+        let mut b = rgbd(&fb, w, h);
+        b.depth.fill(0.0);
+        let truth = fb.reference_pose_cw.unwrap() * fa.reference_pose_cw.unwrap().inverse();
+        let p = OdometryParams {
+            depth_weight: 0.0,
+            ..Default::default()
+        };
+        let res = align(&a, &b, &k, Se3::IDENTITY, &p).unwrap();
+        let dt = (res.t_cur_ref.translation - truth.translation).length();
+        let dr = (res.t_cur_ref * truth.inverse()).angle().to_degrees();
+        eprintln!(
+            "photometric odometry 0→4: |t_true| {:.4} m, error {dt:.5} m, {dr:.4}°, inliers {:.2}",
+            truth.translation.length(),
+            res.inlier_fraction
+        );
+        assert!(
+            truth.translation.length() > 0.02,
+            "frames too close to test"
+        );
+        assert!(dt < 0.006 && dr < 0.3, "error {dt} m, {dr}°");
+        // With the depth term on, a frame without depth has no correspondences at all.
+        assert!(align(&a, &b, &k, Se3::IDENTITY, &OdometryParams::default()).is_err());
     }
 
     #[test]

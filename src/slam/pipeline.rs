@@ -1,6 +1,11 @@
 //! The per-session pipeline, frames in one at a time (the API the server drives): tracking
 //! against the map, optical-flow keyframing, map expansion and windowed joint optimisation
-//! (paper §III-B–D) on the depth-sensor prior. Loop closure is not part of this yet.
+//! (paper §III-B–D), on the depth-sensor prior (RGB-D frames, known camera) or, monocular, on
+//! a [`GeometryPrior`] per window of keyframes (`mono`). Loop closure is not part of this yet.
+
+mod mono;
+
+pub use mono::PriorRecord;
 
 use std::sync::Arc;
 use std::time::Instant;
@@ -12,6 +17,7 @@ use crate::geometry::{PinholeIntrinsics, Se3};
 use crate::gpu::{GpuContext, GpuError};
 use crate::image::flow::{GrayImage, KeyframeSelector};
 use crate::image::DepthImage;
+use crate::prior::{GeometryPrior, PriorError};
 use crate::splat::loss::Target;
 use crate::splat::raster::Camera;
 use crate::splat::train::{Trainer, View};
@@ -46,6 +52,10 @@ pub struct PipelineConfig {
     pub final_iterations: usize,
     pub expand: ExpandParams,
     pub prune: PruneParams,
+    /// Fraction of each prior depth map's least confident pixels dropped before scale
+    /// alignment, expansion and the geometric loss (τ_conf; reference code: 0.25). Monocular
+    /// only: sensor depth has no confidence.
+    pub confidence_drop: f64,
 }
 
 impl Default for PipelineConfig {
@@ -61,6 +71,7 @@ impl Default for PipelineConfig {
             final_iterations: 0,
             expand: ExpandParams::default(),
             prune: PruneParams::default(),
+            confidence_drop: 0.25,
         }
     }
 }
@@ -85,6 +96,8 @@ pub enum PipelineError {
         w: u32,
         h: u32,
     },
+    #[error("geometric prior: {0}")]
+    Prior(#[from] PriorError),
     #[error(transparent)]
     Gpu(#[from] GpuError),
 }
@@ -122,6 +135,12 @@ pub enum TrackingSource {
     Model,
     PreviousFrame,
     Lost,
+    /// Monocular keyframes: the pose of the window's geometric prior (chained and
+    /// scale-aligned), refined by the joint optimisation.
+    Prior,
+    /// Monocular frames whose window's prior has not run yet: no pose so far (the output
+    /// repeats the last known one); `Pipeline::frames` has it once the window completes.
+    Pending,
 }
 
 #[derive(Clone, Copy, Debug, serde::Serialize)]
@@ -141,6 +160,8 @@ pub struct StageTimes {
     pub keyframe_selection_ms: f64,
     pub map_expansion_ms: f64,
     pub joint_optimization_ms: f64,
+    /// The geometric prior's inference (monocular; per keyframe, like the others).
+    pub prior_ms: f64,
     /// The final adjustment in total (not per keyframe).
     pub final_adjustment_ms: f64,
 }
@@ -171,6 +192,10 @@ pub struct Pipeline {
     /// The last keyframe's intensity and depth (its pose is its view's).
     keyframe_rgbd: Option<RgbdImage>,
     totals: StageTimes,
+    /// Frames handed to `process` (monocular frames may not be in `frames` yet).
+    received: usize,
+    /// The monocular state; `None` on the depth-sensor prior.
+    mono: Option<mono::Monocular>,
 }
 
 impl Pipeline {
@@ -188,10 +213,45 @@ impl Pipeline {
             previous: None,
             keyframe_rgbd: None,
             totals: StageTimes::default(),
+            received: 0,
+            mono: None,
             ctx,
             cfg,
             intrinsics,
         }
+    }
+
+    /// A monocular pipeline for `width × height` RGB frames without depth or intrinsics: each
+    /// window of keyframes gets its poses, camera, depth and confidence from `prior`; the
+    /// camera is fixed after the first window.
+    pub fn monocular(
+        ctx: Arc<GpuContext>,
+        width: u32,
+        height: u32,
+        cfg: PipelineConfig,
+        prior: Box<dyn GeometryPrior>,
+    ) -> Self {
+        // Until the first window is predicted: a ~53° horizontal field of view, centred.
+        let w = width as f64;
+        let k = PinholeIntrinsics::new(w, w, w / 2.0, height as f64 / 2.0, width, height);
+        let mut p = Self::new(ctx, k, cfg);
+        p.mono = Some(mono::Monocular::new(prior));
+        p
+    }
+
+    /// The prior's name: "depth-sensor" or the monocular prior's.
+    pub fn prior_name(&self) -> &str {
+        self.mono
+            .as_ref()
+            .map_or("depth-sensor", |m| m.prior.name())
+    }
+
+    /// Monocular: per keyframe, the pose from the chained, scale-aligned prior alone (before
+    /// any refinement), and the scale factor ρ of each window (Eq. 5; 1 for the first).
+    pub fn prior_only_poses(&self) -> Option<(&[Se3], &[f64])> {
+        self.mono
+            .as_ref()
+            .map(|m| (m.prior_only.as_slice(), m.scales.as_slice()))
     }
 
     pub fn map(&self) -> &GaussianMap {
@@ -200,6 +260,24 @@ impl Pipeline {
 
     pub fn intrinsics(&self) -> &PinholeIntrinsics {
         &self.intrinsics
+    }
+
+    /// Monocular: the prior's predictions for keyframes added since the last call.
+    pub fn take_prior_records(&mut self) -> Vec<PriorRecord> {
+        self.mono
+            .as_mut()
+            .map(|m| std::mem::take(&mut m.records))
+            .unwrap_or_default()
+    }
+
+    /// Whether frames come without depth and the camera from the prior.
+    pub fn is_monocular(&self) -> bool {
+        self.mono.is_some()
+    }
+
+    /// Frames handed to [`Self::process`] so far (accepted ones).
+    pub fn received(&self) -> usize {
+        self.received
     }
 
     /// Every frame processed so far, with its current pose estimate (frames follow their
@@ -225,6 +303,7 @@ impl Pipeline {
             keyframe_selection_ms: self.totals.keyframe_selection_ms / n,
             map_expansion_ms: self.totals.map_expansion_ms / n,
             joint_optimization_ms: self.totals.joint_optimization_ms / n,
+            prior_ms: self.totals.prior_ms / n,
             final_adjustment_ms: self.totals.final_adjustment_ms,
         }
     }
@@ -240,6 +319,9 @@ impl Pipeline {
     /// Processes the next frame. A bad frame is rejected with an error and leaves the session
     /// (map, poses) as it was.
     pub fn process(&mut self, frame: FrameInput) -> Result<FrameOutput, PipelineError> {
+        if self.mono.is_some() {
+            return self.process_monocular(frame);
+        }
         let index = self.frames.len();
         let (w, h) = frame.rgb.dimensions();
         let (kw, kh) = (self.intrinsics.width, self.intrinsics.height);
@@ -317,6 +399,7 @@ impl Pipeline {
             self.keyframe_rgbd = Some(current.clone());
         }
         self.previous = Some((current, out.t_cw));
+        self.received += 1;
         let anchor = self.views.len() - 1;
         self.anchors
             .push((anchor, out.t_cw * self.views[anchor].camera.t_cw.inverse()));
@@ -402,6 +485,28 @@ impl Pipeline {
         depth: &DepthImage,
     ) -> Result<Se3, PipelineError> {
         let kf = self.keyframes.len() as u32;
+        let window = match self.windows.add(kf) {
+            super::window::WindowEvent::Completed(w) => w,
+            super::window::WindowEvent::Extended => self.windows.active().to_vec(),
+        };
+        // Window keyframes are the most recent ones, so they are a tail of `views`.
+        let first = window[0] as usize;
+        self.expand_and_optimise(frame, timestamp, view, rgb, &fill_holes_far(depth), first)
+    }
+
+    /// Expands the map from a new keyframe with `depth` (the prior's), then optimises the map
+    /// and the poses of the window's keyframes (`views[first..]` with the new one); the
+    /// session's first keyframe stays fixed. Returns the keyframe's optimised pose.
+    fn expand_and_optimise(
+        &mut self,
+        frame: usize,
+        timestamp: f64,
+        view: View,
+        rgb: &RgbImage,
+        depth: &DepthImage,
+        first: usize,
+    ) -> Result<Se3, PipelineError> {
+        let kf = self.keyframes.len() as u32;
         let t0 = Instant::now();
         let camera = view.camera;
         self.expander.expand(
@@ -409,7 +514,7 @@ impl Pipeline {
             &mut self.map,
             &view.pyramid[0],
             rgb,
-            &fill_holes_far(depth),
+            depth,
             &camera,
             kf,
         )?;
@@ -422,12 +527,6 @@ impl Pipeline {
         view.optimize_pose = kf != 0;
         self.views.push(view);
         self.keyframes.push(KeyframeInfo { frame, timestamp });
-        let window = match self.windows.add(kf) {
-            super::window::WindowEvent::Completed(w) => w,
-            super::window::WindowEvent::Extended => self.windows.active().to_vec(),
-        };
-        // Window keyframes are the most recent ones, so they are a tail of `views`.
-        let first = window[0] as usize;
         let o = &self.cfg.optim;
         let mut weights = o.loss;
         let levels = o.pyramid_levels.max(1);
@@ -457,6 +556,9 @@ impl Pipeline {
     /// Finishes the session: `final_iterations` map-only steps over the keyframes (poses stay
     /// as they are), then pruning. Frames can still be processed afterwards.
     pub fn finish(&mut self) -> Result<(), PipelineError> {
+        if self.mono.is_some() {
+            self.flush_monocular()?;
+        }
         let n = self.views.len();
         if n == 0 || self.map.is_empty() || self.cfg.final_iterations == 0 {
             return Ok(());
@@ -502,26 +604,37 @@ impl Pipeline {
 
     /// Renders every keyframe from its current pose (RGB, clamped), for evaluation and export.
     pub fn render_keyframes(&self) -> Result<Vec<(usize, RgbImage)>, GpuError> {
-        let (w, h) = (self.intrinsics.width, self.intrinsics.height);
-        let hw = (w * h) as usize;
         self.keyframes
             .iter()
             .zip(&self.views)
-            .map(|(k, v)| {
-                let planes = self
-                    .trainer
-                    .raster
-                    .forward(&self.map, &v.camera)?
-                    .read(&self.ctx)?;
-                let img = RgbImage::from_fn(w, h, |x, y| {
-                    let p = (y * w + x) as usize;
-                    ::image::Rgb(std::array::from_fn(|c| {
-                        (planes[c * hw + p].clamp(0.0, 1.0) * 255.0).round() as u8
-                    }))
-                });
-                Ok((k.frame, img))
-            })
+            .map(|(k, v)| Ok((k.frame, self.render(&v.camera)?)))
             .collect()
+    }
+
+    /// Renders the map from `t_cw` with the session's camera brought to `width × height`
+    /// (held-out views, or keyframes at the dataset's own resolution).
+    pub fn render_at(&self, t_cw: Se3, width: u32, height: u32) -> Result<RgbImage, GpuError> {
+        self.render(&Camera {
+            t_cw,
+            intrinsics: self.intrinsics.scaled_to(width, height),
+            background: [0.0; 3],
+        })
+    }
+
+    fn render(&self, camera: &Camera) -> Result<RgbImage, GpuError> {
+        let (w, h) = (camera.width(), camera.height());
+        let hw = (w * h) as usize;
+        let planes = self
+            .trainer
+            .raster
+            .forward(&self.map, camera)?
+            .read(&self.ctx)?;
+        Ok(RgbImage::from_fn(w, h, |x, y| {
+            let p = (y * w + x) as usize;
+            ::image::Rgb(std::array::from_fn(|c| {
+                (planes[c * hw + p].clamp(0.0, 1.0) * 255.0).round() as u8
+            }))
+        }))
     }
 }
 

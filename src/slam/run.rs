@@ -15,6 +15,8 @@ use crate::eval::image_metrics::{psnr, ssim, ImageF64};
 use crate::geometry::PinholeIntrinsics;
 use crate::gpu::GpuContext;
 use crate::image::DepthImage;
+use crate::prior::reference::{DatasetReference, ReferenceParams, ReferencePrior};
+use crate::prior::GeometryPrior;
 use crate::trajectory::{Trajectory, TrajectoryFormat};
 
 use super::pipeline::{FrameInput, Pipeline, PipelineConfig, StageTimes};
@@ -46,6 +48,64 @@ impl Preset {
                 (cfg, k.scaled_to(w, h))
             }
             Preset::Paper => (cfg, *k),
+        }
+    }
+
+    /// The same for monocular frames of `width × height` (no camera known yet): only the
+    /// working size of the returned camera is meaningful.
+    pub fn configure_size(self, width: u32, height: u32) -> (PipelineConfig, PinholeIntrinsics) {
+        let (w, h) = (width as f64, height as f64);
+        self.configure(&PinholeIntrinsics::new(
+            w,
+            w,
+            w / 2.0,
+            h / 2.0,
+            width,
+            height,
+        ))
+    }
+}
+
+/// Which geometric prior a run uses (`--prior`).
+#[derive(Clone, Debug, PartialEq)]
+pub enum PriorSpec {
+    /// Depth and intrinsics from the dataset (RGB-D).
+    Depth,
+    /// Evaluation only: the dataset's reference depth and poses, degraded (`prior::reference`).
+    Reference(ReferenceParams),
+    /// A VGGT ONNX export (`prior::vggt`).
+    Vggt(std::path::PathBuf),
+}
+
+impl std::str::FromStr for PriorSpec {
+    type Err = String;
+
+    /// `depth`, `reference`, `reference:scale=S,trans=M,rot_deg=D,depth=F,seed=N`.
+    fn from_str(s: &str) -> Result<Self, String> {
+        let (name, args) = s.split_once(':').unwrap_or((s, ""));
+        match name {
+            "depth" if args.is_empty() => Ok(Self::Depth),
+            "reference" => Ok(Self::Reference(args.parse()?)),
+            "vggt" if !args.is_empty() => Ok(Self::Vggt(args.into())),
+            _ => Err(format!(
+                "unknown prior '{s}': expected depth, vggt:MODEL.onnx or \
+                 reference[:scale=S,trans=M,rot_deg=D,depth=F,seed=N]"
+            )),
+        }
+    }
+}
+
+impl PriorSpec {
+    /// Name and parameters, as `metrics.json` records them.
+    pub fn describe(&self) -> serde_json::Value {
+        match self {
+            Self::Depth => serde_json::json!({ "name": "depth-sensor" }),
+            Self::Reference(p) => serde_json::json!({
+                "name": "reference",
+                "evaluation_only": true,
+                "params": p,
+            }),
+            Self::Vggt(m) => serde_json::json!({ "name": "vggt", "model": m }),
         }
     }
 }
@@ -96,74 +156,254 @@ pub fn prepare_frame(
 
 #[derive(Clone, Debug, serde::Serialize)]
 pub struct RunReport {
+    /// The geometric prior: its name and parameters.
+    pub prior: serde_json::Value,
     pub frames: usize,
     pub keyframes: usize,
     pub gaussians: usize,
-    /// ATE RMSE (SE(3) alignment; depth makes the map metric) against the dataset's reference.
+    /// ATE RMSE against the dataset's reference, aligned as `ate_align` says: on depth, SE(3)
+    /// over every frame (depth makes the map metric); monocular, Sim(3) over the keyframes (as
+    /// the paper and evo's `-as` evaluate), after refinement.
     pub ate_rmse: Option<f64>,
-    /// Mean over keyframes of their render against their image.
+    pub ate_align: &'static str,
+    /// Monocular: the same over every frame.
+    pub ate_rmse_all_frames: Option<f64>,
+    /// Monocular: the keyframes' poses from the chained, scale-aligned prior alone (Sim(3)).
+    pub ate_rmse_prior_only: Option<f64>,
+    /// Monocular: the Sim(3) alignment's scale (map units → reference metres).
+    pub scale: Option<f64>,
+    /// Monocular: ρ of each window (Eq. 5).
+    pub window_scales: Vec<f64>,
+    /// Mean over keyframes of their render against their image (training views: flatters).
     pub psnr: f64,
     pub ssim: f64,
+    /// Held-out views: every 5th frame that is not a keyframe, rendered at its estimated pose
+    /// against its image at the working resolution (as MonoGS / Splat-SLAM evaluate).
+    pub psnr_heldout: Option<f64>,
+    pub ssim_heldout: Option<f64>,
+    pub heldout_views: usize,
+    /// Keyframes rendered at the dataset's own resolution against the original images (only
+    /// when the pipeline worked at a smaller one).
+    pub psnr_full_res: Option<f64>,
+    pub full_resolution: [u32; 2],
     pub wall_s: f64,
     pub preset: Preset,
     pub resolution: [u32; 2],
+    /// The working camera (monocular: the one the prior's first window gave).
+    pub camera: PinholeIntrinsics,
     pub stages_ms_per_keyframe: StageTimes,
+    /// Everything the run was configured with.
+    pub config: PipelineConfig,
 }
 
-/// Runs the pipeline over `ds` and writes the results into `out`.
+/// Runs the pipeline over `ds` on `prior` and writes the results into `out`. Monocular runs
+/// never read the dataset's depth or intrinsics except through the prior.
 pub fn run_dataset(
     ctx: Arc<GpuContext>,
-    ds: &dyn Dataset,
-    preset: Preset,
+    ds: Arc<dyn Dataset + Send + Sync>,
+    opts: &RunOptions,
     out: &Path,
 ) -> Result<RunReport> {
+    let (preset, prior, provider) = (opts.preset, &opts.prior, opts.provider);
     anyhow::ensure!(!ds.is_empty(), "the dataset has no frames");
-    let k0 = ds.intrinsics().context(
-        "the depth-sensor pipeline needs intrinsics (a camera file, or a TUM sequence name)",
-    )?;
-    let (cfg, k) = preset.configure(&k0);
-    let frames = (0..ds.len()).map(|i| {
+    let reference: Vec<_> = (0..ds.len())
+        .filter_map(|i| ds.reference_pose_cw(i).map(|p| (i, p)))
+        .collect();
+    let (cfg, k, mono): (_, _, Option<Box<dyn GeometryPrior>>) = match prior {
+        PriorSpec::Depth => {
+            anyhow::ensure!(
+                ds.has_depth(),
+                "{} has no depth: choose a monocular prior, --prior vggt:MODEL.onnx, or (for \
+                 evaluation on a dataset with reference depth and poses) --prior reference",
+                ds.root().display()
+            );
+            let k0 = ds.intrinsics().context(
+                "the depth-sensor pipeline needs intrinsics (a camera file, or a TUM sequence name)",
+            )?;
+            let (cfg, k) = preset.configure(&k0);
+            (cfg, k, None)
+        }
+        PriorSpec::Reference(p) => {
+            let source = DatasetReference::new(ds.clone()).map_err(anyhow::Error::msg)?;
+            let first = ds.frame(0)?;
+            let (w0, h0) = first.rgb.dimensions();
+            let (cfg, k) = preset.configure_size(w0, h0);
+            let prior = ReferencePrior::new(Box::new(source), p.clone());
+            (cfg, k, Some(Box::new(prior) as Box<dyn GeometryPrior>))
+        }
+        PriorSpec::Vggt(model) => {
+            let prior = crate::prior::vggt::VggtPrior::load(model, provider)
+                .with_context(|| format!("--prior vggt:{}", model.display()))?;
+            let first = ds.frame(0)?;
+            let (w0, h0) = first.rgb.dimensions();
+            let (cfg, k) = preset.configure_size(w0, h0);
+            (cfg, k, Some(Box::new(prior) as Box<dyn GeometryPrior>))
+        }
+    };
+    let cfg = opts.config.clone().unwrap_or(cfg);
+    let monocular = mono.is_some();
+    let frames = (0..ds.len()).map(move |i| {
         let f = ds.frame(i)?;
         Ok(FrameInput {
             timestamp: f.timestamp,
             rgb: f.rgb,
-            depth: f.depth,
+            depth: if monocular { None } else { f.depth },
         })
     });
-    let reference: Vec<_> = (0..ds.len())
-        .filter_map(|i| ds.reference_pose_cw(i).map(|p| (i, p)))
-        .collect();
-    run_frames(ctx, cfg, k, frames, &reference, preset, out)
+    let setup = RunSetup {
+        cfg,
+        camera: k,
+        prior: mono,
+        prior_description: prior.describe(),
+        preset,
+    };
+    run_frames(ctx, setup, frames, &reference, out)
 }
 
-/// Runs a pipeline with configuration `cfg` on camera `k` (frames are brought to its size by
+/// What `geogs run` was asked for.
+#[derive(Clone, Debug)]
+pub struct RunOptions {
+    pub preset: Preset,
+    pub prior: PriorSpec,
+    pub provider: crate::prior::runtime::ExecutionProvider,
+    /// Replaces the preset's pipeline configuration (the working size still follows it).
+    pub config: Option<PipelineConfig>,
+}
+
+impl RunOptions {
+    pub fn new(preset: Preset) -> Self {
+        Self {
+            preset,
+            prior: PriorSpec::Depth,
+            provider: Default::default(),
+            config: None,
+        }
+    }
+}
+
+/// How a run is set up: configuration, working camera (monocular: only its size is used),
+/// the monocular prior if any.
+pub struct RunSetup {
+    pub cfg: PipelineConfig,
+    pub camera: PinholeIntrinsics,
+    pub prior: Option<Box<dyn GeometryPrior>>,
+    pub prior_description: serde_json::Value,
+    pub preset: Preset,
+}
+
+impl RunSetup {
+    /// On the depth-sensor prior.
+    pub fn depth(cfg: PipelineConfig, camera: PinholeIntrinsics, preset: Preset) -> Self {
+        Self {
+            cfg,
+            camera,
+            prior: None,
+            prior_description: PriorSpec::Depth.describe(),
+            preset,
+        }
+    }
+}
+
+/// Sim(3) or SE(3) ATE RMSE and scale of `est` against `reference` (pairs by frame index).
+fn ate_of(
+    reference: &[(usize, crate::geometry::Se3)],
+    est: &[(usize, crate::geometry::Se3)],
+    align: AlignMode,
+) -> Result<Option<(f64, f64)>> {
+    let by_index: std::collections::HashMap<usize, _> = est.iter().copied().collect();
+    let pairs: Vec<_> = reference
+        .iter()
+        .filter_map(|(i, r)| by_index.get(i).map(|e| (*i, *r, *e)))
+        .collect();
+    if pairs.len() < 3 {
+        return Ok(None);
+    }
+    let times: Vec<f64> = pairs.iter().map(|p| p.0 as f64).collect();
+    let r = Trajectory::from_poses_cw(
+        times.clone(),
+        &pairs.iter().map(|p| p.1).collect::<Vec<_>>(),
+    );
+    let e = Trajectory::from_poses_cw(times, &pairs.iter().map(|p| p.2).collect::<Vec<_>>());
+    let res = ate(
+        &r,
+        &e,
+        &AteOptions {
+            align,
+            max_dt: 0.01,
+            offset: 0.0,
+        },
+    )?;
+    Ok(Some((res.stats.rmse, res.scale)))
+}
+
+/// Mean PSNR and SSIM of image pairs (None for no pairs).
+fn mean_quality(pairs: &[(RgbImage, RgbImage)]) -> Option<(f64, f64)> {
+    if pairs.is_empty() {
+        return None;
+    }
+    let (mut p, mut s) = (0.0, 0.0);
+    for (a, b) in pairs {
+        let (a, b) = (ImageF64::from_rgb8(a), ImageF64::from_rgb8(b));
+        p += psnr(&a, &b);
+        s += ssim(&a, &b).unwrap_or(f64::NAN);
+    }
+    let n = pairs.len() as f64;
+    Some((p / n, s / n))
+}
+
+/// Every how many frames a held-out view is taken (MonoGS evaluates every 5th frame).
+pub const HELDOUT_INTERVAL: usize = 5;
+
+/// Runs a pipeline as `setup` says (frames are brought to its camera's size by
 /// [`prepare_frame`]) over `frames`, then finishes it and writes every output into `out`;
 /// `reference` (frame index, `T_cw`) gives the ATE when it has at least 3 poses.
 pub fn run_frames(
     ctx: Arc<GpuContext>,
-    cfg: PipelineConfig,
-    k: PinholeIntrinsics,
+    setup: RunSetup,
     frames: impl Iterator<Item = Result<FrameInput>>,
     reference: &[(usize, crate::geometry::Se3)],
-    preset: Preset,
     out: &Path,
 ) -> Result<RunReport> {
+    let RunSetup {
+        cfg,
+        camera: k,
+        prior,
+        prior_description,
+        preset,
+    } = setup;
     let (w, h) = (k.width, k.height);
     let start = Instant::now();
-    let mut pipeline = Pipeline::new(ctx, k, cfg);
-    let mut images = Vec::new();
+    let config = cfg.clone();
+    let monocular = prior.is_some();
+    let mut pipeline = match prior {
+        Some(p) => Pipeline::monocular(ctx, w, h, cfg, p),
+        None => Pipeline::new(ctx, k, cfg),
+    };
+    // Originals of keyframes (for the full-resolution figure) and working-size images of the
+    // held-out candidates; keyframe flags are known when `process` returns, even when pending.
+    let mut originals = std::collections::HashMap::new();
+    let mut heldout = std::collections::HashMap::new();
+    let mut working = std::collections::HashMap::new();
+    let mut full = [w, h];
     for (i, f) in frames.enumerate() {
         let f = f?;
+        full = [f.rgb.width(), f.rgb.height()];
+        let original = (full != [w, h]).then(|| f.rgb.clone());
         let input = prepare_frame(f.timestamp, f.rgb, f.depth, w, h);
         let rgb = input.rgb.clone();
         let r = pipeline
             .process(input)
             .with_context(|| format!("frame {i}"))?;
         if r.keyframe {
-            images.push((i, rgb));
+            working.insert(i, rgb);
+            if let Some(o) = original {
+                originals.insert(i, o);
+            }
+        } else if i % HELDOUT_INTERVAL == 0 {
+            heldout.insert(i, rgb);
         }
     }
-    anyhow::ensure!(!pipeline.frames().is_empty(), "no frames to run on");
+    anyhow::ensure!(pipeline.received() > 0, "no frames to run on");
     pipeline.finish().context("final adjustment")?;
     let wall_s = start.elapsed().as_secs_f64();
 
@@ -173,60 +413,80 @@ pub fn run_frames(
     let frames = pipeline.frames();
     let kfs = pipeline.keyframe_poses();
 
-    let (mut sum_psnr, mut sum_ssim) = (0.0, 0.0);
-    let renders = pipeline.render_keyframes()?;
-    for ((frame, render), (_, image)) in renders.iter().zip(&images) {
+    let mut train = Vec::new();
+    for (frame, render) in pipeline.render_keyframes()? {
         render.save(out.join(format!("renders/{frame:05}.png")))?;
-        let (a, b) = (ImageF64::from_rgb8(image), ImageF64::from_rgb8(render));
-        sum_psnr += psnr(&a, &b);
-        sum_ssim += ssim(&a, &b).unwrap_or(f64::NAN);
+        let image = working
+            .remove(&frame)
+            .with_context(|| format!("keyframe {frame} was not flagged when it was processed"))?;
+        train.push((image, render));
     }
-    let n = renders.len().max(1) as f64;
+    let (psnr_kf, ssim_kf) = mean_quality(&train).unwrap_or((f64::NAN, f64::NAN));
+    let mut held = Vec::new();
+    for f in frames.iter().filter(|f| !f.keyframe) {
+        if let Some(image) = heldout.remove(&f.index) {
+            held.push((image, pipeline.render_at(f.t_cw, w, h)?));
+        }
+    }
+    let heldout_q = mean_quality(&held);
+    let mut full_pairs = Vec::new();
+    for (frame, _, t_cw) in &kfs {
+        if let Some(o) = originals.remove(frame) {
+            full_pairs.push((o, pipeline.render_at(*t_cw, full[0], full[1])?));
+        }
+    }
+    let full_q = mean_quality(&full_pairs);
 
-    // ATE against the reference poses (SE(3) alignment).
-    let reference: Vec<_> = reference
-        .iter()
-        .filter(|(i, _)| *i < frames.len())
-        .collect();
-    let ate_rmse = if reference.len() >= 3 {
-        let r = Trajectory::from_poses_cw(
-            reference.iter().map(|(i, _)| *i as f64).collect(),
-            &reference.iter().map(|(_, p)| *p).collect::<Vec<_>>(),
-        );
-        let e = Trajectory::from_poses_cw(
-            reference.iter().map(|(i, _)| *i as f64).collect(),
-            &reference
-                .iter()
-                .map(|(i, _)| frames[*i].t_cw)
-                .collect::<Vec<_>>(),
-        );
-        Some(
-            ate(
-                &r,
-                &e,
-                &AteOptions {
-                    align: AlignMode::Se3,
-                    max_dt: 0.01,
-                    offset: 0.0,
-                },
-            )?
-            .stats
-            .rmse,
+    let all: Vec<_> = frames.iter().map(|f| (f.index, f.t_cw)).collect();
+    let kf_poses: Vec<_> = kfs.iter().map(|(i, _, t)| (*i, *t)).collect();
+    let (ate_rmse, ate_all, prior_only, scale, window_scales) = if monocular {
+        let keyframes = ate_of(reference, &kf_poses, AlignMode::Sim3)?;
+        let all = ate_of(reference, &all, AlignMode::Sim3)?;
+        let (chain, scales) = pipeline
+            .prior_only_poses()
+            .map(|(p, s)| (p.to_vec(), s.to_vec()))
+            .unwrap_or_default();
+        let chained: Vec<_> = kfs.iter().map(|k| k.0).zip(chain).collect();
+        let prior_only = ate_of(reference, &chained, AlignMode::Sim3)?;
+        (
+            keyframes.map(|a| a.0),
+            all.map(|a| a.0),
+            prior_only.map(|a| a.0),
+            keyframes.map(|a| a.1),
+            scales,
         )
     } else {
-        None
+        let a = ate_of(reference, &all, AlignMode::Se3)?;
+        (a.map(|a| a.0), None, None, None, Vec::new())
     };
     let report = RunReport {
+        prior: prior_description,
         frames: frames.len(),
         keyframes: kfs.len(),
         gaussians: pipeline.map().len(),
         ate_rmse,
-        psnr: sum_psnr / n,
-        ssim: sum_ssim / n,
+        ate_align: if monocular {
+            "sim3, keyframes"
+        } else {
+            "se3, all frames"
+        },
+        ate_rmse_all_frames: ate_all,
+        ate_rmse_prior_only: prior_only,
+        scale,
+        window_scales,
+        psnr: psnr_kf,
+        ssim: ssim_kf,
+        psnr_heldout: heldout_q.map(|q| q.0),
+        ssim_heldout: heldout_q.map(|q| q.1),
+        heldout_views: held.len(),
+        psnr_full_res: full_q.map(|q| q.0),
+        full_resolution: full,
         wall_s,
         preset,
         resolution: [w, h],
+        camera: *pipeline.intrinsics(),
         stages_ms_per_keyframe: pipeline.stage_times(),
+        config,
     };
     std::fs::write(
         out.join("metrics.json"),

@@ -87,3 +87,19 @@ pub fn gpu() -> Option<std::sync::Arc<geogs::gpu::GpuContext>> {
         }
     }
 }
+
+/// A tiny model with VGGT's contract built by `scripts/make_test_vggt.py ARGS` into `dir`
+/// (outputs: pose_enc per frame [mean, 0, 0, 0, 0, 0, 1, 0.9, 1.2], depth 1 + R, confidence
+/// 1 + 2G). `None` (with a message) where the venv lacks `onnx`, unless CI requires it.
+pub fn tiny_vggt(dir: &Path, name: &str, args: &[&str]) -> Option<PathBuf> {
+    let py = python_with("onnx")?;
+    let out = dir.join(name);
+    let status = Command::new(py)
+        .arg(Path::new(env!("CARGO_MANIFEST_DIR")).join("scripts/make_test_vggt.py"))
+        .arg(&out)
+        .args(args)
+        .status()
+        .expect("cannot run make_test_vggt.py");
+    assert!(status.success(), "make_test_vggt.py {args:?} failed");
+    Some(out)
+}

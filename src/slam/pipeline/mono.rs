@@ -1,0 +1,587 @@
+//! The monocular path (paper §III-B): RGB frames only. Keyframes are chosen by optical flow
+//! as on RGB-D; every `window` new keyframes (plus the one shared with the previous window)
+//! go through the geometric prior in one pass, which gives their relative poses, the camera,
+//! depth and confidence. The window is chained to the map through the shared keyframe and
+//! scaled by ρ (Eq. 5), then each keyframe expands the map from its confident prior depth and
+//! the window is jointly optimised, through the same code as RGB-D keyframes.
+//!
+//! Frames between keyframes are tracked photometrically (no depth of their own) against the
+//! preceding keyframe's intensity and confident prior depth, starting from the pose
+//! interpolated between the keyframes around them. A frame after a keyframe whose window has
+//! not been predicted yet has to wait for it: its output is `Pending` until then.
+
+use ::image::RgbImage;
+
+use crate::geometry::{PinholeIntrinsics, Se3};
+use crate::image::flow::GrayImage;
+use crate::image::DepthImage;
+use crate::prior::{FramePrior, GeometryPrior, PriorError, PriorInput};
+use crate::slam::odometry::{align, OdometryParams, RgbdImage};
+use crate::slam::scale::{align_scale, confidence_threshold};
+use crate::splat::loss::Target;
+use crate::splat::train::View;
+
+use super::{
+    FrameInput, FrameOutput, Instant, Pipeline, PipelineError, TrackingReference, TrackingSource,
+};
+
+pub(super) struct Monocular {
+    pub prior: Box<dyn GeometryPrior>,
+    /// Frames received but not resolved, oldest first: from the first keyframe waiting for
+    /// its window's prediction up to the newest frame.
+    pending: Vec<PendingFrame>,
+    /// The last predicted keyframe, first frame of the next window.
+    shared: Option<SharedKeyframe>,
+    /// Per keyframe: its pose from the chained, scale-aligned prior alone.
+    pub prior_only: Vec<Se3>,
+    /// ρ of each window (1 for the first, and where the alignment found no pixel).
+    pub scales: Vec<f64>,
+    /// Per keyframe: intensity and confident prior depth, the reference that frames between
+    /// keyframes are aligned against.
+    keyframe_rgbd: Vec<RgbdImage>,
+    /// What the prior predicted for keyframes since the caller last took them (for logs).
+    pub records: Vec<PriorRecord>,
+}
+
+/// The prior's prediction for one keyframe, as the pipeline used it.
+#[derive(Clone, Debug)]
+pub struct PriorRecord {
+    pub frame: usize,
+    pub timestamp: f64,
+    /// Confident depth in the map's scale (0 elsewhere).
+    pub depth: DepthImage,
+    pub intrinsics: PinholeIntrinsics,
+}
+
+struct PendingFrame {
+    index: usize,
+    timestamp: f64,
+    rgb: RgbImage,
+    keyframe: bool,
+}
+
+struct SharedKeyframe {
+    frame: usize,
+    timestamp: f64,
+    rgb: RgbImage,
+    /// Its prediction in the previous window, already in the map's scale.
+    prior: FramePrior,
+    /// Its index in `Pipeline::views`.
+    view: usize,
+    prior_only: Se3,
+}
+
+impl Monocular {
+    pub fn new(prior: Box<dyn GeometryPrior>) -> Self {
+        Self {
+            prior,
+            pending: Vec::new(),
+            shared: None,
+            prior_only: Vec::new(),
+            scales: Vec::new(),
+            keyframe_rgbd: Vec::new(),
+            records: Vec::new(),
+        }
+    }
+
+    fn pending_keyframes(&self) -> usize {
+        self.pending.iter().filter(|f| f.keyframe).count()
+    }
+}
+
+/// Depth where the prior is confident (at or above the `drop` quantile), 0 elsewhere.
+fn confident_depth(p: &FramePrior, drop: f64) -> DepthImage {
+    let t = confidence_threshold(&p.confidence, drop);
+    let data = p
+        .depth
+        .data
+        .iter()
+        .zip(&p.confidence)
+        .map(|(z, c)| {
+            if *c >= t && z.is_finite() && *z > 0.0 {
+                *z
+            } else {
+                0.0
+            }
+        })
+        .collect();
+    DepthImage::new(p.depth.width, p.depth.height, data)
+}
+
+fn photometric(p: &OdometryParams) -> OdometryParams {
+    OdometryParams {
+        depth_weight: 0.0,
+        ..p.clone()
+    }
+}
+
+impl Pipeline {
+    pub(super) fn process_monocular(
+        &mut self,
+        frame: FrameInput,
+    ) -> Result<FrameOutput, PipelineError> {
+        let index = self.received;
+        let (w, h) = frame.rgb.dimensions();
+        let (kw, kh) = (self.intrinsics.width, self.intrinsics.height);
+        if (w, h) != (kw, kh) {
+            return Err(PipelineError::WrongSize {
+                index,
+                got_w: w,
+                got_h: h,
+                w: kw,
+                h: kh,
+            });
+        }
+        self.received += 1;
+        let gray = GrayImage::from_rgb8(&frame.rgb);
+        let t1 = Instant::now();
+        let keyframe = self.selector.is_keyframe(&gray);
+        self.totals.keyframe_selection_ms += t1.elapsed().as_secs_f64() * 1e3;
+        let mono = self.mono.as_ref().expect("monocular pipeline");
+        if !keyframe && mono.pending.is_empty() && !self.views.is_empty() {
+            // Nothing waits for a prediction: track against the last keyframe now.
+            let t0 = Instant::now();
+            let predicted = self.constant_velocity();
+            let anchor = self.views.len() - 1;
+            let reference = &mono.keyframe_rgbd[anchor];
+            let (t_cw, tracking) = self.track_monocular(reference, anchor, predicted, &gray)?;
+            self.totals.tracking_ms += t0.elapsed().as_secs_f64() * 1e3;
+            return Ok(self.push_frame(index, frame.timestamp, t_cw, false, tracking, anchor));
+        }
+        let mono = self.mono.as_mut().expect("monocular pipeline");
+        mono.pending.push(PendingFrame {
+            index,
+            timestamp: frame.timestamp,
+            rgb: frame.rgb,
+            keyframe,
+        });
+        if keyframe && mono.pending_keyframes() >= self.cfg.window.max(1) {
+            self.resolve_window()?;
+        }
+        if let Some(out) = self.frames.last().filter(|f| f.index == index) {
+            return Ok(*out);
+        }
+        Ok(FrameOutput {
+            index,
+            timestamp: frame.timestamp,
+            t_cw: self.frames.last().map_or(Se3::IDENTITY, |f| f.t_cw),
+            keyframe,
+            tracking: TrackingSource::Pending,
+        })
+    }
+
+    /// Predicts the waiting keyframes' window, if any, and resolves every pending frame (the
+    /// session is finishing).
+    pub(super) fn flush_monocular(&mut self) -> Result<(), PipelineError> {
+        let waiting = self.mono.as_ref().is_some_and(|m| !m.pending.is_empty());
+        if waiting {
+            self.resolve_window()?;
+        }
+        Ok(())
+    }
+
+    fn constant_velocity(&self) -> Se3 {
+        match self.frames.len() {
+            0 => Se3::IDENTITY,
+            1 => self.frames[0].t_cw,
+            n => {
+                let (a, b) = (self.frames[n - 2].t_cw, self.frames[n - 1].t_cw);
+                (b * a.inverse()) * b
+            }
+        }
+    }
+
+    fn push_frame(
+        &mut self,
+        index: usize,
+        timestamp: f64,
+        t_cw: Se3,
+        keyframe: bool,
+        tracking: TrackingSource,
+        anchor: usize,
+    ) -> FrameOutput {
+        let out = FrameOutput {
+            index,
+            timestamp,
+            t_cw,
+            keyframe,
+            tracking,
+        };
+        self.anchors
+            .push((anchor, t_cw * self.views[anchor].camera.t_cw.inverse()));
+        self.frames.push(out);
+        out
+    }
+
+    /// A frame without depth, photometrically against keyframe `anchor` (`reference`: its
+    /// intensity and confident prior depth, at its current pose) or, with
+    /// `TrackingReference::Model`, against the map's render at `init`. The prediction itself
+    /// when neither aligns.
+    fn track_monocular(
+        &self,
+        reference: &RgbdImage,
+        anchor: usize,
+        init: Se3,
+        gray: &GrayImage,
+    ) -> Result<(Se3, TrackingSource), PipelineError> {
+        let (w, h) = (self.intrinsics.width, self.intrinsics.height);
+        let current = RgbdImage::new(w, h, gray.data.clone(), vec![0.0; (w * h) as usize]);
+        let k = &self.intrinsics;
+        let p = photometric(&self.cfg.odometry);
+        if self.cfg.tracking_reference == TrackingReference::Model && !self.map.is_empty() {
+            let model = self.render_rgbd(&self.camera(init))?;
+            if let Ok(r) = align(&model, &current, k, Se3::IDENTITY, &p) {
+                return Ok((r.t_cur_ref * init, TrackingSource::Model));
+            }
+        }
+        let t_ref = self.views[anchor].camera.t_cw;
+        if let Ok(r) = align(reference, &current, k, init * t_ref.inverse(), &p) {
+            return Ok((r.t_cur_ref * t_ref, TrackingSource::Keyframe));
+        }
+        Ok((init, TrackingSource::Lost))
+    }
+
+    fn resolve_window(&mut self) -> Result<(), PipelineError> {
+        let mut mono = self.mono.take().expect("monocular pipeline");
+        let r = self.resolve_window_with(&mut mono);
+        self.mono = Some(mono);
+        r
+    }
+
+    /// Runs the prior on the shared keyframe and the waiting ones, chains and scales the
+    /// window into the map, adds its keyframes and resolves every pending frame.
+    fn resolve_window_with(&mut self, m: &mut Monocular) -> Result<(), PipelineError> {
+        let (w, h) = (self.intrinsics.width, self.intrinsics.height);
+        let known = m.shared.is_some().then_some(self.intrinsics);
+        let mut inputs = Vec::new();
+        if let Some(s) = &m.shared {
+            inputs.push(PriorInput {
+                frame: s.frame,
+                timestamp: s.timestamp,
+                rgb: &s.rgb,
+                depth: None,
+                intrinsics: known,
+                pose_guess: None,
+            });
+        }
+        let keyframes: Vec<usize> = (0..m.pending.len())
+            .filter(|&i| m.pending[i].keyframe)
+            .collect();
+        for &i in &keyframes {
+            let f = &m.pending[i];
+            inputs.push(PriorInput {
+                frame: f.index,
+                timestamp: f.timestamp,
+                rgb: &f.rgb,
+                depth: None,
+                intrinsics: known,
+                pose_guess: None,
+            });
+        }
+        let t0 = Instant::now();
+        let priors = m.prior.predict(&inputs)?;
+        self.totals.prior_ms += t0.elapsed().as_secs_f64() * 1e3;
+        if priors.len() != inputs.len()
+            || priors.iter().any(|p| {
+                (p.depth.width, p.depth.height) != (w, h)
+                    || p.confidence.len() != p.depth.data.len()
+            })
+        {
+            return Err(PriorError::Model(format!(
+                "the prior answered {} frames for a window of {} at {w}x{h}, or at another size",
+                priors.len(),
+                inputs.len()
+            ))
+            .into());
+        }
+        let drop = self.cfg.confidence_drop;
+        let (t_first, t_first_prior, first_view, offset) = match &m.shared {
+            Some(s) => (self.views[s.view].camera.t_cw, s.prior_only, s.view, 1),
+            None => {
+                // The camera comes from the first window and stays fixed (reference code:
+                // fx = fy, averaged over the window).
+                let n = priors.len() as f64;
+                let mean = |f: &dyn Fn(&PinholeIntrinsics) -> f64| {
+                    priors.iter().map(|p| f(&p.intrinsics)).sum::<f64>() / n
+                };
+                let focal = mean(&|k| 0.5 * (k.fx + k.fy));
+                let (cx, cy) = (mean(&|k| k.cx), mean(&|k| k.cy));
+                self.intrinsics = PinholeIntrinsics::new(focal, focal, cx, cy, w, h);
+                (Se3::IDENTITY, Se3::IDENTITY, self.views.len(), 0)
+            }
+        };
+        let rho = match &m.shared {
+            Some(s) => align_scale(&s.prior, &priors[0], drop)
+                .map(|e| e.rho)
+                .filter(|r| r.is_finite() && *r > 0.0)
+                .unwrap_or_else(|| {
+                    tracing::warn!("no confident pixel shared by consecutive windows: scale kept");
+                    1.0
+                }),
+            None => 1.0,
+        };
+        m.scales.push(rho);
+
+        let levels = self.cfg.optim.pyramid_levels;
+        let mut last = None;
+        for (j, &pi) in keyframes.iter().enumerate() {
+            let mut fp = priors[j + offset].clone();
+            fp.t_cw.translation *= rho;
+            for z in &mut fp.depth.data {
+                *z *= rho as f32;
+            }
+            fp.intrinsics = self.intrinsics;
+            let t_cw = fp.t_cw * t_first;
+            let prior_only = fp.t_cw * t_first_prior;
+            let depth = confident_depth(&fp, drop);
+            let f = &m.pending[pi];
+            let target = Target::upload(&self.ctx, &f.rgb, Some(&depth))?;
+            let pyramid = self.trainer.pyramid(target, levels)?;
+            let view = View::new(self.camera(t_cw), pyramid);
+            self.expand_and_optimise(f.index, f.timestamp, view, &f.rgb, &depth, first_view)?;
+            m.prior_only.push(prior_only);
+            m.records.push(PriorRecord {
+                frame: f.index,
+                timestamp: f.timestamp,
+                depth: depth.clone(),
+                intrinsics: self.intrinsics,
+            });
+            m.keyframe_rgbd.push(RgbdImage::new(
+                w,
+                h,
+                GrayImage::from_rgb8(&f.rgb).data,
+                depth.data.clone(),
+            ));
+            last = Some((pi, fp, prior_only));
+        }
+
+        // Resolve the pending frames in order: keyframes at their optimised pose, the others
+        // tracked from the keyframe before them.
+        let t1 = Instant::now();
+        let pending = std::mem::take(&mut m.pending);
+        let first_new_view = self.views.len() - keyframes.len();
+        let mut view = first_new_view;
+        let mut next_kf = 0usize;
+        let mut result = Ok(());
+        for f in &pending {
+            if f.keyframe {
+                view = first_new_view + next_kf;
+                next_kf += 1;
+                let t_cw = self.views[view].camera.t_cw;
+                self.push_frame(
+                    f.index,
+                    f.timestamp,
+                    t_cw,
+                    true,
+                    TrackingSource::Prior,
+                    view,
+                );
+                continue;
+            }
+            // Between keyframe `view` and the next one (if it exists): interpolate to start.
+            let before = self.keyframes[view].frame;
+            let init = match self.keyframes.get(view + 1) {
+                Some(k) if view + 1 < self.views.len() => {
+                    let s = (f.index - before) as f64 / (k.frame - before) as f64;
+                    Se3::interpolate(
+                        &self.views[view].camera.t_cw,
+                        &self.views[view + 1].camera.t_cw,
+                        s,
+                    )
+                }
+                _ => self.constant_velocity(),
+            };
+            let gray = GrayImage::from_rgb8(&f.rgb);
+            match self.track_monocular(&m.keyframe_rgbd[view], view, init, &gray) {
+                Ok((t_cw, src)) => {
+                    self.push_frame(f.index, f.timestamp, t_cw, false, src, view);
+                }
+                Err(e) => {
+                    result = Err(e);
+                    break;
+                }
+            }
+        }
+        self.totals.tracking_ms += t1.elapsed().as_secs_f64() * 1e3;
+        result?;
+        if let Some((pi, fp, prior_only)) = last {
+            let f = &pending[pi];
+            m.shared = Some(SharedKeyframe {
+                frame: f.index,
+                timestamp: f.timestamp,
+                rgb: f.rgb.clone(),
+                prior: fp,
+                view: self.views.len() - 1,
+                prior_only,
+            });
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use std::sync::Arc;
+
+    use super::*;
+    use crate::dataset::{open_sequence, Dataset, OpenOptions};
+    use crate::eval::ate::{ate, AlignMode, AteOptions};
+    use crate::gpu::test_util::gpu;
+    use crate::prior::reference::{DatasetReference, ReferenceParams, ReferencePrior};
+    use crate::slam::pipeline::PipelineConfig;
+    use crate::trajectory::Trajectory;
+
+    fn sample(limit: usize) -> Arc<dyn Dataset + Send + Sync> {
+        let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("tests/fixtures/icl_livingroom1_60");
+        let opts = OpenOptions {
+            limit: Some(limit),
+            ..Default::default()
+        };
+        Arc::new(open_sequence(&dir, &opts).unwrap())
+    }
+
+    /// Sim(3) ATE RMSE of (frame, T_cw) pairs against the dataset's reference.
+    fn sim3_ate(ds: &dyn Dataset, est: &[(usize, Se3)]) -> f64 {
+        let t: Vec<f64> = est.iter().map(|e| e.0 as f64).collect();
+        let r: Vec<Se3> = est
+            .iter()
+            .map(|e| ds.reference_pose_cw(e.0).unwrap())
+            .collect();
+        let e: Vec<Se3> = est.iter().map(|e| e.1).collect();
+        let opts = AteOptions {
+            align: AlignMode::Sim3,
+            max_dt: 0.01,
+            offset: 0.0,
+        };
+        ate(
+            &Trajectory::from_poses_cw(t.clone(), &r),
+            &Trajectory::from_poses_cw(t, &e),
+            &opts,
+        )
+        .unwrap()
+        .stats
+        .rmse
+    }
+
+    fn run(
+        ds: &Arc<dyn Dataset + Send + Sync>,
+        params: ReferenceParams,
+        cfg: PipelineConfig,
+    ) -> Pipeline {
+        let ctx = gpu(&Default::default()).unwrap();
+        let prior =
+            ReferencePrior::new(Box::new(DatasetReference::new(ds.clone()).unwrap()), params);
+        let mut p = Pipeline::monocular(ctx, 160, 120, cfg, Box::new(prior));
+        for i in 0..ds.len() {
+            let f = ds.frame(i).unwrap();
+            let rgb = ::image::imageops::resize(
+                &f.rgb,
+                160,
+                120,
+                ::image::imageops::FilterType::Triangle,
+            );
+            let out = p
+                .process(FrameInput {
+                    timestamp: f.timestamp,
+                    rgb,
+                    depth: None,
+                })
+                .unwrap();
+            assert_eq!(out.index, i);
+        }
+        p.finish().unwrap();
+        p
+    }
+
+    fn quick() -> PipelineConfig {
+        let mut cfg = PipelineConfig {
+            window: 3,
+            keyframe_threshold_px: 20.0,
+            ..Default::default()
+        };
+        cfg.optim.iterations_per_keyframe = 15;
+        cfg
+    }
+
+    /// With an exact prior (no noise, but each window at its own random scale) the chain
+    /// through the shared keyframes and ρ reproduces the reference trajectory up to one global
+    /// scale: every window is brought to the first one's.
+    #[test]
+    fn chains_windows_into_one_scale() {
+        if gpu(&Default::default()).is_none() {
+            return;
+        }
+        let ds = sample(24);
+        let exact = ReferenceParams {
+            trans: 0.0,
+            rot_deg: 0.0,
+            depth: 0.0,
+            seed: 3,
+            ..Default::default()
+        };
+        let mut cfg = quick();
+        cfg.keyframe_threshold_px = 8.0;
+        cfg.optim.iterations_per_keyframe = 2;
+        let p = run(&ds, exact, cfg);
+        let (chain, scales) = p.prior_only_poses().unwrap();
+        let kfs = p.keyframe_poses();
+        assert!(scales.len() >= 3, "windows {scales:?}");
+        assert!(
+            scales[1..].iter().any(|s| (s - 1.0).abs() > 0.02),
+            "{scales:?}"
+        );
+        let chained: Vec<(usize, Se3)> =
+            kfs.iter().map(|k| k.0).zip(chain.iter().copied()).collect();
+        let e = sim3_ate(&*ds, &chained);
+        eprintln!(
+            "exact prior: {} keyframes, ρ {scales:?}, chained ATE {e:.6} m",
+            kfs.len()
+        );
+        assert!(e < 1e-3, "{e}");
+        // Every frame is resolved, keyframes from the prior, in order.
+        assert_eq!(p.frames().len(), ds.len());
+        assert!(p.frames().iter().enumerate().all(|(i, f)| f.index == i));
+        assert!(p
+            .frames()
+            .iter()
+            .all(|f| f.keyframe == (f.tracking == TrackingSource::Prior)));
+    }
+
+    /// A noisy prior (the defaults): refinement (joint optimisation, photometric tracking
+    /// between keyframes) keeps the trajectory close to the reference, and the map renders
+    /// its keyframes.
+    #[test]
+    fn refines_a_noisy_prior() {
+        if gpu(&Default::default()).is_none() {
+            return;
+        }
+        let ds = sample(24);
+        let params = ReferenceParams {
+            seed: 1,
+            ..Default::default()
+        };
+        let p = run(&ds, params, quick());
+        let (chain, _) = p.prior_only_poses().unwrap();
+        let kfs = p.keyframe_poses();
+        let chained: Vec<(usize, Se3)> =
+            kfs.iter().map(|k| k.0).zip(chain.iter().copied()).collect();
+        let refined: Vec<(usize, Se3)> = kfs.iter().map(|k| (k.0, k.2)).collect();
+        let (before, after) = (sim3_ate(&*ds, &chained), sim3_ate(&*ds, &refined));
+        let frames: Vec<(usize, Se3)> = p.frames().iter().map(|f| (f.index, f.t_cw)).collect();
+        let all = sim3_ate(&*ds, &frames);
+        eprintln!(
+            "noisy prior: {} keyframes, ATE prior only {before:.4} m, refined {after:.4} m, all frames {all:.4} m, {} Gaussians",
+            kfs.len(),
+            p.map().len()
+        );
+        assert!(after < before, "{after} vs {before}");
+        assert!(all < 0.05, "{all}");
+        assert!(!p.map().is_empty());
+        assert!(p
+            .frames()
+            .iter()
+            .filter(|f| !f.keyframe)
+            .all(|f| f.tracking == TrackingSource::Keyframe));
+    }
+}

@@ -424,8 +424,9 @@ fn bad_input_gets_its_status_and_other_sessions_go_on() {
         // Corrupt, short, small, depthless, oversize, repeated: six refused frames.
         assert_eq!(info.frames_dropped, 6, "{info:?}");
 
-        // A session's Gaussian limit: the first frame's map already exceeds it, so the next
-        // frame is refused.
+        // A session's Gaussian limit bounds the map (issue 9: it used to be checked against a
+        // count the worker updated later, and a map limited to 100 grew to 1 961): the first
+        // keyframe fills it, later frames are still tracked and the map does not grow.
         let limits = proto::SessionLimits {
             max_gaussians: 10,
             ..Default::default()
@@ -438,18 +439,37 @@ fn bad_input_gets_its_status_and_other_sessions_go_on() {
         )
         .await;
         assert!(
-            s.is_none() && r.len() == 1 && r[0].gaussians > 10,
+            s.is_none() && r.len() == 1 && r[0].gaussians <= 10 && r[0].gaussians > 0,
             "{r:?} {s:?}"
         );
-        let (_, s) = exchange(
+        let (r, s) = exchange(
             &mut c,
             vec![
                 open_message(&sid, &stoken),
                 frame_message(encode_frame(&ds, 1).unwrap()),
+                frame_message(encode_frame(&ds, 2).unwrap()),
             ],
         )
         .await;
-        assert_eq!(code(s), Some(Code::ResourceExhausted));
+        assert!(s.is_none(), "{s:?}");
+        assert_eq!(r.len(), 2);
+        assert!(
+            r.iter()
+                .all(|r| r.gaussians <= 10 && r.map_full == (r.gaussians == 10)),
+            "{r:?}"
+        );
+        let info = c
+            .get_session(proto::GetSessionRequest {
+                session_id: sid.clone(),
+                session_token: stoken.clone(),
+            })
+            .await
+            .unwrap()
+            .into_inner();
+        assert!(
+            info.gaussians <= 10 && info.frames_processed == 3,
+            "{info:?}"
+        );
         // A 1 s idle timeout closes a session (the server looks every few seconds; the test
         // also asks directly), which frees its slot.
         let limits = proto::SessionLimits {

@@ -134,6 +134,7 @@ pub fn info_to_proto(s: &SessionSnapshot, audience: Audience) -> proto::SessionI
             String::new()
         },
         error: s.error.clone().unwrap_or_default(),
+        map_full: s.map_full,
         limits: Some(proto::SessionLimits {
             max_gaussians: s.max_gaussians,
             max_frame_bytes: s.max_frame_bytes as u64,
@@ -167,6 +168,7 @@ fn result_to_proto(r: &FrameReport) -> proto::FrameResult {
         queue_depth: r.queue_depth,
         dropped: r.dropped,
         processing_ms: r.processing_ms,
+        map_full: r.map_full,
     }
 }
 

@@ -164,6 +164,8 @@ pub struct DecodedFrame {
 #[derive(Clone, Copy, Debug)]
 pub struct FrameReport {
     pub sequence: u64,
+    /// The map has reached the session's Gaussian limit and no longer grows.
+    pub map_full: bool,
     pub output: FrameOutput,
     pub gaussians: u64,
     pub queue_depth: u32,
@@ -174,6 +176,7 @@ pub struct FrameReport {
 /// A snapshot of a session's state for listings.
 #[derive(Clone, Debug)]
 pub struct SessionSnapshot {
+    pub map_full: bool,
     pub id: String,
     pub request_id: String,
     pub name: String,
@@ -216,6 +219,7 @@ struct Status {
     last_activity: Instant,
     last_activity_at: f64,
     error: Option<String>,
+    map_full: bool,
 }
 
 pub struct Session {
@@ -282,6 +286,7 @@ impl Session {
     pub fn snapshot(&self) -> SessionSnapshot {
         let s = self.status.lock().unwrap();
         SessionSnapshot {
+            map_full: s.map_full,
             id: self.id.clone(),
             request_id: self.request_id.clone(),
             name: self.name.clone(),
@@ -361,13 +366,6 @@ impl Session {
                         )),
                     );
                 }
-            }
-            if s.gaussians >= self.max_gaussians {
-                let msg = format!(
-                    "the map holds {} Gaussians, the session's limit is {}",
-                    s.gaussians, self.max_gaussians
-                );
-                return refuse(&mut s, SessionError::ResourceExhausted(msg));
             }
             match camera {
                 Camera::Known(k) => s.intrinsics = Some(k),
@@ -580,12 +578,15 @@ impl Worker {
             if let Some(o) = &self.config_override {
                 cfg = o.clone();
             }
-            self.pipeline = Some(match prior {
+            let mut pipeline = match prior {
                 Some(p) => {
                     Pipeline::monocular(self.ctx.clone(), work.width, work.height, cfg, Box::new(p))
                 }
                 None => Pipeline::new(self.ctx.clone(), work, cfg),
-            });
+            };
+            // The limit bounds the map itself; a full map stops growing, tracking goes on.
+            pipeline.set_gaussian_limit(self.session.max_gaussians.min(usize::MAX as u64) as usize);
+            self.pipeline = Some(pipeline);
         }
         let pipeline = self.pipeline.as_mut().expect("created above");
         let work = *pipeline.intrinsics();
@@ -608,7 +609,9 @@ impl Worker {
                 s.frames_processed += 1;
                 s.keyframes += output.keyframe as u64;
                 s.gaussians = pipeline.map().len() as u64;
+                s.map_full = pipeline.map_full();
                 Ok(FrameReport {
+                    map_full: s.map_full,
                     sequence: frame.sequence,
                     output,
                     gaussians: s.gaussians,
@@ -819,6 +822,7 @@ impl SessionManager {
                 last_activity: Instant::now(),
                 last_activity_at: now,
                 error: None,
+                map_full: false,
             }),
             queue: Mutex::new(Some(tx)),
             submit: tokio::sync::Mutex::new(()),

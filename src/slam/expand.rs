@@ -168,6 +168,7 @@ impl Expander {
         depth: &DepthImage,
         camera: &Camera,
         keyframe: u32,
+        budget: usize,
     ) -> Result<usize, GpuError> {
         let ctx = &*self.ctx;
         let (w, h) = (target.width, target.height);
@@ -200,9 +201,35 @@ impl Expander {
             &self.params,
             keyframe as u64,
         );
+        let new = keep_evenly(new, budget);
         map.add(&new, keyframe);
         Ok(new.len())
     }
+}
+
+/// At most `budget` of `v`, spread evenly over it (samples come in pixel order, so a prefix
+/// would fill only the top of the image).
+pub fn keep_evenly<T>(v: Vec<T>, budget: usize) -> Vec<T> {
+    let n = v.len();
+    if n <= budget {
+        return v;
+    }
+    let mut next = 0usize;
+    let mut kept = 0usize;
+    v.into_iter()
+        .enumerate()
+        .filter(|(i, _)| {
+            // Keep index ⌊k·n/budget⌋ for k = 0..budget.
+            if kept < budget && *i == next {
+                kept += 1;
+                next = kept * n / budget;
+                true
+            } else {
+                false
+            }
+        })
+        .map(|(_, x)| x)
+        .collect()
 }
 
 #[cfg(test)]
@@ -220,6 +247,16 @@ mod tests {
             depth,
             PinholeIntrinsics::new(10.0, 10.0, w as f64 / 2.0, h as f64 / 2.0, w, h),
         )
+    }
+
+    #[test]
+    fn a_budget_keeps_samples_spread_over_the_image() {
+        let v: Vec<usize> = (0..100).collect();
+        assert_eq!(keep_evenly(v.clone(), 200), v);
+        let k = keep_evenly(v.clone(), 4);
+        assert_eq!(k, vec![0, 25, 50, 75]);
+        assert_eq!(keep_evenly(v.clone(), 0), Vec::<usize>::new());
+        assert_eq!(keep_evenly(v, 99).len(), 99);
     }
 
     #[test]
@@ -343,7 +380,16 @@ mod tests {
             background: [0.0; 3],
         };
         let first = expander
-            .expand(&raster, &mut map, &target, &rgb, &depth, &cam, 0)
+            .expand(
+                &raster,
+                &mut map,
+                &target,
+                &rgb,
+                &depth,
+                &cam,
+                0,
+                usize::MAX,
+            )
             .unwrap();
         assert!(first > 500, "{first} Gaussians from an empty map");
         assert_eq!(map.len(), first);
@@ -370,12 +416,27 @@ mod tests {
         }
         assert!(after < before, "{before} -> {after}");
         let second = expander
-            .expand(&raster, &mut map, &target, &rgb, &depth, &cam, 1)
+            .expand(
+                &raster,
+                &mut map,
+                &target,
+                &rgb,
+                &depth,
+                &cam,
+                1,
+                usize::MAX,
+            )
             .unwrap();
         eprintln!("expansion: {first} from an empty map, {second} after optimising (loss {before} -> {after})");
         // Measured: 8979 then 3107; depth edges keep spawning (DoG(depth) is not cancelled).
         assert!(second < first / 2, "{second} vs {first}");
         assert_eq!(map.len(), first + second);
+        // A budget bounds what one expansion adds.
+        let third = expander
+            .expand(&raster, &mut map, &target, &rgb, &depth, &cam, 2, 7)
+            .unwrap();
+        assert!(third <= 7, "{third}");
+        assert_eq!(map.len(), first + second + third);
     }
 
     #[test]

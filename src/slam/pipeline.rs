@@ -196,6 +196,9 @@ pub struct Pipeline {
     received: usize,
     /// The monocular state; `None` on the depth-sensor prior.
     mono: Option<mono::Monocular>,
+    /// The map never holds more Gaussians than this (a session's limit): expansion samples
+    /// at most what is left, and a full map stops growing while tracking goes on.
+    gaussian_limit: usize,
 }
 
 impl Pipeline {
@@ -215,6 +218,7 @@ impl Pipeline {
             totals: StageTimes::default(),
             received: 0,
             mono: None,
+            gaussian_limit: usize::MAX,
             ctx,
             cfg,
             intrinsics,
@@ -273,6 +277,16 @@ impl Pipeline {
     /// Whether frames come without depth and the camera from the prior.
     pub fn is_monocular(&self) -> bool {
         self.mono.is_some()
+    }
+
+    /// Caps the map at `limit` Gaussians from now on.
+    pub fn set_gaussian_limit(&mut self, limit: usize) {
+        self.gaussian_limit = limit;
+    }
+
+    /// Whether the map has reached its limit (it no longer grows).
+    pub fn map_full(&self) -> bool {
+        self.map.len() >= self.gaussian_limit
     }
 
     /// Frames handed to [`Self::process`] so far (accepted ones).
@@ -509,6 +523,7 @@ impl Pipeline {
         let kf = self.keyframes.len() as u32;
         let t0 = Instant::now();
         let camera = view.camera;
+        let budget = self.gaussian_limit.saturating_sub(self.map.len());
         self.expander.expand(
             &self.trainer.raster,
             &mut self.map,
@@ -517,6 +532,7 @@ impl Pipeline {
             depth,
             &camera,
             kf,
+            budget,
         )?;
         self.totals.map_expansion_ms += t0.elapsed().as_secs_f64() * 1e3;
 

@@ -672,18 +672,26 @@ fn serve(args: ServeArgs) -> anyhow::Result<()> {
         let (listener, addr) = geogs::service::bind(args.grpc).await?;
         // One line on stdout that scripts and tests wait for.
         println!("geogs serve: gRPC on {addr}");
-        let shutdown = async {
-            let ctrl_c = tokio::signal::ctrl_c();
-            let mut term =
-                tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate())
-                    .expect("SIGTERM handler");
-            tokio::select! {
-                _ = ctrl_c => {},
-                _ = term.recv() => {},
+        let drain_s = args.drain_timeout_s;
+        let shutdown = async move {
+            #[cfg(unix)]
+            {
+                let mut term =
+                    tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate())
+                        .expect("SIGTERM handler");
+                tokio::select! {
+                    _ = tokio::signal::ctrl_c() => {},
+                    _ = term.recv() => {},
+                }
             }
-            eprintln!("geogs serve: draining (finishing open sessions)");
+            #[cfg(not(unix))]
+            let _ = tokio::signal::ctrl_c().await;
+            eprintln!(
+                "geogs serve: draining (open streams end within {drain_s} s, then every session is finished)"
+            );
         };
-        geogs::service::serve_grpc(manager, listener, shutdown).await?;
+        let drain = std::time::Duration::from_secs_f64(args.drain_timeout_s.max(0.0));
+        geogs::service::serve_grpc(manager, listener, shutdown, drain).await?;
         anyhow::Ok(())
     })
 }
@@ -789,6 +797,11 @@ struct ServeArgs {
     /// error, never a silent fallback).
     #[arg(long, value_enum, default_value_t = geogs::prior::runtime::ExecutionProvider::Cpu)]
     ort_provider: geogs::prior::runtime::ExecutionProvider,
+    /// After SIGTERM/Ctrl-C: seconds open streams may go on before they end with UNAVAILABLE
+    /// (health is NOT_SERVING and new sessions are refused at once); then every session is
+    /// finished and the process exits.
+    #[arg(long, default_value_t = geogs::service::DEFAULT_DRAIN_TIMEOUT.as_secs_f64())]
+    drain_timeout_s: f64,
 }
 
 #[derive(clap::Args)]

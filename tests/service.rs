@@ -66,9 +66,14 @@ impl Server {
         let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
         let m = manager.clone();
         let task = tokio::spawn(async move {
-            geogs::service::serve_grpc(m, listener, async {
-                let _ = stopped.await;
-            })
+            geogs::service::serve_grpc(
+                m,
+                listener,
+                async {
+                    let _ = stopped.await;
+                },
+                std::time::Duration::from_secs(1),
+            )
             .await
             .unwrap();
         });

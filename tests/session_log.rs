@@ -24,6 +24,10 @@ struct Serve {
 
 /// Starts `geogs serve` on a free port with a small pipeline; `None` without a GPU.
 fn serve(data: &Path) -> Option<Serve> {
+    serve_with(data, &[])
+}
+
+fn serve_with(data: &Path, extra: &[&str]) -> Option<Serve> {
     let mut cfg = PipelineConfig::default();
     cfg.optim.iterations_per_keyframe = 4;
     cfg.final_iterations = 2;
@@ -35,6 +39,7 @@ fn serve(data: &Path) -> Option<Serve> {
         .arg(data.join("sessions"))
         .arg("--pipeline-config")
         .arg(&cfg_path)
+        .args(extra)
         .stdout(Stdio::piped())
         .stderr(Stdio::piped())
         .spawn()
@@ -237,4 +242,99 @@ fn logs_survive_close_and_sigkill_and_replay() {
         .filter(|l| !l.starts_with('#'))
         .count();
     assert_eq!(lines, n);
+}
+
+/// SIGTERM while a client holds a stream open without half-closing it (issue 9: the process
+/// used to live until the client let go): health turns NOT_SERVING at once, the stream ends
+/// with UNAVAILABLE after `--drain-timeout-s`, the session is finished (its trajectory
+/// written) and the process exits.
+#[test]
+fn sigterm_drains_with_a_deadline() {
+    let tmp = tempfile::tempdir().unwrap();
+    let Some(mut server) = serve_with(tmp.path(), &["--drain-timeout-s", "2"]) else {
+        return;
+    };
+    let dir = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/icl_livingroom1_60");
+    let ds = open_sequence(
+        &dir,
+        &OpenOptions {
+            limit: Some(1),
+            ..Default::default()
+        },
+    )
+    .unwrap();
+    let rt = tokio::runtime::Runtime::new().unwrap();
+    let pid = server.child.id().to_string();
+    let (id, ended, health) = rt.block_on(async {
+        let mut c = ReconstructionClient::connect(server.url.clone())
+            .await
+            .unwrap();
+        let created = c
+            .create_session(proto::CreateSessionRequest {
+                request_id: "test-request-id-held-open".into(),
+                ..Default::default()
+            })
+            .await
+            .unwrap()
+            .into_inner();
+        let (tx, rx) = mpsc::channel(4);
+        tx.send(open_message(&created.session_id, &created.session_token))
+            .await
+            .unwrap();
+        tx.send(frame_message(encode_frame(&ds, 0).unwrap()))
+            .await
+            .unwrap();
+        let mut stream = c
+            .stream_frames(ReceiverStream::new(rx))
+            .await
+            .unwrap()
+            .into_inner();
+        // The answer to `open`, then to the frame.
+        for _ in 0..2 {
+            stream.message().await.unwrap().unwrap();
+        }
+        let status = Command::new("kill").args(["-TERM", &pid]).status().unwrap();
+        assert!(status.success());
+        tokio::time::sleep(std::time::Duration::from_millis(500)).await;
+        let channel = tonic::transport::Channel::from_shared(server.url.clone())
+            .unwrap()
+            .connect()
+            .await
+            .unwrap();
+        let mut h = tonic_health::pb::health_client::HealthClient::new(channel);
+        let health = h
+            .check(tonic_health::pb::HealthCheckRequest {
+                service: "geogs.v1.Reconstruction".into(),
+            })
+            .await
+            .unwrap()
+            .into_inner()
+            .status;
+        // `tx` stays alive: the client never half-closes.
+        let ended = tokio::time::timeout(std::time::Duration::from_secs(60), stream.message())
+            .await
+            .expect("the stream ends after the drain deadline");
+        drop(tx);
+        (created.session_id, ended, health)
+    });
+    assert_eq!(
+        health,
+        tonic_health::pb::health_check_response::ServingStatus::NotServing as i32
+    );
+    let code = ended.err().map(|s| s.code());
+    assert_eq!(code, Some(tonic::Code::Unavailable));
+    let start = std::time::Instant::now();
+    let exit = loop {
+        if let Some(s) = server.child.try_wait().unwrap() {
+            break s;
+        }
+        assert!(
+            start.elapsed().as_secs() < 60,
+            "geogs serve still alive 60 s after its streams ended"
+        );
+        std::thread::sleep(std::time::Duration::from_millis(100));
+    };
+    assert!(exit.success(), "{exit:?}");
+    let traj = tmp.path().join("sessions").join(&id).join("trajectory.tum");
+    assert!(traj.is_file(), "the session was finished");
 }

@@ -403,7 +403,10 @@ impl Reconstruction for ReconstructionService {
         let manager = self.manager.clone();
         let id = session.id.clone();
         let worker_session = session.clone();
+        let guard = manager.stream_started();
+        let mut ending_signal = manager.streams_ending();
         tokio::spawn(async move {
+            let _guard = guard;
             let session = worker_session;
             // Per-frame results come from the session's worker on this channel, in order.
             let (reply_tx, mut reply_rx) = mpsc::channel::<Result<FrameReport, SessionError>>(64);
@@ -425,7 +428,14 @@ impl Reconstruction for ReconstructionService {
             // The status a stream ends with is sent after the answers to every frame that was
             // queued before it, so the client learns about all of them.
             let ending: Option<Status> = loop {
-                let msg = match inbound.message().await {
+                let next = tokio::select! {
+                    m = inbound.message() => m,
+                    // Past the drain deadline a stream ends even if its client keeps it open.
+                    _ = ending_signal.wait_for(|end| *end) => {
+                        break Some(SessionError::Draining.into());
+                    }
+                };
+                let msg = match next {
                     Ok(Some(m)) => m,
                     // The client finished sending, or vanished: the session stays open.
                     Ok(None) => break None,
@@ -437,9 +447,6 @@ impl Reconstruction for ReconstructionService {
                     }
                     Err(_) => break None,
                 };
-                if manager.is_draining() {
-                    break Some(SessionError::Draining.into());
-                }
                 let frame = match msg.message {
                     Some(proto::stream_frames_request::Message::Frame(f)) => f,
                     _ => {

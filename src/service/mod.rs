@@ -31,12 +31,24 @@ pub mod proto {
         include_bytes!(concat!(env!("OUT_DIR"), "/geogs_descriptor.bin"));
 }
 
-/// Serves the gRPC API on `listener` until `shutdown` resolves; then stops accepting
-/// sessions (UNAVAILABLE), finishes every open session and returns.
+/// How long `geogs serve` lets open streams finish after SIGTERM/Ctrl-C before ending them
+/// with UNAVAILABLE (`--drain-timeout-s`): long enough for a client to send its last frames,
+/// short of Kubernetes' default 30 s grace period, which must also cover finishing sessions.
+pub const DEFAULT_DRAIN_TIMEOUT: Duration = Duration::from_secs(10);
+
+/// After the sessions are finished, connections get this long to close before the server
+/// returns regardless (a client that ignores GOAWAY must not keep the process alive).
+const CLOSE_GRACE: Duration = Duration::from_secs(2);
+
+/// Serves the gRPC API on `listener` until `shutdown` resolves; then drains: health turns
+/// NOT_SERVING and new sessions and streams are refused (UNAVAILABLE) at once, open streams get
+/// `drain_timeout` to end, then are ended with UNAVAILABLE, every session is finished and the
+/// function returns.
 pub async fn serve_grpc(
     manager: Arc<SessionManager>,
     listener: tokio::net::TcpListener,
     shutdown: impl Future<Output = ()> + Send + 'static,
+    drain_timeout: Duration,
 ) -> Result<(), tonic::transport::Error> {
     let (reporter, health) = tonic_health::server::health_reporter();
     reporter
@@ -63,22 +75,47 @@ pub async fn serve_grpc(
             }
         })
     };
+    let (finished_tx, finished_rx) = tokio::sync::oneshot::channel::<()>();
     let drain = {
         let m = manager.clone();
         async move {
             shutdown.await;
+            m.begin_drain();
             reporter
                 .set_not_serving::<proto::reconstruction_server::ReconstructionServer<grpc::ReconstructionService>>()
                 .await;
+            let deadline = tokio::time::Instant::now() + drain_timeout;
+            while m.active_streams() > 0 && tokio::time::Instant::now() < deadline {
+                tokio::time::sleep(Duration::from_millis(50)).await;
+            }
+            if m.active_streams() > 0 {
+                tracing::warn!(
+                    streams = m.active_streams(),
+                    "drain deadline passed: ending open streams with UNAVAILABLE"
+                );
+            }
             m.shutdown().await;
+            let _ = finished_tx.send(());
         }
     };
-    let result = tonic::transport::Server::builder()
+    let serve = tonic::transport::Server::builder()
         .add_service(health)
         .add_service(reflection)
         .add_service(api)
-        .serve_with_incoming_shutdown(TcpListenerStream::new(listener), drain)
-        .await;
+        .serve_with_incoming_shutdown(TcpListenerStream::new(listener), drain);
+    let forced = async {
+        match finished_rx.await {
+            Ok(()) => tokio::time::sleep(CLOSE_GRACE).await,
+            Err(_) => std::future::pending().await,
+        }
+    };
+    let result = tokio::select! {
+        r = serve => r,
+        _ = forced => {
+            tracing::warn!("connections still open after the sessions finished: closing anyway");
+            Ok(())
+        }
+    };
     idle.abort();
     result
 }

@@ -717,6 +717,19 @@ pub struct SessionManager {
     sessions: Mutex<HashMap<String, Arc<Session>>>,
     by_request: Mutex<HashMap<String, String>>,
     draining: AtomicBool,
+    /// Set when open streams must end (the drain deadline passed, or shutdown).
+    streams_end: tokio::sync::watch::Sender<bool>,
+    /// Frame streams being served now.
+    active_streams: std::sync::atomic::AtomicUsize,
+}
+
+/// Counts a frame stream as active while it lives.
+pub struct StreamGuard(Arc<SessionManager>);
+
+impl Drop for StreamGuard {
+    fn drop(&mut self) {
+        self.0.active_streams.fetch_sub(1, Ordering::SeqCst);
+    }
 }
 
 impl SessionManager {
@@ -727,7 +740,29 @@ impl SessionManager {
             sessions: Mutex::new(HashMap::new()),
             by_request: Mutex::new(HashMap::new()),
             draining: AtomicBool::new(false),
+            streams_end: tokio::sync::watch::channel(false).0,
+            active_streams: Default::default(),
         })
+    }
+
+    /// Refuses new sessions and streams from now on (UNAVAILABLE); open streams go on.
+    pub fn begin_drain(&self) {
+        self.draining.store(true, Ordering::SeqCst);
+    }
+
+    /// Resolves once open streams must end (see [`Self::shutdown`]).
+    pub fn streams_ending(&self) -> tokio::sync::watch::Receiver<bool> {
+        self.streams_end.subscribe()
+    }
+
+    /// Registers a frame stream; it counts as active until the guard drops.
+    pub fn stream_started(self: &Arc<Self>) -> StreamGuard {
+        self.active_streams.fetch_add(1, Ordering::SeqCst);
+        StreamGuard(self.clone())
+    }
+
+    pub fn active_streams(&self) -> usize {
+        self.active_streams.load(Ordering::SeqCst)
     }
 
     pub fn config(&self) -> &ServiceConfig {
@@ -890,8 +925,10 @@ impl SessionManager {
     }
 
     /// Stops accepting sessions and frames, then finishes every open session.
+    /// Refuses new work, ends every open stream with UNAVAILABLE and finishes every session.
     pub async fn shutdown(&self) {
         self.draining.store(true, Ordering::SeqCst);
+        self.streams_end.send_replace(true);
         let all: Vec<Arc<Session>> = self.sessions.lock().unwrap().values().cloned().collect();
         close_all(&all).await;
     }
@@ -914,7 +951,6 @@ async fn close_all(sessions: &[Arc<Session>]) {
 /// Shortest image side a session accepts.
 pub const MIN_SIDE: u32 = 16;
 
-/// Intrinsics a session can run on.
 /// Checks the client-chosen strings of a create request: a request id long enough to be a
 /// secret and short enough to store, a bounded name.
 fn validate_labels(opts: &SessionOptions) -> Result<(), SessionError> {
@@ -967,6 +1003,7 @@ fn options_difference(first: &SessionOptions, again: &SessionOptions) -> Option<
     None
 }
 
+/// Intrinsics a session can run on.
 pub fn validate_intrinsics(k: &PinholeIntrinsics, max_pixels: u64) -> Result<(), SessionError> {
     let finite = [k.fx, k.fy, k.cx, k.cy].iter().all(|v| v.is_finite());
     if !finite || k.fx <= 0.0 || k.fy <= 0.0 || k.width < MIN_SIDE || k.height < MIN_SIDE {

@@ -173,9 +173,16 @@ fn result_to_proto(r: &FrameReport) -> proto::FrameResult {
 }
 
 /// Decodes a wire frame (image and depth) into pipeline input at the client's resolution.
-/// Everything that can be checked without the session is checked here.
-pub fn decode_frame(f: proto::Frame, max_pixels: u64) -> Result<DecodedFrame, SessionError> {
-    let decoded = decode_parts(&f, max_pixels)?;
+/// Sizes are read from the headers first and checked against the server's pixel limit and
+/// `expected` (the session's frame size, once known), so that a small message declaring a
+/// huge image is refused before anything is decoded; decoders run under [`image::Limits`]
+/// sized for the declared image.
+pub fn decode_frame(
+    f: proto::Frame,
+    max_pixels: u64,
+    expected: Option<(u32, u32)>,
+) -> Result<DecodedFrame, SessionError> {
+    let decoded = decode_parts(&f, max_pixels, expected)?;
     Ok(DecodedFrame {
         sequence: f.sequence,
         input: FrameInput {
@@ -190,7 +197,21 @@ pub fn decode_frame(f: proto::Frame, max_pixels: u64) -> Result<DecodedFrame, Se
 
 type Parts = (::image::RgbImage, Option<DepthImage>);
 
-fn decode_parts(f: &proto::Frame, max_pixels: u64) -> Result<Parts, SessionError> {
+/// Decoder limits for a declared `w × h` image: at most 8 bytes a pixel (16-bit RGBA) plus
+/// slack, so a header that lies about its size cannot make the decoder allocate more.
+fn limits_for(w: u32, h: u32) -> ::image::Limits {
+    let mut l = ::image::Limits::default();
+    l.max_image_width = Some(w);
+    l.max_image_height = Some(h);
+    l.max_alloc = Some(w as u64 * h as u64 * 8 + (1 << 20));
+    l
+}
+
+fn decode_parts(
+    f: &proto::Frame,
+    max_pixels: u64,
+    expected: Option<(u32, u32)>,
+) -> Result<Parts, SessionError> {
     let bad = |m: String| SessionError::InvalidArgument(m);
     let intrinsics = f.intrinsics.as_ref().map(intrinsics_from_proto);
     if let Some(k) = &intrinsics {
@@ -208,21 +229,40 @@ fn decode_parts(f: &proto::Frame, max_pixels: u64) -> Result<Parts, SessionError
                 "{w}x{h} exceeds the server's {max_pixels} pixels per frame"
             )));
         }
-        Ok(())
+        match expected {
+            Some((ew, eh)) if (ew, eh) != (w, h) => Err(bad(format!(
+                "image is {w}x{h}, the session's frames are {ew}x{eh} (refused from its header)"
+            ))),
+            _ => Ok(()),
+        }
     };
     let rgb = match f.image.as_ref().and_then(|i| i.data.as_ref()) {
         None => return Err(bad("frame has no image".into())),
         Some(proto::image::Data::Encoded(bytes)) => {
             // Read the header first so an oversize image is refused before it is decoded.
-            let reader = ::image::ImageReader::new(std::io::Cursor::new(bytes))
-                .with_guessed_format()
-                .map_err(|e| bad(format!("image: {e}")))?;
-            let (w, h) = reader
+            let reader = || {
+                ::image::ImageReader::new(std::io::Cursor::new(bytes))
+                    .with_guessed_format()
+                    .map_err(|e| bad(format!("image: {e}")))
+            };
+            match reader()?.format() {
+                Some(::image::ImageFormat::Png | ::image::ImageFormat::Jpeg) => {}
+                Some(other) => {
+                    return Err(bad(format!(
+                        "image is {other:?}; encoded frames must be JPEG or PNG (or send raw RGB8)"
+                    )))
+                }
+                None => return Err(bad("image is not a decodable JPEG/PNG".into())),
+            }
+            let (w, h) = reader()?
                 .into_dimensions()
                 .map_err(|e| bad(format!("image is not a decodable JPEG/PNG: {e}")))?;
             check_size(w, h)?;
-            crate::image::decode_rgb(bytes)
+            let mut r = reader()?;
+            r.limits(limits_for(w, h));
+            r.decode()
                 .map_err(|e| bad(format!("image is not a decodable JPEG/PNG: {e}")))?
+                .into_rgb8()
         }
         Some(proto::image::Data::RawRgb8(raw)) => {
             check_size(raw.width, raw.height)?;
@@ -253,7 +293,13 @@ fn decode_parts(f: &proto::Frame, max_pixels: u64) -> Result<Parts, SessionError
                 .into_dimensions()
                 .map_err(|e| bad(format!("depth is not a decodable 16-bit PNG: {e}")))?;
             check_size(w, h)?;
-            let img = ::image::load_from_memory_with_format(&p.png, ::image::ImageFormat::Png)
+            let mut r = ::image::ImageReader::with_format(
+                std::io::Cursor::new(&p.png),
+                ::image::ImageFormat::Png,
+            );
+            r.limits(limits_for(w, h));
+            let img = r
+                .decode()
                 .map_err(|e| bad(format!("depth is not a decodable 16-bit PNG: {e}")))?;
             let ::image::DynamicImage::ImageLuma16(img) = img else {
                 return Err(bad(format!(
@@ -464,8 +510,13 @@ impl Reconstruction for ReconstructionService {
                         session.max_frame_bytes()
                     )));
                 }
+                // Decodes are bounded server-wide (each may hold a frame's pixels).
+                let permit = manager.decode_permit().await;
+                let expected = session.expected_size();
                 let decoded =
-                    tokio::task::spawn_blocking(move || decode_frame(frame, max_pixels)).await;
+                    tokio::task::spawn_blocking(move || decode_frame(frame, max_pixels, expected))
+                        .await;
+                drop(permit);
                 let decoded = match decoded {
                     Ok(Ok(d)) => d,
                     Ok(Err(e)) => {
@@ -576,6 +627,7 @@ mod tests {
                 scale: 500.0,
             })),
             1 << 20,
+            None,
         )
         .unwrap();
         assert_eq!(ok.input.depth.unwrap().data, vec![2.0; 8]);
@@ -587,6 +639,7 @@ mod tests {
                 scale: 1000.0,
             })),
             1 << 20,
+            None,
         )
         .err()
         .unwrap();
@@ -599,10 +652,70 @@ mod tests {
                 scale: 1000.0,
             })),
             1000,
+            None,
         )
         .err()
         .unwrap();
         assert!(matches!(err, SessionError::ResourceExhausted(_)), "{err}");
+    }
+
+    /// A PNG header declaring 4096×4096 with no pixel data behind it: refused from the
+    /// header against the session's size (issue 9: such frames were decoded first, +1.45 GB
+    /// for 1.3 MB in flight); decoding it would fail differently.
+    #[test]
+    fn oversize_images_are_refused_from_their_header() {
+        let mut bomb = png(&::image::RgbImage::new(1, 1));
+        // IHDR follows the 8-byte signature and the chunk's length and type: width, height
+        // big-endian at bytes 16..24, its CRC (over type and data) at 29..33.
+        bomb[16..20].copy_from_slice(&4096u32.to_be_bytes());
+        bomb[20..24].copy_from_slice(&4096u32.to_be_bytes());
+        let crc = bomb[12..29].iter().fold(!0u32, |mut c, &b| {
+            c ^= b as u32;
+            for _ in 0..8 {
+                c = if c & 1 == 1 {
+                    (c >> 1) ^ 0xedb8_8320
+                } else {
+                    c >> 1
+                };
+            }
+            c
+        });
+        bomb[29..33].copy_from_slice(&(!crc).to_be_bytes());
+        let f = |data| proto::Frame {
+            image: Some(proto::Image {
+                data: Some(proto::image::Data::Encoded(data)),
+            }),
+            ..Default::default()
+        };
+        let err = decode_frame(f(bomb.clone()), 1 << 30, Some((320, 240)))
+            .err()
+            .unwrap();
+        assert!(
+            err.to_string().contains("4096x4096") && err.to_string().contains("320x240"),
+            "{err}"
+        );
+        // The API takes JPEG or PNG: another format is refused by name.
+        let mut ppm = Vec::new();
+        ::image::RgbImage::new(4, 2)
+            .write_to(
+                &mut std::io::Cursor::new(&mut ppm),
+                ::image::ImageFormat::Pnm,
+            )
+            .unwrap();
+        let err = decode_frame(f(ppm), 1 << 30, None).err().unwrap();
+        assert!(err.to_string().contains("JPEG or PNG"), "{err}");
+        // A raw frame of the wrong size, too.
+        let raw = proto::Frame {
+            image: Some(proto::Image {
+                data: Some(proto::image::Data::RawRgb8(proto::RawRgb8 {
+                    width: 4,
+                    height: 2,
+                    data: vec![0; 24],
+                })),
+            }),
+            ..Default::default()
+        };
+        assert!(decode_frame(raw, 1 << 30, Some((8, 8))).is_err());
     }
 
     #[test]

@@ -55,7 +55,8 @@ pub fn replay(ctx: Arc<GpuContext>, log: &Path, out: &Path) -> Result<Replay> {
     let n = l.frames.len();
     let frames = l.frames.into_iter().map(|f| {
         let seq = f.sequence;
-        let d = decode_frame(f, u64::MAX).with_context(|| format!("frame {seq} in the log"))?;
+        let d =
+            decode_frame(f, u64::MAX, None).with_context(|| format!("frame {seq} in the log"))?;
         anyhow::Ok(d.input)
     });
     let report = run_frames(ctx, RunSetup::depth(cfg, k, preset), frames, &[], out)?;

@@ -278,6 +278,13 @@ impl Session {
         self.max_frame_bytes
     }
 
+    /// The size every frame must have, once known (the camera's, or a monocular session's
+    /// first frame's).
+    pub fn expected_size(&self) -> Option<(u32, u32)> {
+        let s = self.status.lock().unwrap();
+        s.intrinsics.map(|k| (k.width, k.height)).or(s.frame_size)
+    }
+
     /// The camera the session's frames must have, once known.
     pub fn intrinsics(&self) -> Option<PinholeIntrinsics> {
         self.status.lock().unwrap().intrinsics
@@ -721,6 +728,8 @@ pub struct SessionManager {
     streams_end: tokio::sync::watch::Sender<bool>,
     /// Frame streams being served now.
     active_streams: std::sync::atomic::AtomicUsize,
+    /// Frame decodes in flight at once, server-wide (each holds a decoded frame).
+    decodes: tokio::sync::Semaphore,
 }
 
 /// Counts a frame stream as active while it lives.
@@ -742,7 +751,18 @@ impl SessionManager {
             draining: AtomicBool::new(false),
             streams_end: tokio::sync::watch::channel(false).0,
             active_streams: Default::default(),
+            decodes: tokio::sync::Semaphore::new(
+                2 * std::thread::available_parallelism().map_or(2, |n| n.get()),
+            ),
         })
+    }
+
+    /// Waits for one of the server's decode slots.
+    pub async fn decode_permit(&self) -> tokio::sync::SemaphorePermit<'_> {
+        self.decodes
+            .acquire()
+            .await
+            .expect("the decode semaphore is never closed")
     }
 
     /// Refuses new sessions and streams from now on (UNAVAILABLE); open streams go on.

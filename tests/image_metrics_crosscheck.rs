@@ -261,11 +261,25 @@ fn icl_scene_pair_matches_skimage() {
     let data = std::env::var_os("GEOGS_SHARED_DATA")
         .map(PathBuf::from)
         .unwrap_or_else(|| manifest_dir().join("../shared/data"));
-    let frames = data.join("icl_livingroom1/image");
+    let mut frames = data.join("icl_livingroom1/image");
+    if !frames.join("00000.jpg").is_file() {
+        // A clone without ../shared: the committed sample holds the same frames at 320×240,
+        // so the cross-check still runs on real images (issue 9: it used to fail `make test`).
+        assert!(
+            std::env::var("GEOGS_REQUIRE_SHARED_DATA").as_deref() != Ok("1"),
+            "GEOGS_REQUIRE_SHARED_DATA=1 but {} is missing",
+            frames.display()
+        );
+        eprintln!(
+            "note: {} not found; cross-checking the embedded sample's frames instead",
+            frames.display()
+        );
+        frames = manifest_dir().join("tests/fixtures/icl_livingroom1_60/image");
+    }
     let (f0, f1) = (frames.join("00000.jpg"), frames.join("00001.jpg"));
     if !f0.is_file() || !f1.is_file() {
         skip(&format!(
-            "ICL frames {} / {} not found (set GEOGS_SHARED_DATA)",
+            "ICL frames {} / {} not found",
             f0.display(),
             f1.display()
         ));

@@ -65,7 +65,7 @@ fn tum_fr3_office_17() {
     assert_eq!(ds.len(), 17);
     assert!(!ds.has_depth());
     let k = ds.intrinsics().expect("fr3 intrinsics from the headers");
-    assert_eq!((k.fx, k.fy, k.cx, k.cy), (535.4, 539.2, 320.1, 247.6));
+    assert_camera(&k, (535.4, 539.2, 320.1, 247.6));
     assert_eq!((k.width, k.height), (640, 480));
     assert!(ds.has_poses());
     // The ground truth starts 67 ms after the first colour frame, beyond the 20 ms tolerance.
@@ -101,7 +101,7 @@ fn tum_fr1_xyz_metadata() {
     assert!(ds.has_depth());
     assert_eq!(ds.depth_scale(), Some(5000.0));
     let k = ds.intrinsics().expect("fr1 intrinsics");
-    assert_eq!((k.fx, k.fy, k.cx, k.cy), (517.3, 516.5, 318.6, 255.3));
+    assert_camera(&k, (517.3, 516.5, 318.6, 255.3));
     assert!(ds.has_poses());
     // The text files ship without images: decoding fails and names the image.
     let err = ds.frame(0).unwrap_err().to_string();
@@ -132,7 +132,7 @@ fn icl_livingroom1() {
     assert!(ds.has_depth());
     assert_eq!(ds.depth_scale(), Some(1000.0));
     let k = ds.intrinsics().expect("camera_primesense.json");
-    assert_eq!((k.fx, k.fy, k.cx, k.cy), (525.0, 525.0, 319.5, 239.5));
+    assert_camera(&k, (525.0, 525.0, 319.5, 239.5));
     assert_eq!((k.width, k.height), (640, 480));
     // open3d_estimated_trajectory_211.log is the only log with one pose per frame.
     assert!((0..211).all(|i| ds.reference_pose_cw(i).is_some()));
@@ -242,4 +242,14 @@ fn layouts_are_detected() {
             .to_string();
         assert!(err.contains("evo_reference"), "{err}");
     }
+}
+
+/// `k` is the published camera `(fx, fy, cx, cy)`, given in the OpenCV convention (pixel
+/// centres at integers), so its principal point sits 0.5 further here.
+fn assert_camera(k: &geogs::geometry::PinholeIntrinsics, (fx, fy, cx, cy): (f64, f64, f64, f64)) {
+    assert_eq!((k.fx, k.fy), (fx, fy));
+    assert!(
+        (k.cx - (cx + 0.5)).abs() < 1e-9 && (k.cy - (cy + 0.5)).abs() < 1e-9,
+        "{k:?} vs OpenCV ({cx}, {cy})"
+    );
 }

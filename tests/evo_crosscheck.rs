@@ -20,7 +20,14 @@ fn evo_json(py: &Path, args: &[&str]) -> serde_json::Value {
         "evo {args:?}: {}",
         String::from_utf8_lossy(&out.stderr)
     );
-    serde_json::from_slice(&out.stdout).unwrap()
+    // The script prints one JSON line; a first import of evo's plotting stack may print a
+    // notice before it (seen once on a fresh venv), so take the last line that parses.
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    stdout
+        .lines()
+        .rev()
+        .find_map(|l| serde_json::from_str(l).ok())
+        .unwrap_or_else(|| panic!("evo {args:?} printed no JSON: {stdout}"))
 }
 
 fn assert_agree(case: &str, ours: &serde_json::Value, evo: &serde_json::Value) {

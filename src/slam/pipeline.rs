@@ -333,10 +333,8 @@ impl Pipeline {
     /// Processes the next frame. A bad frame is rejected with an error and leaves the session
     /// (map, poses) as it was.
     pub fn process(&mut self, frame: FrameInput) -> Result<FrameOutput, PipelineError> {
-        if self.mono.is_some() {
-            return self.process_monocular(frame);
-        }
-        let index = self.frames.len();
+        // `received` counts accepted frames on both paths (RGB-D: equal to `frames.len()`).
+        let index = self.received;
         let (w, h) = frame.rgb.dimensions();
         let (kw, kh) = (self.intrinsics.width, self.intrinsics.height);
         if (w, h) != (kw, kh) {
@@ -347,6 +345,9 @@ impl Pipeline {
                 w: kw,
                 h: kh,
             });
+        }
+        if self.mono.is_some() {
+            return self.process_monocular(frame);
         }
         let depth = frame.depth.ok_or(PipelineError::MissingDepth { index })?;
         if (depth.width, depth.height) != (w, h) {

@@ -120,18 +120,8 @@ impl Pipeline {
         &mut self,
         frame: FrameInput,
     ) -> Result<FrameOutput, PipelineError> {
+        // `process` checked the size.
         let index = self.received;
-        let (w, h) = frame.rgb.dimensions();
-        let (kw, kh) = (self.intrinsics.width, self.intrinsics.height);
-        if (w, h) != (kw, kh) {
-            return Err(PipelineError::WrongSize {
-                index,
-                got_w: w,
-                got_h: h,
-                w: kw,
-                h: kh,
-            });
-        }
         self.received += 1;
         let gray = GrayImage::from_rgb8(&frame.rgb);
         let t1 = Instant::now();

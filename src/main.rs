@@ -658,6 +658,8 @@ fn serve(args: ServeArgs) -> anyhow::Result<()> {
         max_frame_pixels: args.max_frame_pixels,
         max_gaussians: args.max_gaussians,
         idle_timeout: std::time::Duration::from_secs(args.idle_timeout_s),
+        unused_timeout: std::time::Duration::from_secs(args.unused_timeout_s),
+        closed_retention: std::time::Duration::from_secs(args.closed_retention_s),
         queue_capacity: args.queue,
         pipeline_override: match &args.pipeline_config {
             Some(p) => Some(serde_json::from_str(&std::fs::read_to_string(p)?)?),
@@ -783,6 +785,13 @@ struct ServeArgs {
     /// Seconds without frames before a session is closed.
     #[arg(long, default_value_t = 600)]
     idle_timeout_s: u64,
+    /// Seconds before a session that never received a frame is closed (frees its slot).
+    #[arg(long, default_value_t = 60)]
+    unused_timeout_s: u64,
+    /// Seconds a finished session stays in memory (listed, GetSession) after it closed or
+    /// failed; its folder stays on disk.
+    #[arg(long, default_value_t = 3600)]
+    closed_retention_s: u64,
     /// Frames a session may have queued for its worker.
     #[arg(long, default_value_t = 8)]
     queue: usize,

@@ -183,7 +183,7 @@ fn three_concurrent_sessions_match_offline_runs() {
         let listed = server
             .client()
             .await
-            .list_sessions(proto::ListSessionsRequest {})
+            .list_sessions(proto::ListSessionsRequest::default())
             .await
             .unwrap()
             .into_inner();
@@ -651,7 +651,7 @@ fn listings_leak_no_secret_and_request_ids_are_checked() {
 
         // Anyone may list, but a listing holds nothing that returns a token.
         let listed = c
-            .list_sessions(proto::ListSessionsRequest {})
+            .list_sessions(proto::ListSessionsRequest::default())
             .await
             .unwrap()
             .into_inner();
@@ -867,6 +867,114 @@ fn monocular_session_runs_on_the_vggt_prior() {
         assert_eq!(topics.get("/prior/depth"), Some(&keyframes), "{topics:?}");
         assert_eq!(topics.get("/prior/calibration"), Some(&keyframes));
         assert!(!topics.contains_key("/camera/depth"));
+        server.stop().await;
+    });
+}
+
+/// Issue 9, defect 3 and the doubtful items: listings come in pages; sessions that never
+/// stream give their slot back after the short unused timeout; finished sessions leave memory
+/// after the retention (their request ids are then refused, never a new session); timestamps
+/// must increase.
+#[test]
+fn listings_page_unused_sessions_close_and_finished_ones_leave_memory() {
+    let Some(ctx) = common::gpu() else {
+        return;
+    };
+    let ds = sample(2);
+    runtime().block_on(async {
+        let server = Server::start(ctx, |c| {
+            c.unused_timeout = std::time::Duration::from_millis(300);
+            c.closed_retention = std::time::Duration::ZERO;
+        })
+        .await;
+        let mut c = server.client().await;
+        let mut created = Vec::new();
+        for i in 0..5 {
+            created.push(create(&mut c, &format!("page-{i}")).await);
+        }
+        // Pages of two, in creation order, every session once.
+        let mut seen = Vec::new();
+        let mut token = String::new();
+        let mut pages = 0;
+        loop {
+            let page = c
+                .list_sessions(proto::ListSessionsRequest {
+                    page_size: 2,
+                    page_token: token.clone(),
+                })
+                .await
+                .unwrap()
+                .into_inner();
+            pages += 1;
+            assert!(page.sessions.len() <= 2);
+            seen.extend(page.sessions.into_iter().map(|s| s.session_id));
+            if page.next_page_token.is_empty() {
+                break;
+            }
+            token = page.next_page_token;
+        }
+        let ids: Vec<_> = created.iter().map(|s| s.session_id.clone()).collect();
+        assert_eq!((pages, &seen), (3, &ids));
+        let err = c
+            .list_sessions(proto::ListSessionsRequest {
+                page_size: 2,
+                page_token: "not a token".into(),
+            })
+            .await
+            .unwrap_err();
+        assert_eq!(err.code(), Code::InvalidArgument, "{}", err.message());
+
+        // The first session streams; a repeated timestamp is refused.
+        let (s0, t0) = (&created[0].session_id, &created[0].session_token);
+        let f0 = encode_frame(&ds, 0).unwrap();
+        let mut f1 = encode_frame(&ds, 1).unwrap();
+        f1.timestamp = f0.timestamp;
+        let (results, status) = exchange(
+            &mut c,
+            vec![open_message(s0, t0), frame_message(f0), frame_message(f1)],
+        )
+        .await;
+        assert_eq!(results.len(), 1);
+        let status = status.expect("the repeated timestamp ends the stream");
+        assert_eq!(status.code(), Code::InvalidArgument);
+        assert!(
+            status.message().contains("timestamp"),
+            "{}",
+            status.message()
+        );
+
+        // The four that never streamed are closed after the unused timeout, then evicted
+        // (retention 0); the streaming one stays.
+        tokio::time::sleep(std::time::Duration::from_millis(400)).await;
+        server.manager.close_idle().await;
+        let listed = c
+            .list_sessions(proto::ListSessionsRequest::default())
+            .await
+            .unwrap()
+            .into_inner();
+        let left: Vec<_> = listed.sessions.iter().map(|s| &s.session_id).collect();
+        assert_eq!(left, vec![s0]);
+        let gone = &created[1];
+        let err = c
+            .get_session(proto::GetSessionRequest {
+                session_id: gone.session_id.clone(),
+                session_token: gone.session_token.clone(),
+            })
+            .await
+            .unwrap_err();
+        assert_eq!(err.code(), Code::NotFound);
+        // Its folder stays.
+        assert!(server.data.path().join(&gone.session_id).is_dir());
+        // Its request id does not make a new session.
+        let err = c
+            .create_session(proto::CreateSessionRequest {
+                request_id: rid("page-1"),
+                limits: Some(proto::SessionLimits::default()),
+                ..Default::default()
+            })
+            .await
+            .unwrap_err();
+        assert_eq!(err.code(), Code::FailedPrecondition, "{}", err.message());
         server.stop().await;
     });
 }

@@ -195,7 +195,27 @@ pub fn decode_frame(
     })
 }
 
+/// ListSessions page sizes (the proto documents them).
+const DEFAULT_PAGE_SIZE: usize = 100;
+const MAX_PAGE_SIZE: usize = 1000;
+
 type Parts = (::image::RgbImage, Option<DepthImage>);
+
+/// Largest timestamp magnitude accepted, seconds (~31 700 years: any epoch in seconds fits,
+/// nanoseconds sent as seconds do not).
+pub const MAX_TIMESTAMP_S: f64 = 1e12;
+/// Range of 16-bit depth scales (units per metre): coarser than 1 m or finer than 1 µm units
+/// cannot be a depth camera's (TUM uses 5000, millimetres 1000).
+pub const MIN_DEPTH_SCALE: f64 = 1.0;
+pub const MAX_DEPTH_SCALE: f64 = 1e6;
+
+/// Whether a JPEG stream ends with its end-of-image marker (trailing zero padding allowed).
+/// The decoder fills the rows of a cut-off stream with grey instead of failing, so a
+/// truncated upload would enter the map as a real frame.
+fn jpeg_is_complete(bytes: &[u8]) -> bool {
+    let end = bytes.iter().rposition(|&b| b != 0).map_or(0, |i| i + 1);
+    end >= 4 && bytes[end - 2..end] == [0xFF, 0xD9]
+}
 
 /// Decoder limits for a declared `w × h` image: at most 8 bytes a pixel (16-bit RGBA) plus
 /// slack, so a header that lies about its size cannot make the decoder allocate more.
@@ -217,8 +237,11 @@ fn decode_parts(
     if let Some(k) = &intrinsics {
         validate_intrinsics(k, max_pixels)?;
     }
-    if !f.timestamp.is_finite() {
-        return Err(bad(format!("timestamp {} is not finite", f.timestamp)));
+    if !(f.timestamp.is_finite() && f.timestamp.abs() <= MAX_TIMESTAMP_S) {
+        return Err(bad(format!(
+            "timestamp {} is not a time in seconds (finite, at most {MAX_TIMESTAMP_S:e} in              magnitude)",
+            f.timestamp
+        )));
     }
     let check_size = |w: u32, h: u32| -> Result<(), SessionError> {
         if w == 0 || h == 0 {
@@ -246,6 +269,13 @@ fn decode_parts(
                     .map_err(|e| bad(format!("image: {e}")))
             };
             match reader()?.format() {
+                Some(::image::ImageFormat::Jpeg) if !jpeg_is_complete(bytes) => {
+                    return Err(bad(
+                        "image is a truncated JPEG (no end-of-image marker): refused rather \
+                         than mapped with missing rows"
+                            .into(),
+                    ))
+                }
                 Some(::image::ImageFormat::Png | ::image::ImageFormat::Jpeg) => {}
                 Some(other) => {
                     return Err(bad(format!(
@@ -282,8 +312,12 @@ fn decode_parts(
     let depth = match f.depth.as_ref().and_then(|d| d.data.as_ref()) {
         None => None,
         Some(proto::depth::Data::Png16(p)) => {
-            if !(p.scale > 0.0 && p.scale.is_finite()) {
-                return Err(bad(format!("depth scale {} must be positive", p.scale)));
+            if !(MIN_DEPTH_SCALE..=MAX_DEPTH_SCALE).contains(&p.scale) {
+                return Err(bad(format!(
+                    "depth scale {} (units per metre) must be between {MIN_DEPTH_SCALE} (1 m \
+                     units) and {MAX_DEPTH_SCALE:e} (1 µm units)",
+                    p.scale
+                )));
             }
             let reader = ::image::ImageReader::with_format(
                 std::io::Cursor::new(&p.png),
@@ -558,15 +592,22 @@ impl Reconstruction for ReconstructionService {
 
     async fn list_sessions(
         &self,
-        _request: Request<proto::ListSessionsRequest>,
+        request: Request<proto::ListSessionsRequest>,
     ) -> Result<Response<proto::ListSessionsResponse>, Status> {
-        let sessions = self
-            .manager
-            .list()
+        let r = request.into_inner();
+        let size = match r.page_size {
+            0 => DEFAULT_PAGE_SIZE,
+            n => (n as usize).min(MAX_PAGE_SIZE),
+        };
+        let (page, next_page_token) = self.manager.list_page(size, &r.page_token)?;
+        let sessions = page
             .iter()
             .map(|s| info_to_proto(s, Audience::Public))
             .collect();
-        Ok(Response::new(proto::ListSessionsResponse { sessions }))
+        Ok(Response::new(proto::ListSessionsResponse {
+            sessions,
+            next_page_token,
+        }))
     }
 
     async fn close_session(
@@ -735,5 +776,105 @@ mod tests {
             validate_intrinsics(&k(640, 480), 1000),
             Err(SessionError::ResourceExhausted(_))
         ));
+        // Finite but absurd cameras (issue 9's probes) are refused with the reason.
+        let base = k(640, 480);
+        for (fx, fy, cx, cy, why) in [
+            (5e-324, 5e-324, 320.0, 240.0, "field of view"),
+            (1e308, 1e308, 320.0, 240.0, "field of view"),
+            (500.0, 500.0, -1e300, 240.0, "principal point"),
+            (500.0, 500.0, 320.0, 481.0, "principal point"),
+            (500.0, 1500.0, 320.0, 240.0, "2:1"),
+        ] {
+            let bad = PinholeIntrinsics::new(fx, fy, cx, cy, base.width, base.height);
+            let err = validate_intrinsics(&bad, 1 << 30).unwrap_err();
+            assert!(
+                matches!(&err, SessionError::InvalidArgument(m) if m.contains(why)),
+                "{fx} {fy} {cx} {cy}: {err}"
+            );
+        }
+        // Real cameras pass: ICL/TUM at 640×480, a 170° fisheye-ish, a long lens.
+        for (fx, cx) in [(525.0, 319.5), (30.0, 320.0), (18_000.0, 320.0)] {
+            let ok = PinholeIntrinsics::new(fx, fx, cx, 240.0, 640, 480);
+            assert!(validate_intrinsics(&ok, 1 << 30).is_ok(), "fx {fx}");
+        }
+    }
+
+    fn encoded(bytes: Vec<u8>) -> proto::Frame {
+        proto::Frame {
+            image: Some(proto::Image {
+                data: Some(proto::image::Data::Encoded(bytes)),
+            }),
+            ..Default::default()
+        }
+    }
+
+    /// A JPEG cut short decodes "fine" (grey rows) with the `image` crate, so it is refused
+    /// by its missing end-of-image marker; a cut PNG fails in the decoder. Whole ones pass.
+    #[test]
+    fn truncated_images_are_refused() {
+        let img = ::image::RgbImage::from_fn(64, 48, |x, y| {
+            ::image::Rgb([(x * 4) as u8, (y * 5) as u8, ((x ^ y) * 3) as u8])
+        });
+        let mut jpeg = Vec::new();
+        img.write_to(
+            &mut std::io::Cursor::new(&mut jpeg),
+            ::image::ImageFormat::Jpeg,
+        )
+        .unwrap();
+        let whole = png(&img);
+        assert!(decode_frame(encoded(jpeg.clone()), 1 << 20, Some((64, 48))).is_ok());
+        assert!(decode_frame(encoded(whole.clone()), 1 << 20, Some((64, 48))).is_ok());
+        // Trailing zero padding after the marker is tolerated.
+        let mut padded = jpeg.clone();
+        padded.extend([0u8; 7]);
+        assert!(decode_frame(encoded(padded), 1 << 20, None).is_ok());
+        for frac in [0.5, 0.75, 0.95] {
+            let cut = |b: &[u8]| b[..(b.len() as f64 * frac) as usize].to_vec();
+            let err = decode_frame(encoded(cut(&jpeg)), 1 << 20, None)
+                .err()
+                .unwrap();
+            assert!(err.to_string().contains("truncated"), "{frac}: {err}");
+            let err = decode_frame(encoded(cut(&whole)), 1 << 20, None)
+                .err()
+                .unwrap();
+            assert!(
+                matches!(err, SessionError::InvalidArgument(_)),
+                "{frac}: {err}"
+            );
+        }
+    }
+
+    /// Timestamps must be times in seconds and 16-bit depth scales a depth camera's.
+    #[test]
+    fn absurd_timestamps_and_depth_scales_are_refused() {
+        let d16 = ::image::ImageBuffer::<::image::Luma<u16>, _>::from_raw(4, 2, vec![1000u16; 8])
+            .unwrap();
+        let with_scale = |scale| {
+            frame(proto::depth::Data::Png16(proto::Png16Depth {
+                png: png(&d16),
+                scale,
+            }))
+        };
+        for scale in [5e-324, 0.5, 1e300, f64::NAN, -1000.0] {
+            let err = decode_frame(with_scale(scale), 1 << 20, None)
+                .err()
+                .unwrap();
+            assert!(err.to_string().contains("depth scale"), "{scale}: {err}");
+        }
+        for scale in [1.0, 1000.0, 5000.0, 1e6] {
+            assert!(
+                decode_frame(with_scale(scale), 1 << 20, None).is_ok(),
+                "{scale}"
+            );
+        }
+        for t in [1e308, -1e13, f64::INFINITY, f64::NAN] {
+            let mut f = with_scale(1000.0);
+            f.timestamp = t;
+            let err = decode_frame(f, 1 << 20, None).err().unwrap();
+            assert!(err.to_string().contains("timestamp"), "{t}: {err}");
+        }
+        let mut f = with_scale(1000.0);
+        f.timestamp = 1.7e9;
+        assert!(decode_frame(f, 1 << 20, None).is_ok());
     }
 }

@@ -36,6 +36,12 @@ pub struct ServiceConfig {
     pub max_frame_pixels: u64,
     pub max_gaussians: u64,
     pub idle_timeout: Duration,
+    /// Sessions that never received a frame are closed after this instead (`--unused-timeout-s`):
+    /// sixteen sessions created and never used must not hold every slot for `idle_timeout`.
+    pub unused_timeout: Duration,
+    /// Finished sessions leave the server's memory (listings, GetSession) this long after they
+    /// closed or failed (`--closed-retention-s`); their folders stay on disk.
+    pub closed_retention: Duration,
     /// Frames a session may have waiting for its worker.
     pub queue_capacity: usize,
     /// Replaces the preset's pipeline configuration (the working resolution still follows the
@@ -55,6 +61,8 @@ impl Default for ServiceConfig {
             max_frame_pixels: 4096 * 4096,
             max_gaussians: 4_000_000,
             idle_timeout: Duration::from_secs(600),
+            unused_timeout: Duration::from_secs(60),
+            closed_retention: Duration::from_secs(3600),
             queue_capacity: 8,
             pipeline_override: None,
             vggt: None,
@@ -216,10 +224,13 @@ struct Status {
     keyframes: u64,
     gaussians: u64,
     last_sequence: Option<u64>,
+    last_timestamp: Option<f64>,
     last_activity: Instant,
     last_activity_at: f64,
     error: Option<String>,
     map_full: bool,
+    /// When the session closed or failed.
+    ended: Option<Instant>,
 }
 
 pub struct Session {
@@ -374,11 +385,22 @@ impl Session {
                     );
                 }
             }
+            let t = frame.input.timestamp;
+            if let Some(last) = s.last_timestamp.filter(|&last| t <= last) {
+                return refuse(
+                    &mut s,
+                    SessionError::InvalidArgument(format!(
+                        "timestamp {t} does not follow the previous frame's {last}: timestamps \
+                         must increase (they become the trajectory's)"
+                    )),
+                );
+            }
             match camera {
                 Camera::Known(k) => s.intrinsics = Some(k),
                 Camera::Size(w, h) => s.frame_size = Some((w, h)),
             }
             s.last_sequence = Some(frame.sequence);
+            s.last_timestamp = Some(t);
             s.frames_received += 1;
             s.state = SessionState::Active;
             s.last_activity = Instant::now();
@@ -471,10 +493,6 @@ impl Session {
         rx.await
             .unwrap_or_else(|_| Err(SessionError::Failed("the session's worker stopped".into())))
     }
-
-    fn idle_for(&self) -> Duration {
-        self.status.lock().unwrap().last_activity.elapsed()
-    }
 }
 
 fn same_camera(a: &PinholeIntrinsics, b: &PinholeIntrinsics) -> bool {
@@ -556,6 +574,7 @@ impl Worker {
         let mut s = self.session.status.lock().unwrap();
         s.state = SessionState::Failed;
         s.error = Some(e.to_string());
+        s.ended.get_or_insert_with(Instant::now);
         SessionError::Failed(e.to_string())
     }
 
@@ -713,6 +732,7 @@ impl Worker {
         if s.state != SessionState::Failed {
             s.state = SessionState::Closed;
         }
+        s.ended.get_or_insert_with(Instant::now);
         Ok(())
     }
 }
@@ -822,6 +842,11 @@ impl SessionManager {
                 }
                 return Ok((s.clone(), false));
             }
+            return Err(SessionError::FailedPrecondition(format!(
+                "the session created with this request_id ({id}) has finished and left the \
+                 server's memory (its files stay in the data directory); use a new request_id \
+                 for a new session"
+            )));
         }
         let open = sessions
             .values()
@@ -874,10 +899,12 @@ impl SessionManager {
                 keyframes: 0,
                 gaussians: 0,
                 last_sequence: None,
+                last_timestamp: None,
                 last_activity: Instant::now(),
                 last_activity_at: now,
                 error: None,
                 map_full: false,
+                ended: None,
             }),
             queue: Mutex::new(Some(tx)),
             submit: tokio::sync::Mutex::new(()),
@@ -913,19 +940,48 @@ impl SessionManager {
         Ok(s)
     }
 
+    /// Every session, oldest first.
     pub fn list(&self) -> Vec<SessionSnapshot> {
+        self.list_page(usize::MAX, "")
+            .expect("an empty page token is valid")
+            .0
+    }
+
+    /// Up to `page_size` sessions after `page_token` (empty: from the start), oldest first
+    /// (by creation time, then id), and the token of the next page (empty on the last). A
+    /// token names the last session shown, so pages stay consistent while sessions come and
+    /// go.
+    pub fn list_page(
+        &self,
+        page_size: usize,
+        page_token: &str,
+    ) -> Result<(Vec<SessionSnapshot>, String), SessionError> {
+        let after = parse_page_token(page_token)?;
         let mut v: Vec<_> = self
             .sessions
             .lock()
             .unwrap()
             .values()
+            .filter(|s| {
+                after
+                    .as_ref()
+                    .is_none_or(|(t, id)| (s.created_at, &s.id) > (*t, id))
+            })
             .map(|s| s.snapshot())
             .collect();
-        v.sort_by(|a, b| a.created_at.total_cmp(&b.created_at));
-        v
+        v.sort_by(|a, b| a.created_at.total_cmp(&b.created_at).then(a.id.cmp(&b.id)));
+        let more = v.len() > page_size;
+        v.truncate(page_size.max(1));
+        let next = match v.last() {
+            Some(last) if more => page_token_of(last.created_at, &last.id),
+            _ => String::new(),
+        };
+        Ok((v, next))
     }
 
-    /// Closes sessions idle for longer than their timeout; returns how many.
+    /// Closes sessions idle for longer than their timeout (the shorter `unused_timeout` for
+    /// those that never received a frame, and failed ones still holding their worker) and
+    /// evicts finished ones after `closed_retention`; returns how many were closed.
     pub async fn close_idle(&self) -> usize {
         let idle: Vec<Arc<Session>> = self
             .sessions
@@ -933,15 +989,31 @@ impl SessionManager {
             .unwrap()
             .values()
             .filter(|s| {
-                matches!(
-                    s.status.lock().unwrap().state,
-                    SessionState::Created | SessionState::Active
-                ) && s.idle_for() > s.idle_timeout
+                let st = s.status.lock().unwrap();
+                let timeout = match st.state {
+                    SessionState::Created => s.idle_timeout.min(self.cfg.unused_timeout),
+                    SessionState::Active => s.idle_timeout,
+                    SessionState::Failed if s.queue.lock().unwrap().is_some() => s.idle_timeout,
+                    _ => return false,
+                };
+                st.last_activity.elapsed() > timeout
             })
             .cloned()
             .collect();
         close_all(&idle).await;
+        self.evict_finished();
         idle.len()
+    }
+
+    /// Drops finished sessions from memory `closed_retention` after they ended; a repeated
+    /// request id of theirs is then FAILED_PRECONDITION, never a new session.
+    fn evict_finished(&self) {
+        let retention = self.cfg.closed_retention;
+        self.sessions.lock().unwrap().retain(|_, s| {
+            let ended = s.status.lock().unwrap().ended;
+            let closed = s.queue.lock().unwrap().is_none();
+            !(closed && ended.is_some_and(|t| t.elapsed() > retention))
+        });
     }
 
     /// Stops accepting sessions and frames, then finishes every open session.
@@ -966,6 +1038,20 @@ async fn close_all(sessions: &[Arc<Session>]) {
     for t in tasks {
         let _ = t.await;
     }
+}
+
+fn page_token_of(created_at: f64, id: &str) -> String {
+    format!("{:016x}{id}", created_at.to_bits())
+}
+
+fn parse_page_token(token: &str) -> Result<Option<(f64, String)>, SessionError> {
+    if token.is_empty() {
+        return Ok(None);
+    }
+    let bad = || SessionError::InvalidArgument(format!("invalid page_token {}", echo(token)));
+    let bits = token.get(..16).ok_or_else(bad)?;
+    let bits = u64::from_str_radix(bits, 16).map_err(|_| bad())?;
+    Ok(Some((f64::from_bits(bits), token[16..].to_string())))
 }
 
 /// Shortest image side a session accepts.
@@ -1030,6 +1116,31 @@ pub fn validate_intrinsics(k: &PinholeIntrinsics, max_pixels: u64) -> Result<(),
         return Err(SessionError::InvalidArgument(format!(
             "invalid intrinsics {k:?}: focal lengths must be positive and both sides at least \
              {MIN_SIDE} px"
+        )));
+    }
+    // Finite but absurd values (fx = 5e-324, cx = -1e300) used to give an empty map: a real
+    // camera's field of view lies between 1° and 170° on each axis, its pixels are not more
+    // than 2:1 from square, and its principal point is inside the image.
+    let fov = |f: f64, side: u32| 2.0 * (side as f64 / (2.0 * f)).atan().to_degrees();
+    let (fov_x, fov_y) = (fov(k.fx, k.width), fov(k.fy, k.height));
+    if !(1.0..=170.0).contains(&fov_x) || !(1.0..=170.0).contains(&fov_y) {
+        return Err(SessionError::InvalidArgument(format!(
+            "intrinsics fx {} fy {} give a {fov_x:.3}° x {fov_y:.3}° field of view for {}x{}; a \
+             camera's lies between 1° and 170° (are the focal lengths in pixels, at this \
+             resolution?)",
+            k.fx, k.fy, k.width, k.height
+        )));
+    }
+    if !(0.5..=2.0).contains(&(k.fx / k.fy)) {
+        return Err(SessionError::InvalidArgument(format!(
+            "intrinsics fx {} and fy {} differ by more than 2:1",
+            k.fx, k.fy
+        )));
+    }
+    if !(0.0..=k.width as f64).contains(&k.cx) || !(0.0..=k.height as f64).contains(&k.cy) {
+        return Err(SessionError::InvalidArgument(format!(
+            "principal point ({}, {}) lies outside the {}x{} image",
+            k.cx, k.cy, k.width, k.height
         )));
     }
     // The fast preset works at most 160 px wide; the other side must stay usable there.

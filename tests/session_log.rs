@@ -77,6 +77,21 @@ fn replay(log: &Path, out: &Path) -> serde_json::Value {
     common::run_json(common::geogs_cmd(&args)).expect("the server ran, so a GPU exists")
 }
 
+/// The Python block after `<!-- crash-log recipe -->` in README.md, as a user copies it.
+fn readme_crash_log_recipe() -> String {
+    let readme = std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("README.md"))
+        .unwrap();
+    let after = readme
+        .split_once("<!-- crash-log recipe -->")
+        .expect("README.md has the crash-log recipe")
+        .1;
+    let block = after
+        .split_once("```python\n")
+        .expect("a python block follows the marker")
+        .1;
+    block.split_once("```").unwrap().0.to_string()
+}
+
 fn python_summary(py: &Path, log: &Path) -> serde_json::Value {
     let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/crosscheck/read_mcap.py");
     let out = Command::new(py).arg(script).arg(log).output().unwrap();
@@ -227,6 +242,24 @@ fn logs_survive_close_and_sigkill_and_replay() {
     assert!(
         poses >= acked,
         "{poses} poses for {acked} acknowledged frames"
+    );
+    // The README's recipe for such logs reads them too.
+    let recipe = readme_crash_log_recipe();
+    let out = Command::new(&py)
+        .arg("-c")
+        .arg(&recipe)
+        .arg(&log)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "README recipe: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let counts: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert!(
+        counts["/camera/image"].as_u64().unwrap() as usize >= acked,
+        "README recipe counted {counts} for {acked} acknowledged frames"
     );
     let out = tmp.path().join("replay_killed");
     let v = replay(&log, &out);

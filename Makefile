@@ -13,8 +13,12 @@ run: setup
 
 # The whole test suite. Cross-checks against evo/scikit-image and ../shared/data must run here,
 # not skip: the REQUIRE variables turn a missing reference or GPU (lavapipe counts) into a failure.
+# Ends with one line naming what was skipped (e.g. the real-data tests on a clone without
+# ../shared beside it; CI sets GEOGS_REQUIRE_SHARED_DATA=1 so they fail there instead).
 test: setup
-	GEOGS_REQUIRE_CROSSCHECK=1 GEOGS_REQUIRE_GPU=1 cargo test
+	@mkdir -p target && rm -f target/skipped.txt
+	GEOGS_SKIP_LOG=$(CURDIR)/target/skipped.txt GEOGS_REQUIRE_CROSSCHECK=1 GEOGS_REQUIRE_GPU=1 cargo test
+	@scripts/skip_summary.sh target/skipped.txt
 
 lint:
 	cargo fmt --check

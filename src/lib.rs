@@ -15,6 +15,7 @@ pub mod image;
 pub mod prior;
 pub mod rng;
 pub mod service;
+pub mod skips;
 pub mod slam;
 pub mod splat;
 pub mod trajectory;

@@ -21,10 +21,10 @@ fn shared_data() -> Option<PathBuf> {
             dir.display()
         );
     }
-    eprintln!(
-        "skipping: ../shared/data not found (looked in {}; set GEOGS_SHARED_DATA)",
+    geogs::skips::skipped(&format!(
+        "shared data not found at {} (set GEOGS_SHARED_DATA)",
         dir.display()
-    );
+    ));
     None
 }
 
@@ -40,7 +40,7 @@ fn in_root(root: &Path, name: &str) -> Option<PathBuf> {
     } else if std::env::var("GEOGS_REQUIRE_SHARED_DATA").as_deref() == Ok("1") {
         panic!("{} is missing", dir.display());
     } else {
-        eprintln!("skipping: {} not found", dir.display());
+        geogs::skips::skipped(&format!("{} not found", dir.display()));
         None
     }
 }

@@ -22,7 +22,7 @@ fn skip(reason: &str) {
     if std::env::var("GEOGS_REQUIRE_CROSSCHECK").as_deref() == Ok("1") {
         panic!("cross-check required (GEOGS_REQUIRE_CROSSCHECK=1) but {reason}");
     }
-    eprintln!("skipping: {reason}");
+    geogs::skips::skipped(reason);
 }
 
 /// The Python interpreter with numpy, Pillow and scikit-image, or `None` after reporting why not.

@@ -54,7 +54,7 @@ fn serve_with(data: &Path, extra: &[&str]) -> Option<Serve> {
         if err.contains("no GPU adapter")
             && std::env::var("GEOGS_REQUIRE_GPU").as_deref() != Ok("1")
         {
-            eprintln!("skipping: {err}");
+            geogs::skips::skipped(&err);
             return None;
         }
         panic!("geogs serve did not start: {line} {err}");
@@ -79,8 +79,8 @@ fn replay(log: &Path, out: &Path) -> serde_json::Value {
 
 /// The Python block after `<!-- crash-log recipe -->` in README.md, as a user copies it.
 fn readme_crash_log_recipe() -> String {
-    let readme = std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("README.md"))
-        .unwrap();
+    let readme =
+        std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("README.md")).unwrap();
     let after = readme
         .split_once("<!-- crash-log recipe -->")
         .expect("README.md has the crash-log recipe")

@@ -355,7 +355,7 @@ pub(crate) mod test_util {
                 if std::env::var("GEOGS_REQUIRE_GPU").as_deref() == Ok("1") {
                     panic!("GEOGS_REQUIRE_GPU=1 but {e}");
                 }
-                eprintln!("skipping: {e}");
+                crate::skips::skipped(&e.to_string());
                 None
             }
         }

@@ -1603,9 +1603,9 @@ mod tests {
         let dir = shared_data().join("icl_livingroom1/image");
         let paths = [0, 1, 10].map(|i| dir.join(format!("{i:05}.jpg")));
         if let Some(missing) = paths.iter().find(|p| !p.exists()) {
-            eprintln!(
-                "skipping: {} not found (set GEOGS_SHARED_DATA)",
-                missing.display()
+            crate::skips::missing(
+                "GEOGS_REQUIRE_SHARED_DATA",
+                &format!("{} not found (set GEOGS_SHARED_DATA)", missing.display()),
             );
             return;
         }

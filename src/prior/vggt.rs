@@ -449,7 +449,7 @@ mod tests {
         if std::env::var("GEOGS_REQUIRE_CROSSCHECK").as_deref() == Ok("1") {
             panic!("GEOGS_REQUIRE_CROSSCHECK=1 but {reason} (run `make setup` to create .venv)");
         }
-        eprintln!("skipping: {reason}; run `make setup` to create .venv");
+        crate::skips::skipped(&format!("{reason}; run `make setup` to create .venv"));
     }
 
     /// Builds a tiny VGGT-contract model with `scripts/make_test_vggt.py ARGS` into `dir`, and

@@ -22,7 +22,7 @@ pub fn shared_data() -> Option<PathBuf> {
         "GEOGS_REQUIRE_SHARED_DATA=1 but {} is missing",
         dir.display()
     );
-    eprintln!("skipping: shared data not found at {}", dir.display());
+    geogs::skips::skipped(&format!("shared data not found at {}", dir.display()));
     None
 }
 
@@ -43,10 +43,10 @@ pub fn python_with(module: &str) -> Option<PathBuf> {
         "GEOGS_REQUIRE_CROSSCHECK=1 but {} cannot import {module} (run `make test` to set up .venv)",
         py.display()
     );
-    eprintln!(
-        "skipping: {} cannot import {module}; run `make test` to create .venv",
+    geogs::skips::skipped(&format!(
+        "{} cannot import {module}; run `make test` to create .venv",
         py.display()
-    );
+    ));
     None
 }
 
@@ -58,7 +58,7 @@ pub fn run_json(mut cmd: Command) -> Option<serde_json::Value> {
     let stderr = String::from_utf8_lossy(&out.stderr);
     if !out.status.success() && stderr.contains("no GPU adapter") && !required("GEOGS_REQUIRE_GPU")
     {
-        eprintln!("skipping: {stderr}");
+        geogs::skips::skipped(&stderr);
         return None;
     }
     assert!(out.status.success(), "{cmd:?}: {stderr}");
@@ -82,7 +82,7 @@ pub fn gpu() -> Option<std::sync::Arc<geogs::gpu::GpuContext>> {
                 !required("GEOGS_REQUIRE_GPU"),
                 "GEOGS_REQUIRE_GPU=1 but {e}"
             );
-            eprintln!("skipping: {e}");
+            geogs::skips::skipped(&e.to_string());
             None
         }
     }

@@ -650,6 +650,12 @@ fn serve(args: ServeArgs) -> anyhow::Result<()> {
             _ => anyhow::bail!("--model {m}: expected vggt=PATH.onnx"),
         }
     }
+    if let Some(d) = args.retain_days {
+        anyhow::ensure!(
+            d.is_finite() && d > 0.0,
+            "--retain-days must be a positive number of days, got {d}"
+        );
+    }
     let ctx = geogs::gpu::GpuContext::new(&Default::default())?;
     let cfg = geogs::service::ServiceConfig {
         data_dir: args.data_dir,
@@ -660,6 +666,9 @@ fn serve(args: ServeArgs) -> anyhow::Result<()> {
         idle_timeout: std::time::Duration::from_secs(args.idle_timeout_s),
         unused_timeout: std::time::Duration::from_secs(args.unused_timeout_s),
         closed_retention: std::time::Duration::from_secs(args.closed_retention_s),
+        retain: args
+            .retain_days
+            .map(|d| std::time::Duration::from_secs_f64(d * 86_400.0)),
         queue_capacity: args.queue,
         pipeline_override: match &args.pipeline_config {
             Some(p) => Some(serde_json::from_str(&std::fs::read_to_string(p)?)?),
@@ -671,6 +680,10 @@ fn serve(args: ServeArgs) -> anyhow::Result<()> {
     let rt = tokio::runtime::Runtime::new()?;
     rt.block_on(async move {
         let manager = geogs::service::SessionManager::new(ctx, cfg);
+        let found = manager.recover();
+        if found > 0 {
+            tracing::info!(sessions = found, "earlier sessions found in the data directory");
+        }
         let (listener, addr) = geogs::service::bind(args.grpc).await?;
         // One line on stdout that scripts and tests wait for.
         println!("geogs serve: gRPC on {addr}");
@@ -792,6 +805,10 @@ struct ServeArgs {
     /// failed; its folder stays on disk.
     #[arg(long, default_value_t = 3600)]
     closed_retention_s: u64,
+    /// Delete session folders (log, trajectory, map) untouched for this many days, checked at
+    /// start and hourly; open sessions are never touched. Default: keep them forever.
+    #[arg(long)]
+    retain_days: Option<f64>,
     /// Frames a session may have queued for its worker.
     #[arg(long, default_value_t = 8)]
     queue: usize,

@@ -176,7 +176,7 @@ fn logs_survive_close_and_sigkill_and_replay() {
     );
 
     // 2. A server killed mid-stream.
-    let (id, acked) = rt.block_on(async {
+    let (id, token, acked) = rt.block_on(async {
         let mut c = ReconstructionClient::connect(server.url.clone())
             .await
             .unwrap();
@@ -220,7 +220,7 @@ fn logs_survive_close_and_sigkill_and_replay() {
             }
         }
         drop(tx);
-        (created.session_id, acked)
+        (created.session_id, created.session_token, acked)
     });
     let log = sessions.join(&id).join("session.mcap");
     let s = python_summary(&py, &log);
@@ -275,6 +275,84 @@ fn logs_survive_close_and_sigkill_and_replay() {
         .filter(|l| !l.starts_with('#'))
         .count();
     assert_eq!(lines, n);
+
+    // 3. A server restarted on the same data directory knows both earlier sessions: the
+    // closed one as CLOSED with its counts, the killed one as INTERRUPTED; the killed one's
+    // token still opens it, and its request id makes no second session.
+    let Some(mut restarted) = serve(tmp.path()) else {
+        return;
+    };
+    rt.block_on(async {
+        let mut c = ReconstructionClient::connect(restarted.url.clone())
+            .await
+            .unwrap();
+        let listed = c
+            .list_sessions(proto::ListSessionsRequest::default())
+            .await
+            .unwrap()
+            .into_inner()
+            .sessions;
+        let state = |sid: &str| {
+            let s = listed.iter().find(|s| s.session_id == sid).unwrap();
+            (proto::SessionState::try_from(s.state).unwrap(), s.keyframes)
+        };
+        assert_eq!(listed.len(), 2, "{listed:?}");
+        let (closed_state, closed_keyframes) = state(&closed.session_id);
+        assert_eq!(closed_state, proto::SessionState::Closed);
+        assert!(closed_keyframes >= 1);
+        assert_eq!(state(&id).0, proto::SessionState::Interrupted);
+        let own = c
+            .get_session(proto::GetSessionRequest {
+                session_id: id.clone(),
+                session_token: token.clone(),
+            })
+            .await
+            .unwrap()
+            .into_inner();
+        assert!(own.log_path.ends_with("session.mcap"), "{}", own.log_path);
+        let err = c
+            .get_session(proto::GetSessionRequest {
+                session_id: id.clone(),
+                session_token: "0".repeat(32),
+            })
+            .await
+            .unwrap_err();
+        assert_eq!(err.code(), tonic::Code::PermissionDenied);
+        let err = c
+            .create_session(proto::CreateSessionRequest {
+                request_id: "test-request-id-killed".into(),
+                ..Default::default()
+            })
+            .await
+            .unwrap_err();
+        assert_eq!(err.code(), tonic::Code::FailedPrecondition, "{err:?}");
+        // It takes no frames.
+        let (tx, rx) = mpsc::channel(2);
+        tx.send(open_message(&id, &token)).await.unwrap();
+        tx.send(frame_message(encode_frame(ds.as_ref(), 0).unwrap()))
+            .await
+            .unwrap();
+        drop(tx);
+        let ended = match c.stream_frames(ReceiverStream::new(rx)).await {
+            Err(s) => Some(s),
+            Ok(r) => {
+                let mut r = r.into_inner();
+                loop {
+                    match r.message().await {
+                        Ok(Some(_)) => continue,
+                        Ok(None) => break None,
+                        Err(s) => break Some(s),
+                    }
+                }
+            }
+        };
+        assert_eq!(
+            ended.map(|s| s.code()),
+            Some(tonic::Code::FailedPrecondition)
+        );
+    });
+    restarted.child.kill().unwrap();
+    restarted.child.wait().unwrap();
 }
 
 /// SIGTERM while a client holds a stream open without half-closing it (issue 9: the process

@@ -93,6 +93,7 @@ fn state_to_proto(s: SessionState) -> proto::SessionState {
         SessionState::Closing => proto::SessionState::Closing,
         SessionState::Closed => proto::SessionState::Closed,
         SessionState::Failed => proto::SessionState::Failed,
+        SessionState::Interrupted => proto::SessionState::Interrupted,
     }
 }
 
@@ -470,7 +471,10 @@ impl Reconstruction for ReconstructionService {
         }
         let session = self.manager.get(&open.session_id, &open.session_token)?;
         let snap = session.snapshot();
-        if matches!(snap.state, SessionState::Closing | SessionState::Closed) {
+        if matches!(
+            snap.state,
+            SessionState::Closing | SessionState::Closed | SessionState::Interrupted
+        ) {
             return Err(SessionError::Closed(snap.id).into());
         }
         let (tx, rx) = mpsc::channel(64);

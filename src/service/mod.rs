@@ -5,6 +5,7 @@
 pub mod client;
 pub mod grpc;
 pub mod recorder;
+pub mod recovery;
 pub mod replay;
 pub mod session;
 
@@ -69,9 +70,14 @@ pub async fn serve_grpc(
         let m = manager.clone();
         tokio::spawn(async move {
             let mut tick = tokio::time::interval(Duration::from_secs(5));
-            loop {
+            for n in 0u64.. {
                 tick.tick().await;
                 m.close_idle().await;
+                // Folder retention hourly (the first tick is at start).
+                if n % 720 == 0 {
+                    let m = m.clone();
+                    let _ = tokio::task::spawn_blocking(move || m.prune_retained()).await;
+                }
             }
         })
     };

@@ -464,3 +464,48 @@ pub fn read_frames(path: &Path) -> Result<SessionLog, RecorderError> {
         complete,
     })
 }
+
+/// A session log's header as a restarted server needs it: the `/geogs/session` record and
+/// whether the log was finished (its end magic written), read without decoding the frames.
+pub struct LogHeader {
+    pub session: serde_json::Value,
+    pub complete: bool,
+}
+
+/// Reads the `/geogs/session` record from the first chunks of `path` (at most `head` bytes;
+/// the recorder writes it first) and checks the file's end for the MCAP magic.
+pub fn read_header(path: &Path, head: u64) -> Result<LogHeader, RecorderError> {
+    use std::io::{Read, Seek, SeekFrom};
+    let p = path.display().to_string();
+    let io = |source| RecorderError::Io {
+        path: p.clone(),
+        source,
+    };
+    let mut f = std::fs::File::open(path).map_err(io)?;
+    let len = f.metadata().map_err(io)?.len();
+    let mut bytes = Vec::new();
+    (&mut f).take(head).read_to_end(&mut bytes).map_err(io)?;
+    let mut tail = [0u8; 8];
+    let complete = len >= 16
+        && f.seek(SeekFrom::End(-8)).is_ok()
+        && f.read_exact(&mut tail).is_ok()
+        && tail[..] == *mcap::MAGIC;
+    let read_err = |msg: String| RecorderError::Read {
+        path: p.clone(),
+        msg,
+    };
+    let stream =
+        mcap::MessageStream::new_with_options(&bytes, mcap::read::Options::IgnoreEndMagic.into())
+            .map_err(|e| read_err(e.to_string()))?;
+    for m in stream {
+        let Ok(m) = m else { break };
+        if m.channel.topic == "/geogs/session" {
+            let session = serde_json::from_slice(&m.data)
+                .map_err(|e| read_err(format!("/geogs/session: {e}")))?;
+            return Ok(LogHeader { session, complete });
+        }
+    }
+    Err(read_err(format!(
+        "no /geogs/session record in the first {head} bytes"
+    )))
+}

@@ -42,6 +42,9 @@ pub struct ServiceConfig {
     /// Finished sessions leave the server's memory (listings, GetSession) this long after they
     /// closed or failed (`--closed-retention-s`); their folders stay on disk.
     pub closed_retention: Duration,
+    /// Session folders (logs and outputs) untouched for this long are deleted, except open
+    /// sessions' (`--retain-days`); `None` keeps them forever.
+    pub retain: Option<Duration>,
     /// Frames a session may have waiting for its worker.
     pub queue_capacity: usize,
     /// Replaces the preset's pipeline configuration (the working resolution still follows the
@@ -63,6 +66,7 @@ impl Default for ServiceConfig {
             idle_timeout: Duration::from_secs(600),
             unused_timeout: Duration::from_secs(60),
             closed_retention: Duration::from_secs(3600),
+            retain: None,
             queue_capacity: 8,
             pipeline_override: None,
             vggt: None,
@@ -103,7 +107,7 @@ enum Camera {
 }
 
 /// Where a session's geometric prior comes from.
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum SessionPrior {
     /// RGB-D frames with known intrinsics.
@@ -143,6 +147,9 @@ pub enum SessionState {
     Closing,
     Closed,
     Failed,
+    /// Found on restart with a log cut short (the server was killed): `geogs replay` finishes
+    /// it from its log.
+    Interrupted,
 }
 
 /// What a client asks for when it creates a session.
@@ -235,7 +242,9 @@ struct Status {
 
 pub struct Session {
     pub id: String,
+    /// Empty for sessions recovered after a restart (only its digest was kept).
     token: String,
+    token_sha256: String,
     request_id: String,
     /// What the creator asked for, so that a repeated request id with other parameters is
     /// refused instead of silently answered with this session.
@@ -277,6 +286,55 @@ pub fn random_hex() -> String {
 }
 
 impl Session {
+    /// A session from before a restart: finished, with no worker.
+    fn recovered(r: super::recovery::Recovered) -> Self {
+        let state = if r.complete {
+            SessionState::Closed
+        } else {
+            SessionState::Interrupted
+        };
+        Session {
+            id: r.id,
+            token: String::new(),
+            // Without a recorded digest no token opens it (logs from older servers).
+            token_sha256: r.token_sha256.unwrap_or_else(|| "-".into()),
+            request_id: String::new(),
+            requested: SessionOptions {
+                name: r.name.clone(),
+                prior: r.prior,
+                preset: Some(r.preset),
+                intrinsics: r.intrinsics,
+                ..Default::default()
+            },
+            name: r.name,
+            preset: r.preset,
+            created_at: r.created_at,
+            dir: r.dir,
+            max_gaussians: 0,
+            max_frame_bytes: 0,
+            idle_timeout: Duration::ZERO,
+            status: Mutex::new(Status {
+                state,
+                intrinsics: r.intrinsics,
+                frame_size: None,
+                frames_received: r.frames,
+                frames_processed: r.frames,
+                frames_dropped: 0,
+                keyframes: r.keyframes,
+                gaussians: r.gaussians,
+                last_sequence: None,
+                last_timestamp: None,
+                last_activity: Instant::now(),
+                last_activity_at: r.last_activity_at,
+                error: None,
+                map_full: false,
+                ended: Some(Instant::now()),
+            }),
+            queue: Mutex::new(None),
+            submit: tokio::sync::Mutex::new(()),
+        }
+    }
+
     pub fn token(&self) -> &str {
         &self.token
     }
@@ -331,8 +389,10 @@ impl Session {
         if token.is_empty() {
             return Err(SessionError::MissingToken);
         }
-        // Constant-time comparison: the token is a secret.
-        let (a, b) = (token.as_bytes(), self.token.as_bytes());
+        // Constant-time comparison of digests: the token is a secret, and a session recovered
+        // after a restart knows only its digest.
+        let given = sha256_hex(token);
+        let (a, b) = (given.as_bytes(), self.token_sha256.as_bytes());
         let diff =
             a.len() != b.len() || a.iter().zip(b).fold(0u8, |acc, (x, y)| acc | (x ^ y)) != 0;
         if diff {
@@ -362,7 +422,7 @@ impl Session {
                 Err(e)
             };
             match s.state {
-                SessionState::Closing | SessionState::Closed => {
+                SessionState::Closing | SessionState::Closed | SessionState::Interrupted => {
                     return Err(SessionError::Closed(self.id.clone()))
                 }
                 SessionState::Failed => {
@@ -520,6 +580,8 @@ impl Worker {
             "session_id": self.session.id,
             // The request id returns the token: the log keeps only its digest.
             "request_id_sha256": sha256_hex(&self.session.request_id),
+            // So that the token still opens the session after a restart.
+            "token_sha256": self.session.token_sha256,
             "name": self.session.name,
             "preset": self.session.preset,
             "prior": self.session.requested.prior,
@@ -743,6 +805,8 @@ pub struct SessionManager {
     ctx: Arc<GpuContext>,
     sessions: Mutex<HashMap<String, Arc<Session>>>,
     by_request: Mutex<HashMap<String, String>>,
+    /// SHA-256 of the request ids of sessions from before a restart, to their ids.
+    recovered_requests: Mutex<HashMap<String, String>>,
     draining: AtomicBool,
     /// Set when open streams must end (the drain deadline passed, or shutdown).
     streams_end: tokio::sync::watch::Sender<bool>,
@@ -768,6 +832,7 @@ impl SessionManager {
             ctx,
             sessions: Mutex::new(HashMap::new()),
             by_request: Mutex::new(HashMap::new()),
+            recovered_requests: Mutex::new(HashMap::new()),
             draining: AtomicBool::new(false),
             streams_end: tokio::sync::watch::channel(false).0,
             active_streams: Default::default(),
@@ -832,6 +897,17 @@ impl SessionManager {
         }
         let mut by_request = self.by_request.lock().unwrap();
         let mut sessions = self.sessions.lock().unwrap();
+        if let Some(id) = self
+            .recovered_requests
+            .lock()
+            .unwrap()
+            .get(&sha256_hex(&opts.request_id))
+        {
+            return Err(SessionError::FailedPrecondition(format!(
+                "the session created with this request_id ({id}) is from before the server \
+                 restarted; its token still opens it, but use a new request_id for a new session"
+            )));
+        }
         if let Some(id) = by_request.get(&opts.request_id) {
             if let Some(s) = sessions.get(id) {
                 if let Some(diff) = options_difference(&s.requested, &opts) {
@@ -872,8 +948,10 @@ impl SessionManager {
         };
         let (tx, rx) = mpsc::channel(self.cfg.queue_capacity.max(1));
         let now = unix_now();
+        let token = random_hex();
         let session = Arc::new(Session {
-            token: random_hex(),
+            token_sha256: sha256_hex(&token),
+            token,
             request_id: opts.request_id.clone(),
             requested: opts.clone(),
             name: opts.name,
@@ -925,6 +1003,59 @@ impl SessionManager {
         sessions.insert(id.clone(), session.clone());
         by_request.insert(opts.request_id, id);
         Ok((session, true))
+    }
+
+    /// Lists the sessions an earlier server left in the data directory (after applying the
+    /// retention): finished logs as CLOSED, logs cut short as INTERRUPTED. Their tokens still
+    /// open them (the log keeps the token's digest) and their request ids are not reused.
+    /// Returns how many were found.
+    pub fn recover(&self) -> usize {
+        self.prune_retained();
+        let found = super::recovery::scan(&self.cfg.data_dir);
+        let mut sessions = self.sessions.lock().unwrap();
+        let mut requests = self.recovered_requests.lock().unwrap();
+        let mut n = 0;
+        for r in found {
+            if sessions.contains_key(&r.id) {
+                continue;
+            }
+            if !r.request_id_sha256.is_empty() {
+                requests.insert(r.request_id_sha256.clone(), r.id.clone());
+            }
+            let session = Session::recovered(r);
+            sessions.insert(session.id.clone(), Arc::new(session));
+            n += 1;
+        }
+        n
+    }
+
+    /// Deletes session folders older than the retention (`ServiceConfig::retain`), never an
+    /// open session's; returns how many.
+    pub fn prune_retained(&self) -> usize {
+        let Some(retain) = self.cfg.retain else {
+            return 0;
+        };
+        let open: std::collections::HashSet<String> = self
+            .sessions
+            .lock()
+            .unwrap()
+            .values()
+            .filter(|s| s.queue.lock().unwrap().is_some())
+            .map(|s| s.id.clone())
+            .collect();
+        let deleted =
+            super::recovery::prune_old(&self.cfg.data_dir, retain, &|id| open.contains(id));
+        if !deleted.is_empty() {
+            tracing::info!(
+                count = deleted.len(),
+                "retention: deleted old session folders"
+            );
+            self.sessions
+                .lock()
+                .unwrap()
+                .retain(|id, _| !deleted.contains(id));
+        }
+        deleted.len()
     }
 
     /// The session `id` if `token` is its token.

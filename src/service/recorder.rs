@@ -415,6 +415,57 @@ pub struct SessionLog {
     pub complete: bool,
 }
 
+/// Longest record the log readers accept, bytes. Our records hold at most one frame message
+/// (32 MiB by default) or a map snapshot; a damaged length field beyond this is a damaged log,
+/// not a reason to allocate it (the `mcap` crate's message stream sets no limit, and a flipped
+/// byte in a chunk made it try 7 EB: found by `tests/fuzz.rs`).
+pub const MAX_RECORD_BYTES: usize = 256 << 20;
+
+/// Calls `f(topic, data)` for every message of the MCAP bytes `bytes` in file order until it
+/// returns `Break`, the data ends, or a record is damaged (a torn end after a crash, or
+/// corruption). Returns `Err` with the reason in the last case.
+fn for_each_message(
+    bytes: &[u8],
+    mut f: impl FnMut(&str, &[u8]) -> std::ops::ControlFlow<()>,
+) -> Result<(), String> {
+    use mcap::records::Record;
+    use mcap::sans_io::linear_reader::{LinearReadEvent, LinearReader, LinearReaderOptions};
+    let mut reader = LinearReader::new_with_options(
+        LinearReaderOptions::default()
+            .with_skip_end_magic(true)
+            .with_record_length_limit(MAX_RECORD_BYTES),
+    );
+    let mut topics: std::collections::HashMap<u16, String> = Default::default();
+    let mut at = 0usize;
+    while let Some(event) = reader.next_event() {
+        match event.map_err(|e| e.to_string())? {
+            LinearReadEvent::ReadRequest(n) => {
+                let n = n.min(bytes.len() - at);
+                reader.insert(n).copy_from_slice(&bytes[at..at + n]);
+                reader.notify_read(n);
+                at += n;
+            }
+            LinearReadEvent::Record { data, opcode } => {
+                match mcap::parse_record(opcode, data).map_err(|e| e.to_string())? {
+                    Record::Channel(c) => {
+                        topics.insert(c.id, c.topic);
+                    }
+                    Record::Message { header, data } => {
+                        let topic = topics.get(&header.channel_id).ok_or_else(|| {
+                            format!("message on unknown channel {}", header.channel_id)
+                        })?;
+                        if f(topic, &data).is_break() {
+                            return Ok(());
+                        }
+                    }
+                    _ => {}
+                }
+            }
+        }
+    }
+    Ok(())
+}
+
 /// Reads a session log linearly, tolerating a missing end (a killed server).
 pub fn read_frames(path: &Path) -> Result<SessionLog, RecorderError> {
     let p = path.display().to_string();
@@ -426,38 +477,33 @@ pub fn read_frames(path: &Path) -> Result<SessionLog, RecorderError> {
         path: p.clone(),
         msg,
     };
-    let stream =
-        mcap::MessageStream::new_with_options(&bytes, mcap::read::Options::IgnoreEndMagic.into())
-            .map_err(|e| read_err(e.to_string()))?;
     let mut session = None;
     let mut frames = Vec::new();
-    let mut complete = true;
-    for m in stream {
-        let m = match m {
-            Ok(m) => m,
-            // A torn last record: everything before it is kept.
-            Err(_) => {
-                complete = false;
-                break;
-            }
+    let mut bad = None;
+    let torn = for_each_message(&bytes, |topic, data| {
+        let r = match topic {
+            "/geogs/session" => serde_json::from_slice(data)
+                .map(|v| session = Some(v))
+                .map_err(|e| format!("/geogs/session: {e}")),
+            "/geogs/frames" => proto::Frame::decode(data)
+                .map(|f| frames.push(f))
+                .map_err(|e| format!("/geogs/frames: {e}")),
+            _ => Ok(()),
         };
-        match m.channel.topic.as_str() {
-            "/geogs/session" => {
-                session = Some(
-                    serde_json::from_slice(&m.data)
-                        .map_err(|e| read_err(format!("/geogs/session: {e}")))?,
-                )
+        match r {
+            Ok(()) => std::ops::ControlFlow::Continue(()),
+            Err(e) => {
+                bad = Some(e);
+                std::ops::ControlFlow::Break(())
             }
-            "/geogs/frames" => frames.push(
-                proto::Frame::decode(&m.data[..])
-                    .map_err(|e| read_err(format!("/geogs/frames: {e}")))?,
-            ),
-            _ => {}
         }
+    })
+    .is_err();
+    if let Some(e) = bad {
+        return Err(read_err(e));
     }
-    if complete {
-        complete = mcap::read::footer(&bytes).is_ok();
-    }
+    // A torn last record: everything before it is kept.
+    let complete = !torn && mcap::read::footer(&bytes).is_ok();
     Ok(SessionLog {
         session: session.ok_or_else(|| read_err("no /geogs/session record".into()))?,
         frames,
@@ -494,18 +540,19 @@ pub fn read_header(path: &Path, head: u64) -> Result<LogHeader, RecorderError> {
         path: p.clone(),
         msg,
     };
-    let stream =
-        mcap::MessageStream::new_with_options(&bytes, mcap::read::Options::IgnoreEndMagic.into())
-            .map_err(|e| read_err(e.to_string()))?;
-    for m in stream {
-        let Ok(m) = m else { break };
-        if m.channel.topic == "/geogs/session" {
-            let session = serde_json::from_slice(&m.data)
-                .map_err(|e| read_err(format!("/geogs/session: {e}")))?;
-            return Ok(LogHeader { session, complete });
+    let mut session = None;
+    let _ = for_each_message(&bytes, |topic, data| {
+        if topic == "/geogs/session" {
+            session = Some(serde_json::from_slice(data));
+            return std::ops::ControlFlow::Break(());
         }
+        std::ops::ControlFlow::Continue(())
+    });
+    match session {
+        Some(Ok(session)) => Ok(LogHeader { session, complete }),
+        Some(Err(e)) => Err(read_err(format!("/geogs/session: {e}"))),
+        None => Err(read_err(format!(
+            "no /geogs/session record in the first {head} bytes"
+        ))),
     }
-    Err(read_err(format!(
-        "no /geogs/session record in the first {head} bytes"
-    )))
 }

@@ -56,6 +56,21 @@ pub struct PipelineConfig {
     /// alignment, expansion and the geometric loss (τ_conf; reference code: 0.25). Monocular
     /// only: sensor depth has no confidence.
     pub confidence_drop: f64,
+    /// Which prior depth a monocular keyframe expands the map from (the geometric loss and
+    /// scale alignment always use the confident pixels only).
+    pub expansion_depth: ExpansionDepth,
+}
+
+/// The pixels of a prior's depth map that spawn Gaussians.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ExpansionDepth {
+    /// Only pixels above the τ_conf quantile; the rest of the view gets no primitive.
+    Confident,
+    /// Every pixel the prior predicts a depth for (the paper places primitives from the point
+    /// prior `X̂(u,v)` with no confidence test, §III-C), pixels with none get the frame's far
+    /// depth as with sensor depth: the map covers the whole keyframe.
+    All,
 }
 
 impl Default for PipelineConfig {
@@ -72,6 +87,7 @@ impl Default for PipelineConfig {
             expand: ExpandParams::default(),
             prune: PruneParams::default(),
             confidence_drop: 0.25,
+            expansion_depth: ExpansionDepth::All,
         }
     }
 }

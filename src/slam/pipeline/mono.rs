@@ -6,8 +6,8 @@
 //! the window is jointly optimised, through the same code as RGB-D keyframes.
 //!
 //! Frames between keyframes are tracked photometrically (no depth of their own) against the
-//! preceding keyframe's intensity and confident prior depth, starting from the pose
-//! interpolated between the keyframes around them. A frame after a keyframe whose window has
+//! nearer keyframe's intensity and confident prior depth, starting from the pose interpolated
+//! between the keyframes around them. A frame after a keyframe whose window has
 //! not been predicted yet has to wait for it: its output is `Pending` until then.
 
 use ::image::RgbImage;
@@ -22,7 +22,8 @@ use crate::splat::loss::Target;
 use crate::splat::train::View;
 
 use super::{
-    FrameInput, FrameOutput, Instant, Pipeline, PipelineError, TrackingReference, TrackingSource,
+    fill_holes_far, ExpansionDepth, FrameInput, FrameOutput, Instant, Pipeline, PipelineError,
+    TrackingReference, TrackingSource,
 };
 
 pub(super) struct Monocular {
@@ -328,7 +329,11 @@ impl Pipeline {
             let target = Target::upload(&self.ctx, &f.rgb, Some(&depth))?;
             let pyramid = self.trainer.pyramid(target, levels)?;
             let view = View::new(self.camera(t_cw), pyramid);
-            self.expand_and_optimise(f.index, f.timestamp, view, &f.rgb, &depth, first_view)?;
+            let spawn = match self.cfg.expansion_depth {
+                ExpansionDepth::Confident => depth.clone(),
+                ExpansionDepth::All => fill_holes_far(&fp.depth),
+            };
+            self.expand_and_optimise(f.index, f.timestamp, view, &f.rgb, &spawn, first_view)?;
             m.prior_only.push(prior_only);
             m.records.push(PriorRecord {
                 frame: f.index,
@@ -368,23 +373,26 @@ impl Pipeline {
                 );
                 continue;
             }
-            // Between keyframe `view` and the next one (if it exists): interpolate to start.
+            // Between keyframe `view` and the next one (if it exists): interpolate to start,
+            // and align against the nearer of the two (photometric alignment degrades with the
+            // displacement from its reference).
             let before = self.keyframes[view].frame;
-            let init = match self.keyframes.get(view + 1) {
+            let (init, anchor) = match self.keyframes.get(view + 1) {
                 Some(k) if view + 1 < self.views.len() => {
                     let s = (f.index - before) as f64 / (k.frame - before) as f64;
-                    Se3::interpolate(
+                    let init = Se3::interpolate(
                         &self.views[view].camera.t_cw,
                         &self.views[view + 1].camera.t_cw,
                         s,
-                    )
+                    );
+                    (init, if s > 0.5 { view + 1 } else { view })
                 }
-                _ => self.constant_velocity(),
+                _ => (self.constant_velocity(), view),
             };
             let gray = GrayImage::from_rgb8(&f.rgb);
-            match self.track_monocular(&m.keyframe_rgbd[view], view, init, &gray) {
+            match self.track_monocular(&m.keyframe_rgbd[anchor], anchor, init, &gray) {
                 Ok((t_cw, src)) => {
-                    self.push_frame(f.index, f.timestamp, t_cw, false, src, view);
+                    self.push_frame(f.index, f.timestamp, t_cw, false, src, anchor);
                 }
                 Err(e) => {
                     result = Err(e);

@@ -9,7 +9,6 @@ cd "$(dirname "$0")/.."
 seconds="${1:?usage: scripts/fuzz.sh SECONDS [CASES]}"
 cases="${2:-2000}"
 properties=6
-cargo build --release --tests --quiet
 bin=$(cargo test --release --test fuzz --no-run --message-format=json 2>/dev/null |
     sed -n 's/.*"executable":"\([^"]*fuzz[^"]*\)".*/\1/p' | tail -1)
 end=$((SECONDS + seconds))

@@ -53,6 +53,12 @@ pub struct GpuContext {
     /// `SUBGROUP` is enabled on the device and worth using: not on CPU adapters unless forced.
     pub subgroups: bool,
     pub limits: wgpu::Limits,
+    /// Compiled pipelines by (label, entry point, source), shared by every user of the
+    /// device: each session's stages would otherwise compile the same shaders again (on
+    /// lavapipe an LLVM JIT compile each) while a long-running server's memory grew.
+    pipelines: std::sync::Mutex<
+        std::collections::HashMap<(String, String, String), wgpu::ComputePipeline>,
+    >,
 }
 
 impl GpuContext {
@@ -118,6 +124,7 @@ impl GpuContext {
             float_atomics,
             subgroups,
             limits,
+            pipelines: Default::default(),
         }))
     }
 
@@ -243,13 +250,33 @@ impl GpuContext {
     }
 
     /// Compiles one compute entry point of a WGSL stage (prefixed with the shared helpers) with
-    /// a layout derived from the shader.
+    /// a layout derived from the shader, once per device: later calls with the same label,
+    /// source and entry point return the same pipeline.
     pub fn compute_pipeline(
         &self,
         label: &str,
         source: &str,
         entry: &str,
     ) -> wgpu::ComputePipeline {
+        let key = (label.to_string(), entry.to_string(), source.to_string());
+        if let Some(p) = self.pipelines.lock().unwrap().get(&key) {
+            return p.clone();
+        }
+        let pipeline = self.compile_pipeline(label, source, entry);
+        self.pipelines
+            .lock()
+            .unwrap()
+            .entry(key)
+            .or_insert(pipeline)
+            .clone()
+    }
+
+    /// Distinct pipelines compiled on this device so far.
+    pub fn compiled_pipelines(&self) -> usize {
+        self.pipelines.lock().unwrap().len()
+    }
+
+    fn compile_pipeline(&self, label: &str, source: &str, entry: &str) -> wgpu::ComputePipeline {
         let module = self
             .device
             .create_shader_module(wgpu::ShaderModuleDescriptor {

@@ -59,6 +59,10 @@ pub struct PipelineConfig {
     /// Which prior depth a monocular keyframe expands the map from (the geometric loss and
     /// scale alignment always use the confident pixels only).
     pub expansion_depth: ExpansionDepth,
+    /// Monocular only: before a keyframe expands the map, align it photometrically (dense
+    /// Gauss–Newton, intensity only) against the map's render at its prior pose, where the
+    /// map is opaque, so that its primitives are not spawned at the prior's pose error.
+    pub keyframe_prealignment: bool,
 }
 
 /// The pixels of a prior's depth map that spawn Gaussians.
@@ -88,6 +92,7 @@ impl Default for PipelineConfig {
             prune: PruneParams::default(),
             confidence_drop: 0.25,
             expansion_depth: ExpansionDepth::All,
+            keyframe_prealignment: false,
         }
     }
 }
@@ -706,6 +711,22 @@ mod tests {
         let mut cfg = PipelineConfig::default();
         cfg.optim.iterations_per_keyframe = 25;
         (ds, k, cfg)
+    }
+
+    /// Sessions on one device share compiled pipelines: a second pipeline compiles nothing
+    /// (each session used to compile every shader again; see BENCHMARKS.md, Reliability).
+    #[test]
+    fn pipelines_on_one_device_share_compiled_shaders() {
+        let Some(ctx) = gpu(&Default::default()) else {
+            return;
+        };
+        let k = PinholeIntrinsics::new(50.0, 50.0, 32.0, 24.0, 64, 48);
+        let first = Pipeline::new(ctx.clone(), k, PipelineConfig::default());
+        let compiled = ctx.compiled_pipelines();
+        assert!(compiled > 0);
+        drop(first);
+        let _second = Pipeline::new(ctx.clone(), k, PipelineConfig::default());
+        assert_eq!(ctx.compiled_pipelines(), compiled);
     }
 
     #[test]

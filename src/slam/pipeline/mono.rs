@@ -232,6 +232,21 @@ impl Pipeline {
         Ok((init, TrackingSource::Lost))
     }
 
+    /// A keyframe's prior pose corrected by photometric alignment against the map's render
+    /// there (opaque pixels only); the prior pose itself when the alignment fails.
+    fn prealign(&self, t_cw: Se3, gray: &GrayImage) -> Result<Se3, PipelineError> {
+        let (w, h) = (self.intrinsics.width, self.intrinsics.height);
+        let model = self.render_rgbd(&self.camera(t_cw))?;
+        let current = RgbdImage::new(w, h, gray.data.clone(), vec![0.0; (w * h) as usize]);
+        let p = photometric(&self.cfg.odometry);
+        Ok(
+            match align(&model, &current, &self.intrinsics, Se3::IDENTITY, &p) {
+                Ok(r) => r.t_cur_ref * t_cw,
+                Err(_) => t_cw,
+            },
+        )
+    }
+
     fn resolve_window(&mut self) -> Result<(), PipelineError> {
         let mut mono = self.mono.take().expect("monocular pipeline");
         let r = self.resolve_window_with(&mut mono);
@@ -322,10 +337,13 @@ impl Pipeline {
                 *z *= rho as f32;
             }
             fp.intrinsics = self.intrinsics;
-            let t_cw = fp.t_cw * t_first;
+            let mut t_cw = fp.t_cw * t_first;
             let prior_only = fp.t_cw * t_first_prior;
             let depth = confident_depth(&fp, drop);
             let f = &m.pending[pi];
+            if self.cfg.keyframe_prealignment && !self.map.is_empty() {
+                t_cw = self.prealign(t_cw, &GrayImage::from_rgb8(&f.rgb))?;
+            }
             let target = Target::upload(&self.ctx, &f.rgb, Some(&depth))?;
             let pyramid = self.trainer.pyramid(target, levels)?;
             let view = View::new(self.camera(t_cw), pyramid);

@@ -62,6 +62,9 @@ pub struct PipelineConfig {
     /// Monocular only: before a keyframe expands the map, align it photometrically (dense
     /// Gauss–Newton, intensity only) against the map's render at its prior pose, where the
     /// map is opaque, so that its primitives are not spawned at the prior's pose error.
+    /// Off by default: it helps on the embedded sample at the fast preset but diverged (14 cm)
+    /// on a barely optimised map (15 steps per keyframe); it needs a guard first
+    /// (BENCHMARKS.md, monocular).
     pub keyframe_prealignment: bool,
 }
 

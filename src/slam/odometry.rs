@@ -1,9 +1,10 @@
 //! Dense RGB-D frame alignment by Gauss–Newton (the "hybrid" photometric + depth objective of
 //! Steinbrücker et al. / Kerl et al., as Open3D's RGB-D odometry uses it), coarse to fine.
 //!
-//! The pipeline aligns each new frame against the map rendered at the predicted pose
-//! (frame-to-model tracking): the render is the reference, the sensor frame the current image.
-//! Every valid reference pixel is back-projected with its depth, moved by the estimate
+//! The pipeline aligns each new frame against a reference RGB-D image: by default the last
+//! keyframe's sensor RGB-D at its optimised pose (frame-to-keyframe; the map's render, when
+//! `TrackingReference::Model` is configured; on the monocular path the nearer keyframe's
+//! intensity and confident prior depth, intensity residuals only). Every valid reference pixel is back-projected with its depth, moved by the estimate
 //! `T_cur_ref`, projected into the current frame, and contributes two residuals:
 //! `I_cur(π(X)) − I_ref(p)` (intensity in [0, 1]) and `D_cur(π(X)) − z(X)` (metres). The step is
 //! a left perturbation `T ← Exp(δ)·T`, `δ = [ρ; θ]` as [`Se3::exp`].

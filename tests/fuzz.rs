@@ -29,24 +29,15 @@ fn config() -> ProptestConfig {
     }
 }
 
-fn png(img: &::image::RgbImage) -> Vec<u8> {
+fn encode(img: &::image::RgbImage, format: ::image::ImageFormat) -> Vec<u8> {
     let mut out = Vec::new();
-    img.write_to(
-        &mut std::io::Cursor::new(&mut out),
-        ::image::ImageFormat::Png,
-    )
-    .unwrap();
+    img.write_to(&mut std::io::Cursor::new(&mut out), format)
+        .unwrap();
     out
 }
 
-fn jpeg(img: &::image::RgbImage) -> Vec<u8> {
-    let mut out = Vec::new();
-    img.write_to(
-        &mut std::io::Cursor::new(&mut out),
-        ::image::ImageFormat::Jpeg,
-    )
-    .unwrap();
-    out
+fn png(img: &::image::RgbImage) -> Vec<u8> {
+    encode(img, ::image::ImageFormat::Png)
 }
 
 fn image(w: u32, h: u32, seed: u8) -> ::image::RgbImage {
@@ -109,7 +100,7 @@ proptest! {
         keep in 0.0f64..1.0, known in any::<bool>(),
     ) {
         let img = image(w, h, seed);
-        let bytes = if as_jpeg { jpeg(&img) } else { png(&img) };
+        let bytes = if as_jpeg { encode(&img, ::image::ImageFormat::Jpeg) } else { png(&img) };
         let bytes = mutate(bytes, &edits, if keep > 0.8 { 1.0 } else { keep });
         decode_checked(
             frame_with(proto::image::Data::Encoded(bytes), None),

@@ -341,8 +341,9 @@ impl Pipeline {
             let prior_only = fp.t_cw * t_first_prior;
             let depth = confident_depth(&fp, drop);
             let f = &m.pending[pi];
+            let gray = GrayImage::from_rgb8(&f.rgb);
             if self.cfg.keyframe_prealignment && !self.map.is_empty() {
-                t_cw = self.prealign(t_cw, &GrayImage::from_rgb8(&f.rgb))?;
+                t_cw = self.prealign(t_cw, &gray)?;
             }
             let target = Target::upload(&self.ctx, &f.rgb, Some(&depth))?;
             let pyramid = self.trainer.pyramid(target, levels)?;
@@ -359,12 +360,8 @@ impl Pipeline {
                 depth: depth.clone(),
                 intrinsics: self.intrinsics,
             });
-            m.keyframe_rgbd.push(RgbdImage::new(
-                w,
-                h,
-                GrayImage::from_rgb8(&f.rgb).data,
-                depth.data.clone(),
-            ));
+            m.keyframe_rgbd
+                .push(RgbdImage::new(w, h, gray.data, depth.data));
             last = Some((pi, fp, prior_only));
         }
 

@@ -22,13 +22,15 @@ pub fn skipped(reason: &str) {
     let thread = std::thread::current();
     let test = thread.name().unwrap_or("?");
     let reason = reason.lines().next().unwrap_or_default();
-    // One short append per line; concurrent test threads and binaries interleave whole lines.
+    // One O_APPEND write per line, so concurrent test threads and binaries interleave whole
+    // lines (`writeln!` on a file may split a line into several writes).
+    let line = format!("{binary}::{test}\t{reason}\n");
     if let Ok(mut f) = std::fs::OpenOptions::new()
         .create(true)
         .append(true)
         .open(path)
     {
-        let _ = writeln!(f, "{binary}::{test}\t{reason}");
+        let _ = f.write_all(line.as_bytes());
     }
 }
 

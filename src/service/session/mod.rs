@@ -1,0 +1,566 @@
+//! Sessions: one [`Pipeline`] per session on its own worker thread, every session on the one
+//! shared GPU device. Frames reach a worker through a bounded queue; the gRPC side awaits room
+//! in it before reading the next message, so a slow session slows only its own client (HTTP/2
+//! flow control does the rest). Nothing here knows about gRPC: errors are [`SessionError`]s,
+//! mapped to statuses once in `service::grpc`.
+
+use std::path::{Path, PathBuf};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant, SystemTime};
+
+use tokio::sync::{mpsc, oneshot};
+
+use crate::geometry::PinholeIntrinsics;
+use crate::prior::vggt::VggtModel;
+use crate::slam::pipeline::{FrameInput, FrameOutput, PipelineConfig};
+use crate::slam::run::Preset;
+
+mod manager;
+mod validate;
+mod worker;
+
+pub use manager::{SessionManager, StreamGuard};
+pub use validate::{validate_intrinsics, world_from_camera, MIN_SIDE};
+
+/// The session log's name inside the session's directory.
+pub const LOG_FILE: &str = "session.mcap";
+
+/// Server-wide limits and defaults (`geogs serve` flags).
+#[derive(Clone, Debug)]
+pub struct ServiceConfig {
+    /// Where each session's directory (log, trajectory, map) goes.
+    pub data_dir: PathBuf,
+    pub max_sessions: usize,
+    /// Largest frame message accepted, in bytes (also the gRPC decoding limit).
+    pub max_frame_bytes: usize,
+    /// Largest image accepted, in pixels.
+    pub max_frame_pixels: u64,
+    pub max_gaussians: u64,
+    pub idle_timeout: Duration,
+    /// Sessions that never received a frame are closed after this instead (`--unused-timeout-s`):
+    /// sixteen sessions created and never used must not hold every slot for `idle_timeout`.
+    pub unused_timeout: Duration,
+    /// Finished sessions leave the server's memory (listings, GetSession) this long after they
+    /// closed or failed (`--closed-retention-s`); their folders stay on disk.
+    pub closed_retention: Duration,
+    /// Session folders (logs and outputs) untouched for this long are deleted, except open
+    /// sessions' (`--retain-days`); `None` keeps them forever.
+    pub retain: Option<Duration>,
+    /// Frames a session may have waiting for its worker.
+    pub queue_capacity: usize,
+    /// Replaces the preset's pipeline configuration (the working resolution still follows the
+    /// preset); for tests and tuning.
+    pub pipeline_override: Option<PipelineConfig>,
+    /// The VGGT model monocular sessions share (`--model vggt=PATH`); without it they are
+    /// refused.
+    pub vggt: Option<Arc<VggtModel>>,
+}
+
+impl Default for ServiceConfig {
+    fn default() -> Self {
+        Self {
+            data_dir: PathBuf::from("sessions"),
+            max_sessions: 16,
+            max_frame_bytes: 32 << 20,
+            max_frame_pixels: 4096 * 4096,
+            max_gaussians: 4_000_000,
+            idle_timeout: Duration::from_secs(600),
+            unused_timeout: Duration::from_secs(60),
+            closed_retention: Duration::from_secs(3600),
+            retain: None,
+            queue_capacity: 8,
+            pipeline_override: None,
+            vggt: None,
+        }
+    }
+}
+
+#[derive(Debug, thiserror::Error, Clone, PartialEq)]
+pub enum SessionError {
+    #[error("no session {}", echo(.0))]
+    NotFound(String),
+    #[error("a session token is required")]
+    MissingToken,
+    #[error("wrong session token")]
+    WrongToken,
+    #[error("session {0} is closed")]
+    Closed(String),
+    #[error("{0}")]
+    InvalidArgument(String),
+    #[error("{0}")]
+    ResourceExhausted(String),
+    #[error("the server is shutting down")]
+    Draining,
+    #[error("session failed: {0}")]
+    Failed(String),
+    /// The request id was used before with other parameters (the difference is named).
+    #[error("{0}")]
+    AlreadyExists(String),
+    /// The server cannot serve what was asked (e.g. a prior it has no model for).
+    #[error("{0}")]
+    FailedPrecondition(String),
+}
+
+/// What a frame was checked against (see `Session::check_camera`).
+enum Camera {
+    Known(PinholeIntrinsics),
+    Size(u32, u32),
+}
+
+/// Where a session's geometric prior comes from.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum SessionPrior {
+    /// RGB-D frames with known intrinsics.
+    #[default]
+    DepthSensor,
+    /// Monocular RGB: VGGT predicts poses, camera, depth and confidence per window.
+    Vggt,
+}
+
+/// Longest client-chosen text echoed back in an error: a status message must stay far below
+/// the HTTP/2 metadata limit however long the input was.
+pub const MAX_ECHO: usize = 64;
+
+/// `s`, cut to [`MAX_ECHO`] bytes (at a character boundary) with the original length named.
+pub fn echo(s: &str) -> String {
+    if s.len() <= MAX_ECHO {
+        return s.to_string();
+    }
+    let mut end = MAX_ECHO;
+    while !s.is_char_boundary(end) {
+        end -= 1;
+    }
+    format!("{}… ({} bytes)", &s[..end], s.len())
+}
+
+/// A request id is a secret-equivalent (it returns the session's token), so it must be long
+/// enough not to be guessed: a UUID (36) or 32 hex digits fit.
+pub const MIN_REQUEST_ID_LEN: usize = 16;
+pub const MAX_REQUEST_ID_LEN: usize = 128;
+/// Session names are labels for listings, not documents.
+pub const MAX_NAME_LEN: usize = 256;
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum SessionState {
+    Created,
+    Active,
+    Closing,
+    Closed,
+    Failed,
+    /// Found on restart with a log cut short (the server was killed): `geogs replay` finishes
+    /// it from its log.
+    Interrupted,
+}
+
+/// What a client asks for when it creates a session.
+#[derive(Clone, Debug, Default)]
+pub struct SessionOptions {
+    pub request_id: String,
+    pub name: String,
+    pub prior: SessionPrior,
+    pub preset: Option<Preset>,
+    pub intrinsics: Option<PinholeIntrinsics>,
+    /// Lower limits than the server's (`None` = the server's).
+    pub max_gaussians: Option<u64>,
+    pub max_frame_bytes: Option<usize>,
+    pub idle_timeout: Option<Duration>,
+}
+
+/// A decoded frame at the client's resolution, validated against the session.
+pub struct DecodedFrame {
+    pub sequence: u64,
+    pub input: FrameInput,
+    pub intrinsics: Option<PinholeIntrinsics>,
+    /// The message as received, for the session log.
+    pub wire: super::proto::Frame,
+}
+
+/// What the worker answers per frame.
+#[derive(Clone, Copy, Debug)]
+pub struct FrameReport {
+    pub sequence: u64,
+    /// The map has reached the session's Gaussian limit and no longer grows.
+    pub map_full: bool,
+    pub output: FrameOutput,
+    pub gaussians: u64,
+    pub queue_depth: u32,
+    pub dropped: u64,
+    pub processing_ms: f64,
+}
+
+/// A snapshot of a session's state for listings.
+#[derive(Clone, Debug)]
+pub struct SessionSnapshot {
+    pub map_full: bool,
+    pub id: String,
+    pub request_id: String,
+    pub name: String,
+    pub prior: SessionPrior,
+    pub state: SessionState,
+    pub preset: Preset,
+    pub intrinsics: Option<PinholeIntrinsics>,
+    pub frames_received: u64,
+    pub frames_processed: u64,
+    pub frames_dropped: u64,
+    pub keyframes: u64,
+    pub gaussians: u64,
+    pub created_at: f64,
+    pub last_activity_at: f64,
+    pub dir: PathBuf,
+    pub error: Option<String>,
+    pub max_gaussians: u64,
+    pub max_frame_bytes: usize,
+    pub idle_timeout: Duration,
+}
+
+pub type ReplySender = mpsc::Sender<Result<FrameReport, SessionError>>;
+
+enum Job {
+    Frame(Box<DecodedFrame>, ReplySender),
+    Close(oneshot::Sender<Result<(), SessionError>>),
+}
+
+struct Status {
+    state: SessionState,
+    intrinsics: Option<PinholeIntrinsics>,
+    /// Monocular sessions: the size of the first frame, which every later one must have.
+    frame_size: Option<(u32, u32)>,
+    frames_received: u64,
+    frames_processed: u64,
+    frames_dropped: u64,
+    keyframes: u64,
+    gaussians: u64,
+    last_sequence: Option<u64>,
+    last_timestamp: Option<f64>,
+    last_activity: Instant,
+    last_activity_at: f64,
+    error: Option<String>,
+    map_full: bool,
+    /// When the session closed or failed.
+    ended: Option<Instant>,
+}
+
+pub struct Session {
+    pub id: String,
+    /// Empty for sessions recovered after a restart (only its digest was kept).
+    token: String,
+    token_sha256: String,
+    request_id: String,
+    /// What the creator asked for, so that a repeated request id with other parameters is
+    /// refused instead of silently answered with this session.
+    requested: SessionOptions,
+    name: String,
+    preset: Preset,
+    created_at: f64,
+    dir: PathBuf,
+    max_gaussians: u64,
+    max_frame_bytes: usize,
+    idle_timeout: Duration,
+    status: Mutex<Status>,
+    queue: Mutex<Option<mpsc::Sender<Job>>>,
+    /// Serialises frame submission so that sequence checks and queue order agree.
+    submit: tokio::sync::Mutex<()>,
+}
+
+fn unix_now() -> f64 {
+    SystemTime::now()
+        .duration_since(SystemTime::UNIX_EPOCH)
+        .map(|d| d.as_secs_f64())
+        .unwrap_or(0.0)
+}
+
+/// SHA-256 of `s` as hex: lets a log name a secret-equivalent without holding it.
+pub fn sha256_hex(s: &str) -> String {
+    use sha2::Digest;
+    sha2::Sha256::digest(s.as_bytes())
+        .iter()
+        .map(|x| format!("{x:02x}"))
+        .collect()
+}
+
+/// 128 random bits as hex, from the OS.
+pub fn random_hex() -> String {
+    let mut b = [0u8; 16];
+    getrandom::fill(&mut b).expect("the OS random source is available");
+    b.iter().map(|x| format!("{x:02x}")).collect()
+}
+
+impl Session {
+    /// A session from before a restart: finished, with no worker.
+    fn recovered(r: super::recovery::Recovered) -> Self {
+        let state = if r.complete {
+            SessionState::Closed
+        } else {
+            SessionState::Interrupted
+        };
+        Session {
+            id: r.id,
+            token: String::new(),
+            // Without a recorded digest no token opens it (logs from older servers).
+            token_sha256: r.token_sha256.unwrap_or_else(|| "-".into()),
+            request_id: String::new(),
+            requested: SessionOptions {
+                name: r.name.clone(),
+                prior: r.prior,
+                preset: Some(r.preset),
+                intrinsics: r.intrinsics,
+                ..Default::default()
+            },
+            name: r.name,
+            preset: r.preset,
+            created_at: r.created_at,
+            dir: r.dir,
+            max_gaussians: 0,
+            max_frame_bytes: 0,
+            idle_timeout: Duration::ZERO,
+            status: Mutex::new(Status {
+                state,
+                intrinsics: r.intrinsics,
+                frame_size: None,
+                frames_received: r.frames,
+                frames_processed: r.frames,
+                frames_dropped: 0,
+                keyframes: r.keyframes,
+                gaussians: r.gaussians,
+                last_sequence: None,
+                last_timestamp: None,
+                last_activity: Instant::now(),
+                last_activity_at: r.last_activity_at,
+                error: None,
+                map_full: false,
+                ended: Some(Instant::now()),
+            }),
+            queue: Mutex::new(None),
+            submit: tokio::sync::Mutex::new(()),
+        }
+    }
+
+    pub fn token(&self) -> &str {
+        &self.token
+    }
+
+    pub fn dir(&self) -> &Path {
+        &self.dir
+    }
+
+    pub fn max_frame_bytes(&self) -> usize {
+        self.max_frame_bytes
+    }
+
+    /// The size every frame must have, once known (the camera's, or a monocular session's
+    /// first frame's).
+    pub fn expected_size(&self) -> Option<(u32, u32)> {
+        let s = self.status.lock().unwrap();
+        s.intrinsics.map(|k| (k.width, k.height)).or(s.frame_size)
+    }
+
+    /// The camera the session's frames must have, once known.
+    pub fn intrinsics(&self) -> Option<PinholeIntrinsics> {
+        self.status.lock().unwrap().intrinsics
+    }
+
+    pub fn snapshot(&self) -> SessionSnapshot {
+        let s = self.status.lock().unwrap();
+        SessionSnapshot {
+            map_full: s.map_full,
+            id: self.id.clone(),
+            request_id: self.request_id.clone(),
+            name: self.name.clone(),
+            prior: self.requested.prior,
+            state: s.state,
+            preset: self.preset,
+            intrinsics: s.intrinsics,
+            frames_received: s.frames_received,
+            frames_processed: s.frames_processed,
+            frames_dropped: s.frames_dropped,
+            keyframes: s.keyframes,
+            gaussians: s.gaussians,
+            created_at: self.created_at,
+            last_activity_at: s.last_activity_at,
+            dir: self.dir.clone(),
+            error: s.error.clone(),
+            max_gaussians: self.max_gaussians,
+            max_frame_bytes: self.max_frame_bytes,
+            idle_timeout: self.idle_timeout,
+        }
+    }
+
+    fn check_token(&self, token: &str) -> Result<(), SessionError> {
+        if token.is_empty() {
+            return Err(SessionError::MissingToken);
+        }
+        // Constant-time comparison of digests: the token is a secret, and a session recovered
+        // after a restart knows only its digest.
+        let given = sha256_hex(token);
+        let (a, b) = (given.as_bytes(), self.token_sha256.as_bytes());
+        let diff =
+            a.len() != b.len() || a.iter().zip(b).fold(0u8, |acc, (x, y)| acc | (x ^ y)) != 0;
+        if diff {
+            return Err(SessionError::WrongToken);
+        }
+        Ok(())
+    }
+
+    /// Counts a frame the service refused before it reached the pipeline.
+    pub fn count_dropped(&self) {
+        let mut s = self.status.lock().unwrap();
+        s.frames_dropped += 1;
+    }
+
+    /// Checks a decoded frame against the session (state, camera, order, limits) and queues
+    /// it; waits while the queue is full. The answer arrives on `reply`.
+    pub async fn submit(
+        &self,
+        frame: DecodedFrame,
+        reply: ReplySender,
+    ) -> Result<(), SessionError> {
+        let _order = self.submit.lock().await;
+        {
+            let mut s = self.status.lock().unwrap();
+            let refuse = |s: &mut Status, e: SessionError| {
+                s.frames_dropped += 1;
+                Err(e)
+            };
+            match s.state {
+                SessionState::Closing | SessionState::Closed | SessionState::Interrupted => {
+                    return Err(SessionError::Closed(self.id.clone()))
+                }
+                SessionState::Failed => {
+                    return Err(SessionError::Failed(s.error.clone().unwrap_or_default()))
+                }
+                _ => {}
+            }
+            let camera = match self.check_camera(&s, &frame) {
+                Ok(c) => c,
+                Err(e) => return refuse(&mut s, e),
+            };
+            if let Some(last) = s.last_sequence {
+                if frame.sequence <= last {
+                    return refuse(
+                        &mut s,
+                        SessionError::InvalidArgument(format!(
+                            "sequence {} does not follow {last}",
+                            frame.sequence
+                        )),
+                    );
+                }
+            }
+            let t = frame.input.timestamp;
+            if let Some(last) = s.last_timestamp.filter(|&last| t <= last) {
+                return refuse(
+                    &mut s,
+                    SessionError::InvalidArgument(format!(
+                        "timestamp {t} does not follow the previous frame's {last}: timestamps \
+                         must increase (they become the trajectory's)"
+                    )),
+                );
+            }
+            match camera {
+                Camera::Known(k) => s.intrinsics = Some(k),
+                Camera::Size(w, h) => s.frame_size = Some((w, h)),
+            }
+            s.last_sequence = Some(frame.sequence);
+            s.last_timestamp = Some(t);
+            s.frames_received += 1;
+            s.state = SessionState::Active;
+            s.last_activity = Instant::now();
+            s.last_activity_at = unix_now();
+        }
+        let queue = self.queue.lock().unwrap().clone();
+        let queue = queue.ok_or_else(|| SessionError::Closed(self.id.clone()))?;
+        queue
+            .send(Job::Frame(Box::new(frame), reply))
+            .await
+            .map_err(|_| SessionError::Closed(self.id.clone()))
+    }
+
+    /// The camera a frame is checked against: RGB-D sessions need intrinsics (the session's,
+    /// or the first frame's) and depth of the image's size; monocular ones only one frame
+    /// size (the prior predicts depth and camera; any sent along are recorded, not used).
+    fn check_camera(&self, s: &Status, frame: &DecodedFrame) -> Result<Camera, SessionError> {
+        let (w, h) = frame.input.rgb.dimensions();
+        if self.requested.prior == SessionPrior::Vggt {
+            return match s.frame_size {
+                Some(size) if size != (w, h) => Err(SessionError::InvalidArgument(format!(
+                    "image is {w}x{h}, the session's frames are {}x{}",
+                    size.0, size.1
+                ))),
+                _ => Ok(Camera::Size(w, h)),
+            };
+        }
+        let k = match (s.intrinsics, frame.intrinsics) {
+            (Some(k), Some(f)) if !same_camera(&k, &f) => {
+                return Err(SessionError::InvalidArgument(format!(
+                    "frame intrinsics {f:?} differ from the session's {k:?}"
+                )));
+            }
+            (Some(k), _) | (None, Some(k)) => k,
+            (None, None) => {
+                return Err(SessionError::InvalidArgument(
+                    "the session has no intrinsics yet: the first frame must carry them".into(),
+                ))
+            }
+        };
+        if (w, h) != (k.width, k.height) {
+            return Err(SessionError::InvalidArgument(format!(
+                "image is {w}x{h}, the session's camera is {}x{}",
+                k.width, k.height
+            )));
+        }
+        match &frame.input.depth {
+            None => Err(SessionError::InvalidArgument(
+                "depth is required (the session runs on the depth-sensor prior)".into(),
+            )),
+            Some(d) if (d.width, d.height) != (w, h) => Err(SessionError::InvalidArgument(
+                format!("depth is {}x{}, the image {w}x{h}", d.width, d.height),
+            )),
+            _ => Ok(Camera::Known(k)),
+        }
+    }
+
+    /// Finishes the session: waits for queued frames, runs the final adjustment and writes
+    /// the outputs. Closing a closed session returns at once.
+    pub async fn close(&self) -> Result<(), SessionError> {
+        // No frame can be half-submitted while the queue goes away, and a second close waits
+        // for the first to finish (shutdown must not return while a session is finishing).
+        let _order = self.submit.lock().await;
+        let queue = self.queue.lock().unwrap().take();
+        let Some(queue) = queue else {
+            return match self.status.lock().unwrap().state {
+                SessionState::Failed => Err(SessionError::Failed(
+                    self.status
+                        .lock()
+                        .unwrap()
+                        .error
+                        .clone()
+                        .unwrap_or_default(),
+                )),
+                _ => Ok(()),
+            };
+        };
+        {
+            let mut s = self.status.lock().unwrap();
+            if s.state != SessionState::Failed {
+                s.state = SessionState::Closing;
+            }
+        }
+        let (tx, rx) = oneshot::channel();
+        if queue.send(Job::Close(tx)).await.is_err() {
+            return Err(SessionError::Failed(
+                "the session's worker has stopped".into(),
+            ));
+        }
+        rx.await
+            .unwrap_or_else(|_| Err(SessionError::Failed("the session's worker stopped".into())))
+    }
+}
+
+fn same_camera(a: &PinholeIntrinsics, b: &PinholeIntrinsics) -> bool {
+    let close = |x: f64, y: f64| (x - y).abs() <= 1e-6 * x.abs().max(1.0);
+    (a.width, a.height) == (b.width, b.height)
+        && close(a.fx, b.fx)
+        && close(a.fy, b.fy)
+        && close(a.cx, b.cx)
+        && close(a.cy, b.cy)
+}

@@ -1,0 +1,255 @@
+//! The pipeline side of a session: one thread per session that owns its [`Pipeline`] and its
+//! log, and works through the session's queue of frames.
+
+use std::sync::Arc;
+use std::time::Instant;
+
+use tokio::sync::mpsc;
+
+use crate::geometry::Se3;
+use crate::gpu::GpuContext;
+use crate::prior::vggt::{VggtModel, VggtPrior};
+use crate::service::proto::foxglove::log::Level;
+use crate::service::recorder::Recorder;
+use crate::slam::pipeline::{FrameOutput, Pipeline, PipelineConfig};
+use crate::slam::run::{prepare_frame, write_outputs};
+
+use super::{
+    sha256_hex, DecodedFrame, FrameReport, Job, Session, SessionError, SessionPrior, SessionState,
+    LOG_FILE,
+};
+
+/// The pipeline side of a session, run on its own thread.
+pub(super) struct Worker {
+    pub(super) ctx: Arc<GpuContext>,
+    pub(super) session: Arc<Session>,
+    pub(super) config_override: Option<PipelineConfig>,
+    pub(super) vggt: Option<Arc<VggtModel>>,
+    pub(super) pipeline: Option<Pipeline>,
+    pub(super) recorder: Option<Recorder>,
+}
+
+impl Worker {
+    pub(super) fn run(mut self, mut rx: mpsc::Receiver<Job>) {
+        let record = serde_json::json!({
+            "session_id": self.session.id,
+            // The request id returns the token: the log keeps only its digest.
+            "request_id_sha256": sha256_hex(&self.session.request_id),
+            // So that the token still opens the session after a restart.
+            "token_sha256": self.session.token_sha256,
+            "name": self.session.name,
+            "preset": self.session.preset,
+            "prior": self.session.requested.prior,
+            "intrinsics": self.session.intrinsics(),
+            "pipeline_config": self.config_override,
+            "created_at": self.session.created_at,
+        });
+        match Recorder::create(&self.session.dir.join(LOG_FILE), &record) {
+            Ok(r) => self.recorder = Some(r),
+            // Without a log the session would lose data on a crash: refuse to run it.
+            Err(e) => {
+                let e = self.fail(e);
+                while let Some(job) = rx.blocking_recv() {
+                    match job {
+                        Job::Frame(_, reply) => {
+                            let _ = reply.blocking_send(Err(e.clone()));
+                        }
+                        Job::Close(reply) => {
+                            let _ = reply.send(Err(e.clone()));
+                            return;
+                        }
+                    }
+                }
+                return;
+            }
+        }
+        while let Some(job) = rx.blocking_recv() {
+            match job {
+                Job::Frame(frame, reply) => {
+                    let queued = rx.len() as u32;
+                    // A bug must fail this session only, not leave it "active" forever.
+                    let result = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+                        self.process(*frame, queued)
+                    }))
+                    .unwrap_or_else(|_| Err(self.fail("internal error while processing a frame")));
+                    // A client that went away just does not get its answer. Never block on a client that stops reading its answers (that would stall
+                    // closing and shutdown): past 64 unread answers, later ones are dropped;
+                    // the frames themselves are in the session and its log.
+                    let _ = reply.try_send(result);
+                }
+                Job::Close(reply) => {
+                    let _ = reply.send(self.finish());
+                    return;
+                }
+            }
+        }
+        // Every sender is gone without a close (server shutdown): finish what we have.
+        let _ = self.finish();
+    }
+
+    fn fail(&self, e: impl std::fmt::Display) -> SessionError {
+        let mut s = self.session.status.lock().unwrap();
+        s.state = SessionState::Failed;
+        s.error = Some(e.to_string());
+        s.ended.get_or_insert_with(Instant::now);
+        SessionError::Failed(e.to_string())
+    }
+
+    fn process(&mut self, frame: DecodedFrame, queued: u32) -> Result<FrameReport, SessionError> {
+        let t0 = Instant::now();
+        if self.session.status.lock().unwrap().state == SessionState::Failed {
+            return Err(SessionError::Failed("the session failed earlier".into()));
+        }
+        let k = self.session.intrinsics();
+        if self.pipeline.is_none() {
+            let preset = self.session.preset;
+            let (mut cfg, work, prior) = match (self.session.requested.prior, k) {
+                (SessionPrior::Vggt, _) => {
+                    let (w, h) = frame.input.rgb.dimensions();
+                    let (cfg, work) = preset.configure_size(w, h);
+                    let model = self.vggt.clone().expect("create() checks the model");
+                    (cfg, work, Some(VggtPrior::new(model)))
+                }
+                (SessionPrior::DepthSensor, Some(k)) => {
+                    let (cfg, work) = preset.configure(&k);
+                    (cfg, work, None)
+                }
+                (SessionPrior::DepthSensor, None) => {
+                    unreachable!("submit() sets the camera of RGB-D sessions before queueing")
+                }
+            };
+            if let Some(o) = &self.config_override {
+                cfg = o.clone();
+            }
+            let mut pipeline = match prior {
+                Some(p) => {
+                    Pipeline::monocular(self.ctx.clone(), work.width, work.height, cfg, Box::new(p))
+                }
+                None => Pipeline::new(self.ctx.clone(), work, cfg),
+            };
+            // The limit bounds the map itself; a full map stops growing, tracking goes on.
+            pipeline.set_gaussian_limit(self.session.max_gaussians.min(usize::MAX as u64) as usize);
+            self.pipeline = Some(pipeline);
+        }
+        let pipeline = self.pipeline.as_mut().expect("created above");
+        let work = *pipeline.intrinsics();
+        if let Some(rec) = self.recorder.as_mut() {
+            let raw = prost::Message::encode_to_vec(&frame.wire);
+            let depth = frame.input.depth.as_ref();
+            if let Err(e) = rec.frame_received(&raw, &frame.wire, depth, k.as_ref()) {
+                return Err(self.fail(e));
+            }
+        }
+        let f = frame.input;
+        let input = prepare_frame(f.timestamp, f.rgb, f.depth, work.width, work.height);
+        match pipeline.process(input) {
+            Ok(output) => {
+                if let Err(e) = self.record_result(&output) {
+                    return Err(self.fail(e));
+                }
+                let pipeline = self.pipeline.as_ref().expect("created above");
+                let mut s = self.session.status.lock().unwrap();
+                s.frames_processed += 1;
+                s.keyframes += output.keyframe as u64;
+                s.gaussians = pipeline.map().len() as u64;
+                s.map_full = pipeline.map_full();
+                Ok(FrameReport {
+                    map_full: s.map_full,
+                    sequence: frame.sequence,
+                    output,
+                    gaussians: s.gaussians,
+                    queue_depth: queued,
+                    dropped: s.frames_dropped,
+                    processing_ms: t0.elapsed().as_secs_f64() * 1e3,
+                })
+            }
+            Err(crate::slam::pipeline::PipelineError::Gpu(e)) => Err(self.fail(e)),
+            // Bad input the checks above did not catch: the pipeline left the session as it
+            // was.
+            Err(e) => {
+                self.session.count_dropped();
+                Err(SessionError::InvalidArgument(e.to_string()))
+            }
+        }
+    }
+
+    /// Logs a processed frame: its pose; for a keyframe, the keyframes and the map.
+    fn record_result(&mut self, out: &FrameOutput) -> Result<(), Box<dyn std::error::Error>> {
+        let (Some(rec), Some(p)) = (self.recorder.as_mut(), self.pipeline.as_mut()) else {
+            return Ok(());
+        };
+        for r in p.take_prior_records() {
+            rec.prior(r.timestamp, &r.depth, &r.intrinsics)?;
+        }
+        if out.tracking == crate::slam::pipeline::TrackingSource::Pending {
+            // No pose yet: it is logged once the window's prior has run (the trajectory
+            // written at close has every frame).
+            rec.flush()?;
+            return Ok(());
+        }
+        rec.frame_pose(out.timestamp, &out.t_cw)?;
+        if out.keyframe {
+            let kfs: Vec<Se3> = p.keyframe_poses().iter().map(|k| k.2).collect();
+            rec.keyframe(out.timestamp, &kfs, &p.map().read()?)?;
+            rec.log(
+                Level::Info,
+                &format!(
+                    "keyframe {} at frame {} ({} Gaussians)",
+                    kfs.len() - 1,
+                    out.index,
+                    p.map().len()
+                ),
+            )?;
+        }
+        if out.tracking == crate::slam::pipeline::TrackingSource::Lost {
+            rec.log(
+                Level::Warning,
+                &format!("frame {}: tracking lost, pose predicted", out.index),
+            )?;
+        }
+        // On disk before the frame is acknowledged, pose included.
+        rec.flush()?;
+        Ok(())
+    }
+
+    fn finish(&mut self) -> Result<(), SessionError> {
+        let result = self.finish_pipeline();
+        if let Some(mut rec) = self.recorder.take() {
+            let msg = match &result {
+                Ok(()) => "session closed".to_string(),
+                Err(e) => format!("session ended with an error: {e}"),
+            };
+            let level = if result.is_ok() {
+                Level::Info
+            } else {
+                Level::Error
+            };
+            let logged = rec.log(level, &msg).and_then(|_| rec.finish());
+            if let Err(e) = logged {
+                return Err(self.fail(e));
+            }
+        }
+        result
+    }
+
+    fn finish_pipeline(&mut self) -> Result<(), SessionError> {
+        if let Some(p) = self.pipeline.as_mut() {
+            let failed = self.session.status.lock().unwrap().state == SessionState::Failed;
+            if !failed {
+                if let Err(e) = p.finish() {
+                    return Err(self.fail(e));
+                }
+            }
+            if let Err(e) = write_outputs(p, &self.session.dir) {
+                return Err(self.fail(format!("{e:#}")));
+            }
+            self.session.status.lock().unwrap().gaussians = p.map().len() as u64;
+        }
+        let mut s = self.session.status.lock().unwrap();
+        if s.state != SessionState::Failed {
+            s.state = SessionState::Closed;
+        }
+        s.ended.get_or_insert_with(Instant::now);
+        Ok(())
+    }
+}

@@ -116,6 +116,32 @@ fn photometric(p: &OdometryParams) -> OdometryParams {
     }
 }
 
+/// Pre-alignment refuses a map render that covers less of the image than this: too little of
+/// the map is seen to correct the pose by.
+const PREALIGN_MIN_COVERAGE: f64 = 0.3;
+/// Pre-alignment refuses corrections above this rotation (rad, 5°): the reference prior's
+/// default error is 1°, and VGGT's relative-rotation errors are of that order.
+const PREALIGN_MAX_ROTATION: f64 = 5.0 * std::f64::consts::PI / 180.0;
+/// Pre-alignment refuses shifts above this fraction of the rendered median depth.
+const PREALIGN_MAX_SHIFT: f64 = 0.1;
+
+/// Mean absolute intensity difference between the keyframe (`gray`) and two renders of the
+/// map, over the pixels opaque in both (depth > 0): the same pixels judge both poses.
+fn residuals(a: &RgbdImage, b: &RgbdImage, gray: &[f32]) -> (f64, f64) {
+    let (mut ea, mut eb, mut n) = (0.0, 0.0, 0usize);
+    for (p, g) in gray.iter().enumerate() {
+        if a.depth[p] > 0.0 && b.depth[p] > 0.0 {
+            ea += f64::from((a.intensity[p] - g).abs());
+            eb += f64::from((b.intensity[p] - g).abs());
+            n += 1;
+        }
+    }
+    if n == 0 {
+        return (0.0, f64::INFINITY);
+    }
+    (ea / n as f64, eb / n as f64)
+}
+
 impl Pipeline {
     pub(super) fn process_monocular(
         &mut self,
@@ -233,18 +259,49 @@ impl Pipeline {
     }
 
     /// A keyframe's prior pose corrected by photometric alignment against the map's render
-    /// there (opaque pixels only); the prior pose itself when the alignment fails.
+    /// there (opaque pixels only). The correction is kept only when it is plausible and
+    /// helps: the render must cover [`PREALIGN_MIN_COVERAGE`] of the image, the correction
+    /// must stay within [`PREALIGN_MAX_ROTATION`] and [`PREALIGN_MAX_SHIFT`] of the rendered
+    /// median depth (a prior's pose error, not a jump to another basin), and the render at
+    /// the corrected pose must match the keyframe better than at the prior pose, over the
+    /// pixels opaque in both. Otherwise, or when the alignment fails, the prior pose.
     fn prealign(&self, t_cw: Se3, gray: &GrayImage) -> Result<Se3, PipelineError> {
         let (w, h) = (self.intrinsics.width, self.intrinsics.height);
         let model = self.render_rgbd(&self.camera(t_cw))?;
+        let mut opaque: Vec<f32> = model.depth.iter().copied().filter(|z| *z > 0.0).collect();
+        if (opaque.len() as f64) < PREALIGN_MIN_COVERAGE * (w * h) as f64 {
+            return Ok(t_cw);
+        }
+        let mid = opaque.len() / 2;
+        let median = f64::from(*opaque.select_nth_unstable_by(mid, f32::total_cmp).1);
         let current = RgbdImage::new(w, h, gray.data.clone(), vec![0.0; (w * h) as usize]);
         let p = photometric(&self.cfg.odometry);
-        Ok(
-            match align(&model, &current, &self.intrinsics, Se3::IDENTITY, &p) {
-                Ok(r) => r.t_cur_ref * t_cw,
-                Err(_) => t_cw,
-            },
-        )
+        let Ok(r) = align(&model, &current, &self.intrinsics, Se3::IDENTITY, &p) else {
+            return Ok(t_cw);
+        };
+        let d = r.t_cur_ref;
+        if d.angle() > PREALIGN_MAX_ROTATION || d.translation.length() > PREALIGN_MAX_SHIFT * median
+        {
+            tracing::debug!(
+                rotation_rad = d.angle(),
+                shift_m = d.translation.length(),
+                "keyframe pre-alignment refused: implausible correction"
+            );
+            return Ok(t_cw);
+        }
+        let candidate = d * t_cw;
+        let moved = self.render_rgbd(&self.camera(candidate))?;
+        let (before, after) = residuals(&model, &moved, &gray.data);
+        Ok(if after < before {
+            candidate
+        } else {
+            tracing::debug!(
+                before,
+                after,
+                "keyframe pre-alignment refused: no better match"
+            );
+            t_cw
+        })
     }
 
     fn resolve_window(&mut self) -> Result<(), PipelineError> {
@@ -596,5 +653,34 @@ mod tests {
             .iter()
             .filter(|f| !f.keyframe)
             .all(|f| f.tracking == TrackingSource::Keyframe));
+    }
+
+    /// Keyframe pre-alignment on a barely optimised map (15 steps per keyframe): unguarded it
+    /// diverged here (9 mm -> 14 cm); the guard keeps only corrections that match the map
+    /// better, so the refined trajectory stays as close to the reference as without it.
+    #[test]
+    fn guarded_prealignment_does_not_diverge() {
+        if gpu(&Default::default()).is_none() {
+            return;
+        }
+        let ds = sample(24);
+        let params = ReferenceParams {
+            seed: 1,
+            ..Default::default()
+        };
+        let mut cfg = quick();
+        cfg.keyframe_prealignment = true;
+        let p = run(&ds, params, cfg);
+        let (chain, _) = p.prior_only_poses().unwrap();
+        let kfs = p.keyframe_poses();
+        let chained: Vec<(usize, Se3)> =
+            kfs.iter().map(|k| k.0).zip(chain.iter().copied()).collect();
+        let refined: Vec<(usize, Se3)> = kfs.iter().map(|k| (k.0, k.2)).collect();
+        let (before, after) = (sim3_ate(&*ds, &chained), sim3_ate(&*ds, &refined));
+        let frames: Vec<(usize, Se3)> = p.frames().iter().map(|f| (f.index, f.t_cw)).collect();
+        let all = sim3_ate(&*ds, &frames);
+        eprintln!("pre-aligned: ATE prior only {before:.4} m, refined {after:.4} m, all frames {all:.4} m");
+        assert!(after < before, "{after} vs {before}");
+        assert!(all < 0.05, "{all}");
     }
 }

@@ -675,7 +675,16 @@ fn serve(args: ServeArgs) -> anyhow::Result<()> {
             None => None,
         },
         vggt,
+        api_key: args.api_key.filter(|k| !k.is_empty()),
+        max_render_pixels: args.max_render_pixels,
+        max_concurrent_renders: args.max_concurrent_renders,
     };
+    if cfg.api_key.is_none() {
+        eprintln!(
+            "warning: no --api-key (or GEOGS_API_KEY): anyone who reaches this server can create \
+             and list sessions; keep it on loopback or set a key"
+        );
+    }
     std::fs::create_dir_all(&cfg.data_dir)?;
     let rt = tokio::runtime::Runtime::new()?;
     rt.block_on(async move {
@@ -706,7 +715,25 @@ fn serve(args: ServeArgs) -> anyhow::Result<()> {
             );
         };
         let drain = std::time::Duration::from_secs_f64(args.drain_timeout_s.max(0.0));
-        geogs::service::serve_grpc(manager, listener, shutdown, drain).await?;
+        // REST goes on while gRPC drains (clients fetch results), and stops after it.
+        let (stop_http, http_stopped) = tokio::sync::oneshot::channel::<()>();
+        let http = match args.http {
+            Some(a) => {
+                let (l, addr) = geogs::service::bind(a).await?;
+                println!("geogs serve: HTTP on {addr}");
+                let m = manager.clone();
+                Some(tokio::spawn(geogs::service::rest::serve_http(m, l, async {
+                    let _ = http_stopped.await;
+                })))
+            }
+            None => None,
+        };
+        let grpc = geogs::service::serve_grpc(manager, listener, shutdown, drain).await;
+        let _ = stop_http.send(());
+        if let Some(h) = http {
+            h.await??;
+        }
+        grpc?;
         anyhow::Ok(())
     })
 }
@@ -718,10 +745,11 @@ fn stream(args: StreamArgs) -> anyhow::Result<()> {
         preset: args.preset,
         name: args.name.unwrap_or_default(),
         close: !args.no_close,
+        api_key: args.api_key.filter(|k| !k.is_empty()),
         ..Default::default()
     };
     let rt = tokio::runtime::Runtime::new()?;
-    let json = args.json;
+    let (json, show_token) = (args.json, args.show_token);
     let summary = rt.block_on(geogs::service::client::stream_dataset(
         &args.server,
         std::sync::Arc::new(ds),
@@ -748,19 +776,20 @@ fn stream(args: StreamArgs) -> anyhow::Result<()> {
     ))?;
     let fps = summary.results.len() as f64 / summary.streaming_s.max(1e-9);
     if json {
-        println!(
-            "{}",
-            serde_json::json!({
-                "session_id": summary.session_id,
-                "frames": summary.results.len(),
-                "keyframes": summary.results.iter().filter(|r| r.keyframe).count(),
-                "streaming_s": summary.streaming_s,
-                "wall_s": summary.wall_s,
-                "fps": fps,
-                "gaussians": summary.session.gaussians,
-                "log_path": summary.session.log_path,
-            })
-        );
+        let mut v = serde_json::json!({
+            "session_id": summary.session_id,
+            "frames": summary.results.len(),
+            "keyframes": summary.results.iter().filter(|r| r.keyframe).count(),
+            "streaming_s": summary.streaming_s,
+            "wall_s": summary.wall_s,
+            "fps": fps,
+            "gaussians": summary.session.gaussians,
+            "log_path": summary.session.log_path,
+        });
+        if show_token {
+            v["session_token"] = summary.session_token.clone().into();
+        }
+        println!("{v}");
     } else {
         println!(
             "session {}: {} frames, {} keyframes, {:.2} frames/s; outputs on the server under {}",
@@ -782,6 +811,21 @@ struct ServeArgs {
     /// gRPC listen address.
     #[arg(long, default_value = "127.0.0.1:50051")]
     grpc: std::net::SocketAddr,
+    /// REST listen address (sessions, trajectories, renders, map.ply, log.mcap; see README);
+    /// its own port. Without it, no REST.
+    #[arg(long)]
+    http: Option<std::net::SocketAddr>,
+    /// Server API key: creating and listing sessions need it (`Authorization: Bearer KEY` over
+    /// HTTP and as gRPC metadata), and it opens every session as its token does. Without one
+    /// the server is open to whoever reaches it: keep it on loopback (the default addresses).
+    #[arg(long, env = "GEOGS_API_KEY", hide_env_values = true)]
+    api_key: Option<String>,
+    /// Largest REST render, pixels (larger: 413).
+    #[arg(long, default_value_t = 2048 * 2048)]
+    max_render_pixels: u64,
+    /// REST renders in flight at once, server-wide (more: 429).
+    #[arg(long, default_value_t = 4)]
+    max_concurrent_renders: usize,
     /// Directory for the sessions' outputs (one folder per session).
     #[arg(long, default_value = "sessions")]
     data_dir: PathBuf,
@@ -854,6 +898,13 @@ struct StreamArgs {
     /// One JSON summary line instead of per-frame lines.
     #[arg(long)]
     json: bool,
+    /// The server's API key, if it has one.
+    #[arg(long, env = "GEOGS_API_KEY", hide_env_values = true)]
+    api_key: Option<String>,
+    /// Put the session's token (a secret: it opens the session's data) into the `--json`
+    /// summary, e.g. to fetch its renders over REST afterwards.
+    #[arg(long, requires = "json")]
+    show_token: bool,
 }
 
 fn main() -> ExitCode {

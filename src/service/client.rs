@@ -26,6 +26,8 @@ pub struct StreamOptions {
     /// Stop after this many frames without closing the session (to test reconnects).
     pub stop_after: Option<usize>,
     pub close: bool,
+    /// The server's API key, sent as `authorization: Bearer KEY` when creating the session.
+    pub api_key: Option<String>,
 }
 
 impl Default for StreamOptions {
@@ -37,6 +39,7 @@ impl Default for StreamOptions {
             name: String::new(),
             stop_after: None,
             close: true,
+            api_key: None,
         }
     }
 }
@@ -115,16 +118,23 @@ pub async fn stream_dataset(
         .max_decoding_message_size(64 << 20);
     // The request id returns the session's token: random, never derived from guessable state.
     let request_id = super::session::random_hex();
+    let mut create = tonic::Request::new(proto::CreateSessionRequest {
+        request_id,
+        preset: match opts.preset {
+            Preset::Fast => proto::Preset::Fast,
+            Preset::Paper => proto::Preset::Paper,
+        } as i32,
+        name: opts.name.clone(),
+        ..Default::default()
+    });
+    if let Some(key) = &opts.api_key {
+        let v = format!("Bearer {key}")
+            .parse()
+            .context("the API key is not valid in a header")?;
+        create.metadata_mut().insert("authorization", v);
+    }
     let created = client
-        .create_session(proto::CreateSessionRequest {
-            request_id,
-            preset: match opts.preset {
-                Preset::Fast => proto::Preset::Fast,
-                Preset::Paper => proto::Preset::Paper,
-            } as i32,
-            name: opts.name.clone(),
-            ..Default::default()
-        })
+        .create_session(create)
         .await
         .context("CreateSession")?
         .into_inner();

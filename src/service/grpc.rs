@@ -380,15 +380,41 @@ fn decode_parts(
     Ok((rgb, depth))
 }
 
+/// The secret a per-session call brings: the token in the message, else the
+/// `x-session-token` metadata, else the `authorization: Bearer` metadata (token or API key).
 fn token_from<T>(req: &Request<T>, in_message: &str) -> String {
     if !in_message.is_empty() {
         return in_message.to_string();
     }
-    req.metadata()
-        .get(TOKEN_HEADER)
-        .and_then(|v| v.to_str().ok())
+    let meta = |k: &str| req.metadata().get(k).and_then(|v| v.to_str().ok());
+    meta(TOKEN_HEADER)
+        .or_else(|| meta("authorization").and_then(|v| v.strip_prefix("Bearer ")))
         .unwrap_or_default()
+        .trim()
         .to_string()
+}
+
+/// With an API key configured, calls that are not about one session (create, list) need it
+/// as `authorization: Bearer KEY`.
+fn require_api_key<T>(manager: &SessionManager, req: &Request<T>) -> Result<(), Status> {
+    if manager.config().api_key.is_none() {
+        return Ok(());
+    }
+    let given = req
+        .metadata()
+        .get("authorization")
+        .and_then(|v| v.to_str().ok())
+        .and_then(|v| v.strip_prefix("Bearer "))
+        .unwrap_or_default()
+        .trim();
+    if manager.is_api_key(given) {
+        return Ok(());
+    }
+    Err(Status::unauthenticated(if given.is_empty() {
+        "this server needs its API key: send `authorization: Bearer KEY` metadata"
+    } else {
+        "wrong API key"
+    }))
 }
 
 fn with_session_header<T>(mut resp: Response<T>, id: &str) -> Response<T> {
@@ -406,6 +432,7 @@ impl Reconstruction for ReconstructionService {
         &self,
         request: Request<proto::CreateSessionRequest>,
     ) -> Result<Response<proto::CreateSessionResponse>, Status> {
+        require_api_key(&self.manager, &request)?;
         let r = request.into_inner();
         let prior = match proto::Prior::try_from(r.prior) {
             Ok(proto::Prior::Unspecified | proto::Prior::DepthSensor) => SessionPrior::DepthSensor,
@@ -451,6 +478,7 @@ impl Reconstruction for ReconstructionService {
             .get(SESSION_HEADER)
             .and_then(|v| v.to_str().ok())
             .map(str::to_string);
+        let from_metadata = token_from(&request, "");
         let mut inbound = request.into_inner();
         let first = inbound.message().await?.ok_or_else(|| {
             Status::invalid_argument("empty stream: the first message must be `open`")
@@ -469,7 +497,11 @@ impl Reconstruction for ReconstructionService {
                 open.session_id
             )));
         }
-        let session = self.manager.get(&open.session_id, &open.session_token)?;
+        let secret = match open.session_token.as_str() {
+            "" => from_metadata,
+            t => t.to_string(),
+        };
+        let session = self.manager.authorize(&open.session_id, &secret)?;
         let snap = session.snapshot();
         if matches!(
             snap.state,
@@ -587,7 +619,7 @@ impl Reconstruction for ReconstructionService {
     ) -> Result<Response<proto::SessionInfo>, Status> {
         let token = token_from(&request, &request.get_ref().session_token);
         let id = request.into_inner().session_id;
-        let s = self.manager.get(&id, &token)?;
+        let s = self.manager.authorize(&id, &token)?;
         Ok(with_session_header(
             Response::new(info_to_proto(&s.snapshot(), Audience::Owner)),
             &id,
@@ -598,6 +630,7 @@ impl Reconstruction for ReconstructionService {
         &self,
         request: Request<proto::ListSessionsRequest>,
     ) -> Result<Response<proto::ListSessionsResponse>, Status> {
+        require_api_key(&self.manager, &request)?;
         let r = request.into_inner();
         let size = match r.page_size {
             0 => DEFAULT_PAGE_SIZE,
@@ -620,7 +653,7 @@ impl Reconstruction for ReconstructionService {
     ) -> Result<Response<proto::SessionInfo>, Status> {
         let token = token_from(&request, &request.get_ref().session_token);
         let id = request.into_inner().session_id;
-        let s = self.manager.get(&id, &token)?;
+        let s = self.manager.authorize(&id, &token)?;
         s.close().await?;
         Ok(with_session_header(
             Response::new(info_to_proto(&s.snapshot(), Audience::Owner)),

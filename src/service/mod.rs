@@ -1,12 +1,14 @@
 //! The streaming service: gRPC sessions (`geogs.v1.Reconstruction`, with `grpc.health.v1` and
-//! reflection), one pipeline worker per session on the shared GPU, and the Rust client behind
-//! `geogs stream`. Knows pipelines only through `slam`'s public API, nothing of kernels.
+//! reflection), the REST endpoints beside them (`rest`), one pipeline worker per session on the
+//! shared GPU, and the Rust client behind `geogs stream`. Knows pipelines only through `slam`'s public API, nothing of kernels.
 
 pub mod client;
 pub mod grpc;
+pub mod problem;
 pub mod recorder;
 pub mod recovery;
 pub mod replay;
+pub mod rest;
 pub mod session;
 
 use std::future::Future;

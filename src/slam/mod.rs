@@ -8,4 +8,5 @@ pub mod prune;
 pub mod run;
 pub mod scale;
 pub mod tracking;
+pub mod view;
 pub mod window;

@@ -662,20 +662,25 @@ impl Pipeline {
         })
     }
 
+    /// Renders the map from `t_cw` with any camera (colour and depth), as users see it.
+    pub fn render_view(
+        &self,
+        t_cw: Se3,
+        intrinsics: PinholeIntrinsics,
+    ) -> Result<crate::slam::view::RenderedView, GpuError> {
+        crate::slam::view::render_view(
+            &self.trainer.raster,
+            &self.map,
+            &Camera {
+                t_cw,
+                intrinsics,
+                background: [0.0; 3],
+            },
+        )
+    }
+
     fn render(&self, camera: &Camera) -> Result<RgbImage, GpuError> {
-        let (w, h) = (camera.width(), camera.height());
-        let hw = (w * h) as usize;
-        let planes = self
-            .trainer
-            .raster
-            .forward(&self.map, camera)?
-            .read(&self.ctx)?;
-        Ok(RgbImage::from_fn(w, h, |x, y| {
-            let p = (y * w + x) as usize;
-            ::image::Rgb(std::array::from_fn(|c| {
-                (planes[c * hw + p].clamp(0.0, 1.0) * 255.0).round() as u8
-            }))
-        }))
+        Ok(crate::slam::view::render_view(&self.trainer.raster, &self.map, camera)?.rgb)
     }
 }
 

@@ -111,7 +111,8 @@ impl PriorSpec {
 }
 
 /// Writes a pipeline's results into `out`: `trajectory.tum` (every frame), `keyframes.tum`
-/// and `map.ply` (3DGS layout).
+/// `map.ply` (3DGS layout) and `camera.json` (the working camera, which renders of the saved
+/// map need; a monocular run's is the prior's estimate).
 pub fn write_outputs(pipeline: &Pipeline, out: &Path) -> Result<()> {
     std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
     let frames = pipeline.frames();
@@ -126,6 +127,10 @@ pub fn write_outputs(pipeline: &Pipeline, out: &Path) -> Result<()> {
     );
     kf_traj.write(&out.join("keyframes.tum"), TrajectoryFormat::Tum)?;
     crate::splat::ply::save_ply(&out.join("map.ply"), &pipeline.map().read()?)?;
+    std::fs::write(
+        out.join(crate::slam::view::CAMERA_FILE),
+        serde_json::to_string_pretty(pipeline.intrinsics())?,
+    )?;
     Ok(())
 }
 

@@ -14,8 +14,8 @@ use crate::slam::run::Preset;
 use super::validate::{options_difference, validate_intrinsics, validate_labels};
 use super::worker::Worker;
 use super::{
-    echo, random_hex, sha256_hex, unix_now, ServiceConfig, Session, SessionError, SessionOptions,
-    SessionPrior, SessionSnapshot, SessionState, Status,
+    digest_matches, echo, random_hex, sha256_hex, unix_now, ServiceConfig, Session, SessionError,
+    SessionOptions, SessionPrior, SessionSnapshot, SessionState, Status,
 };
 
 /// All sessions of a server.
@@ -143,15 +143,8 @@ impl SessionManager {
                  for a new session"
             )));
         }
-        let open = sessions
-            .values()
-            .filter(|s| {
-                !matches!(
-                    s.status.lock().unwrap().state,
-                    SessionState::Closed | SessionState::Failed
-                )
-            })
-            .count();
+        // Sessions recovered after a restart (closed or interrupted) hold no worker.
+        let open = sessions.values().filter(|s| s.is_open()).count();
         if open >= self.cfg.max_sessions {
             return Err(SessionError::ResourceExhausted(format!(
                 "{open} sessions are open, the server's limit is {}",
@@ -166,6 +159,7 @@ impl SessionManager {
             asked.filter(|&a| a > 0).map_or(server, |a| a.min(server))
         };
         let (tx, rx) = mpsc::channel(self.cfg.queue_capacity.max(1));
+        let (control_tx, control_rx) = mpsc::unbounded_channel();
         let now = unix_now();
         let token = random_hex();
         let session = Arc::new(Session {
@@ -202,8 +196,11 @@ impl SessionManager {
                 error: None,
                 map_full: false,
                 ended: None,
+                last_pose: None,
+                stages: None,
             }),
             queue: Mutex::new(Some(tx)),
+            control: Some(control_tx),
             submit: tokio::sync::Mutex::new(()),
             id: id.clone(),
         });
@@ -217,7 +214,7 @@ impl SessionManager {
         };
         std::thread::Builder::new()
             .name(format!("session-{}", &id[..8]))
-            .spawn(move || worker.run(rx))
+            .spawn(move || worker.run(rx, control_rx))
             .map_err(|e| SessionError::Failed(format!("cannot start the session's worker: {e}")))?;
         sessions.insert(id.clone(), session.clone());
         by_request.insert(opts.request_id, id);
@@ -276,6 +273,52 @@ impl SessionManager {
                 .retain(|id, _| !deleted.contains(id));
         }
         deleted.len()
+    }
+
+    /// The GPU the sessions share (renders of finished sessions use it too).
+    pub fn gpu(&self) -> &Arc<GpuContext> {
+        &self.ctx
+    }
+
+    /// Whether `secret` is the server's API key (never, without one).
+    pub fn is_api_key(&self, secret: &str) -> bool {
+        match &self.cfg.api_key {
+            Some(key) => !secret.is_empty() && digest_matches(secret, &sha256_hex(key)),
+            None => false,
+        }
+    }
+
+    /// The session `id` if `secret` is its token or the server's API key.
+    pub fn authorize(&self, id: &str, secret: &str) -> Result<Arc<Session>, SessionError> {
+        if self.is_api_key(secret) {
+            return self
+                .sessions
+                .lock()
+                .unwrap()
+                .get(id)
+                .cloned()
+                .ok_or_else(|| SessionError::NotFound(id.to_string()));
+        }
+        self.get(id, secret)
+    }
+
+    /// Whether a new session would be accepted now (readiness).
+    pub fn has_capacity(&self) -> bool {
+        !self.is_draining() && self.open_sessions() < self.cfg.max_sessions
+    }
+
+    fn open_sessions(&self) -> usize {
+        self.sessions
+            .lock()
+            .unwrap()
+            .values()
+            .filter(|s| s.is_open())
+            .count()
+    }
+
+    /// Forgets session `id` (after it was closed); its request id stays taken.
+    pub fn remove(&self, id: &str) -> Option<Arc<Session>> {
+        self.sessions.lock().unwrap().remove(id)
     }
 
     /// The session `id` if `token` is its token.

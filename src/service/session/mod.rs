@@ -10,13 +10,14 @@ use std::time::{Duration, Instant, SystemTime};
 
 use tokio::sync::{mpsc, oneshot};
 
-use crate::geometry::PinholeIntrinsics;
+use crate::geometry::{PinholeIntrinsics, Se3};
 use crate::prior::vggt::VggtModel;
-use crate::slam::pipeline::{FrameInput, FrameOutput, PipelineConfig};
+use crate::slam::pipeline::{FrameInput, FrameOutput, PipelineConfig, StageTimes};
 use crate::slam::run::Preset;
 
 mod manager;
 mod validate;
+pub mod view;
 mod worker;
 
 pub use manager::{SessionManager, StreamGuard};
@@ -54,6 +55,13 @@ pub struct ServiceConfig {
     /// The VGGT model monocular sessions share (`--model vggt=PATH`); without it they are
     /// refused.
     pub vggt: Option<Arc<VggtModel>>,
+    /// The server's API key (`--api-key` / `GEOGS_API_KEY`): when set, creating and listing
+    /// sessions need it, and it opens every session as its token does.
+    pub api_key: Option<String>,
+    /// Largest render served over REST, in pixels (larger: 413).
+    pub max_render_pixels: u64,
+    /// Renders in flight at once, server-wide (more: 429): each holds GPU buffers.
+    pub max_concurrent_renders: usize,
 }
 
 impl Default for ServiceConfig {
@@ -71,6 +79,9 @@ impl Default for ServiceConfig {
             queue_capacity: 8,
             pipeline_override: None,
             vggt: None,
+            api_key: None,
+            max_render_pixels: 2048 * 2048,
+            max_concurrent_renders: 4,
         }
     }
 }
@@ -141,7 +152,8 @@ pub const MAX_REQUEST_ID_LEN: usize = 128;
 /// Session names are labels for listings, not documents.
 pub const MAX_NAME_LEN: usize = 256;
 
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize)]
+#[serde(rename_all = "snake_case")]
 pub enum SessionState {
     Created,
     Active,
@@ -212,6 +224,9 @@ pub struct SessionSnapshot {
     pub max_gaussians: u64,
     pub max_frame_bytes: usize,
     pub idle_timeout: Duration,
+    /// The newest resolved frame's timestamp and pose (world→camera).
+    pub last_pose: Option<(f64, Se3)>,
+    pub stages: Option<StageTimes>,
 }
 
 pub type ReplySender = mpsc::Sender<Result<FrameReport, SessionError>>;
@@ -239,6 +254,10 @@ struct Status {
     map_full: bool,
     /// When the session closed or failed.
     ended: Option<Instant>,
+    /// The newest resolved frame's timestamp and pose (world→camera).
+    last_pose: Option<(f64, Se3)>,
+    /// Mean stage times per keyframe so far.
+    stages: Option<StageTimes>,
 }
 
 pub struct Session {
@@ -259,6 +278,9 @@ pub struct Session {
     idle_timeout: Duration,
     status: Mutex<Status>,
     queue: Mutex<Option<mpsc::Sender<Job>>>,
+    /// Renders, trajectories and map reads for the worker, served ahead of queued frames;
+    /// `None` for sessions recovered after a restart (no worker).
+    control: Option<mpsc::UnboundedSender<view::Control>>,
     /// Serialises frame submission so that sequence checks and queue order agree.
     submit: tokio::sync::Mutex<()>,
 }
@@ -277,6 +299,14 @@ pub fn sha256_hex(s: &str) -> String {
         .iter()
         .map(|x| format!("{x:02x}"))
         .collect()
+}
+
+/// Whether `secret`'s SHA-256 is `digest_hex`, compared in constant time (secrets must not
+/// leak through timing).
+pub fn digest_matches(secret: &str, digest_hex: &str) -> bool {
+    let given = sha256_hex(secret);
+    let (a, b) = (given.as_bytes(), digest_hex.as_bytes());
+    a.len() == b.len() && a.iter().zip(b).fold(0u8, |acc, (x, y)| acc | (x ^ y)) == 0
 }
 
 /// 128 random bits as hex, from the OS.
@@ -330,10 +360,21 @@ impl Session {
                 error: None,
                 map_full: false,
                 ended: Some(Instant::now()),
+                last_pose: None,
+                stages: None,
             }),
             queue: Mutex::new(None),
+            control: None,
             submit: tokio::sync::Mutex::new(()),
         }
+    }
+
+    /// Whether the session counts against the server's session limit.
+    fn is_open(&self) -> bool {
+        !matches!(
+            self.status.lock().unwrap().state,
+            SessionState::Closed | SessionState::Failed | SessionState::Interrupted
+        )
     }
 
     pub fn token(&self) -> &str {
@@ -383,6 +424,8 @@ impl Session {
             max_gaussians: self.max_gaussians,
             max_frame_bytes: self.max_frame_bytes,
             idle_timeout: self.idle_timeout,
+            last_pose: s.last_pose,
+            stages: s.stages.clone(),
         }
     }
 
@@ -390,13 +433,8 @@ impl Session {
         if token.is_empty() {
             return Err(SessionError::MissingToken);
         }
-        // Constant-time comparison of digests: the token is a secret, and a session recovered
-        // after a restart knows only its digest.
-        let given = sha256_hex(token);
-        let (a, b) = (given.as_bytes(), self.token_sha256.as_bytes());
-        let diff =
-            a.len() != b.len() || a.iter().zip(b).fold(0u8, |acc, (x, y)| acc | (x ^ y)) != 0;
-        if diff {
+        // A session recovered after a restart knows only its token's digest.
+        if !digest_matches(token, &self.token_sha256) {
             return Err(SessionError::WrongToken);
         }
         Ok(())

@@ -13,7 +13,15 @@ use crate::service::proto::foxglove::log::Level;
 use crate::service::recorder::Recorder;
 use crate::slam::pipeline::{FrameOutput, Pipeline, PipelineConfig};
 use crate::slam::run::{prepare_frame, write_outputs};
+use crate::trajectory::Trajectory;
 
+/// What the worker's loop received next.
+enum Next {
+    Control(Control),
+    Job(Job),
+}
+
+use super::view::{resolve, Control};
 use super::{
     sha256_hex, DecodedFrame, FrameReport, Job, Session, SessionError, SessionPrior, SessionState,
     LOG_FILE,
@@ -30,7 +38,11 @@ pub(super) struct Worker {
 }
 
 impl Worker {
-    pub(super) fn run(mut self, mut rx: mpsc::Receiver<Job>) {
+    pub(super) fn run(
+        mut self,
+        mut rx: mpsc::Receiver<Job>,
+        mut control: mpsc::UnboundedReceiver<Control>,
+    ) {
         let record = serde_json::json!({
             "session_id": self.session.id,
             // The request id returns the token: the log keeps only its digest.
@@ -63,7 +75,23 @@ impl Worker {
                 return;
             }
         }
-        while let Some(job) = rx.blocking_recv() {
+        loop {
+            // Control requests (renders, reads) go ahead of queued frames.
+            let next = pollster::block_on(async {
+                tokio::select! {
+                    biased;
+                    Some(c) = control.recv() => Some(Next::Control(c)),
+                    j = rx.recv() => j.map(Next::Job),
+                }
+            });
+            let Some(next) = next else { break };
+            let job = match next {
+                Next::Control(c) => {
+                    self.serve(c);
+                    continue;
+                }
+                Next::Job(job) => job,
+            };
             match job {
                 Job::Frame(frame, reply) => {
                     let queued = rx.len() as u32;
@@ -72,9 +100,10 @@ impl Worker {
                         self.process(*frame, queued)
                     }))
                     .unwrap_or_else(|_| Err(self.fail("internal error while processing a frame")));
-                    // A client that went away just does not get its answer. Never block on a client that stops reading its answers (that would stall
-                    // closing and shutdown): past 64 unread answers, later ones are dropped;
-                    // the frames themselves are in the session and its log.
+                    // A client that went away just does not get its answer. Never block on a
+                    // client that stops reading its answers (that would stall closing and
+                    // shutdown): past 64 unread answers, later ones are dropped; the frames
+                    // themselves are in the session and its log.
                     let _ = reply.try_send(result);
                 }
                 Job::Close(reply) => {
@@ -85,6 +114,56 @@ impl Worker {
         }
         // Every sender is gone without a close (server shutdown): finish what we have.
         let _ = self.finish();
+    }
+
+    /// Answers a control request from the live pipeline. Errors go to the requester only:
+    /// a failed render does not fail the session.
+    fn serve(&mut self, c: Control) {
+        let no_map = || SessionError::FailedPrecondition("the session has no map yet".into());
+        match c {
+            Control::Render(req, reply) => {
+                let r = match &self.pipeline {
+                    None => Err(no_map()),
+                    Some(p) => {
+                        let kfs: Vec<Se3> = p.keyframe_poses().iter().map(|k| k.2).collect();
+                        resolve(&req, p.intrinsics(), self.session.frame_size(), &kfs).and_then(
+                            |(t_cw, k)| {
+                                p.render_view(t_cw, k)
+                                    .map_err(|e| SessionError::Failed(format!("render: {e}")))
+                            },
+                        )
+                    }
+                };
+                let _ = reply.send(r);
+            }
+            Control::Trajectory { keyframes, reply } => {
+                let t = match &self.pipeline {
+                    None => Trajectory::from_poses_cw(Vec::new(), &[]),
+                    Some(p) if keyframes => {
+                        let k = p.keyframe_poses();
+                        Trajectory::from_poses_cw(
+                            k.iter().map(|k| k.1).collect(),
+                            &k.iter().map(|k| k.2).collect::<Vec<_>>(),
+                        )
+                    }
+                    Some(p) => Trajectory::from_poses_cw(
+                        p.frames().iter().map(|f| f.timestamp).collect(),
+                        &p.frames().iter().map(|f| f.t_cw).collect::<Vec<_>>(),
+                    ),
+                };
+                let _ = reply.send(t);
+            }
+            Control::Map(reply) => {
+                let r = match &self.pipeline {
+                    None => Ok(Vec::new()),
+                    Some(p) => p
+                        .map()
+                        .read()
+                        .map_err(|e| SessionError::Failed(format!("reading the map: {e}"))),
+                };
+                let _ = reply.send(r);
+            }
+        }
     }
 
     fn fail(&self, e: impl std::fmt::Display) -> SessionError {
@@ -153,6 +232,10 @@ impl Worker {
                 s.keyframes += output.keyframe as u64;
                 s.gaussians = pipeline.map().len() as u64;
                 s.map_full = pipeline.map_full();
+                if output.tracking != crate::slam::pipeline::TrackingSource::Pending {
+                    s.last_pose = Some((output.timestamp, output.t_cw));
+                }
+                s.stages = Some(pipeline.stage_times());
                 Ok(FrameReport {
                     map_full: s.map_full,
                     sequence: frame.sequence,

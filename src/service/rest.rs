@@ -1,0 +1,526 @@
+//! The REST side of the service (axum, `geogs serve --http ADDR`): sessions, trajectories,
+//! rendered views, the map as 3DGS PLY and the MCAP log, for cloud pipelines and remote
+//! clients. Every session route needs `Authorization: Bearer T` with the session's token or
+//! the server's API key; errors are `application/problem+json`. Knows sessions only through
+//! `service::session`, nothing of kernels.
+
+use std::io::Write;
+use std::sync::Arc;
+
+use axum::body::Body;
+use axum::extract::{Path, Query, State};
+use axum::http::{header, HeaderMap, HeaderValue, StatusCode};
+use axum::response::{IntoResponse, Response};
+use axum::routing::get;
+use axum::{Json, Router};
+use bytes::Bytes;
+use serde::Deserialize;
+use tokio::sync::{mpsc, Semaphore};
+use tokio_stream::wrappers::ReceiverStream;
+
+use super::problem::Problem;
+use super::session::view::{RenderRequest, ViewPose};
+use super::session::{Session, SessionManager, SessionSnapshot, LOG_FILE};
+use crate::geometry::Se3;
+use crate::trajectory::TrajectoryFormat;
+
+/// Shared by the handlers.
+#[derive(Clone)]
+struct AppState {
+    manager: Arc<SessionManager>,
+    renders: Arc<Semaphore>,
+}
+
+/// The REST API's routes over `manager`.
+pub fn router(manager: Arc<SessionManager>) -> Router {
+    let renders = Arc::new(Semaphore::new(
+        manager.config().max_concurrent_renders.max(1),
+    ));
+    Router::new()
+        .route("/healthz", get(healthz))
+        .route("/readyz", get(readyz))
+        .route("/v1/sessions", get(list_sessions))
+        .route("/v1/sessions/{id}", get(get_session).delete(delete_session))
+        .route("/v1/sessions/{id}/trajectory", get(trajectory))
+        .route("/v1/sessions/{id}/render", get(render))
+        .route("/v1/sessions/{id}/map.ply", get(map_ply))
+        .route("/v1/sessions/{id}/log.mcap", get(log_mcap))
+        .fallback(|| async { Problem::new(StatusCode::NOT_FOUND, "no such endpoint") })
+        .with_state(AppState { manager, renders })
+}
+
+/// Serves `router(manager)` on `listener` until `shutdown` resolves.
+pub async fn serve_http(
+    manager: Arc<SessionManager>,
+    listener: tokio::net::TcpListener,
+    shutdown: impl std::future::Future<Output = ()> + Send + 'static,
+) -> std::io::Result<()> {
+    axum::serve(listener, router(manager))
+        .with_graceful_shutdown(shutdown)
+        .await
+}
+
+/// The bearer secret of a request, or "" without one.
+fn bearer(headers: &HeaderMap) -> &str {
+    headers
+        .get(header::AUTHORIZATION)
+        .and_then(|v| v.to_str().ok())
+        .and_then(|v| v.strip_prefix("Bearer "))
+        .map(str::trim)
+        .unwrap_or("")
+}
+
+fn session(st: &AppState, id: &str, headers: &HeaderMap) -> Result<Arc<Session>, Problem> {
+    Ok(st.manager.authorize(id, bearer(headers))?)
+}
+
+async fn healthz() -> &'static str {
+    "ok\n"
+}
+
+/// Ready while the server takes new sessions: not draining and below its session limit.
+async fn readyz(State(st): State<AppState>) -> Response {
+    if st.manager.has_capacity() {
+        return Json(serde_json::json!({"ready": true})).into_response();
+    }
+    let why = if st.manager.is_draining() {
+        "the server is draining"
+    } else {
+        "the server is at its session limit"
+    };
+    Problem::new(StatusCode::SERVICE_UNAVAILABLE, why)
+        .retry_after(5)
+        .into_response()
+}
+
+#[derive(Deserialize)]
+struct ListQuery {
+    page_size: Option<usize>,
+    #[serde(default)]
+    page_token: String,
+}
+
+/// Sessions, oldest first, paginated as `ListSessions`. With an API key configured, only
+/// with the key; never with secrets or server paths.
+async fn list_sessions(
+    State(st): State<AppState>,
+    Query(q): Query<ListQuery>,
+    headers: HeaderMap,
+) -> Result<Json<serde_json::Value>, Problem> {
+    if st.manager.config().api_key.is_some() && !st.manager.is_api_key(bearer(&headers)) {
+        return Err(Problem::new(
+            StatusCode::UNAUTHORIZED,
+            "listing sessions needs the server's API key (`Authorization: Bearer KEY`)",
+        ));
+    }
+    let size = q.page_size.unwrap_or(100).clamp(1, 1000);
+    let (page, next) = st.manager.list_page(size, &q.page_token)?;
+    let sessions: Vec<_> = page.iter().map(summary).collect();
+    Ok(Json(serde_json::json!({
+        "sessions": sessions,
+        "next_page_token": next,
+    })))
+}
+
+/// What any listing shows of a session.
+fn summary(s: &SessionSnapshot) -> serde_json::Value {
+    serde_json::json!({
+        "session_id": s.id,
+        "name": s.name,
+        "state": s.state,
+        "prior": s.prior,
+        "preset": s.preset,
+        "frames_received": s.frames_received,
+        "frames_processed": s.frames_processed,
+        "keyframes": s.keyframes,
+        "gaussians": s.gaussians,
+        "created_at": s.created_at,
+        "last_activity_at": s.last_activity_at,
+    })
+}
+
+/// A camera-to-world pose as JSON (the TUM convention).
+fn pose_json(timestamp: f64, t_cw: &Se3) -> serde_json::Value {
+    let t_wc = t_cw.inverse();
+    let (q, c) = (t_wc.rotation, t_wc.translation);
+    serde_json::json!({
+        "timestamp": timestamp,
+        "position": [c.x, c.y, c.z],
+        "quaternion_xyzw": [q.x, q.y, q.z, q.w],
+    })
+}
+
+async fn get_session(
+    State(st): State<AppState>,
+    Path(id): Path<String>,
+    headers: HeaderMap,
+) -> Result<Json<serde_json::Value>, Problem> {
+    let s = session(&st, &id, &headers)?.snapshot();
+    let mut v = summary(&s);
+    let extra = serde_json::json!({
+        "frames_dropped": s.frames_dropped,
+        "map_full": s.map_full,
+        "error": s.error,
+        "camera": s.intrinsics,
+        "last_pose": s.last_pose.map(|(t, p)| pose_json(t, &p)),
+        "stages_ms_per_keyframe": s.stages,
+        "limits": {
+            "max_gaussians": s.max_gaussians,
+            "max_frame_bytes": s.max_frame_bytes,
+            "idle_timeout_s": s.idle_timeout.as_secs_f64(),
+        },
+    });
+    if let (Some(o), serde_json::Value::Object(e)) = (v.as_object_mut(), extra) {
+        o.extend(e);
+    }
+    Ok(Json(v))
+}
+
+/// Closes the session (its final adjustment runs first), then deletes its folder.
+async fn delete_session(
+    State(st): State<AppState>,
+    Path(id): Path<String>,
+    headers: HeaderMap,
+) -> Result<StatusCode, Problem> {
+    let s = session(&st, &id, &headers)?;
+    // A failed session still goes: deleting is what the owner asked for.
+    if let Err(e) = s.close().await {
+        tracing::info!(session = %id, error = %e, "deleting a session that had failed");
+    }
+    st.manager.remove(&id);
+    let dir = s.dir().to_path_buf();
+    tokio::task::spawn_blocking(move || std::fs::remove_dir_all(&dir))
+        .await
+        .map_err(|e| Problem::new(StatusCode::INTERNAL_SERVER_ERROR, e.to_string()))?
+        .or_else(|e| match e.kind() {
+            std::io::ErrorKind::NotFound => Ok(()),
+            _ => Err(Problem::new(
+                StatusCode::INTERNAL_SERVER_ERROR,
+                format!("the session is closed but its folder could not be deleted: {e}"),
+            )),
+        })?;
+    tracing::info!(session = %id, "session deleted");
+    Ok(StatusCode::NO_CONTENT)
+}
+
+#[derive(Deserialize)]
+struct TrajectoryQuery {
+    format: Option<String>,
+    #[serde(default)]
+    keyframes: bool,
+}
+
+/// Every resolved frame's pose (or the keyframes'), camera-to-world: `tum` (default), `kitti`
+/// or `json`.
+async fn trajectory(
+    State(st): State<AppState>,
+    Path(id): Path<String>,
+    Query(q): Query<TrajectoryQuery>,
+    headers: HeaderMap,
+) -> Result<Response, Problem> {
+    let (format, mime) = match q.format.as_deref().unwrap_or("tum") {
+        "tum" => (TrajectoryFormat::Tum, "text/plain; charset=utf-8"),
+        "kitti" => (TrajectoryFormat::Kitti, "text/plain; charset=utf-8"),
+        "json" => (TrajectoryFormat::Json, "application/json"),
+        other => {
+            return Err(Problem::bad_request(format!(
+                "unknown format {:?}: use tum, kitti or json",
+                super::session::echo(other)
+            )))
+        }
+    };
+    let s = session(&st, &id, &headers)?;
+    let t = s.trajectory(q.keyframes).await?;
+    Ok(([(header::CONTENT_TYPE, mime)], t.to_string(format)).into_response())
+}
+
+#[derive(Deserialize)]
+struct RenderQuery {
+    pose: Option<String>,
+    keyframe: Option<usize>,
+    intrinsics: Option<String>,
+    width: Option<u32>,
+    height: Option<u32>,
+    output: Option<String>,
+}
+
+/// Comma-separated finite numbers, exactly `n` of them.
+fn numbers(name: &str, text: &str, n: usize) -> Result<Vec<f64>, Problem> {
+    let v: Result<Vec<f64>, _> = text.split(',').map(|x| x.trim().parse::<f64>()).collect();
+    match v {
+        Ok(v) if v.len() == n && v.iter().all(|x| x.is_finite()) => Ok(v),
+        _ => Err(Problem::bad_request(format!(
+            "{name} must be {n} comma-separated finite numbers, got {:?}",
+            super::session::echo(text)
+        ))),
+    }
+}
+
+/// `tx,ty,tz,qx,qy,qz,qw`, camera-to-world as in TUM files, to world→camera.
+fn parse_pose(text: &str) -> Result<Se3, Problem> {
+    let v = numbers("pose (tx,ty,tz,qx,qy,qz,qw, camera-to-world)", text, 7)?;
+    let q = glam::DQuat::from_xyzw(v[3], v[4], v[5], v[6]);
+    let norm = q.length();
+    if !(norm > 1e-6) {
+        return Err(Problem::bad_request(
+            "pose: the quaternion (qx,qy,qz,qw) must not be zero",
+        ));
+    }
+    let t_wc = Se3::new(q / norm, glam::DVec3::new(v[0], v[1], v[2]));
+    Ok(t_wc.inverse())
+}
+
+#[derive(Clone, Copy, PartialEq)]
+enum Encoding {
+    Png,
+    Jpeg,
+}
+
+/// PNG unless the client accepts JPEG and not PNG; `None` when it accepts neither.
+fn encoding(headers: &HeaderMap) -> Option<Encoding> {
+    let Some(accept) = headers.get(header::ACCEPT).and_then(|v| v.to_str().ok()) else {
+        return Some(Encoding::Png);
+    };
+    let has = |m: &str| accept.split(',').any(|p| p.trim().starts_with(m));
+    if has("image/png") || has("image/*") || has("*/*") {
+        Some(Encoding::Png)
+    } else if has("image/jpeg") {
+        Some(Encoding::Jpeg)
+    } else {
+        None
+    }
+}
+
+/// The map rendered from `pose=` (camera-to-world) or `keyframe=N`, with the session's camera
+/// (or `intrinsics=fx,fy,cx,cy`) at the session's frame size (or `width=&height=`): colour as
+/// PNG or JPEG (`Accept`), or `output=depth` as a 16-bit PNG in millimetres (0: no surface).
+async fn render(
+    State(st): State<AppState>,
+    Path(id): Path<String>,
+    Query(q): Query<RenderQuery>,
+    headers: HeaderMap,
+) -> Result<Response, Problem> {
+    let s = session(&st, &id, &headers)?;
+    let pose = match (&q.pose, q.keyframe) {
+        (Some(p), None) => ViewPose::Pose(parse_pose(p)?),
+        (None, Some(k)) => ViewPose::Keyframe(k),
+        _ => {
+            return Err(Problem::bad_request(
+                "give exactly one of pose=tx,ty,tz,qx,qy,qz,qw and keyframe=N",
+            ))
+        }
+    };
+    let intrinsics = match &q.intrinsics {
+        Some(t) => {
+            let v = numbers("intrinsics (fx,fy,cx,cy)", t, 4)?;
+            Some([v[0], v[1], v[2], v[3]])
+        }
+        None => None,
+    };
+    let size = match (q.width, q.height) {
+        (Some(w), Some(h)) => Some((w, h)),
+        (None, None) => None,
+        _ => {
+            return Err(Problem::bad_request(
+                "give both width and height, or neither",
+            ))
+        }
+    };
+    let depth = match q.output.as_deref() {
+        None | Some("color") => false,
+        Some("depth") => true,
+        Some(o) => {
+            return Err(Problem::bad_request(format!(
+                "unknown output {:?}: use color or depth",
+                super::session::echo(o)
+            )))
+        }
+    };
+    let enc = if depth {
+        Encoding::Png
+    } else {
+        encoding(&headers).ok_or_else(|| {
+            Problem::new(
+                StatusCode::NOT_ACCEPTABLE,
+                "renders are image/png or image/jpeg",
+            )
+        })?
+    };
+    let max = st.manager.config().max_render_pixels;
+    if let Some((w, h)) = size.or(s.frame_size()) {
+        if w as u64 * h as u64 > max {
+            return Err(Problem::new(
+                StatusCode::PAYLOAD_TOO_LARGE,
+                format!("a {w}x{h} render exceeds the server's {max} pixels"),
+            ));
+        }
+    }
+    let Ok(_permit) = st.renders.clone().try_acquire_owned() else {
+        return Err(Problem::new(
+            StatusCode::TOO_MANY_REQUESTS,
+            format!(
+                "{} renders are in progress, the server's limit",
+                st.manager.config().max_concurrent_renders
+            ),
+        )
+        .retry_after(1));
+    };
+    let req = RenderRequest {
+        pose,
+        intrinsics,
+        size,
+    };
+    let view = s.render(st.manager.gpu(), req).await?;
+    let (bytes, mime) = tokio::task::spawn_blocking(move || encode(view, depth, enc))
+        .await
+        .map_err(|e| Problem::new(StatusCode::INTERNAL_SERVER_ERROR, e.to_string()))?
+        .map_err(|e| Problem::new(StatusCode::INTERNAL_SERVER_ERROR, e))?;
+    Ok(([(header::CONTENT_TYPE, mime)], bytes).into_response())
+}
+
+fn encode(
+    view: crate::slam::view::RenderedView,
+    depth: bool,
+    enc: Encoding,
+) -> Result<(Vec<u8>, &'static str), String> {
+    let mut out = std::io::Cursor::new(Vec::new());
+    let (w, h) = view.rgb.dimensions();
+    let r = if depth {
+        let mm: Vec<u16> = view
+            .depth
+            .iter()
+            .map(|z| (z * 1000.0).round().clamp(0.0, 65535.0) as u16)
+            .collect();
+        let img = ::image::ImageBuffer::<::image::Luma<u16>, _>::from_raw(w, h, mm)
+            .expect("one depth per pixel");
+        img.write_to(&mut out, ::image::ImageFormat::Png)
+    } else if enc == Encoding::Jpeg {
+        ::image::codecs::jpeg::JpegEncoder::new_with_quality(&mut out, 90).encode_image(&view.rgb)
+    } else {
+        view.rgb.write_to(&mut out, ::image::ImageFormat::Png)
+    };
+    r.map_err(|e| format!("encoding the render: {e}"))?;
+    let mime = if enc == Encoding::Jpeg {
+        "image/jpeg"
+    } else {
+        "image/png"
+    };
+    Ok((out.into_inner(), mime))
+}
+
+/// Writes into a response body chunk by chunk from a blocking task; fails (ending the task)
+/// once the client has gone.
+struct ChunkWriter {
+    tx: mpsc::Sender<Result<Bytes, std::io::Error>>,
+    buf: Vec<u8>,
+}
+
+const CHUNK: usize = 64 << 10;
+
+impl ChunkWriter {
+    fn send(&mut self) -> std::io::Result<()> {
+        if self.buf.is_empty() {
+            return Ok(());
+        }
+        let chunk = Bytes::from(std::mem::replace(&mut self.buf, Vec::with_capacity(CHUNK)));
+        self.tx
+            .blocking_send(Ok(chunk))
+            .map_err(|_| std::io::Error::new(std::io::ErrorKind::BrokenPipe, "client gone"))
+    }
+}
+
+impl Write for ChunkWriter {
+    fn write(&mut self, data: &[u8]) -> std::io::Result<usize> {
+        self.buf.extend_from_slice(data);
+        if self.buf.len() >= CHUNK {
+            self.send()?;
+        }
+        Ok(data.len())
+    }
+
+    fn flush(&mut self) -> std::io::Result<()> {
+        self.send()
+    }
+}
+
+/// A body produced by `produce` on a blocking thread, streamed as it is written.
+fn streamed(
+    produce: impl FnOnce(&mut ChunkWriter) -> std::io::Result<()> + Send + 'static,
+) -> Body {
+    let (tx, rx) = mpsc::channel(4);
+    tokio::task::spawn_blocking(move || {
+        let mut w = ChunkWriter {
+            tx: tx.clone(),
+            buf: Vec::with_capacity(CHUNK),
+        };
+        if let Err(e) = produce(&mut w).and_then(|_| w.flush()) {
+            // The client sees a truncated body (the connection is reset), never a short one
+            // that looks complete.
+            let _ = tx.blocking_send(Err(e));
+        }
+    });
+    Body::from_stream(ReceiverStream::new(rx))
+}
+
+/// A file of the session's folder, streamed with its length.
+async fn file_response(path: std::path::PathBuf, mime: &'static str) -> Result<Response, Problem> {
+    let file = std::fs::File::open(&path).map_err(|e| match e.kind() {
+        std::io::ErrorKind::NotFound => Problem::new(
+            StatusCode::CONFLICT,
+            format!(
+                "the session has no {} yet",
+                path.file_name().unwrap_or_default().to_string_lossy()
+            ),
+        ),
+        _ => Problem::new(StatusCode::INTERNAL_SERVER_ERROR, e.to_string()),
+    })?;
+    let len = file.metadata().map(|m| m.len()).ok();
+    let body = streamed(move |w| {
+        let mut file = file;
+        // Only the bytes there when the request came: a live log keeps growing.
+        match len {
+            Some(n) => std::io::copy(&mut std::io::Read::take(&mut file, n), w).map(|_| ()),
+            None => std::io::copy(&mut file, w).map(|_| ()),
+        }
+    });
+    let mut r = Response::new(body);
+    let h = r.headers_mut();
+    h.insert(header::CONTENT_TYPE, HeaderValue::from_static(mime));
+    if let Some(n) = len {
+        h.insert(header::CONTENT_LENGTH, HeaderValue::from(n));
+    }
+    Ok(r)
+}
+
+/// The map in the standard 3DGS PLY layout: a live session's current map, a finished one's
+/// saved `map.ply`; streamed, not buffered whole.
+async fn map_ply(
+    State(st): State<AppState>,
+    Path(id): Path<String>,
+    headers: HeaderMap,
+) -> Result<Response, Problem> {
+    let s = session(&st, &id, &headers)?;
+    const PLY: &str = "application/octet-stream";
+    match s.live_map().await {
+        Some(gaussians) => {
+            let gaussians = gaussians?;
+            let body = streamed(move |w| {
+                crate::splat::ply::write_ply(w, &gaussians)
+                    .map_err(|e| std::io::Error::other(e.to_string()))
+            });
+            Ok(([(header::CONTENT_TYPE, PLY)], body).into_response())
+        }
+        None => file_response(s.dir().join("map.ply"), PLY).await,
+    }
+}
+
+/// The session's MCAP log as it is on disk now (a live session's log has no footer yet;
+/// MCAP readers read it up to its last complete chunk).
+async fn log_mcap(
+    State(st): State<AppState>,
+    Path(id): Path<String>,
+    headers: HeaderMap,
+) -> Result<Response, Problem> {
+    let s = session(&st, &id, &headers)?;
+    file_response(s.dir().join(LOG_FILE), "application/octet-stream").await
+}

@@ -1,0 +1,121 @@
+//! Rendering a map for users: colour and depth from any pose and camera, from a live
+//! pipeline or from a session's saved outputs (`map.ply`, `camera.json`, `keyframes.tum`).
+//! Renders are in the map's own exposure: no per-view exposure compensation is applied.
+
+use std::path::Path;
+use std::sync::Arc;
+
+use ::image::RgbImage;
+
+use crate::geometry::{PinholeIntrinsics, Se3};
+use crate::gpu::{GpuContext, GpuError};
+use crate::splat::map::GaussianMap;
+use crate::splat::ply::{read_ply, PlyError};
+use crate::splat::raster::{Camera, Rasterizer};
+use crate::trajectory::{Trajectory, TrajectoryFormat};
+
+/// A rendered view: colour clamped to 8 bits and expected depth in metres (0 where the map's
+/// opacity is 0.5 or less: nothing there to speak of).
+#[derive(Clone, Debug)]
+pub struct RenderedView {
+    pub rgb: RgbImage,
+    pub depth: Vec<f32>,
+}
+
+/// The working camera a session's outputs were made with, beside `map.ply`.
+pub const CAMERA_FILE: &str = "camera.json";
+
+/// One forward pass of `raster` over `map` from `camera`, read back.
+pub fn render_view(
+    raster: &Rasterizer,
+    map: &GaussianMap,
+    camera: &Camera,
+) -> Result<RenderedView, GpuError> {
+    let (w, h) = (camera.width(), camera.height());
+    let hw = (w * h) as usize;
+    let planes = raster.forward(map, camera)?.read(raster.context())?;
+    let rgb = RgbImage::from_fn(w, h, |x, y| {
+        let p = (y * w + x) as usize;
+        ::image::Rgb(std::array::from_fn(|c| {
+            (planes[c * hw + p].clamp(0.0, 1.0) * 255.0).round() as u8
+        }))
+    });
+    let depth = (0..hw)
+        .map(|p| {
+            let a = planes[4 * hw + p];
+            if a > 0.5 {
+                planes[3 * hw + p] / a
+            } else {
+                0.0
+            }
+        })
+        .collect();
+    Ok(RenderedView { rgb, depth })
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum StoredMapError {
+    #[error("{0} is missing: the session has not written its outputs")]
+    Missing(String),
+    #[error("cannot read {0}: {1}")]
+    Read(String, String),
+    #[error(transparent)]
+    Ply(#[from] PlyError),
+    #[error(transparent)]
+    Gpu(#[from] GpuError),
+}
+
+/// A finished session's map loaded back from its folder for rendering.
+pub struct StoredMap {
+    map: GaussianMap,
+    raster: Rasterizer,
+    /// The working camera of the run.
+    pub camera: PinholeIntrinsics,
+    /// Keyframe poses (world→camera), in keyframe order.
+    pub keyframes: Vec<Se3>,
+}
+
+impl StoredMap {
+    /// Loads `map.ply`, `camera.json` and `keyframes.tum` from `dir`.
+    pub fn load(ctx: Arc<GpuContext>, dir: &Path) -> Result<Self, StoredMapError> {
+        let open = |name: &str| {
+            let p = dir.join(name);
+            std::fs::File::open(&p).map_err(|e| match e.kind() {
+                std::io::ErrorKind::NotFound => StoredMapError::Missing(name.into()),
+                _ => StoredMapError::Read(name.into(), e.to_string()),
+            })
+        };
+        let camera: PinholeIntrinsics =
+            serde_json::from_reader(std::io::BufReader::new(open(CAMERA_FILE)?))
+                .map_err(|e| StoredMapError::Read(CAMERA_FILE.into(), e.to_string()))?;
+        open("keyframes.tum")?;
+        let kfs = Trajectory::read(&dir.join("keyframes.tum"), TrajectoryFormat::Tum)
+            .map_err(|e| StoredMapError::Read("keyframes.tum".into(), e.to_string()))?;
+        let keyframes = (0..kfs.len()).map(|i| kfs.pose_cw(i)).collect();
+        let gaussians = read_ply(std::io::BufReader::new(open("map.ply")?))?;
+        let mut map = GaussianMap::new(ctx.clone(), gaussians.len().max(1) as u32);
+        map.add(&gaussians, 0);
+        Ok(Self {
+            map,
+            raster: Rasterizer::new(ctx),
+            camera,
+            keyframes,
+        })
+    }
+
+    pub fn render(
+        &self,
+        t_cw: Se3,
+        intrinsics: PinholeIntrinsics,
+    ) -> Result<RenderedView, GpuError> {
+        render_view(
+            &self.raster,
+            &self.map,
+            &Camera {
+                t_cw,
+                intrinsics,
+                background: [0.0; 3],
+            },
+        )
+    }
+}

@@ -1,0 +1,523 @@
+//! The REST endpoints over loopback beside gRPC, on lavapipe: a live session and the same
+//! session once finished, every endpoint and its errors as problem+json, and the API key.
+
+mod common;
+
+use std::net::SocketAddr;
+use std::path::PathBuf;
+use std::sync::Arc;
+
+use geogs::dataset::{open_sequence, Dataset, OpenOptions, SequenceDataset};
+use geogs::eval::image_metrics::{psnr, ImageF64};
+use geogs::gpu::GpuContext;
+use geogs::service::client::{stream_dataset, StreamOptions};
+use geogs::service::proto::{self, reconstruction_client::ReconstructionClient};
+use geogs::service::{ServiceConfig, SessionManager};
+use geogs::slam::pipeline::{Pipeline, PipelineConfig};
+use geogs::slam::run::{prepare_frame, Preset};
+use reqwest::StatusCode;
+
+const FRAMES: usize = 8;
+
+fn sample() -> SequenceDataset {
+    let dir = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/icl_livingroom1_60");
+    let opts = OpenOptions {
+        limit: Some(FRAMES),
+        ..Default::default()
+    };
+    open_sequence(&dir, &opts).unwrap()
+}
+
+/// Small enough for lavapipe; keyframes every few frames.
+fn test_pipeline() -> PipelineConfig {
+    let mut cfg = PipelineConfig::default();
+    cfg.optim.iterations_per_keyframe = 6;
+    cfg.final_iterations = 4;
+    cfg.keyframe_threshold_px = 20.0;
+    cfg
+}
+
+struct Server {
+    grpc: SocketAddr,
+    http: String,
+    data: tempfile::TempDir,
+    stop: Option<tokio::sync::oneshot::Sender<()>>,
+    task: tokio::task::JoinHandle<()>,
+}
+
+impl Server {
+    async fn start(ctx: Arc<GpuContext>, tweak: impl FnOnce(&mut ServiceConfig)) -> Server {
+        let data = tempfile::tempdir().unwrap();
+        let mut cfg = ServiceConfig {
+            data_dir: data.path().to_path_buf(),
+            pipeline_override: Some(test_pipeline()),
+            ..Default::default()
+        };
+        tweak(&mut cfg);
+        let manager = SessionManager::new(ctx, cfg);
+        let any: SocketAddr = "127.0.0.1:0".parse().unwrap();
+        let (gl, grpc) = geogs::service::bind(any).await.unwrap();
+        let (hl, http) = geogs::service::bind(any).await.unwrap();
+        let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
+        let task = tokio::spawn(async move {
+            let (stop_http, http_stopped) = tokio::sync::oneshot::channel::<()>();
+            let rest = tokio::spawn(geogs::service::rest::serve_http(
+                manager.clone(),
+                hl,
+                async {
+                    let _ = http_stopped.await;
+                },
+            ));
+            let shutdown = async {
+                let _ = stopped.await;
+            };
+            let d = std::time::Duration::from_secs(1);
+            geogs::service::serve_grpc(manager, gl, shutdown, d)
+                .await
+                .unwrap();
+            let _ = stop_http.send(());
+            rest.await.unwrap().unwrap();
+        });
+        Server {
+            grpc,
+            http: format!("http://{http}"),
+            data,
+            stop: Some(stop),
+            task,
+        }
+    }
+
+    async fn stop(mut self) {
+        self.stop.take().unwrap().send(()).unwrap();
+        self.task.await.unwrap();
+    }
+}
+
+fn runtime() -> tokio::runtime::Runtime {
+    tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()
+        .unwrap()
+}
+
+/// GET `path` with an optional bearer secret.
+async fn get(http: &reqwest::Client, url: String, secret: Option<&str>) -> reqwest::Response {
+    let mut r = http.get(url);
+    if let Some(s) = secret {
+        r = r.bearer_auth(s);
+    }
+    r.send().await.unwrap()
+}
+
+/// Asserts an RFC 9457 problem with `status`; returns its detail.
+async fn problem(r: reqwest::Response, status: StatusCode) -> String {
+    assert_eq!(r.status(), status);
+    let ct = r.headers()[reqwest::header::CONTENT_TYPE]
+        .to_str()
+        .unwrap()
+        .to_string();
+    assert_eq!(ct, "application/problem+json");
+    let v: serde_json::Value = r.json().await.unwrap();
+    assert_eq!(v["status"], status.as_u16());
+    assert!(v["title"].is_string() && v["type"] == "about:blank", "{v}");
+    v["detail"].as_str().unwrap().to_string()
+}
+
+async fn png(r: reqwest::Response) -> ::image::DynamicImage {
+    assert_eq!(r.status(), StatusCode::OK);
+    assert_eq!(r.headers()[reqwest::header::CONTENT_TYPE], "image/png");
+    ::image::load_from_memory(&r.bytes().await.unwrap()).unwrap()
+}
+
+fn psnr_rgb(a: &::image::RgbImage, b: &::image::RgbImage) -> f64 {
+    psnr(&ImageF64::from_rgb8(a), &ImageF64::from_rgb8(b))
+}
+
+/// A session streamed and left open, then closed: every endpoint on both, with its errors.
+#[test]
+fn rest_serves_a_live_and_a_finished_session() {
+    let Some(ctx) = common::gpu() else {
+        return;
+    };
+    let ds: Arc<dyn Dataset + Send + Sync> = Arc::new(sample());
+    // The same frames offline: the live session's map must render keyframe 0 as this does
+    // (the test pipeline's few steps leave the map far from converged, ~13 dB; the default
+    // fast preset gives ~28 dB on this view, checked by hand with `curl`).
+    let k = ds.intrinsics().unwrap();
+    let (_, work) = Preset::Fast.configure(&k);
+    let mut offline = Pipeline::new(ctx.clone(), work, test_pipeline());
+    let mut first_kf_target = None;
+    for i in 0..ds.len() {
+        let f = ds.frame(i).unwrap();
+        let input = prepare_frame(f.timestamp, f.rgb, f.depth, work.width, work.height);
+        let rgb = input.rgb.clone();
+        if offline.process(input).unwrap().keyframe && first_kf_target.is_none() {
+            first_kf_target = Some(rgb);
+        }
+    }
+    let target = first_kf_target.unwrap();
+    let offline_psnr = psnr_rgb(&offline.render_keyframes().unwrap()[0].1, &target);
+    runtime().block_on(async {
+        let server = Server::start(ctx.clone(), |_| {}).await;
+        let http = reqwest::Client::new();
+        let base = &server.http;
+        assert_eq!(
+            get(&http, format!("{base}/healthz"), None).await.status(),
+            200
+        );
+        let ready = get(&http, format!("{base}/readyz"), None).await;
+        assert_eq!(ready.status(), 200);
+        problem(
+            get(&http, format!("{base}/nope"), None).await,
+            StatusCode::NOT_FOUND,
+        )
+        .await;
+
+        let opts = StreamOptions {
+            close: false,
+            name: "rest".into(),
+            ..Default::default()
+        };
+        let url = format!("http://{}", server.grpc);
+        let run = stream_dataset(&url, ds.clone(), &opts, |_| {})
+            .await
+            .unwrap();
+        let (id, token) = (run.session_id.clone(), run.session_token.clone());
+        let s = format!("{base}/v1/sessions/{id}");
+        let tok = Some(token.as_str());
+
+        // Errors: no token, another session's token, unknown session.
+        let other = stream_dataset(
+            &url,
+            Arc::new(
+                open_sequence(
+                    &PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+                        .join("tests/fixtures/icl_livingroom1_60"),
+                    &OpenOptions {
+                        limit: Some(1),
+                        ..Default::default()
+                    },
+                )
+                .unwrap(),
+            ),
+            &StreamOptions {
+                close: false,
+                ..Default::default()
+            },
+            |_| {},
+        )
+        .await
+        .unwrap();
+        let r = get(&http, s.clone(), None).await;
+        assert_eq!(r.headers()[reqwest::header::WWW_AUTHENTICATE], "Bearer");
+        problem(r, StatusCode::UNAUTHORIZED).await;
+        problem(
+            get(&http, s.clone(), Some(&other.session_token)).await,
+            StatusCode::FORBIDDEN,
+        )
+        .await;
+        problem(
+            get(&http, format!("{base}/v1/sessions/0123456789abcdef"), tok).await,
+            StatusCode::NOT_FOUND,
+        )
+        .await;
+
+        // The session: state, counts, last pose.
+        let info: serde_json::Value = get(&http, s.clone(), tok).await.json().await.unwrap();
+        assert_eq!(info["state"], "active", "{info}");
+        assert_eq!(info["frames_processed"], FRAMES as u64);
+        assert!(info["keyframes"].as_u64().unwrap() >= 2, "{info}");
+        assert_eq!(info["last_pose"]["position"].as_array().unwrap().len(), 3);
+        assert!(info.get("request_id").is_none() && info.get("log_path").is_none());
+        let listed: serde_json::Value = get(&http, format!("{base}/v1/sessions"), None)
+            .await
+            .json()
+            .await
+            .unwrap();
+        assert_eq!(listed["sessions"].as_array().unwrap().len(), 2);
+
+        // Trajectories in the three formats.
+        let tum = get(&http, format!("{s}/trajectory"), tok)
+            .await
+            .text()
+            .await
+            .unwrap();
+        let lines: Vec<&str> = tum.lines().filter(|l| !l.starts_with('#')).collect();
+        assert_eq!(lines.len(), FRAMES);
+        assert!(lines.iter().all(|l| l.split_whitespace().count() == 8));
+        let kitti = get(
+            &http,
+            format!("{s}/trajectory?format=kitti&keyframes=true"),
+            tok,
+        )
+        .await
+        .text()
+        .await
+        .unwrap();
+        assert_eq!(
+            kitti.lines().count() as u64,
+            info["keyframes"].as_u64().unwrap()
+        );
+        assert!(kitti.lines().all(|l| l.split_whitespace().count() == 12));
+        let json: serde_json::Value = get(&http, format!("{s}/trajectory?format=json"), tok)
+            .await
+            .json()
+            .await
+            .unwrap();
+        assert_eq!(json["poses"].as_array().unwrap().len(), FRAMES);
+        problem(
+            get(&http, format!("{s}/trajectory?format=xyz"), tok).await,
+            StatusCode::BAD_REQUEST,
+        )
+        .await;
+
+        // Renders: keyframe 0 at the working size as the offline pipeline renders it.
+        let w = work.width;
+        let h = work.height;
+        let live = png(get(
+            &http,
+            format!("{s}/render?keyframe=0&width={w}&height={h}"),
+            tok,
+        )
+        .await)
+        .await
+        .to_rgb8();
+        let live_psnr = psnr_rgb(&live, &target);
+        eprintln!("keyframe 0: offline render {offline_psnr:.2} dB, REST render {live_psnr:.2} dB");
+        assert!(
+            (live_psnr - offline_psnr).abs() <= 0.5,
+            "{live_psnr} vs {offline_psnr}"
+        );
+        // By pose (keyframe 0's, camera-to-world as TUM) with the default size: the frames'.
+        let first = lines[0]
+            .split_whitespace()
+            .skip(1)
+            .collect::<Vec<_>>()
+            .join(",");
+        let by_pose = png(get(&http, format!("{s}/render?pose={first}"), tok).await).await;
+        assert_eq!((by_pose.width(), by_pose.height()), (k.width, k.height));
+        let depth = png(get(
+            &http,
+            format!("{s}/render?keyframe=0&output=depth&width=80&height=60"),
+            tok,
+        )
+        .await)
+        .await
+        .to_luma16();
+        let mut mm: Vec<u16> = depth.pixels().map(|p| p[0]).filter(|&d| d > 0).collect();
+        assert!(mm.len() > 80 * 60 / 2, "{} pixels with depth", mm.len());
+        mm.sort_unstable();
+        let median = mm[mm.len() / 2];
+        assert!((500..6000).contains(&median), "median depth {median} mm");
+        let jpeg = http
+            .get(format!("{s}/render?keyframe=0&width=64&height=48"))
+            .bearer_auth(&token)
+            .header("accept", "image/jpeg")
+            .send()
+            .await
+            .unwrap();
+        assert_eq!(jpeg.headers()[reqwest::header::CONTENT_TYPE], "image/jpeg");
+        let img = ::image::load_from_memory(&jpeg.bytes().await.unwrap()).unwrap();
+        assert_eq!((img.width(), img.height()), (64, 48));
+        for bad in [
+            "render?pose=1,2,3",
+            "render?pose=0,0,0,0,0,0,0",
+            "render?pose=0,0,0,0,0,0,1&keyframe=0",
+            "render?keyframe=999",
+            "render?keyframe=0&width=64",
+            "render?keyframe=0&intrinsics=1,2",
+            "render?keyframe=0&output=normals",
+        ] {
+            let d = problem(
+                get(&http, format!("{s}/{bad}"), tok).await,
+                StatusCode::BAD_REQUEST,
+            )
+            .await;
+            eprintln!("{bad}: {d}");
+        }
+        problem(
+            get(
+                &http,
+                format!("{s}/render?keyframe=0&width=4096&height=4096"),
+                tok,
+            )
+            .await,
+            StatusCode::PAYLOAD_TOO_LARGE,
+        )
+        .await;
+
+        // The live map and log.
+        let ply = get(&http, format!("{s}/map.ply"), tok)
+            .await
+            .bytes()
+            .await
+            .unwrap();
+        let gaussians = geogs::splat::ply::read_ply(&ply[..]).unwrap();
+        assert_eq!(gaussians.len() as u64, info["gaussians"].as_u64().unwrap());
+        check_ply_with_plyfile(&ply, gaussians.len());
+        let log = get(&http, format!("{s}/log.mcap"), tok)
+            .await
+            .bytes()
+            .await
+            .unwrap();
+        assert!(log.starts_with(b"\x89MCAP0\r\n"), "not an MCAP file");
+
+        // Closed: the same endpoints answer from the session's files.
+        let mut grpc = ReconstructionClient::connect(url.clone()).await.unwrap();
+        grpc.close_session(proto::CloseSessionRequest {
+            session_id: id.clone(),
+            session_token: token.clone(),
+        })
+        .await
+        .unwrap();
+        let info: serde_json::Value = get(&http, s.clone(), tok).await.json().await.unwrap();
+        assert_eq!(info["state"], "closed", "{info}");
+        let tum = get(&http, format!("{s}/trajectory"), tok)
+            .await
+            .text()
+            .await
+            .unwrap();
+        assert_eq!(tum.lines().filter(|l| !l.starts_with('#')).count(), FRAMES);
+        let finished = png(get(
+            &http,
+            format!("{s}/render?keyframe=0&width={w}&height={h}"),
+            tok,
+        )
+        .await)
+        .await
+        .to_rgb8();
+        let finished_psnr = psnr_rgb(&finished, &target);
+        eprintln!("keyframe 0 after the final adjustment: {finished_psnr:.2} dB");
+        assert!(
+            finished_psnr > live_psnr - 1.0,
+            "{finished_psnr} vs {live_psnr}"
+        );
+        let r = get(&http, format!("{s}/map.ply"), tok).await;
+        let on_disk = std::fs::metadata(server.data.path().join(&id).join("map.ply")).unwrap();
+        assert_eq!(r.content_length(), Some(on_disk.len()));
+        let ply = r.bytes().await.unwrap();
+        assert!(!geogs::splat::ply::read_ply(&ply[..]).unwrap().is_empty());
+        let log = get(&http, format!("{s}/log.mcap"), tok)
+            .await
+            .bytes()
+            .await
+            .unwrap();
+        assert!(
+            log.ends_with(b"\x89MCAP0\r\n"),
+            "a closed log ends with the magic"
+        );
+
+        // Deleted: gone from the server and from disk.
+        let r = http.delete(&s).bearer_auth(&token).send().await.unwrap();
+        assert_eq!(r.status(), StatusCode::NO_CONTENT);
+        problem(get(&http, s.clone(), tok).await, StatusCode::NOT_FOUND).await;
+        assert!(!server.data.path().join(&id).exists());
+        server.stop().await;
+    });
+}
+
+/// The PLY parses with the standard Python reader and has the 3DGS properties.
+fn check_ply_with_plyfile(ply: &[u8], n: usize) {
+    let Some(py) = common::python_with("plyfile") else {
+        return;
+    };
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("map.ply");
+    std::fs::write(&path, ply).unwrap();
+    let script = r#"
+import sys, plyfile
+v = plyfile.PlyData.read(sys.argv[1])["vertex"]
+names = set(v.data.dtype.names)
+need = {"x","y","z","f_dc_0","f_dc_1","f_dc_2","opacity","scale_0","scale_1","scale_2",
+        "rot_0","rot_1","rot_2","rot_3"}
+missing = need - names
+assert not missing, missing
+print(len(v.data))
+"#;
+    let out = std::process::Command::new(py)
+        .args(["-c", script])
+        .arg(&path)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert_eq!(String::from_utf8_lossy(&out.stdout).trim(), n.to_string());
+}
+
+/// With an API key: creating and listing need it (gRPC and REST), it opens any session, and a
+/// wrong key is refused.
+#[test]
+fn api_key_guards_creation_listing_and_sessions() {
+    let Some(ctx) = common::gpu() else {
+        return;
+    };
+    runtime().block_on(async {
+        let key = "test-api-key-0123456789";
+        let server = Server::start(ctx, |c| c.api_key = Some(key.into())).await;
+        let http = reqwest::Client::new();
+        let base = &server.http;
+        let mut grpc = ReconstructionClient::connect(format!("http://{}", server.grpc))
+            .await
+            .unwrap();
+        let req = || proto::CreateSessionRequest {
+            request_id: "api-key-test-request-0001".into(),
+            ..Default::default()
+        };
+        let e = grpc.create_session(req()).await.unwrap_err();
+        assert_eq!(e.code(), tonic::Code::Unauthenticated, "{e:?}");
+        let mut wrong = tonic::Request::new(req());
+        wrong
+            .metadata_mut()
+            .insert("authorization", "Bearer nope".parse().unwrap());
+        let e = grpc.create_session(wrong).await.unwrap_err();
+        assert_eq!(e.code(), tonic::Code::Unauthenticated, "{e:?}");
+        let mut ok = tonic::Request::new(req());
+        ok.metadata_mut()
+            .insert("authorization", format!("Bearer {key}").parse().unwrap());
+        let created = grpc.create_session(ok).await.unwrap().into_inner();
+        let e = grpc
+            .list_sessions(proto::ListSessionsRequest::default())
+            .await
+            .unwrap_err();
+        assert_eq!(e.code(), tonic::Code::Unauthenticated);
+
+        problem(
+            get(&http, format!("{base}/v1/sessions"), None).await,
+            StatusCode::UNAUTHORIZED,
+        )
+        .await;
+        problem(
+            get(
+                &http,
+                format!("{base}/v1/sessions"),
+                Some(&created.session_token),
+            )
+            .await,
+            StatusCode::UNAUTHORIZED,
+        )
+        .await;
+        let listed = get(&http, format!("{base}/v1/sessions"), Some(key)).await;
+        assert_eq!(listed.status(), 200);
+        let s = format!("{base}/v1/sessions/{}", created.session_id);
+        for secret in [key, created.session_token.as_str()] {
+            let r = get(&http, s.clone(), Some(secret)).await;
+            assert_eq!(r.status(), 200);
+        }
+        problem(
+            get(&http, s.clone(), Some("wrong")).await,
+            StatusCode::FORBIDDEN,
+        )
+        .await;
+        // No frames yet: nothing to render, said so.
+        problem(
+            get(&http, format!("{s}/render?keyframe=0"), Some(key)).await,
+            StatusCode::CONFLICT,
+        )
+        .await;
+        server.stop().await;
+    });
+}

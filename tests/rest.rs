@@ -347,6 +347,14 @@ fn rest_serves_a_live_and_a_finished_session() {
         )
         .await;
 
+        // Metrics: Prometheus text that the reference parser reads, with these frames counted.
+        let r = get(&http, format!("{base}/metrics"), None).await;
+        assert!(r.headers()[reqwest::header::CONTENT_TYPE]
+            .to_str()
+            .unwrap()
+            .starts_with("text/plain; version=0.0.4"));
+        check_metrics(&r.text().await.unwrap(), FRAMES + 1);
+
         // The live map and log.
         let ply = get(&http, format!("{s}/map.ply"), tok)
             .await
@@ -446,6 +454,50 @@ print(len(v.data))
         String::from_utf8_lossy(&out.stderr)
     );
     assert_eq!(String::from_utf8_lossy(&out.stdout).trim(), n.to_string());
+}
+
+/// The exposition parses with `prometheus_client`'s parser and counts `frames` frames.
+fn check_metrics(text: &str, frames: usize) {
+    assert!(
+        text.contains(&format!("geogs_frames_processed_total {frames}\n")),
+        "{text}"
+    );
+    let Some(py) = common::python_with("prometheus_client") else {
+        return;
+    };
+    let script = r#"
+import sys
+from prometheus_client.parser import text_string_to_metric_families
+fams = {f.name: f for f in text_string_to_metric_families(sys.stdin.read())}
+assert fams["geogs_frame_processing_seconds"].type == "histogram", fams.keys()
+assert fams["geogs_sessions"].type == "gauge"
+n = sum(s.value for s in fams["geogs_frame_processing_seconds"].samples if s.name.endswith("_count"))
+print(int(n))
+"#;
+    let mut child = std::process::Command::new(py)
+        .args(["-c", script])
+        .stdin(std::process::Stdio::piped())
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    use std::io::Write;
+    child
+        .stdin
+        .take()
+        .unwrap()
+        .write_all(text.as_bytes())
+        .unwrap();
+    let out = child.wait_with_output().unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert_eq!(
+        String::from_utf8_lossy(&out.stdout).trim(),
+        frames.to_string()
+    );
 }
 
 /// With an API key: creating and listing need it (gRPC and REST), it opens any session, and a

@@ -4,6 +4,7 @@
 
 pub mod client;
 pub mod grpc;
+pub mod metrics;
 pub mod problem;
 pub mod recorder;
 pub mod recovery;

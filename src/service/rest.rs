@@ -39,6 +39,7 @@ pub fn router(manager: Arc<SessionManager>) -> Router {
     Router::new()
         .route("/healthz", get(healthz))
         .route("/readyz", get(readyz))
+        .route("/metrics", get(metrics))
         .route("/v1/sessions", get(list_sessions))
         .route("/v1/sessions/{id}", get(get_session).delete(delete_session))
         .route("/v1/sessions/{id}/trajectory", get(trajectory))
@@ -90,6 +91,19 @@ async fn readyz(State(st): State<AppState>) -> Response {
     };
     Problem::new(StatusCode::SERVICE_UNAVAILABLE, why)
         .retry_after(5)
+        .into_response()
+}
+
+/// Prometheus text (exposition format 0.0.4).
+async fn metrics(State(st): State<AppState>) -> Response {
+    let text = st.manager.metrics().render(&st.manager.gauges());
+    (
+        [(
+            header::CONTENT_TYPE,
+            "text/plain; version=0.0.4; charset=utf-8",
+        )],
+        text,
+    )
         .into_response()
 }
 
@@ -370,11 +384,16 @@ async fn render(
         intrinsics,
         size,
     };
+    let t0 = std::time::Instant::now();
     let view = s.render(st.manager.gpu(), req).await?;
     let (bytes, mime) = tokio::task::spawn_blocking(move || encode(view, depth, enc))
         .await
         .map_err(|e| Problem::new(StatusCode::INTERNAL_SERVER_ERROR, e.to_string()))?
         .map_err(|e| Problem::new(StatusCode::INTERNAL_SERVER_ERROR, e))?;
+    st.manager
+        .metrics()
+        .render_seconds
+        .observe(t0.elapsed().as_secs_f64());
     Ok(([(header::CONTENT_TYPE, mime)], bytes).into_response())
 }
 

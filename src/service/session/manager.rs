@@ -9,6 +9,7 @@ use std::time::Instant;
 use tokio::sync::mpsc;
 
 use crate::gpu::GpuContext;
+use crate::service::metrics::{Gauges, Metrics};
 use crate::slam::run::Preset;
 
 use super::validate::{options_difference, validate_intrinsics, validate_labels};
@@ -33,6 +34,7 @@ pub struct SessionManager {
     active_streams: std::sync::atomic::AtomicUsize,
     /// Frame decodes in flight at once, server-wide (each holds a decoded frame).
     decodes: tokio::sync::Semaphore,
+    metrics: Arc<Metrics>,
 }
 
 /// Counts a frame stream as active while it lives.
@@ -55,6 +57,7 @@ impl SessionManager {
             draining: AtomicBool::new(false),
             streams_end: tokio::sync::watch::channel(false).0,
             active_streams: Default::default(),
+            metrics: Arc::default(),
             decodes: tokio::sync::Semaphore::new(
                 2 * std::thread::available_parallelism().map_or(2, |n| n.get()),
             ),
@@ -202,6 +205,7 @@ impl SessionManager {
             queue: Mutex::new(Some(tx)),
             control: Some(control_tx),
             submit: tokio::sync::Mutex::new(()),
+            metrics: self.metrics.clone(),
             id: id.clone(),
         });
         let worker = Worker {
@@ -211,6 +215,7 @@ impl SessionManager {
             vggt: self.cfg.vggt.clone(),
             pipeline: None,
             recorder: None,
+            metrics: self.metrics.clone(),
         };
         std::thread::Builder::new()
             .name(format!("session-{}", &id[..8]))
@@ -218,6 +223,9 @@ impl SessionManager {
             .map_err(|e| SessionError::Failed(format!("cannot start the session's worker: {e}")))?;
         sessions.insert(id.clone(), session.clone());
         by_request.insert(opts.request_id, id);
+        self.metrics
+            .sessions_created
+            .fetch_add(1, Ordering::Relaxed);
         Ok((session, true))
     }
 
@@ -238,7 +246,7 @@ impl SessionManager {
             if !r.request_id_sha256.is_empty() {
                 requests.insert(r.request_id_sha256.clone(), r.id.clone());
             }
-            let session = Session::recovered(r);
+            let session = Session::recovered(r, self.metrics.clone());
             sessions.insert(session.id.clone(), Arc::new(session));
             n += 1;
         }
@@ -273,6 +281,41 @@ impl SessionManager {
                 .retain(|id, _| !deleted.contains(id));
         }
         deleted.len()
+    }
+
+    pub fn metrics(&self) -> &Arc<Metrics> {
+        &self.metrics
+    }
+
+    /// The gauges `/metrics` reads from the sessions in memory.
+    pub fn gauges(&self) -> Gauges {
+        use SessionState as S;
+        let states = [
+            (S::Created, "created"),
+            (S::Active, "active"),
+            (S::Closing, "closing"),
+            (S::Closed, "closed"),
+            (S::Failed, "failed"),
+            (S::Interrupted, "interrupted"),
+        ];
+        let mut counts = [0usize; 6];
+        let (mut queued, mut gaussians) = (0usize, 0u64);
+        for s in self.sessions.lock().unwrap().values() {
+            let st = s.status.lock().unwrap();
+            if let Some(i) = states.iter().position(|(k, _)| *k == st.state) {
+                counts[i] += 1;
+            }
+            gaussians += st.gaussians;
+            if let Some(q) = s.queue.lock().unwrap().as_ref() {
+                queued += q.max_capacity() - q.capacity();
+            }
+        }
+        Gauges {
+            sessions: states.iter().map(|s| s.1).zip(counts).collect(),
+            queued_frames: queued,
+            gaussians,
+            draining: self.is_draining(),
+        }
     }
 
     /// The GPU the sessions share (renders of finished sessions use it too).

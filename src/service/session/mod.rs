@@ -15,6 +15,8 @@ use crate::prior::vggt::VggtModel;
 use crate::slam::pipeline::{FrameInput, FrameOutput, PipelineConfig, StageTimes};
 use crate::slam::run::Preset;
 
+use super::metrics::Metrics;
+
 mod manager;
 mod validate;
 pub mod view;
@@ -283,6 +285,8 @@ pub struct Session {
     control: Option<mpsc::UnboundedSender<view::Control>>,
     /// Serialises frame submission so that sequence checks and queue order agree.
     submit: tokio::sync::Mutex<()>,
+    /// The server's counters.
+    metrics: Arc<Metrics>,
 }
 
 fn unix_now() -> f64 {
@@ -318,7 +322,7 @@ pub fn random_hex() -> String {
 
 impl Session {
     /// A session from before a restart: finished, with no worker.
-    fn recovered(r: super::recovery::Recovered) -> Self {
+    fn recovered(r: super::recovery::Recovered, metrics: Arc<Metrics>) -> Self {
         let state = if r.complete {
             SessionState::Closed
         } else {
@@ -366,6 +370,7 @@ impl Session {
             queue: Mutex::new(None),
             control: None,
             submit: tokio::sync::Mutex::new(()),
+            metrics,
         }
     }
 
@@ -442,6 +447,9 @@ impl Session {
 
     /// Counts a frame the service refused before it reached the pipeline.
     pub fn count_dropped(&self) {
+        self.metrics
+            .frames_refused
+            .fetch_add(1, std::sync::atomic::Ordering::Relaxed);
         let mut s = self.status.lock().unwrap();
         s.frames_dropped += 1;
     }
@@ -457,6 +465,9 @@ impl Session {
         {
             let mut s = self.status.lock().unwrap();
             let refuse = |s: &mut Status, e: SessionError| {
+                self.metrics
+                    .frames_refused
+                    .fetch_add(1, std::sync::atomic::Ordering::Relaxed);
                 s.frames_dropped += 1;
                 Err(e)
             };

@@ -1,6 +1,7 @@
 //! The pipeline side of a session: one thread per session that owns its [`Pipeline`] and its
 //! log, and works through the session's queue of frames.
 
+use std::sync::atomic::Ordering;
 use std::sync::Arc;
 use std::time::Instant;
 
@@ -9,6 +10,7 @@ use tokio::sync::mpsc;
 use crate::geometry::Se3;
 use crate::gpu::GpuContext;
 use crate::prior::vggt::{VggtModel, VggtPrior};
+use crate::service::metrics::Metrics;
 use crate::service::proto::foxglove::log::Level;
 use crate::service::recorder::Recorder;
 use crate::slam::pipeline::{FrameOutput, Pipeline, PipelineConfig};
@@ -35,6 +37,7 @@ pub(super) struct Worker {
     pub(super) vggt: Option<Arc<VggtModel>>,
     pub(super) pipeline: Option<Pipeline>,
     pub(super) recorder: Option<Recorder>,
+    pub(super) metrics: Arc<Metrics>,
 }
 
 impl Worker {
@@ -236,6 +239,15 @@ impl Worker {
                     s.last_pose = Some((output.timestamp, output.t_cw));
                 }
                 s.stages = Some(pipeline.stage_times());
+                let m = &self.metrics;
+                m.frames_processed.fetch_add(1, Ordering::Relaxed);
+                let took = t0.elapsed().as_secs_f64();
+                if output.keyframe {
+                    m.keyframes.fetch_add(1, Ordering::Relaxed);
+                    m.keyframe_seconds.observe(took);
+                } else {
+                    m.frame_seconds.observe(took);
+                }
                 Ok(FrameReport {
                     map_full: s.map_full,
                     sequence: frame.sequence,

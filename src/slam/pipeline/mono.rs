@@ -265,7 +265,12 @@ impl Pipeline {
     /// median depth (a prior's pose error, not a jump to another basin), and the render at
     /// the corrected pose must match the keyframe better than at the prior pose, over the
     /// pixels opaque in both. Otherwise, or when the alignment fails, the prior pose.
-    fn prealign(&self, t_cw: Se3, gray: &GrayImage) -> Result<Se3, PipelineError> {
+    fn prealign(
+        &self,
+        t_cw: Se3,
+        gray: &GrayImage,
+        depth: &DepthImage,
+    ) -> Result<Se3, PipelineError> {
         let (w, h) = (self.intrinsics.width, self.intrinsics.height);
         let model = self.render_rgbd(&self.camera(t_cw))?;
         let mut opaque: Vec<f32> = model.depth.iter().copied().filter(|z| *z > 0.0).collect();
@@ -274,9 +279,12 @@ impl Pipeline {
         }
         let mid = opaque.len() / 2;
         let median = f64::from(*opaque.select_nth_unstable_by(mid, f32::total_cmp).1);
-        let current = RgbdImage::new(w, h, gray.data.clone(), vec![0.0; (w * h) as usize]);
-        let p = photometric(&self.cfg.odometry);
-        let Ok(r) = align(&model, &current, &self.intrinsics, Se3::IDENTITY, &p) else {
+        // The keyframe's confident prior depth (in the map's scale) constrains the alignment
+        // geometrically as well: intensity alone drifted along the rotation-translation
+        // ambiguity (BENCHMARKS.md, monocular).
+        let current = RgbdImage::new(w, h, gray.data.clone(), depth.data.clone());
+        let p = &self.cfg.odometry;
+        let Ok(r) = align(&model, &current, &self.intrinsics, Se3::IDENTITY, p) else {
             return Ok(t_cw);
         };
         let d = r.t_cur_ref;
@@ -400,7 +408,7 @@ impl Pipeline {
             let f = &m.pending[pi];
             let gray = GrayImage::from_rgb8(&f.rgb);
             if self.cfg.keyframe_prealignment && !self.map.is_empty() {
-                t_cw = self.prealign(t_cw, &gray)?;
+                t_cw = self.prealign(t_cw, &gray, &depth)?;
             }
             let target = Target::upload(&self.ctx, &f.rgb, Some(&depth))?;
             let pyramid = self.trainer.pyramid(target, levels)?;

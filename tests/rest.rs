@@ -371,14 +371,66 @@ fn rest_serves_a_live_and_a_finished_session() {
             .unwrap();
         assert!(log.starts_with(b"\x89MCAP0\r\n"), "not an MCAP file");
 
-        // Closed: the same endpoints answer from the session's files.
+        // Events: a watcher sees the next frame and the end of the session.
+        let mut ev = get(&http, format!("{s}/events"), tok).await;
+        assert_eq!(
+            ev.headers()[reqwest::header::CONTENT_TYPE],
+            "text/event-stream"
+        );
         let mut grpc = ReconstructionClient::connect(url.clone()).await.unwrap();
+        let more = open_sequence(
+            &PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/icl_livingroom1_60"),
+            &OpenOptions {
+                limit: Some(FRAMES + 1),
+                ..Default::default()
+            },
+        )
+        .unwrap();
+        let frame = geogs::service::client::encode_frame(&more, FRAMES).unwrap();
+        let msgs = vec![
+            geogs::service::client::open_message(&id, &token),
+            geogs::service::client::frame_message(frame),
+        ];
+        let mut results = grpc
+            .stream_frames(tokio_stream::iter(msgs))
+            .await
+            .unwrap()
+            .into_inner();
+        while let Some(m) = results.message().await.unwrap() {
+            if matches!(
+                m.message,
+                Some(proto::stream_frames_response::Message::Result(_))
+            ) {
+                break;
+            }
+        }
+        drop(results);
+
+        // Closed: the same endpoints answer from the session's files.
         grpc.close_session(proto::CloseSessionRequest {
             session_id: id.clone(),
             session_token: token.clone(),
         })
         .await
         .unwrap();
+        let mut text = String::new();
+        while !text.contains("event: end") {
+            let chunk = tokio::time::timeout(std::time::Duration::from_secs(60), ev.chunk())
+                .await
+                .expect("events stalled")
+                .unwrap()
+                .expect("the event stream ended before `end`");
+            text.push_str(&String::from_utf8_lossy(&chunk));
+        }
+        assert!(text.contains("event: frame"), "{text}");
+        assert!(text.contains(&format!("\"sequence\":{FRAMES}")), "{text}");
+        assert!(text.contains("\"state\":\"closed\""), "{text}");
+        let again = get(&http, format!("{s}/events"), tok)
+            .await
+            .text()
+            .await
+            .unwrap();
+        assert!(again.contains("event: end"), "{again}");
         let info: serde_json::Value = get(&http, s.clone(), tok).await.json().await.unwrap();
         assert_eq!(info["state"], "closed", "{info}");
         let tum = get(&http, format!("{s}/trajectory"), tok)
@@ -386,7 +438,7 @@ fn rest_serves_a_live_and_a_finished_session() {
             .text()
             .await
             .unwrap();
-        assert_eq!(tum.lines().filter(|l| !l.starts_with('#')).count(), FRAMES);
+        assert_eq!(tum.lines().filter(|l| !l.starts_with('#')).count(), FRAMES + 1);
         let finished = png(get(
             &http,
             format!("{s}/render?keyframe=0&width={w}&height={h}"),

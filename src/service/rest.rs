@@ -46,6 +46,7 @@ pub fn router(manager: Arc<SessionManager>) -> Router {
         .route("/v1/sessions/{id}/render", get(render))
         .route("/v1/sessions/{id}/map.ply", get(map_ply))
         .route("/v1/sessions/{id}/log.mcap", get(log_mcap))
+        .route("/v1/sessions/{id}/events", get(events))
         .fallback(|| async { Problem::new(StatusCode::NOT_FOUND, "no such endpoint") })
         .with_state(AppState { manager, renders })
 }
@@ -542,4 +543,75 @@ async fn log_mcap(
 ) -> Result<Response, Problem> {
     let s = session(&st, &id, &headers)?;
     file_response(s.dir().join(LOG_FILE), "application/octet-stream").await
+}
+
+/// Server-sent events from now on: `frame` per processed frame (pose camera-to-world,
+/// keyframe flag, tracking source, Gaussians, queue depth, worker time), `keyframe` after a
+/// keyframe grew the map, `lagged` when this watcher fell behind and skipped events, and `end`
+/// (the session's final state) last. A finished session sends `end` at once.
+async fn events(
+    State(st): State<AppState>,
+    Path(id): Path<String>,
+    headers: HeaderMap,
+) -> Result<Response, Problem> {
+    use axum::response::sse::{Event, KeepAlive, Sse};
+    use tokio::sync::broadcast::error::RecvError;
+    let s = session(&st, &id, &headers)?;
+    let (tx, rx) = mpsc::channel::<Result<Event, std::convert::Infallible>>(16);
+    let watch = s.watch();
+    let state = s.snapshot().state;
+    tokio::spawn(async move {
+        let json =
+            |name: &str, v: serde_json::Value| Ok(Event::default().event(name).data(v.to_string()));
+        let Some(mut rx) = watch else {
+            let _ = tx
+                .send(json("end", serde_json::json!({"state": state})))
+                .await;
+            return;
+        };
+        loop {
+            let ev = match rx.recv().await {
+                Ok(super::session::SessionEvent::Frame(r)) => {
+                    let o = r.output;
+                    let mut v = pose_json(o.timestamp, &o.t_cw);
+                    let extra = serde_json::json!({
+                        "sequence": r.sequence,
+                        "keyframe": o.keyframe,
+                        "tracking": o.tracking,
+                        "gaussians": r.gaussians,
+                        "map_full": r.map_full,
+                        "queue_depth": r.queue_depth,
+                        "processing_ms": r.processing_ms,
+                    });
+                    if let (Some(a), serde_json::Value::Object(b)) = (v.as_object_mut(), extra) {
+                        a.extend(b);
+                    }
+                    if tx.send(json("frame", v)).await.is_err() {
+                        return;
+                    }
+                    if !o.keyframe {
+                        continue;
+                    }
+                    json(
+                        "keyframe",
+                        serde_json::json!({"sequence": r.sequence, "gaussians": r.gaussians}),
+                    )
+                }
+                Ok(super::session::SessionEvent::Ended(state)) => {
+                    let _ = tx
+                        .send(json("end", serde_json::json!({"state": state})))
+                        .await;
+                    return;
+                }
+                Err(RecvError::Lagged(n)) => json("lagged", serde_json::json!({"skipped": n})),
+                Err(RecvError::Closed) => return,
+            };
+            if tx.send(ev).await.is_err() {
+                return;
+            }
+        }
+    });
+    Ok(Sse::new(ReceiverStream::new(rx))
+        .keep_alive(KeepAlive::default())
+        .into_response())
 }

@@ -16,7 +16,7 @@ use super::validate::{options_difference, validate_intrinsics, validate_labels};
 use super::worker::Worker;
 use super::{
     digest_matches, echo, random_hex, sha256_hex, unix_now, ServiceConfig, Session, SessionError,
-    SessionOptions, SessionPrior, SessionSnapshot, SessionState, Status,
+    SessionOptions, SessionPrior, SessionSnapshot, SessionState, Status, EVENT_BUFFER,
 };
 
 /// All sessions of a server.
@@ -206,6 +206,7 @@ impl SessionManager {
             control: Some(control_tx),
             submit: tokio::sync::Mutex::new(()),
             metrics: self.metrics.clone(),
+            events: tokio::sync::broadcast::channel(EVENT_BUFFER).0,
             id: id.clone(),
         });
         let worker = Worker {

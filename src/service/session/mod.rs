@@ -287,7 +287,21 @@ pub struct Session {
     submit: tokio::sync::Mutex<()>,
     /// The server's counters.
     metrics: Arc<Metrics>,
+    /// Per-frame results and the end of the session, for any number of watchers (REST
+    /// server-sent events); a watcher that falls behind skips events, never slows the worker.
+    events: tokio::sync::broadcast::Sender<SessionEvent>,
 }
+
+/// What a session's watchers are told.
+#[derive(Clone, Debug)]
+pub enum SessionEvent {
+    Frame(FrameReport),
+    /// The session closed or failed; no event follows.
+    Ended(SessionState),
+}
+
+/// Events a slow watcher may fall behind by before it skips some.
+pub const EVENT_BUFFER: usize = 256;
 
 fn unix_now() -> f64 {
     SystemTime::now()
@@ -371,15 +385,28 @@ impl Session {
             control: None,
             submit: tokio::sync::Mutex::new(()),
             metrics,
+            events: tokio::sync::broadcast::channel(1).0,
         }
     }
 
-    /// Whether the session counts against the server's session limit.
-    fn is_open(&self) -> bool {
+    /// Subscribes to the session's events from now on; `None` once it has ended (nothing will
+    /// come).
+    pub fn watch(&self) -> Option<tokio::sync::broadcast::Receiver<SessionEvent>> {
+        let rx = self.events.subscribe();
+        self.is_live().then_some(rx)
+    }
+
+    /// Whether frames can still come (not closed, failed or recovered).
+    fn is_live(&self) -> bool {
         !matches!(
             self.status.lock().unwrap().state,
             SessionState::Closed | SessionState::Failed | SessionState::Interrupted
         )
+    }
+
+    /// Whether the session counts against the server's session limit.
+    fn is_open(&self) -> bool {
+        self.is_live()
     }
 
     pub fn token(&self) -> &str {

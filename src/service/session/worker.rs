@@ -25,8 +25,8 @@ enum Next {
 
 use super::view::{resolve, Control};
 use super::{
-    sha256_hex, DecodedFrame, FrameReport, Job, Session, SessionError, SessionPrior, SessionState,
-    LOG_FILE,
+    sha256_hex, DecodedFrame, FrameReport, Job, Session, SessionError, SessionEvent, SessionPrior,
+    SessionState, LOG_FILE,
 };
 
 /// The pipeline side of a session, run on its own thread.
@@ -107,16 +107,27 @@ impl Worker {
                     // client that stops reading its answers (that would stall closing and
                     // shutdown): past 64 unread answers, later ones are dropped; the frames
                     // themselves are in the session and its log.
+                    if let Ok(r) = &result {
+                        let _ = self.session.events.send(SessionEvent::Frame(*r));
+                    }
                     let _ = reply.try_send(result);
                 }
                 Job::Close(reply) => {
-                    let _ = reply.send(self.finish());
+                    let r = self.finish();
+                    self.announce_end();
+                    let _ = reply.send(r);
                     return;
                 }
             }
         }
         // Every sender is gone without a close (server shutdown): finish what we have.
         let _ = self.finish();
+        self.announce_end();
+    }
+
+    fn announce_end(&self) {
+        let state = self.session.status.lock().unwrap().state;
+        let _ = self.session.events.send(SessionEvent::Ended(state));
     }
 
     /// Answers a control request from the live pipeline. Errors go to the requester only:

@@ -59,12 +59,12 @@ pub struct PipelineConfig {
     /// Which prior depth a monocular keyframe expands the map from (the geometric loss and
     /// scale alignment always use the confident pixels only).
     pub expansion_depth: ExpansionDepth,
-    /// Monocular only: before a keyframe expands the map, align it photometrically (dense
-    /// Gauss–Newton, intensity only) against the map's render at its prior pose, where the
-    /// map is opaque, so that its primitives are not spawned at the prior's pose error.
-    /// Off by default: it helps on the embedded sample at the fast preset but diverged (14 cm)
-    /// on a barely optimised map (15 steps per keyframe); it needs a guard first
-    /// (BENCHMARKS.md, monocular).
+    /// Monocular only: before a keyframe expands the map, align it (dense Gauss–Newton on
+    /// intensity and its confident prior depth) against the map's render at its prior pose,
+    /// where the map is opaque, so that its primitives are not spawned at the prior's pose
+    /// error; a guard keeps only plausible corrections that match the map better. Off by
+    /// default: on the full ICL sequence it changed nothing, and the intensity-only variant
+    /// made the trajectory worse (BENCHMARKS.md, monocular).
     pub keyframe_prealignment: bool,
 }
 

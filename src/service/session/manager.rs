@@ -227,6 +227,13 @@ impl SessionManager {
         self.metrics
             .sessions_created
             .fetch_add(1, Ordering::Relaxed);
+        // Never the token or the request id: both are secrets.
+        tracing::info!(
+            session = %session.id,
+            name = %echo(&session.name),
+            prior = ?session.requested.prior,
+            "session created"
+        );
         Ok((session, true))
     }
 

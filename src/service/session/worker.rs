@@ -126,7 +126,11 @@ impl Worker {
     }
 
     fn announce_end(&self) {
-        let state = self.session.status.lock().unwrap().state;
+        let (state, frames) = {
+            let s = self.session.status.lock().unwrap();
+            (s.state, s.frames_processed)
+        };
+        tracing::info!(session = %self.session.id, ?state, frames, "session ended");
         let _ = self.session.events.send(SessionEvent::Ended(state));
     }
 

@@ -438,7 +438,10 @@ fn rest_serves_a_live_and_a_finished_session() {
             .text()
             .await
             .unwrap();
-        assert_eq!(tum.lines().filter(|l| !l.starts_with('#')).count(), FRAMES + 1);
+        assert_eq!(
+            tum.lines().filter(|l| !l.starts_with('#')).count(),
+            FRAMES + 1
+        );
         let finished = png(get(
             &http,
             format!("{s}/render?keyframe=0&width={w}&height={h}"),

@@ -362,7 +362,7 @@ async fn render(
         })?
     };
     let max = st.manager.config().max_render_pixels;
-    if let Some((w, h)) = size.or(s.frame_size()) {
+    if let Some((w, h)) = size.or(s.expected_size()) {
         if w as u64 * h as u64 > max {
             return Err(Problem::new(
                 StatusCode::PAYLOAD_TOO_LARGE,

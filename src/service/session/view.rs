@@ -95,7 +95,7 @@ impl Session {
         if let Some(r) = self.ask(|tx| Control::Render(req, tx)).await {
             return r;
         }
-        let (dir, size) = (self.dir.clone(), self.frame_size());
+        let (dir, size) = (self.dir.clone(), self.expected_size());
         let ctx = ctx.clone();
         tokio::task::spawn_blocking(move || {
             let stored = StoredMap::load(ctx, &dir).map_err(stored_error)?;
@@ -137,11 +137,6 @@ impl Session {
     /// is the map then).
     pub async fn live_map(&self) -> Option<Result<Vec<Gaussian>, SessionError>> {
         self.ask(Control::Map).await
-    }
-
-    /// The size of the session's frames, once known.
-    pub fn frame_size(&self) -> Option<(u32, u32)> {
-        self.expected_size()
     }
 }
 

@@ -17,17 +17,17 @@ use crate::slam::pipeline::{FrameOutput, Pipeline, PipelineConfig};
 use crate::slam::run::{prepare_frame, write_outputs};
 use crate::trajectory::Trajectory;
 
-/// What the worker's loop received next.
-enum Next {
-    Control(Control),
-    Job(Job),
-}
-
 use super::view::{resolve, Control};
 use super::{
     sha256_hex, DecodedFrame, FrameReport, Job, Session, SessionError, SessionEvent, SessionPrior,
     SessionState, LOG_FILE,
 };
+
+/// What the worker's loop received next.
+enum Next {
+    Control(Control),
+    Job(Job),
+}
 
 /// The pipeline side of a session, run on its own thread.
 pub(super) struct Worker {
@@ -144,7 +144,7 @@ impl Worker {
                     None => Err(no_map()),
                     Some(p) => {
                         let kfs: Vec<Se3> = p.keyframe_poses().iter().map(|k| k.2).collect();
-                        resolve(&req, p.intrinsics(), self.session.frame_size(), &kfs).and_then(
+                        resolve(&req, p.intrinsics(), self.session.expected_size(), &kfs).and_then(
                             |(t_cw, k)| {
                                 p.render_view(t_cw, k)
                                     .map_err(|e| SessionError::Failed(format!("render: {e}")))

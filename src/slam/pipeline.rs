@@ -500,16 +500,7 @@ impl Pipeline {
         let intensity = (0..hw)
             .map(|p| 0.299 * c(0, p) + 0.587 * c(1, p) + 0.114 * c(2, p))
             .collect();
-        let depth = (0..hw)
-            .map(|p| {
-                let a = planes[4 * hw + p];
-                if a > 0.5 {
-                    planes[3 * hw + p] / a
-                } else {
-                    0.0
-                }
-            })
-            .collect();
+        let depth = crate::slam::view::expected_depth(&planes, hw);
         Ok(RgbdImage::new(w, h, intensity, depth))
     }
 

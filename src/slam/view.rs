@@ -40,7 +40,14 @@ pub fn render_view(
             (planes[c * hw + p].clamp(0.0, 1.0) * 255.0).round() as u8
         }))
     });
-    let depth = (0..hw)
+    let depth = expected_depth(&planes, hw);
+    Ok(RenderedView { rgb, depth })
+}
+
+/// Expected depth per pixel from a forward pass's planes (r, g, b, depth·α, α): 0 where the
+/// opacity is 0.5 or less (no surface to speak of).
+pub(crate) fn expected_depth(planes: &[f32], hw: usize) -> Vec<f32> {
+    (0..hw)
         .map(|p| {
             let a = planes[4 * hw + p];
             if a > 0.5 {
@@ -49,8 +56,7 @@ pub fn render_view(
                 0.0
             }
         })
-        .collect();
-    Ok(RenderedView { rgb, depth })
+        .collect()
 }
 
 #[derive(Debug, thiserror::Error)]

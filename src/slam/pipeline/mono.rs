@@ -572,6 +572,22 @@ mod tests {
         p
     }
 
+    /// Sim(3) ATE of the keyframes from the chained prior alone, of the refined keyframes,
+    /// and of every frame.
+    fn ates(ds: &dyn Dataset, p: &Pipeline) -> (f64, f64, f64) {
+        let (chain, _) = p.prior_only_poses().unwrap();
+        let kfs = p.keyframe_poses();
+        let chained: Vec<(usize, Se3)> =
+            kfs.iter().map(|k| k.0).zip(chain.iter().copied()).collect();
+        let refined: Vec<(usize, Se3)> = kfs.iter().map(|k| (k.0, k.2)).collect();
+        let frames: Vec<(usize, Se3)> = p.frames().iter().map(|f| (f.index, f.t_cw)).collect();
+        (
+            sim3_ate(ds, &chained),
+            sim3_ate(ds, &refined),
+            sim3_ate(ds, &frames),
+        )
+    }
+
     fn quick() -> PipelineConfig {
         let mut cfg = PipelineConfig {
             window: 3,
@@ -640,17 +656,10 @@ mod tests {
             ..Default::default()
         };
         let p = run(&ds, params, quick());
-        let (chain, _) = p.prior_only_poses().unwrap();
-        let kfs = p.keyframe_poses();
-        let chained: Vec<(usize, Se3)> =
-            kfs.iter().map(|k| k.0).zip(chain.iter().copied()).collect();
-        let refined: Vec<(usize, Se3)> = kfs.iter().map(|k| (k.0, k.2)).collect();
-        let (before, after) = (sim3_ate(&*ds, &chained), sim3_ate(&*ds, &refined));
-        let frames: Vec<(usize, Se3)> = p.frames().iter().map(|f| (f.index, f.t_cw)).collect();
-        let all = sim3_ate(&*ds, &frames);
+        let (before, after, all) = ates(&*ds, &p);
         eprintln!(
             "noisy prior: {} keyframes, ATE prior only {before:.4} m, refined {after:.4} m, all frames {all:.4} m, {} Gaussians",
-            kfs.len(),
+            p.keyframe_poses().len(),
             p.map().len()
         );
         assert!(after < before, "{after} vs {before}");
@@ -679,14 +688,7 @@ mod tests {
         let mut cfg = quick();
         cfg.keyframe_prealignment = true;
         let p = run(&ds, params, cfg);
-        let (chain, _) = p.prior_only_poses().unwrap();
-        let kfs = p.keyframe_poses();
-        let chained: Vec<(usize, Se3)> =
-            kfs.iter().map(|k| k.0).zip(chain.iter().copied()).collect();
-        let refined: Vec<(usize, Se3)> = kfs.iter().map(|k| (k.0, k.2)).collect();
-        let (before, after) = (sim3_ate(&*ds, &chained), sim3_ate(&*ds, &refined));
-        let frames: Vec<(usize, Se3)> = p.frames().iter().map(|f| (f.index, f.t_cw)).collect();
-        let all = sim3_ate(&*ds, &frames);
+        let (before, after, all) = ates(&*ds, &p);
         eprintln!("pre-aligned: ATE prior only {before:.4} m, refined {after:.4} m, all frames {all:.4} m");
         assert!(after < before, "{after} vs {before}");
         assert!(all < 0.05, "{all}");

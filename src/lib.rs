@@ -8,6 +8,7 @@
 pub mod bench;
 pub mod config;
 pub mod dataset;
+pub mod demo;
 pub mod eval;
 pub mod geometry;
 pub mod gpu;

@@ -59,6 +59,10 @@ enum Command {
         #[arg(long)]
         pipeline_config: Option<PathBuf>,
     },
+    /// The main job: start the server in this process, stream a dataset (default: the
+    /// embedded sample) over gRPC, fetch the trajectory, a novel view, the map and the log
+    /// over REST into --out, and print ATE, PSNR and timings.
+    Demo(DemoArgs),
     /// Benchmarks (print figures; record them in BENCHMARKS.md).
     #[command(subcommand)]
     Bench(BenchCommand),
@@ -88,6 +92,24 @@ enum Command {
         #[arg(long)]
         to: Option<TrajectoryFormat>,
     },
+}
+
+#[derive(Args)]
+struct DemoArgs {
+    /// Dataset path as for `geogs run` (default: the embedded 60-frame ICL-NUIM sample).
+    dataset: Option<String>,
+    #[arg(long, value_enum, default_value_t = geogs::slam::run::Preset::Fast)]
+    preset: geogs::slam::run::Preset,
+    #[arg(long)]
+    limit: Option<usize>,
+    #[arg(long, default_value = "geogs-out")]
+    out: PathBuf,
+    /// JSON pipeline configuration replacing the preset's (as `geogs run`).
+    #[arg(long)]
+    pipeline_config: Option<PathBuf>,
+    /// Print the summary as one JSON object instead of text.
+    #[arg(long)]
+    json: bool,
 }
 
 #[derive(Subcommand)]
@@ -439,6 +461,7 @@ fn run(cli: Cli) -> Result<()> {
             }
         }
         Command::Fit(args) => fit(args)?,
+        Command::Demo(args) => demo(args)?,
         Command::Serve(args) => serve(args)?,
         Command::Stream(args) => stream(args)?,
         Command::Replay { log, out, json } => {
@@ -638,6 +661,86 @@ fn open_spec(
     Ok((path, ds))
 }
 
+fn demo(args: DemoArgs) -> anyhow::Result<()> {
+    let (_, ds) = open_spec(args.dataset, 1, args.limit)?;
+    let pipeline = match &args.pipeline_config {
+        Some(p) => Some(
+            serde_json::from_str(&std::fs::read_to_string(p)?)
+                .with_context(|| format!("--pipeline-config {}", p.display()))?,
+        ),
+        None => None,
+    };
+    let ctx = geogs::gpu::GpuContext::new(&Default::default())?;
+    let n = geogs::dataset::Dataset::len(&ds);
+    let opts = geogs::demo::DemoOptions {
+        dataset: std::sync::Arc::new(ds),
+        out: args.out,
+        preset: args.preset,
+        pipeline,
+    };
+    let json = args.json;
+    if !json {
+        eprintln!(
+            "geogs demo: serving gRPC and REST on loopback, streaming {n} frames as one session"
+        );
+    }
+    let s = geogs::demo::run(ctx, &opts, |r| {
+        if !json && r.keyframe {
+            eprintln!(
+                "  frame {:3}/{n}  keyframe  gaussians {}  {:.0} ms",
+                r.sequence + 1,
+                r.gaussians,
+                r.processing_ms
+            );
+        }
+    })?;
+    if json {
+        println!("{}", serde_json::to_string(&s)?);
+        return Ok(());
+    }
+    let f = &s.files;
+    let ate = s.ate_rmse_m.map_or("no reference".to_string(), |a| {
+        format!("{:.2} cm", a * 100.0)
+    });
+    println!(
+        "geogs demo: session {id}\n\
+         \x20 frames {frames}, keyframes {kf:?}, Gaussians {g}\n\
+         \x20 ATE RMSE (all frames, SE(3)-aligned)         {ate}\n\
+         \x20 PSNR, keyframes at their poses (training)   {kp:.2} dB\n\
+         \x20 PSNR, novel view (held-out frame {nf}, halfway between frames {a} and {b}), {w}x{h}  {np:.2} dB\n\
+         \x20 streaming {ss:.1} s ({fps:.2} frames/s), close {cs:.1} s, REST fetches {fs:.1} s, wall {ws:.1} s\n\
+         wrote\n\
+         \x20 {traj} (TUM, camera-to-world), {kfs}\n\
+         \x20 {novel}, {kfr}/\n\
+         \x20 {map} (3DGS PLY), {summary}\n\
+         \x20 {log}: open it in Foxglove (File > Open local file) or with `rerun {log}`",
+        id = s.session_id,
+        frames = s.frames,
+        kf = s.keyframes,
+        g = s.gaussians,
+        kp = s.keyframe_psnr_db,
+        nf = s.novel_view.frame,
+        a = s.novel_view.between_frames[0],
+        b = s.novel_view.between_frames[1],
+        w = s.novel_view.width,
+        h = s.novel_view.height,
+        np = s.novel_view.psnr_db,
+        ss = s.streaming_s,
+        fps = s.streaming_fps,
+        cs = s.close_s,
+        fs = s.fetch_s,
+        ws = s.wall_s,
+        traj = f.trajectory.display(),
+        kfs = f.keyframes.display(),
+        novel = f.novel_view.display(),
+        kfr = f.keyframe_renders.display(),
+        map = f.map.display(),
+        summary = f.summary.display(),
+        log = f.log.display(),
+    );
+    Ok(())
+}
+
 fn serve(args: ServeArgs) -> anyhow::Result<()> {
     let mut vggt = None;
     for m in &args.models {
@@ -693,9 +796,15 @@ fn serve(args: ServeArgs) -> anyhow::Result<()> {
         if found > 0 {
             tracing::info!(sessions = found, "earlier sessions found in the data directory");
         }
-        let (listener, addr) = geogs::service::bind(args.grpc).await?;
-        // One line on stdout that scripts and tests wait for.
-        println!("geogs serve: gRPC on {addr}");
+        let http = args
+            .http
+            .unwrap_or(geogs::service::server::HttpListen::Off);
+        let listeners = geogs::service::server::Listeners::bind(args.grpc, http).await?;
+        // Lines on stdout that scripts and tests wait for.
+        println!("geogs serve: gRPC on {}", listeners.grpc_addr);
+        if let Some(a) = listeners.http_addr {
+            println!("geogs serve: HTTP on {a}");
+        }
         let drain_s = args.drain_timeout_s;
         let shutdown = async move {
             #[cfg(unix)]
@@ -715,25 +824,7 @@ fn serve(args: ServeArgs) -> anyhow::Result<()> {
             );
         };
         let drain = std::time::Duration::from_secs_f64(args.drain_timeout_s.max(0.0));
-        // REST goes on while gRPC drains (clients fetch results), and stops after it.
-        let (stop_http, http_stopped) = tokio::sync::oneshot::channel::<()>();
-        let http = match args.http {
-            Some(a) => {
-                let (l, addr) = geogs::service::bind(a).await?;
-                println!("geogs serve: HTTP on {addr}");
-                let m = manager.clone();
-                Some(tokio::spawn(geogs::service::rest::serve_http(m, l, async {
-                    let _ = http_stopped.await;
-                })))
-            }
-            None => None,
-        };
-        let grpc = geogs::service::serve_grpc(manager, listener, shutdown, drain).await;
-        let _ = stop_http.send(());
-        if let Some(h) = http {
-            h.await??;
-        }
-        grpc?;
+        listeners.serve(manager, shutdown, drain).await?;
         anyhow::Ok(())
     })
 }
@@ -811,10 +902,10 @@ struct ServeArgs {
     /// gRPC listen address.
     #[arg(long, default_value = "127.0.0.1:50051")]
     grpc: std::net::SocketAddr,
-    /// REST listen address (sessions, trajectories, renders, map.ply, log.mcap; see README);
-    /// its own port. Without it, no REST.
+    /// REST listen address (sessions, trajectories, renders, map.ply, log.mcap; see README):
+    /// its own port, or `same` to share the gRPC port. Without it, no REST.
     #[arg(long)]
-    http: Option<std::net::SocketAddr>,
+    http: Option<geogs::service::server::HttpListen>,
     /// Server API key: creating and listing sessions need it (`Authorization: Bearer KEY` over
     /// HTTP and as gRPC metadata), and it opens every session as its token does. Without one
     /// the server is open to whoever reaches it: keep it on loopback (the default addresses).
@@ -908,6 +999,15 @@ struct StreamArgs {
 }
 
 fn main() -> ExitCode {
+    // Mesa's implicit Vulkan device-select layer probes Wayland when the instance is created
+    // and, on a headless server (no XDG_RUNTIME_DIR), prints two "error: XDG_RUNTIME_DIR is
+    // invalid" lines that are not errors. wgpu picks the adapter itself, so the layer adds
+    // nothing there; switch it off unless the user chose. Set before any thread exists.
+    if std::env::var_os("XDG_RUNTIME_DIR").is_none()
+        && std::env::var_os("NODEVICE_SELECT").is_none()
+    {
+        std::env::set_var("NODEVICE_SELECT", "1");
+    }
     // Logs go to stderr (stdout stays for results and `--json`); RUST_LOG refines the filter.
     let filter = tracing_subscriber::EnvFilter::try_from_default_env()
         .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("warn,geogs=info"));

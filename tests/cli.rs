@@ -126,3 +126,87 @@ fn embedded_pipeline_sample_is_a_complete_rgbd_sequence() {
     ]);
     assert!(v["max"].as_f64().unwrap() < 1e-6, "{v}");
 }
+
+/// `geogs demo` (the README's main job) end to end on the embedded sample's first frames,
+/// with a short pipeline: the summary it prints is the one it wrote, and every file it names
+/// is there and is what it claims (TUM trajectory of every frame, a PLY with the reported
+/// Gaussians, an MCAP log, a novel view whose PSNR the test recomputes).
+#[test]
+fn demo_streams_the_sample_and_fetches_everything_over_rest() {
+    const FRAMES: usize = 10;
+    let dir = tempfile::tempdir().unwrap();
+    let mut pipeline = geogs::slam::pipeline::PipelineConfig::default();
+    pipeline.optim.iterations_per_keyframe = 20;
+    pipeline.final_iterations = 10;
+    pipeline.keyframe_threshold_px = 20.0;
+    let cfg = dir.path().join("pipeline.json");
+    std::fs::write(&cfg, serde_json::to_string(&pipeline).unwrap()).unwrap();
+    let out = dir.path().join("geogs-out");
+    let Some(v) = run_json(geogs_cmd(&[
+        "demo",
+        "--limit",
+        &FRAMES.to_string(),
+        "--pipeline-config",
+        cfg.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+        "--json",
+    ])) else {
+        return;
+    };
+    let written: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap()).unwrap();
+    assert_eq!(v, written);
+    assert_eq!(v["frames"], FRAMES);
+    let keyframes = v["keyframes"].as_array().unwrap();
+    assert!(!keyframes.is_empty() && keyframes[0] == 0, "{v}");
+    let ate = v["ate_rmse_m"].as_f64().unwrap();
+    assert!(ate < 0.02, "ATE {ate} m over {FRAMES} RGB-D frames");
+
+    let tum = std::fs::read_to_string(out.join("trajectory.txt")).unwrap();
+    let traj = geogs::trajectory::Trajectory::parse(&tum, geogs::trajectory::TrajectoryFormat::Tum)
+        .unwrap();
+    assert_eq!(traj.len(), FRAMES);
+    let kf = std::fs::read_to_string(out.join("keyframes.txt")).unwrap();
+    assert_eq!(
+        kf.lines().filter(|l| !l.starts_with('#')).count(),
+        keyframes.len()
+    );
+
+    let ply = std::fs::read(out.join("map.ply")).unwrap();
+    let header = String::from_utf8_lossy(&ply[..ply.len().min(2048)]);
+    let gaussians = v["gaussians"].as_u64().unwrap();
+    assert!(gaussians > 0);
+    assert!(
+        header.contains(&format!("element vertex {gaussians}\n")),
+        "{header}"
+    );
+    let log = std::fs::read(out.join("log.mcap")).unwrap();
+    assert_eq!(&log[..8], b"\x89MCAP0\r\n");
+
+    // The novel view is a frame no keyframe is: held out.
+    let nv = &v["novel_view"];
+    let frame = nv["frame"].as_u64().unwrap() as usize;
+    assert!(!keyframes.contains(&serde_json::json!(frame)), "{v}");
+    let render = ::image::open(out.join("novel_view.png")).unwrap().to_rgb8();
+    assert_eq!(render.dimensions(), (320, 240));
+    let image = ::image::open(Path::new(env!("CARGO_MANIFEST_DIR")).join(format!(
+        "tests/fixtures/icl_livingroom1_60/image/{frame:05}.jpg"
+    )))
+    .unwrap()
+    .to_rgb8();
+    use geogs::eval::image_metrics::{psnr, ImageF64};
+    let p = psnr(&ImageF64::from_rgb8(&image), &ImageF64::from_rgb8(&render));
+    assert!(
+        (p - nv["psnr_db"].as_f64().unwrap()).abs() < 1e-6,
+        "{p} vs {nv}"
+    );
+    // A view of the room, not a blank or a misplaced map: the image's own mean colour
+    // everywhere scores 14.0 dB against frame 3 (the one this run picks), black 2.1 dB; the
+    // render gives ~27.6 dB.
+    assert!(p > 20.0, "novel view PSNR {p} dB");
+    for k in keyframes {
+        let k = k.as_u64().unwrap();
+        assert!(out.join(format!("keyframes/{k:05}.png")).is_file());
+    }
+}

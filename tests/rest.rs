@@ -12,6 +12,7 @@ use geogs::eval::image_metrics::{psnr, ImageF64};
 use geogs::gpu::GpuContext;
 use geogs::service::client::{stream_dataset, StreamOptions};
 use geogs::service::proto::{self, reconstruction_client::ReconstructionClient};
+use geogs::service::server::{HttpListen, Listeners, RunningServer};
 use geogs::service::{ServiceConfig, SessionManager};
 use geogs::slam::pipeline::{Pipeline, PipelineConfig};
 use geogs::slam::run::{prepare_frame, Preset};
@@ -41,12 +42,16 @@ struct Server {
     grpc: SocketAddr,
     http: String,
     data: tempfile::TempDir,
-    stop: Option<tokio::sync::oneshot::Sender<()>>,
-    task: tokio::task::JoinHandle<()>,
+    running: RunningServer,
 }
 
 impl Server {
-    async fn start(ctx: Arc<GpuContext>, tweak: impl FnOnce(&mut ServiceConfig)) -> Server {
+    /// The server `geogs serve` runs, REST where `http` says (its own port, or gRPC's).
+    async fn start(
+        ctx: Arc<GpuContext>,
+        http: HttpListen,
+        tweak: impl FnOnce(&mut ServiceConfig),
+    ) -> Server {
         let data = tempfile::tempdir().unwrap();
         let mut cfg = ServiceConfig {
             data_dir: data.path().to_path_buf(),
@@ -56,40 +61,18 @@ impl Server {
         tweak(&mut cfg);
         let manager = SessionManager::new(ctx, cfg);
         let any: SocketAddr = "127.0.0.1:0".parse().unwrap();
-        let (gl, grpc) = geogs::service::bind(any).await.unwrap();
-        let (hl, http) = geogs::service::bind(any).await.unwrap();
-        let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
-        let task = tokio::spawn(async move {
-            let (stop_http, http_stopped) = tokio::sync::oneshot::channel::<()>();
-            let rest = tokio::spawn(geogs::service::rest::serve_http(
-                manager.clone(),
-                hl,
-                async {
-                    let _ = http_stopped.await;
-                },
-            ));
-            let shutdown = async {
-                let _ = stopped.await;
-            };
-            let d = std::time::Duration::from_secs(1);
-            geogs::service::serve_grpc(manager, gl, shutdown, d)
-                .await
-                .unwrap();
-            let _ = stop_http.send(());
-            rest.await.unwrap().unwrap();
-        });
+        let listeners = Listeners::bind(any, http).await.unwrap();
+        let running = listeners.spawn(manager, std::time::Duration::from_secs(1));
         Server {
-            grpc,
-            http: format!("http://{http}"),
+            grpc: running.grpc_addr,
+            http: running.http_url().unwrap(),
             data,
-            stop: Some(stop),
-            task,
+            running,
         }
     }
 
-    async fn stop(mut self) {
-        self.stop.take().unwrap().send(()).unwrap();
-        self.task.await.unwrap();
+    async fn stop(self) {
+        self.running.stop().await.unwrap();
     }
 }
 
@@ -159,7 +142,8 @@ fn rest_serves_a_live_and_a_finished_session() {
     let target = first_kf_target.unwrap();
     let offline_psnr = psnr_rgb(&offline.render_keyframes().unwrap()[0].1, &target);
     runtime().block_on(async {
-        let server = Server::start(ctx.clone(), |_| {}).await;
+        let any: SocketAddr = "127.0.0.1:0".parse().unwrap();
+        let server = Server::start(ctx.clone(), HttpListen::Addr(any), |_| {}).await;
         let http = reqwest::Client::new();
         let base = &server.http;
         assert_eq!(
@@ -564,7 +548,12 @@ fn api_key_guards_creation_listing_and_sessions() {
     };
     runtime().block_on(async {
         let key = "test-api-key-0123456789";
-        let server = Server::start(ctx, |c| c.api_key = Some(key.into())).await;
+        // gRPC and REST on one port here (`--http same`), on two in the other test.
+        let server = Server::start(ctx, HttpListen::SameAsGrpc, |c| {
+            c.api_key = Some(key.into())
+        })
+        .await;
+        assert_eq!(server.http, format!("http://{}", server.grpc));
         let http = reqwest::Client::new();
         let base = &server.http;
         let mut grpc = ReconstructionClient::connect(format!("http://{}", server.grpc))

@@ -10,6 +10,7 @@ pub mod recorder;
 pub mod recovery;
 pub mod replay;
 pub mod rest;
+pub mod server;
 pub mod session;
 
 use std::future::Future;
@@ -54,79 +55,102 @@ pub async fn serve_grpc(
     shutdown: impl Future<Output = ()> + Send + 'static,
     drain_timeout: Duration,
 ) -> Result<(), tonic::transport::Error> {
+    let (routes, reporter) = grpc_routes(&manager, tonic::service::Routes::default()).await;
+    let (drain, finished) = drain_on(manager.clone(), reporter, shutdown, drain_timeout);
+    let idle = spawn_housekeeping(manager);
+    let serve = tonic::transport::Server::builder()
+        .add_routes(routes)
+        .serve_with_incoming_shutdown(TcpListenerStream::new(listener), drain);
+    let result = tokio::select! {
+        r = serve => r,
+        _ = close_grace(finished) => Ok(()),
+    };
+    idle.abort();
+    result
+}
+
+/// `base` with the gRPC services over `manager` added (the API, `grpc.health.v1`,
+/// reflection), and the health reporter a drain turns NOT_SERVING.
+pub(crate) async fn grpc_routes(
+    manager: &Arc<SessionManager>,
+    base: tonic::service::Routes,
+) -> (tonic::service::Routes, tonic_health::server::HealthReporter) {
     let (reporter, health) = tonic_health::server::health_reporter();
-    reporter
-        .set_serving::<proto::reconstruction_server::ReconstructionServer<grpc::ReconstructionService>>()
-        .await;
+    reporter.set_serving::<ApiServer>().await;
     let reflection = tonic_reflection::server::Builder::configure()
         .register_encoded_file_descriptor_set(proto::FILE_DESCRIPTOR_SET)
         .build_v1()
         .expect("the embedded descriptor set is valid");
     let max = manager.config().max_frame_bytes + 4096;
-    let api = proto::reconstruction_server::ReconstructionServer::new(
-        grpc::ReconstructionService::new(manager.clone()),
-    )
-    .max_decoding_message_size(max);
-
-    // Idle sessions are closed in the background.
-    let idle = {
-        let m = manager.clone();
-        tokio::spawn(async move {
-            let mut tick = tokio::time::interval(Duration::from_secs(5));
-            for n in 0u64.. {
-                tick.tick().await;
-                m.close_idle().await;
-                // Folder retention hourly (the first tick is at start).
-                if n % 720 == 0 {
-                    let m = m.clone();
-                    let _ = tokio::task::spawn_blocking(move || m.prune_retained()).await;
-                }
-            }
-        })
-    };
-    let (finished_tx, finished_rx) = tokio::sync::oneshot::channel::<()>();
-    let drain = {
-        let m = manager.clone();
-        async move {
-            shutdown.await;
-            m.begin_drain();
-            reporter
-                .set_not_serving::<proto::reconstruction_server::ReconstructionServer<grpc::ReconstructionService>>()
-                .await;
-            let deadline = tokio::time::Instant::now() + drain_timeout;
-            while m.active_streams() > 0 && tokio::time::Instant::now() < deadline {
-                tokio::time::sleep(Duration::from_millis(50)).await;
-            }
-            if m.active_streams() > 0 {
-                tracing::warn!(
-                    streams = m.active_streams(),
-                    "drain deadline passed: ending open streams with UNAVAILABLE"
-                );
-            }
-            m.shutdown().await;
-            let _ = finished_tx.send(());
-        }
-    };
-    let serve = tonic::transport::Server::builder()
+    let api = ApiServer::new(grpc::ReconstructionService::new(manager.clone()))
+        .max_decoding_message_size(max);
+    let routes = base
         .add_service(health)
         .add_service(reflection)
-        .add_service(api)
-        .serve_with_incoming_shutdown(TcpListenerStream::new(listener), drain);
-    let forced = async {
-        match finished_rx.await {
-            Ok(()) => tokio::time::sleep(CLOSE_GRACE).await,
-            Err(_) => std::future::pending().await,
+        .add_service(api);
+    (routes, reporter)
+}
+
+type ApiServer = proto::reconstruction_server::ReconstructionServer<grpc::ReconstructionService>;
+
+/// Closes idle sessions every 5 s and prunes retained folders hourly, until aborted.
+pub(crate) fn spawn_housekeeping(manager: Arc<SessionManager>) -> tokio::task::JoinHandle<()> {
+    tokio::spawn(async move {
+        let mut tick = tokio::time::interval(Duration::from_secs(5));
+        for n in 0u64.. {
+            tick.tick().await;
+            manager.close_idle().await;
+            // Folder retention hourly (the first tick is at start).
+            if n % 720 == 0 {
+                let m = manager.clone();
+                let _ = tokio::task::spawn_blocking(move || m.prune_retained()).await;
+            }
         }
+    })
+}
+
+/// The future a server's graceful shutdown waits on: after `shutdown`, refuse new work, give
+/// open streams `drain_timeout`, finish every session. The receiver fires once that is done.
+pub(crate) fn drain_on(
+    manager: Arc<SessionManager>,
+    reporter: tonic_health::server::HealthReporter,
+    shutdown: impl Future<Output = ()> + Send + 'static,
+    drain_timeout: Duration,
+) -> (
+    impl Future<Output = ()> + Send + 'static,
+    tokio::sync::oneshot::Receiver<()>,
+) {
+    let (finished_tx, finished_rx) = tokio::sync::oneshot::channel::<()>();
+    let drain = async move {
+        shutdown.await;
+        manager.begin_drain();
+        reporter.set_not_serving::<ApiServer>().await;
+        let deadline = tokio::time::Instant::now() + drain_timeout;
+        while manager.active_streams() > 0 && tokio::time::Instant::now() < deadline {
+            tokio::time::sleep(Duration::from_millis(50)).await;
+        }
+        if manager.active_streams() > 0 {
+            tracing::warn!(
+                streams = manager.active_streams(),
+                "drain deadline passed: ending open streams with UNAVAILABLE"
+            );
+        }
+        manager.shutdown().await;
+        let _ = finished_tx.send(());
     };
-    let result = tokio::select! {
-        r = serve => r,
-        _ = forced => {
+    (drain, finished_rx)
+}
+
+/// Resolves `CLOSE_GRACE` after the sessions finished (never if the drain did not run): the
+/// server returns then even if a client keeps its connection open.
+pub(crate) async fn close_grace(finished: tokio::sync::oneshot::Receiver<()>) {
+    match finished.await {
+        Ok(()) => {
+            tokio::time::sleep(CLOSE_GRACE).await;
             tracing::warn!("connections still open after the sessions finished: closing anyway");
-            Ok(())
         }
-    };
-    idle.abort();
-    result
+        Err(_) => std::future::pending().await,
+    }
 }
 
 /// Binds `addr` (port 0 picks a free one) and returns the listener with its address.

@@ -4,12 +4,13 @@
 setup:
 	./scripts/setup.sh
 
-# The main job on the embedded default: the SLAM pipeline over the bundled 60-frame ICL-NUIM
-# sample (tests/fixtures/icl_livingroom1_60) with the CPU-friendly preset, on the GPU (lavapipe
-# without one); writes out/run (trajectory, keyframes, map.ply, renders, metrics.json).
+# The main job on the embedded default: `geogs demo` starts the server in-process, streams the
+# bundled 60-frame ICL-NUIM sample (tests/fixtures/icl_livingroom1_60) over gRPC with the
+# CPU-friendly preset, on the GPU (lavapipe without one), and fetches the trajectory, a novel
+# view, map.ply and log.mcap over REST into geogs-out/, printing ATE, PSNR and timings.
 run: setup
 	cargo build --release
-	./target/release/geogs run --preset fast --out out/run
+	./target/release/geogs demo --preset fast --out geogs-out
 
 # The whole test suite. Cross-checks against evo/scikit-image and ../shared/data must run here,
 # not skip: the REQUIRE variables turn a missing reference or GPU (lavapipe counts) into a failure.

@@ -617,3 +617,72 @@ fn api_key_guards_creation_listing_and_sessions() {
         server.stop().await;
     });
 }
+
+/// The Python client (clients/python, installed in .venv by `make test`) against a live server
+/// with gRPC and REST on one port: streams the embedded sample's first frames and fetches the
+/// trajectory, renders, map and log (clients/python/tests/test_live.py says what it checks).
+#[test]
+fn python_client_streams_and_fetches_everything() {
+    const PY_FRAMES: usize = 10;
+    let Some(py) = common::python_with("geogs_client") else {
+        return;
+    };
+    let Some(ctx) = common::gpu() else {
+        return;
+    };
+    let root = PathBuf::from(env!("CARGO_MANIFEST_DIR"));
+    runtime().block_on(async {
+        let server = Server::start(ctx, HttpListen::SameAsGrpc, |c| {
+            // Enough steps that renders are views of the room (~27 dB), not noise.
+            let p = c.pipeline_override.as_mut().unwrap();
+            p.optim.iterations_per_keyframe = 20;
+            p.final_iterations = 10;
+        })
+        .await;
+        let mut cmd = std::process::Command::new(&py);
+        cmd.arg(root.join("clients/python/tests/test_live.py"))
+            .env("GEOGS_TEST_URL", &server.http)
+            .env(
+                "GEOGS_TEST_SAMPLE",
+                root.join("tests/fixtures/icl_livingroom1_60"),
+            )
+            .env("GEOGS_TEST_FRAMES", PY_FRAMES.to_string());
+        let out = tokio::task::spawn_blocking(move || cmd.output())
+            .await
+            .unwrap()
+            .unwrap();
+        let (stdout, stderr) = (
+            String::from_utf8_lossy(&out.stdout),
+            String::from_utf8_lossy(&out.stderr),
+        );
+        assert!(out.status.success(), "{stdout}\n{stderr}");
+        assert!(stdout.contains("python client: ok"), "{stdout}");
+        println!("{stdout}");
+        server.stop().await;
+    });
+}
+
+/// The committed Python stubs are what `scripts/gen_python_stubs.sh` makes from proto/ now.
+#[test]
+fn python_stubs_are_current() {
+    let Some(py) = common::python_with("grpc_tools") else {
+        return;
+    };
+    let root = PathBuf::from(env!("CARGO_MANIFEST_DIR"));
+    let dir = tempfile::tempdir().unwrap();
+    let status = std::process::Command::new(root.join("scripts/gen_python_stubs.sh"))
+        .arg(dir.path())
+        .env("GEOGS_PYTHON", &py)
+        .status()
+        .unwrap();
+    assert!(status.success());
+    let rel = "geogs_client/_proto/geogs/v1";
+    for f in ["geogs_pb2.py", "geogs_pb2.pyi", "geogs_pb2_grpc.py"] {
+        let fresh = std::fs::read(dir.path().join(rel).join(f)).unwrap();
+        let committed = std::fs::read(root.join("clients/python/src").join(rel).join(f)).unwrap();
+        assert!(
+            fresh == committed,
+            "clients/python/src/{rel}/{f} is stale: run scripts/gen_python_stubs.sh"
+        );
+    }
+}

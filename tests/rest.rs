@@ -152,6 +152,16 @@ fn rest_serves_a_live_and_a_finished_session() {
         );
         let ready = get(&http, format!("{base}/readyz"), None).await;
         assert_eq!(ready.status(), 200);
+        // The served document is the generated one (validated in its own test).
+        let served: serde_json::Value = get(&http, format!("{base}/openapi.json"), None)
+            .await
+            .json()
+            .await
+            .unwrap();
+        assert_eq!(
+            served,
+            serde_json::to_value(geogs::service::rest::openapi()).unwrap()
+        );
         problem(
             get(&http, format!("{base}/nope"), None).await,
             StatusCode::NOT_FOUND,
@@ -250,6 +260,9 @@ fn rest_serves_a_live_and_a_finished_session() {
             .await
             .unwrap();
         assert_eq!(json["poses"].as_array().unwrap().len(), FRAMES);
+        // What /openapi.json says the JSON trajectory is.
+        let typed: geogs::service::rest::schema::PoseList = serde_json::from_value(json).unwrap();
+        assert_eq!(typed.convention, "camera_to_world");
         problem(
             get(&http, format!("{s}/trajectory?format=xyz"), tok).await,
             StatusCode::BAD_REQUEST,
@@ -685,4 +698,74 @@ fn python_stubs_are_current() {
             "clients/python/src/{rel}/{f} is stale: run scripts/gen_python_stubs.sh"
         );
     }
+}
+
+/// `/openapi.json` is generated from the mounted routes: it validates as OpenAPI, names every
+/// route the server answers, with its errors as problem+json, and nothing else.
+#[test]
+fn openapi_document_validates_and_covers_every_route() {
+    let api = serde_json::to_value(geogs::service::rest::openapi()).unwrap();
+    let mut paths: Vec<_> = api["paths"].as_object().unwrap().keys().cloned().collect();
+    paths.sort();
+    let mut want = vec![
+        "/healthz",
+        "/readyz",
+        "/metrics",
+        "/v1/sessions",
+        "/v1/sessions/{id}",
+        "/v1/sessions/{id}/trajectory",
+        "/v1/sessions/{id}/render",
+        "/v1/sessions/{id}/map.ply",
+        "/v1/sessions/{id}/log.mcap",
+        "/v1/sessions/{id}/events",
+    ];
+    want.sort();
+    assert_eq!(paths, want);
+    let session = &api["paths"]["/v1/sessions/{id}"];
+    assert!(session["get"].is_object() && session["delete"].is_object());
+    let render = &api["paths"]["/v1/sessions/{id}/render"]["get"];
+    for code in ["400", "401", "403", "404", "413", "429"] {
+        let r = &render["responses"][code];
+        assert!(
+            r["content"]["application/problem+json"].is_object(),
+            "render {code}: {r}"
+        );
+    }
+    let params: Vec<_> = render["parameters"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|p| p["name"].as_str().unwrap().to_string())
+        .collect();
+    for p in [
+        "id",
+        "pose",
+        "keyframe",
+        "intrinsics",
+        "width",
+        "height",
+        "output",
+    ] {
+        assert!(
+            params.iter().any(|q| q == p),
+            "render lacks {p}: {params:?}"
+        );
+    }
+    let Some(py) = common::python_with("openapi_spec_validator") else {
+        return;
+    };
+    let dir = tempfile::tempdir().unwrap();
+    let file = dir.path().join("openapi.json");
+    std::fs::write(&file, serde_json::to_string_pretty(&api).unwrap()).unwrap();
+    let out = std::process::Command::new(py)
+        .args(["-m", "openapi_spec_validator"])
+        .arg(&file)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}\n{}",
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
 }

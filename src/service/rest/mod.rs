@@ -4,6 +4,8 @@
 //! the server's API key; errors are `application/problem+json`. Knows sessions only through
 //! `service::session`, nothing of kernels.
 
+pub mod schema;
+
 use std::io::Write;
 use std::sync::Arc;
 
@@ -14,15 +16,21 @@ use axum::response::{IntoResponse, Response};
 use axum::routing::get;
 use axum::{Json, Router};
 use bytes::Bytes;
-use serde::Deserialize;
 use tokio::sync::{mpsc, Semaphore};
 use tokio_stream::wrappers::ReceiverStream;
 
+use utoipa::OpenApi;
+use utoipa_axum::{router::OpenApiRouter, routes};
+
 use super::problem::Problem;
 use super::session::view::{RenderRequest, ViewPose};
-use super::session::{Session, SessionManager, SessionSnapshot, LOG_FILE};
+use super::session::{Session, SessionManager, LOG_FILE};
 use crate::geometry::Se3;
 use crate::trajectory::TrajectoryFormat;
+use schema::{
+    ListQuery, PoseJson, ProblemBody, Ready, RenderQuery, SessionDetail, SessionList,
+    SessionSummary, TrajectoryQuery,
+};
 
 /// Shared by the handlers.
 #[derive(Clone)]
@@ -31,24 +39,44 @@ struct AppState {
     renders: Arc<Semaphore>,
 }
 
-/// The REST API's routes over `manager`.
+/// The REST API's routes over `manager`, with `/openapi.json` generated from them.
 pub fn router(manager: Arc<SessionManager>) -> Router {
     let renders = Arc::new(Semaphore::new(
         manager.config().max_concurrent_renders.max(1),
     ));
-    Router::new()
-        .route("/healthz", get(healthz))
-        .route("/readyz", get(readyz))
-        .route("/metrics", get(metrics))
-        .route("/v1/sessions", get(list_sessions))
-        .route("/v1/sessions/{id}", get(get_session).delete(delete_session))
-        .route("/v1/sessions/{id}/trajectory", get(trajectory))
-        .route("/v1/sessions/{id}/render", get(render))
-        .route("/v1/sessions/{id}/map.ply", get(map_ply))
-        .route("/v1/sessions/{id}/log.mcap", get(log_mcap))
-        .route("/v1/sessions/{id}/events", get(events))
+    let (routes, api) = api_routes().split_for_parts();
+    let api = Arc::new(api);
+    routes
+        .route(
+            "/openapi.json",
+            get(move || {
+                let api = api.clone();
+                async move { Json(api.as_ref().clone()) }
+            }),
+        )
         .fallback(|| async { Problem::new(StatusCode::NOT_FOUND, "no such endpoint") })
         .with_state(AppState { manager, renders })
+}
+
+/// Every documented route: mounted and described by the same `routes!` calls, so the
+/// document cannot miss or invent one.
+fn api_routes() -> OpenApiRouter<AppState> {
+    OpenApiRouter::with_openapi(schema::ApiDoc::openapi())
+        .routes(routes!(healthz))
+        .routes(routes!(readyz))
+        .routes(routes!(metrics))
+        .routes(routes!(list_sessions))
+        .routes(routes!(get_session, delete_session))
+        .routes(routes!(trajectory))
+        .routes(routes!(render))
+        .routes(routes!(map_ply))
+        .routes(routes!(log_mcap))
+        .routes(routes!(events))
+}
+
+/// The OpenAPI document `/openapi.json` serves.
+pub fn openapi() -> utoipa::openapi::OpenApi {
+    api_routes().split_for_parts().1
 }
 
 /// Serves `router(manager)` on `listener` until `shutdown` resolves.
@@ -76,14 +104,19 @@ fn session(st: &AppState, id: &str, headers: &HeaderMap) -> Result<Arc<Session>,
     Ok(st.manager.authorize(id, bearer(headers))?)
 }
 
+#[utoipa::path(get, path = "/healthz", tag = "server",
+    responses((status = 200, description = "The process is up", body = String, content_type = "text/plain")))]
 async fn healthz() -> &'static str {
     "ok\n"
 }
 
 /// Ready while the server takes new sessions: not draining and below its session limit.
+#[utoipa::path(get, path = "/readyz", tag = "server", responses(
+    (status = 200, description = "Taking new sessions", body = Ready),
+    (status = 503, description = "Draining or at the session limit", body = ProblemBody, content_type = "application/problem+json")))]
 async fn readyz(State(st): State<AppState>) -> Response {
     if st.manager.has_capacity() {
-        return Json(serde_json::json!({"ready": true})).into_response();
+        return Json(Ready { ready: true }).into_response();
     }
     let why = if st.manager.is_draining() {
         "the server is draining"
@@ -96,6 +129,8 @@ async fn readyz(State(st): State<AppState>) -> Response {
 }
 
 /// Prometheus text (exposition format 0.0.4).
+#[utoipa::path(get, path = "/metrics", tag = "server",
+    responses((status = 200, description = "Prometheus text exposition format 0.0.4", body = String, content_type = "text/plain; version=0.0.4")))]
 async fn metrics(State(st): State<AppState>) -> Response {
     let text = st.manager.metrics().render(&st.manager.gauges());
     (
@@ -108,20 +143,17 @@ async fn metrics(State(st): State<AppState>) -> Response {
         .into_response()
 }
 
-#[derive(Deserialize)]
-struct ListQuery {
-    page_size: Option<usize>,
-    #[serde(default)]
-    page_token: String,
-}
-
 /// Sessions, oldest first, paginated as `ListSessions`. With an API key configured, only
 /// with the key; never with secrets or server paths.
+#[utoipa::path(get, path = "/v1/sessions", tag = "sessions", params(ListQuery), security(("bearer" = [])), responses(
+    (status = 200, description = "One page of sessions", body = SessionList),
+    (status = 400, description = "A malformed page token", body = ProblemBody, content_type = "application/problem+json"),
+    (status = 401, description = "The server has an API key and the request lacks it", body = ProblemBody, content_type = "application/problem+json")))]
 async fn list_sessions(
     State(st): State<AppState>,
     Query(q): Query<ListQuery>,
     headers: HeaderMap,
-) -> Result<Json<serde_json::Value>, Problem> {
+) -> Result<Json<SessionList>, Problem> {
     if st.manager.config().api_key.is_some() && !st.manager.is_api_key(bearer(&headers)) {
         return Err(Problem::new(
             StatusCode::UNAUTHORIZED,
@@ -130,68 +162,26 @@ async fn list_sessions(
     }
     let size = q.page_size.unwrap_or(100).clamp(1, 1000);
     let (page, next) = st.manager.list_page(size, &q.page_token)?;
-    let sessions: Vec<_> = page.iter().map(summary).collect();
-    Ok(Json(serde_json::json!({
-        "sessions": sessions,
-        "next_page_token": next,
-    })))
+    Ok(Json(SessionList {
+        sessions: page.iter().map(SessionSummary::from).collect(),
+        next_page_token: next,
+    }))
 }
 
-/// What any listing shows of a session.
-fn summary(s: &SessionSnapshot) -> serde_json::Value {
-    serde_json::json!({
-        "session_id": s.id,
-        "name": s.name,
-        "state": s.state,
-        "prior": s.prior,
-        "preset": s.preset,
-        "frames_received": s.frames_received,
-        "frames_processed": s.frames_processed,
-        "keyframes": s.keyframes,
-        "gaussians": s.gaussians,
-        "created_at": s.created_at,
-        "last_activity_at": s.last_activity_at,
-    })
-}
-
-/// A camera-to-world pose as JSON (the TUM convention).
-fn pose_json(timestamp: f64, t_cw: &Se3) -> serde_json::Value {
-    let t_wc = t_cw.inverse();
-    let (q, c) = (t_wc.rotation, t_wc.translation);
-    serde_json::json!({
-        "timestamp": timestamp,
-        "position": [c.x, c.y, c.z],
-        "quaternion_xyzw": [q.x, q.y, q.z, q.w],
-    })
-}
-
+#[utoipa::path(get, path = "/v1/sessions/{id}", tag = "sessions", params(("id" = String, Path, description = "The session id")), security(("bearer" = [])), responses(
+    (status = 200, description = "The session", body = SessionDetail), (status = 401, description = "No token or API key", body = ProblemBody, content_type = "application/problem+json"), (status = 403, description = "A token of another session", body = ProblemBody, content_type = "application/problem+json"), (status = 404, description = "No such session", body = ProblemBody, content_type = "application/problem+json")))]
 async fn get_session(
     State(st): State<AppState>,
     Path(id): Path<String>,
     headers: HeaderMap,
-) -> Result<Json<serde_json::Value>, Problem> {
+) -> Result<Json<SessionDetail>, Problem> {
     let s = session(&st, &id, &headers)?.snapshot();
-    let mut v = summary(&s);
-    let extra = serde_json::json!({
-        "frames_dropped": s.frames_dropped,
-        "map_full": s.map_full,
-        "error": s.error,
-        "camera": s.intrinsics,
-        "last_pose": s.last_pose.map(|(t, p)| pose_json(t, &p)),
-        "stages_ms_per_keyframe": s.stages,
-        "limits": {
-            "max_gaussians": s.max_gaussians,
-            "max_frame_bytes": s.max_frame_bytes,
-            "idle_timeout_s": s.idle_timeout.as_secs_f64(),
-        },
-    });
-    if let (Some(o), serde_json::Value::Object(e)) = (v.as_object_mut(), extra) {
-        o.extend(e);
-    }
-    Ok(Json(v))
+    Ok(Json(SessionDetail::from(&s)))
 }
 
 /// Closes the session (its final adjustment runs first), then deletes its folder.
+#[utoipa::path(delete, path = "/v1/sessions/{id}", tag = "sessions", params(("id" = String, Path, description = "The session id")), security(("bearer" = [])), responses(
+    (status = 204, description = "Closed and removed"), (status = 401, description = "No token or API key", body = ProblemBody, content_type = "application/problem+json"), (status = 403, description = "A token of another session", body = ProblemBody, content_type = "application/problem+json"), (status = 404, description = "No such session", body = ProblemBody, content_type = "application/problem+json")))]
 async fn delete_session(
     State(st): State<AppState>,
     Path(id): Path<String>,
@@ -218,15 +208,12 @@ async fn delete_session(
     Ok(StatusCode::NO_CONTENT)
 }
 
-#[derive(Deserialize)]
-struct TrajectoryQuery {
-    format: Option<String>,
-    #[serde(default)]
-    keyframes: bool,
-}
-
 /// Every resolved frame's pose (or the keyframes'), camera-to-world: `tum` (default), `kitti`
 /// or `json`.
+#[utoipa::path(get, path = "/v1/sessions/{id}/trajectory", tag = "results", params(("id" = String, Path, description = "The session id"), TrajectoryQuery), security(("bearer" = [])), responses(
+    (status = 200, description = "Camera-to-world poses: TUM or KITTI text, or JSON", content(
+        (String = "text/plain"), (schema::PoseList = "application/json"))),
+    (status = 400, description = "A malformed parameter", body = ProblemBody, content_type = "application/problem+json"), (status = 401, description = "No token or API key", body = ProblemBody, content_type = "application/problem+json"), (status = 403, description = "A token of another session", body = ProblemBody, content_type = "application/problem+json"), (status = 404, description = "No such session", body = ProblemBody, content_type = "application/problem+json")))]
 async fn trajectory(
     State(st): State<AppState>,
     Path(id): Path<String>,
@@ -247,16 +234,6 @@ async fn trajectory(
     let s = session(&st, &id, &headers)?;
     let t = s.trajectory(q.keyframes).await?;
     Ok(([(header::CONTENT_TYPE, mime)], t.to_string(format)).into_response())
-}
-
-#[derive(Deserialize)]
-struct RenderQuery {
-    pose: Option<String>,
-    keyframe: Option<usize>,
-    intrinsics: Option<String>,
-    width: Option<u32>,
-    height: Option<u32>,
-    output: Option<String>,
 }
 
 /// Comma-separated finite numbers, exactly `n` of them.
@@ -309,6 +286,13 @@ fn encoding(headers: &HeaderMap) -> Option<Encoding> {
 /// The map rendered from `pose=` (camera-to-world) or `keyframe=N`, with the session's camera
 /// (or `intrinsics=fx,fy,cx,cy`) at the session's frame size (or `width=&height=`): colour as
 /// PNG or JPEG (`Accept`), or `output=depth` as a 16-bit PNG in millimetres (0: no surface).
+#[utoipa::path(get, path = "/v1/sessions/{id}/render", tag = "results", params(("id" = String, Path, description = "The session id"), RenderQuery), security(("bearer" = [])), responses(
+    (status = 200, description = "The rendered view", content(("image/png"), ("image/jpeg"))),
+    (status = 400, description = "A malformed parameter", body = ProblemBody, content_type = "application/problem+json"), (status = 401, description = "No token or API key", body = ProblemBody, content_type = "application/problem+json"), (status = 403, description = "A token of another session", body = ProblemBody, content_type = "application/problem+json"), (status = 404, description = "No such session", body = ProblemBody, content_type = "application/problem+json"),
+    (status = 406, description = "Accept names neither PNG nor JPEG", body = ProblemBody, content_type = "application/problem+json"),
+    (status = 409, description = "Nothing to serve yet", body = ProblemBody, content_type = "application/problem+json"),
+    (status = 413, description = "Larger than the server's render limit", body = ProblemBody, content_type = "application/problem+json"),
+    (status = 429, description = "Too many renders in flight (Retry-After)", body = ProblemBody, content_type = "application/problem+json")))]
 async fn render(
     State(st): State<AppState>,
     Path(id): Path<String>,
@@ -514,6 +498,9 @@ async fn file_response(path: std::path::PathBuf, mime: &'static str) -> Result<R
 
 /// The map in the standard 3DGS PLY layout: a live session's current map, a finished one's
 /// saved `map.ply`; streamed, not buffered whole.
+#[utoipa::path(get, path = "/v1/sessions/{id}/map.ply", tag = "results", params(("id" = String, Path, description = "The session id")), security(("bearer" = [])), responses(
+    (status = 200, description = "The map as a standard 3DGS binary PLY, streamed", content_type = "application/octet-stream"),
+    (status = 401, description = "No token or API key", body = ProblemBody, content_type = "application/problem+json"), (status = 403, description = "A token of another session", body = ProblemBody, content_type = "application/problem+json"), (status = 404, description = "No such session", body = ProblemBody, content_type = "application/problem+json"), (status = 409, description = "Nothing to serve yet", body = ProblemBody, content_type = "application/problem+json")))]
 async fn map_ply(
     State(st): State<AppState>,
     Path(id): Path<String>,
@@ -536,6 +523,9 @@ async fn map_ply(
 
 /// The session's MCAP log as it is on disk now (a live session's log has no footer yet;
 /// MCAP readers read it up to its last complete chunk).
+#[utoipa::path(get, path = "/v1/sessions/{id}/log.mcap", tag = "results", params(("id" = String, Path, description = "The session id")), security(("bearer" = [])), responses(
+    (status = 200, description = "The session's MCAP log (Foxglove protobuf schemas) as on disk now", content_type = "application/octet-stream"),
+    (status = 401, description = "No token or API key", body = ProblemBody, content_type = "application/problem+json"), (status = 403, description = "A token of another session", body = ProblemBody, content_type = "application/problem+json"), (status = 404, description = "No such session", body = ProblemBody, content_type = "application/problem+json"), (status = 409, description = "Nothing to serve yet", body = ProblemBody, content_type = "application/problem+json")))]
 async fn log_mcap(
     State(st): State<AppState>,
     Path(id): Path<String>,
@@ -549,6 +539,9 @@ async fn log_mcap(
 /// keyframe flag, tracking source, Gaussians, queue depth, worker time), `keyframe` after a
 /// keyframe grew the map, `lagged` when this watcher fell behind and skipped events, and `end`
 /// (the session's final state) last. A finished session sends `end` at once.
+#[utoipa::path(get, path = "/v1/sessions/{id}/events", tag = "results", params(("id" = String, Path, description = "The session id")), security(("bearer" = [])), responses(
+    (status = 200, description = "Server-sent events: frame, keyframe, lagged, end (JSON data)", content_type = "text/event-stream"),
+    (status = 401, description = "No token or API key", body = ProblemBody, content_type = "application/problem+json"), (status = 403, description = "A token of another session", body = ProblemBody, content_type = "application/problem+json"), (status = 404, description = "No such session", body = ProblemBody, content_type = "application/problem+json")))]
 async fn events(
     State(st): State<AppState>,
     Path(id): Path<String>,
@@ -573,7 +566,8 @@ async fn events(
             let ev = match rx.recv().await {
                 Ok(super::session::SessionEvent::Frame(r)) => {
                     let o = r.output;
-                    let mut v = pose_json(o.timestamp, &o.t_cw);
+                    let mut v = serde_json::to_value(PoseJson::new(o.timestamp, &o.t_cw))
+                        .expect("a pose serialises");
                     let extra = serde_json::json!({
                         "sequence": r.sequence,
                         "keyframe": o.keyframe,

@@ -1,0 +1,268 @@
+//! The REST API's JSON bodies as types, so `/openapi.json` describes exactly what the handlers
+//! send (utoipa derives each schema from the type the handler serialises).
+
+use serde::{Deserialize, Serialize};
+use utoipa::openapi::security::{HttpAuthScheme, HttpBuilder, SecurityScheme};
+use utoipa::{IntoParams, Modify, OpenApi, ToSchema};
+
+use crate::geometry::{PinholeIntrinsics, Se3};
+use crate::service::session::SessionSnapshot;
+use crate::slam::pipeline::StageTimes;
+
+/// An error (RFC 9457), served as `application/problem+json`.
+#[derive(Serialize, ToSchema)]
+pub struct ProblemBody {
+    /// Always `about:blank`: `title` is the status's reason phrase.
+    #[serde(rename = "type")]
+    pub kind: String,
+    pub title: String,
+    pub status: u16,
+    /// What was wrong with this request.
+    pub detail: String,
+}
+
+#[derive(Serialize, ToSchema)]
+pub struct Ready {
+    pub ready: bool,
+}
+
+/// What any listing shows of a session.
+#[derive(Serialize, ToSchema)]
+pub struct SessionSummary {
+    pub session_id: String,
+    pub name: String,
+    /// `created`, `active`, `closing`, `closed`, `failed` or `interrupted`.
+    #[schema(value_type = String, example = "active")]
+    pub state: crate::service::session::SessionState,
+    /// `depth_sensor` or `vggt`.
+    #[schema(value_type = String, example = "depth_sensor")]
+    pub prior: crate::service::session::SessionPrior,
+    /// `fast` or `paper`.
+    #[schema(value_type = String, example = "fast")]
+    pub preset: crate::slam::run::Preset,
+    pub frames_received: u64,
+    pub frames_processed: u64,
+    pub keyframes: u64,
+    pub gaussians: u64,
+    /// Unix seconds.
+    pub created_at: f64,
+    pub last_activity_at: f64,
+}
+
+impl From<&SessionSnapshot> for SessionSummary {
+    fn from(s: &SessionSnapshot) -> Self {
+        Self {
+            session_id: s.id.clone(),
+            name: s.name.clone(),
+            state: s.state,
+            prior: s.prior,
+            preset: s.preset,
+            frames_received: s.frames_received,
+            frames_processed: s.frames_processed,
+            keyframes: s.keyframes,
+            gaussians: s.gaussians,
+            created_at: s.created_at,
+            last_activity_at: s.last_activity_at,
+        }
+    }
+}
+
+#[derive(Serialize, ToSchema)]
+pub struct SessionList {
+    /// Oldest first.
+    pub sessions: Vec<SessionSummary>,
+    /// Pass as `page_token` for the next page; empty on the last.
+    pub next_page_token: String,
+}
+
+/// A camera-to-world pose (the TUM convention).
+#[derive(Serialize, Deserialize, ToSchema)]
+pub struct PoseJson {
+    pub timestamp: f64,
+    /// The camera centre in world coordinates.
+    pub position: [f64; 3],
+    pub quaternion_xyzw: [f64; 4],
+}
+
+impl PoseJson {
+    pub fn new(timestamp: f64, t_cw: &Se3) -> Self {
+        let t_wc = t_cw.inverse();
+        let (q, c) = (t_wc.rotation, t_wc.translation);
+        Self {
+            timestamp,
+            position: [c.x, c.y, c.z],
+            quaternion_xyzw: [q.x, q.y, q.z, q.w],
+        }
+    }
+}
+
+/// `…/trajectory?format=json` (written by `Trajectory::to_string`; tests/rest.rs reads it
+/// back as this type).
+#[derive(Serialize, Deserialize, ToSchema)]
+pub struct PoseList {
+    /// Always `camera_to_world`.
+    pub convention: String,
+    pub poses: Vec<PoseJson>,
+}
+
+/// Pinhole intrinsics in pixels, pixel centres at +0.5.
+#[derive(Serialize, ToSchema)]
+pub struct Camera {
+    pub fx: f64,
+    pub fy: f64,
+    pub cx: f64,
+    pub cy: f64,
+    pub width: u32,
+    pub height: u32,
+}
+
+impl From<&PinholeIntrinsics> for Camera {
+    fn from(k: &PinholeIntrinsics) -> Self {
+        Self {
+            fx: k.fx,
+            fy: k.fy,
+            cx: k.cx,
+            cy: k.cy,
+            width: k.width,
+            height: k.height,
+        }
+    }
+}
+
+/// Mean milliseconds per keyframe of the pipeline's stages (the paper's Table III rows).
+#[derive(Serialize, ToSchema)]
+pub struct Stages {
+    pub tracking_ms: f64,
+    pub keyframe_selection_ms: f64,
+    pub map_expansion_ms: f64,
+    pub joint_optimization_ms: f64,
+    pub prior_ms: f64,
+    /// In total, not per keyframe.
+    pub final_adjustment_ms: f64,
+}
+
+impl From<&StageTimes> for Stages {
+    fn from(t: &StageTimes) -> Self {
+        Self {
+            tracking_ms: t.tracking_ms,
+            keyframe_selection_ms: t.keyframe_selection_ms,
+            map_expansion_ms: t.map_expansion_ms,
+            joint_optimization_ms: t.joint_optimization_ms,
+            prior_ms: t.prior_ms,
+            final_adjustment_ms: t.final_adjustment_ms,
+        }
+    }
+}
+
+#[derive(Serialize, ToSchema)]
+pub struct Limits {
+    pub max_gaussians: u64,
+    pub max_frame_bytes: usize,
+    pub idle_timeout_s: f64,
+}
+
+/// One session in full (token or API key required).
+#[derive(Serialize, ToSchema)]
+pub struct SessionDetail {
+    #[serde(flatten)]
+    pub summary: SessionSummary,
+    pub frames_dropped: u64,
+    /// The map holds `limits.max_gaussians` and no longer grows.
+    pub map_full: bool,
+    pub error: Option<String>,
+    pub camera: Option<Camera>,
+    /// The newest resolved frame's pose.
+    pub last_pose: Option<PoseJson>,
+    pub stages_ms_per_keyframe: Option<Stages>,
+    pub limits: Limits,
+}
+
+impl From<&SessionSnapshot> for SessionDetail {
+    fn from(s: &SessionSnapshot) -> Self {
+        Self {
+            summary: s.into(),
+            frames_dropped: s.frames_dropped,
+            map_full: s.map_full,
+            error: s.error.clone(),
+            camera: s.intrinsics.as_ref().map(Camera::from),
+            last_pose: s.last_pose.map(|(t, p)| PoseJson::new(t, &p)),
+            stages_ms_per_keyframe: s.stages.as_ref().map(Stages::from),
+            limits: Limits {
+                max_gaussians: s.max_gaussians,
+                max_frame_bytes: s.max_frame_bytes,
+                idle_timeout_s: s.idle_timeout.as_secs_f64(),
+            },
+        }
+    }
+}
+
+/// `GET /v1/sessions` query.
+#[derive(Deserialize, IntoParams)]
+#[into_params(parameter_in = Query)]
+pub struct ListQuery {
+    /// Sessions per page (default 100, at most 1000).
+    pub page_size: Option<usize>,
+    /// `next_page_token` of the previous page.
+    #[serde(default)]
+    pub page_token: String,
+}
+
+/// `…/trajectory` query.
+#[derive(Deserialize, IntoParams)]
+#[into_params(parameter_in = Query)]
+pub struct TrajectoryQuery {
+    /// `tum` (default), `kitti` or `json`.
+    pub format: Option<String>,
+    /// Only the keyframes' poses.
+    #[serde(default)]
+    pub keyframes: bool,
+}
+
+/// `…/render` query: exactly one of `pose` and `keyframe`.
+#[derive(Deserialize, IntoParams)]
+#[into_params(parameter_in = Query)]
+pub struct RenderQuery {
+    /// Camera-to-world `tx,ty,tz,qx,qy,qz,qw` (TUM order).
+    pub pose: Option<String>,
+    /// Keyframe N's pose (0-based, in keyframe order).
+    pub keyframe: Option<usize>,
+    /// `fx,fy,cx,cy` in pixels of the requested size (default: the session's camera, scaled).
+    pub intrinsics: Option<String>,
+    /// With `height`; default: the session's frame size.
+    pub width: Option<u32>,
+    pub height: Option<u32>,
+    /// `color` (PNG, or JPEG by `Accept`) or `depth` (16-bit PNG, millimetres, 0 = no surface).
+    pub output: Option<String>,
+}
+
+/// The document's header and its bearer scheme; the paths come from the routes
+/// (`utoipa_axum::routes!` in `super::router`).
+#[derive(OpenApi)]
+#[openapi(
+    info(
+        title = "GeoGS REST API",
+        description = "Sessions, trajectories, rendered views, the map (3DGS PLY) and the \
+                       MCAP log of the GeoGS reconstruction service. Frames are streamed over \
+                       gRPC (`geogs.v1.Reconstruction`). Session routes need `Authorization: \
+                       Bearer` with the session's token or the server's API key."
+    ),
+    modifiers(&BearerAuth)
+)]
+pub struct ApiDoc;
+
+struct BearerAuth;
+
+impl Modify for BearerAuth {
+    fn modify(&self, api: &mut utoipa::openapi::OpenApi) {
+        let c = api.components.get_or_insert_with(Default::default);
+        c.add_security_scheme(
+            "bearer",
+            SecurityScheme::Http(
+                HttpBuilder::new()
+                    .scheme(HttpAuthScheme::Bearer)
+                    .description(Some("The session's token or the server's API key"))
+                    .build(),
+            ),
+        );
+    }
+}

@@ -210,3 +210,174 @@ fn demo_streams_the_sample_and_fetches_everything_over_rest() {
         assert!(out.join(format!("keyframes/{k:05}.png")).is_file());
     }
 }
+
+/// The server's arguments in `file`: the JSON array of strings after `prefix` (CMD, command:,
+/// args:) that starts with "serve", e.g. `CMD ["serve", "--grpc", …]`.
+fn args_line(file: &str, text: &str, prefix: &str) -> Vec<String> {
+    text.lines()
+        .map(str::trim)
+        .filter_map(|l| l.strip_prefix(prefix))
+        .filter_map(|rest| serde_json::from_str::<Vec<String>>(rest.trim()).ok())
+        .find(|a| a.first().is_some_and(|c| c == "serve"))
+        .unwrap_or_else(|| panic!("{file}: no {prefix} [\"serve\", …] line"))
+}
+
+/// The value after `flag` in `args`.
+fn flag<'a>(args: &'a [String], flag: &str) -> &'a str {
+    let i = args
+        .iter()
+        .position(|a| a == flag)
+        .unwrap_or_else(|| panic!("no {flag} in {args:?}"));
+    &args[i + 1]
+}
+
+fn port_of(addr: &str) -> u16 {
+    addr.rsplit(':').next().unwrap().parse().unwrap()
+}
+
+/// Docker cannot run here, so docker/ is kept right by its invariants: every server flag the
+/// Dockerfile, compose file and Kubernetes manifest pass exists; ports, probes and the health
+/// check name the ports the server listens on; the env variables are the ones the server and
+/// `ort` read; the data dir is on the volume; the grace period covers the drain; Envoy routes on
+/// the header the server sets; what the Dockerfile copies exists.
+#[test]
+fn docker_files_agree_with_the_server() {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+    let read = |rel: &str| std::fs::read_to_string(root.join(rel)).unwrap();
+    let (dockerfile, compose, k8s, envoy) = (
+        read("docker/Dockerfile"),
+        read("docker/compose.yaml"),
+        read("docker/k8s/geogs.yaml"),
+        read("docker/k8s/envoy.yaml"),
+    );
+    let help = String::from_utf8(geogs(&["serve", "--help"]).stdout).unwrap();
+    let runs = [
+        (
+            "docker/Dockerfile",
+            args_line("Dockerfile", &dockerfile, "CMD"),
+        ),
+        (
+            "docker/compose.yaml",
+            args_line("compose", &compose, "command:"),
+        ),
+        ("docker/k8s/geogs.yaml", args_line("k8s", &k8s, "args:")),
+    ];
+    for (file, args) in &runs {
+        assert_eq!(args[0], "serve", "{file}");
+        for a in args.iter().filter(|a| a.starts_with("--")) {
+            assert!(
+                help.contains(&format!("{a} ")),
+                "{file}: geogs serve has no {a}"
+            );
+        }
+        assert!(
+            flag(args, "--data-dir").starts_with("/data/"),
+            "{file}: data off the volume"
+        );
+    }
+    // The server reads the key from this variable; ort the library path from that one.
+    assert!(help.contains("[env: GEOGS_API_KEY]"));
+    assert!(compose.contains("GEOGS_API_KEY:") && k8s.contains("name: GEOGS_API_KEY"));
+    assert!(dockerfile.contains(&format!(
+        "ENV {}=/usr/local/lib/libonnxruntime.so",
+        geogs::prior::runtime::DYLIB_ENV
+    )));
+    assert!(
+        dockerfile.contains("ln -s") && dockerfile.contains("/usr/local/lib/libonnxruntime.so\n")
+    );
+    let ort_pin = read("requirements-dev.txt")
+        .lines()
+        .find(|l| l.starts_with("onnxruntime=="))
+        .unwrap()
+        .to_string();
+    assert!(
+        dockerfile.contains(&ort_pin),
+        "the image's ONNX Runtime is not {ort_pin}"
+    );
+    // graphics: the NVIDIA Container Toolkit mounts the Vulkan ICD only with it.
+    assert!(dockerfile.contains("NVIDIA_DRIVER_CAPABILITIES=graphics,compute,utility"));
+
+    // Dockerfile: the ports it exposes are the ones it serves on; the health check hits REST.
+    let docker = &runs[0].1;
+    let (grpc, http) = (
+        port_of(flag(docker, "--grpc")),
+        port_of(flag(docker, "--http")),
+    );
+    let expose = dockerfile
+        .lines()
+        .find(|l| l.starts_with("EXPOSE"))
+        .unwrap();
+    assert_eq!(expose, format!("EXPOSE {grpc} {http}"));
+    assert!(dockerfile.contains(&format!("http://127.0.0.1:{http}/healthz")));
+    assert!(dockerfile.contains("VOLUME /data") && dockerfile.contains("STOPSIGNAL SIGTERM"));
+    let user = dockerfile.lines().find(|l| l.starts_with("USER ")).unwrap();
+    let uid: u32 = user[5..].trim().parse().expect("USER as a numeric uid");
+    assert_ne!(uid, 0, "the image runs as root");
+    for line in dockerfile
+        .lines()
+        .filter(|l| l.starts_with("COPY ") && !l.contains("--from"))
+    {
+        let parts: Vec<_> = line.split_whitespace().collect();
+        for src in &parts[1..parts.len() - 1] {
+            assert!(
+                root.join(src).exists(),
+                "Dockerfile copies {src}, which is missing"
+            );
+        }
+    }
+
+    // compose: publishes the Dockerfile's ports; the grace period covers the drain.
+    let c = &runs[1].1;
+    assert_eq!(port_of(flag(c, "--grpc")), grpc);
+    assert_eq!(port_of(flag(c, "--http")), http);
+    for p in [grpc, http] {
+        assert!(
+            compose.contains(&format!(":{p}:{p}\"")),
+            "compose does not publish {p}"
+        );
+    }
+    let drain: f64 = flag(c, "--drain-timeout-s").parse().unwrap();
+    let grace: f64 = compose
+        .lines()
+        .find_map(|l| l.trim().strip_prefix("stop_grace_period: "))
+        .unwrap()
+        .trim_end_matches('s')
+        .parse()
+        .unwrap();
+    assert!(
+        grace >= drain + 60.0,
+        "stop_grace_period {grace} s vs drain {drain} s"
+    );
+    assert!(compose.contains("geogs-data:/data"));
+
+    // Kubernetes: one port for gRPC and REST, probes on it, GPU, grace, user, volume.
+    let k = &runs[2].1;
+    assert_eq!(flag(k, "--http"), "same");
+    let kport = port_of(flag(k, "--grpc"));
+    assert!(k8s.contains(&format!("containerPort: {kport}}}")));
+    assert!(k8s.contains(&format!("httpGet: {{path: /readyz, port: {kport}}}")));
+    assert!(k8s.contains(&format!("httpGet: {{path: /healthz, port: {kport}}}")));
+    assert!(k8s.contains("nvidia.com/gpu: 1"));
+    assert!(k8s.contains(&format!("runAsUser: {uid}")));
+    assert!(k8s.contains("mountPath: /data"));
+    let kdrain: f64 = flag(k, "--drain-timeout-s").parse().unwrap();
+    let kgrace: f64 = k8s
+        .lines()
+        .find_map(|l| l.trim().strip_prefix("terminationGracePeriodSeconds: "))
+        .unwrap()
+        .parse()
+        .unwrap();
+    assert!(
+        kgrace >= kdrain + 60.0,
+        "grace {kgrace} s vs drain {kdrain} s"
+    );
+
+    // Envoy: hashes on the header the server sets, to the pods' port, health from /readyz.
+    assert!(envoy.contains(&format!(
+        "header: {{header_name: {}}}",
+        geogs::service::grpc::SESSION_HEADER
+    )));
+    assert!(envoy.contains("lb_policy: RING_HASH"));
+    assert!(envoy.contains(&format!("address: geogs-pods, port_value: {kport}}}")));
+    assert!(envoy.contains("path: /readyz"));
+}

@@ -170,8 +170,17 @@ pub async fn stream_dataset(
             anyhow::Ok(())
         })
     };
+    // The session id as metadata on every call after CreateSession, so a proxy in front of
+    // several servers can route the session's calls to one (docker/k8s/envoy.yaml).
+    let routed = |r: &mut tonic::metadata::MetadataMap| {
+        if let Ok(v) = created.session_id.parse() {
+            r.insert(super::grpc::SESSION_HEADER, v);
+        }
+    };
+    let mut open = tonic::Request::new(ReceiverStream::new(rx));
+    routed(open.metadata_mut());
     let mut responses = client
-        .stream_frames(ReceiverStream::new(rx))
+        .stream_frames(open)
         .await
         .context("StreamFrames")?
         .into_inner();
@@ -202,17 +211,20 @@ pub async fn stream_dataset(
             session_token: created.session_token.clone(),
         });
         req.set_timeout(Duration::from_secs(3600));
+        routed(req.metadata_mut());
         client
             .close_session(req)
             .await
             .context("CloseSession")?
             .into_inner()
     } else {
+        let mut req = tonic::Request::new(proto::GetSessionRequest {
+            session_id: created.session_id.clone(),
+            session_token: created.session_token.clone(),
+        });
+        routed(req.metadata_mut());
         client
-            .get_session(proto::GetSessionRequest {
-                session_id: created.session_id.clone(),
-                session_token: created.session_token.clone(),
-            })
+            .get_session(req)
             .await
             .context("GetSession")?
             .into_inner()

@@ -245,7 +245,9 @@ class Session:
         """Finishes the session (final adjustment, outputs written); returns its state."""
         try:
             r = self.client._stub.CloseSession(
-                pb.CloseSessionRequest(session_id=self.id, session_token=self.token), timeout=timeout
+                pb.CloseSessionRequest(session_id=self.id, session_token=self.token),
+                timeout=timeout,
+                metadata=[("x-session-id", self.id)],
             )
         except grpc.RpcError as e:
             raise _rpc_error(e) from None

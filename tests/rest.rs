@@ -631,48 +631,56 @@ fn api_key_guards_creation_listing_and_sessions() {
     });
 }
 
-/// The Python client (clients/python, installed in .venv by `make test`) against a live server
-/// with gRPC and REST on one port: streams the embedded sample's first frames and fetches the
-/// trajectory, renders, map and log (clients/python/tests/test_live.py says what it checks).
+/// The Python client (clients/python, installed in .venv by `make test`) against a live
+/// `geogs serve --http same` (gRPC and REST on one port): streams the embedded sample's first
+/// frames and fetches the trajectory, renders, map and log (clients/python/tests/test_live.py
+/// says what it checks), then the server drains on SIGTERM.
 #[test]
 fn python_client_streams_and_fetches_everything() {
     const PY_FRAMES: usize = 10;
     let Some(py) = common::python_with("geogs_client") else {
         return;
     };
-    let Some(ctx) = common::gpu() else {
+    let root = PathBuf::from(env!("CARGO_MANIFEST_DIR"));
+    let data = tempfile::tempdir().unwrap();
+    // Enough steps that renders are views of the room (~27 dB), not noise.
+    let mut cfg = test_pipeline();
+    cfg.optim.iterations_per_keyframe = 20;
+    cfg.final_iterations = 10;
+    let Some(mut server) = common::spawn_serve(data.path(), &cfg, &["--http", "same"]) else {
         return;
     };
-    let root = PathBuf::from(env!("CARGO_MANIFEST_DIR"));
-    runtime().block_on(async {
-        let server = Server::start(ctx, HttpListen::SameAsGrpc, |c| {
-            // Enough steps that renders are views of the room (~27 dB), not noise.
-            let p = c.pipeline_override.as_mut().unwrap();
-            p.optim.iterations_per_keyframe = 20;
-            p.final_iterations = 10;
-        })
-        .await;
-        let mut cmd = std::process::Command::new(&py);
-        cmd.arg(root.join("clients/python/tests/test_live.py"))
-            .env("GEOGS_TEST_URL", &server.http)
-            .env(
-                "GEOGS_TEST_SAMPLE",
-                root.join("tests/fixtures/icl_livingroom1_60"),
-            )
-            .env("GEOGS_TEST_FRAMES", PY_FRAMES.to_string());
-        let out = tokio::task::spawn_blocking(move || cmd.output())
-            .await
-            .unwrap()
-            .unwrap();
-        let (stdout, stderr) = (
-            String::from_utf8_lossy(&out.stdout),
-            String::from_utf8_lossy(&out.stderr),
-        );
-        assert!(out.status.success(), "{stdout}\n{stderr}");
-        assert!(stdout.contains("python client: ok"), "{stdout}");
-        println!("{stdout}");
-        server.stop().await;
-    });
+    assert_eq!(server.http.as_deref(), Some(server.url.as_str()));
+    let out = std::process::Command::new(&py)
+        .arg(root.join("clients/python/tests/test_live.py"))
+        .env("GEOGS_TEST_URL", &server.url)
+        .env(
+            "GEOGS_TEST_SAMPLE",
+            root.join("tests/fixtures/icl_livingroom1_60"),
+        )
+        .env("GEOGS_TEST_FRAMES", PY_FRAMES.to_string())
+        .output()
+        .unwrap();
+    let (stdout, stderr) = (
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr),
+    );
+    if !out.status.success() {
+        let _ = server.child.kill();
+    }
+    assert!(out.status.success(), "{stdout}\n{stderr}");
+    assert!(stdout.contains("python client: ok"), "{stdout}");
+    println!("{stdout}");
+    let pid = server.child.id().to_string();
+    let term = std::process::Command::new("kill")
+        .args(["-TERM", &pid])
+        .status()
+        .unwrap();
+    assert!(term.success());
+    assert!(
+        server.child.wait().unwrap().success(),
+        "geogs serve exits 0 after draining"
+    );
 }
 
 /// The committed Python stubs are what `scripts/gen_python_stubs.sh` makes from proto/ now.

@@ -5,9 +5,10 @@
 
 mod common;
 
-use std::io::{BufRead, BufReader};
+use common::Serve;
+
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
+use std::process::Command;
 use std::sync::Arc;
 
 use geogs::dataset::{open_sequence, Dataset, OpenOptions};
@@ -16,11 +17,6 @@ use geogs::service::proto::{self, reconstruction_client::ReconstructionClient};
 use geogs::slam::pipeline::PipelineConfig;
 use tokio::sync::mpsc;
 use tokio_stream::wrappers::ReceiverStream;
-
-struct Serve {
-    child: Child,
-    url: String,
-}
 
 /// Starts `geogs serve` on a free port with a small pipeline; `None` without a GPU.
 fn serve(data: &Path) -> Option<Serve> {
@@ -32,37 +28,7 @@ fn serve_with(data: &Path, extra: &[&str]) -> Option<Serve> {
     cfg.optim.iterations_per_keyframe = 4;
     cfg.final_iterations = 2;
     cfg.keyframe_threshold_px = 20.0;
-    let cfg_path = data.join("pipeline.json");
-    std::fs::write(&cfg_path, serde_json::to_string(&cfg).unwrap()).unwrap();
-    let mut child = Command::new(env!("CARGO_BIN_EXE_geogs"))
-        .args(["serve", "--grpc", "127.0.0.1:0", "--data-dir"])
-        .arg(data.join("sessions"))
-        .arg("--pipeline-config")
-        .arg(&cfg_path)
-        .args(extra)
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .spawn()
-        .expect("cannot start geogs serve");
-    let mut line = String::new();
-    BufReader::new(child.stdout.take().unwrap())
-        .read_line(&mut line)
-        .unwrap();
-    let Some(addr) = line.trim().strip_prefix("geogs serve: gRPC on ") else {
-        let out = child.wait_with_output().unwrap();
-        let err = String::from_utf8_lossy(&out.stderr);
-        if err.contains("no GPU adapter")
-            && std::env::var("GEOGS_REQUIRE_GPU").as_deref() != Ok("1")
-        {
-            geogs::skips::skipped(&err);
-            return None;
-        }
-        panic!("geogs serve did not start: {line} {err}");
-    };
-    Some(Serve {
-        url: format!("http://{addr}"),
-        child,
-    })
+    common::spawn_serve(data, &cfg, extra)
 }
 
 /// `geogs replay LOG --out OUT --json`.

@@ -103,3 +103,60 @@ pub fn tiny_vggt(dir: &Path, name: &str, args: &[&str]) -> Option<PathBuf> {
     assert!(status.success(), "make_test_vggt.py {args:?} failed");
     Some(out)
 }
+
+/// A `geogs serve` process started by [`spawn_serve`].
+pub struct Serve {
+    pub child: std::process::Child,
+    /// `http://ADDR` of its gRPC listener.
+    pub url: String,
+    /// `http://ADDR` of REST when `--http` was given.
+    pub http: Option<String>,
+}
+
+/// Starts `geogs serve --grpc 127.0.0.1:0` with its sessions under `data` and pipeline `cfg`,
+/// plus `extra` arguments, and waits for the address lines it prints; `None` (with a message)
+/// without a GPU adapter unless `GEOGS_REQUIRE_GPU` is set.
+pub fn spawn_serve(
+    data: &Path,
+    cfg: &geogs::slam::pipeline::PipelineConfig,
+    extra: &[&str],
+) -> Option<Serve> {
+    use std::io::{BufRead, BufReader};
+    let cfg_path = data.join("pipeline.json");
+    std::fs::write(&cfg_path, serde_json::to_string(cfg).unwrap()).unwrap();
+    let mut child = Command::new(env!("CARGO_BIN_EXE_geogs"))
+        .args(["serve", "--grpc", "127.0.0.1:0", "--data-dir"])
+        .arg(data.join("sessions"))
+        .arg("--pipeline-config")
+        .arg(&cfg_path)
+        .args(extra)
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .expect("cannot start geogs serve");
+    let mut stdout = BufReader::new(child.stdout.take().unwrap());
+    let mut line = String::new();
+    stdout.read_line(&mut line).unwrap();
+    let Some(addr) = line.trim().strip_prefix("geogs serve: gRPC on ") else {
+        let out = child.wait_with_output().unwrap();
+        let err = String::from_utf8_lossy(&out.stderr);
+        if err.contains("no GPU adapter") && !required("GEOGS_REQUIRE_GPU") {
+            geogs::skips::skipped(&err);
+            return None;
+        }
+        panic!("geogs serve did not start: {line} {err}");
+    };
+    let url = format!("http://{addr}");
+    let http = if extra.contains(&"--http") {
+        let mut l = String::new();
+        stdout.read_line(&mut l).unwrap();
+        let a = l.trim().strip_prefix("geogs serve: HTTP on ");
+        Some(format!(
+            "http://{}",
+            a.unwrap_or_else(|| panic!("no HTTP line: {l}"))
+        ))
+    } else {
+        None
+    };
+    Some(Serve { child, url, http })
+}

@@ -1,0 +1,73 @@
+//! The subcommands of the `geogs` binary, by area; each is a thin shell over the library.
+
+pub mod eval;
+pub mod pipeline;
+pub mod service;
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, Result};
+
+use geogs::dataset::{DatasetKind, OpenOptions};
+
+/// A `--pipeline-config` file: a JSON `slam::pipeline::PipelineConfig`.
+pub fn read_pipeline_config(path: &Path) -> Result<geogs::slam::pipeline::PipelineConfig> {
+    let text =
+        std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
+    serde_json::from_str(&text)
+        .with_context(|| format!("{} is no pipeline configuration", path.display()))
+}
+
+pub fn parse_size(s: &str) -> Result<(u32, u32)> {
+    let (w, h) = s
+        .split_once(['x', 'X'])
+        .with_context(|| format!("--size '{s}': expected WxH, e.g. 320x240"))?;
+    let w: u32 = w
+        .trim()
+        .parse()
+        .with_context(|| format!("--size '{s}': bad width"))?;
+    let h: u32 = h
+        .trim()
+        .parse()
+        .with_context(|| format!("--size '{s}': bad height"))?;
+    anyhow::ensure!(
+        w > 0 && h > 0 && w <= 8192 && h <= 8192,
+        "--size '{s}': each side must be 1..8192"
+    );
+    Ok((w, h))
+}
+
+/// Opens a dataset named like `geogs run`'s argument (default: the embedded sample).
+pub fn open_spec(
+    dataset: Option<String>,
+    stride: usize,
+    limit: Option<usize>,
+) -> anyhow::Result<(PathBuf, geogs::dataset::SequenceDataset)> {
+    let spec = dataset.unwrap_or_else(|| {
+        concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/tests/fixtures/icl_livingroom1_60"
+        )
+        .to_string()
+    });
+    let (kind, path) = match spec.split_once(':') {
+        Some((k, p)) if ["tum", "replica", "icl", "folder"].contains(&k) => {
+            let kind = if k == "folder" { "images" } else { k };
+            (
+                Some(kind.parse::<DatasetKind>().map_err(anyhow::Error::msg)?),
+                PathBuf::from(p),
+            )
+        }
+        _ => (None, PathBuf::from(&spec)),
+    };
+    let ds = geogs::dataset::open_sequence(
+        &path,
+        &OpenOptions {
+            kind,
+            stride,
+            limit,
+            ..Default::default()
+        },
+    )?;
+    Ok((path, ds))
+}

@@ -1,0 +1,421 @@
+//! `geogs run`, `demo`, `fit`, `replay` and `bench`: the pipeline on the GPU, offline or through
+//! the service in-process.
+
+use std::path::PathBuf;
+
+use anyhow::{Context, Result};
+use clap::{Args, Subcommand};
+
+use super::{open_spec, parse_size, read_pipeline_config};
+
+#[derive(Args)]
+pub struct RunArgs {
+    /// Dataset path, optionally prefixed `tum:`, `replica:`, `icl:` or `folder:`.
+    dataset: Option<String>,
+    #[arg(long, value_enum, default_value_t = geogs::slam::run::Preset::Fast)]
+    preset: geogs::slam::run::Preset,
+    #[arg(long, default_value_t = 1)]
+    stride: usize,
+    #[arg(long)]
+    limit: Option<usize>,
+    #[arg(long, default_value = "out/run")]
+    out: PathBuf,
+    #[arg(long)]
+    json: bool,
+    /// Geometric prior: `depth` (RGB-D, the default for datasets with depth) or, monocular,
+    /// `vggt:MODEL.onnx` (a VGGT export, see the README) or
+    /// `reference[:scale=S,trans=M,rot_deg=D,depth=F,seed=N]` (evaluation only: the
+    /// dataset's reference depth and poses, degraded and seeded).
+    #[arg(long, default_value = "depth")]
+    prior: geogs::slam::run::PriorSpec,
+    /// ONNX Runtime execution provider for `--prior vggt:…`.
+    #[arg(long, value_enum, default_value_t = geogs::prior::runtime::ExecutionProvider::Cpu)]
+    ort_provider: geogs::prior::runtime::ExecutionProvider,
+    /// JSON pipeline configuration replacing the preset's (`slam::pipeline::PipelineConfig`;
+    /// the working resolution still follows the preset).
+    #[arg(long)]
+    pipeline_config: Option<PathBuf>,
+}
+
+#[derive(Args)]
+pub struct ReplayArgs {
+    log: PathBuf,
+    #[arg(long, default_value = "out/replay")]
+    out: PathBuf,
+    #[arg(long)]
+    json: bool,
+}
+
+#[derive(Args)]
+pub struct DemoArgs {
+    /// Dataset path as for `geogs run` (default: the embedded 60-frame ICL-NUIM sample).
+    dataset: Option<String>,
+    #[arg(long, value_enum, default_value_t = geogs::slam::run::Preset::Fast)]
+    preset: geogs::slam::run::Preset,
+    #[arg(long)]
+    limit: Option<usize>,
+    #[arg(long, default_value = "geogs-out")]
+    out: PathBuf,
+    /// JSON pipeline configuration replacing the preset's (as `geogs run`).
+    #[arg(long)]
+    pipeline_config: Option<PathBuf>,
+    /// Print the summary as one JSON object instead of text.
+    #[arg(long)]
+    json: bool,
+}
+
+#[derive(Subcommand)]
+pub enum BenchCommand {
+    /// Forward, backward and full-step times at 320×240 and 640×480 with ~50k and ~200k
+    /// Gaussians initialised from a real frame.
+    Raster {
+        /// ICL-NUIM / Open3D folder with image/00000.jpg and depth/00000.png.
+        #[arg(long, default_value = "../shared/data/icl_livingroom1")]
+        data: PathBuf,
+        #[arg(long, default_value_t = 5)]
+        repeats: usize,
+        /// Only these cases, as WxH:N (e.g. 320x240:50000); default: the four standard ones.
+        #[arg(long = "case")]
+        cases: Vec<String>,
+        /// Ignore float atomics even if the adapter has them.
+        #[arg(long)]
+        no_float_atomics: bool,
+        /// Use subgroup reductions in the backward pass even on a CPU adapter.
+        #[arg(long)]
+        force_subgroups: bool,
+        #[arg(long)]
+        json: bool,
+    },
+}
+
+#[derive(Args)]
+pub struct FitArgs {
+    image: PathBuf,
+    /// Depth image (16-bit PNG) for initialisation and the geometric loss; else a plane at 2 m.
+    #[arg(long)]
+    depth: Option<PathBuf>,
+    /// Depth units per metre (TUM 5000, ICL-NUIM/Open3D 1000, Replica 6553.5).
+    #[arg(long, default_value_t = 1000.0)]
+    depth_scale: f64,
+    /// fx,fy,cx,cy at the image's own resolution (default: fx = fy = width, centred).
+    #[arg(long)]
+    intrinsics: Option<String>,
+    /// Resize to WxH before fitting (intrinsics are scaled to match).
+    #[arg(long)]
+    size: Option<String>,
+    #[arg(long, default_value_t = 500)]
+    iters: usize,
+    #[arg(long, default_value_t = 30_000)]
+    gaussians: usize,
+    #[arg(long, default_value = "out/fit")]
+    out: PathBuf,
+    #[arg(long)]
+    json: bool,
+}
+
+pub fn run(args: RunArgs) -> Result<()> {
+    let RunArgs {
+        dataset,
+        preset,
+        stride,
+        limit,
+        out,
+        json,
+        prior,
+        ort_provider,
+        pipeline_config,
+    } = args;
+    let (path, ds) = open_spec(dataset, stride, limit)?;
+    let config = pipeline_config
+        .as_deref()
+        .map(read_pipeline_config)
+        .transpose()?;
+    let ctx = geogs::gpu::GpuContext::new(&Default::default())?;
+    let ds = std::sync::Arc::new(ds);
+    let opts = geogs::slam::run::RunOptions {
+        preset,
+        prior,
+        provider: ort_provider,
+        config,
+    };
+    let r = geogs::slam::run::run_dataset(ctx, ds, &opts, &out)?;
+    if json {
+        println!("{}", serde_json::to_string(&r)?);
+    } else {
+        let s = &r.stages_ms_per_keyframe;
+        println!(
+            "run {} ({} frames, {}x{}, preset {:?})",
+            path.display(),
+            r.frames,
+            r.resolution[0],
+            r.resolution[1],
+            preset
+        );
+        println!("  keyframes      {}", r.keyframes);
+        println!("  gaussians      {}", r.gaussians);
+        println!("  prior          {}", r.prior);
+        match r.ate_rmse {
+            Some(v) => println!("  ATE RMSE       {:.4} m ({})", v, r.ate_align),
+            None => println!("  ATE RMSE       - (no reference poses)"),
+        }
+        if let Some(v) = r.ate_rmse_prior_only {
+            println!("  ATE prior only {v:.4} m (Sim(3), keyframes, before refinement)");
+        }
+        if let Some(v) = r.ate_rmse_all_frames {
+            println!("  ATE all frames {v:.4} m (Sim(3))");
+        }
+        println!(
+            "  keyframe PSNR  {:.2} dB  SSIM {:.4} (training views)",
+            r.psnr, r.ssim
+        );
+        if let (Some(p), Some(s)) = (r.psnr_heldout, r.ssim_heldout) {
+            println!(
+                "  held-out PSNR  {p:.2} dB  SSIM {s:.4} ({} views)",
+                r.heldout_views
+            );
+        }
+        if let Some(p) = r.psnr_full_res {
+            println!(
+                "  full-res PSNR  {p:.2} dB (keyframes at {}x{})",
+                r.full_resolution[0], r.full_resolution[1]
+            );
+        }
+        println!("  wall           {:.1} s", r.wall_s);
+        println!(
+            "  ms/keyframe    tracking {:.0}  keyframe selection {:.0}  map expansion {:.0}  joint optimization {:.0}",
+            s.tracking_ms, s.keyframe_selection_ms, s.map_expansion_ms, s.joint_optimization_ms
+        );
+        println!("  final adjust.  {:.1} s", s.final_adjustment_ms / 1e3);
+        println!("  wrote {}", out.display());
+    }
+    Ok(())
+}
+
+pub fn replay(args: ReplayArgs) -> Result<()> {
+    let ReplayArgs { log, out, json } = args;
+    let ctx = geogs::gpu::GpuContext::new(&Default::default())?;
+    let r = geogs::service::replay::replay(ctx, &log, &out)?;
+    if json {
+        let mut v = serde_json::to_value(&r.report)?;
+        v["frames_in_log"] = r.frames_in_log.into();
+        v["log_complete"] = r.log_complete.into();
+        println!("{v}");
+    } else {
+        println!(
+            "replay {}: {} frames in the log ({}), {} keyframes, {} Gaussians, keyframe PSNR {:.2} dB, {:.1} s; wrote {}",
+            log.display(),
+            r.frames_in_log,
+            if r.log_complete { "complete" } else { "cut short, recovered up to the last complete chunk" },
+            r.report.keyframes,
+            r.report.gaussians,
+            r.report.psnr,
+            r.report.wall_s,
+            out.display()
+        );
+    }
+    Ok(())
+}
+
+pub fn bench(cmd: BenchCommand) -> Result<()> {
+    let BenchCommand::Raster {
+        data,
+        repeats,
+        cases,
+        no_float_atomics,
+        force_subgroups,
+        json,
+    } = cmd;
+    let cases: Vec<(u32, u32, usize)> = if cases.is_empty() {
+        vec![
+            (320, 240, 50_000),
+            (320, 240, 200_000),
+            (640, 480, 50_000),
+            (640, 480, 200_000),
+        ]
+    } else {
+        cases
+            .iter()
+            .map(|c| {
+                let (size, n) = c
+                    .split_once(':')
+                    .with_context(|| format!("--case '{c}': expected WxH:N"))?;
+                let (w, h) = parse_size(size)?;
+                let n: usize = n
+                    .parse()
+                    .with_context(|| format!("--case '{c}': bad count"))?;
+                Ok((w, h, n))
+            })
+            .collect::<Result<_>>()?
+    };
+    let ctx = geogs::gpu::GpuContext::new(&geogs::gpu::GpuOptions {
+        disable_float_atomics: no_float_atomics,
+        disable_subgroups: false,
+        force_subgroups,
+    })?;
+    let report = geogs::bench::raster(ctx, &data, repeats.max(1), &cases)?;
+    if json {
+        println!("{}", serde_json::to_string(&report)?);
+    } else {
+        print!("{report}");
+    }
+    Ok(())
+}
+
+pub fn demo(args: DemoArgs) -> anyhow::Result<()> {
+    let (_, ds) = open_spec(args.dataset, 1, args.limit)?;
+    let pipeline = args
+        .pipeline_config
+        .as_deref()
+        .map(read_pipeline_config)
+        .transpose()?;
+    let ctx = geogs::gpu::GpuContext::new(&Default::default())?;
+    let n = geogs::dataset::Dataset::len(&ds);
+    let opts = geogs::demo::DemoOptions {
+        dataset: std::sync::Arc::new(ds),
+        out: args.out,
+        preset: args.preset,
+        pipeline,
+    };
+    let json = args.json;
+    if !json {
+        eprintln!(
+            "geogs demo: serving gRPC and REST on loopback, streaming {n} frames as one session"
+        );
+    }
+    let s = geogs::demo::run(ctx, &opts, |r| {
+        if !json && r.keyframe {
+            eprintln!(
+                "  frame {:3}/{n}  keyframe  gaussians {}  {:.0} ms",
+                r.sequence + 1,
+                r.gaussians,
+                r.processing_ms
+            );
+        }
+    })?;
+    if json {
+        println!("{}", serde_json::to_string(&s)?);
+        return Ok(());
+    }
+    let f = &s.files;
+    let ate = s.ate_rmse_m.map_or("no reference".to_string(), |a| {
+        format!("{:.2} cm", a * 100.0)
+    });
+    println!(
+        "geogs demo: session {id}\n\
+         \x20 frames {frames}, keyframes {kf:?}, Gaussians {g}\n\
+         \x20 ATE RMSE (all frames, SE(3)-aligned)         {ate}\n\
+         \x20 PSNR, keyframes at their poses (training)   {kp:.2} dB\n\
+         \x20 PSNR, novel view (held-out frame {nf}, halfway between frames {a} and {b}), {w}x{h}  {np:.2} dB\n\
+         \x20 streaming {ss:.1} s ({fps:.2} frames/s), close {cs:.1} s, REST fetches {fs:.1} s, wall {ws:.1} s\n\
+         wrote\n\
+         \x20 {traj} (TUM, camera-to-world), {kfs}\n\
+         \x20 {novel}, {kfr}/\n\
+         \x20 {map} (3DGS PLY), {summary}\n\
+         \x20 {log}: open it in Foxglove (File > Open local file) or with `rerun {log}`",
+        id = s.session_id,
+        frames = s.frames,
+        kf = s.keyframes,
+        g = s.gaussians,
+        kp = s.keyframe_psnr_db,
+        nf = s.novel_view.frame,
+        a = s.novel_view.between_frames[0],
+        b = s.novel_view.between_frames[1],
+        w = s.novel_view.width,
+        h = s.novel_view.height,
+        np = s.novel_view.psnr_db,
+        ss = s.streaming_s,
+        fps = s.streaming_fps,
+        cs = s.close_s,
+        fs = s.fetch_s,
+        ws = s.wall_s,
+        traj = f.trajectory.display(),
+        kfs = f.keyframes.display(),
+        novel = f.novel_view.display(),
+        kfr = f.keyframe_renders.display(),
+        map = f.map.display(),
+        summary = f.summary.display(),
+        log = f.log.display(),
+    );
+    Ok(())
+}
+
+pub fn fit(args: FitArgs) -> Result<()> {
+    use geogs::geometry::PinholeIntrinsics;
+    use geogs::image::{load_depth, load_rgb, DepthImage};
+    let rgb = load_rgb(&args.image)?;
+    let (w0, h0) = rgb.dimensions();
+    let k0 = match &args.intrinsics {
+        Some(s) => PinholeIntrinsics::parse_fxfycxcy(s, w0, h0).map_err(anyhow::Error::msg)?,
+        None => PinholeIntrinsics::new(
+            w0 as f64,
+            w0 as f64,
+            w0 as f64 / 2.0,
+            h0 as f64 / 2.0,
+            w0,
+            h0,
+        ),
+    };
+    let (w, h) = match &args.size {
+        Some(s) => parse_size(s)?,
+        None => (w0, h0),
+    };
+    let k = k0.scaled_to(w, h);
+    let rgb = if (w, h) == (w0, h0) {
+        rgb
+    } else {
+        ::image::imageops::resize(&rgb, w, h, ::image::imageops::FilterType::Triangle)
+    };
+    let (depth, use_depth) = match &args.depth {
+        Some(p) => {
+            let d = load_depth(p, args.depth_scale)?;
+            anyhow::ensure!(
+                (d.width, d.height) == (w0, h0),
+                "depth {} is {}x{} but the image is {w0}x{h0}",
+                p.display(),
+                d.width,
+                d.height
+            );
+            (d.resize_nearest(w, h), true)
+        }
+        None => (DepthImage::new(w, h, vec![2.0; (w * h) as usize]), false),
+    };
+    let ctx = geogs::gpu::GpuContext::new(&Default::default())?;
+    let opts = geogs::splat::fit::FitOptions {
+        iterations: args.iters,
+        gaussians: args.gaussians,
+        ..Default::default()
+    };
+    let fit = geogs::splat::fit::fit_image(ctx, &rgb, &depth, &k, use_depth, &opts)?;
+    std::fs::create_dir_all(&args.out)
+        .with_context(|| format!("cannot create {}", args.out.display()))?;
+    let render_path = args.out.join("render.png");
+    fit.render
+        .save(&render_path)
+        .with_context(|| format!("cannot write {}", render_path.display()))?;
+    let ply_path = args.out.join("map.ply");
+    geogs::splat::ply::save_ply(&ply_path, &fit.gaussians)
+        .with_context(|| format!("cannot write {}", ply_path.display()))?;
+    let r = &fit.report;
+    if args.json {
+        println!(
+            "{}",
+            serde_json::json!({"psnr": r.psnr, "ssim": r.ssim, "gaussians": r.gaussians, "ms_per_iter": r.ms_per_iter,
+                "iterations": r.iterations, "final_loss": r.final_loss, "adapter": r.adapter})
+        );
+    } else {
+        println!(
+            "fit {}x{} with {} Gaussians, {} iterations on {}\n  PSNR {:.2} dB  SSIM {:.4}  {:.1} ms/iter\n  wrote {} and {}",
+            w,
+            h,
+            r.gaussians,
+            r.iterations,
+            r.adapter,
+            r.psnr,
+            r.ssim,
+            r.ms_per_iter,
+            render_path.display(),
+            ply_path.display()
+        );
+    }
+    Ok(())
+}

@@ -1,0 +1,265 @@
+//! `geogs serve` and `geogs stream`: the reconstruction server and its Rust client.
+
+use std::path::PathBuf;
+
+use anyhow::Context;
+
+use super::{open_spec, read_pipeline_config};
+
+#[derive(clap::Args)]
+pub struct ServeArgs {
+    /// gRPC listen address.
+    #[arg(long, default_value = "127.0.0.1:50051")]
+    grpc: std::net::SocketAddr,
+    /// REST listen address (sessions, trajectories, renders, map.ply, log.mcap; see README):
+    /// its own port, or `same` to share the gRPC port. Without it, no REST.
+    #[arg(long)]
+    http: Option<geogs::service::server::HttpListen>,
+    /// Server API key: creating and listing sessions need it (`Authorization: Bearer KEY` over
+    /// HTTP and as gRPC metadata), and it opens every session as its token does. Without one
+    /// the server is open to whoever reaches it: keep it on loopback (the default addresses).
+    #[arg(long, env = "GEOGS_API_KEY", hide_env_values = true)]
+    api_key: Option<String>,
+    /// Largest REST render, pixels (larger: 413).
+    #[arg(long, default_value_t = 2048 * 2048)]
+    max_render_pixels: u64,
+    /// REST renders in flight at once, server-wide (more: 429).
+    #[arg(long, default_value_t = 4)]
+    max_concurrent_renders: usize,
+    /// Directory for the sessions' outputs (one folder per session).
+    #[arg(long, default_value = "sessions")]
+    data_dir: PathBuf,
+    #[arg(long, default_value_t = 16)]
+    max_sessions: usize,
+    /// Largest frame message, bytes.
+    #[arg(long, default_value_t = 32 << 20)]
+    max_frame_bytes: usize,
+    /// Largest image, pixels.
+    #[arg(long, default_value_t = 4096 * 4096)]
+    max_frame_pixels: u64,
+    #[arg(long, default_value_t = 4_000_000)]
+    max_gaussians: u64,
+    /// Seconds without frames before a session is closed.
+    #[arg(long, default_value_t = 600)]
+    idle_timeout_s: u64,
+    /// Seconds before a session that never received a frame is closed (frees its slot).
+    #[arg(long, default_value_t = 60)]
+    unused_timeout_s: u64,
+    /// Seconds a finished session stays in memory (listed, GetSession) after it closed or
+    /// failed; its folder stays on disk.
+    #[arg(long, default_value_t = 3600)]
+    closed_retention_s: u64,
+    /// Delete session folders (log, trajectory, map) untouched for this many days, checked at
+    /// start and hourly; open sessions are never touched. Default: keep them forever.
+    #[arg(long)]
+    retain_days: Option<f64>,
+    /// Frames a session may have queued for its worker.
+    #[arg(long, default_value_t = 8)]
+    queue: usize,
+    /// JSON pipeline configuration replacing the preset's (`slam::pipeline::PipelineConfig`).
+    #[arg(long)]
+    pipeline_config: Option<PathBuf>,
+    /// A model loaded once and shared by every session, as NAME=PATH; `vggt=MODEL.onnx`
+    /// enables monocular sessions (PRIOR_VGGT). Repeatable.
+    #[arg(long = "model", value_name = "NAME=PATH")]
+    models: Vec<String>,
+    /// ONNX Runtime execution provider for the models (a provider the library lacks is an
+    /// error, never a silent fallback).
+    #[arg(long, value_enum, default_value_t = geogs::prior::runtime::ExecutionProvider::Cpu)]
+    ort_provider: geogs::prior::runtime::ExecutionProvider,
+    /// After SIGTERM/Ctrl-C: seconds open streams may go on before they end with UNAVAILABLE
+    /// (health is NOT_SERVING and new sessions are refused at once); then every session is
+    /// finished and the process exits.
+    #[arg(long, default_value_t = geogs::service::DEFAULT_DRAIN_TIMEOUT.as_secs_f64())]
+    drain_timeout_s: f64,
+}
+
+#[derive(clap::Args)]
+pub struct StreamArgs {
+    /// Dataset path as for `geogs run` (default: the embedded sample).
+    dataset: Option<String>,
+    /// Server URL.
+    #[arg(long, default_value = "http://127.0.0.1:50051")]
+    server: String,
+    /// Frames per second (default: as fast as the server acknowledges).
+    #[arg(long)]
+    rate: Option<f64>,
+    #[arg(long, value_enum, default_value_t = geogs::slam::run::Preset::Fast)]
+    preset: geogs::slam::run::Preset,
+    #[arg(long, default_value_t = 1)]
+    stride: usize,
+    #[arg(long)]
+    limit: Option<usize>,
+    #[arg(long)]
+    name: Option<String>,
+    /// Leave the session open at the end.
+    #[arg(long)]
+    no_close: bool,
+    /// One JSON summary line instead of per-frame lines.
+    #[arg(long)]
+    json: bool,
+    /// The server's API key, if it has one.
+    #[arg(long, env = "GEOGS_API_KEY", hide_env_values = true)]
+    api_key: Option<String>,
+    /// Put the session's token (a secret: it opens the session's data) into the `--json`
+    /// summary, e.g. to fetch its renders over REST afterwards.
+    #[arg(long, requires = "json")]
+    show_token: bool,
+}
+
+pub fn serve(args: ServeArgs) -> anyhow::Result<()> {
+    let mut vggt = None;
+    for m in &args.models {
+        match m.split_once('=') {
+            Some(("vggt", path)) => {
+                let model = geogs::prior::vggt::VggtModel::load(path.as_ref(), args.ort_provider)
+                    .with_context(|| format!("--model {m}"))?;
+                vggt = Some(std::sync::Arc::new(model));
+            }
+            _ => anyhow::bail!("--model {m}: expected vggt=PATH.onnx"),
+        }
+    }
+    if let Some(d) = args.retain_days {
+        anyhow::ensure!(
+            d.is_finite() && d > 0.0,
+            "--retain-days must be a positive number of days, got {d}"
+        );
+    }
+    let ctx = geogs::gpu::GpuContext::new(&Default::default())?;
+    let cfg = geogs::service::ServiceConfig {
+        data_dir: args.data_dir,
+        max_sessions: args.max_sessions,
+        max_frame_bytes: args.max_frame_bytes,
+        max_frame_pixels: args.max_frame_pixels,
+        max_gaussians: args.max_gaussians,
+        idle_timeout: std::time::Duration::from_secs(args.idle_timeout_s),
+        unused_timeout: std::time::Duration::from_secs(args.unused_timeout_s),
+        closed_retention: std::time::Duration::from_secs(args.closed_retention_s),
+        retain: args
+            .retain_days
+            .map(|d| std::time::Duration::from_secs_f64(d * 86_400.0)),
+        queue_capacity: args.queue,
+        pipeline_override: args
+            .pipeline_config
+            .as_deref()
+            .map(read_pipeline_config)
+            .transpose()?,
+        vggt,
+        api_key: args.api_key.filter(|k| !k.is_empty()),
+        max_render_pixels: args.max_render_pixels,
+        max_concurrent_renders: args.max_concurrent_renders,
+    };
+    if cfg.api_key.is_none() {
+        eprintln!(
+            "warning: no --api-key (or GEOGS_API_KEY): anyone who reaches this server can create \
+             and list sessions; keep it on loopback or set a key"
+        );
+    }
+    std::fs::create_dir_all(&cfg.data_dir)?;
+    let rt = tokio::runtime::Runtime::new()?;
+    rt.block_on(async move {
+        let manager = geogs::service::SessionManager::new(ctx, cfg);
+        let found = manager.recover();
+        if found > 0 {
+            tracing::info!(sessions = found, "earlier sessions found in the data directory");
+        }
+        let http = args
+            .http
+            .unwrap_or(geogs::service::server::HttpListen::Off);
+        let listeners = geogs::service::server::Listeners::bind(args.grpc, http).await?;
+        // Lines on stdout that scripts and tests wait for.
+        println!("geogs serve: gRPC on {}", listeners.grpc_addr);
+        if let Some(a) = listeners.http_addr {
+            println!("geogs serve: HTTP on {a}");
+        }
+        let drain_s = args.drain_timeout_s;
+        let shutdown = async move {
+            #[cfg(unix)]
+            {
+                let mut term =
+                    tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate())
+                        .expect("SIGTERM handler");
+                tokio::select! {
+                    _ = tokio::signal::ctrl_c() => {},
+                    _ = term.recv() => {},
+                }
+            }
+            #[cfg(not(unix))]
+            let _ = tokio::signal::ctrl_c().await;
+            eprintln!(
+                "geogs serve: draining (open streams end within {drain_s} s, then every session is finished)"
+            );
+        };
+        let drain = std::time::Duration::from_secs_f64(args.drain_timeout_s.max(0.0));
+        listeners.serve(manager, shutdown, drain).await?;
+        anyhow::Ok(())
+    })
+}
+
+pub fn stream(args: StreamArgs) -> anyhow::Result<()> {
+    let (_, ds) = open_spec(args.dataset, args.stride, args.limit)?;
+    let opts = geogs::service::client::StreamOptions {
+        rate: args.rate,
+        preset: args.preset,
+        name: args.name.unwrap_or_default(),
+        close: !args.no_close,
+        api_key: args.api_key.filter(|k| !k.is_empty()),
+        ..Default::default()
+    };
+    let rt = tokio::runtime::Runtime::new()?;
+    let (json, show_token) = (args.json, args.show_token);
+    let summary = rt.block_on(geogs::service::client::stream_dataset(
+        &args.server,
+        std::sync::Arc::new(ds),
+        &opts,
+        |r| {
+            if json {
+                return;
+            }
+            let p = r.pose.unwrap_or_default();
+            println!(
+                "frame {:4} t {:.3}  pos [{:+.4} {:+.4} {:+.4}]  {}{}  gaussians {}  queue {}  {:.0} ms",
+                r.sequence,
+                r.timestamp,
+                p.tx,
+                p.ty,
+                p.tz,
+                r.tracking,
+                if r.keyframe { "  KEYFRAME" } else { "" },
+                r.gaussians,
+                r.queue_depth,
+                r.processing_ms
+            );
+        },
+    ))?;
+    let fps = summary.results.len() as f64 / summary.streaming_s.max(1e-9);
+    if json {
+        let mut v = serde_json::json!({
+            "session_id": summary.session_id,
+            "frames": summary.results.len(),
+            "keyframes": summary.results.iter().filter(|r| r.keyframe).count(),
+            "streaming_s": summary.streaming_s,
+            "wall_s": summary.wall_s,
+            "fps": fps,
+            "gaussians": summary.session.gaussians,
+            "log_path": summary.session.log_path,
+        });
+        if show_token {
+            v["session_token"] = summary.session_token.clone().into();
+        }
+        println!("{v}");
+    } else {
+        println!(
+            "session {}: {} frames, {} keyframes, {:.2} frames/s; outputs on the server under {}",
+            summary.session_id,
+            summary.results.len(),
+            summary.results.iter().filter(|r| r.keyframe).count(),
+            fps,
+            std::path::Path::new(&summary.session.log_path)
+                .parent()
+                .map(|p| p.display().to_string())
+                .unwrap_or_default()
+        );
+    }
+    Ok(())
+}

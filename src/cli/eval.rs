@@ -59,12 +59,17 @@ pub enum EvalCommand {
     Rpe {
         #[command(flatten)]
         pair: TrajectoryPair,
+        /// Alignment of the estimate onto the reference before the errors (default none, as
+        /// evo_rpe).
         #[arg(long, value_enum, default_value_t = AlignMode::None)]
         align: AlignMode,
+        /// Distance between the two poses of a pair, in --delta-unit.
         #[arg(long, default_value_t = 1.0)]
         delta: f64,
+        /// Unit of --delta: frames or metres travelled.
         #[arg(long, value_enum, default_value_t = DeltaUnit::Frames)]
         delta_unit: DeltaUnit,
+        /// Which part of the relative pose the error is over: translation (m) or angle (deg).
         #[arg(long, value_enum, default_value_t = PoseRelation::TransPart)]
         relation: PoseRelation,
         /// Pick pose pairs along the reference's path (default: the estimate's, as evo).
@@ -74,10 +79,13 @@ pub enum EvalCommand {
     /// PSNR and SSIM of rendered images against references (folders matched by file name,
     /// or two single images).
     Images {
+        /// Reference image, or a folder of them.
         #[arg(long = "ref")]
         reference: PathBuf,
+        /// Estimated (rendered) image, or a folder matched to the reference by file name.
         #[arg(long)]
         est: PathBuf,
+        /// Print one JSON object instead of a table.
         #[arg(long)]
         json: bool,
     },
@@ -87,10 +95,12 @@ pub enum EvalCommand {
 pub enum DatasetCommand {
     /// Kind, frame count, resolution, and whether depth, intrinsics and poses are present.
     Info {
+        /// Dataset folder (TUM RGB-D, Replica, ICL-NUIM/Open3D or an image folder).
         path: PathBuf,
         /// Force the layout instead of detecting it.
         #[arg(long)]
         kind: Option<DatasetKind>,
+        /// Print one JSON object instead of text.
         #[arg(long)]
         json: bool,
     },
@@ -98,7 +108,9 @@ pub enum DatasetCommand {
 
 #[derive(Args)]
 pub struct ConvertArgs {
+    /// Trajectory to read.
     input: PathBuf,
+    /// Trajectory to write.
     output: PathBuf,
     /// Input format (default: from the extension; .txt is TUM).
     #[arg(long)]

@@ -12,14 +12,20 @@ use super::{open_spec, parse_size, read_pipeline_config};
 pub struct RunArgs {
     /// Dataset path, optionally prefixed `tum:`, `replica:`, `icl:` or `folder:`.
     dataset: Option<String>,
+    /// `fast` (CPU-friendly: at most 160 px wide, fewer steps) or `paper` (the paper's settings at
+    /// the dataset's resolution).
     #[arg(long, value_enum, default_value_t = geogs::slam::run::Preset::Fast)]
     preset: geogs::slam::run::Preset,
+    /// Use every K-th frame.
     #[arg(long, default_value_t = 1)]
     stride: usize,
+    /// Use at most N frames (after --stride).
     #[arg(long)]
     limit: Option<usize>,
+    /// Output folder: trajectory.tum, keyframes.tum, map.ply, renders/, metrics.json.
     #[arg(long, default_value = "out/run")]
     out: PathBuf,
+    /// Print the run report (metrics.json) as one JSON object instead of text.
     #[arg(long)]
     json: bool,
     /// Geometric prior: `depth` (RGB-D, the default for datasets with depth) or, monocular,
@@ -39,9 +45,12 @@ pub struct RunArgs {
 
 #[derive(Args)]
 pub struct ReplayArgs {
+    /// The session log (`session.mcap` in the server's session folder).
     log: PathBuf,
+    /// Output folder (what `geogs run` writes).
     #[arg(long, default_value = "out/replay")]
     out: PathBuf,
+    /// Print the report as one JSON object instead of text.
     #[arg(long)]
     json: bool,
 }
@@ -50,10 +59,13 @@ pub struct ReplayArgs {
 pub struct DemoArgs {
     /// Dataset path as for `geogs run` (default: the embedded 60-frame ICL-NUIM sample).
     dataset: Option<String>,
+    /// `fast` (CPU-friendly) or `paper`, as for `geogs run`.
     #[arg(long, value_enum, default_value_t = geogs::slam::run::Preset::Fast)]
     preset: geogs::slam::run::Preset,
+    /// Stream at most N frames.
     #[arg(long)]
     limit: Option<usize>,
+    /// Output folder: trajectory, renders, map.ply, log.mcap, summary.json.
     #[arg(long, default_value = "geogs-out")]
     out: PathBuf,
     /// JSON pipeline configuration replacing the preset's (as `geogs run`).
@@ -72,6 +84,7 @@ pub enum BenchCommand {
         /// ICL-NUIM / Open3D folder with image/00000.jpg and depth/00000.png.
         #[arg(long, default_value = "../shared/data/icl_livingroom1")]
         data: PathBuf,
+        /// Timed repetitions per case (after one warm-up).
         #[arg(long, default_value_t = 5)]
         repeats: usize,
         /// Only these cases, as WxH:N (e.g. 320x240:50000); default: the four standard ones.
@@ -83,6 +96,7 @@ pub enum BenchCommand {
         /// Use subgroup reductions in the backward pass even on a CPU adapter.
         #[arg(long)]
         force_subgroups: bool,
+        /// Print one JSON object instead of a table.
         #[arg(long)]
         json: bool,
     },
@@ -90,6 +104,7 @@ pub enum BenchCommand {
 
 #[derive(Args)]
 pub struct FitArgs {
+    /// The image to fit (PNG or JPEG).
     image: PathBuf,
     /// Depth image (16-bit PNG) for initialisation and the geometric loss; else a plane at 2 m.
     #[arg(long)]
@@ -103,12 +118,16 @@ pub struct FitArgs {
     /// Resize to WxH before fitting (intrinsics are scaled to match).
     #[arg(long)]
     size: Option<String>,
+    /// Optimisation steps.
     #[arg(long, default_value_t = 500)]
     iters: usize,
+    /// Gaussians to initialise from the image.
     #[arg(long, default_value_t = 30_000)]
     gaussians: usize,
+    /// Output folder: render.png, map.ply.
     #[arg(long, default_value = "out/fit")]
     out: PathBuf,
+    /// Print the figures (PSNR, SSIM, Gaussians, ms per step) as one JSON object.
     #[arg(long)]
     json: bool,
 }

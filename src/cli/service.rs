@@ -29,6 +29,7 @@ pub struct ServeArgs {
     /// Directory for the sessions' outputs (one folder per session).
     #[arg(long, default_value = "sessions")]
     data_dir: PathBuf,
+    /// Sessions open at once (more: RESOURCE_EXHAUSTED; /readyz answers 503 at the limit).
     #[arg(long, default_value_t = 16)]
     max_sessions: usize,
     /// Largest frame message, bytes.
@@ -37,6 +38,7 @@ pub struct ServeArgs {
     /// Largest image, pixels.
     #[arg(long, default_value_t = 4096 * 4096)]
     max_frame_pixels: u64,
+    /// Largest map per session; a full map stops growing while tracking goes on.
     #[arg(long, default_value_t = 4_000_000)]
     max_gaussians: u64,
     /// Seconds without frames before a session is closed.
@@ -84,12 +86,16 @@ pub struct StreamArgs {
     /// Frames per second (default: as fast as the server acknowledges).
     #[arg(long)]
     rate: Option<f64>,
+    /// The session's preset: `fast` or `paper`.
     #[arg(long, value_enum, default_value_t = geogs::slam::run::Preset::Fast)]
     preset: geogs::slam::run::Preset,
+    /// Send every K-th frame.
     #[arg(long, default_value_t = 1)]
     stride: usize,
+    /// Send at most N frames (after --stride).
     #[arg(long)]
     limit: Option<usize>,
+    /// A label for the session, shown in listings and logs.
     #[arg(long)]
     name: Option<String>,
     /// Leave the session open at the end.

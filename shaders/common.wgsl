@@ -24,6 +24,10 @@ const PROJ_STRIDE: u32 = 3u;
 //   v_mean2d (2), v_conic (3), v_colour (3), v_opacity (1, activated), v_depth (1)
 const SLOT_STRIDE: u32 = 10u;
 
+// Per-Gaussian partial derivatives of the loss by the pose written by project_backward and
+// summed by reduce: dL/d(ρ, θ) of T_cw in 6 of 8 floats (8 keeps rows 32-byte aligned).
+const POSE_STRIDE: u32 = 8u;
+
 // Camera and frame constants shared by the rasterizer stages.
 struct Camera {
     viewmat: mat4x4<f32>,     // T_cw, column-major

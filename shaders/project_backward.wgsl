@@ -10,7 +10,7 @@
 //   4 slots            storage read  f32[SLOT_STRIDE * M]
 //   5 grads            storage rw    f32[NUM_PARAMS * capacity]  accumulated (+=), so several
 //                                                                views add up
-//   6 pose_partials    storage rw    f32[8 * N]   per-Gaussian dL/d(ρ, θ) of T_cw (left
+//   6 pose_partials    storage rw    f32[POSE_STRIDE * N]   per-Gaussian dL/d(ρ, θ) of T_cw (left
 //                                                 perturbation), summed later by reduce.wgsl
 //
 // Pose: p_c = R μ + t with ∂p_c/∂ρ = I, ∂p_c/∂θ = −[p_c]× (MonoGS), and Σ_c = R Σ Rᵀ with
@@ -38,8 +38,8 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
     if (i >= cam.num_gaussians) {
         return;
     }
-    for (var k = 0u; k < 8u; k++) {
-        pose_partials[8u * i + k] = 0.0;
+    for (var k = 0u; k < POSE_STRIDE; k++) {
+        pose_partials[POSE_STRIDE * i + k] = 0.0;
     }
     let count = tile_counts[i];
     if (count == 0u) {
@@ -168,12 +168,12 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
     let ok = is_finite(v_p.x) && is_finite(v_p.y) && is_finite(v_p.z) && is_finite(v_theta.x)
         && is_finite(v_theta.y) && is_finite(v_theta.z);
     if (ok) {
-        pose_partials[8u * i] = v_p.x;
-        pose_partials[8u * i + 1u] = v_p.y;
-        pose_partials[8u * i + 2u] = v_p.z;
-        pose_partials[8u * i + 3u] = v_theta.x;
-        pose_partials[8u * i + 4u] = v_theta.y;
-        pose_partials[8u * i + 5u] = v_theta.z;
+        pose_partials[POSE_STRIDE * i] = v_p.x;
+        pose_partials[POSE_STRIDE * i + 1u] = v_p.y;
+        pose_partials[POSE_STRIDE * i + 2u] = v_p.z;
+        pose_partials[POSE_STRIDE * i + 3u] = v_theta.x;
+        pose_partials[POSE_STRIDE * i + 4u] = v_theta.y;
+        pose_partials[POSE_STRIDE * i + 5u] = v_theta.z;
     }
 }
 

@@ -135,8 +135,8 @@ var<workgroup> s_slot: array<u32, BATCH>;
 //#section slots.decls
 @group(0) @binding(8) var<storage, read_write> slots: array<f32>;
 const BATCH: u32 = 64u;
-var<workgroup> red: array<f32, 2560>;   // SLOT_STRIDE × 256 per-pixel contributions
-var<workgroup> red2: array<f32, 160>;   // SLOT_STRIDE × 16 partial sums
+var<workgroup> red: array<f32, SLOT_STRIDE * 256u>;  // per-pixel contributions (16×16 pixels)
+var<workgroup> red2: array<f32, SLOT_STRIDE * 16u>;  // partial sums (one per row)
 //#section slots.entry
 @compute @workgroup_size(16, 16, 1)
 fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_id) lid3: vec3<u32>,

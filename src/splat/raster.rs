@@ -17,7 +17,12 @@ pub const TILE_SIZE: u32 = 16;
 pub const RENDER_PLANES: u32 = 5;
 /// Planes of the backward input: dL/d r, g, b, depth.
 pub const GRAD_PLANES: u32 = 4;
+/// Floats per intersection in the backward slot buffer (common.wgsl `SLOT_STRIDE`).
 const SLOT_STRIDE: u64 = 10;
+/// vec4s per projected Gaussian (common.wgsl `PROJ_STRIDE`).
+const PROJ_STRIDE: u64 = 3;
+/// Floats per Gaussian in the pose partials (common.wgsl `POSE_STRIDE`).
+const POSE_STRIDE: u64 = 8;
 
 /// A view to render: pose `T_cw`, intrinsics (their width/height is the image size) and the
 /// background colour composited behind the Gaussians.
@@ -214,7 +219,7 @@ impl Rasterizer {
         let num_tiles = tiles_x * tiles_y;
         let cam = ctx.uniform_buffer("camera", &camera.uniform(n, map.capacity()));
         let n64 = n.max(1) as u64;
-        let projected = ctx.storage_buffer("projected", n64 * 48);
+        let projected = ctx.storage_buffer("projected", n64 * PROJ_STRIDE * 16);
         let tile_rect = ctx.storage_buffer("tile_rect", n64 * 8);
         let tile_counts = ctx.storage_buffer("tile_counts", n64 * 4);
         let depth_keys = ctx.storage_buffer("depth_keys", n64 * 4);
@@ -391,7 +396,7 @@ impl Rasterizer {
             "slots",
             SLOT_STRIDE * fwd.num_intersections.max(1) as u64 * 4,
         );
-        let pose_partials = ctx.storage_buffer("pose_partials", 8 * n.max(1) as u64 * 4);
+        let pose_partials = ctx.storage_buffer("pose_partials", POSE_STRIDE * n.max(1) as u64 * 4);
         let bg = ctx.bind(
             &self.raster_bwd,
             &[
@@ -425,7 +430,9 @@ impl Rasterizer {
             ],
         );
         dispatch(enc, &self.project_bwd, &bg, grid_1d(n, 256));
-        Ok(self.reduce.encode(ctx, enc, &pose_partials, n.max(1), 8, 6))
+        Ok(self
+            .reduce
+            .encode(ctx, enc, &pose_partials, n.max(1), POSE_STRIDE as u32, 6))
     }
 }
 
@@ -444,5 +451,68 @@ mod tests {
         assert!(backward_variant(t, "atomic").contains("atomicAdd(&slots"));
         assert!(!backward_variant(t, "slots").contains("atomicAdd(&slots"));
         assert!(backward_variant(t, "subgroup").contains("subgroupAdd"));
+    }
+
+    /// The Rust side of the rasterizer's GPU interface agrees with the WGSL side, read by naga
+    /// from the shaders themselves: shared constants, and `CameraUniform` against `Camera`
+    /// member by member (offset and size under WGSL's uniform layout rules).
+    #[test]
+    fn rust_and_wgsl_layouts_agree() {
+        use super::{CameraUniform, POSE_STRIDE, PROJ_STRIDE, SLOT_STRIDE, TILE_SIZE};
+        let module = naga::front::wgsl::parse_str(crate::gpu::COMMON_WGSL).unwrap();
+        let constant = |name: &str| -> u64 {
+            let (_, c) = module
+                .constants
+                .iter()
+                .find(|(_, c)| c.name.as_deref() == Some(name))
+                .unwrap_or_else(|| panic!("common.wgsl has no const {name}"));
+            match module.global_expressions[c.init] {
+                naga::Expression::Literal(naga::Literal::U32(v)) => v as u64,
+                ref e => panic!("{name} is not a u32 literal: {e:?}"),
+            }
+        };
+        assert_eq!(constant("TILE_SIZE"), TILE_SIZE as u64);
+        assert_eq!(constant("NUM_PARAMS"), crate::splat::NUM_PARAMS as u64);
+        assert_eq!(constant("SLOT_STRIDE"), SLOT_STRIDE);
+        assert_eq!(constant("PROJ_STRIDE"), PROJ_STRIDE);
+        assert_eq!(constant("POSE_STRIDE"), POSE_STRIDE);
+
+        let mut layouter = naga::proc::Layouter::default();
+        layouter.update(module.to_ctx()).unwrap();
+        let (handle, ty) = module
+            .types
+            .iter()
+            .find(|(_, t)| t.name.as_deref() == Some("Camera"))
+            .expect("common.wgsl has struct Camera");
+        let naga::TypeInner::Struct { members, span } = &ty.inner else {
+            panic!("Camera is not a struct");
+        };
+        assert_eq!(layouter[handle].size, *span);
+        assert_eq!(*span as usize, std::mem::size_of::<CameraUniform>());
+        let rust: [(&str, usize); 9] = [
+            ("viewmat", std::mem::offset_of!(CameraUniform, viewmat)),
+            ("focal", std::mem::offset_of!(CameraUniform, focal)),
+            ("principal", std::mem::offset_of!(CameraUniform, principal)),
+            ("img_size", std::mem::offset_of!(CameraUniform, img_size)),
+            (
+                "tile_bounds",
+                std::mem::offset_of!(CameraUniform, tile_bounds),
+            ),
+            (
+                "background",
+                std::mem::offset_of!(CameraUniform, background),
+            ),
+            ("clamp_lim", std::mem::offset_of!(CameraUniform, clamp_lim)),
+            (
+                "num_gaussians",
+                std::mem::offset_of!(CameraUniform, num_gaussians),
+            ),
+            ("capacity", std::mem::offset_of!(CameraUniform, capacity)),
+        ];
+        let wgsl: Vec<(&str, usize)> = members
+            .iter()
+            .map(|m| (m.name.as_deref().unwrap(), m.offset as usize))
+            .collect();
+        assert_eq!(wgsl, rust.to_vec());
     }
 }

@@ -10,6 +10,27 @@ use anyhow::{Context, Result};
 
 use geogs::dataset::{DatasetKind, OpenOptions};
 
+/// The frames a command reads: a dataset, every K-th frame, at most N (`run`, `demo`, `stream`).
+#[derive(clap::Args)]
+pub struct DatasetArgs {
+    /// Dataset path, optionally prefixed `tum:`, `replica:`, `icl:` or `folder:` (default: the
+    /// embedded 60-frame ICL-NUIM sample).
+    pub dataset: Option<String>,
+    /// Use every K-th frame.
+    #[arg(long, default_value_t = 1)]
+    pub stride: usize,
+    /// Use at most N frames (after --stride).
+    #[arg(long)]
+    pub limit: Option<usize>,
+}
+
+impl DatasetArgs {
+    /// The dataset's path and its frames.
+    pub fn open(self) -> Result<(PathBuf, geogs::dataset::SequenceDataset)> {
+        open_spec(self.dataset, self.stride, self.limit)
+    }
+}
+
 /// A `--pipeline-config` file: a JSON `slam::pipeline::PipelineConfig`.
 pub fn read_pipeline_config(path: &Path) -> Result<geogs::slam::pipeline::PipelineConfig> {
     let text =

@@ -6,22 +6,16 @@ use std::path::PathBuf;
 use anyhow::{Context, Result};
 use clap::{Args, Subcommand};
 
-use super::{open_spec, parse_size, read_pipeline_config};
+use super::{parse_size, read_pipeline_config, DatasetArgs};
 
 #[derive(Args)]
 pub struct RunArgs {
-    /// Dataset path, optionally prefixed `tum:`, `replica:`, `icl:` or `folder:`.
-    dataset: Option<String>,
+    #[command(flatten)]
+    frames: DatasetArgs,
     /// `fast` (CPU-friendly: at most 160 px wide, fewer steps) or `paper` (the paper's settings at
     /// the dataset's resolution).
     #[arg(long, value_enum, default_value_t = geogs::slam::run::Preset::Fast)]
     preset: geogs::slam::run::Preset,
-    /// Use every K-th frame.
-    #[arg(long, default_value_t = 1)]
-    stride: usize,
-    /// Use at most N frames (after --stride).
-    #[arg(long)]
-    limit: Option<usize>,
     /// Output folder: trajectory.tum, keyframes.tum, map.ply, renders/, metrics.json.
     #[arg(long, default_value = "out/run")]
     out: PathBuf,
@@ -57,14 +51,11 @@ pub struct ReplayArgs {
 
 #[derive(Args)]
 pub struct DemoArgs {
-    /// Dataset path as for `geogs run` (default: the embedded 60-frame ICL-NUIM sample).
-    dataset: Option<String>,
+    #[command(flatten)]
+    frames: DatasetArgs,
     /// `fast` (CPU-friendly) or `paper`, as for `geogs run`.
     #[arg(long, value_enum, default_value_t = geogs::slam::run::Preset::Fast)]
     preset: geogs::slam::run::Preset,
-    /// Stream at most N frames.
-    #[arg(long)]
-    limit: Option<usize>,
     /// Output folder: trajectory, renders, map.ply, log.mcap, summary.json.
     #[arg(long, default_value = "geogs-out")]
     out: PathBuf,
@@ -134,17 +125,15 @@ pub struct FitArgs {
 
 pub fn run(args: RunArgs) -> Result<()> {
     let RunArgs {
-        dataset,
+        frames,
         preset,
-        stride,
-        limit,
         out,
         json,
         prior,
         ort_provider,
         pipeline_config,
     } = args;
-    let (path, ds) = open_spec(dataset, stride, limit)?;
+    let (path, ds) = frames.open()?;
     let config = pipeline_config
         .as_deref()
         .map(read_pipeline_config)
@@ -281,7 +270,7 @@ pub fn bench(cmd: BenchCommand) -> Result<()> {
 }
 
 pub fn demo(args: DemoArgs) -> anyhow::Result<()> {
-    let (_, ds) = open_spec(args.dataset, 1, args.limit)?;
+    let (_, ds) = args.frames.open()?;
     let pipeline = args
         .pipeline_config
         .as_deref()

@@ -4,7 +4,7 @@ use std::path::PathBuf;
 
 use anyhow::Context;
 
-use super::{open_spec, read_pipeline_config};
+use super::{read_pipeline_config, DatasetArgs};
 
 #[derive(clap::Args)]
 pub struct ServeArgs {
@@ -78,8 +78,8 @@ pub struct ServeArgs {
 
 #[derive(clap::Args)]
 pub struct StreamArgs {
-    /// Dataset path as for `geogs run` (default: the embedded sample).
-    dataset: Option<String>,
+    #[command(flatten)]
+    frames: DatasetArgs,
     /// Server URL.
     #[arg(long, default_value = "http://127.0.0.1:50051")]
     server: String,
@@ -89,12 +89,6 @@ pub struct StreamArgs {
     /// The session's preset: `fast` or `paper`.
     #[arg(long, value_enum, default_value_t = geogs::slam::run::Preset::Fast)]
     preset: geogs::slam::run::Preset,
-    /// Send every K-th frame.
-    #[arg(long, default_value_t = 1)]
-    stride: usize,
-    /// Send at most N frames (after --stride).
-    #[arg(long)]
-    limit: Option<usize>,
     /// A label for the session, shown in listings and logs.
     #[arg(long)]
     name: Option<String>,
@@ -203,7 +197,7 @@ pub fn serve(args: ServeArgs) -> anyhow::Result<()> {
 }
 
 pub fn stream(args: StreamArgs) -> anyhow::Result<()> {
-    let (_, ds) = open_spec(args.dataset, args.stride, args.limit)?;
+    let (_, ds) = args.frames.open()?;
     let opts = geogs::service::client::StreamOptions {
         rate: args.rate,
         preset: args.preset,

@@ -66,6 +66,12 @@ pub struct PipelineConfig {
     /// default: on the full ICL sequence it changed nothing, and the intensity-only variant
     /// made the trajectory worse (BENCHMARKS.md, monocular).
     pub keyframe_prealignment: bool,
+    /// Monocular: pose-only GPU steps of each new keyframe against the map as it is, before the
+    /// keyframe is expanded (its own primitives would hold it at the prior's pose), at the
+    /// coarsest pyramid level with the joint loss (photometric + the keyframe's confident prior
+    /// depth). Kept only if the loss drops and the correction stays within pre-alignment's
+    /// bounds. 0 = off (being measured; BENCHMARKS.md, monocular).
+    pub keyframe_pose_warmup: usize,
 }
 
 /// The pixels of a prior's depth map that spawn Gaussians.
@@ -96,6 +102,7 @@ impl Default for PipelineConfig {
             confidence_drop: 0.25,
             expansion_depth: ExpansionDepth::All,
             keyframe_prealignment: false,
+            keyframe_pose_warmup: 0,
         }
     }
 }

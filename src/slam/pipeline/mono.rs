@@ -312,6 +312,50 @@ impl Pipeline {
         })
     }
 
+    /// `keyframe_pose_warmup` pose-only steps of a new keyframe's `view` against the current
+    /// map (map fixed, exposure fixed), at the coarsest level. The result is kept only if the
+    /// loss at the new pose is below the loss at the prior's and the correction is within
+    /// [`PREALIGN_MAX_ROTATION`] and [`PREALIGN_MAX_SHIFT`] of the keyframe's median depth.
+    fn warm_up_pose(&mut self, view: View, depth: &DepthImage) -> Result<View, PipelineError> {
+        let t0 = view.camera.t_cw;
+        let mut v =
+            View::new(view.camera, view.pyramid).with_learning_rates(self.cfg.optim.pose_lr, 0.0);
+        v.optimize_pose = true;
+        v.optimize_exposure = false;
+        let level = self.cfg.optim.pyramid_levels.max(1) - 1;
+        let w = self.cfg.optim.loss;
+        let mut views = [v];
+        let before = self
+            .trainer
+            .step_with(&self.map, &mut views, level, &w, false)?
+            .losses[0];
+        for _ in 1..self.cfg.keyframe_pose_warmup {
+            self.trainer
+                .step_with(&self.map, &mut views, level, &w, false)?;
+        }
+        views[0].optimize_pose = false;
+        let after = self
+            .trainer
+            .step_with(&self.map, &mut views, level, &w, false)?
+            .losses[0];
+        let [mut v] = views;
+        let mut z: Vec<f32> = depth.data.iter().copied().filter(|z| *z > 0.0).collect();
+        let median = if z.is_empty() {
+            0.0
+        } else {
+            let mid = z.len() / 2;
+            f64::from(*z.select_nth_unstable_by(mid, f32::total_cmp).1)
+        };
+        let d = v.camera.t_cw * t0.inverse();
+        let plausible = d.angle() <= PREALIGN_MAX_ROTATION
+            && d.translation.length() <= PREALIGN_MAX_SHIFT * median;
+        if !(after < before && plausible) {
+            tracing::debug!(before, after, plausible, "keyframe pose warm-up refused");
+            v.camera.t_cw = t0;
+        }
+        Ok(View::new(v.camera, v.pyramid))
+    }
+
     fn resolve_window(&mut self) -> Result<(), PipelineError> {
         let mut mono = self.mono.take().expect("monocular pipeline");
         let r = self.resolve_window_with(&mut mono);
@@ -412,7 +456,10 @@ impl Pipeline {
             }
             let target = Target::upload(&self.ctx, &f.rgb, Some(&depth))?;
             let pyramid = self.trainer.pyramid(target, levels)?;
-            let view = View::new(self.camera(t_cw), pyramid);
+            let mut view = View::new(self.camera(t_cw), pyramid);
+            if self.cfg.keyframe_pose_warmup > 0 && !self.map.is_empty() {
+                view = self.warm_up_pose(view, &depth)?;
+            }
             let spawn = match self.cfg.expansion_depth {
                 ExpansionDepth::Confident => depth.clone(),
                 ExpansionDepth::All => fill_holes_far(&fp.depth),
@@ -690,6 +737,27 @@ mod tests {
         let p = run(&ds, params, cfg);
         let (before, after, all) = ates(&*ds, &p);
         eprintln!("pre-aligned: ATE prior only {before:.4} m, refined {after:.4} m, all frames {all:.4} m");
+        assert!(after < before, "{after} vs {before}");
+        assert!(all < 0.05, "{all}");
+    }
+
+    /// The pose warm-up on the same barely optimised map: guarded, it refines at least as well
+    /// as the prior alone and keeps every frame near the reference.
+    #[test]
+    fn guarded_pose_warmup_does_not_diverge() {
+        if gpu(&Default::default()).is_none() {
+            return;
+        }
+        let ds = sample(24);
+        let params = ReferenceParams {
+            seed: 1,
+            ..Default::default()
+        };
+        let mut cfg = quick();
+        cfg.keyframe_pose_warmup = 10;
+        let p = run(&ds, params, cfg);
+        let (before, after, all) = ates(&*ds, &p);
+        eprintln!("pose warm-up: ATE prior only {before:.4} m, refined {after:.4} m, all frames {all:.4} m");
         assert!(after < before, "{after} vs {before}");
         assert!(all < 0.05, "{all}");
     }

@@ -1,8 +1,9 @@
 #!/usr/bin/env bash
 # Installs what GeoGS's tests and demo need on a fresh Debian machine with Rust, once:
 #   - a Vulkan driver (Mesa lavapipe) when the machine has none, for the wgpu kernels;
-#   - .venv with onnxruntime (the ONNX Runtime library `ort` loads) and the reference
-#     implementations the cross-check tests use (evo, scikit-image).
+#   - .venv with onnxruntime (the ONNX Runtime library `ort` loads), the reference
+#     implementations the cross-check tests use (evo, scikit-image, plyfile, mcap, ...), and the
+#     Python client (clients/python, editable) with grpcio-tools for its stubs.
 # Safe to re-run: every step is skipped when already done.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -20,7 +21,7 @@ fi
 
 stamp=.venv/.requirements-dev.txt
 if [ ! -f "$stamp" ] || ! cmp -s requirements-dev.txt "$stamp"; then
-  echo "setup: creating .venv (onnxruntime, evo, scikit-image)"
+  echo "setup: creating .venv (onnxruntime, evo, scikit-image, the Python client, ...)"
   if ! python3 -m venv .venv; then
     # Debian's system Python ships venv separately.
     SUDO=""; [ "$(id -u)" -ne 0 ] && SUDO="sudo"

@@ -49,14 +49,14 @@ pub struct DemoSummary {
     /// Mean PSNR (dB) of the keyframes rendered at their poses against their images, at the
     /// dataset's resolution: training views, which flatter.
     pub keyframe_psnr_db: f64,
-    /// The novel view: the frame halfway between the two keyframes farthest apart (between
-    /// the keyframe and the last frame when there is one keyframe), never trained on,
-    /// rendered at its estimated pose against its image.
+    /// The novel view: the frame halfway between the consecutive keyframes with the widest
+    /// gap (between the keyframe and the last frame when there is one keyframe), never
+    /// trained on, rendered at its estimated pose against its image.
     pub novel_view: NovelView,
     /// Frames per second while streaming (first frame sent to last result).
     pub streaming_fps: f64,
     pub streaming_s: f64,
-    /// Closing the session: the final adjustment and writing its outputs.
+    /// From the last result to the end of CloseSession: the final adjustment and the outputs.
     pub close_s: f64,
     /// The REST fetches and renders after closing.
     pub fetch_s: f64,
@@ -194,7 +194,7 @@ async fn client_side(
     }
     let keyframe_psnr_db = kf_psnr / keyframes.len().max(1) as f64;
 
-    // The novel view: halfway between the two keyframes farthest apart.
+    // The novel view: halfway between the consecutive keyframes with the widest gap.
     let (a, b) = keyframes
         .windows(2)
         .map(|w| (w[0], w[1]))
@@ -219,7 +219,6 @@ async fn client_side(
 
     rest.download("map.ply", &files.map).await?;
     rest.download("log.mcap", &files.log).await?;
-    let session: serde_json::Value = rest.get("").await?.json().await?;
 
     let summary = DemoSummary {
         session_id: streamed.session_id.clone(),
@@ -227,7 +226,7 @@ async fn client_side(
         http,
         frames: streamed.results.len(),
         keyframes,
-        gaussians: session["gaussians"].as_u64().unwrap_or(0),
+        gaussians: streamed.session.gaussians,
         ate_rmse_m,
         keyframe_psnr_db,
         novel_view: NovelView {

@@ -35,7 +35,8 @@ enum Command {
     /// Benchmarks (print figures; record them in BENCHMARKS.md).
     #[command(subcommand)]
     Bench(cli::pipeline::BenchCommand),
-    /// Run the reconstruction server (gRPC `geogs.v1.Reconstruction`, health, reflection).
+    /// Run the reconstruction server (gRPC `geogs.v1.Reconstruction`, health, reflection; REST
+    /// with --http).
     Serve(cli::service::ServeArgs),
     /// Stream a dataset to a server as one session and print the per-frame results.
     Stream(cli::service::StreamArgs),

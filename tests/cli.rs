@@ -379,5 +379,7 @@ fn docker_files_agree_with_the_server() {
     )));
     assert!(envoy.contains("lb_policy: RING_HASH"));
     assert!(envoy.contains(&format!("address: geogs-pods, port_value: {kport}}}")));
-    assert!(envoy.contains("path: /readyz"));
+    // Envoy's health is liveness: a full or draining pod keeps serving the sessions it holds.
+    assert!(envoy.contains("path: /healthz") && !envoy.contains("/readyz\n"));
+    assert!(k8s.contains("publishNotReadyAddresses: true"));
 }

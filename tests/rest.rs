@@ -665,9 +665,6 @@ fn python_client_streams_and_fetches_everything() {
         String::from_utf8_lossy(&out.stdout),
         String::from_utf8_lossy(&out.stderr),
     );
-    if !out.status.success() {
-        let _ = server.child.kill();
-    }
     assert!(out.status.success(), "{stdout}\n{stderr}");
     assert!(stdout.contains("python client: ok"), "{stdout}");
     println!("{stdout}");

@@ -2,7 +2,10 @@
 # routing by ring hash on the session id, taken from the x-session-id header (CreateSession
 # returns it; clients send it on every later gRPC call) or else from a REST path
 # /v1/sessions/{id}/…: both hash the same id, so they reach the same pod. Calls naming no
-# session (CreateSession, ListSessions) go to any pod; pods failing /readyz leave the ring.
+# session (CreateSession, ListSessions) go to any pod. Health is /healthz, not /readyz: a full
+# or draining pod must stay in the ring for the sessions it holds (a CreateSession hashed to a
+# full pod is refused with RESOURCE_EXHAUSTED and retried by the client; Kubernetes' readiness
+# keeps full pods out of plain Service load balancing).
 static_resources:
   listeners:
     - name: geogs
@@ -58,4 +61,4 @@ static_resources:
           unhealthy_threshold: 1
           healthy_threshold: 1
           http_health_check:
-            path: /readyz
+            path: /healthz

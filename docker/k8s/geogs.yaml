@@ -72,6 +72,8 @@ metadata:
   name: geogs-pods
 spec:
   clusterIP: None
+  # Envoy must still reach a full or draining pod for the sessions it holds.
+  publishNotReadyAddresses: true
   selector: {app: geogs}
   ports:
     - {name: grpc, port: 50051, targetPort: 50051, appProtocol: kubernetes.io/h2c}

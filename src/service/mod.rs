@@ -43,7 +43,7 @@ pub const DEFAULT_DRAIN_TIMEOUT: Duration = Duration::from_secs(10);
 
 /// After the sessions are finished, connections get this long to close before the server
 /// returns regardless (a client that ignores GOAWAY must not keep the process alive).
-const CLOSE_GRACE: Duration = Duration::from_secs(2);
+pub(crate) const CLOSE_GRACE: Duration = Duration::from_secs(2);
 
 /// Serves the gRPC API on `listener` until `shutdown` resolves; then drains: health turns
 /// NOT_SERVING and new sessions and streams are refused (UNAVAILABLE) at once, open streams get

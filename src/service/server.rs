@@ -107,8 +107,16 @@ impl Listeners {
         });
         let grpc = super::serve_grpc(manager, self.grpc, shutdown, drain_timeout).await;
         let _ = stop_http.send(());
-        if let Some(h) = http {
-            h.await?.map_err(ServeError::Http)?;
+        if let Some(mut h) = http {
+            // Downloads in flight get as long as streams got; a client that keeps a response
+            // open longer must not keep the process alive.
+            match tokio::time::timeout(drain_timeout.max(super::CLOSE_GRACE), &mut h).await {
+                Ok(r) => r?.map_err(ServeError::Http)?,
+                Err(_) => {
+                    tracing::warn!("REST responses still open after the drain: closing anyway");
+                    h.abort();
+                }
+            }
         }
         Ok(grpc?)
     }

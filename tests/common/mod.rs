@@ -113,6 +113,14 @@ pub struct Serve {
     pub http: Option<String>,
 }
 
+/// A test that fails midway must not leave its server running.
+impl Drop for Serve {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
 /// Starts `geogs serve --grpc 127.0.0.1:0` with its sessions under `data` and pipeline `cfg`,
 /// plus `extra` arguments, and waits for the address lines it prints; `None` (with a message)
 /// without a GPU adapter unless `GEOGS_REQUIRE_GPU` is set.
@@ -135,11 +143,20 @@ pub fn spawn_serve(
         .spawn()
         .expect("cannot start geogs serve");
     let mut stdout = BufReader::new(child.stdout.take().unwrap());
+    // Drained all along (a full pipe would block the server), kept for a failed start.
+    let stderr = {
+        let mut pipe = child.stderr.take().unwrap();
+        std::thread::spawn(move || {
+            let mut text = String::new();
+            let _ = std::io::Read::read_to_string(&mut pipe, &mut text);
+            text
+        })
+    };
     let mut line = String::new();
     stdout.read_line(&mut line).unwrap();
     let Some(addr) = line.trim().strip_prefix("geogs serve: gRPC on ") else {
-        let out = child.wait_with_output().unwrap();
-        let err = String::from_utf8_lossy(&out.stderr);
+        let _ = child.wait();
+        let err = stderr.join().unwrap_or_default();
         if err.contains("no GPU adapter") && !required("GEOGS_REQUIRE_GPU") {
             geogs::skips::skipped(&err);
             return None;

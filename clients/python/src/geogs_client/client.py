@@ -4,6 +4,7 @@ the service's conventions (proto/geogs/v1/geogs.proto)."""
 
 from __future__ import annotations
 
+import http.client
 import io
 import json
 import os
@@ -175,8 +176,9 @@ class Client:
 
     def healthy(self) -> bool:
         try:
-            return self._http("GET", "/healthz", None).status == 200
-        except (GeogsError, OSError):
+            with self._http("GET", "/healthz", None) as r:
+                return r.status == 200
+        except (GeogsError, OSError, http.client.HTTPException):
             return False
 
     def _http(self, method: str, path: str, secret: Optional[str], accept: Optional[str] = None):
@@ -207,23 +209,31 @@ class Session:
     def __repr__(self) -> str:  # never the token
         return f"Session({self.id})"
 
-    def stream(self, frames: Iterable[Frame], window: int = 4) -> Iterator[FrameResult]:
+    def stream(self, frames: Iterable[Frame], window: int = 4, first_sequence: int = 0) -> Iterator[FrameResult]:
         """Sends `frames` and yields each one's result, in order. At most `window` frames are
         in flight: the next is sent only after a result comes back, and gRPC flow control holds
         the sender when the server's queue is full, so a slow server slows the client instead
-        of losing frames."""
+        of losing frames. Frames are numbered from `first_sequence`: to go on after a
+        reconnect, pass the number after the last one the server answered. An exception
+        raised while producing a frame (a bad image, the caller's own iterator) ends the
+        stream and is raised here."""
         slots = threading.Semaphore(max(1, window))
         done = threading.Event()
+        failed: list = []
 
         def requests():
             yield pb.StreamFramesRequest(open=pb.OpenStream(session_id=self.id, session_token=self.token))
-            for seq, f in enumerate(frames):
-                while not slots.acquire(timeout=0.1):
+            try:
+                for seq, f in enumerate(frames, start=first_sequence):
+                    while not slots.acquire(timeout=0.1):
+                        if done.is_set():
+                            return
                     if done.is_set():
                         return
-                if done.is_set():
-                    return
-                yield pb.StreamFramesRequest(frame=_frame(f, seq))
+                    yield pb.StreamFramesRequest(frame=_frame(f, seq))
+            except Exception as e:  # grpcio would swallow it as "Exception iterating requests!"
+                failed.append(e)
+                call.cancel()
 
         call = self.client._stub.StreamFrames(requests(), metadata=[("x-session-id", self.id)])
         try:
@@ -232,10 +242,14 @@ class Session:
                     slots.release()
                     yield _result(m.result)
         except grpc.RpcError as e:
+            if failed:
+                raise failed[0] from None
             raise _rpc_error(e) from None
         finally:
             done.set()
             call.cancel()
+        if failed:
+            raise failed[0]
 
     def info(self) -> dict:
         """The session's state, counts, camera, last pose and stage timings (REST)."""

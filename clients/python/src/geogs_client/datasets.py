@@ -75,6 +75,9 @@ def read_folder(root, fps: float = 30.0, limit: Optional[int] = None, stride: in
 
 def _icl(root: Path, fps: float) -> List[Frame]:
     colour = root / ("image" if (root / "image").is_dir() else "color")
+    # As the server's reader: slambook's layout (with pose.txt) stores depth at 5000 per
+    # metre, Open3D's millimetres.
+    scale = 5000.0 if (root / "pose.txt").is_file() else 1000.0
     images = _images(colour)
     depths = _images(root / "depth") if (root / "depth").is_dir() else []
     if depths and len(depths) != len(images):
@@ -82,7 +85,7 @@ def _icl(root: Path, fps: float) -> List[Frame]:
     k = _open3d_camera(root)
     frames = []
     for i, p in enumerate(images):
-        depth = (depths[i].read_bytes, 1000.0) if depths else None  # Open3D: millimetres
+        depth = (depths[i].read_bytes, scale) if depths else None
         frames.append(Frame(image=p.read_bytes, timestamp=i / fps, depth=depth, intrinsics=k if i == 0 else None))
     return frames
 
@@ -90,7 +93,8 @@ def _icl(root: Path, fps: float) -> List[Frame]:
 def _tum(root: Path) -> List[Frame]:
     rgb = _tum_list(root / "rgb.txt")
     depth = _tum_list(root / "depth.txt") if (root / "depth.txt").is_file() else []
-    cam = next((c for c in (1, 2, 3) if f"freiburg{c}" in root.name or f"fr{c}" in root.name), None)
+    name = root.resolve().name
+    cam = next((c for c in (1, 2, 3) if f"freiburg{c}" in name or f"fr{c}" in name), None)
     k = None
     if cam is not None:
         fx, fy, cx, cy = FREIBURG[cam]

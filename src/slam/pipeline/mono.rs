@@ -719,11 +719,10 @@ mod tests {
             .all(|f| f.tracking == TrackingSource::Keyframe));
     }
 
-    /// Keyframe pre-alignment on a barely optimised map (15 steps per keyframe): unguarded it
-    /// diverged here (9 mm -> 14 cm); the guard keeps only corrections that match the map
-    /// better, so the refined trajectory stays as close to the reference as without it.
-    #[test]
-    fn guarded_prealignment_does_not_diverge() {
+    /// A guarded keyframe correction (`set` switches it on) on a barely optimised map (15
+    /// steps per keyframe): it refines at least as well as the prior alone and keeps every
+    /// frame near the reference.
+    fn guarded_correction_does_not_diverge(name: &str, set: impl FnOnce(&mut PipelineConfig)) {
         if gpu(&Default::default()).is_none() {
             return;
         }
@@ -733,32 +732,25 @@ mod tests {
             ..Default::default()
         };
         let mut cfg = quick();
-        cfg.keyframe_prealignment = true;
+        set(&mut cfg);
         let p = run(&ds, params, cfg);
         let (before, after, all) = ates(&*ds, &p);
-        eprintln!("pre-aligned: ATE prior only {before:.4} m, refined {after:.4} m, all frames {all:.4} m");
+        eprintln!(
+            "{name}: ATE prior only {before:.4} m, refined {after:.4} m, all frames {all:.4} m"
+        );
         assert!(after < before, "{after} vs {before}");
         assert!(all < 0.05, "{all}");
     }
 
-    /// The pose warm-up on the same barely optimised map: guarded, it refines at least as well
-    /// as the prior alone and keeps every frame near the reference.
+    /// Unguarded, pre-alignment diverged here (9 mm -> 14 cm); the guard keeps only
+    /// corrections that match the map better.
+    #[test]
+    fn guarded_prealignment_does_not_diverge() {
+        guarded_correction_does_not_diverge("pre-aligned", |c| c.keyframe_prealignment = true);
+    }
+
     #[test]
     fn guarded_pose_warmup_does_not_diverge() {
-        if gpu(&Default::default()).is_none() {
-            return;
-        }
-        let ds = sample(24);
-        let params = ReferenceParams {
-            seed: 1,
-            ..Default::default()
-        };
-        let mut cfg = quick();
-        cfg.keyframe_pose_warmup = 10;
-        let p = run(&ds, params, cfg);
-        let (before, after, all) = ates(&*ds, &p);
-        eprintln!("pose warm-up: ATE prior only {before:.4} m, refined {after:.4} m, all frames {all:.4} m");
-        assert!(after < before, "{after} vs {before}");
-        assert!(all < 0.05, "{all}");
+        guarded_correction_does_not_diverge("pose warm-up", |c| c.keyframe_pose_warmup = 10);
     }
 }

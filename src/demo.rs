@@ -209,10 +209,10 @@ async fn client_side(
         .filter(|(a, b)| b - a >= 2)
         .context("no two keyframes with a frame between them")?;
     let frame = (a + b) / 2;
-    let t_wc = estimate.poses_wc[frame];
-    let q = glam::DQuat::from_mat3(&t_wc.matrix3);
-    let c = t_wc.translation;
-    let pose = format!("{},{},{},{},{},{},{}", c.x, c.y, c.z, q.x, q.y, q.z, q.w);
+    // The REST API's own camera-to-world form (TUM order), as a client would send it back.
+    let p = crate::service::rest::schema::PoseJson::new(0.0, &estimate.pose_cw(frame));
+    let ([x, y, z], [qx, qy, qz, qw]) = (p.position, p.quaternion_xyzw);
+    let pose = format!("{x},{y},{z},{qx},{qy},{qz},{qw}");
     let novel = rest.get_png(&format!("render?pose={pose}")).await?;
     let novel_psnr = psnr_against(ds.as_ref(), frame, &novel)?;
     novel.save(&files.novel_view)?;

@@ -135,28 +135,30 @@ var<workgroup> s_slot: array<u32, BATCH>;
 //#section slots.decls
 @group(0) @binding(8) var<storage, read_write> slots: array<f32>;
 const BATCH: u32 = 64u;
-var<workgroup> red: array<f32, SLOT_STRIDE * 256u>;  // per-pixel contributions (16×16 pixels)
-var<workgroup> red2: array<f32, SLOT_STRIDE * 16u>;  // partial sums (one per row)
+const TILE_PIXELS: u32 = 256u;  // 16×16
+// Per-pixel contributions, component c of pixel p at c * TILE_PIXELS + p (the slot order).
+var<workgroup> red: array<f32, SLOT_STRIDE * TILE_PIXELS>;
+var<workgroup> red2: array<f32, SLOT_STRIDE * 16u>;  // partial sums (one per row of 16)
 //#section slots.entry
 @compute @workgroup_size(16, 16, 1)
 fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_id) lid3: vec3<u32>,
         @builtin(local_invocation_index) lid: u32) {
 //#section slots.accumulate
-            red[lid] = g_xy.x;
-            red[256u + lid] = g_xy.y;
-            red[512u + lid] = g_conic.x;
-            red[768u + lid] = g_conic.y;
-            red[1024u + lid] = g_conic.z;
-            red[1280u + lid] = g_color.x;
-            red[1536u + lid] = g_color.y;
-            red[1792u + lid] = g_color.z;
-            red[2048u + lid] = g_o;
-            red[2304u + lid] = g_z;
+            red[0u * TILE_PIXELS + lid] = g_xy.x;
+            red[1u * TILE_PIXELS + lid] = g_xy.y;
+            red[2u * TILE_PIXELS + lid] = g_conic.x;
+            red[3u * TILE_PIXELS + lid] = g_conic.y;
+            red[4u * TILE_PIXELS + lid] = g_conic.z;
+            red[5u * TILE_PIXELS + lid] = g_color.x;
+            red[6u * TILE_PIXELS + lid] = g_color.y;
+            red[7u * TILE_PIXELS + lid] = g_color.z;
+            red[8u * TILE_PIXELS + lid] = g_o;
+            red[9u * TILE_PIXELS + lid] = g_z;
             workgroupBarrier();
-            if (lid < 160u) {
+            if (lid < SLOT_STRIDE * 16u) {
                 let comp = lid / 16u;
                 let part = lid % 16u;
-                let base = comp * 256u + part * 16u;
+                let base = comp * TILE_PIXELS + part * 16u;
                 var sum = 0.0;
                 for (var k = 0u; k < 16u; k++) {
                     sum += red[base + k];

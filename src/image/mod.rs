@@ -6,6 +6,9 @@ use ::image::{DynamicImage, ImageReader, RgbImage};
 
 pub mod dog;
 pub mod flow;
+mod gray;
+
+pub use gray::GrayImage;
 
 #[derive(Debug, thiserror::Error)]
 pub enum ImageError {

@@ -2,6 +2,7 @@
 //! map expansion, joint optimisation and pruning.
 
 pub mod expand;
+pub mod keyframe;
 pub mod odometry;
 pub mod pipeline;
 pub mod prune;

@@ -490,7 +490,7 @@ mod tests {
 
     fn rgbd(f: &crate::dataset::Frame, w: u32, h: u32) -> RgbdImage {
         let rgb = ::image::imageops::resize(&f.rgb, w, h, ::image::imageops::FilterType::Triangle);
-        let gray = crate::image::flow::GrayImage::from_rgb8(&rgb);
+        let gray = crate::image::GrayImage::from_rgb8(&rgb);
         let d = f.depth.as_ref().unwrap().resize_area(w, h);
         RgbdImage::new(w, h, gray.data, d.data)
     }

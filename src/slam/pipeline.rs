@@ -15,9 +15,10 @@ use ::image::RgbImage;
 use crate::config::OptimConfig;
 use crate::geometry::{PinholeIntrinsics, Se3};
 use crate::gpu::{GpuContext, GpuError};
-use crate::image::flow::{GrayImage, KeyframeSelector};
 use crate::image::DepthImage;
+use crate::image::GrayImage;
 use crate::prior::{GeometryPrior, PriorError};
+use crate::slam::keyframe::KeyframeSelector;
 use crate::splat::loss::Target;
 use crate::splat::raster::Camera;
 use crate::splat::train::{Trainer, View};
@@ -408,7 +409,7 @@ impl Pipeline {
         let current = RgbdImage::new(
             w,
             h,
-            crate::image::flow::GrayImage::from_rgb8(&frame.rgb).data,
+            crate::image::GrayImage::from_rgb8(&frame.rgb).data,
             depth.data.clone(),
         );
         let (pose, source) = self.track_frame(index, predicted, &current)?;
@@ -683,212 +684,4 @@ impl Pipeline {
 }
 
 #[cfg(test)]
-mod tests {
-    use super::*;
-    use crate::dataset::{open, OpenOptions};
-    use crate::gpu::test_util::gpu;
-
-    fn half(rgb: &RgbImage, depth: &DepthImage) -> (RgbImage, DepthImage) {
-        let (w, h) = (rgb.width() / 2, rgb.height() / 2);
-        let small = ::image::imageops::resize(rgb, w, h, ::image::imageops::FilterType::Triangle);
-        let data = (0..w * h)
-            .map(|p| depth.get(2 * (p % w), 2 * (p / w)))
-            .collect();
-        (small, DepthImage::new(w, h, data))
-    }
-
-    /// The first `limit` frames of the embedded sample, its camera at 160×120, and a pipeline
-    /// configuration with 25 steps per keyframe (quick on lavapipe).
-    fn sample(
-        limit: usize,
-    ) -> (
-        Box<dyn crate::dataset::Dataset>,
-        PinholeIntrinsics,
-        PipelineConfig,
-    ) {
-        let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
-            .join("tests/fixtures/icl_livingroom1_60");
-        let opts = OpenOptions {
-            limit: Some(limit),
-            ..Default::default()
-        };
-        let ds = open(&dir, &opts).unwrap();
-        let k = ds.intrinsics().unwrap().scaled_to(160, 120);
-        let mut cfg = PipelineConfig::default();
-        cfg.optim.iterations_per_keyframe = 25;
-        (ds, k, cfg)
-    }
-
-    /// Sessions on one device share compiled pipelines: a second pipeline compiles nothing
-    /// (each session used to compile every shader again; see BENCHMARKS.md, Reliability).
-    #[test]
-    fn pipelines_on_one_device_share_compiled_shaders() {
-        let Some(ctx) = gpu(&Default::default()) else {
-            return;
-        };
-        let k = PinholeIntrinsics::new(50.0, 50.0, 32.0, 24.0, 64, 48);
-        let first = Pipeline::new(ctx.clone(), k, PipelineConfig::default());
-        let compiled = ctx.compiled_pipelines();
-        assert!(compiled > 0);
-        drop(first);
-        let _second = Pipeline::new(ctx.clone(), k, PipelineConfig::default());
-        assert_eq!(ctx.compiled_pipelines(), compiled);
-    }
-
-    #[test]
-    fn tracks_the_embedded_sample_and_rejects_bad_frames() {
-        let Some(ctx) = gpu(&Default::default()) else {
-            return;
-        };
-        let (ds, k, mut cfg) = sample(8);
-        cfg.keyframe_threshold_px = 20.0;
-        cfg.final_iterations = 20;
-        let mut p = Pipeline::new(ctx, k, cfg);
-        let mut images = Vec::new();
-        let mut reference = Vec::new();
-        for i in 0..ds.len() {
-            let f = ds.frame(i).unwrap();
-            let (rgb, depth) = half(&f.rgb, f.depth.as_ref().unwrap());
-            reference.push(f.reference_pose_cw.unwrap());
-            let out = p
-                .process(FrameInput {
-                    timestamp: f.timestamp,
-                    rgb: rgb.clone(),
-                    depth: Some(depth),
-                })
-                .unwrap();
-            if out.keyframe {
-                images.push(rgb);
-            }
-            assert!(
-                out.t_cw.translation.is_finite() && out.tracking != TrackingSource::Lost,
-                "frame {i}: {:?}",
-                out.tracking
-            );
-        }
-        assert!(p.frames()[0].keyframe);
-        assert!(!p.map().is_empty());
-        // Camera centres against Open3D's (world = first camera for both after re-basing).
-        let c0 = reference[0];
-        let mut worst = 0.0f64;
-        for (f, r) in p.frames().iter().zip(&reference) {
-            let est = f.t_cw.inverse().translation;
-            let rf = (*r * c0.inverse()).inverse().translation;
-            worst = worst.max((est - rf).length());
-        }
-        eprintln!("pipeline: {} frames, {} keyframes, {} Gaussians, worst centre error {worst:.4} m, stages {:?}",
-            p.frames().len(), p.keyframe_poses().len(), p.map().len(), p.stage_times());
-        assert!(
-            worst < 0.01,
-            "camera centres drift {worst} m from the reference within 8 frames"
-        );
-
-        // The final adjustment improves the keyframe renders and leaves the poses alone.
-        let mean_psnr = |p: &Pipeline| {
-            let renders = p.render_keyframes().unwrap();
-            let sum: f64 = renders
-                .iter()
-                .zip(&images)
-                .map(|((_, r), i)| {
-                    use crate::eval::image_metrics::{psnr, ImageF64};
-                    psnr(&ImageF64::from_rgb8(i), &ImageF64::from_rgb8(r))
-                })
-                .sum();
-            sum / renders.len() as f64
-        };
-        let before = mean_psnr(&p);
-        let poses: Vec<Se3> = p.frames().iter().map(|f| f.t_cw).collect();
-        p.finish().unwrap();
-        let after = mean_psnr(&p);
-        eprintln!("final adjustment: keyframe PSNR {before:.2} -> {after:.2} dB");
-        assert!(after > before + 0.2, "{before} -> {after}");
-        assert!(p.frames().iter().zip(&poses).all(|(f, t)| f.t_cw == *t));
-
-        // Bad input is rejected and changes nothing.
-        let n = p.frames().len();
-        let g = p.map().len();
-        let wrong = FrameInput {
-            timestamp: 9.0,
-            rgb: RgbImage::new(10, 10),
-            depth: None,
-        };
-        assert!(matches!(
-            p.process(wrong),
-            Err(PipelineError::WrongSize { .. })
-        ));
-        let no_depth = FrameInput {
-            timestamp: 9.0,
-            rgb: RgbImage::new(160, 120),
-            depth: None,
-        };
-        assert!(matches!(
-            p.process(no_depth),
-            Err(PipelineError::MissingDepth { .. })
-        ));
-        assert_eq!((p.frames().len(), p.map().len()), (n, g));
-
-        // A frame whose depth is all invalid (sensor dropout) cannot be aligned: the pose is
-        // the constant-velocity prediction, flagged lost, and the map is untouched (no
-        // displacement, so not a keyframe). The next good frame tracks again.
-        let last = ds.frame(ds.len() - 1).unwrap();
-        let (rgb, depth) = half(&last.rgb, last.depth.as_ref().unwrap());
-        let blank = DepthImage::new(depth.width, depth.height, vec![f32::NAN; depth.data.len()]);
-        let out = p
-            .process(FrameInput {
-                timestamp: 10.0,
-                rgb: rgb.clone(),
-                depth: Some(blank),
-            })
-            .unwrap();
-        assert_eq!(out.tracking, TrackingSource::Lost);
-        assert!(out.t_cw.translation.is_finite() && !out.keyframe);
-        assert_eq!(p.map().len(), g);
-        let out = p
-            .process(FrameInput {
-                timestamp: 11.0,
-                rgb,
-                depth: Some(depth),
-            })
-            .unwrap();
-        assert_eq!(out.tracking, TrackingSource::Keyframe, "tracking recovers");
-    }
-
-    /// Frame-to-model tracking (against the map's render) follows the sample: every frame after
-    /// the first is aligned against the model, within centimetres of the reference.
-    #[test]
-    fn tracks_against_the_rendered_model() {
-        let Some(ctx) = gpu(&Default::default()) else {
-            return;
-        };
-        let (ds, k, mut cfg) = sample(5);
-        cfg.tracking_reference = TrackingReference::Model;
-        let mut p = Pipeline::new(ctx, k, cfg);
-        let c0 = ds.frame(0).unwrap().reference_pose_cw.unwrap();
-        let mut worst = 0.0f64;
-        for i in 0..ds.len() {
-            let f = ds.frame(i).unwrap();
-            let (rgb, depth) = half(&f.rgb, f.depth.as_ref().unwrap());
-            let out = p
-                .process(FrameInput {
-                    timestamp: f.timestamp,
-                    rgb,
-                    depth: Some(depth),
-                })
-                .unwrap();
-            let expected = if i == 0 {
-                TrackingSource::First
-            } else {
-                TrackingSource::Model
-            };
-            assert_eq!(out.tracking, expected, "frame {i}");
-            let rf = (f.reference_pose_cw.unwrap() * c0.inverse())
-                .inverse()
-                .translation;
-            worst = worst.max((out.t_cw.inverse().translation - rf).length());
-        }
-        eprintln!("model tracking: worst centre error {worst:.4} m over 5 frames");
-        // Measured 2.4 cm: the render of a 25-step map is a poor reference (the default,
-        // `Keyframe`, stays within 3 mm over 8 frames above). The bound catches divergence.
-        assert!(worst < 0.05, "{worst} m");
-    }
-}
+mod tests;

@@ -112,6 +112,18 @@ fn reference_prior_is_named_and_measured() {
     assert!(r["psnr_heldout"].as_f64().unwrap().is_finite());
     assert!(r["psnr_full_res"].as_f64().unwrap().is_finite());
     assert_eq!(r["full_resolution"][0], 320);
+    // The chained prior's keyframe poses are written beside the refined ones, pose for pose.
+    let poses = |name: &str| {
+        std::fs::read_to_string(dir.path().join("out").join(name))
+            .unwrap()
+            .lines()
+            .filter(|l| !l.starts_with('#') && !l.trim().is_empty())
+            .map(|l| l.split_whitespace().next().unwrap().to_string())
+            .collect::<Vec<_>>()
+    };
+    let refined = poses("keyframes.tum");
+    assert_eq!(refined.len() as u64, r["keyframes"].as_u64().unwrap());
+    assert_eq!(poses("keyframes_prior_only.tum"), refined);
 }
 
 #[test]

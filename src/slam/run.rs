@@ -400,6 +400,14 @@ pub fn run_frames(
             .process(input)
             .with_context(|| format!("frame {i}"))?;
         if r.keyframe {
+            // A run takes minutes to hours on a CPU: say where it is (stderr, `RUST_LOG`).
+            tracing::info!(
+                frame = i,
+                keyframes = working.len() + 1,
+                gaussians = pipeline.map().len(),
+                elapsed_s = start.elapsed().as_secs(),
+                "keyframe"
+            );
             working.insert(i, rgb);
             if let Some(o) = original {
                 originals.insert(i, o);
@@ -409,8 +417,15 @@ pub fn run_frames(
         }
     }
     anyhow::ensure!(pipeline.received() > 0, "no frames to run on");
+    tracing::info!(
+        frames = pipeline.received(),
+        steps = config.final_iterations,
+        elapsed_s = start.elapsed().as_secs(),
+        "final adjustment"
+    );
     pipeline.finish().context("final adjustment")?;
     let wall_s = start.elapsed().as_secs_f64();
+    tracing::info!(wall_s = wall_s.round(), "finished; evaluating");
 
     write_outputs(&pipeline, out)?;
     std::fs::create_dir_all(out.join("renders"))
@@ -451,6 +466,9 @@ pub fn run_frames(
             .prior_only_poses()
             .map(|(p, s)| (p.to_vec(), s.to_vec()))
             .unwrap_or_default();
+        // The chained prior alone, beside `keyframes.tum`: what refinement started from.
+        Trajectory::from_poses_cw(kfs.iter().map(|k| k.1).collect(), &chain)
+            .write(&out.join("keyframes_prior_only.tum"), TrajectoryFormat::Tum)?;
         let chained: Vec<_> = kfs.iter().map(|k| k.0).zip(chain).collect();
         let prior_only = ate_of(reference, &chained, AlignMode::Sim3)?;
         (

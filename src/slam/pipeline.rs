@@ -68,10 +68,10 @@ pub struct PipelineConfig {
     /// made the trajectory worse (BENCHMARKS.md, monocular).
     pub keyframe_prealignment: bool,
     /// Monocular: pose-only GPU steps of each new keyframe against the map as it is, before the
-    /// keyframe is expanded (its own primitives would hold it at the prior's pose), at the
-    /// coarsest pyramid level with the joint loss (photometric + the keyframe's confident prior
-    /// depth). Kept only if the loss drops and the correction stays within pre-alignment's
-    /// bounds. 0 = off (being measured; BENCHMARKS.md, monocular).
+    /// keyframe is expanded (its own primitives would hold it at the prior's pose), at
+    /// `tracking_lr`, coarse then fine, with the joint loss (photometric + the keyframe's
+    /// confident prior depth). Kept only if the loss drops and the correction stays within
+    /// pre-alignment's bounds. 0 = off (being measured; BENCHMARKS.md, monocular).
     pub keyframe_pose_warmup: usize,
 }
 

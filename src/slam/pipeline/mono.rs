@@ -13,8 +13,8 @@
 use ::image::RgbImage;
 
 use crate::geometry::{PinholeIntrinsics, Se3};
-use crate::image::flow::GrayImage;
 use crate::image::DepthImage;
+use crate::image::GrayImage;
 use crate::prior::{FramePrior, GeometryPrior, PriorError, PriorInput};
 use crate::slam::odometry::{align, OdometryParams, RgbdImage};
 use crate::slam::scale::{align_scale, confidence_threshold};
@@ -313,30 +313,36 @@ impl Pipeline {
     }
 
     /// `keyframe_pose_warmup` pose-only steps of a new keyframe's `view` against the current
-    /// map (map fixed, exposure fixed), at the coarsest level. The result is kept only if the
-    /// loss at the new pose is below the loss at the prior's and the correction is within
-    /// [`PREALIGN_MAX_ROTATION`] and [`PREALIGN_MAX_SHIFT`] of the keyframe's median depth.
+    /// map (map fixed, exposure fixed), at the tracking learning rate (a prior's error is
+    /// centimetres and a degree: at the joint optimisation's 1e-4 per step, 20 steps move a
+    /// pose 2 mm), the first half at the coarsest level, then at full resolution. The result
+    /// is kept only if the full-resolution loss at the new pose is below the loss at the
+    /// prior's and the correction is within [`PREALIGN_MAX_ROTATION`] and
+    /// [`PREALIGN_MAX_SHIFT`] of the keyframe's median depth.
     fn warm_up_pose(&mut self, view: View, depth: &DepthImage) -> Result<View, PipelineError> {
         let t0 = view.camera.t_cw;
         let mut v =
-            View::new(view.camera, view.pyramid).with_learning_rates(self.cfg.optim.pose_lr, 0.0);
-        v.optimize_pose = true;
+            View::new(view.camera, view.pyramid).with_learning_rates(self.cfg.tracking_lr, 0.0);
+        v.optimize_pose = false;
         v.optimize_exposure = false;
-        let level = self.cfg.optim.pyramid_levels.max(1) - 1;
+        let coarse = self.cfg.optim.pyramid_levels.max(1) - 1;
         let w = self.cfg.optim.loss;
         let mut views = [v];
         let before = self
             .trainer
-            .step_with(&self.map, &mut views, level, &w, false)?
+            .step_with(&self.map, &mut views, 0, &w, false)?
             .losses[0];
-        for _ in 1..self.cfg.keyframe_pose_warmup {
+        views[0].optimize_pose = true;
+        let n = self.cfg.keyframe_pose_warmup;
+        for i in 0..n {
+            let level = if i < n / 2 { coarse } else { 0 };
             self.trainer
                 .step_with(&self.map, &mut views, level, &w, false)?;
         }
         views[0].optimize_pose = false;
         let after = self
             .trainer
-            .step_with(&self.map, &mut views, level, &w, false)?
+            .step_with(&self.map, &mut views, 0, &w, false)?
             .losses[0];
         let [mut v] = views;
         let mut z: Vec<f32> = depth.data.iter().copied().filter(|z| *z > 0.0).collect();
@@ -349,8 +355,23 @@ impl Pipeline {
         let d = v.camera.t_cw * t0.inverse();
         let plausible = d.angle() <= PREALIGN_MAX_ROTATION
             && d.translation.length() <= PREALIGN_MAX_SHIFT * median;
-        if !(after < before && plausible) {
-            tracing::debug!(before, after, plausible, "keyframe pose warm-up refused");
+        let (rotation_deg, shift_mm) = (d.angle().to_degrees(), d.translation.length() * 1e3);
+        if after < before && plausible {
+            tracing::debug!(
+                before,
+                after,
+                rotation_deg,
+                shift_mm,
+                "keyframe pose warm-up"
+            );
+        } else {
+            tracing::debug!(
+                before,
+                after,
+                rotation_deg,
+                shift_mm,
+                "keyframe pose warm-up refused"
+            );
             v.camera.t_cw = t0;
         }
         Ok(View::new(v.camera, v.pyramid))

@@ -51,6 +51,11 @@ pub struct PipelineConfig {
     /// optimised before later keyframes added Gaussians in front of them (MonoGS and
     /// Photo-SLAM end with the same colour refinement). 0 = none.
     pub final_iterations: usize,
+    /// The final adjustment refines the keyframes' poses as well (the first stays fixed), at
+    /// the joint optimisation's pose rate, against the finished map; frames between keyframes
+    /// follow their keyframe. Off by default (MonoGS and Photo-SLAM refine colour only); being
+    /// measured on the monocular path (BENCHMARKS.md).
+    pub final_pose_refinement: bool,
     pub expand: ExpandParams,
     pub prune: PruneParams,
     /// Fraction of each prior depth map's least confident pixels dropped before scale
@@ -98,6 +103,7 @@ impl Default for PipelineConfig {
             tracking_lr: 1e-3,
             optim: OptimConfig::default(),
             final_iterations: 0,
+            final_pose_refinement: false,
             expand: ExpandParams::default(),
             prune: PruneParams::default(),
             confidence_drop: 0.25,
@@ -593,8 +599,8 @@ impl Pipeline {
         }
     }
 
-    /// Finishes the session: `final_iterations` map-only steps over the keyframes (poses stay
-    /// as they are), then pruning. Frames can still be processed afterwards.
+    /// Finishes the session: `final_iterations` steps over the keyframes (the map, and the
+    /// poses with `final_pose_refinement`), then pruning. Frames can still be processed afterwards.
     pub fn finish(&mut self) -> Result<(), PipelineError> {
         if self.mono.is_some() {
             self.flush_monocular()?;
@@ -605,8 +611,10 @@ impl Pipeline {
         }
         let t0 = Instant::now();
         let flags: Vec<bool> = self.views.iter().map(|v| v.optimize_pose).collect();
-        for v in &mut self.views {
-            v.optimize_pose = false;
+        if !self.cfg.final_pose_refinement {
+            for v in &mut self.views {
+                v.optimize_pose = false;
+            }
         }
         // Each round visits every keyframe once, in an order shuffled by a fixed LCG so
         // that runs are reproducible.
@@ -636,6 +644,9 @@ impl Pipeline {
             v.optimize_pose = f;
         }
         result?;
+        if self.cfg.final_pose_refinement {
+            self.refresh_frame_poses(0);
+        }
         let cams: Vec<Camera> = self.views.iter().map(|v| v.camera).collect();
         prune(&mut self.map, &cams, &self.cfg.prune)?;
         self.totals.final_adjustment_ms += t0.elapsed().as_secs_f64() * 1e3;

@@ -205,3 +205,58 @@ fn tracks_against_the_rendered_model() {
     // `Keyframe`, stays within 3 mm over 8 frames above). The bound catches divergence.
     assert!(worst < 0.05, "{worst} m");
 }
+
+/// With `final_pose_refinement` the final adjustment moves a displaced keyframe back towards
+/// where the map puts it, keeps the first keyframe fixed, and carries the frames anchored to a
+/// keyframe along with it.
+#[test]
+fn final_pose_refinement_pulls_a_displaced_keyframe_back() {
+    let Some(ctx) = gpu(&Default::default()) else {
+        return;
+    };
+    let (ds, k, mut cfg) = sample(8);
+    cfg.keyframe_threshold_px = 20.0;
+    cfg.final_iterations = 40;
+    cfg.final_pose_refinement = true;
+    cfg.optim.pose_lr = 1e-3;
+    let mut p = Pipeline::new(ctx, k, cfg);
+    for i in 0..ds.len() {
+        let f = ds.frame(i).unwrap();
+        let (rgb, depth) = half(&f.rgb, f.depth.as_ref().unwrap());
+        p.process(FrameInput {
+            timestamp: f.timestamp,
+            rgb,
+            depth: Some(depth),
+        })
+        .unwrap();
+    }
+    assert!(p.views.len() >= 2, "{} keyframes", p.views.len());
+    let last = p.views.len() - 1;
+    let optimised = p.views[last].camera.t_cw;
+    let first = p.views[0].camera.t_cw;
+    // Displace the last keyframe by 1 cm sideways; its frames follow it.
+    let shift = Se3::new(glam::DQuat::IDENTITY, glam::DVec3::new(0.01, 0.0, 0.0));
+    p.views[last].camera.t_cw = shift * optimised;
+    p.refresh_frame_poses(last);
+    let relative: Vec<Se3> = p
+        .frames()
+        .iter()
+        .zip(&p.anchors)
+        .map(|(f, (kf, _))| f.t_cw * p.views[*kf].camera.t_cw.inverse())
+        .collect();
+    p.finish().unwrap();
+    let error = |t: Se3| (t.inverse().translation - optimised.inverse().translation).length();
+    let after = error(p.views[last].camera.t_cw);
+    eprintln!(
+        "final pose refinement: displaced keyframe 10.0 mm -> {:.2} mm",
+        after * 1e3
+    );
+    // Measured 8.1 mm: the map, optimised in the same steps, follows the pose (BENCHMARKS.md).
+    // Without pose refinement it stays at 10 mm.
+    assert!(after < 0.0095, "{after} m");
+    assert_eq!(p.views[0].camera.t_cw, first);
+    for ((f, (kf, _)), rel) in p.frames().iter().zip(&p.anchors).zip(&relative) {
+        let now = f.t_cw * p.views[*kf].camera.t_cw.inverse();
+        assert!((now.translation - rel.translation).length() < 1e-9);
+    }
+}

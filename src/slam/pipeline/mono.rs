@@ -355,23 +355,16 @@ impl Pipeline {
         let d = v.camera.t_cw * t0.inverse();
         let plausible = d.angle() <= PREALIGN_MAX_ROTATION
             && d.translation.length() <= PREALIGN_MAX_SHIFT * median;
-        let (rotation_deg, shift_mm) = (d.angle().to_degrees(), d.translation.length() * 1e3);
-        if after < before && plausible {
-            tracing::debug!(
-                before,
-                after,
-                rotation_deg,
-                shift_mm,
-                "keyframe pose warm-up"
-            );
-        } else {
-            tracing::debug!(
-                before,
-                after,
-                rotation_deg,
-                shift_mm,
-                "keyframe pose warm-up refused"
-            );
+        let accepted = after < before && plausible;
+        tracing::debug!(
+            before,
+            after,
+            rotation_deg = d.angle().to_degrees(),
+            shift_mm = d.translation.length() * 1e3,
+            accepted,
+            "keyframe pose warm-up"
+        );
+        if !accepted {
             v.camera.t_cw = t0;
         }
         Ok(View::new(v.camera, v.pyramid))

@@ -5,7 +5,8 @@ use crate::image::flow::{lk_track_pyramids, CornerParams, LkParams, Pyramid};
 use crate::image::GrayImage;
 
 /// Corner detection + tracking settings for displacement measurement.
-#[derive(Clone, Debug, PartialEq)]
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(default)]
 pub struct FlowParams {
     pub corners: CornerParams,
     pub lk: LkParams,

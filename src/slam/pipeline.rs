@@ -18,7 +18,7 @@ use crate::gpu::{GpuContext, GpuError};
 use crate::image::DepthImage;
 use crate::image::GrayImage;
 use crate::prior::{GeometryPrior, PriorError};
-use crate::slam::keyframe::KeyframeSelector;
+use crate::slam::keyframe::{FlowParams, KeyframeSelector};
 use crate::splat::loss::Target;
 use crate::splat::raster::Camera;
 use crate::splat::train::{Trainer, View};
@@ -35,8 +35,17 @@ use super::window::SlidingWindows;
 pub struct PipelineConfig {
     /// New keyframes per window (reference code: 8 on TUM).
     pub window: usize,
-    /// Mean optical-flow displacement that makes a keyframe, at 640 px width (reference: 50).
+    /// Mean optical-flow displacement that makes a keyframe, at `keyframe_reference_width`
+    /// (reference: 50 px).
     pub keyframe_threshold_px: f32,
+    /// Image width at which `keyframe_threshold_px` applies; frames of another width scale it
+    /// (the reference code measures flow at 640 × 480).
+    pub keyframe_reference_width: u32,
+    /// Corners and Lucas–Kanade tracking for the keyframe displacement (reference code's).
+    pub flow: FlowParams,
+    /// Gaussians the map's GPU tables hold before they first grow (×1.5 each time): 65 536
+    /// fits a fast-preset run without a reallocation.
+    pub initial_map_capacity: u32,
     /// Dense alignment of each frame (Gauss–Newton on intensity and depth) against this
     /// reference, from the constant-velocity prediction.
     pub tracking_reference: TrackingReference,
@@ -56,6 +65,13 @@ pub struct PipelineConfig {
     /// follow their keyframe. Off by default (MonoGS and Photo-SLAM refine colour only); being
     /// measured on the monocular path (BENCHMARKS.md).
     pub final_pose_refinement: bool,
+    /// Pose learning rate of the final adjustment's refinement (`None`: the joint
+    /// optimisation's `optim.pose_lr`). A keyframe gets only `final_iterations / keyframes`
+    /// steps there, so at 1e-4 per step it can travel a few millimetres at most.
+    pub final_pose_lr: Option<f64>,
+    /// The final adjustment's learning rates (map and poses) decay exponentially to this
+    /// fraction of their start by its last step (3DGS decays the means' rate 100×); 1 = constant.
+    pub final_lr_decay: f64,
     pub expand: ExpandParams,
     pub prune: PruneParams,
     /// Fraction of each prior depth map's least confident pixels dropped before scale
@@ -97,6 +113,9 @@ impl Default for PipelineConfig {
         Self {
             window: 8,
             keyframe_threshold_px: 50.0,
+            keyframe_reference_width: 640,
+            flow: FlowParams::default(),
+            initial_map_capacity: 65_536,
             tracking_reference: TrackingReference::Keyframe,
             odometry: OdometryParams::default(),
             tracking_iterations: 0,
@@ -104,6 +123,8 @@ impl Default for PipelineConfig {
             optim: OptimConfig::default(),
             final_iterations: 0,
             final_pose_refinement: false,
+            final_pose_lr: None,
+            final_lr_decay: 1.0,
             expand: ExpandParams::default(),
             prune: PruneParams::default(),
             confidence_drop: 0.25,
@@ -244,8 +265,12 @@ impl Pipeline {
         Self {
             trainer: Trainer::new(ctx.clone(), cfg.optim.lr),
             expander: Expander::new(ctx.clone(), cfg.expand.clone()),
-            map: GaussianMap::new(ctx.clone(), 65_536),
-            selector: KeyframeSelector::new(cfg.keyframe_threshold_px, 640),
+            map: GaussianMap::new(ctx.clone(), cfg.initial_map_capacity),
+            selector: KeyframeSelector::with_params(
+                cfg.keyframe_threshold_px,
+                cfg.keyframe_reference_width,
+                cfg.flow.clone(),
+            ),
             windows: SlidingWindows::new(cfg.window.max(1)),
             views: Vec::new(),
             keyframes: Vec::new(),
@@ -621,7 +646,13 @@ impl Pipeline {
         let mut order: Vec<usize> = (0..n).collect();
         let mut state = 0x2545_f491_4f6c_dd1du64;
         let mut result: Result<(), PipelineError> = Ok(());
-        for it in 0..self.cfg.final_iterations {
+        let steps = self.cfg.final_iterations;
+        let map_lr = self.trainer.adam.lr;
+        let pose_lr = self.cfg.final_pose_lr.unwrap_or(self.cfg.optim.pose_lr);
+        let decay = self.cfg.final_lr_decay.clamp(1e-6, 1.0);
+        for it in 0..steps {
+            let f = decay.powf(it as f64 / (steps - 1).max(1) as f64);
+            self.trainer.adam.lr = map_lr.scaled(f as f32);
             if it % n == 0 {
                 for i in (1..n).rev() {
                     state = state
@@ -631,6 +662,7 @@ impl Pipeline {
                 }
             }
             let k = order[it % n];
+            self.views[k].set_pose_lr(pose_lr * f);
             let weights = self.cfg.optim.loss;
             if let Err(e) = self
                 .trainer
@@ -640,8 +672,10 @@ impl Pipeline {
                 break;
             }
         }
+        self.trainer.adam.lr = map_lr;
         for (v, f) in self.views.iter_mut().zip(flags) {
             v.optimize_pose = f;
+            v.set_pose_lr(self.cfg.optim.pose_lr);
         }
         result?;
         if self.cfg.final_pose_refinement {

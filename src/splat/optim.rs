@@ -33,6 +33,17 @@ impl Default for LearningRates {
 }
 
 impl LearningRates {
+    /// Every rate multiplied by `f` (a decay schedule).
+    pub fn scaled(&self, f: f32) -> Self {
+        Self {
+            mean: self.mean * f,
+            log_scale: self.log_scale * f,
+            rotation: self.rotation * f,
+            color: self.color * f,
+            opacity: self.opacity * f,
+        }
+    }
+
     fn per_component(&self) -> [f32; 16] {
         let mut lr = [0f32; 16];
         lr[0..3].fill(self.mean);
@@ -173,6 +184,11 @@ impl ViewOptimizer {
         }
     }
 
+    /// Changes the pose learning rate, keeping Adam's moments (a schedule, not a restart).
+    pub fn set_pose_lr(&mut self, lr: f64) {
+        self.pose.lr = [lr; 6];
+    }
+
     pub fn step_pose(&mut self, t_cw: &Se3, grad: [f64; 6]) -> Se3 {
         let d = self.pose.delta(grad);
         Se3::exp(d.map(|x| -x)) * *t_cw
@@ -286,5 +302,27 @@ mod tests {
         );
         let e = opt.step_exposure((0.0, 0.0), [1.0, -1.0]);
         assert!(e.0 < 0.0 && e.1 > 0.0);
+    }
+
+    /// A schedule changes the step size, not Adam's state: after the same gradients, a rate
+    /// cut to a tenth gives exactly a tenth of the step the unchanged optimiser takes.
+    #[test]
+    fn pose_rate_changes_keep_adams_moments() {
+        let (mut a, mut b) = (ViewOptimizer::new(1e-3, 0.0), ViewOptimizer::new(1e-3, 0.0));
+        let g = [0.3, -0.1, 0.2, 0.0, 0.0, 0.0];
+        for _ in 0..5 {
+            a.step_pose(&Se3::IDENTITY, g);
+            b.step_pose(&Se3::IDENTITY, g);
+        }
+        b.set_pose_lr(1e-4);
+        let (ta, tb) = (
+            a.step_pose(&Se3::IDENTITY, g),
+            b.step_pose(&Se3::IDENTITY, g),
+        );
+        let ratio = tb.translation.length() / ta.translation.length();
+        assert!((ratio - 0.1).abs() < 1e-9, "{ratio}");
+        let lr = LearningRates::default().scaled(0.5);
+        assert_eq!(lr.mean, LearningRates::default().mean * 0.5);
+        assert_eq!(lr.opacity, LearningRates::default().opacity * 0.5);
     }
 }

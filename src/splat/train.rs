@@ -46,6 +46,11 @@ impl View {
         }
     }
 
+    /// Changes the pose learning rate in place (Adam's moments kept).
+    pub fn set_pose_lr(&mut self, lr: f64) {
+        self.optimizer.set_pose_lr(lr);
+    }
+
     pub fn with_learning_rates(mut self, pose: f64, exposure: f64) -> Self {
         self.optimizer = ViewOptimizer::new(pose, exposure);
         self

@@ -1,21 +1,22 @@
 use ::image::RgbImage;
 
 use super::*;
+use crate::rng::SeededRng;
 use crate::slam::keyframe::{mean_displacement, FlowParams, KeyframeSelector};
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-/// xorshift64* — deterministic test randomness without a dependency.
-struct Rng(u64);
+/// f32 draws from the crate's seeded generator.
+struct Rng(SeededRng);
 impl Rng {
+    fn new(seed: u64) -> Self {
+        Self(SeededRng::new(seed))
+    }
     fn next_f32(&mut self) -> f32 {
-        self.0 ^= self.0 >> 12;
-        self.0 ^= self.0 << 25;
-        self.0 ^= self.0 >> 27;
-        (self.0.wrapping_mul(0x2545_F491_4F6C_DD1D) >> 40) as f32 / (1u64 << 24) as f32
+        self.0.uniform() as f32
     }
     fn range(&mut self, lo: f32, hi: f32) -> f32 {
-        lo + (hi - lo) * self.next_f32()
+        self.0.range(f64::from(lo), f64::from(hi)) as f32
     }
 }
 
@@ -29,7 +30,7 @@ pub(crate) struct Texture {
 
 impl Texture {
     pub(crate) fn new(seed: u64, w: f32, h: f32, margin: f32) -> Self {
-        let mut rng = Rng(seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1);
+        let mut rng = Rng::new(seed);
         let waves = (0..4)
             .map(|_| {
                 let period = rng.range(14.0, 60.0);
@@ -341,7 +342,7 @@ fn border_and_invalid_points_are_lost_not_panicking() {
 #[test]
 fn noise_and_random_points_stay_in_bounds() {
     // White noise: texture everywhere but no coherent motion, so iterations go anywhere.
-    let mut rng = Rng(42);
+    let mut rng = Rng::new(42);
     let (w, h) = (64u32, 48u32);
     let a = GrayImage::from_fn(w, h, |_, _| rng.next_f32());
     let b = GrayImage::from_fn(w, h, |_, _| rng.next_f32());

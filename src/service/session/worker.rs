@@ -218,6 +218,13 @@ impl Worker {
             if let Some(o) = &self.config_override {
                 cfg = o.clone();
             }
+            // Every session says how it was configured (the log's /geogs/session holds only an
+            // override; the preset's configuration depends on the first frame's size).
+            tracing::info!(
+                session = %self.session.id,
+                config = %serde_json::to_string(&cfg).unwrap_or_default(),
+                "pipeline configured"
+            );
             let mut pipeline = match prior {
                 Some(p) => {
                     Pipeline::monocular(self.ctx.clone(), work.width, work.height, cfg, Box::new(p))

@@ -72,6 +72,9 @@ pub struct PipelineConfig {
     /// The final adjustment's learning rates (map and poses) decay exponentially to this
     /// fraction of their start by its last step (3DGS decays the means' rate 100×); 1 = constant.
     pub final_lr_decay: f64,
+    /// The map's own decay over the final adjustment when it should differ from the poses'
+    /// (`None`: `final_lr_decay`): a decaying map rate cost keyframe PSNR (BENCHMARKS.md).
+    pub final_map_lr_decay: Option<f64>,
     pub expand: ExpandParams,
     pub prune: PruneParams,
     /// Fraction of each prior depth map's least confident pixels dropped before scale
@@ -125,6 +128,7 @@ impl Default for PipelineConfig {
             final_pose_refinement: false,
             final_pose_lr: None,
             final_lr_decay: 1.0,
+            final_map_lr_decay: None,
             expand: ExpandParams::default(),
             prune: PruneParams::default(),
             confidence_drop: 0.25,
@@ -649,10 +653,15 @@ impl Pipeline {
         let steps = self.cfg.final_iterations;
         let map_lr = self.trainer.adam.lr;
         let pose_lr = self.cfg.final_pose_lr.unwrap_or(self.cfg.optim.pose_lr);
-        let decay = self.cfg.final_lr_decay.clamp(1e-6, 1.0);
+        let pose_decay = self.cfg.final_lr_decay.clamp(1e-6, 1.0);
+        let map_decay = self
+            .cfg
+            .final_map_lr_decay
+            .unwrap_or(self.cfg.final_lr_decay)
+            .clamp(1e-6, 1.0);
         for it in 0..steps {
-            let f = decay.powf(it as f64 / (steps - 1).max(1) as f64);
-            self.trainer.adam.lr = map_lr.scaled(f as f32);
+            let progress = it as f64 / (steps - 1).max(1) as f64;
+            self.trainer.adam.lr = map_lr.scaled(map_decay.powf(progress) as f32);
             if it % n == 0 {
                 for i in (1..n).rev() {
                     state = state
@@ -662,7 +671,7 @@ impl Pipeline {
                 }
             }
             let k = order[it % n];
-            self.views[k].set_pose_lr(pose_lr * f);
+            self.views[k].set_pose_lr(pose_lr * pose_decay.powf(progress));
             let weights = self.cfg.optim.loss;
             if let Err(e) = self
                 .trainer

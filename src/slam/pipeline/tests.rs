@@ -52,6 +52,7 @@ fn pipeline_config_round_trips_and_fills_in_defaults() {
     assert_eq!(partial.flow.corners, cfg.flow.corners);
     assert_eq!(partial.final_lr_decay, 0.1);
     assert_eq!(partial.final_pose_lr, None);
+    assert_eq!(partial.final_map_lr_decay, None);
     assert_eq!(partial.keyframe_threshold_px, cfg.keyframe_threshold_px);
 }
 

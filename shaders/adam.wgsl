@@ -9,6 +9,8 @@
 //   3 m       storage rw  f32[NUM_PARAMS * capacity]  first moment
 //   4 v       storage rw  f32[NUM_PARAMS * capacity]  second moment
 
+#import common
+
 struct AdamParams {
     lr: array<vec4<f32>, 4>,   // lr[c / 4][c % 4] for component c < NUM_PARAMS
     count: u32,

@@ -1,4 +1,4 @@
-// Shared constants and helpers, prepended to every stage (see gpu::with_common).
+// Shared constants and helpers; every stage starts with `#import common` (gpu::shader).
 // The numerics are the usual 3DGS ones (gsplat / the original CUDA rasterizer).
 
 const TILE_SIZE: u32 = 16u;

@@ -3,23 +3,27 @@
 // the camera pose.
 //
 // Bindings:
-//   0 camera           uniform Camera
-//   1 params           storage read  f32[NUM_PARAMS * capacity]
-//   2 tile_counts      storage read  u32[N]
-//   3 gaussian_offset  storage read  u32[N]       first unsorted intersection of each Gaussian
-//   4 slots            storage read  f32[SLOT_STRIDE * M]
-//   5 grads            storage rw    f32[NUM_PARAMS * capacity]  accumulated (+=), so several
-//                                                                views add up
-//   6 pose_partials    storage rw    f32[POSE_STRIDE * N]   per-Gaussian dL/d(ρ, θ) of T_cw (left
-//                                                 perturbation), summed later by reduce.wgsl
+//   0 camera                     uniform Camera
+//   1 params                     storage read  f32[NUM_PARAMS * capacity]
+//   2 tile_counts                storage read  u32[N]
+//   3 first_isect_from_gaussian  storage read  u32[N]  first unsorted intersection of each
+//                                                      Gaussian
+//   4 slots                      storage read  f32[SLOT_STRIDE * M]
+//   5 grads                      storage rw    f32[NUM_PARAMS * capacity]  accumulated (+=), so
+//                                                      several views add up
+//   6 pose_partials              storage rw    f32[POSE_STRIDE * N]  per-Gaussian dL/d(ρ, θ) of
+//                                                      T_cw (left perturbation), summed later by
+//                                                      reduce.wgsl
 //
 // Pose: p_c = R μ + t with ∂p_c/∂ρ = I, ∂p_c/∂θ = −[p_c]× (MonoGS), and Σ_c = R Σ Rᵀ with
 // ∂L/∂θ = −2 vee(Σ_c V − V Σ_c) for V = ∂L/∂Σ_c.
 
+#import common
+
 @group(0) @binding(0) var<uniform> cam: Camera;
 @group(0) @binding(1) var<storage, read> params: array<f32>;
 @group(0) @binding(2) var<storage, read> tile_counts: array<u32>;
-@group(0) @binding(3) var<storage, read> gaussian_offset: array<u32>;
+@group(0) @binding(3) var<storage, read> first_isect_from_gaussian: array<u32>;
 @group(0) @binding(4) var<storage, read> slots: array<f32>;
 @group(0) @binding(5) var<storage, read_write> grads: array<f32>;
 @group(0) @binding(6) var<storage, read_write> pose_partials: array<f32>;
@@ -50,7 +54,7 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
     for (var k = 0u; k < SLOT_STRIDE; k++) {
         s[k] = 0.0;
     }
-    let base = gaussian_offset[i];
+    let base = first_isect_from_gaussian[i];
     for (var e = base; e < base + count; e++) {
         for (var k = 0u; k < SLOT_STRIDE; k++) {
             s[k] += slots[SLOT_STRIDE * e + k];

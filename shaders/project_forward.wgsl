@@ -14,6 +14,8 @@
 // to ever reach α ≥ 1/255, or off screen. Its tile rectangle bounds the ellipse where
 // o·exp(−power) ≥ 1/255, so tiles outside it could never receive a visible contribution.
 
+#import common
+
 @group(0) @binding(0) var<uniform> cam: Camera;
 @group(0) @binding(1) var<storage, read> params: array<f32>;
 @group(0) @binding(2) var<storage, read_write> projected: array<vec4<f32>>;

@@ -8,6 +8,8 @@
 //   1 input   storage read  f32[planes * in_h * in_w]
 //   2 output  storage rw    f32[planes * out_h * out_w]
 
+#import common
+
 struct PyramidParams {
     in_w: u32,
     in_h: u32,

@@ -5,24 +5,26 @@
 // workgroup memory in batches of 256.
 //
 // Bindings:
-//   0 camera        uniform Camera
-//   1 ranges        storage read  u32[2 * tiles]     [start, end) into the tile-sorted list
-//   2 sorted_vals   storage read  u32[M]             unsorted entry index of each sorted entry
-//   3 isect_gid     storage read  u32[M]             Gaussian of each unsorted entry
-//   4 projected     storage read  vec4<f32>[3 N]     (common.wgsl)
-//   5 render        storage rw    f32[5 * H * W]     planes: r, g, b, depth, alpha (1 − T)
-//   6 final_t       storage rw    f32[H * W]         transmittance after the last contributor
-//   7 last_contrib  storage rw    u32[H * W]         1 + position (within the tile's range) of
-//                                                    the last blended entry; 0 when none
+//   0 camera               uniform Camera
+//   1 ranges               storage read  u32[2 * tiles]  [start, end) into the tile-sorted list
+//   2 isect_from_sorted    storage read  u32[M]          unsorted entry of each sorted position
+//   3 gaussian_from_isect  storage read  u32[M]          Gaussian of each unsorted entry
+//   4 projected            storage read  vec4<f32>[3 N]  (common.wgsl)
+//   5 render               storage rw    f32[5 * H * W]  planes: r, g, b, depth, alpha (1 − T)
+//   6 final_t              storage rw    f32[H * W]      transmittance after the last contributor
+//   7 last_contrib         storage rw    u32[H * W]      1 + position (within the tile's range)
+//                                                        of the last blended entry; 0 when none
 //
 // Per pixel: α = min(0.99, o·exp(−power)); entries with power < 0 or α < 1/255 are skipped;
 // the entry that would take T below 1e-4 ends the pixel and is not blended (as 3DGS).
 // Output colour C = Σ cᵢαᵢTᵢ + T·background, depth D = Σ zᵢαᵢTᵢ.
 
+#import common
+
 @group(0) @binding(0) var<uniform> cam: Camera;
 @group(0) @binding(1) var<storage, read> ranges: array<u32>;
-@group(0) @binding(2) var<storage, read> sorted_vals: array<u32>;
-@group(0) @binding(3) var<storage, read> isect_gid: array<u32>;
+@group(0) @binding(2) var<storage, read> isect_from_sorted: array<u32>;
+@group(0) @binding(3) var<storage, read> gaussian_from_isect: array<u32>;
 @group(0) @binding(4) var<storage, read> projected: array<vec4<f32>>;
 @group(0) @binding(5) var<storage, read_write> render: array<f32>;
 @group(0) @binding(6) var<storage, read_write> final_t: array<f32>;
@@ -79,7 +81,7 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_id) lid
         for (var k = lid; k < 256u; k += 128u) {
             let e = batch + k;
             if (e < end) {
-                let g = isect_gid[sorted_vals[e]];
+                let g = gaussian_from_isect[isect_from_sorted[e]];
                 s_xy_z_o[k] = projected[PROJ_STRIDE * g];
                 s_conic[k] = projected[PROJ_STRIDE * g + 1u];
                 s_color[k] = projected[PROJ_STRIDE * g + 2u];

@@ -1,49 +1,71 @@
 // Backward rasterization: per-tile replay, back to front, of what rasterize.wgsl blended.
 //
-// This file is a template with three variants (gpu code picks one per adapter, see
-// splat::raster): the replay is shared, and each variant supplies the declarations, entry
-// point and accumulation of the sections at the end of the file.
-//   slots     each intersection owns one gradient slot; the sum over the tile's pixels goes in
-//             with a fixed-order reduction in workgroup memory (deterministic, no float
-//             atomics, two barriers per intersection)
-//   atomic    each pixel atomicAdds its contribution into the slot (SHADER_FLOAT32_ATOMIC);
-//             slots must be zeroed first; order within a slot may vary on real GPUs
-//   subgroup  the subgroup's pixels are summed with subgroupAdd and one lane atomicAdds
-//             (SHADER_FLOAT32_ATOMIC + SUBGROUP; naga wants a 1-D workgroup for it)
+// Three variants, chosen per adapter by the definitions splat::raster passes (gpu::shader):
+//   (none)                   slots: each intersection owns one gradient slot; the sum over the
+//                            tile's pixels goes in with a fixed-order reduction in workgroup
+//                            memory (deterministic, no float atomics, two barriers per
+//                            intersection)
+//   FLOAT_ATOMICS            each pixel atomicAdds its contribution into the slot
+//                            (SHADER_FLOAT32_ATOMIC); slots must be zeroed first; order within
+//                            a slot may vary on real GPUs
+//   FLOAT_ATOMICS SUBGROUPS  the subgroup's pixels are summed with subgroupAdd and one lane
+//                            atomicAdds (SHADER_FLOAT32_ATOMIC + SUBGROUP; naga wants a 1-D
+//                            workgroup for it)
 // project_backward.wgsl then sums each Gaussian's slots in a fixed order.
 //
 // Bindings:
-//   0 camera        uniform Camera
-//   1 ranges        storage read  u32[2 * tiles]
-//   2 sorted_vals   storage read  u32[M]      unsorted entry index = slot index
-//   3 isect_gid     storage read  u32[M]
-//   4 projected     storage read  vec4<f32>[3 N]
-//   5 final_t       storage read  f32[H * W]
-//   6 last_contrib  storage read  u32[H * W]
-//   7 v_render      storage read  f32[4 * H * W]  dL/d(r, g, b, depth) per pixel, planar
-//   8 slots         storage rw    f32[SLOT_STRIDE * M] (atomic<f32> in the atomic variants)
+//   0 camera               uniform Camera
+//   1 ranges               storage read  u32[2 * tiles]
+//   2 isect_from_sorted    storage read  u32[M]  entry (= gradient slot) at each sorted position
+//   3 gaussian_from_isect  storage read  u32[M]
+//   4 projected            storage read  vec4<f32>[3 N]
+//   5 final_t              storage read  f32[H * W]
+//   6 last_contrib         storage read  u32[H * W]
+//   7 v_render             storage read  f32[4 * H * W]  dL/d(r, g, b, depth) per pixel, planar
+//   8 slots                storage rw    f32[SLOT_STRIDE * M] (atomic<f32> with FLOAT_ATOMICS)
 //
 // With T_i the transmittance in front of entry i and S_i = Σ_{k>i} c_k α_k T_k + T_final·bg:
 //   ∂C/∂c_i = α_i T_i,  ∂C/∂α_i = c_i T_i − S_i / (1 − α_i)   (likewise for depth, bg = 0),
 // and T_i is recovered back to front as T_{i+1} / (1 − α_i).
 
+#import common
+
 @group(0) @binding(0) var<uniform> cam: Camera;
 @group(0) @binding(1) var<storage, read> ranges: array<u32>;
-@group(0) @binding(2) var<storage, read> sorted_vals: array<u32>;
-@group(0) @binding(3) var<storage, read> isect_gid: array<u32>;
+@group(0) @binding(2) var<storage, read> isect_from_sorted: array<u32>;
+@group(0) @binding(3) var<storage, read> gaussian_from_isect: array<u32>;
 @group(0) @binding(4) var<storage, read> projected: array<vec4<f32>>;
 @group(0) @binding(5) var<storage, read> final_t: array<f32>;
 @group(0) @binding(6) var<storage, read> last_contrib: array<u32>;
 @group(0) @binding(7) var<storage, read> v_render: array<f32>;
 
-//@DECLS
+#ifdef FLOAT_ATOMICS
+@group(0) @binding(8) var<storage, read_write> slots: array<atomic<f32>>;
+const BATCH: u32 = 256u;
+#else
+@group(0) @binding(8) var<storage, read_write> slots: array<f32>;
+const BATCH: u32 = 64u;
+const TILE_PIXELS: u32 = 256u;  // 16×16
+// Per-pixel contributions, component c of pixel p at c * TILE_PIXELS + p (the slot order).
+var<workgroup> red: array<f32, SLOT_STRIDE * TILE_PIXELS>;
+var<workgroup> red2: array<f32, SLOT_STRIDE * 16u>;  // partial sums (one per row of 16)
+#endif
 
 var<workgroup> s_xy_z_o: array<vec4<f32>, BATCH>;
 var<workgroup> s_conic: array<vec4<f32>, BATCH>;
 var<workgroup> s_color: array<vec4<f32>, BATCH>;
 var<workgroup> s_slot: array<u32, BATCH>;
 
-//@ENTRY
+#ifdef SUBGROUPS
+@compute @workgroup_size(256)
+fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) lid: u32,
+        @builtin(subgroup_invocation_id) sg_lane: u32) {
+    let lid3 = vec2<u32>(lid % TILE_SIZE, lid / TILE_SIZE);
+#else
+@compute @workgroup_size(16, 16, 1)
+fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_id) lid3: vec3<u32>,
+        @builtin(local_invocation_index) lid: u32) {
+#endif
     let tile = wid.y * cam.tile_bounds.x + wid.x;
     let px = wid.x * TILE_SIZE + lid3.x;
     let py = wid.y * TILE_SIZE + lid3.y;
@@ -74,8 +96,8 @@ var<workgroup> s_slot: array<u32, BATCH>;
         workgroupBarrier();
         if (lid < n) {
             let e = batch_start + lid;
-            let slot = sorted_vals[e];
-            let g = isect_gid[slot];
+            let slot = isect_from_sorted[e];
+            let g = gaussian_from_isect[slot];
             s_xy_z_o[lid] = projected[PROJ_STRIDE * g];
             s_conic[lid] = projected[PROJ_STRIDE * g + 1u];
             s_color[lid] = projected[PROJ_STRIDE * g + 2u];
@@ -126,24 +148,44 @@ var<workgroup> s_slot: array<u32, BATCH>;
                     }
                 }
             }
-//@ACCUMULATE
-        }
-        batch_end = batch_start;
-    }
-}
-
-//#section slots.decls
-@group(0) @binding(8) var<storage, read_write> slots: array<f32>;
-const BATCH: u32 = 64u;
-const TILE_PIXELS: u32 = 256u;  // 16×16
-// Per-pixel contributions, component c of pixel p at c * TILE_PIXELS + p (the slot order).
-var<workgroup> red: array<f32, SLOT_STRIDE * TILE_PIXELS>;
-var<workgroup> red2: array<f32, SLOT_STRIDE * 16u>;  // partial sums (one per row of 16)
-//#section slots.entry
-@compute @workgroup_size(16, 16, 1)
-fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_id) lid3: vec3<u32>,
-        @builtin(local_invocation_index) lid: u32) {
-//#section slots.accumulate
+#ifdef FLOAT_ATOMICS
+#ifdef SUBGROUPS
+            if (subgroupAny(contributed)) {
+                let xy = vec2<f32>(subgroupAdd(g_xy.x), subgroupAdd(g_xy.y));
+                let conic = vec3<f32>(subgroupAdd(g_conic.x), subgroupAdd(g_conic.y), subgroupAdd(g_conic.z));
+                let color = vec3<f32>(subgroupAdd(g_color.x), subgroupAdd(g_color.y), subgroupAdd(g_color.z));
+                let o = subgroupAdd(g_o);
+                let z = subgroupAdd(g_z);
+                if (sg_lane == 0u) {
+                    let base = SLOT_STRIDE * s_slot[j];
+                    atomicAdd(&slots[base], xy.x);
+                    atomicAdd(&slots[base + 1u], xy.y);
+                    atomicAdd(&slots[base + 2u], conic.x);
+                    atomicAdd(&slots[base + 3u], conic.y);
+                    atomicAdd(&slots[base + 4u], conic.z);
+                    atomicAdd(&slots[base + 5u], color.x);
+                    atomicAdd(&slots[base + 6u], color.y);
+                    atomicAdd(&slots[base + 7u], color.z);
+                    atomicAdd(&slots[base + 8u], o);
+                    atomicAdd(&slots[base + 9u], z);
+                }
+            }
+#else
+            if (contributed) {
+                let base = SLOT_STRIDE * s_slot[j];
+                atomicAdd(&slots[base], g_xy.x);
+                atomicAdd(&slots[base + 1u], g_xy.y);
+                atomicAdd(&slots[base + 2u], g_conic.x);
+                atomicAdd(&slots[base + 3u], g_conic.y);
+                atomicAdd(&slots[base + 4u], g_conic.z);
+                atomicAdd(&slots[base + 5u], g_color.x);
+                atomicAdd(&slots[base + 6u], g_color.y);
+                atomicAdd(&slots[base + 7u], g_color.z);
+                atomicAdd(&slots[base + 8u], g_o);
+                atomicAdd(&slots[base + 9u], g_z);
+            }
+#endif
+#else
             red[0u * TILE_PIXELS + lid] = g_xy.x;
             red[1u * TILE_PIXELS + lid] = g_xy.y;
             red[2u * TILE_PIXELS + lid] = g_conic.x;
@@ -173,53 +215,8 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_id) lid
                 }
                 slots[SLOT_STRIDE * s_slot[j] + lid] = sum;
             }
-//#section atomic.decls
-@group(0) @binding(8) var<storage, read_write> slots: array<atomic<f32>>;
-const BATCH: u32 = 256u;
-//#section atomic.entry
-@compute @workgroup_size(16, 16, 1)
-fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_id) lid3: vec3<u32>,
-        @builtin(local_invocation_index) lid: u32) {
-//#section atomic.accumulate
-            if (contributed) {
-                let base = SLOT_STRIDE * s_slot[j];
-                atomicAdd(&slots[base], g_xy.x);
-                atomicAdd(&slots[base + 1u], g_xy.y);
-                atomicAdd(&slots[base + 2u], g_conic.x);
-                atomicAdd(&slots[base + 3u], g_conic.y);
-                atomicAdd(&slots[base + 4u], g_conic.z);
-                atomicAdd(&slots[base + 5u], g_color.x);
-                atomicAdd(&slots[base + 6u], g_color.y);
-                atomicAdd(&slots[base + 7u], g_color.z);
-                atomicAdd(&slots[base + 8u], g_o);
-                atomicAdd(&slots[base + 9u], g_z);
-            }
-//#section subgroup.decls
-@group(0) @binding(8) var<storage, read_write> slots: array<atomic<f32>>;
-const BATCH: u32 = 256u;
-//#section subgroup.entry
-@compute @workgroup_size(256)
-fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) lid: u32,
-        @builtin(subgroup_invocation_id) sg_lane: u32) {
-    let lid3 = vec2<u32>(lid % TILE_SIZE, lid / TILE_SIZE);
-//#section subgroup.accumulate
-            if (subgroupAny(contributed)) {
-                let xy = vec2<f32>(subgroupAdd(g_xy.x), subgroupAdd(g_xy.y));
-                let conic = vec3<f32>(subgroupAdd(g_conic.x), subgroupAdd(g_conic.y), subgroupAdd(g_conic.z));
-                let color = vec3<f32>(subgroupAdd(g_color.x), subgroupAdd(g_color.y), subgroupAdd(g_color.z));
-                let o = subgroupAdd(g_o);
-                let z = subgroupAdd(g_z);
-                if (sg_lane == 0u) {
-                    let base = SLOT_STRIDE * s_slot[j];
-                    atomicAdd(&slots[base], xy.x);
-                    atomicAdd(&slots[base + 1u], xy.y);
-                    atomicAdd(&slots[base + 2u], conic.x);
-                    atomicAdd(&slots[base + 3u], conic.y);
-                    atomicAdd(&slots[base + 4u], conic.z);
-                    atomicAdd(&slots[base + 5u], color.x);
-                    atomicAdd(&slots[base + 6u], color.y);
-                    atomicAdd(&slots[base + 7u], color.z);
-                    atomicAdd(&slots[base + 8u], o);
-                    atomicAdd(&slots[base + 9u], z);
-                }
-            }
+#endif
+        }
+        batch_end = batch_start;
+    }
+}

@@ -7,6 +7,8 @@
 //   1 input   storage read  f32[rows * stride]
 //   2 output  storage rw    f32[ceil(rows / 256) * stride]
 
+#import common
+
 struct ReduceParams {
     rows: u32,
     stride: u32,

@@ -9,6 +9,7 @@ use wgpu::util::DeviceExt;
 
 mod reduce;
 mod scan;
+pub mod shader;
 mod sort;
 
 pub use reduce::Reduce;
@@ -53,12 +54,10 @@ pub struct GpuContext {
     /// `SUBGROUP` is enabled on the device and worth using: not on CPU adapters unless forced.
     pub subgroups: bool,
     pub limits: wgpu::Limits,
-    /// Compiled pipelines by (label, entry point, source), shared by every user of the
+    /// Compiled pipelines by (shader file, definitions), shared by every user of the
     /// device: each session's stages would otherwise compile the same shaders again (on
     /// lavapipe an LLVM JIT compile each) while a long-running server's memory grew.
-    pipelines: std::sync::Mutex<
-        std::collections::HashMap<(String, String, String), wgpu::ComputePipeline>,
-    >,
+    pipelines: std::sync::Mutex<std::collections::HashMap<(String, String), wgpu::ComputePipeline>>,
 }
 
 impl GpuContext {
@@ -249,20 +248,28 @@ impl GpuContext {
             .map_err(|e| GpuError::Poll(e.to_string()))
     }
 
-    /// Compiles one compute entry point of a WGSL stage (prefixed with the shared helpers) with
-    /// a layout derived from the shader, once per device: later calls with the same label,
-    /// source and entry point return the same pipeline.
-    pub fn compute_pipeline(
-        &self,
-        label: &str,
-        source: &str,
-        entry: &str,
-    ) -> wgpu::ComputePipeline {
-        let key = (label.to_string(), entry.to_string(), source.to_string());
+    /// The compute pipeline of `shaders/FILE.wgsl` (its entry point `main`), composed with the
+    /// definitions `defs` (gpu::shader) and compiled with a layout derived from the shader,
+    /// once per device: later calls with the same file and definitions return the same pipeline.
+    ///
+    /// # Panics
+    /// If the shader does not compose or validate, with the file and line of the error: the
+    /// shaders are compiled into the crate, so this is a bug, found by the tests.
+    pub fn stage_pipeline(&self, file: &str, defs: &[&str]) -> wgpu::ComputePipeline {
+        let key = (file.to_string(), defs.join(" "));
         if let Some(p) = self.pipelines.lock().unwrap().get(&key) {
             return p.clone();
         }
-        let pipeline = self.compile_pipeline(label, source, entry);
+        let composed = shader::compose(file, defs).unwrap_or_else(|e| panic!("{e}"));
+        if let Err(e) = composed.check() {
+            panic!("{e}");
+        }
+        let label = if defs.is_empty() {
+            file.to_string()
+        } else {
+            format!("{file} [{}]", defs.join(" "))
+        };
+        let pipeline = self.compile_pipeline(&label, &composed.source);
         self.pipelines
             .lock()
             .unwrap()
@@ -276,7 +283,7 @@ impl GpuContext {
         self.pipelines.lock().unwrap().len()
     }
 
-    fn compile_pipeline(&self, label: &str, source: &str, entry: &str) -> wgpu::ComputePipeline {
+    fn compile_pipeline(&self, label: &str, source: &str) -> wgpu::ComputePipeline {
         let module = self
             .device
             .create_shader_module(wgpu::ShaderModuleDescriptor {
@@ -288,7 +295,7 @@ impl GpuContext {
                 label: Some(label),
                 layout: None,
                 module: &module,
-                entry_point: Some(entry),
+                entry_point: Some("main"),
                 compilation_options: Default::default(),
                 cache: None,
             })
@@ -360,14 +367,6 @@ pub fn grid_1d(n: u32, per_group: u32) -> (u32, u32, u32) {
         let y = groups.div_ceil(65535);
         (groups.div_ceil(y), y, 1)
     }
-}
-
-/// Shared WGSL prepended to every stage.
-pub const COMMON_WGSL: &str = include_str!("../../shaders/common.wgsl");
-
-/// A stage's WGSL with the shared helpers in front.
-pub fn with_common(stage: &str) -> String {
-    format!("{COMMON_WGSL}\n{stage}")
 }
 
 #[cfg(test)]

@@ -1,6 +1,6 @@
 //! Deterministic column sums of an f32 table on the GPU (`shaders/reduce.wgsl`).
 
-use super::{dispatch, grid_1d, with_common, GpuContext};
+use super::{dispatch, grid_1d, GpuContext};
 
 const BLOCK: u32 = 256;
 
@@ -11,9 +11,8 @@ pub struct Reduce {
 
 impl Reduce {
     pub fn new(ctx: &GpuContext) -> Self {
-        let src = with_common(include_str!("../../shaders/reduce.wgsl"));
         Self {
-            pipeline: ctx.compute_pipeline("reduce", &src, "main"),
+            pipeline: ctx.stage_pipeline("reduce", &[]),
         }
     }
 

@@ -1,6 +1,6 @@
-//! Exclusive prefix sum of u32 on the GPU (`shaders/scan.wgsl`).
+//! Exclusive prefix sum of u32 on the GPU (`shaders/scan_*.wgsl`).
 
-use super::{dispatch, with_common, GpuContext};
+use super::{dispatch, GpuContext};
 
 const BLOCK: u32 = 256;
 
@@ -12,10 +12,9 @@ pub struct Scan {
 
 impl Scan {
     pub fn new(ctx: &GpuContext) -> Self {
-        let src = with_common(include_str!("../../shaders/scan.wgsl"));
         Self {
-            blocks: ctx.compute_pipeline("scan_blocks", &src, "scan_blocks"),
-            add: ctx.compute_pipeline("scan_add", &src, "add_offsets"),
+            blocks: ctx.stage_pipeline("scan_blocks", &[]),
+            add: ctx.stage_pipeline("scan_add", &[]),
         }
     }
 

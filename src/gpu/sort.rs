@@ -1,6 +1,6 @@
-//! Stable radix sort of (u32 key, u32 value) pairs on the GPU (`shaders/sort.wgsl`).
+//! Stable radix sort of (u32 key, u32 value) pairs on the GPU (`shaders/sort_*.wgsl`).
 
-use super::{dispatch, grid_1d, with_common, GpuContext, Scan};
+use super::{dispatch, grid_1d, GpuContext, Scan};
 
 const BLOCK: u32 = 256;
 const RADIX_BITS: u32 = 4;
@@ -20,10 +20,9 @@ pub enum Sorted {
 
 impl RadixSort {
     pub fn new(ctx: &GpuContext) -> Self {
-        let src = with_common(include_str!("../../shaders/sort.wgsl"));
         Self {
-            count: ctx.compute_pipeline("sort_count", &src, "count"),
-            scatter: ctx.compute_pipeline("sort_scatter", &src, "scatter"),
+            count: ctx.stage_pipeline("sort_count", &[]),
+            scatter: ctx.stage_pipeline("sort_scatter", &[]),
             scan: Scan::new(ctx),
         }
     }

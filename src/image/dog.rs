@@ -1,6 +1,6 @@
 //! Where map expansion places new Gaussians (paper §III-C, Eq. DoG): a Difference-of-Gaussians
 //! response of the keyframe's image and depth minus that of the current render, on the GPU
-//! (`shaders/dog.wgsl`, [`DogStage`]) with an f64 CPU reference ([`reference`], the oracle).
+//! (`shaders/dog_*.wgsl`, [`DogStage`]) with an f64 CPU reference ([`reference`], the oracle).
 //!
 //! # What is computed
 //! For a source `f` with planes `f_k` (the colour image: r, g, b; the depth map: one plane; the
@@ -47,7 +47,7 @@
 
 use std::sync::Arc;
 
-use crate::gpu::{dispatch, grid_1d, with_common, GpuContext};
+use crate::gpu::{dispatch, grid_1d, GpuContext};
 
 /// Parameters of the placement probability. Defaults: the paper's σ1 = 0.5, σ2 = 1.5 and the
 /// reference code's gain 8 (`init_proba_scaler`), 4-px border and radius-3 disc.
@@ -289,7 +289,7 @@ struct DogUniform {
     _pad1: [f32; 2],
 }
 
-/// The sources of `terms` (its planes in `shaders/dog.wgsl`).
+/// The sources of `terms` (its planes in `shaders/dog_common.wgsl`).
 const TERM_IMAGE: u32 = 0;
 const TERM_DEPTH: u32 = 1;
 const TERM_RENDER: u32 = 2;
@@ -306,11 +306,10 @@ pub struct DogStage {
 
 impl DogStage {
     pub fn new(ctx: Arc<GpuContext>) -> Self {
-        let src = with_common(include_str!("../../shaders/dog.wgsl"));
         Self {
-            blur_h: ctx.compute_pipeline("dog_blur_h", &src, "blur_h"),
-            dog_v: ctx.compute_pipeline("dog_v", &src, "dog_v"),
-            combine: ctx.compute_pipeline("dog_combine", &src, "combine"),
+            blur_h: ctx.stage_pipeline("dog_blur_h", &[]),
+            dog_v: ctx.stage_pipeline("dog_v", &[]),
+            combine: ctx.stage_pipeline("dog_combine", &[]),
             ctx,
         }
     }

@@ -1,9 +1,9 @@
-//! The training objective on the GPU (`shaders/loss.wgsl`, paper Eq. 9 per view) and the image
+//! The training objective on the GPU (`shaders/loss_*.wgsl`, paper Eq. 9 per view) and the image
 //! pyramid (`shaders/pyramid.wgsl`) used for coarse-to-fine optimisation.
 
 use std::sync::Arc;
 
-use crate::gpu::{dispatch, grid_1d, with_common, GpuContext, GpuError, Reduce};
+use crate::gpu::{dispatch, grid_1d, GpuContext, GpuError, Reduce};
 use crate::image::DepthImage;
 
 use super::raster::GRAD_PLANES;
@@ -103,19 +103,6 @@ struct LossUniform {
     _pad1: [f32; 2],
 }
 
-/// 11 normalised Gaussian taps, σ = 1.5 (3DGS's SSIM window).
-fn ssim_window() -> [f32; 11] {
-    let mut w = [0f32; 11];
-    let taps: Vec<f64> = (0..11)
-        .map(|t| (-((t as f64 - 5.0).powi(2)) / (2.0 * 1.5 * 1.5)).exp())
-        .collect();
-    let sum: f64 = taps.iter().sum();
-    for (i, t) in taps.iter().enumerate() {
-        w[i] = (t / sum) as f32;
-    }
-    w
-}
-
 /// Result buffers of one view's loss: the gradient image for the rasterizer's backward pass and
 /// three sums (loss, dL/da, dL/db) that stay on the GPU until read.
 pub struct LossOutput {
@@ -144,17 +131,11 @@ pub struct LossStage {
 
 impl LossStage {
     pub fn new(ctx: Arc<GpuContext>) -> Self {
-        let taps: Vec<String> = ssim_window().iter().map(|w| format!("{w:e}")).collect();
-        let src = format!(
-            "const SSIM_WINDOW = array<f32, 11>({});\n{}",
-            taps.join(", "),
-            with_common(include_str!("../../shaders/loss.wgsl"))
-        );
         Self {
-            blur_products: ctx.compute_pipeline("loss_blur_products", &src, "blur_products"),
-            blur_h: ctx.compute_pipeline("loss_blur_h", &src, "blur_h"),
-            ssim_terms: ctx.compute_pipeline("loss_ssim_terms", &src, "ssim_terms"),
-            gradient: ctx.compute_pipeline("loss_gradient", &src, "gradient"),
+            blur_products: ctx.stage_pipeline("loss_blur_products", &[]),
+            blur_h: ctx.stage_pipeline("loss_blur_h", &[]),
+            ssim_terms: ctx.stage_pipeline("loss_ssim_terms", &[]),
+            gradient: ctx.stage_pipeline("loss_gradient", &[]),
             reduce: Reduce::new(&ctx),
             ctx,
         }
@@ -285,9 +266,8 @@ pub struct PyramidStage {
 
 impl PyramidStage {
     pub fn new(ctx: Arc<GpuContext>) -> Self {
-        let src = with_common(include_str!("../../shaders/pyramid.wgsl"));
         Self {
-            pipeline: ctx.compute_pipeline("pyramid", &src, "main"),
+            pipeline: ctx.stage_pipeline("pyramid", &[]),
             ctx,
         }
     }
@@ -340,6 +320,18 @@ mod tests {
     use crate::gpu::test_util::gpu;
     use crate::splat::reference as r;
     use crate::splat::tests::Lcg;
+
+    /// The SSIM window written into loss_common.wgsl is the reference's, tap for tap in f32.
+    #[test]
+    fn wgsl_ssim_window_is_the_reference_window() {
+        let src = crate::gpu::shader::file("loss_common").unwrap();
+        let start = src.find("const SSIM_WINDOW = array<f32, 11>(").unwrap();
+        let list = &src[start..];
+        let list = &list[list.find('(').unwrap() + 1..list.find(')').unwrap()];
+        let wgsl: Vec<f32> = list.split(',').map(|t| t.trim().parse().unwrap()).collect();
+        let reference: Vec<f32> = r::ssim_window().iter().map(|&w| w as f32).collect();
+        assert_eq!(wgsl, reference);
+    }
 
     #[test]
     fn loss_and_gradient_match_reference_with_exposure() {

@@ -4,7 +4,7 @@
 use std::sync::Arc;
 
 use crate::geometry::Se3;
-use crate::gpu::{dispatch, grid_1d, with_common, GpuContext};
+use crate::gpu::{dispatch, grid_1d, GpuContext};
 
 use super::map::{GaussianMap, NUM_PARAMS};
 
@@ -83,9 +83,8 @@ pub struct Adam {
 
 impl Adam {
     pub fn new(ctx: Arc<GpuContext>, lr: LearningRates) -> Self {
-        let src = with_common(include_str!("../../shaders/adam.wgsl"));
         Self {
-            pipeline: ctx.compute_pipeline("adam", &src, "main"),
+            pipeline: ctx.stage_pipeline("adam", &[]),
             ctx,
             lr,
             beta1: 0.9,

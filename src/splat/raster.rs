@@ -7,7 +7,7 @@ use std::sync::Arc;
 
 use crate::geometry::{PinholeIntrinsics, Se3};
 use crate::gpu::{
-    bits_for, dispatch, grid_1d, with_common, GpuContext, GpuError, RadixSort, Reduce, Scan, Sorted,
+    bits_for, dispatch, grid_1d, GpuContext, GpuError, RadixSort, Reduce, Scan, Sorted,
 };
 
 use super::map::GaussianMap;
@@ -104,9 +104,9 @@ pub struct RenderOutput {
     camera: wgpu::Buffer,
     projected: wgpu::Buffer,
     tile_counts: wgpu::Buffer,
-    gaussian_offset: wgpu::Buffer,
-    sorted_vals: wgpu::Buffer,
-    isect_gid: wgpu::Buffer,
+    first_isect_from_gaussian: wgpu::Buffer,
+    isect_from_sorted: wgpu::Buffer,
+    gaussian_from_isect: wgpu::Buffer,
     ranges: wgpu::Buffer,
     tiles: (u32, u32),
 }
@@ -121,26 +121,93 @@ impl RenderOutput {
     }
 }
 
-/// Assembles one variant of the backward template: the part before the first `//#section`
-/// with its `//@DECLS`, `//@ENTRY` and `//@ACCUMULATE` markers replaced by the variant's
-/// sections.
-fn backward_variant(template: &str, variant: &str) -> String {
-    let (body, sections) = template
-        .split_once("//#section")
-        .expect("template has sections");
-    let sections = format!("//#section{sections}");
-    let section = |name: &str| -> String {
-        let tag = format!("//#section {variant}.{name}\n");
-        let start = sections
-            .find(&tag)
-            .unwrap_or_else(|| panic!("missing section {variant}.{name}"))
-            + tag.len();
-        let rest = &sections[start..];
-        rest[..rest.find("//#section").unwrap_or(rest.len())].to_string()
-    };
-    body.replace("//@DECLS\n", &section("decls"))
-        .replace("//@ENTRY\n", &section("entry"))
-        .replace("//@ACCUMULATE\n", &section("accumulate"))
+/// Stage 1's output ([`Rasterizer::project`]): per Gaussian, in the map's order unless named.
+struct Projection {
+    num_gaussians: u32,
+    camera: wgpu::Buffer,
+    /// `PROJ_STRIDE` vec4 per Gaussian (common.wgsl).
+    projected: wgpu::Buffer,
+    /// Covered tiles, (x0 | y0 << 16, x1 | y1 << 16) inclusive.
+    tile_rect: wgpu::Buffer,
+    tile_counts: wgpu::Buffer,
+    /// The depth sort's order: the Gaussian at each depth rank.
+    gaussian_from_depth: wgpu::Buffer,
+    /// By depth rank: the first intersection of that Gaussian (exclusive scan of the counts).
+    isect_offsets: wgpu::Buffer,
+    /// One u32: the number of intersections.
+    total_isects: wgpu::Buffer,
+}
+
+/// Stage 2's output ([`Rasterizer::intersect`]), with the encoder it was recorded into.
+struct Intersections {
+    encoder: wgpu::CommandEncoder,
+    /// The entry (= gradient slot) at each position of the tile-sorted list.
+    isect_from_sorted: wgpu::Buffer,
+    gaussian_from_isect: wgpu::Buffer,
+    first_isect_from_gaussian: wgpu::Buffer,
+    /// [start, end) of each tile in the sorted list.
+    ranges: wgpu::Buffer,
+}
+
+/// Renders with at most this many intersections are checked in debug builds (the check reads
+/// the list back: cheap for test-sized images, not for benchmarks).
+#[cfg(debug_assertions)]
+const DEBUG_CHECK_MAX_ISECTS: u32 = 1 << 16;
+
+/// Debug builds: the intersection list of a forward pass is well formed — the tile ranges
+/// tile the sorted list in order (every entry in exactly one tile's range, tiles in
+/// increasing order), `isect_from_sorted` is a permutation, and every entry names a Gaussian
+/// of the map. A broken sort or scan would otherwise show up only as a wrong image.
+#[cfg(debug_assertions)]
+fn debug_check(ctx: &GpuContext, out: &RenderOutput) -> Result<(), GpuError> {
+    let m = out.num_intersections as usize;
+    let tiles = (out.tiles.0 * out.tiles.1) as usize;
+    let ranges: Vec<u32> = ctx.read_buffer(&out.ranges, 2 * tiles)?;
+    let mut next = 0u32;
+    for t in 0..tiles {
+        let (start, end) = (ranges[2 * t], ranges[2 * t + 1]);
+        if start == end {
+            continue;
+        }
+        assert!(
+            start == next && end > start,
+            "tile {t}: range [{start}, {end}) does not follow {next}"
+        );
+        next = end;
+    }
+    assert_eq!(
+        next as usize, m,
+        "the tile ranges cover {next} of {m} intersections"
+    );
+    if m == 0 {
+        return Ok(());
+    }
+    let isect_from_sorted: Vec<u32> = ctx.read_buffer(&out.isect_from_sorted, m)?;
+    let mut seen = vec![false; m];
+    for &e in &isect_from_sorted {
+        assert!(
+            (e as usize) < m && !std::mem::replace(&mut seen[e as usize], true),
+            "isect_from_sorted is not a permutation (entry {e})"
+        );
+    }
+    let gaussian_from_isect: Vec<u32> = ctx.read_buffer(&out.gaussian_from_isect, m)?;
+    assert!(
+        gaussian_from_isect.iter().all(|&g| g < out.num_gaussians),
+        "an intersection names a Gaussian past the map's {}",
+        out.num_gaussians
+    );
+    Ok(())
+}
+
+/// The backward rasterizer's variant for this adapter (rasterize_backward.wgsl): float
+/// atomics where offered, with subgroup sums on top where those are offered too, else the
+/// deterministic slot reduction.
+fn backward_defs(ctx: &GpuContext) -> &'static [&'static str] {
+    match (ctx.float_atomics, ctx.subgroups) {
+        (true, true) => &["FLOAT_ATOMICS", "SUBGROUPS"],
+        (true, false) => &["FLOAT_ATOMICS"],
+        _ => &[],
+    }
 }
 
 /// Stage set of the rasterizer; build once per device.
@@ -162,43 +229,15 @@ pub struct Rasterizer {
 
 impl Rasterizer {
     pub fn new(ctx: Arc<GpuContext>) -> Self {
-        let isect = with_common(include_str!("../../shaders/intersections.wgsl"));
         Self {
-            project: ctx.compute_pipeline(
-                "project",
-                &with_common(include_str!("../../shaders/project_forward.wgsl")),
-                "main",
-            ),
-            gather: ctx.compute_pipeline("gather_counts", &isect, "gather_counts"),
-            map: ctx.compute_pipeline("map_intersections", &isect, "map_intersections"),
-            ranges: ctx.compute_pipeline("tile_ranges", &isect, "tile_ranges"),
-            raster: ctx.compute_pipeline(
-                "rasterize",
-                &with_common(include_str!("../../shaders/rasterize.wgsl")),
-                "main",
-            ),
-            raster_bwd: {
-                let variant = match (ctx.float_atomics, ctx.subgroups) {
-                    (true, true) => "subgroup",
-                    (true, false) => "atomic",
-                    _ => "slots",
-                };
-                let src = backward_variant(
-                    include_str!("../../shaders/rasterize_backward.wgsl"),
-                    variant,
-                );
-                ctx.compute_pipeline(
-                    &format!("rasterize_backward_{variant}"),
-                    &with_common(&src),
-                    "main",
-                )
-            },
+            project: ctx.stage_pipeline("project_forward", &[]),
+            gather: ctx.stage_pipeline("gather_counts", &[]),
+            map: ctx.stage_pipeline("map_intersections", &[]),
+            ranges: ctx.stage_pipeline("tile_ranges", &[]),
+            raster: ctx.stage_pipeline("rasterize", &[]),
+            raster_bwd: ctx.stage_pipeline("rasterize_backward", backward_defs(&ctx)),
             atomic_backward: ctx.float_atomics,
-            project_bwd: ctx.compute_pipeline(
-                "project_backward",
-                &with_common(include_str!("../../shaders/project_backward.wgsl")),
-                "main",
-            ),
+            project_bwd: ctx.stage_pipeline("project_backward", &[]),
             sort: RadixSort::new(&ctx),
             scan: Scan::new(&ctx),
             reduce: Reduce::new(&ctx),
@@ -210,14 +249,83 @@ impl Rasterizer {
         &self.ctx
     }
 
-    /// Renders `map` from `camera`. Waits once for the GPU, to size the intersection list.
+    /// Renders `map` from `camera`: [`project`](Self::project) (and depth sort),
+    /// [`intersect`](Self::intersect) (the tile-sorted intersection list), then the tile
+    /// rasterization. Waits once for the GPU, to size the intersection list; in debug builds,
+    /// small renders also check the intersection list (`debug_check`).
     pub fn forward(&self, map: &GaussianMap, camera: &Camera) -> Result<RenderOutput, GpuError> {
+        let _span = tracing::trace_span!(
+            "rasterize_forward",
+            gaussians = map.len(),
+            width = camera.width(),
+            height = camera.height()
+        )
+        .entered();
         let ctx = &*self.ctx;
         let (w, h) = (camera.width(), camera.height());
+        let projection = self.project(map, camera);
+        let m = if projection.num_gaussians == 0 {
+            0
+        } else {
+            ctx.read_buffer::<u32>(&projection.total_isects, 1)?[0]
+        };
+        let isects = self.intersect(&projection, camera, m)?;
+
+        let hw = (w * h) as u64;
+        let render = ctx.storage_buffer("render", RENDER_PLANES as u64 * hw * 4);
+        let final_t = ctx.storage_buffer("final_t", hw * 4);
+        let last_contrib = ctx.storage_buffer("last_contrib", hw * 4);
+        let bg = ctx.bind(
+            &self.raster,
+            &[
+                &projection.camera,
+                &isects.ranges,
+                &isects.isect_from_sorted,
+                &isects.gaussian_from_isect,
+                &projection.projected,
+                &render,
+                &final_t,
+                &last_contrib,
+            ],
+        );
+        let mut enc = isects.encoder;
+        let (tiles_x, tiles_y) = camera.tiles();
+        dispatch(&mut enc, &self.raster, &bg, (tiles_x, tiles_y, 1));
+        ctx.queue.submit([enc.finish()]);
+
+        let out = RenderOutput {
+            width: w,
+            height: h,
+            render,
+            final_t,
+            last_contrib,
+            num_intersections: m,
+            num_gaussians: projection.num_gaussians,
+            map_generation: map.generation(),
+            camera: projection.camera,
+            projected: projection.projected,
+            tile_counts: projection.tile_counts,
+            first_isect_from_gaussian: isects.first_isect_from_gaussian,
+            isect_from_sorted: isects.isect_from_sorted,
+            gaussian_from_isect: isects.gaussian_from_isect,
+            ranges: isects.ranges,
+            tiles: (tiles_x, tiles_y),
+        };
+        #[cfg(debug_assertions)]
+        if m <= DEBUG_CHECK_MAX_ISECTS {
+            debug_check(ctx, &out)?;
+        }
+        Ok(out)
+    }
+
+    /// Stage 1: projects every Gaussian (2D mean, conic, colour, covered tile rectangle),
+    /// sorts them by depth, gathers their tile counts in depth order and scans them into each
+    /// Gaussian's first intersection. Submitted; the total count is read by the caller.
+    fn project(&self, map: &GaussianMap, camera: &Camera) -> Projection {
+        let ctx = &*self.ctx;
         let n = map.len() as u32;
         let (tiles_x, tiles_y) = camera.tiles();
-        let num_tiles = tiles_x * tiles_y;
-        let cam = ctx.uniform_buffer("camera", &camera.uniform(n, map.capacity()));
+        let camera_uniform = ctx.uniform_buffer("camera", &camera.uniform(n, map.capacity()));
         let n64 = n.max(1) as u64;
         let projected = ctx.storage_buffer("projected", n64 * PROJ_STRIDE * 16);
         let tile_rect = ctx.storage_buffer("tile_rect", n64 * 8);
@@ -226,14 +334,13 @@ impl Rasterizer {
         let depth_ids = ctx.storage_buffer("depth_ids", n64 * 4);
         let keys_scratch = ctx.storage_buffer("depth_keys_scratch", n64 * 4);
         let ids_scratch = ctx.storage_buffer("depth_ids_scratch", n64 * 4);
-        let offsets = ctx.storage_buffer("offsets", n64 * 4);
-        let gaussian_offset = ctx.storage_buffer("gaussian_offset", n64 * 4);
+        let isect_offsets = ctx.storage_buffer("isect_offsets", n64 * 4);
 
         let mut enc = ctx.device.create_command_encoder(&Default::default());
         let bg = ctx.bind(
             &self.project,
             &[
-                &cam,
+                &camera_uniform,
                 &map.params,
                 &projected,
                 &tile_rect,
@@ -243,7 +350,7 @@ impl Rasterizer {
             ],
         );
         dispatch(&mut enc, &self.project, &bg, grid_1d(n, 256));
-        let sorted_ids = match self.sort.encode(
+        let gaussian_from_depth = match self.sort.encode(
             ctx,
             &mut enc,
             &depth_keys,
@@ -253,28 +360,44 @@ impl Rasterizer {
             n,
             32,
         ) {
-            Sorted::Input => &depth_ids,
-            Sorted::Scratch => &ids_scratch,
+            Sorted::Input => depth_ids,
+            Sorted::Scratch => ids_scratch,
         };
-        let iparams = ctx.uniform_buffer("isect_params", &[n, 0u32, tiles_x, num_tiles]);
+        let params = ctx.uniform_buffer("isect_params", &[n, 0u32, tiles_x, tiles_x * tiles_y]);
         let bg = ctx.bind_at(
             &self.gather,
             &[
-                (0, &iparams),
-                (1, sorted_ids),
+                (0, &params),
+                (1, &gaussian_from_depth),
                 (2, &tile_counts),
-                (3, &offsets),
+                (3, &isect_offsets),
             ],
         );
         dispatch(&mut enc, &self.gather, &bg, grid_1d(n, 256));
-        let total = self.scan.encode(ctx, &mut enc, &offsets, n);
+        let total_isects = self.scan.encode(ctx, &mut enc, &isect_offsets, n);
         ctx.queue.submit([enc.finish()]);
-        let m = if n == 0 {
-            0
-        } else {
-            ctx.read_buffer::<u32>(&total, 1)?[0]
-        };
+        Projection {
+            num_gaussians: n,
+            camera: camera_uniform,
+            projected,
+            tile_rect,
+            tile_counts,
+            gaussian_from_depth,
+            isect_offsets,
+            total_isects,
+        }
+    }
 
+    /// Stage 2: the `m` intersections (Gaussian × covered tile, in depth order), stably sorted
+    /// by tile, and each tile's range of the sorted list. Recorded into the returned encoder,
+    /// not submitted. Refuses an intersection count whose buffers the adapter cannot bind.
+    fn intersect(
+        &self,
+        projection: &Projection,
+        camera: &Camera,
+        m: u32,
+    ) -> Result<Intersections, GpuError> {
+        let ctx = &*self.ctx;
         // The largest buffers are per intersection (10 f32 gradient slots each); refuse
         // cleanly instead of letting the allocation fail validation.
         let limit = ctx
@@ -288,89 +411,64 @@ impl Rasterizer {
                  (fewer or smaller Gaussians, or a smaller image)"
             )));
         }
+        let n = projection.num_gaussians;
+        let (tiles_x, tiles_y) = camera.tiles();
+        let num_tiles = tiles_x * tiles_y;
         let m64 = m.max(1) as u64;
-        let isect_keys = ctx.storage_buffer("isect_keys", m64 * 4);
-        let isect_vals = ctx.storage_buffer("isect_vals", m64 * 4);
-        let isect_gid = ctx.storage_buffer("isect_gid", m64 * 4);
-        let keys_scratch = ctx.storage_buffer("isect_keys_scratch", m64 * 4);
-        let vals_scratch = ctx.storage_buffer("isect_vals_scratch", m64 * 4);
+        let tile_from_isect = ctx.storage_buffer("tile_from_isect", m64 * 4);
+        let isect_ids = ctx.storage_buffer("isect_ids", m64 * 4);
+        let gaussian_from_isect = ctx.storage_buffer("gaussian_from_isect", m64 * 4);
+        let keys_scratch = ctx.storage_buffer("tile_from_isect_scratch", m64 * 4);
+        let ids_scratch = ctx.storage_buffer("isect_ids_scratch", m64 * 4);
+        let first_isect_from_gaussian =
+            ctx.storage_buffer("first_isect_from_gaussian", n.max(1) as u64 * 4);
         let ranges = ctx.storage_buffer("ranges", num_tiles as u64 * 8);
-        let hw = (w * h) as u64;
-        let render = ctx.storage_buffer("render", RENDER_PLANES as u64 * hw * 4);
-        let final_t = ctx.storage_buffer("final_t", hw * 4);
-        let last_contrib = ctx.storage_buffer("last_contrib", hw * 4);
 
         let mut enc = ctx.device.create_command_encoder(&Default::default());
         // Tiles without intersections keep [0, 0): cleared explicitly, not by allocation.
         enc.clear_buffer(&ranges, 0, None);
-        let iparams = ctx.uniform_buffer("isect_params", &[n, m, tiles_x, num_tiles]);
+        let params = ctx.uniform_buffer("isect_params", &[n, m, tiles_x, num_tiles]);
         let bg = ctx.bind_at(
             &self.map,
             &[
-                (0, &iparams),
-                (1, sorted_ids),
-                (2, &tile_counts),
-                (3, &offsets),
-                (4, &tile_rect),
-                (5, &isect_keys),
-                (6, &isect_vals),
-                (7, &isect_gid),
-                (8, &gaussian_offset),
+                (0, &params),
+                (1, &projection.gaussian_from_depth),
+                (2, &projection.tile_counts),
+                (3, &projection.isect_offsets),
+                (4, &projection.tile_rect),
+                (5, &tile_from_isect),
+                (6, &isect_ids),
+                (7, &gaussian_from_isect),
+                (8, &first_isect_from_gaussian),
             ],
         );
         dispatch(&mut enc, &self.map, &bg, grid_1d(n, 256));
         let tile_bits = bits_for(num_tiles.saturating_sub(1));
-        let (sorted_keys, sorted_vals) = match self.sort.encode(
+        // The sort carries each entry's own index, so its values become isect_from_sorted.
+        let (tile_from_sorted, isect_from_sorted) = match self.sort.encode(
             ctx,
             &mut enc,
-            &isect_keys,
-            &isect_vals,
+            &tile_from_isect,
+            &isect_ids,
             &keys_scratch,
-            &vals_scratch,
+            &ids_scratch,
             m,
             tile_bits,
         ) {
-            Sorted::Input => (isect_keys, isect_vals),
-            Sorted::Scratch => (keys_scratch, vals_scratch),
+            Sorted::Input => (tile_from_isect, isect_ids),
+            Sorted::Scratch => (keys_scratch, ids_scratch),
         };
         let bg = ctx.bind_at(
             &self.ranges,
-            &[(0, &iparams), (1, &sorted_keys), (2, &ranges)],
+            &[(0, &params), (1, &tile_from_sorted), (2, &ranges)],
         );
         dispatch(&mut enc, &self.ranges, &bg, grid_1d(m, 256));
-        let bg = ctx.bind(
-            &self.raster,
-            &[
-                &cam,
-                &ranges,
-                &sorted_vals,
-                &isect_gid,
-                &projected,
-                &render,
-                &final_t,
-                &last_contrib,
-            ],
-        );
-        dispatch(&mut enc, &self.raster, &bg, (tiles_x, tiles_y, 1));
-        ctx.queue.submit([enc.finish()]);
-
-        Ok(RenderOutput {
-            width: w,
-            height: h,
-            render,
-            final_t,
-            last_contrib,
-            num_intersections: m,
-            num_gaussians: n,
-            map_generation: map.generation(),
-            camera: cam,
-            projected,
-            tile_counts,
-            gaussian_offset,
-            sorted_vals,
-            isect_gid,
+        Ok(Intersections {
+            encoder: enc,
+            isect_from_sorted,
+            gaussian_from_isect,
+            first_isect_from_gaussian,
             ranges,
-            tiles: (tiles_x, tiles_y),
         })
     }
 
@@ -402,8 +500,8 @@ impl Rasterizer {
             &[
                 &fwd.camera,
                 &fwd.ranges,
-                &fwd.sorted_vals,
-                &fwd.isect_gid,
+                &fwd.isect_from_sorted,
+                &fwd.gaussian_from_isect,
                 &fwd.projected,
                 &fwd.final_t,
                 &fwd.last_contrib,
@@ -423,7 +521,7 @@ impl Rasterizer {
                 &fwd.camera,
                 &map.params,
                 &fwd.tile_counts,
-                &fwd.gaussian_offset,
+                &fwd.first_isect_from_gaussian,
                 &slots,
                 &map.grads,
                 &pose_partials,
@@ -438,19 +536,19 @@ impl Rasterizer {
 
 #[cfg(test)]
 mod tests {
-    use super::backward_variant;
+    use crate::gpu::shader::compose;
 
+    /// Each definition set gives its own accumulation (every set also validates:
+    /// gpu::shader's tests).
     #[test]
-    fn backward_template_assembles_every_variant() {
-        let t = include_str!("../../shaders/rasterize_backward.wgsl");
-        for v in ["slots", "atomic", "subgroup"] {
-            let src = backward_variant(t, v);
-            assert!(!src.contains("//@") && !src.contains("//#section"), "{v}");
-            assert_eq!(src.matches("fn main(").count(), 1, "{v}");
-        }
-        assert!(backward_variant(t, "atomic").contains("atomicAdd(&slots"));
-        assert!(!backward_variant(t, "slots").contains("atomicAdd(&slots"));
-        assert!(backward_variant(t, "subgroup").contains("subgroupAdd"));
+    fn backward_variants_accumulate_as_named() {
+        let variant = |defs: &[&str]| compose("rasterize_backward", defs).unwrap().source;
+        let slots = variant(&[]);
+        let atomic = variant(&["FLOAT_ATOMICS"]);
+        let subgroup = variant(&["FLOAT_ATOMICS", "SUBGROUPS"]);
+        assert!(!slots.contains("atomicAdd(&slots") && slots.contains("red2[lid] = sum"));
+        assert!(atomic.contains("atomicAdd(&slots") && !atomic.contains("subgroupAdd("));
+        assert!(subgroup.contains("subgroupAdd(") && subgroup.contains("sg_lane == 0u"));
     }
 
     /// The Rust side of the rasterizer's GPU interface agrees with the WGSL side, read by naga
@@ -459,7 +557,8 @@ mod tests {
     #[test]
     fn rust_and_wgsl_layouts_agree() {
         use super::{CameraUniform, POSE_STRIDE, PROJ_STRIDE, SLOT_STRIDE, TILE_SIZE};
-        let module = naga::front::wgsl::parse_str(crate::gpu::COMMON_WGSL).unwrap();
+        let module =
+            naga::front::wgsl::parse_str(crate::gpu::shader::file("common").unwrap()).unwrap();
         let constant = |name: &str| -> u64 {
             let (_, c) = module
                 .constants

@@ -75,12 +75,13 @@ fn main() -> ExitCode {
     {
         std::env::set_var("NODEVICE_SELECT", "1");
     }
-    // Logs go to stderr (stdout stays for results and `--json`); RUST_LOG refines the filter.
+    // Logs go to stderr (stdout stays for results and `--json`), above a progress bar while one
+    // is drawn; RUST_LOG refines the filter.
     let filter = tracing_subscriber::EnvFilter::try_from_default_env()
         .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("warn,geogs=info"));
     tracing_subscriber::fmt()
         .with_env_filter(filter)
-        .with_writer(std::io::stderr)
+        .with_writer(cli::progress::LogWriter)
         .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
         .init();
     let cli = Cli::parse();

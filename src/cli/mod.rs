@@ -2,6 +2,7 @@
 
 pub mod eval;
 pub mod pipeline;
+pub mod progress;
 pub mod service;
 
 use std::path::{Path, PathBuf};

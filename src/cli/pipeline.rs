@@ -146,7 +146,9 @@ pub fn run(args: RunArgs) -> Result<()> {
         provider: ort_provider,
         config,
     };
-    let r = geogs::slam::run::run_dataset(ctx, ds, &opts, &out)?;
+    let progress = super::progress::TerminalProgress::unless(json, "run");
+    let r = geogs::slam::run::run_dataset(ctx, ds, &opts, &out, &progress)?;
+    drop(progress);
     if json {
         println!("{}", serde_json::to_string(&r)?);
     } else {
@@ -202,7 +204,9 @@ pub fn run(args: RunArgs) -> Result<()> {
 pub fn replay(args: ReplayArgs) -> Result<()> {
     let ReplayArgs { log, out, json } = args;
     let ctx = geogs::gpu::GpuContext::new(&Default::default())?;
-    let r = geogs::service::replay::replay(ctx, &log, &out)?;
+    let progress = super::progress::TerminalProgress::unless(json, "replay");
+    let r = geogs::service::replay::replay(ctx, &log, &out, &progress)?;
+    drop(progress);
     if json {
         let mut v = serde_json::to_value(&r.report)?;
         v["frames_in_log"] = r.frames_in_log.into();

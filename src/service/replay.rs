@@ -22,7 +22,12 @@ pub struct Replay {
     pub report: RunReport,
 }
 
-pub fn replay(ctx: Arc<GpuContext>, log: &Path, out: &Path) -> Result<Replay> {
+pub fn replay(
+    ctx: Arc<GpuContext>,
+    log: &Path,
+    out: &Path,
+    progress: &dyn crate::slam::run::Progress,
+) -> Result<Replay> {
     let l = read_frames(log)?;
     if l.session["prior"]
         .as_str()
@@ -59,7 +64,14 @@ pub fn replay(ctx: Arc<GpuContext>, log: &Path, out: &Path) -> Result<Replay> {
             decode_frame(f, u64::MAX, None).with_context(|| format!("frame {seq} in the log"))?;
         anyhow::Ok(d.input)
     });
-    let report = run_frames(ctx, RunSetup::depth(cfg, k, preset), frames, &[], out)?;
+    let report = run_frames(
+        ctx,
+        RunSetup::depth(cfg, k, preset),
+        frames,
+        &[],
+        out,
+        progress,
+    )?;
     Ok(Replay {
         frames_in_log: n,
         log_complete: l.complete,

@@ -631,6 +631,15 @@ impl Pipeline {
     /// Finishes the session: `final_iterations` steps over the keyframes (the map, and the
     /// poses with `final_pose_refinement`), then pruning. Frames can still be processed afterwards.
     pub fn finish(&mut self) -> Result<(), PipelineError> {
+        self.finish_with(&mut |_, _| {})
+    }
+
+    /// [`finish`](Self::finish), calling `on_step(done, total)` after each final step (for
+    /// progress displays: 500 steps take minutes on a CPU).
+    pub fn finish_with(
+        &mut self,
+        on_step: &mut dyn FnMut(usize, usize),
+    ) -> Result<(), PipelineError> {
         if self.mono.is_some() {
             self.flush_monocular()?;
         }
@@ -680,6 +689,7 @@ impl Pipeline {
                 result = Err(e.into());
                 break;
             }
+            on_step(it + 1, steps);
         }
         self.trainer.adam.lr = map_lr;
         for (v, f) in self.views.iter_mut().zip(flags) {

@@ -208,6 +208,7 @@ pub fn run_dataset(
     ds: Arc<dyn Dataset + Send + Sync>,
     opts: &RunOptions,
     out: &Path,
+    progress: &dyn Progress,
 ) -> Result<RunReport> {
     let (preset, prior, provider) = (opts.preset, &opts.prior, opts.provider);
     anyhow::ensure!(!ds.is_empty(), "the dataset has no frames");
@@ -262,7 +263,7 @@ pub fn run_dataset(
         prior_description: prior.describe(),
         preset,
     };
-    run_frames(ctx, setup, frames, &reference, out)
+    run_frames(ctx, setup, frames, &reference, out, progress)
 }
 
 /// What `geogs run` was asked for.
@@ -356,6 +357,24 @@ fn mean_quality(pairs: &[(RgbImage, RgbImage)]) -> Option<(f64, f64)> {
     Some((p / n, s / n))
 }
 
+/// What a long run reports as it goes: the CLI draws it on a terminal, the library itself
+/// prints nothing (logs go through `tracing`). Every method defaults to doing nothing.
+pub trait Progress {
+    /// The run starts over `total` frames (when the source knows how many).
+    fn started(&self, _total: Option<usize>) {}
+    /// Frame `index` (0-based) of `total` (when the source knows it) has been processed.
+    fn frame(&self, _index: usize, _total: Option<usize>, _keyframes: usize, _gaussians: usize) {}
+    /// The final adjustment has done `done` of `total` steps.
+    fn final_step(&self, _done: usize, _total: usize) {}
+    /// The optimisation is over; renders, metrics and files are being written.
+    fn evaluating(&self) {}
+}
+
+/// Reports nothing.
+pub struct NoProgress;
+
+impl Progress for NoProgress {}
+
 /// Every how many frames a held-out view is taken (MonoGS evaluates every 5th frame).
 pub const HELDOUT_INTERVAL: usize = 5;
 
@@ -368,6 +387,7 @@ pub fn run_frames(
     frames: impl Iterator<Item = Result<FrameInput>>,
     reference: &[(usize, crate::geometry::Se3)],
     out: &Path,
+    progress: &dyn Progress,
 ) -> Result<RunReport> {
     let RunSetup {
         cfg,
@@ -390,6 +410,11 @@ pub fn run_frames(
     let mut heldout = std::collections::HashMap::new();
     let mut working = std::collections::HashMap::new();
     let mut full = [w, h];
+    let total = match frames.size_hint() {
+        (lo, Some(hi)) if lo == hi => Some(hi),
+        _ => None,
+    };
+    progress.started(total);
     for (i, f) in frames.enumerate() {
         let f = f?;
         full = [f.rgb.width(), f.rgb.height()];
@@ -415,6 +440,7 @@ pub fn run_frames(
         } else if i % HELDOUT_INTERVAL == 0 {
             heldout.insert(i, rgb);
         }
+        progress.frame(i, total, working.len(), pipeline.map().len());
     }
     anyhow::ensure!(pipeline.received() > 0, "no frames to run on");
     tracing::info!(
@@ -423,7 +449,10 @@ pub fn run_frames(
         elapsed_s = start.elapsed().as_secs(),
         "final adjustment"
     );
-    pipeline.finish().context("final adjustment")?;
+    pipeline
+        .finish_with(&mut |done, steps| progress.final_step(done, steps))
+        .context("final adjustment")?;
+    progress.evaluating();
     let wall_s = start.elapsed().as_secs_f64();
     tracing::info!(wall_s = wall_s.round(), "finished; evaluating");
 

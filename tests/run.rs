@@ -10,11 +10,11 @@ use common::{geogs_cmd, run_json};
 #[test]
 fn run_writes_the_contracted_outputs() {
     let out = tempfile::tempdir().unwrap();
-    let mut cmd = geogs_cmd(&["run", "--limit", "4", "--json", "--out"]);
+    let mut cmd = geogs_cmd(&["run", "--limit", "6", "--json", "--out"]);
     cmd.arg(out.path());
     let Some(v) = run_json(cmd) else { return };
     eprintln!("run: {v}");
-    assert_eq!(v["frames"], 4);
+    assert_eq!(v["frames"], 6);
     assert!(v["keyframes"].as_u64().unwrap() >= 1);
     assert!(v["gaussians"].as_u64().unwrap() > 0);
     assert!(v["ate_rmse"].as_f64().unwrap().is_finite());
@@ -40,7 +40,16 @@ fn run_writes_the_contracted_outputs() {
         assert!(out.path().join(f).exists(), "{f} missing");
     }
     let traj = std::fs::read_to_string(out.path().join("trajectory.tum")).unwrap();
-    assert_eq!(traj.lines().filter(|l| !l.starts_with('#')).count(), 4);
+    assert_eq!(traj.lines().filter(|l| !l.starts_with('#')).count(), 6);
+    // Keyframes and held-out views (every 5th frame; frame 5 is no keyframe) are rendered
+    // side by side, each named by its frame.
+    let renders = std::fs::read_dir(out.path().join("renders"))
+        .unwrap()
+        .count() as u64;
+    let heldout = v["heldout_views"].as_u64().unwrap();
+    assert!(heldout >= 1);
+    assert_eq!(renders, v["keyframes"].as_u64().unwrap() + heldout);
+    assert!(out.path().join("renders/00005.png").exists());
 }
 
 #[test]

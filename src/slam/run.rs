@@ -474,7 +474,10 @@ pub fn run_frames(
     let mut held = Vec::new();
     for f in frames.iter().filter(|f| !f.keyframe) {
         if let Some(image) = heldout.remove(&f.index) {
-            held.push((image, pipeline.render_at(f.t_cw, w, h)?));
+            // Beside the keyframes' renders, named the same way (the frames never overlap).
+            let render = pipeline.render_at(f.t_cw, w, h)?;
+            render.save(out.join(format!("renders/{:05}.png", f.index)))?;
+            held.push((image, render));
         }
     }
     let heldout_q = mean_quality(&held);

@@ -26,6 +26,8 @@
 // Passes: dog_blur_h.wgsl (bindings 0 1 2 3) and dog_v.wgsl (0 1 2 3 4) once per source, then
 // dog_combine.wgsl (0 4 5).
 
+#import common
+
 struct DogParams {
     width: u32,
     height: u32,

@@ -7,9 +7,8 @@
 
 #import common
 #import loss_common
+#import loss_inputs
 
-@group(0) @binding(1) var<storage, read> render: array<f32>;
-@group(0) @binding(2) var<storage, read> target_planes: array<f32>;
 @group(0) @binding(3) var<storage, read_write> products_h: array<f32>;
 
 @compute @workgroup_size(256)

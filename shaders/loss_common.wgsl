@@ -17,6 +17,8 @@
 // pixel_terms rows (loss, e_a, e_b) are summed by reduce.wgsl into (loss, dL/da, dL/db).
 // Binding 0 of every pass is the uniform below; the others are named in each file.
 
+#import common
+
 struct LossParams {
     width: u32,
     height: u32,

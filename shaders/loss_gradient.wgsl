@@ -1,18 +1,16 @@
 // Loss, pass 4 (loss_common.wgsl): the vertical blur of pass 3's planes and the gradient.
 //
 // Bindings:
-//   1 render       storage read  planes r g b depth … of the render
-//   2 target_planes storage read  4 planes: r g b depth
+//   1 render, 2 target_planes  (loss_inputs.wgsl)
 //   3 blurred_h    storage read  the 9 partial planes blurred horizontally (loss_blur_v.wgsl)
 //   4 v_render     storage rw    4 planes: dL/d(r, g, b, depth)
 //   5 pixel_terms  storage rw    writes the exposure columns (e_a, e_b)
 
 #import common
 #import loss_common
+#import loss_inputs
 #import loss_blur_v
 
-@group(0) @binding(1) var<storage, read> render: array<f32>;
-@group(0) @binding(2) var<storage, read> target_planes: array<f32>;
 @group(0) @binding(4) var<storage, read_write> v_render: array<f32>;
 @group(0) @binding(5) var<storage, read_write> pixel_terms: array<f32>;
 

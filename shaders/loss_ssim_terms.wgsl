@@ -2,18 +2,16 @@
 // each pixel's loss.
 //
 // Bindings:
-//   1 render       storage read  planes r g b depth … of the render
-//   2 target_planes storage read  4 planes: r g b depth
+//   1 render, 2 target_planes  (loss_inputs.wgsl)
 //   3 blurred_h    storage read  pass 1's 15 planes (loss_blur_v.wgsl)
 //   4 partials     storage rw    9 planes: plane 3c + (0 ∂S/∂μx, 1 ∂S/∂E_xx, 2 ∂S/∂E_xy)
 //   5 pixel_terms  storage rw    3 per pixel (loss, e_a, e_b): writes the loss column
 
 #import common
 #import loss_common
+#import loss_inputs
 #import loss_blur_v
 
-@group(0) @binding(1) var<storage, read> render: array<f32>;
-@group(0) @binding(2) var<storage, read> target_planes: array<f32>;
 @group(0) @binding(4) var<storage, read_write> partials: array<f32>;
 @group(0) @binding(5) var<storage, read_write> pixel_terms: array<f32>;
 

@@ -57,6 +57,10 @@ const FILES: &[(&str, &str)] = &[
         include_str!("../../shaders/loss_common.wgsl"),
     ),
     (
+        "loss_inputs",
+        include_str!("../../shaders/loss_inputs.wgsl"),
+    ),
+    (
         "loss_gradient",
         include_str!("../../shaders/loss_gradient.wgsl"),
     ),
@@ -272,6 +276,64 @@ fn append(
     Ok(())
 }
 
+/// The size and member offsets of struct `name` in the composed `file`, by WGSL's layout rules
+/// (for the tests that hold each Rust uniform to its WGSL struct: [`assert_wgsl_layout`]).
+#[cfg(test)]
+pub(crate) fn struct_layout(file: &str, name: &str) -> (u32, Vec<(String, u32)>) {
+    let source = compose(file, &[]).unwrap().source;
+    let module = naga::front::wgsl::parse_str(&source).unwrap();
+    let mut layouter = naga::proc::Layouter::default();
+    layouter.update(module.to_ctx()).unwrap();
+    let (handle, ty) = module
+        .types
+        .iter()
+        .find(|(_, t)| t.name.as_deref() == Some(name))
+        .unwrap_or_else(|| panic!("{file}.wgsl has no struct {name}"));
+    let naga::TypeInner::Struct { members, span } = &ty.inner else {
+        panic!("{name} is not a struct");
+    };
+    assert_eq!(layouter[handle].size, *span);
+    let members = members
+        .iter()
+        .map(|m| (m.name.clone().unwrap_or_default(), m.offset))
+        .collect();
+    (*span, members)
+}
+
+/// Asserts that Rust struct `$rust` has the size of WGSL struct `$wgsl` in shaders/`$file`.wgsl
+/// and each listed field the offset of the WGSL member of the same name, and that the list
+/// names every WGSL member but padding (`_…`).
+#[cfg(test)]
+macro_rules! assert_wgsl_layout {
+    ($rust:ty, $file:expr, $wgsl:expr, [$($field:ident),* $(,)?]) => {{
+        let (size, members) = $crate::gpu::shader::struct_layout($file, $wgsl);
+        assert_eq!(size as usize, ::std::mem::size_of::<$rust>(), "size of {}", $wgsl);
+        let listed: Vec<&str> = vec![$(stringify!($field)),*];
+        let named: Vec<&str> = members
+            .iter()
+            .map(|(n, _)| n.as_str())
+            .filter(|n| !n.starts_with('_'))
+            .collect();
+        assert_eq!(listed, named, "members of {}", $wgsl);
+        $(
+            let offset = members
+                .iter()
+                .find(|(n, _)| n == stringify!($field))
+                .unwrap()
+                .1;
+            assert_eq!(
+                offset as usize,
+                ::std::mem::offset_of!($rust, $field),
+                "{}.{}",
+                $wgsl,
+                stringify!($field)
+            );
+        )*
+    }};
+}
+#[cfg(test)]
+pub(crate) use assert_wgsl_layout;
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -340,6 +402,7 @@ mod tests {
             "intersections_common",
             "loss_blur_v",
             "loss_common",
+            "loss_inputs",
             "scan_common",
             "sort_common",
         ];

@@ -440,6 +440,31 @@ mod tests {
     use super::*;
     use crate::gpu::test_util::gpu;
 
+    /// `DogUniform` is laid out as dog_common.wgsl's `DogParams`.
+    #[test]
+    fn uniform_matches_its_wgsl_struct() {
+        crate::gpu::shader::assert_wgsl_layout!(
+            DogUniform,
+            "dog_common",
+            "DogParams",
+            [
+                width,
+                height,
+                planes,
+                depth_mask,
+                src_offset,
+                term,
+                r1,
+                r2,
+                border,
+                disc_radius,
+                use_depth,
+                gain,
+                inv_disc_count,
+            ]
+        );
+    }
+
     /// Deterministic pseudo-random numbers in [0, 1).
     struct Rng(u64);
 

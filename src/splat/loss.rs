@@ -321,6 +321,33 @@ mod tests {
     use crate::splat::reference as r;
     use crate::splat::tests::Lcg;
 
+    /// The uniforms of the loss passes and the pyramid are laid out as their WGSL structs.
+    #[test]
+    fn uniforms_match_their_wgsl_structs() {
+        crate::gpu::shader::assert_wgsl_layout!(
+            LossUniform,
+            "loss_common",
+            "LossParams",
+            [
+                width,
+                height,
+                planes,
+                w_l1,
+                w_ssim,
+                w_depth,
+                inv_valid_depth,
+                exp_a,
+                b
+            ]
+        );
+        crate::gpu::shader::assert_wgsl_layout!(
+            PyramidUniform,
+            "pyramid",
+            "PyramidParams",
+            [in_w, in_h, out_w, out_h, planes, depth_from]
+        );
+    }
+
     /// The SSIM window written into loss_common.wgsl is the reference's, tap for tap in f32.
     #[test]
     fn wgsl_ssim_window_is_the_reference_window() {

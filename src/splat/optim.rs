@@ -205,6 +205,17 @@ mod tests {
     use crate::gpu::test_util::gpu;
     use crate::splat::Gaussian;
 
+    /// `AdamUniform` is laid out as adam.wgsl's `AdamParams`.
+    #[test]
+    fn uniform_matches_its_wgsl_struct() {
+        crate::gpu::shader::assert_wgsl_layout!(
+            AdamUniform,
+            "adam",
+            "AdamParams",
+            [lr, count, capacity, beta1, beta2, bias1, bias2, eps]
+        );
+    }
+
     #[test]
     fn gpu_adam_matches_cpu_adam_and_ignores_nan() {
         let Some(ctx) = gpu(&Default::default()) else {

@@ -576,42 +576,21 @@ mod tests {
         assert_eq!(constant("PROJ_STRIDE"), PROJ_STRIDE);
         assert_eq!(constant("POSE_STRIDE"), POSE_STRIDE);
 
-        let mut layouter = naga::proc::Layouter::default();
-        layouter.update(module.to_ctx()).unwrap();
-        let (handle, ty) = module
-            .types
-            .iter()
-            .find(|(_, t)| t.name.as_deref() == Some("Camera"))
-            .expect("common.wgsl has struct Camera");
-        let naga::TypeInner::Struct { members, span } = &ty.inner else {
-            panic!("Camera is not a struct");
-        };
-        assert_eq!(layouter[handle].size, *span);
-        assert_eq!(*span as usize, std::mem::size_of::<CameraUniform>());
-        let rust: [(&str, usize); 9] = [
-            ("viewmat", std::mem::offset_of!(CameraUniform, viewmat)),
-            ("focal", std::mem::offset_of!(CameraUniform, focal)),
-            ("principal", std::mem::offset_of!(CameraUniform, principal)),
-            ("img_size", std::mem::offset_of!(CameraUniform, img_size)),
-            (
-                "tile_bounds",
-                std::mem::offset_of!(CameraUniform, tile_bounds),
-            ),
-            (
-                "background",
-                std::mem::offset_of!(CameraUniform, background),
-            ),
-            ("clamp_lim", std::mem::offset_of!(CameraUniform, clamp_lim)),
-            (
-                "num_gaussians",
-                std::mem::offset_of!(CameraUniform, num_gaussians),
-            ),
-            ("capacity", std::mem::offset_of!(CameraUniform, capacity)),
-        ];
-        let wgsl: Vec<(&str, usize)> = members
-            .iter()
-            .map(|m| (m.name.as_deref().unwrap(), m.offset as usize))
-            .collect();
-        assert_eq!(wgsl, rust.to_vec());
+        crate::gpu::shader::assert_wgsl_layout!(
+            CameraUniform,
+            "common",
+            "Camera",
+            [
+                viewmat,
+                focal,
+                principal,
+                img_size,
+                tile_bounds,
+                background,
+                clamp_lim,
+                num_gaussians,
+                capacity,
+            ]
+        );
     }
 }

@@ -62,8 +62,8 @@ pub struct PipelineConfig {
     pub final_iterations: usize,
     /// The final adjustment refines the keyframes' poses as well (the first stays fixed), at
     /// the joint optimisation's pose rate, against the finished map; frames between keyframes
-    /// follow their keyframe. Off by default (MonoGS and Photo-SLAM refine colour only); being
-    /// measured on the monocular path (BENCHMARKS.md).
+    /// follow their keyframe. Off by default (MonoGS and Photo-SLAM refine colour only); the
+    /// monocular presets turn it on with a decaying pose rate (`Preset::configure_size`).
     pub final_pose_refinement: bool,
     /// Pose learning rate of the final adjustment's refinement (`None`: the joint
     /// optimisation's `optim.pose_lr`). A keyframe gets only `final_iterations / keyframes`

@@ -52,17 +52,27 @@ impl Preset {
     }
 
     /// The same for monocular frames of `width × height` (no camera known yet): only the
-    /// working size of the returned camera is meaningful.
+    /// working size of the returned camera is meaningful. The final adjustment also refines
+    /// the keyframes' poses there, at 1e-3 decaying to 1e-4 while the map keeps its rate: on
+    /// icl_livingroom1 with the reference prior (seeds 0 and 1) it lowered the keyframe ATE
+    /// and raised keyframe and held-out PSNR against map-only refinement (BENCHMARKS.md,
+    /// monocular). A prior's poses carry centimetres of error; a depth sensor's tracking does
+    /// not need this.
     pub fn configure_size(self, width: u32, height: u32) -> (PipelineConfig, PinholeIntrinsics) {
         let (w, h) = (width as f64, height as f64);
-        self.configure(&PinholeIntrinsics::new(
+        let (mut cfg, k) = self.configure(&PinholeIntrinsics::new(
             w,
             w,
             w / 2.0,
             h / 2.0,
             width,
             height,
-        ))
+        ));
+        cfg.final_pose_refinement = true;
+        cfg.final_pose_lr = Some(1e-3);
+        cfg.final_lr_decay = 0.1;
+        cfg.final_map_lr_decay = Some(1.0);
+        (cfg, k)
     }
 }
 

@@ -8,6 +8,7 @@ use tokio::sync::mpsc;
 use tokio_stream::wrappers::ReceiverStream;
 use tonic::metadata::MetadataValue;
 use tonic::{Request, Response, Status, Streaming};
+use tracing::Instrument;
 
 use crate::geometry::PinholeIntrinsics;
 use crate::image::DepthImage;
@@ -17,8 +18,8 @@ use crate::slam::run::Preset;
 use super::proto;
 use super::proto::reconstruction_server::Reconstruction;
 use super::session::{
-    validate_intrinsics, world_from_camera, DecodedFrame, FrameReport, SessionError,
-    SessionManager, SessionOptions, SessionPrior, SessionSnapshot, SessionState,
+    validate_intrinsics, world_from_camera, DecodedFrame, FrameReport, Session, SessionError,
+    SessionManager, SessionOptions, SessionPrior, SessionSnapshot, SessionState, StreamGuard,
 };
 
 /// Request metadata that may carry the session token on unary calls.
@@ -396,7 +397,11 @@ fn token_from<T>(req: &Request<T>, in_message: &str) -> String {
 
 /// With an API key configured, calls that are not about one session (create, list) need it
 /// as `authorization: Bearer KEY`.
-fn require_api_key<T>(manager: &SessionManager, req: &Request<T>) -> Result<(), Status> {
+fn require_api_key<T>(
+    manager: &SessionManager,
+    req: &Request<T>,
+    call: &str,
+) -> Result<(), Status> {
     if manager.config().api_key.is_none() {
         return Ok(());
     }
@@ -410,6 +415,7 @@ fn require_api_key<T>(manager: &SessionManager, req: &Request<T>) -> Result<(), 
     if manager.is_api_key(given) {
         return Ok(());
     }
+    manager.refused_api_key(call, !given.is_empty());
     Err(Status::unauthenticated(if given.is_empty() {
         "this server needs its API key: send `authorization: Bearer KEY` metadata"
     } else {
@@ -424,6 +430,167 @@ fn with_session_header<T>(mut resp: Response<T>, id: &str) -> Response<T> {
     resp
 }
 
+/// A stream's first step: its first message must be `open`, naming a session that the routing
+/// header (if any) agrees on and the token opens, and that still takes frames.
+async fn open_stream(
+    manager: &SessionManager,
+    inbound: &mut Streaming<proto::StreamFramesRequest>,
+    routed: Option<String>,
+    token_in_metadata: String,
+) -> Result<Arc<Session>, Status> {
+    let first = inbound.message().await?.ok_or_else(|| {
+        Status::invalid_argument("empty stream: the first message must be `open`")
+    })?;
+    let open = match first.message {
+        Some(proto::stream_frames_request::Message::Open(o)) => o,
+        _ => {
+            return Err(Status::invalid_argument(
+                "the first message of a stream must be `open` (naming the session)",
+            ))
+        }
+    };
+    if let Some(routed) = routed.filter(|r| *r != open.session_id) {
+        return Err(Status::invalid_argument(format!(
+            "x-session-id {routed} differs from the opened session {}",
+            open.session_id
+        )));
+    }
+    let secret = match open.session_token.as_str() {
+        "" => token_in_metadata,
+        t => t.to_string(),
+    };
+    let session = manager.authorize(&open.session_id, &secret)?;
+    let state = session.snapshot().state;
+    if matches!(
+        state,
+        SessionState::Closing | SessionState::Closed | SessionState::Interrupted
+    ) {
+        return Err(SessionError::Closed(session.id.clone()).into());
+    }
+    Ok(session)
+}
+
+/// The rest of an opened stream: frames in (received, decoded, submitted to the session), the
+/// session's answers out, in order; then the status the stream ends with, if it ends on one.
+async fn run_stream(
+    manager: Arc<SessionManager>,
+    _guard: StreamGuard,
+    session: Arc<Session>,
+    mut inbound: Streaming<proto::StreamFramesRequest>,
+    out: mpsc::Sender<Result<proto::StreamFramesResponse, Status>>,
+) {
+    let mut ending_signal = manager.streams_ending();
+    // Per-frame results come from the session's worker on this channel, in order.
+    let (reply_tx, reply_rx) = mpsc::channel::<Result<FrameReport, SessionError>>(64);
+    let forward = tokio::spawn(forward_results(reply_rx, out.clone()));
+    // The status a stream ends with is sent after the answers to every frame that was queued
+    // before it, so the client learns about all of them.
+    let ending: Option<Status> = loop {
+        let frame = tokio::select! {
+            f = receive_frame(&mut inbound, &session) => f,
+            // Past the drain deadline a stream ends even if its client keeps it open.
+            _ = ending_signal.wait_for(|end| *end) => Err(SessionError::Draining.into()),
+        };
+        let frame = match frame {
+            Ok(Some(f)) => f,
+            // The client finished sending, or vanished: the session stays open.
+            Ok(None) => break None,
+            Err(s) => break Some(s),
+        };
+        let decoded = match decode_for(&manager, &session, frame).await {
+            Ok(d) => d,
+            Err(s) => break Some(s),
+        };
+        if let Err(e) = session.submit(decoded, reply_tx.clone()).await {
+            break Some(e.into());
+        }
+    };
+    drop(reply_tx);
+    let _ = forward.await;
+    if let Some(status) = ending {
+        tracing::debug!(code = ?status.code(), "stream ended: {}", status.message());
+        let _ = out.send(Err(status)).await;
+    }
+}
+
+/// Sends the session's answers to the client until the first error (which ends the stream)
+/// or until the client stops listening.
+async fn forward_results(
+    mut answers: mpsc::Receiver<Result<FrameReport, SessionError>>,
+    out: mpsc::Sender<Result<proto::StreamFramesResponse, Status>>,
+) {
+    while let Some(r) = answers.recv().await {
+        let msg = r.map(|rep| proto::StreamFramesResponse {
+            message: Some(proto::stream_frames_response::Message::Result(
+                result_to_proto(&rep),
+            )),
+        });
+        let failed = msg.is_err();
+        if out.send(msg.map_err(Status::from)).await.is_err() || failed {
+            break;
+        }
+    }
+}
+
+/// The stream's next frame: `None` when the client finished sending or vanished; an error
+/// status (the frame counted as dropped) for a message too large or one that is not a frame.
+async fn receive_frame(
+    inbound: &mut Streaming<proto::StreamFramesRequest>,
+    session: &Session,
+) -> Result<Option<proto::Frame>, Status> {
+    let msg = match inbound.message().await {
+        Ok(Some(m)) => m,
+        Ok(None) => return Ok(None),
+        // Over the decoding limit (tonic reports OUT_OF_RANGE): a frame too big.
+        Err(s) if s.code() == tonic::Code::OutOfRange => {
+            session.count_dropped();
+            let msg = format!("frame message too large: {}", s.message());
+            return Err(Status::resource_exhausted(msg));
+        }
+        Err(_) => return Ok(None),
+    };
+    match msg.message {
+        Some(proto::stream_frames_request::Message::Frame(f)) => Ok(Some(f)),
+        _ => {
+            session.count_dropped();
+            Err(Status::invalid_argument(
+                "only the first message may be `open`; later ones are frames",
+            ))
+        }
+    }
+}
+
+/// Checks a frame's encoded size against the session's limit and decodes it off the async
+/// threads; decodes are bounded server-wide (each may hold a frame's pixels). A frame refused
+/// here is counted as dropped.
+async fn decode_for(
+    manager: &SessionManager,
+    session: &Session,
+    frame: proto::Frame,
+) -> Result<DecodedFrame, Status> {
+    let size = prost::Message::encoded_len(&frame);
+    if size > session.max_frame_bytes() {
+        session.count_dropped();
+        return Err(Status::resource_exhausted(format!(
+            "frame of {size} bytes exceeds the session's {} bytes",
+            session.max_frame_bytes()
+        )));
+    }
+    let permit = manager.decode_permit().await;
+    let (max_pixels, expected) = (manager.config().max_frame_pixels, session.expected_size());
+    let decoded =
+        tokio::task::spawn_blocking(move || decode_frame(frame, max_pixels, expected)).await;
+    drop(permit);
+    match decoded {
+        Ok(Ok(d)) => Ok(d),
+        Ok(Err(e)) => {
+            session.count_dropped();
+            Err(e.into())
+        }
+        Err(e) => Err(Status::internal(e.to_string())),
+    }
+}
+
 type ResultStream = ReceiverStream<Result<proto::StreamFramesResponse, Status>>;
 
 #[tonic::async_trait]
@@ -432,7 +599,7 @@ impl Reconstruction for ReconstructionService {
         &self,
         request: Request<proto::CreateSessionRequest>,
     ) -> Result<Response<proto::CreateSessionResponse>, Status> {
-        require_api_key(&self.manager, &request)?;
+        require_api_key(&self.manager, &request, "CreateSession")?;
         let r = request.into_inner();
         let prior = match proto::Prior::try_from(r.prior) {
             Ok(proto::Prior::Unspecified | proto::Prior::DepthSensor) => SessionPrior::DepthSensor,
@@ -480,133 +647,21 @@ impl Reconstruction for ReconstructionService {
             .map(str::to_string);
         let from_metadata = token_from(&request, "");
         let mut inbound = request.into_inner();
-        let first = inbound.message().await?.ok_or_else(|| {
-            Status::invalid_argument("empty stream: the first message must be `open`")
-        })?;
-        let open = match first.message {
-            Some(proto::stream_frames_request::Message::Open(o)) => o,
-            _ => {
-                return Err(Status::invalid_argument(
-                    "the first message of a stream must be `open` (naming the session)",
-                ))
-            }
-        };
-        if let Some(routed) = routed.filter(|r| *r != open.session_id) {
-            return Err(Status::invalid_argument(format!(
-                "x-session-id {routed} differs from the opened session {}",
-                open.session_id
-            )));
-        }
-        let secret = match open.session_token.as_str() {
-            "" => from_metadata,
-            t => t.to_string(),
-        };
-        let session = self.manager.authorize(&open.session_id, &secret)?;
-        let snap = session.snapshot();
-        if matches!(
-            snap.state,
-            SessionState::Closing | SessionState::Closed | SessionState::Interrupted
-        ) {
-            return Err(SessionError::Closed(snap.id).into());
-        }
+        let session = open_stream(&self.manager, &mut inbound, routed, from_metadata).await?;
         let (tx, rx) = mpsc::channel(64);
         let opened = proto::StreamFramesResponse {
             message: Some(proto::stream_frames_response::Message::Opened(
-                info_to_proto(&snap, Audience::Owner),
+                info_to_proto(&session.snapshot(), Audience::Owner),
             )),
         };
         let _ = tx.send(Ok(opened)).await;
-        let manager = self.manager.clone();
         let id = session.id.clone();
-        let worker_session = session.clone();
-        let guard = manager.stream_started();
-        let mut ending_signal = manager.streams_ending();
-        tokio::spawn(async move {
-            let _guard = guard;
-            let session = worker_session;
-            // Per-frame results come from the session's worker on this channel, in order.
-            let (reply_tx, mut reply_rx) = mpsc::channel::<Result<FrameReport, SessionError>>(64);
-            let out = tx.clone();
-            let forward = tokio::spawn(async move {
-                while let Some(r) = reply_rx.recv().await {
-                    let msg = r.map(|rep| proto::StreamFramesResponse {
-                        message: Some(proto::stream_frames_response::Message::Result(
-                            result_to_proto(&rep),
-                        )),
-                    });
-                    let failed = msg.is_err();
-                    if out.send(msg.map_err(Status::from)).await.is_err() || failed {
-                        break;
-                    }
-                }
-            });
-            let max_pixels = manager.config().max_frame_pixels;
-            // The status a stream ends with is sent after the answers to every frame that was
-            // queued before it, so the client learns about all of them.
-            let ending: Option<Status> = loop {
-                let next = tokio::select! {
-                    m = inbound.message() => m,
-                    // Past the drain deadline a stream ends even if its client keeps it open.
-                    _ = ending_signal.wait_for(|end| *end) => {
-                        break Some(SessionError::Draining.into());
-                    }
-                };
-                let msg = match next {
-                    Ok(Some(m)) => m,
-                    // The client finished sending, or vanished: the session stays open.
-                    Ok(None) => break None,
-                    // Over the decoding limit (tonic reports OUT_OF_RANGE): a frame too big.
-                    Err(s) if s.code() == tonic::Code::OutOfRange => {
-                        session.count_dropped();
-                        let msg = format!("frame message too large: {}", s.message());
-                        break Some(Status::resource_exhausted(msg));
-                    }
-                    Err(_) => break None,
-                };
-                let frame = match msg.message {
-                    Some(proto::stream_frames_request::Message::Frame(f)) => f,
-                    _ => {
-                        session.count_dropped();
-                        break Some(Status::invalid_argument(
-                            "only the first message may be `open`; later ones are frames",
-                        ));
-                    }
-                };
-                let size = prost::Message::encoded_len(&frame);
-                if size > session.max_frame_bytes() {
-                    session.count_dropped();
-                    break Some(Status::resource_exhausted(format!(
-                        "frame of {size} bytes exceeds the session's {} bytes",
-                        session.max_frame_bytes()
-                    )));
-                }
-                // Decodes are bounded server-wide (each may hold a frame's pixels).
-                let permit = manager.decode_permit().await;
-                let expected = session.expected_size();
-                let decoded =
-                    tokio::task::spawn_blocking(move || decode_frame(frame, max_pixels, expected))
-                        .await;
-                drop(permit);
-                let decoded = match decoded {
-                    Ok(Ok(d)) => d,
-                    Ok(Err(e)) => {
-                        session.count_dropped();
-                        break Some(e.into());
-                    }
-                    Err(e) => {
-                        break Some(Status::internal(e.to_string()));
-                    }
-                };
-                if let Err(e) = session.submit(decoded, reply_tx.clone()).await {
-                    break Some(e.into());
-                }
-            };
-            drop(reply_tx);
-            let _ = forward.await;
-            if let Some(status) = ending {
-                let _ = tx.send(Err(status)).await;
-            }
-        });
+        let span = tracing::info_span!("stream", session = %id);
+        // Counted as open from here, so a drain that starts now waits for this stream.
+        let guard = self.manager.stream_started();
+        tokio::spawn(
+            run_stream(self.manager.clone(), guard, session, inbound, tx).instrument(span),
+        );
         Ok(with_session_header(
             Response::new(ReceiverStream::new(rx)),
             &id,
@@ -630,7 +685,7 @@ impl Reconstruction for ReconstructionService {
         &self,
         request: Request<proto::ListSessionsRequest>,
     ) -> Result<Response<proto::ListSessionsResponse>, Status> {
-        require_api_key(&self.manager, &request)?;
+        require_api_key(&self.manager, &request, "ListSessions")?;
         let r = request.into_inner();
         let size = match r.page_size {
             0 => DEFAULT_PAGE_SIZE,

@@ -229,6 +229,27 @@ pub struct StageTimes {
     pub final_adjustment_ms: f64,
 }
 
+/// A pipeline stage being timed for [`StageTimes`], inside a `debug` span named after it so
+/// that `RUST_LOG=geogs=debug` shows where a frame's time goes.
+pub(super) struct StageTimer {
+    start: Instant,
+    _span: tracing::span::EnteredSpan,
+}
+
+impl StageTimer {
+    pub(super) fn start(stage: &'static str) -> Self {
+        Self {
+            start: Instant::now(),
+            _span: tracing::debug_span!("stage", stage).entered(),
+        }
+    }
+
+    /// Ends the stage (leaving its span): its duration in milliseconds.
+    pub(super) fn ms(self) -> f64 {
+        self.start.elapsed().as_secs_f64() * 1e3
+    }
+}
+
 struct KeyframeInfo {
     frame: usize,
     timestamp: f64,
@@ -402,6 +423,7 @@ impl Pipeline {
     pub fn process(&mut self, frame: FrameInput) -> Result<FrameOutput, PipelineError> {
         // `received` counts accepted frames on both paths (RGB-D: equal to `frames.len()`).
         let index = self.received;
+        let _span = tracing::debug_span!("frame", index).entered();
         let (w, h) = frame.rgb.dimensions();
         let (kw, kh) = (self.intrinsics.width, self.intrinsics.height);
         if (w, h) != (kw, kh) {
@@ -432,7 +454,7 @@ impl Pipeline {
             .pyramid(target, self.cfg.optim.pyramid_levels)?;
 
         // Pose: constant-velocity prediction, refined by rendering-based tracking.
-        let t0 = Instant::now();
+        let t0 = StageTimer::start("tracking");
         let predicted = match index {
             0 => Se3::IDENTITY,
             1 => self.frames[0].t_cw,
@@ -464,11 +486,11 @@ impl Pipeline {
                 Err(TrackingError::Gpu(e)) => return Err(e.into()),
             }
         }
-        self.totals.tracking_ms += t0.elapsed().as_secs_f64() * 1e3;
+        self.totals.tracking_ms += t0.ms();
 
-        let t1 = Instant::now();
+        let t1 = StageTimer::start("keyframe_selection");
         let is_keyframe = self.selector.is_keyframe(&GrayImage::from_rgb8(&frame.rgb));
-        self.totals.keyframe_selection_ms += t1.elapsed().as_secs_f64() * 1e3;
+        self.totals.keyframe_selection_ms += t1.ms();
         let mut out = FrameOutput {
             index,
             timestamp: frame.timestamp,
@@ -580,7 +602,7 @@ impl Pipeline {
         first: usize,
     ) -> Result<Se3, PipelineError> {
         let kf = self.keyframes.len() as u32;
-        let t0 = Instant::now();
+        let t0 = StageTimer::start("map_expansion");
         let camera = view.camera;
         let budget = self.gaussian_limit.saturating_sub(self.map.len());
         self.expander.expand(
@@ -593,9 +615,9 @@ impl Pipeline {
             kf,
             budget,
         )?;
-        self.totals.map_expansion_ms += t0.elapsed().as_secs_f64() * 1e3;
+        self.totals.map_expansion_ms += t0.ms();
 
-        let t1 = Instant::now();
+        let t1 = StageTimer::start("joint_optimization");
         // The window refines poses at the joint-optimisation rate; the first keyframe is fixed.
         let mut view = View::new(view.camera, view.pyramid)
             .with_learning_rates(self.cfg.optim.pose_lr, self.cfg.optim.exposure_lr);
@@ -614,7 +636,7 @@ impl Pipeline {
         let cams: Vec<Camera> = self.views[first..].iter().map(|v| v.camera).collect();
         prune(&mut self.map, &cams, &self.cfg.prune)?;
         self.refresh_frame_poses(first);
-        self.totals.joint_optimization_ms += t1.elapsed().as_secs_f64() * 1e3;
+        self.totals.joint_optimization_ms += t1.ms();
         Ok(self.views[kf as usize].camera.t_cw)
     }
 
@@ -647,7 +669,7 @@ impl Pipeline {
         if n == 0 || self.map.is_empty() || self.cfg.final_iterations == 0 {
             return Ok(());
         }
-        let t0 = Instant::now();
+        let t0 = StageTimer::start("final_adjustment");
         let flags: Vec<bool> = self.views.iter().map(|v| v.optimize_pose).collect();
         if !self.cfg.final_pose_refinement {
             for v in &mut self.views {
@@ -702,7 +724,7 @@ impl Pipeline {
         }
         let cams: Vec<Camera> = self.views.iter().map(|v| v.camera).collect();
         prune(&mut self.map, &cams, &self.cfg.prune)?;
-        self.totals.final_adjustment_ms += t0.elapsed().as_secs_f64() * 1e3;
+        self.totals.final_adjustment_ms += t0.ms();
         Ok(())
     }
 

@@ -155,6 +155,8 @@ async fn list_sessions(
     headers: HeaderMap,
 ) -> Result<Json<SessionList>, Problem> {
     if st.manager.config().api_key.is_some() && !st.manager.is_api_key(bearer(&headers)) {
+        st.manager
+            .refused_api_key("GET /v1/sessions", !bearer(&headers).is_empty());
         return Err(Problem::new(
             StatusCode::UNAUTHORIZED,
             "listing sessions needs the server's API key (`Authorization: Bearer KEY`)",

@@ -341,16 +341,30 @@ impl SessionManager {
 
     /// The session `id` if `secret` is its token or the server's API key.
     pub fn authorize(&self, id: &str, secret: &str) -> Result<Arc<Session>, SessionError> {
-        if self.is_api_key(secret) {
-            return self
-                .sessions
+        let r = if self.is_api_key(secret) {
+            self.sessions
                 .lock()
                 .unwrap()
                 .get(id)
                 .cloned()
-                .ok_or_else(|| SessionError::NotFound(id.to_string()));
+                .ok_or_else(|| SessionError::NotFound(id.to_string()))
+        } else {
+            self.get(id, secret)
+        };
+        if let Err(e) = &r {
+            // The reason, never the secret that was tried.
+            tracing::warn!(session = %super::echo(id), reason = %e, "refused");
         }
-        self.get(id, secret)
+        r
+    }
+
+    /// Logs a call refused for want of the server's API key (never the key that was tried).
+    pub fn refused_api_key(&self, call: &str, given: bool) {
+        tracing::warn!(
+            call,
+            reason = if given { "wrong API key" } else { "no API key" },
+            "refused"
+        );
     }
 
     /// Whether a new session would be accepted now (readiness).

@@ -481,68 +481,80 @@ impl Session {
         s.frames_dropped += 1;
     }
 
-    /// Checks a decoded frame against the session (state, camera, order, limits) and queues
-    /// it; waits while the queue is full. The answer arrives on `reply`.
+    /// Checks a decoded frame against the session (state, camera, order) and queues it; waits
+    /// while the queue is full. The answer arrives on `reply`.
     pub async fn submit(
         &self,
         frame: DecodedFrame,
         reply: ReplySender,
     ) -> Result<(), SessionError> {
+        // One frame at a time per session, so frames are admitted and queued in one order.
         let _order = self.submit.lock().await;
-        {
-            let mut s = self.status.lock().unwrap();
-            let refuse = |s: &mut Status, e: SessionError| {
+        self.admit(&frame)?;
+        self.enqueue(frame, reply).await
+    }
+
+    /// Admits a frame into the session, or says why not: a session that no longer takes
+    /// frames, or a frame that fails [`check_frame`](Self::check_frame) (counted as refused).
+    /// An admitted frame is counted as received and sets the session's camera.
+    fn admit(&self, frame: &DecodedFrame) -> Result<(), SessionError> {
+        let mut s = self.status.lock().unwrap();
+        match s.state {
+            SessionState::Closing | SessionState::Closed | SessionState::Interrupted => {
+                return Err(SessionError::Closed(self.id.clone()))
+            }
+            SessionState::Failed => {
+                return Err(SessionError::Failed(s.error.clone().unwrap_or_default()))
+            }
+            _ => {}
+        }
+        let camera = match self.check_frame(&s, frame) {
+            Ok(c) => c,
+            Err(e) => {
+                tracing::info!(session = %self.id, sequence = frame.sequence, reason = %e, "frame refused");
                 self.metrics
                     .frames_refused
                     .fetch_add(1, std::sync::atomic::Ordering::Relaxed);
                 s.frames_dropped += 1;
-                Err(e)
-            };
-            match s.state {
-                SessionState::Closing | SessionState::Closed | SessionState::Interrupted => {
-                    return Err(SessionError::Closed(self.id.clone()))
-                }
-                SessionState::Failed => {
-                    return Err(SessionError::Failed(s.error.clone().unwrap_or_default()))
-                }
-                _ => {}
+                return Err(e);
             }
-            let camera = match self.check_camera(&s, &frame) {
-                Ok(c) => c,
-                Err(e) => return refuse(&mut s, e),
-            };
-            if let Some(last) = s.last_sequence {
-                if frame.sequence <= last {
-                    return refuse(
-                        &mut s,
-                        SessionError::InvalidArgument(format!(
-                            "sequence {} does not follow {last}",
-                            frame.sequence
-                        )),
-                    );
-                }
-            }
-            let t = frame.input.timestamp;
-            if let Some(last) = s.last_timestamp.filter(|&last| t <= last) {
-                return refuse(
-                    &mut s,
-                    SessionError::InvalidArgument(format!(
-                        "timestamp {t} does not follow the previous frame's {last}: timestamps \
-                         must increase (they become the trajectory's)"
-                    )),
-                );
-            }
-            match camera {
-                Camera::Known(k) => s.intrinsics = Some(k),
-                Camera::Size(w, h) => s.frame_size = Some((w, h)),
-            }
-            s.last_sequence = Some(frame.sequence);
-            s.last_timestamp = Some(t);
-            s.frames_received += 1;
-            s.state = SessionState::Active;
-            s.last_activity = Instant::now();
-            s.last_activity_at = unix_now();
+        };
+        match camera {
+            Camera::Known(k) => s.intrinsics = Some(k),
+            Camera::Size(w, h) => s.frame_size = Some((w, h)),
         }
+        s.last_sequence = Some(frame.sequence);
+        s.last_timestamp = Some(frame.input.timestamp);
+        s.frames_received += 1;
+        s.state = SessionState::Active;
+        s.last_activity = Instant::now();
+        s.last_activity_at = unix_now();
+        Ok(())
+    }
+
+    /// A frame's checks against the session so far: its camera (see
+    /// [`check_camera`](Self::check_camera)), then sequence numbers and timestamps that
+    /// increase.
+    fn check_frame(&self, s: &Status, frame: &DecodedFrame) -> Result<Camera, SessionError> {
+        let camera = self.check_camera(s, frame)?;
+        if let Some(last) = s.last_sequence.filter(|&last| frame.sequence <= last) {
+            return Err(SessionError::InvalidArgument(format!(
+                "sequence {} does not follow {last}",
+                frame.sequence
+            )));
+        }
+        let t = frame.input.timestamp;
+        if let Some(last) = s.last_timestamp.filter(|&last| t <= last) {
+            return Err(SessionError::InvalidArgument(format!(
+                "timestamp {t} does not follow the previous frame's {last}: timestamps \
+                 must increase (they become the trajectory's)"
+            )));
+        }
+        Ok(camera)
+    }
+
+    /// Queues an admitted frame for the session's worker; waits while the queue is full.
+    async fn enqueue(&self, frame: DecodedFrame, reply: ReplySender) -> Result<(), SessionError> {
         let queue = self.queue.lock().unwrap().clone();
         let queue = queue.ok_or_else(|| SessionError::Closed(self.id.clone()))?;
         queue

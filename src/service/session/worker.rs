@@ -46,6 +46,8 @@ impl Worker {
         mut rx: mpsc::Receiver<Job>,
         mut control: mpsc::UnboundedReceiver<Control>,
     ) {
+        // Everything the session's pipeline logs carries its id.
+        let _span = tracing::info_span!("session", id = %self.session.id).entered();
         let record = serde_json::json!({
             "session_id": self.session.id,
             // The request id returns the token: the log keeps only its digest.
@@ -185,6 +187,7 @@ impl Worker {
     }
 
     fn fail(&self, e: impl std::fmt::Display) -> SessionError {
+        tracing::error!(session = %self.session.id, error = %e, "session failed");
         let mut s = self.session.status.lock().unwrap();
         s.state = SessionState::Failed;
         s.error = Some(e.to_string());

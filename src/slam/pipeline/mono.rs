@@ -22,7 +22,7 @@ use crate::splat::loss::Target;
 use crate::splat::train::View;
 
 use super::{
-    fill_holes_far, ExpansionDepth, FrameInput, FrameOutput, Instant, Pipeline, PipelineError,
+    fill_holes_far, ExpansionDepth, FrameInput, FrameOutput, Pipeline, PipelineError, StageTimer,
     TrackingReference, TrackingSource,
 };
 
@@ -151,18 +151,18 @@ impl Pipeline {
         let index = self.received;
         self.received += 1;
         let gray = GrayImage::from_rgb8(&frame.rgb);
-        let t1 = Instant::now();
+        let t1 = StageTimer::start("keyframe_selection");
         let keyframe = self.selector.is_keyframe(&gray);
-        self.totals.keyframe_selection_ms += t1.elapsed().as_secs_f64() * 1e3;
+        self.totals.keyframe_selection_ms += t1.ms();
         let mono = self.mono.as_ref().expect("monocular pipeline");
         if !keyframe && mono.pending.is_empty() && !self.views.is_empty() {
             // Nothing waits for a prediction: track against the last keyframe now.
-            let t0 = Instant::now();
+            let t0 = StageTimer::start("tracking");
             let predicted = self.constant_velocity();
             let anchor = self.views.len() - 1;
             let reference = &mono.keyframe_rgbd[anchor];
             let (t_cw, tracking) = self.track_monocular(reference, anchor, predicted, &gray)?;
-            self.totals.tracking_ms += t0.elapsed().as_secs_f64() * 1e3;
+            self.totals.tracking_ms += t0.ms();
             return Ok(self.push_frame(index, frame.timestamp, t_cw, false, tracking, anchor));
         }
         let mono = self.mono.as_mut().expect("monocular pipeline");
@@ -407,9 +407,9 @@ impl Pipeline {
                 pose_guess: None,
             });
         }
-        let t0 = Instant::now();
+        let t0 = StageTimer::start("prior");
         let priors = m.prior.predict(&inputs)?;
-        self.totals.prior_ms += t0.elapsed().as_secs_f64() * 1e3;
+        self.totals.prior_ms += t0.ms();
         if priors.len() != inputs.len()
             || priors.iter().any(|p| {
                 (p.depth.width, p.depth.height) != (w, h)
@@ -493,7 +493,7 @@ impl Pipeline {
 
         // Resolve the pending frames in order: keyframes at their optimised pose, the others
         // tracked from the keyframe before them.
-        let t1 = Instant::now();
+        let t1 = StageTimer::start("tracking");
         let pending = std::mem::take(&mut m.pending);
         let first_new_view = self.views.len() - keyframes.len();
         let mut view = first_new_view;
@@ -541,7 +541,7 @@ impl Pipeline {
                 }
             }
         }
-        self.totals.tracking_ms += t1.elapsed().as_secs_f64() * 1e3;
+        self.totals.tracking_ms += t1.ms();
         result?;
         if let Some((pi, fp, prior_only)) = last {
             let f = &pending[pi];

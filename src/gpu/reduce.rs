@@ -4,6 +4,16 @@ use super::{dispatch, grid_1d, GpuContext};
 
 const BLOCK: u32 = 256;
 
+/// reduce.wgsl's `ReduceParams`.
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct ReduceParams {
+    rows: u32,
+    stride: u32,
+    cols: u32,
+    num_blocks: u32,
+}
+
 /// Stage: sums the first `cols` columns of a `rows × stride` table.
 pub struct Reduce {
     pipeline: wgpu::ComputePipeline,
@@ -28,7 +38,15 @@ impl Reduce {
     ) -> wgpu::Buffer {
         let blocks = rows.div_ceil(BLOCK).max(1);
         let out = ctx.storage_buffer("reduce_out", (blocks * stride) as u64 * 4);
-        let params = ctx.uniform_buffer("reduce_params", &[rows, stride, cols, blocks]);
+        let params = ctx.uniform_buffer(
+            "reduce_params",
+            &ReduceParams {
+                rows,
+                stride,
+                cols,
+                num_blocks: blocks,
+            },
+        );
         let bg = ctx.bind(&self.pipeline, &[&params, input, &out]);
         dispatch(enc, &self.pipeline, &bg, grid_1d(blocks, 1));
         if blocks == 1 {
@@ -42,6 +60,16 @@ impl Reduce {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn params_match_their_wgsl_struct() {
+        crate::gpu::shader::assert_wgsl_layout!(
+            ReduceParams,
+            "reduce",
+            "ReduceParams",
+            [rows, stride, cols, num_blocks]
+        );
+    }
     use crate::gpu::test_util::gpu;
 
     #[test]

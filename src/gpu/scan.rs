@@ -4,6 +4,16 @@ use super::{dispatch, GpuContext};
 
 const BLOCK: u32 = 256;
 
+/// scan_common.wgsl's `ScanParams`.
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct ScanParams {
+    n: u32,
+    num_blocks: u32,
+    _pad1: u32,
+    _pad2: u32,
+}
+
 /// Stage: in-place exclusive scan of `data[..n]`; also yields the total.
 pub struct Scan {
     blocks: wgpu::ComputePipeline,
@@ -28,7 +38,15 @@ impl Scan {
     ) -> wgpu::Buffer {
         let blocks = n.div_ceil(BLOCK).max(1);
         let sums = ctx.storage_buffer("scan_sums", blocks as u64 * 4);
-        let params = ctx.uniform_buffer("scan_params", &[n, blocks, 0, 0]);
+        let params = ctx.uniform_buffer(
+            "scan_params",
+            &ScanParams {
+                n,
+                num_blocks: blocks,
+                _pad1: 0,
+                _pad2: 0,
+            },
+        );
         if n == 0 {
             return sums;
         }
@@ -49,6 +67,16 @@ impl Scan {
 mod tests {
     use super::*;
     use crate::gpu::test_util::gpu;
+
+    #[test]
+    fn params_match_their_wgsl_struct() {
+        crate::gpu::shader::assert_wgsl_layout!(
+            ScanParams,
+            "scan_common",
+            "ScanParams",
+            [n, num_blocks]
+        );
+    }
 
     #[test]
     fn scan_matches_cpu_at_block_edges() {

@@ -5,6 +5,17 @@ use super::{dispatch, grid_1d, GpuContext, Scan};
 const BLOCK: u32 = 256;
 const RADIX_BITS: u32 = 4;
 
+/// sort_common.wgsl's `SortParams`.
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct SortParams {
+    n: u32,
+    /// The pass's lowest key bit.
+    shift: u32,
+    num_blocks: u32,
+    _pad: u32,
+}
+
 /// Stage: sorts `keys[..n]`/`vals[..n]` by the low `bits` bits of the keys, stably.
 pub struct RadixSort {
     count: wgpu::ComputePipeline,
@@ -54,7 +65,15 @@ impl RadixSort {
             } else {
                 (keys_scratch, vals_scratch, keys, vals)
             };
-            let params = ctx.uniform_buffer("sort_params", &[n, pass * RADIX_BITS, blocks, 0]);
+            let params = ctx.uniform_buffer(
+                "sort_params",
+                &SortParams {
+                    n,
+                    shift: pass * RADIX_BITS,
+                    num_blocks: blocks,
+                    _pad: 0,
+                },
+            );
             let bg = ctx.bind_at(&self.count, &[(0, &params), (1, ki), (3, &hist)]);
             dispatch(enc, &self.count, &bg, grid);
             self.scan.encode(ctx, enc, &hist, 16 * blocks);
@@ -80,6 +99,16 @@ pub fn bits_for(max_key: u32) -> u32 {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn params_match_their_wgsl_struct() {
+        crate::gpu::shader::assert_wgsl_layout!(
+            SortParams,
+            "sort_common",
+            "SortParams",
+            [n, shift, num_blocks]
+        );
+    }
     use crate::gpu::test_util::gpu;
 
     #[test]

@@ -33,6 +33,17 @@ pub struct Camera {
     pub background: [f32; 3],
 }
 
+/// intersections_common.wgsl's `IsectParams` (the intersection passes' uniform).
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct IsectParams {
+    num_gaussians: u32,
+    /// Zero while counting (gather_counts), the list's length afterwards.
+    num_isects: u32,
+    tiles_x: u32,
+    num_tiles: u32,
+}
+
 #[repr(C)]
 #[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
 struct CameraUniform {
@@ -363,7 +374,15 @@ impl Rasterizer {
             Sorted::Input => depth_ids,
             Sorted::Scratch => ids_scratch,
         };
-        let params = ctx.uniform_buffer("isect_params", &[n, 0u32, tiles_x, tiles_x * tiles_y]);
+        let params = ctx.uniform_buffer(
+            "isect_params",
+            &IsectParams {
+                num_gaussians: n,
+                num_isects: 0,
+                tiles_x,
+                num_tiles: tiles_x * tiles_y,
+            },
+        );
         let bg = ctx.bind_at(
             &self.gather,
             &[
@@ -427,7 +446,15 @@ impl Rasterizer {
         let mut enc = ctx.device.create_command_encoder(&Default::default());
         // Tiles without intersections keep [0, 0): cleared explicitly, not by allocation.
         enc.clear_buffer(&ranges, 0, None);
-        let params = ctx.uniform_buffer("isect_params", &[n, m, tiles_x, num_tiles]);
+        let params = ctx.uniform_buffer(
+            "isect_params",
+            &IsectParams {
+                num_gaussians: n,
+                num_isects: m,
+                tiles_x,
+                num_tiles,
+            },
+        );
         let bg = ctx.bind_at(
             &self.map,
             &[
@@ -591,6 +618,12 @@ mod tests {
                 num_gaussians,
                 capacity,
             ]
+        );
+        crate::gpu::shader::assert_wgsl_layout!(
+            super::IsectParams,
+            "intersections_common",
+            "IsectParams",
+            [num_gaussians, num_isects, tiles_x, num_tiles]
         );
     }
 }

@@ -18,7 +18,7 @@ use crate::dataset::{Dataset, SequenceDataset};
 use crate::eval::ate::{ate, AlignMode, AteOptions};
 use crate::eval::image_metrics::{psnr, ImageF64};
 use crate::gpu::GpuContext;
-use crate::service::client::{stream_dataset, StreamOptions};
+use crate::service::client::{stream_dataset, StreamEvent, StreamOptions};
 use crate::service::server::{HttpListen, Listeners};
 use crate::service::{ServiceConfig, SessionManager};
 use crate::slam::pipeline::PipelineConfig;
@@ -84,11 +84,11 @@ pub struct DemoFiles {
     pub summary: PathBuf,
 }
 
-/// Runs the demo on `ctx`; `on_frame` sees each frame's result as it arrives.
+/// Runs the demo on `ctx`; `on_event` sees each frame's result as it arrives, then the close.
 pub fn run(
     ctx: Arc<GpuContext>,
     opts: &DemoOptions,
-    on_frame: impl FnMut(&crate::service::proto::FrameResult) + Send,
+    on_event: impl FnMut(StreamEvent<'_>) + Send,
 ) -> Result<DemoSummary> {
     ensure!(
         opts.dataset.len() >= 3,
@@ -110,7 +110,7 @@ pub fn run(
         let listeners = Listeners::bind(loopback, HttpListen::Addr(loopback)).await?;
         let server = listeners.spawn(manager, crate::service::DEFAULT_DRAIN_TIMEOUT);
         let http = server.http_addr.expect("REST is on");
-        let result = client_side(opts, server.grpc_url(), server.grpc_addr, http, on_frame).await;
+        let result = client_side(opts, server.grpc_url(), server.grpc_addr, http, on_event).await;
         let stopped = server.stop().await;
         let summary = result?;
         stopped?;
@@ -124,7 +124,7 @@ async fn client_side(
     grpc_url: String,
     grpc: SocketAddr,
     http: SocketAddr,
-    on_frame: impl FnMut(&crate::service::proto::FrameResult) + Send,
+    on_event: impl FnMut(StreamEvent<'_>) + Send,
 ) -> Result<DemoSummary> {
     let t0 = Instant::now();
     let ds = opts.dataset.clone();
@@ -133,7 +133,7 @@ async fn client_side(
         name: "geogs demo".into(),
         ..Default::default()
     };
-    let streamed = stream_dataset(&grpc_url, ds.clone(), &stream, on_frame).await?;
+    let streamed = stream_dataset(&grpc_url, ds.clone(), &stream, on_event).await?;
     let close_s = streamed.wall_s - streamed.streaming_s;
     let keyframes: Vec<usize> = streamed
         .results

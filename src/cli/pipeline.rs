@@ -6,6 +6,9 @@ use std::path::PathBuf;
 use anyhow::{Context, Result};
 use clap::{Args, Subcommand};
 
+use geogs::service::client::StreamEvent;
+use geogs::slam::run::Progress;
+
 use super::{parse_size, read_pipeline_config, DatasetArgs};
 
 #[derive(Args)]
@@ -152,7 +155,6 @@ pub fn run(args: RunArgs) -> Result<()> {
     if json {
         println!("{}", serde_json::to_string(&r)?);
     } else {
-        let s = &r.stages_ms_per_keyframe;
         println!(
             "run {} ({} frames, {}x{}, preset {:?})",
             path.display(),
@@ -161,41 +163,7 @@ pub fn run(args: RunArgs) -> Result<()> {
             r.resolution[1],
             preset
         );
-        println!("  keyframes      {}", r.keyframes);
-        println!("  gaussians      {}", r.gaussians);
-        println!("  prior          {}", r.prior);
-        match r.ate_rmse {
-            Some(v) => println!("  ATE RMSE       {:.4} m ({})", v, r.ate_align),
-            None => println!("  ATE RMSE       - (no reference poses)"),
-        }
-        if let Some(v) = r.ate_rmse_prior_only {
-            println!("  ATE prior only {v:.4} m (Sim(3), keyframes, before refinement)");
-        }
-        if let Some(v) = r.ate_rmse_all_frames {
-            println!("  ATE all frames {v:.4} m (Sim(3))");
-        }
-        println!(
-            "  keyframe PSNR  {:.2} dB  SSIM {:.4} (training views)",
-            r.psnr, r.ssim
-        );
-        if let (Some(p), Some(s)) = (r.psnr_heldout, r.ssim_heldout) {
-            println!(
-                "  held-out PSNR  {p:.2} dB  SSIM {s:.4} ({} views)",
-                r.heldout_views
-            );
-        }
-        if let Some(p) = r.psnr_full_res {
-            println!(
-                "  full-res PSNR  {p:.2} dB (keyframes at {}x{})",
-                r.full_resolution[0], r.full_resolution[1]
-            );
-        }
-        println!("  wall           {:.1} s", r.wall_s);
-        println!(
-            "  ms/keyframe    tracking {:.0}  keyframe selection {:.0}  map expansion {:.0}  joint optimization {:.0}",
-            s.tracking_ms, s.keyframe_selection_ms, s.map_expansion_ms, s.joint_optimization_ms
-        );
-        println!("  final adjust.  {:.1} s", s.final_adjustment_ms / 1e3);
+        print!("{r}");
         println!("  wrote {}", out.display());
     }
     Ok(())
@@ -214,16 +182,17 @@ pub fn replay(args: ReplayArgs) -> Result<()> {
         println!("{v}");
     } else {
         println!(
-            "replay {}: {} frames in the log ({}), {} keyframes, {} Gaussians, keyframe PSNR {:.2} dB, {:.1} s; wrote {}",
+            "replay {}: {} frames in the log ({})",
             log.display(),
             r.frames_in_log,
-            if r.log_complete { "complete" } else { "cut short, recovered up to the last complete chunk" },
-            r.report.keyframes,
-            r.report.gaussians,
-            r.report.psnr,
-            r.report.wall_s,
-            out.display()
+            if r.log_complete {
+                "complete"
+            } else {
+                "cut short, recovered up to the last complete chunk"
+            },
         );
+        print!("{}", r.report);
+        println!("  wrote {}", out.display());
     }
     Ok(())
 }
@@ -289,21 +258,36 @@ pub fn demo(args: DemoArgs) -> anyhow::Result<()> {
         pipeline,
     };
     let json = args.json;
+    let progress = super::progress::TerminalProgress::unless(json, "demo");
     if !json {
-        eprintln!(
+        progress.eprintln(&format!(
             "geogs demo: serving gRPC and REST on loopback, streaming {n} frames as one session"
-        );
+        ));
     }
-    let s = geogs::demo::run(ctx, &opts, |r| {
-        if !json && r.keyframe {
-            eprintln!(
-                "  frame {:3}/{n}  keyframe  gaussians {}  {:.0} ms",
-                r.sequence + 1,
-                r.gaussians,
-                r.processing_ms
+    let mut keyframes = 0;
+    let s = geogs::demo::run(ctx, &opts, |event| match event {
+        StreamEvent::Result(r) => {
+            keyframes += usize::from(r.keyframe);
+            progress.frame(
+                r.sequence as usize,
+                Some(n),
+                keyframes,
+                r.gaussians as usize,
             );
+            if !json && r.keyframe {
+                progress.eprintln(&format!(
+                    "  frame {:3}/{n}  keyframe  gaussians {}  {:.0} ms",
+                    r.sequence + 1,
+                    r.gaussians,
+                    r.processing_ms
+                ));
+            }
+        }
+        StreamEvent::Closing => {
+            progress.waiting("closing the session (final adjustment), then fetching over REST")
         }
     })?;
+    drop(progress);
     if json {
         println!("{}", serde_json::to_string(&s)?);
         return Ok(());
@@ -397,7 +381,12 @@ pub fn fit(args: FitArgs) -> Result<()> {
         gaussians: args.gaussians,
         ..Default::default()
     };
-    let fit = geogs::splat::fit::fit_image(ctx, &rgb, &depth, &k, use_depth, &opts)?;
+    let progress = super::progress::TerminalProgress::unless(args.json, "fit");
+    let fit =
+        geogs::splat::fit::fit_image(ctx, &rgb, &depth, &k, use_depth, &opts, &mut |d, n| {
+            progress.steps(d, n, "steps")
+        })?;
+    drop(progress);
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("cannot create {}", args.out.display()))?;
     let render_path = args.out.join("render.png");

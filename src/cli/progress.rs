@@ -13,7 +13,8 @@ use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 /// The bar being shown, if any, so that log lines can be written around it.
 static ACTIVE: Mutex<Option<ProgressBar>> = Mutex::new(None);
 
-/// A terminal progress bar for `geogs run` / `replay` (drawn only on a terminal).
+/// A terminal progress bar for `geogs run`, `replay`, `stream`, `demo` and `fit` (drawn only on
+/// a terminal).
 pub struct TerminalProgress {
     bar: Option<ProgressBar>,
 }
@@ -61,28 +62,54 @@ impl geogs::slam::run::Progress for TerminalProgress {
     }
 
     fn final_step(&self, done: usize, total: usize) {
+        self.steps(done, total, "final steps");
+    }
+
+    fn evaluating(&self) {
+        self.waiting("rendering, evaluating, writing outputs");
+    }
+}
+
+impl TerminalProgress {
+    /// Optimisation steps: `done` of `total` (the bar switches to counting `what` at the first).
+    pub fn steps(&self, done: usize, total: usize, what: &str) {
         let Some(bar) = &self.bar else { return };
         if done <= 1 {
-            bar.set_style(
-                ProgressStyle::with_template(
-                    "{prefix} [{elapsed_precise}] {bar:30} {pos}/{len} final steps  {per_sec}  ETA {eta}",
-                )
-                .expect("valid template"),
+            let template = format!(
+                "{{prefix}} [{{elapsed_precise}}] {{bar:30}} {{pos}}/{{len}} {what}  {{per_sec}}  ETA {{eta}}"
             );
+            bar.set_style(ProgressStyle::with_template(&template).expect("valid template"));
             bar.reset_eta();
             bar.set_length(total as u64);
         }
         bar.set_position(done as u64);
     }
 
-    fn evaluating(&self) {
+    /// A phase with nothing to count: a spinner with `what` (e.g. a server's final adjustment).
+    pub fn waiting(&self, what: &str) {
         if let Some(bar) = &self.bar {
             bar.set_style(
                 ProgressStyle::with_template("{prefix} [{elapsed_precise}] {spinner} {msg}")
                     .expect("valid template"),
             );
-            bar.set_message("rendering, evaluating, writing outputs");
+            bar.set_message(what.to_string());
             bar.enable_steady_tick(std::time::Duration::from_millis(200));
+        }
+    }
+
+    /// Prints `line` on stdout, above the bar while one is shown.
+    pub fn println(&self, line: &str) {
+        match &self.bar {
+            Some(bar) => bar.suspend(|| println!("{line}")),
+            None => println!("{line}"),
+        }
+    }
+
+    /// Prints `line` on stderr, above the bar while one is shown.
+    pub fn eprintln(&self, line: &str) {
+        match &self.bar {
+            Some(bar) => bar.suspend(|| eprintln!("{line}")),
+            None => eprintln!("{line}"),
         }
     }
 }
@@ -142,10 +169,13 @@ mod tests {
         let bar = shown.bar.clone().unwrap();
         assert_eq!((bar.position(), bar.length()), (5, Some(10)));
         assert_eq!(bar.message(), "2 keyframes, 300 Gaussians");
+        shown.println("a line above the bar");
         shown.final_step(1, 500);
         shown.final_step(250, 500);
         assert_eq!((bar.position(), bar.length()), (250, Some(500)));
         assert!(ACTIVE.lock().unwrap().is_some());
+        shown.waiting("closing");
+        assert_eq!(bar.message(), "closing");
         let mut w = LogWriter;
         assert_eq!(w.write(b"").unwrap(), 0);
         drop(shown);

@@ -3,6 +3,8 @@
 use std::path::PathBuf;
 
 use anyhow::Context;
+use geogs::service::client::StreamEvent;
+use geogs::slam::run::Progress;
 
 use super::{read_pipeline_config, DatasetArgs};
 
@@ -196,6 +198,24 @@ pub fn serve(args: ServeArgs) -> anyhow::Result<()> {
     })
 }
 
+/// One line per frame result, as `geogs stream` prints them.
+fn result_line(r: &geogs::service::proto::FrameResult) -> String {
+    let p = r.pose.unwrap_or_default();
+    format!(
+        "frame {:4} t {:.3}  pos [{:+.4} {:+.4} {:+.4}]  {}{}  gaussians {}  queue {}  {:.0} ms",
+        r.sequence,
+        r.timestamp,
+        p.tx,
+        p.ty,
+        p.tz,
+        r.tracking,
+        if r.keyframe { "  KEYFRAME" } else { "" },
+        r.gaussians,
+        r.queue_depth,
+        r.processing_ms
+    )
+}
+
 pub fn stream(args: StreamArgs) -> anyhow::Result<()> {
     let (_, ds) = args.frames.open()?;
     let opts = geogs::service::client::StreamOptions {
@@ -208,30 +228,32 @@ pub fn stream(args: StreamArgs) -> anyhow::Result<()> {
     };
     let rt = tokio::runtime::Runtime::new()?;
     let (json, show_token) = (args.json, args.show_token);
+    let total = geogs::dataset::Dataset::len(&ds);
+    let progress = super::progress::TerminalProgress::unless(json, "stream");
+    let mut keyframes = 0;
     let summary = rt.block_on(geogs::service::client::stream_dataset(
         &args.server,
         std::sync::Arc::new(ds),
         &opts,
-        |r| {
-            if json {
-                return;
+        |event| match event {
+            StreamEvent::Result(r) => {
+                keyframes += usize::from(r.keyframe);
+                progress.frame(
+                    r.sequence as usize,
+                    Some(total),
+                    keyframes,
+                    r.gaussians as usize,
+                );
+                if !json {
+                    progress.println(&result_line(r));
+                }
             }
-            let p = r.pose.unwrap_or_default();
-            println!(
-                "frame {:4} t {:.3}  pos [{:+.4} {:+.4} {:+.4}]  {}{}  gaussians {}  queue {}  {:.0} ms",
-                r.sequence,
-                r.timestamp,
-                p.tx,
-                p.ty,
-                p.tz,
-                r.tracking,
-                if r.keyframe { "  KEYFRAME" } else { "" },
-                r.gaussians,
-                r.queue_depth,
-                r.processing_ms
-            );
+            StreamEvent::Closing => {
+                progress.waiting("closing the session (the server's final adjustment)")
+            }
         },
     ))?;
+    drop(progress);
     let fps = summary.results.len() as f64 / summary.streaming_s.max(1e-9);
     if json {
         let mut v = serde_json::json!({

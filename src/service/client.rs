@@ -57,6 +57,16 @@ pub struct StreamSummary {
     pub session: proto::SessionInfo,
 }
 
+/// What [`stream_dataset`] reports while it runs.
+#[derive(Clone, Copy, Debug)]
+pub enum StreamEvent<'a> {
+    /// The server's answer to one frame.
+    Result(&'a proto::FrameResult),
+    /// Every frame is answered and the session is being closed: the server's final adjustment
+    /// and outputs (minutes on a CPU), with nothing to report until it ends.
+    Closing,
+}
+
 /// The first message of a stream: which session, with its token.
 pub fn open_message(session_id: &str, token: &str) -> proto::StreamFramesRequest {
     proto::StreamFramesRequest {
@@ -105,12 +115,13 @@ pub fn encode_frame(ds: &dyn Dataset, i: usize) -> Result<proto::Frame> {
     })
 }
 
-/// Streams `ds` to the server at `url`; `on_result` sees every result as it arrives.
+/// Streams `ds` to the server at `url`; `on_event` sees every result as it arrives, then the
+/// close.
 pub async fn stream_dataset(
     url: &str,
     ds: Arc<dyn Dataset + Send + Sync>,
     opts: &StreamOptions,
-    mut on_result: impl FnMut(&proto::FrameResult),
+    mut on_event: impl FnMut(StreamEvent<'_>),
 ) -> Result<StreamSummary> {
     let mut client = ReconstructionClient::connect(url.to_string())
         .await
@@ -189,7 +200,7 @@ pub async fn stream_dataset(
         match responses.message().await {
             Ok(Some(m)) => match m.message {
                 Some(proto::stream_frames_response::Message::Result(r)) => {
-                    on_result(&r);
+                    on_event(StreamEvent::Result(&r));
                     results.push(r);
                     window.add_permits(1);
                 }
@@ -206,6 +217,7 @@ pub async fn stream_dataset(
     producer.await??;
     drop(responses);
     let session = if opts.close {
+        on_event(StreamEvent::Closing);
         let mut req = tonic::Request::new(proto::CloseSessionRequest {
             session_id: created.session_id.clone(),
             session_token: created.session_token.clone(),

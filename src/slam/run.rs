@@ -211,6 +211,55 @@ pub struct RunReport {
     pub config: PipelineConfig,
 }
 
+/// The report as `geogs run` prints it: one figure a line, each saying what it measures.
+impl std::fmt::Display for RunReport {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        writeln!(f, "  keyframes      {}", self.keyframes)?;
+        writeln!(f, "  gaussians      {}", self.gaussians)?;
+        writeln!(f, "  prior          {}", self.prior)?;
+        match self.ate_rmse {
+            Some(v) => writeln!(f, "  ATE RMSE       {v:.4} m ({})", self.ate_align)?,
+            None => writeln!(f, "  ATE RMSE       - (no reference poses)")?,
+        }
+        if let Some(v) = self.ate_rmse_prior_only {
+            writeln!(
+                f,
+                "  ATE prior only {v:.4} m (Sim(3), keyframes, before refinement)"
+            )?;
+        }
+        if let Some(v) = self.ate_rmse_all_frames {
+            writeln!(f, "  ATE all frames {v:.4} m (Sim(3))")?;
+        }
+        writeln!(
+            f,
+            "  keyframe PSNR  {:.2} dB  SSIM {:.4} (training views)",
+            self.psnr, self.ssim
+        )?;
+        if let (Some(p), Some(s)) = (self.psnr_heldout, self.ssim_heldout) {
+            writeln!(
+                f,
+                "  held-out PSNR  {p:.2} dB  SSIM {s:.4} ({} views)",
+                self.heldout_views
+            )?;
+        }
+        if let Some(p) = self.psnr_full_res {
+            writeln!(
+                f,
+                "  full-res PSNR  {p:.2} dB (keyframes at {}x{})",
+                self.full_resolution[0], self.full_resolution[1]
+            )?;
+        }
+        writeln!(f, "  wall           {:.1} s", self.wall_s)?;
+        let s = &self.stages_ms_per_keyframe;
+        writeln!(
+            f,
+            "  ms/keyframe    tracking {:.0}  keyframe selection {:.0}  map expansion {:.0}  joint optimization {:.0}",
+            s.tracking_ms, s.keyframe_selection_ms, s.map_expansion_ms, s.joint_optimization_ms
+        )?;
+        writeln!(f, "  final adjust.  {:.1} s", s.final_adjustment_ms / 1e3)
+    }
+}
+
 /// Runs the pipeline over `ds` on `prior` and writes the results into `out`. Monocular runs
 /// never read the dataset's depth or intrinsics except through the prior.
 pub fn run_dataset(

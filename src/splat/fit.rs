@@ -134,7 +134,7 @@ pub struct Fit {
 }
 
 /// Fits `opts.gaussians` Gaussians to `rgb` seen by camera `k` at the origin, using `depth`
-/// for initialisation and the geometric term.
+/// for initialisation and the geometric term; `on_step(done, total)` follows the steps.
 pub fn fit_image(
     ctx: Arc<GpuContext>,
     rgb: &RgbImage,
@@ -142,6 +142,7 @@ pub fn fit_image(
     k: &PinholeIntrinsics,
     use_depth_loss: bool,
     opts: &FitOptions,
+    on_step: &mut dyn FnMut(usize, usize),
 ) -> Result<Fit, GpuError> {
     let gaussians = init_from_rgbd(rgb, depth, k, opts.gaussians, opts.seed);
     let mut map = GaussianMap::new(ctx.clone(), gaussians.len() as u32);
@@ -166,6 +167,7 @@ pub fn fit_image(
         let level = (opts.levels.saturating_sub(1)).saturating_sub(it / coarse_iters.max(1));
         let stats = trainer.step(&map, &mut views, level, &weights)?;
         last_loss = stats.losses[0];
+        on_step(it + 1, opts.iterations);
     }
     ctx.wait()?;
     let ms_per_iter = start.elapsed().as_secs_f64() * 1e3 / opts.iterations.max(1) as f64;

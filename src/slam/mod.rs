@@ -1,10 +1,13 @@
 //! The per-session SLAM pipeline (paper §III): tracking, keyframe windows, scale alignment,
-//! map expansion, joint optimisation and pruning.
+//! map expansion, joint optimisation, pruning, and the pose graph that loop closure corrects
+//! drift with.
 
 pub mod expand;
 pub mod keyframe;
 pub mod odometry;
 pub mod pipeline;
+pub mod place;
+pub mod pose_graph;
 pub mod prune;
 pub mod run;
 pub mod scale;

@@ -1,6 +1,8 @@
 //! `geogs bench raster`: forward, backward and full-step timings of the rasterizer on a real
 //! frame (ICL-NUIM living room, ../shared/data/icl_livingroom1), at 320×240 and 640×480 with
-//! about 50k and 200k Gaussians. Prints figures; asserts nothing.
+//! about 50k and 200k Gaussians. `geogs bench place`: how well a place descriptor's
+//! similarity separates revisits from other places on a posed sequence (to calibrate τ_sim).
+//! Both print figures and assert nothing.
 
 use std::path::Path;
 use std::sync::Arc;
@@ -164,5 +166,139 @@ impl std::fmt::Display for RasterBench {
             )?;
         }
         Ok(())
+    }
+}
+
+/// Similarity statistics of a place descriptor over every pair of frames at least `min_gap`
+/// apart: pairs are revisits when their reference cameras are within `radius` metres and
+/// their optical axes within `max_angle_deg`, other places when they are more than twice
+/// either apart; pairs in between are counted as ambiguous and left out of the scores.
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct PlaceBench {
+    pub descriptor: String,
+    pub frames: usize,
+    pub min_gap: usize,
+    pub radius_m: f64,
+    pub max_angle_deg: f64,
+    pub revisits: usize,
+    pub others: usize,
+    pub ambiguous: usize,
+    /// Percentiles (5, 50, 95) of the revisits' similarities.
+    pub revisit_percentiles: [f32; 3],
+    /// Percentiles (5, 50, 95, 99) and the maximum of the other pairs' similarities.
+    pub other_percentiles: [f32; 5],
+    /// (threshold, precision, recall) over the pairs.
+    pub thresholds: Vec<(f32, f64, f64)>,
+    pub describe_ms: f64,
+}
+
+fn percentile(sorted: &[f32], p: f64) -> f32 {
+    if sorted.is_empty() {
+        return f32::NAN;
+    }
+    sorted[((sorted.len() - 1) as f64 * p).round() as usize]
+}
+
+/// Describes every `stride`-th frame of `ds` and scores every pair (see [`PlaceBench`]).
+pub fn place(
+    ds: &dyn crate::dataset::Dataset,
+    descriptor: &dyn crate::slam::place::PlaceDescriptor,
+    stride: usize,
+    min_gap: usize,
+    radius: f64,
+    max_angle_deg: f64,
+) -> Result<PlaceBench> {
+    use crate::slam::place::similarity;
+    let stride = stride.max(1);
+    let mut frames = Vec::new();
+    let t0 = Instant::now();
+    for i in (0..ds.len()).step_by(stride) {
+        let Some(t_cw) = ds.reference_pose_cw(i) else {
+            continue;
+        };
+        let f = ds.frame(i)?;
+        frames.push((i, t_cw.inverse(), descriptor.describe(&f.rgb)));
+    }
+    anyhow::ensure!(frames.len() >= 2, "the place benchmark needs posed frames");
+    let describe_ms = t0.elapsed().as_secs_f64() * 1e3 / frames.len() as f64;
+    let (mut revisits, mut others, mut ambiguous) = (Vec::new(), Vec::new(), 0);
+    let cos_max = max_angle_deg.to_radians().cos();
+    let cos_far = (2.0 * max_angle_deg).to_radians().cos();
+    for (a, (i, pa, da)) in frames.iter().enumerate() {
+        for (j, pb, db) in &frames[a + 1..] {
+            if j - i < min_gap {
+                continue;
+            }
+            let distance = (pa.translation - pb.translation).length();
+            let axis = |p: &Se3| p.rotation * glam::DVec3::Z;
+            let cos = axis(pa).dot(axis(pb));
+            let s = similarity(da, db);
+            if distance <= radius && cos >= cos_max {
+                revisits.push(s);
+            } else if distance > 2.0 * radius || cos < cos_far {
+                others.push(s);
+            } else {
+                ambiguous += 1;
+            }
+        }
+    }
+    revisits.sort_by(f32::total_cmp);
+    others.sort_by(f32::total_cmp);
+    let thresholds = (6..=19)
+        .map(|k| {
+            let t = k as f32 * 0.05;
+            let tp = revisits.iter().filter(|&&s| s > t).count() as f64;
+            let fp = others.iter().filter(|&&s| s > t).count() as f64;
+            let precision = if tp + fp > 0.0 { tp / (tp + fp) } else { 1.0 };
+            (t, precision, tp / revisits.len().max(1) as f64)
+        })
+        .collect();
+    Ok(PlaceBench {
+        descriptor: descriptor.name().to_string(),
+        frames: frames.len(),
+        min_gap,
+        radius_m: radius,
+        max_angle_deg,
+        revisits: revisits.len(),
+        others: others.len(),
+        ambiguous,
+        revisit_percentiles: [0.05, 0.5, 0.95].map(|p| percentile(&revisits, p)),
+        other_percentiles: [
+            percentile(&others, 0.05),
+            percentile(&others, 0.5),
+            percentile(&others, 0.95),
+            percentile(&others, 0.99),
+            others.last().copied().unwrap_or(f32::NAN),
+        ],
+        thresholds,
+        describe_ms,
+    })
+}
+
+impl std::fmt::Display for PlaceBench {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        writeln!(
+            f,
+            "descriptor {}: {} frames, pairs >= {} frames apart; revisit = within {} m and {} deg",
+            self.descriptor, self.frames, self.min_gap, self.radius_m, self.max_angle_deg
+        )?;
+        let [r5, r50, r95] = self.revisit_percentiles;
+        let [o5, o50, o95, o99, omax] = self.other_percentiles;
+        writeln!(
+            f,
+            "  revisits {:6}  similarity p5 {r5:.3}  p50 {r50:.3}  p95 {r95:.3}",
+            self.revisits
+        )?;
+        writeln!(
+            f,
+            "  others   {:6}  similarity p5 {o5:.3}  p50 {o50:.3}  p95 {o95:.3}  p99 {o99:.3}  max {omax:.3}",
+            self.others
+        )?;
+        writeln!(f, "  ambiguous {:5}  (left out)", self.ambiguous)?;
+        writeln!(f, "  {:>9} {:>9} {:>7}", "threshold", "precision", "recall")?;
+        for (t, p, r) in &self.thresholds {
+            writeln!(f, "  {t:>9.2} {p:>9.3} {r:>7.3}")?;
+        }
+        writeln!(f, "  describe {:.1} ms a frame", self.describe_ms)
     }
 }

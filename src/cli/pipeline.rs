@@ -94,6 +94,28 @@ pub enum BenchCommand {
         #[arg(long)]
         json: bool,
     },
+    /// Place recognition on a posed sequence: how the model-free descriptor's similarity
+    /// separates revisits from other places (precision and recall per threshold; τ_sim).
+    Place {
+        /// A posed dataset folder.
+        #[arg(long, default_value = "../shared/data/icl_livingroom1")]
+        data: PathBuf,
+        /// Describe every K-th frame.
+        #[arg(long, default_value_t = 1)]
+        stride: usize,
+        /// Only pairs at least this many frames apart (neighbours in time are not loops).
+        #[arg(long, default_value_t = 30)]
+        min_gap: usize,
+        /// A revisit: reference camera centres at most this far apart (metres)...
+        #[arg(long, default_value_t = 0.3)]
+        radius: f64,
+        /// ...and optical axes at most this many degrees apart.
+        #[arg(long, default_value_t = 20.0)]
+        max_angle_deg: f64,
+        /// Print one JSON object instead of a table.
+        #[arg(long)]
+        json: bool,
+    },
 }
 
 #[derive(Args)]
@@ -198,6 +220,38 @@ pub fn replay(args: ReplayArgs) -> Result<()> {
 }
 
 pub fn bench(cmd: BenchCommand) -> Result<()> {
+    match cmd {
+        BenchCommand::Place {
+            data,
+            stride,
+            min_gap,
+            radius,
+            max_angle_deg,
+            json,
+        } => {
+            let ds = geogs::dataset::open(&data, &Default::default())
+                .with_context(|| format!("cannot open {}", data.display()))?;
+            let descriptor = geogs::slam::place::GradientThumbnail::default();
+            let report = geogs::bench::place(
+                ds.as_ref(),
+                &descriptor,
+                stride,
+                min_gap,
+                radius,
+                max_angle_deg,
+            )?;
+            if json {
+                println!("{}", serde_json::to_string(&report)?);
+            } else {
+                print!("{report}");
+            }
+            Ok(())
+        }
+        raster @ BenchCommand::Raster { .. } => bench_raster(raster),
+    }
+}
+
+fn bench_raster(cmd: BenchCommand) -> Result<()> {
     let BenchCommand::Raster {
         data,
         repeats,
@@ -205,7 +259,10 @@ pub fn bench(cmd: BenchCommand) -> Result<()> {
         no_float_atomics,
         force_subgroups,
         json,
-    } = cmd;
+    } = cmd
+    else {
+        unreachable!("bench() passes Raster only")
+    };
     let cases: Vec<(u32, u32, usize)> = if cases.is_empty() {
         vec![
             (320, 240, 50_000),

@@ -43,8 +43,11 @@ const CELLS: (usize, usize) = (4, 3);
 const BINS: usize = 8;
 
 impl Default for GradientThumbnail {
+    /// τ_sim = 0.85: calibrated with `geogs bench place` on ICL-NUIM living room 1, where no
+    /// pair of frames more than 0.6 m or 40° apart scores above 0.84 while 37 % of the revisits
+    /// (within 0.3 m and 20°, ≥ 30 frames apart) do (BENCHMARKS.md, "Place recognition").
     fn default() -> Self {
-        Self { threshold: 0.8 }
+        Self { threshold: 0.85 }
     }
 }
 

@@ -1,9 +1,8 @@
 //! Hyper-parameters in one typed, serialisable place. Defaults cite where they come from: the
 //! paper (GeoGS-SLAM), its reference code (rlgao/GeoGS_SLAM_code, see DESIGN.md) or 3DGS.
 //! Later stages (keyframing, windows, expansion, loop closure) add their sections here.
-
-use crate::splat::loss::LossWeights;
-use crate::splat::optim::LearningRates;
+//! The loss weights and learning rates live here too, not in `splat`, so that configuration
+//! depends on nothing; `splat::loss` and `splat::optim` re-export them for their stages.
 
 #[derive(Clone, Debug, Default, PartialEq, serde::Serialize, serde::Deserialize)]
 #[serde(default)]
@@ -45,6 +44,62 @@ impl Default for OptimConfig {
             pyramid_levels: 2,
             steps_per_level: 5,
             iterations_per_keyframe: 150,
+        }
+    }
+}
+
+/// Weights of `w_l1·L1 + w_ssim·(1 − SSIM) + w_depth·L1_depth`. Defaults: the reference code's
+/// 0.8 / 0.2 photometric split (3DGS's λ = 0.2) and its initial depth weight 0.01.
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct LossWeights {
+    pub l1: f32,
+    pub ssim: f32,
+    pub depth: f32,
+}
+
+impl Default for LossWeights {
+    fn default() -> Self {
+        Self {
+            l1: 0.8,
+            ssim: 0.2,
+            depth: 0.01,
+        }
+    }
+}
+
+/// Learning rates per parameter group. Defaults are 3DGS's (means 1.6e-4 scaled by the scene,
+/// here the reference code's 5e-5; scales 5e-3; rotations 1e-3; colour (f_dc) 2.5e-3;
+/// opacity 5e-2).
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct LearningRates {
+    pub mean: f32,
+    pub log_scale: f32,
+    pub rotation: f32,
+    pub color: f32,
+    pub opacity: f32,
+}
+
+impl Default for LearningRates {
+    fn default() -> Self {
+        Self {
+            mean: 5e-5,
+            log_scale: 5e-3,
+            rotation: 1e-3,
+            color: 2.5e-3,
+            opacity: 5e-2,
+        }
+    }
+}
+
+impl LearningRates {
+    /// Every rate multiplied by `f` (a decay schedule).
+    pub fn scaled(&self, f: f32) -> Self {
+        Self {
+            mean: self.mean * f,
+            log_scale: self.log_scale * f,
+            rotation: self.rotation * f,
+            color: self.color * f,
+            opacity: self.opacity * f,
         }
     }
 }

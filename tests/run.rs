@@ -19,11 +19,21 @@ fn run_writes_the_contracted_outputs() {
     assert!(v["gaussians"].as_u64().unwrap() > 0);
     assert!(v["ate_rmse"].as_f64().unwrap().is_finite());
     assert!(v["psnr"].as_f64().unwrap() > 10.0);
+    // Loop closure is on for RGB-D, with nothing to close in six frames.
+    assert_eq!(
+        (v["loops"].as_u64(), v["loops_rejected"].as_u64()),
+        (Some(0), Some(0))
+    );
+    assert_eq!(v["loop_edges"], serde_json::json!([]));
+    assert_eq!(v["config"]["loop_closure"]["enabled"], true);
     for stage in [
         "tracking_ms",
         "keyframe_selection_ms",
         "map_expansion_ms",
         "joint_optimization_ms",
+        "loop_detection_ms",
+        "pose_graph_ms",
+        "global_adjustment_ms",
     ] {
         assert!(
             v["stages_ms_per_keyframe"][stage].as_f64().unwrap() >= 0.0,

@@ -38,6 +38,17 @@ pub struct RunArgs {
     /// the working resolution still follows the preset).
     #[arg(long)]
     pipeline_config: Option<PathBuf>,
+    /// Evaluation: add a seeded random walk to the keyframe poses, RATE metres and 10·RATE
+    /// degrees of standard deviation per metre travelled, so that loop closure has drift to
+    /// correct (RGB-D).
+    #[arg(long, value_name = "RATE")]
+    inject_drift: Option<f64>,
+    /// Seed of `--inject-drift`'s random walk.
+    #[arg(long, default_value_t = 0, requires = "inject_drift")]
+    seed: u64,
+    /// Run without loop closure (the ablation of the paper's Table IV).
+    #[arg(long)]
+    no_loop_closure: bool,
 }
 
 #[derive(Args)]
@@ -157,7 +168,16 @@ pub fn run(args: RunArgs) -> Result<()> {
         prior,
         ort_provider,
         pipeline_config,
+        inject_drift,
+        seed,
+        no_loop_closure,
     } = args;
+    if let Some(r) = inject_drift {
+        anyhow::ensure!(
+            r.is_finite() && r >= 0.0,
+            "--inject-drift must be a non-negative rate, got {r}"
+        );
+    }
     let (path, ds) = frames.open()?;
     let config = pipeline_config
         .as_deref()
@@ -170,6 +190,8 @@ pub fn run(args: RunArgs) -> Result<()> {
         prior,
         provider: ort_provider,
         config,
+        inject_drift: inject_drift.map(|rate| geogs::slam::pipeline::DriftInjection { rate, seed }),
+        no_loop_closure,
     };
     let progress = super::progress::TerminalProgress::unless(json, "run");
     let r = geogs::slam::run::run_dataset(ctx, ds, &opts, &out, &progress)?;
@@ -324,7 +346,7 @@ pub fn demo(args: DemoArgs) -> anyhow::Result<()> {
     let mut keyframes = 0;
     let s = geogs::demo::run(ctx, &opts, |event| match event {
         StreamEvent::Result(r) => {
-            keyframes += usize::from(r.keyframe);
+            progress.stream_result(r, n, &mut keyframes);
             progress.frame(
                 r.sequence as usize,
                 Some(n),

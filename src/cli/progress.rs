@@ -85,6 +85,23 @@ impl TerminalProgress {
         bar.set_position(done as u64);
     }
 
+    /// A streamed frame's result (`stream`, `demo`): `keyframes` counts the keyframes so far.
+    pub fn stream_result(
+        &self,
+        r: &geogs::service::proto::FrameResult,
+        total: usize,
+        keyframes: &mut usize,
+    ) {
+        *keyframes += usize::from(r.keyframe);
+        use geogs::slam::run::Progress;
+        self.frame(
+            r.sequence as usize,
+            Some(total),
+            *keyframes,
+            r.gaussians as usize,
+        );
+    }
+
     /// A phase with nothing to count: a spinner with `what` (e.g. a server's final adjustment).
     pub fn waiting(&self, what: &str) {
         if let Some(bar) = &self.bar {

@@ -237,7 +237,7 @@ pub fn stream(args: StreamArgs) -> anyhow::Result<()> {
         &opts,
         |event| match event {
             StreamEvent::Result(r) => {
-                keyframes += usize::from(r.keyframe);
+                progress.stream_result(r, total, &mut keyframes);
                 progress.frame(
                     r.sequence as usize,
                     Some(total),

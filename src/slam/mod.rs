@@ -4,6 +4,7 @@
 
 pub mod expand;
 pub mod keyframe;
+pub mod loop_closure;
 pub mod odometry;
 pub mod pipeline;
 pub mod place;

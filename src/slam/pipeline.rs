@@ -18,13 +18,15 @@ use crate::gpu::{GpuContext, GpuError};
 use crate::image::DepthImage;
 use crate::image::GrayImage;
 use crate::prior::{GeometryPrior, PriorError};
+use crate::rng::SeededRng;
 use crate::slam::keyframe::{FlowParams, KeyframeSelector};
 use crate::splat::loss::Target;
-use crate::splat::raster::Camera;
+use crate::splat::raster::{Camera, Rasterizer};
 use crate::splat::train::{Trainer, View};
 use crate::splat::GaussianMap;
 
 use super::expand::{fill_holes_far, ExpandParams, Expander};
+use super::loop_closure::{LoopCloser, LoopClosureConfig, LoopStats};
 use super::odometry::{align, OdometryParams, RgbdImage};
 use super::prune::{prune, PruneParams};
 use super::tracking::{track, TrackingError};
@@ -97,6 +99,22 @@ pub struct PipelineConfig {
     /// confident prior depth). Kept only if the loss drops and the correction stays within
     /// pre-alignment's bounds. 0 = off (being measured; BENCHMARKS.md, monocular).
     pub keyframe_pose_warmup: usize,
+    /// Online loop closure (paper §III-E); RGB-D sessions only so far.
+    pub loop_closure: LoopClosureConfig,
+    /// Evaluation only: a seeded random walk added to each new keyframe's tracked pose, so
+    /// that loop closure has drift to correct on sequences whose tracking is already good.
+    /// `None` (the default) adds nothing.
+    pub inject_drift: Option<DriftInjection>,
+}
+
+/// A random walk on keyframe poses: per metre travelled since the previous keyframe,
+/// `rate` metres and `10 · rate` degrees of standard deviation, in a random direction. Later
+/// frames are tracked against the drifted keyframe and inherit its error, as they would a
+/// tracker's.
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct DriftInjection {
+    pub rate: f64,
+    pub seed: u64,
 }
 
 /// The pixels of a prior's depth map that spawn Gaussians.
@@ -135,6 +153,8 @@ impl Default for PipelineConfig {
             expansion_depth: ExpansionDepth::All,
             keyframe_prealignment: false,
             keyframe_pose_warmup: 0,
+            loop_closure: LoopClosureConfig::default(),
+            inject_drift: None,
         }
     }
 }
@@ -227,6 +247,22 @@ pub struct StageTimes {
     pub prior_ms: f64,
     /// The final adjustment in total (not per keyframe).
     pub final_adjustment_ms: f64,
+    /// Loop closure: place recognition and verification, the pose-graph optimisation, and the
+    /// global map adjustment after a correction (per keyframe, like the others).
+    pub loop_detection_ms: f64,
+    pub pose_graph_ms: f64,
+    pub global_adjustment_ms: f64,
+}
+
+/// `t_cw` moved by one step of the drift random walk (see [`DriftInjection`]): the step's
+/// size grows with the distance from the previous keyframe at `previous_cw`.
+fn drifted(t_cw: Se3, previous_cw: Se3, rng: &mut SeededRng, rate: f64) -> Se3 {
+    let travelled = (t_cw.inverse().translation - previous_cw.inverse().translation).length();
+    let (st, sr) = (rate * travelled, (10.0 * rate * travelled).to_radians());
+    let mut n = || rng.normal();
+    let step = Se3::exp([st * n(), st * n(), st * n(), sr * n(), sr * n(), sr * n()]);
+    // Camera-side: the keyframe's world-from-camera pose times the step.
+    (t_cw.inverse() * step).inverse()
 }
 
 /// A pipeline stage being timed for [`StageTimes`], inside a `debug` span named after it so
@@ -260,6 +296,9 @@ pub struct Pipeline {
     cfg: PipelineConfig,
     intrinsics: PinholeIntrinsics,
     trainer: Trainer,
+    /// Renders outside training (tracking references, expansion's coverage, evaluation and
+    /// served views); the trainer's own rasterizer is its business.
+    raster: Rasterizer,
     expander: Expander,
     map: GaussianMap,
     selector: KeyframeSelector,
@@ -283,12 +322,17 @@ pub struct Pipeline {
     /// The map never holds more Gaussians than this (a session's limit): expansion samples
     /// at most what is left, and a full map stops growing while tracking goes on.
     gaussian_limit: usize,
+    /// Loop closure (RGB-D sessions with `loop_closure.enabled`).
+    loop_closer: Option<LoopCloser>,
+    /// `inject_drift`'s random walk.
+    drift: Option<(SeededRng, f64)>,
 }
 
 impl Pipeline {
     pub fn new(ctx: Arc<GpuContext>, intrinsics: PinholeIntrinsics, cfg: PipelineConfig) -> Self {
         Self {
             trainer: Trainer::new(ctx.clone(), cfg.optim.lr),
+            raster: Rasterizer::new(ctx.clone()),
             expander: Expander::new(ctx.clone(), cfg.expand.clone()),
             map: GaussianMap::new(ctx.clone(), cfg.initial_map_capacity),
             selector: KeyframeSelector::with_params(
@@ -307,6 +351,11 @@ impl Pipeline {
             received: 0,
             mono: None,
             gaussian_limit: usize::MAX,
+            loop_closer: cfg
+                .loop_closure
+                .enabled
+                .then(|| LoopCloser::new(cfg.loop_closure.clone(), cfg.odometry.clone())),
+            drift: cfg.inject_drift.map(|d| (SeededRng::new(d.seed), d.rate)),
             ctx,
             cfg,
             intrinsics,
@@ -328,6 +377,10 @@ impl Pipeline {
         let k = PinholeIntrinsics::new(w, w, w / 2.0, height as f64 / 2.0, width, height);
         let mut p = Self::new(ctx, k, cfg);
         p.mono = Some(mono::Monocular::new(prior));
+        // Loop closure is RGB-D only so far (the monocular extended window of Eq. 12 is not
+        // built yet).
+        p.loop_closer = None;
+        p.drift = None;
         p
     }
 
@@ -407,6 +460,15 @@ impl Pipeline {
             joint_optimization_ms: self.totals.joint_optimization_ms / n,
             prior_ms: self.totals.prior_ms / n,
             final_adjustment_ms: self.totals.final_adjustment_ms,
+            loop_detection_ms: self
+                .loop_closer
+                .as_ref()
+                .map_or(0.0, |l| l.stats.detection_ms / n),
+            pose_graph_ms: self
+                .loop_closer
+                .as_ref()
+                .map_or(0.0, |l| l.stats.pose_graph_ms / n),
+            global_adjustment_ms: self.totals.global_adjustment_ms / n,
         }
     }
 
@@ -499,8 +561,14 @@ impl Pipeline {
             tracking: source,
         };
         if is_keyframe {
+            if let (Some((rng, rate)), Some(last)) = (&mut self.drift, self.views.last()) {
+                view.camera.t_cw = drifted(view.camera.t_cw, last.camera.t_cw, rng, *rate);
+            }
             out.t_cw = self.add_keyframe(index, frame.timestamp, view, &frame.rgb, &depth)?;
             self.keyframe_rgbd = Some(current.clone());
+            if self.loop_closer.is_some() {
+                out.t_cw = self.close_loops(&frame.rgb, current.clone())?;
+            }
         }
         self.previous = Some((current, out.t_cw));
         self.received += 1;
@@ -554,11 +622,7 @@ impl Pipeline {
     /// The map rendered from `camera` as intensity and depth; depth only where the render is
     /// mostly opaque (α > 0.5), normalised by α (the rasterizer's depth is Σ zᵢαᵢTᵢ).
     fn render_rgbd(&self, camera: &Camera) -> Result<RgbdImage, GpuError> {
-        let planes = self
-            .trainer
-            .raster
-            .forward(&self.map, camera)?
-            .read(&self.ctx)?;
+        let planes = self.raster.forward(&self.map, camera)?.read(&self.ctx)?;
         let (w, h) = (camera.width(), camera.height());
         let hw = (w * h) as usize;
         let c = |ch: usize, p: usize| planes[ch * hw + p].clamp(0.0, 1.0);
@@ -606,7 +670,7 @@ impl Pipeline {
         let camera = view.camera;
         let budget = self.gaussian_limit.saturating_sub(self.map.len());
         self.expander.expand(
-            &self.trainer.raster,
+            &self.raster,
             &mut self.map,
             &view.pyramid[0],
             rgb,
@@ -638,6 +702,72 @@ impl Pipeline {
         self.refresh_frame_poses(first);
         self.totals.joint_optimization_ms += t1.ms();
         Ok(self.views[kf as usize].camera.t_cw)
+    }
+
+    /// Loop closure after a new keyframe (its view is the last): detection and verification
+    /// against earlier keyframes, then, for a verified loop, the pose graph's corrections
+    /// applied to keyframes, frames and the Gaussians each keyframe spawned (Eq. 13–14), and
+    /// a short map-only adjustment over all keyframes. Returns the new keyframe's pose.
+    fn close_loops(&mut self, rgb: &RgbImage, rgbd: RgbdImage) -> Result<Se3, PipelineError> {
+        let lc = self.loop_closer.as_mut().expect("loop closure on");
+        let poses: Vec<Se3> = self.views.iter().map(|v| v.camera.t_cw).collect();
+        let found = lc.add_keyframe(rgb, rgbd, &poses, &self.intrinsics);
+        let optimized = match lc.close(found, &poses) {
+            Ok(Some(o)) => o,
+            Ok(None) => return Ok(*poses.last().expect("a keyframe")),
+            // A graph that cannot be solved leaves the session as it was.
+            Err(e) => {
+                tracing::warn!("loop closure skipped: {e}");
+                return Ok(*poses.last().expect("a keyframe"));
+            }
+        };
+        tracing::info!(
+            keyframe = self.keyframes.len() - 1,
+            loops = lc.stats.accepted,
+            rejected = lc.stats.rejected,
+            "loop closed"
+        );
+        let t0 = StageTimer::start("global_adjustment");
+        for (v, c) in self.views.iter_mut().zip(&optimized.corrections) {
+            v.camera.t_cw = crate::slam::pose_graph::corrected_camera(&v.camera.t_cw, c);
+        }
+        let mut gaussians = self.map.read()?;
+        crate::slam::pose_graph::correct_gaussians(
+            &mut gaussians,
+            self.map.keyframes(),
+            &optimized.corrections,
+        );
+        self.map.write(&gaussians);
+        // (`previous` is replaced by this keyframe's frame right after.)
+        self.refresh_frame_poses(0);
+        // Map-only steps over every keyframe, so that the seams between corrected keyframes'
+        // Gaussians are refit.
+        let n = self.views.len();
+        let flags: Vec<bool> = self.views.iter().map(|v| v.optimize_pose).collect();
+        self.views.iter_mut().for_each(|v| v.optimize_pose = false);
+        let mut result = Ok(());
+        for it in 0..self.cfg.loop_closure.global_steps_per_keyframe * n {
+            let k = it % n;
+            let weights = self.cfg.optim.loss;
+            if let Err(e) = self
+                .trainer
+                .step(&self.map, &mut self.views[k..k + 1], 0, &weights)
+            {
+                result = Err(e);
+                break;
+            }
+        }
+        for (v, f) in self.views.iter_mut().zip(flags) {
+            v.optimize_pose = f;
+        }
+        result?;
+        self.totals.global_adjustment_ms += t0.ms();
+        Ok(self.views[n - 1].camera.t_cw)
+    }
+
+    /// Loop closure's figures so far (`None` when it is off).
+    pub fn loop_stats(&self) -> Option<&LoopStats> {
+        self.loop_closer.as_ref().map(|l| &l.stats)
     }
 
     /// Re-derives the pose of every frame anchored at keyframe `first` or later from the
@@ -682,7 +812,7 @@ impl Pipeline {
         let mut state = 0x2545_f491_4f6c_dd1du64;
         let mut result: Result<(), PipelineError> = Ok(());
         let steps = self.cfg.final_iterations;
-        let map_lr = self.trainer.adam.lr;
+        let map_lr = self.trainer.map_learning_rates();
         let pose_lr = self.cfg.final_pose_lr.unwrap_or(self.cfg.optim.pose_lr);
         let pose_decay = self.cfg.final_lr_decay.clamp(1e-6, 1.0);
         let map_decay = self
@@ -692,7 +822,8 @@ impl Pipeline {
             .clamp(1e-6, 1.0);
         for it in 0..steps {
             let progress = it as f64 / (steps - 1).max(1) as f64;
-            self.trainer.adam.lr = map_lr.scaled(map_decay.powf(progress) as f32);
+            self.trainer
+                .set_map_learning_rates(map_lr.scaled(map_decay.powf(progress) as f32));
             if it % n == 0 {
                 for i in (1..n).rev() {
                     state = state
@@ -713,7 +844,7 @@ impl Pipeline {
             }
             on_step(it + 1, steps);
         }
-        self.trainer.adam.lr = map_lr;
+        self.trainer.set_map_learning_rates(map_lr);
         for (v, f) in self.views.iter_mut().zip(flags) {
             v.optimize_pose = f;
             v.set_pose_lr(self.cfg.optim.pose_lr);
@@ -754,7 +885,7 @@ impl Pipeline {
         intrinsics: PinholeIntrinsics,
     ) -> Result<crate::slam::view::RenderedView, GpuError> {
         crate::slam::view::render_view(
-            &self.trainer.raster,
+            &self.raster,
             &self.map,
             &Camera {
                 t_cw,
@@ -765,7 +896,7 @@ impl Pipeline {
     }
 
     fn render(&self, camera: &Camera) -> Result<RgbImage, GpuError> {
-        Ok(crate::slam::view::render_view(&self.trainer.raster, &self.map, camera)?.rgb)
+        Ok(crate::slam::view::render_view(&self.raster, &self.map, camera)?.rgb)
     }
 }
 

@@ -207,6 +207,12 @@ pub struct RunReport {
     /// The working camera (monocular: the one the prior's first window gave).
     pub camera: PinholeIntrinsics,
     pub stages_ms_per_keyframe: StageTimes,
+    /// Loop closure (RGB-D): loops in the pose graph at the end, candidates that failed
+    /// verification or that the graph rejected, and the loops as (query, matched) frame
+    /// indices (processed frames, as `renders/`).
+    pub loops: usize,
+    pub loops_rejected: usize,
+    pub loop_edges: Vec<[usize; 2]>,
     /// Everything the run was configured with.
     pub config: PipelineConfig,
 }
@@ -256,7 +262,21 @@ impl std::fmt::Display for RunReport {
             "  ms/keyframe    tracking {:.0}  keyframe selection {:.0}  map expansion {:.0}  joint optimization {:.0}",
             s.tracking_ms, s.keyframe_selection_ms, s.map_expansion_ms, s.joint_optimization_ms
         )?;
-        writeln!(f, "  final adjust.  {:.1} s", s.final_adjustment_ms / 1e3)
+        writeln!(f, "  final adjust.  {:.1} s", s.final_adjustment_ms / 1e3)?;
+        writeln!(
+            f,
+            "  loops          {} (rejected {}){}",
+            self.loops,
+            self.loops_rejected,
+            if self.loops > 0 {
+                format!(
+                    "; ms/keyframe detection {:.0}  pose graph {:.0}  global adjustment {:.0}",
+                    s.loop_detection_ms, s.pose_graph_ms, s.global_adjustment_ms
+                )
+            } else {
+                String::new()
+            }
+        )
     }
 }
 
@@ -305,7 +325,13 @@ pub fn run_dataset(
             (cfg, k, Some(Box::new(prior) as Box<dyn GeometryPrior>))
         }
     };
-    let cfg = opts.config.clone().unwrap_or(cfg);
+    let mut cfg = opts.config.clone().unwrap_or(cfg);
+    if opts.no_loop_closure {
+        cfg.loop_closure.enabled = false;
+    }
+    if opts.inject_drift.is_some() {
+        cfg.inject_drift = opts.inject_drift;
+    }
     let monocular = mono.is_some();
     let frames = (0..ds.len()).map(move |i| {
         let f = ds.frame(i)?;
@@ -333,6 +359,10 @@ pub struct RunOptions {
     pub provider: crate::prior::runtime::ExecutionProvider,
     /// Replaces the preset's pipeline configuration (the working size still follows it).
     pub config: Option<PipelineConfig>,
+    /// Evaluation: drift added to the keyframes (`--inject-drift`), over the configuration.
+    pub inject_drift: Option<crate::slam::pipeline::DriftInjection>,
+    /// The ablation without loop closure (`--no-loop-closure`), over the configuration.
+    pub no_loop_closure: bool,
 }
 
 impl RunOptions {
@@ -342,6 +372,8 @@ impl RunOptions {
             prior: PriorSpec::Depth,
             provider: Default::default(),
             config: None,
+            inject_drift: None,
+            no_loop_closure: false,
         }
     }
 }
@@ -600,6 +632,12 @@ pub fn run_frames(
         resolution: [w, h],
         camera: *pipeline.intrinsics(),
         stages_ms_per_keyframe: pipeline.stage_times(),
+        loops: pipeline.loop_stats().map_or(0, |l| l.accepted),
+        loops_rejected: pipeline.loop_stats().map_or(0, |l| l.rejected),
+        loop_edges: pipeline.loop_stats().map_or(Vec::new(), |l| {
+            let kfs = pipeline.keyframe_poses();
+            l.edges.iter().map(|&(q, m)| [kfs[q].0, kfs[m].0]).collect()
+        }),
         config,
     };
     std::fs::write(

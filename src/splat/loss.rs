@@ -8,24 +8,7 @@ use crate::image::DepthImage;
 
 use super::raster::GRAD_PLANES;
 
-/// Weights of `w_l1·L1 + w_ssim·(1 − SSIM) + w_depth·L1_depth`. Defaults: the reference code's
-/// 0.8 / 0.2 photometric split (3DGS's λ = 0.2) and its initial depth weight 0.01.
-#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
-pub struct LossWeights {
-    pub l1: f32,
-    pub ssim: f32,
-    pub depth: f32,
-}
-
-impl Default for LossWeights {
-    fn default() -> Self {
-        Self {
-            l1: 0.8,
-            ssim: 0.2,
-            depth: 0.01,
-        }
-    }
-}
+pub use crate::config::LossWeights;
 
 /// A target view on the GPU: planar r, g, b, depth (0 = no measurement) at one resolution.
 pub struct Target {

@@ -8,51 +8,17 @@ use crate::gpu::{dispatch, grid_1d, GpuContext};
 
 use super::map::{GaussianMap, NUM_PARAMS};
 
-/// Learning rates per parameter group. Defaults are 3DGS's (means 1.6e-4 scaled by the scene,
-/// here the reference code's 5e-5; scales 5e-3; rotations 1e-3; colour (f_dc) 2.5e-3;
-/// opacity 5e-2).
-#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
-pub struct LearningRates {
-    pub mean: f32,
-    pub log_scale: f32,
-    pub rotation: f32,
-    pub color: f32,
-    pub opacity: f32,
-}
+pub use crate::config::LearningRates;
 
-impl Default for LearningRates {
-    fn default() -> Self {
-        Self {
-            mean: 5e-5,
-            log_scale: 5e-3,
-            rotation: 1e-3,
-            color: 2.5e-3,
-            opacity: 5e-2,
-        }
-    }
-}
-
-impl LearningRates {
-    /// Every rate multiplied by `f` (a decay schedule).
-    pub fn scaled(&self, f: f32) -> Self {
-        Self {
-            mean: self.mean * f,
-            log_scale: self.log_scale * f,
-            rotation: self.rotation * f,
-            color: self.color * f,
-            opacity: self.opacity * f,
-        }
-    }
-
-    fn per_component(&self) -> [f32; 16] {
-        let mut lr = [0f32; 16];
-        lr[0..3].fill(self.mean);
-        lr[3..6].fill(self.log_scale);
-        lr[6..10].fill(self.rotation);
-        lr[10..13].fill(self.color);
-        lr[13] = self.opacity;
-        lr
-    }
+/// The rates as the Adam shader reads them: one per parameter component.
+fn per_component(lr: &LearningRates) -> [f32; 16] {
+    let mut out = [0f32; 16];
+    out[0..3].fill(lr.mean);
+    out[3..6].fill(lr.log_scale);
+    out[6..10].fill(lr.rotation);
+    out[10..13].fill(lr.color);
+    out[13] = lr.opacity;
+    out
 }
 
 #[repr(C)]
@@ -103,7 +69,7 @@ impl Adam {
         self.step += 1;
         let t = self.step as f64;
         let u = AdamUniform {
-            lr: self.lr.per_component(),
+            lr: per_component(&self.lr),
             count: map.len() as u32,
             capacity: map.capacity(),
             beta1: self.beta1,
@@ -244,7 +210,7 @@ mod tests {
             opacity: 0.3,
         };
         let mut adam = Adam::new(ctx.clone(), lr);
-        let per = lr.per_component();
+        let per = per_component(&lr);
         let mut cpu: Vec<CpuAdam<14>> = (0..n)
             .map(|_| CpuAdam::new(std::array::from_fn(|c| per[c] as f64)))
             .collect();

@@ -106,6 +106,17 @@ impl Trainer {
     }
 
     /// Builds a `levels`-level pyramid for a target.
+    /// The map's learning rates (Adam's).
+    pub fn map_learning_rates(&self) -> LearningRates {
+        self.adam.lr
+    }
+
+    /// Sets the map's learning rates for the following steps (a schedule); Adam's moments
+    /// are kept.
+    pub fn set_map_learning_rates(&mut self, lr: LearningRates) {
+        self.adam.lr = lr;
+    }
+
     pub fn pyramid(&self, target: Target, levels: usize) -> Result<Vec<Target>, GpuError> {
         self.pyramid.build(target, levels.max(1))
     }

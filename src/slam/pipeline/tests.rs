@@ -283,3 +283,81 @@ fn final_pose_refinement_pulls_a_displaced_keyframe_back() {
         assert!((now.translation - rel.translation).length() < 1e-9);
     }
 }
+
+/// Loop closure in the pipeline: the sample's frames 0, 4, …, 40 played forward and back with
+/// drift injected into the keyframes; the backward half closes loops onto the forward one,
+/// the corrections move keyframes, frames and Gaussians together, and the keyframes end
+/// closer to the reference than without loop closure.
+#[test]
+fn loop_closure_corrects_injected_drift_on_a_sequence_played_back() {
+    let Some(ctx) = gpu(&Default::default()) else {
+        return;
+    };
+    let (ds, k, mut cfg) = sample(41);
+    // 0, 10, …, 40, then 30, …, 0 (the turn is not repeated: an unmoved frame is no keyframe).
+    let order: Vec<usize> = (0..=40)
+        .step_by(10)
+        .chain((0..=30).rev().step_by(10))
+        .collect();
+    cfg.keyframe_threshold_px = 0.0; // every frame a keyframe
+    cfg.window = 2;
+    cfg.optim.iterations_per_keyframe = 2;
+    cfg.loop_closure.window = 2;
+    cfg.loop_closure.global_steps_per_keyframe = 1;
+    // Strong drift (30 cm and 3° per metre) so that it stands well above the reference
+    // trajectory's own centimetre.
+    cfg.inject_drift = Some(DriftInjection { rate: 0.3, seed: 3 });
+    let run = |cfg: PipelineConfig| {
+        let mut p = Pipeline::new(ctx.clone(), k, cfg);
+        for &i in &order {
+            let f = ds.frame(i).unwrap();
+            let (rgb, depth) = half(&f.rgb, f.depth.as_ref().unwrap());
+            p.process(FrameInput {
+                // Increasing, as a stream's must be, also when the frames play back.
+                timestamp: p.frames().len() as f64,
+                rgb,
+                depth: Some(depth),
+            })
+            .unwrap();
+        }
+        p
+    };
+    let closed = run(cfg.clone());
+    let mut off = cfg;
+    off.loop_closure.enabled = false;
+    let open_loop = run(off);
+    // Keyframe centres against the reference, both in the first camera's frame.
+    let c0 = ds.reference_pose_cw(0).unwrap();
+    let error = |p: &Pipeline| {
+        let kfs = p.keyframe_poses();
+        let s: f64 = kfs
+            .iter()
+            .map(|(frame, _, t_cw)| {
+                let r = ds.reference_pose_cw(order[*frame]).unwrap() * c0.inverse();
+                (t_cw.inverse().translation - r.inverse().translation).length_squared()
+            })
+            .sum();
+        (s / kfs.len() as f64).sqrt()
+    };
+    let stats = closed.loop_stats().unwrap().clone();
+    let (with, without) = (error(&closed), error(&open_loop));
+    eprintln!("loop closure: {stats:?}; keyframe error {without:.4} m without, {with:.4} m with");
+    assert_eq!(closed.keyframe_poses().len(), order.len());
+    assert!(stats.accepted >= 1, "no loop closed: {stats:?}");
+    assert!(
+        stats.edges.iter().all(|&(q, _)| q >= order.len() / 2),
+        "a loop within the forward half: {stats:?}"
+    );
+    assert!(
+        without > 0.03,
+        "too little drift to correct: {without:.4} m"
+    );
+    // Loops make the trajectory consistent; the forward half keeps the drift it had before
+    // its revisits (measured 0.104 -> 0.069 m on lavapipe).
+    assert!(with < 0.8 * without, "{without:.4} m -> {with:.4} m");
+    assert!(open_loop.loop_stats().is_none());
+    // Frames follow their keyframes (every frame is a keyframe here).
+    for (f, (_, _, t_cw)) in closed.frames().iter().zip(closed.keyframe_poses()) {
+        assert!((f.t_cw.translation - t_cw.translation).length() < 1e-9);
+    }
+}

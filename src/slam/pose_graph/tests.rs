@@ -55,6 +55,24 @@ fn rms(a: &[Sim3], b: &[Sim3]) -> f64 {
 const ODOMETRY: (f64, f64, f64) = (0.02, 0.02, 0.03);
 const LOOP: (f64, f64, f64) = (0.01, 0.01, 0.01);
 
+/// A graph over `truth` whose odometry edges measure `drift(true relative pose)`, poses chained
+/// from them, node 0 fixed, and one true loop edge from the last node back to the first.
+fn drifting_loop(truth: &[Sim3], group: Group, drift: impl Fn(Sim3) -> Sim3) -> PoseGraph {
+    let mut g = PoseGraph::new(group);
+    let mut pose = truth[0];
+    g.add_node(pose, true);
+    for i in 1..truth.len() {
+        let z = drift(relative(truth, i - 1, i));
+        pose = pose * z;
+        g.add_node(pose, false);
+        g.add_edge(Edge::new(i - 1, i, z, ODOMETRY, EdgeKind::Odometry));
+    }
+    let last = truth.len() - 1;
+    let z = relative(truth, last, 0);
+    g.add_edge(Edge::new(last, 0, z, LOOP, EdgeKind::Loop));
+    g
+}
+
 #[test]
 fn adjoint_and_bracket_match_their_definitions() {
     let mut rng = SeededRng::new(3);
@@ -207,23 +225,7 @@ fn recovers_a_consistent_graph_from_displaced_poses() {
 fn se3_loop_edge_removes_most_of_the_drift() {
     let truth = circle(16);
     let bias = Sim3::exp([0.01, 0.0, 0.02, 0.0, 0.02, 0.005, 0.0]);
-    let mut g = PoseGraph::new(Group::Se3);
-    let mut pose = truth[0];
-    g.add_node(pose, true);
-    for i in 1..truth.len() {
-        let z = relative(&truth, i - 1, i) * bias;
-        pose = pose * z;
-        g.add_node(pose, false);
-        g.add_edge(Edge::new(i - 1, i, z, ODOMETRY, EdgeKind::Odometry));
-    }
-    let last = truth.len() - 1;
-    g.add_edge(Edge::new(
-        last,
-        0,
-        relative(&truth, last, 0),
-        LOOP,
-        EdgeKind::Loop,
-    ));
+    let g = drifting_loop(&truth, Group::Se3, |t| t * bias);
     let before = rms(g.poses(), &truth);
     let o = g.optimize(&PoseGraphOptions::default()).unwrap();
     let after = rms(&o.poses, &truth);
@@ -240,28 +242,12 @@ fn se3_loop_edge_removes_most_of_the_drift() {
 fn sim3_corrects_scale_drift_around_a_loop() {
     let truth = circle(16);
     let drift = Sim3::new(DQuat::IDENTITY, DVec3::ZERO, 1.03);
+    // Measured in the drifting frame: the relative motion scaled up (translation ×1.03 in the
+    // frame of i−1) and the scale ratio 1.03.
     let build = || {
-        let mut g = PoseGraph::new(Group::Sim3);
-        let mut pose = truth[0];
-        g.add_node(pose, true);
-        for i in 1..truth.len() {
-            // Measured in the drifting frame: the relative motion scaled up (translation ×1.03
-            // in the frame of i−1) and the scale ratio 1.03.
-            let t = relative(&truth, i - 1, i);
-            let z = Sim3::new(t.rotation, t.translation * 1.03, 1.0) * drift;
-            pose = pose * z;
-            g.add_node(pose, false);
-            g.add_edge(Edge::new(i - 1, i, z, ODOMETRY, EdgeKind::Odometry));
-        }
-        let last = truth.len() - 1;
-        g.add_edge(Edge::new(
-            last,
-            0,
-            relative(&truth, last, 0),
-            LOOP,
-            EdgeKind::Loop,
-        ));
-        g
+        drifting_loop(&truth, Group::Sim3, |t| {
+            Sim3::new(t.rotation, t.translation * 1.03, 1.0) * drift
+        })
     };
     let sim = build();
     let before = rms(sim.poses(), &truth);
@@ -292,22 +278,7 @@ fn a_false_loop_edge_is_rejected() {
     for group in [Group::Se3, Group::Sim3] {
         let truth = circle(12);
         let bias = Sim3::exp([0.0, 0.0, 0.01, 0.0, 0.01, 0.0, 0.0]);
-        let mut g = PoseGraph::new(group);
-        let mut pose = truth[0];
-        g.add_node(pose, true);
-        for i in 1..truth.len() {
-            let z = relative(&truth, i - 1, i) * bias;
-            pose = pose * z;
-            g.add_node(pose, false);
-            g.add_edge(Edge::new(i - 1, i, z, ODOMETRY, EdgeKind::Odometry));
-        }
-        g.add_edge(Edge::new(
-            11,
-            0,
-            relative(&truth, 11, 0),
-            LOOP,
-            EdgeKind::Loop,
-        ));
+        let mut g = drifting_loop(&truth, group, |t| t * bias);
         let clean = g.optimize(&PoseGraphOptions::default()).unwrap();
         let bad = g.add_edge(Edge::new(3, 9, Sim3::IDENTITY, LOOP, EdgeKind::Loop));
         let o = g.optimize(&PoseGraphOptions::default()).unwrap();

@@ -1,0 +1,354 @@
+//! Online loop closure for maps with metric depth (paper §III-E): each new keyframe is
+//! described ([`PlaceDescriptor`]), compared with the keyframes of every earlier window except
+//! the most recent, the most similar above τ_sim is verified by dense RGB-D registration, and
+//! verified loops join a pose graph over the keyframes whose optimisation yields the
+//! corrections ΔT_i the pipeline applies to keyframes, frames and Gaussians.
+//!
+//! The registration starts from the current estimate of the relative pose, so it finds loops
+//! whose drift is within the dense alignment's basin (centimetres and a few degrees at the
+//! working resolution); larger offsets need a coarse initialisation (sparse matches), which
+//! is not here yet. A constraint is kept only when enough of the view registers
+//! ([`LoopClosureConfig::min_inlier_fraction`]) with a small depth residual, and again only
+//! when the optimised graph agrees with it (the pose graph's χ² test).
+
+use std::time::Instant;
+
+use crate::geometry::{PinholeIntrinsics, Se3, Sim3};
+
+use super::odometry::{align, OdometryParams, RgbdImage};
+use super::place::{similarity, GradientThumbnail, PlaceDescriptor};
+use super::pose_graph::{Edge, EdgeKind, Group, Optimized, PoseGraph, PoseGraphOptions};
+
+/// Loop-closure settings.
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(default)]
+pub struct LoopClosureConfig {
+    pub enabled: bool,
+    /// Keyframes are compared with those of every window before the previous one (paper:
+    /// "all previous windows except the most recent"), in windows of this many keyframes
+    /// (the pipeline's window).
+    pub window: usize,
+    /// τ_sim of the place descriptor; `None` = the descriptor's own (0.85 for the model-free
+    /// one, calibrated by `geogs bench place`).
+    pub similarity_threshold: Option<f32>,
+    /// At most this many loops are verified per keyframe (the most similar candidates).
+    pub max_loops: usize,
+    /// Verification: at least this fraction of the query keyframe's pixels must register.
+    pub min_inlier_fraction: f64,
+    /// Verification: the registered pixels' depth residual RMS (metres) must be below this.
+    pub max_depth_rmse: f64,
+    /// Standard deviations (m, rad) of odometry edges between consecutive keyframes: the
+    /// drift a keyframe may carry relative to the one before it.
+    pub odometry_sigma: (f64, f64),
+    /// Standard deviations (m, rad) of a verified loop edge (a dense registration: mm, 0.1°).
+    pub loop_sigma: (f64, f64),
+    /// Map-only steps over all keyframes after a correction (the paper's global adjustment),
+    /// per keyframe.
+    pub global_steps_per_keyframe: usize,
+}
+
+impl Default for LoopClosureConfig {
+    fn default() -> Self {
+        Self {
+            enabled: true,
+            window: 8,
+            similarity_threshold: None,
+            max_loops: 1,
+            min_inlier_fraction: 0.3,
+            max_depth_rmse: 0.03,
+            odometry_sigma: (0.02, 0.01),
+            loop_sigma: (0.005, 0.003),
+            global_steps_per_keyframe: 5,
+        }
+    }
+}
+
+/// A verified loop: keyframe `query` seen from keyframe `matched` as `t_query_matched`.
+#[derive(Clone, Copy, Debug, serde::Serialize)]
+pub struct LoopConstraint {
+    pub query: usize,
+    pub matched: usize,
+    pub similarity: f32,
+    pub t_query_matched: Se3,
+    pub inlier_fraction: f64,
+    pub depth_rmse: f64,
+}
+
+/// What loop closure did over a session.
+#[derive(Clone, Debug, Default, serde::Serialize)]
+pub struct LoopStats {
+    /// Candidates above τ_sim that were verified.
+    pub candidates: usize,
+    /// Loops in the pose graph.
+    pub accepted: usize,
+    /// Candidates that failed verification, or whose edge the pose graph rejected.
+    pub rejected: usize,
+    pub detection_ms: f64,
+    pub pose_graph_ms: f64,
+    /// The accepted loops, as (query, matched) keyframe indices.
+    pub edges: Vec<(usize, usize)>,
+}
+
+/// The pipeline-independent part of loop closure: descriptors, candidates, verification and
+/// the pose graph. The pipeline feeds it keyframes and applies the corrections it returns.
+pub struct LoopCloser {
+    cfg: LoopClosureConfig,
+    descriptor: Box<dyn PlaceDescriptor>,
+    odometry: OdometryParams,
+    descriptors: Vec<Vec<f32>>,
+    keyframes: Vec<RgbdImage>,
+    loops: Vec<LoopConstraint>,
+    pub stats: LoopStats,
+}
+
+impl LoopCloser {
+    /// With the model-free descriptor (no MegaLoc model is wired yet).
+    pub fn new(cfg: LoopClosureConfig, odometry: OdometryParams) -> Self {
+        Self::with_descriptor(cfg, odometry, Box::new(GradientThumbnail::default()))
+    }
+
+    pub fn with_descriptor(
+        cfg: LoopClosureConfig,
+        odometry: OdometryParams,
+        descriptor: Box<dyn PlaceDescriptor>,
+    ) -> Self {
+        Self {
+            cfg,
+            descriptor,
+            odometry,
+            descriptors: Vec::new(),
+            keyframes: Vec::new(),
+            loops: Vec::new(),
+            stats: LoopStats::default(),
+        }
+    }
+
+    pub fn descriptor_name(&self) -> &'static str {
+        self.descriptor.name()
+    }
+
+    /// Registers the next keyframe (its colour image and working-resolution RGB-D) and
+    /// returns the loops verified for it against earlier keyframes at `poses_cw` (every
+    /// keyframe's current pose, this one's last).
+    pub fn add_keyframe(
+        &mut self,
+        rgb: &::image::RgbImage,
+        rgbd: RgbdImage,
+        poses_cw: &[Se3],
+        k: &PinholeIntrinsics,
+    ) -> Vec<LoopConstraint> {
+        let t0 = Instant::now();
+        let query = self.descriptors.len();
+        assert_eq!(poses_cw.len(), query + 1, "one pose per keyframe");
+        let d = self.descriptor.describe(rgb);
+        let w = self.cfg.window.max(1);
+        // Keyframes of windows before the previous one.
+        let last_candidate = (query / w).saturating_sub(1) * w;
+        let tau = self
+            .cfg
+            .similarity_threshold
+            .unwrap_or(self.descriptor.threshold());
+        let mut scored: Vec<(usize, f32)> = (0..last_candidate)
+            .map(|i| (i, similarity(&d, &self.descriptors[i])))
+            .filter(|(_, s)| *s > tau)
+            .collect();
+        scored.sort_by(|a, b| b.1.total_cmp(&a.1));
+        scored.truncate(self.cfg.max_loops);
+        let mut found = Vec::new();
+        for (matched, s) in scored {
+            self.stats.candidates += 1;
+            let init = poses_cw[query] * poses_cw[matched].inverse();
+            match align(&self.keyframes[matched], &rgbd, k, init, &self.odometry) {
+                Ok(r)
+                    if r.inlier_fraction >= self.cfg.min_inlier_fraction
+                        && r.depth_rmse <= self.cfg.max_depth_rmse =>
+                {
+                    found.push(LoopConstraint {
+                        query,
+                        matched,
+                        similarity: s,
+                        t_query_matched: r.t_cur_ref,
+                        inlier_fraction: r.inlier_fraction,
+                        depth_rmse: r.depth_rmse,
+                    });
+                }
+                other => {
+                    tracing::debug!(query, matched, similarity = s, result = ?other.map(|r| (r.inlier_fraction, r.depth_rmse)), "loop candidate not verified");
+                    self.stats.rejected += 1;
+                }
+            }
+        }
+        self.descriptors.push(d);
+        self.keyframes.push(rgbd);
+        self.stats.detection_ms += t0.elapsed().as_secs_f64() * 1e3;
+        found
+    }
+
+    /// Adds `new` loops to the graph over the keyframes at `poses_cw` (odometry edges from
+    /// consecutive poses, the first keyframe fixed) and optimises it. Returns the optimised
+    /// graph, or `None` when there was nothing new to close. Loop edges the graph rejects are
+    /// dropped and counted.
+    pub fn close(
+        &mut self,
+        new: Vec<LoopConstraint>,
+        poses_cw: &[Se3],
+    ) -> Result<Option<Optimized>, super::pose_graph::PoseGraphError> {
+        if new.is_empty() {
+            return Ok(None);
+        }
+        let t0 = Instant::now();
+        self.loops.extend(new);
+        let mut g = PoseGraph::new(Group::Se3);
+        for (i, p) in poses_cw.iter().enumerate() {
+            g.add_node(Sim3::from_se3(&p.inverse()), i == 0);
+        }
+        let (ot, orot) = self.cfg.odometry_sigma;
+        g.chain_odometry((ot, orot, 1.0));
+        let (lt, lrot) = self.cfg.loop_sigma;
+        let first_loop = g.edges().len();
+        for l in &self.loops {
+            // Z = T_w,matched⁻¹ T_w,query = T_matched←query.
+            let z = Sim3::from_se3(&l.t_query_matched.inverse());
+            g.add_edge(Edge::new(
+                l.matched,
+                l.query,
+                z,
+                (lt, lrot, 1.0),
+                EdgeKind::Loop,
+            ));
+        }
+        let o = g.optimize(&PoseGraphOptions::default())?;
+        let rejected: Vec<usize> = o.rejected.iter().map(|e| e - first_loop).collect();
+        let mut kept = Vec::new();
+        for (i, l) in self.loops.drain(..).enumerate() {
+            if rejected.contains(&i) {
+                tracing::info!(
+                    query = l.query,
+                    matched = l.matched,
+                    "loop rejected by the pose graph"
+                );
+                self.stats.rejected += 1;
+            } else {
+                kept.push(l);
+            }
+        }
+        self.loops = kept;
+        self.stats.accepted = self.loops.len();
+        self.stats.edges = self.loops.iter().map(|l| (l.query, l.matched)).collect();
+        self.stats.pose_graph_ms += t0.elapsed().as_secs_f64() * 1e3;
+        Ok(Some(o))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::dataset::Dataset;
+    use crate::image::GrayImage;
+
+    fn sample() -> crate::dataset::SequenceDataset {
+        let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("tests/fixtures/icl_livingroom1_60");
+        crate::dataset::open_sequence(&root, &Default::default()).unwrap()
+    }
+
+    fn working(ds: &crate::dataset::SequenceDataset, i: usize) -> (::image::RgbImage, RgbdImage) {
+        let f = ds.frame(i).unwrap();
+        let p = crate::slam::run::prepare_frame(0.0, f.rgb, f.depth, 160, 120);
+        let gray = GrayImage::from_rgb8(&p.rgb).data;
+        let depth = p.depth.unwrap().data;
+        (p.rgb.clone(), RgbdImage::new(160, 120, gray, depth))
+    }
+
+    /// Real frames played forward then back (0, 10, …, 50, 50, 40, …, 0) with drifted poses:
+    /// the backward keyframes that revisit forward ones are found and verified, the pose
+    /// graph brings the drifted keyframes back towards the reference poses, and a false
+    /// candidate (forced by a threshold of −1) fails verification.
+    #[test]
+    fn closes_loops_on_a_sequence_played_back() {
+        let ds = sample();
+        let k = ds.intrinsics().unwrap().scaled_to(160, 120);
+        let order: Vec<usize> = [0, 10, 20, 30, 40, 50, 50, 40, 30, 20, 10, 0].to_vec();
+        let truth: Vec<Se3> = order
+            .iter()
+            .map(|&i| ds.reference_pose_cw(i).unwrap())
+            .collect();
+        // Drift: each keyframe after the first gets a growing offset (1 cm and 0.3° more
+        // each), as odometry accumulates it.
+        let drifted: Vec<Se3> = truth
+            .iter()
+            .enumerate()
+            .map(|(i, t)| {
+                let a = i as f64;
+                Se3::exp([0.01 * a, -0.004 * a, 0.006 * a, 0.0, 0.005 * a, 0.002 * a]) * *t
+            })
+            .collect();
+        let cfg = LoopClosureConfig {
+            window: 3,
+            ..Default::default()
+        };
+        let mut lc = LoopCloser::new(cfg, OdometryParams::default());
+        let mut all = Vec::new();
+        for (kf, &i) in order.iter().enumerate() {
+            let (rgb, rgbd) = working(&ds, i);
+            let found = lc.add_keyframe(&rgb, rgbd, &drifted[..=kf], &k);
+            for l in &found {
+                assert!(l.query >= 6, "a loop within the forward half: {l:?}");
+                let apart = order[l.query].abs_diff(order[l.matched]);
+                assert!(apart <= 20, "matched another place: {l:?}");
+            }
+            all.extend(found);
+        }
+        assert!(all.len() >= 3, "loops found: {all:?}");
+        let o = lc.close(all.clone(), &drifted).unwrap().unwrap();
+        assert!(o.rejected.is_empty());
+        let err = |poses: &[Se3]| {
+            let s: f64 = poses
+                .iter()
+                .zip(&truth)
+                .map(|(p, t)| (p.inverse().translation - t.inverse().translation).length_squared())
+                .sum();
+            (s / poses.len() as f64).sqrt()
+        };
+        let corrected: Vec<Se3> = drifted
+            .iter()
+            .zip(&o.corrections)
+            .map(|(p, c)| super::super::pose_graph::corrected_camera(p, c))
+            .collect();
+        let (before, after) = (err(&drifted), err(&corrected));
+        eprintln!(
+            "loops {:?}; keyframe error {before:.4} -> {after:.4} m",
+            all.iter()
+                .map(|l| (order[l.query], order[l.matched]))
+                .collect::<Vec<_>>()
+        );
+        assert!(
+            after < 0.5 * before,
+            "keyframe error {before:.4} -> {after:.4} m"
+        );
+        assert_eq!(lc.stats.accepted, lc.stats.edges.len());
+
+        // A candidate from another place fails verification.
+        let cfg = LoopClosureConfig {
+            window: 1,
+            similarity_threshold: Some(-1.0),
+            ..Default::default()
+        };
+        let mut lc = LoopCloser::new(cfg, OdometryParams::default());
+        for (kf, &i) in [0usize, 30, 59].iter().enumerate() {
+            let (rgb, rgbd) = working(&ds, i);
+            let poses: Vec<Se3> = [0usize, 30, 59][..=kf]
+                .iter()
+                .map(|&j| ds.reference_pose_cw(j).unwrap())
+                .collect();
+            // Pretend keyframe 59 is where keyframe 0 was.
+            let mut poses = poses;
+            if kf == 2 {
+                poses[2] = poses[0];
+            }
+            let found = lc.add_keyframe(&rgb, rgbd, &poses, &k);
+            assert!(found.is_empty(), "a false loop was verified: {found:?}");
+        }
+        assert_eq!((lc.stats.candidates, lc.stats.rejected), (1, 1));
+    }
+}

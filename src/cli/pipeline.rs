@@ -7,7 +7,6 @@ use anyhow::{Context, Result};
 use clap::{Args, Subcommand};
 
 use geogs::service::client::StreamEvent;
-use geogs::slam::run::Progress;
 
 use super::{parse_size, read_pipeline_config, DatasetArgs};
 
@@ -347,12 +346,6 @@ pub fn demo(args: DemoArgs) -> anyhow::Result<()> {
     let s = geogs::demo::run(ctx, &opts, |event| match event {
         StreamEvent::Result(r) => {
             progress.stream_result(r, n, &mut keyframes);
-            progress.frame(
-                r.sequence as usize,
-                Some(n),
-                keyframes,
-                r.gaussians as usize,
-            );
             if !json && r.keyframe {
                 progress.eprintln(&format!(
                     "  frame {:3}/{n}  keyframe  gaussians {}  {:.0} ms",

@@ -4,7 +4,6 @@ use std::path::PathBuf;
 
 use anyhow::Context;
 use geogs::service::client::StreamEvent;
-use geogs::slam::run::Progress;
 
 use super::{read_pipeline_config, DatasetArgs};
 
@@ -238,12 +237,6 @@ pub fn stream(args: StreamArgs) -> anyhow::Result<()> {
         |event| match event {
             StreamEvent::Result(r) => {
                 progress.stream_result(r, total, &mut keyframes);
-                progress.frame(
-                    r.sequence as usize,
-                    Some(total),
-                    keyframes,
-                    r.gaussians as usize,
-                );
                 if !json {
                     progress.println(&result_line(r));
                 }

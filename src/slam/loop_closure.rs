@@ -24,10 +24,6 @@ use super::pose_graph::{Edge, EdgeKind, Group, Optimized, PoseGraph, PoseGraphOp
 #[serde(default)]
 pub struct LoopClosureConfig {
     pub enabled: bool,
-    /// Keyframes are compared with those of every window before the previous one (paper:
-    /// "all previous windows except the most recent"), in windows of this many keyframes
-    /// (the pipeline's window).
-    pub window: usize,
     /// τ_sim of the place descriptor; `None` = the descriptor's own (0.85 for the model-free
     /// one, calibrated by `geogs bench place`).
     pub similarity_threshold: Option<f32>,
@@ -51,7 +47,6 @@ impl Default for LoopClosureConfig {
     fn default() -> Self {
         Self {
             enabled: true,
-            window: 8,
             similarity_threshold: None,
             max_loops: 1,
             min_inlier_fraction: 0.3,
@@ -93,32 +88,47 @@ pub struct LoopStats {
 /// the pose graph. The pipeline feeds it keyframes and applies the corrections it returns.
 pub struct LoopCloser {
     cfg: LoopClosureConfig,
+    /// The pipeline's window (new keyframes per window; consecutive windows share one).
+    window: usize,
     descriptor: Box<dyn PlaceDescriptor>,
-    odometry: OdometryParams,
+    /// The dense registration's settings (the pipeline's tracking alignment).
+    alignment: OdometryParams,
     descriptors: Vec<Vec<f32>>,
     keyframes: Vec<RgbdImage>,
     loops: Vec<LoopConstraint>,
+    /// `odometry[i]`: keyframe i+1 seen from keyframe i, measured before any correction
+    /// moved them (a corrected pair would measure the graph's answer, not the odometry).
+    odometry: Vec<Sim3>,
     pub stats: LoopStats,
 }
 
 impl LoopCloser {
-    /// With the model-free descriptor (no MegaLoc model is wired yet).
-    pub fn new(cfg: LoopClosureConfig, odometry: OdometryParams) -> Self {
-        Self::with_descriptor(cfg, odometry, Box::new(GradientThumbnail::default()))
+    /// With the model-free descriptor (no MegaLoc model is wired yet), for a pipeline whose
+    /// windows hold `window` new keyframes.
+    pub fn new(cfg: LoopClosureConfig, window: usize, alignment: OdometryParams) -> Self {
+        Self::with_descriptor(
+            cfg,
+            window,
+            alignment,
+            Box::new(GradientThumbnail::default()),
+        )
     }
 
     pub fn with_descriptor(
         cfg: LoopClosureConfig,
-        odometry: OdometryParams,
+        window: usize,
+        alignment: OdometryParams,
         descriptor: Box<dyn PlaceDescriptor>,
     ) -> Self {
         Self {
             cfg,
+            window: window.max(1),
             descriptor,
-            odometry,
+            alignment,
             descriptors: Vec::new(),
             keyframes: Vec::new(),
             loops: Vec::new(),
+            odometry: Vec::new(),
             stats: LoopStats::default(),
         }
     }
@@ -141,9 +151,11 @@ impl LoopCloser {
         let query = self.descriptors.len();
         assert_eq!(poses_cw.len(), query + 1, "one pose per keyframe");
         let d = self.descriptor.describe(rgb);
-        let w = self.cfg.window.max(1);
-        // Keyframes of windows before the previous one.
-        let last_candidate = (query / w).saturating_sub(1) * w;
+        // Window m holds keyframes m·w − 1 ..= (m+1)·w − 1 (m ≥ 1; each shares its first with
+        // the window before): candidates are the keyframes before the previous window's first.
+        let w = self.window;
+        let m = (query + 1) / w;
+        let last_candidate = if m >= 2 { (m - 1) * w - 1 } else { 0 };
         let tau = self
             .cfg
             .similarity_threshold
@@ -158,7 +170,7 @@ impl LoopCloser {
         for (matched, s) in scored {
             self.stats.candidates += 1;
             let init = poses_cw[query] * poses_cw[matched].inverse();
-            match align(&self.keyframes[matched], &rgbd, k, init, &self.odometry) {
+            match align(&self.keyframes[matched], &rgbd, k, init, &self.alignment) {
                 Ok(r)
                     if r.inlier_fraction >= self.cfg.min_inlier_fraction
                         && r.depth_rmse <= self.cfg.max_depth_rmse =>
@@ -184,10 +196,13 @@ impl LoopCloser {
         found
     }
 
-    /// Adds `new` loops to the graph over the keyframes at `poses_cw` (odometry edges from
-    /// consecutive poses, the first keyframe fixed) and optimises it. Returns the optimised
-    /// graph, or `None` when there was nothing new to close. Loop edges the graph rejects are
-    /// dropped and counted.
+    /// Adds `new` loops to the graph over the keyframes at `poses_cw` (the first keyframe
+    /// fixed) and optimises it. Returns the optimised graph, or `None` when no new loop
+    /// survived it (nothing to correct). Loop edges the graph rejects are dropped and counted.
+    ///
+    /// Odometry edges are measured from the poses when a keyframe first enters a graph, and
+    /// kept: after a correction the poses are the graph's answer, and measuring again would
+    /// let every later closure pull old loops tighter at the odometry's expense.
     pub fn close(
         &mut self,
         new: Vec<LoopConstraint>,
@@ -197,16 +212,23 @@ impl LoopCloser {
             return Ok(None);
         }
         let t0 = Instant::now();
-        self.loops.extend(new);
+        let measured = self.odometry.len();
+        for i in measured + 1..poses_cw.len() {
+            self.odometry
+                .push(Sim3::from_se3(&(poses_cw[i - 1] * poses_cw[i].inverse())));
+        }
         let mut g = PoseGraph::new(Group::Se3);
         for (i, p) in poses_cw.iter().enumerate() {
             g.add_node(Sim3::from_se3(&p.inverse()), i == 0);
         }
         let (ot, orot) = self.cfg.odometry_sigma;
-        g.chain_odometry((ot, orot, 1.0));
+        for (i, z) in self.odometry.iter().enumerate() {
+            g.add_edge(Edge::new(i, i + 1, *z, (ot, orot, 1.0), EdgeKind::Odometry));
+        }
         let (lt, lrot) = self.cfg.loop_sigma;
         let first_loop = g.edges().len();
-        for l in &self.loops {
+        let first_new = self.loops.len();
+        for l in self.loops.iter().chain(&new) {
             // Z = T_w,matched⁻¹ T_w,query = T_matched←query.
             let z = Sim3::from_se3(&l.t_query_matched.inverse());
             g.add_edge(Edge::new(
@@ -217,10 +239,24 @@ impl LoopCloser {
                 EdgeKind::Loop,
             ));
         }
-        let o = g.optimize(&PoseGraphOptions::default())?;
+        let o = g.optimize(&PoseGraphOptions::default());
+        self.stats.pose_graph_ms += t0.elapsed().as_secs_f64() * 1e3;
+        let o = match o {
+            Ok(o) => o,
+            Err(e) => {
+                // The new loops are dropped, the graph stays as it was.
+                self.stats.rejected += new.len();
+                return Err(e);
+            }
+        };
         let rejected: Vec<usize> = o.rejected.iter().map(|e| e - first_loop).collect();
         let mut kept = Vec::new();
-        for (i, l) in self.loops.drain(..).enumerate() {
+        let mut new_kept = 0;
+        for (i, l) in std::mem::take(&mut self.loops)
+            .into_iter()
+            .chain(new)
+            .enumerate()
+        {
             if rejected.contains(&i) {
                 tracing::info!(
                     query = l.query,
@@ -229,14 +265,14 @@ impl LoopCloser {
                 );
                 self.stats.rejected += 1;
             } else {
+                new_kept += usize::from(i >= first_new);
                 kept.push(l);
             }
         }
         self.loops = kept;
         self.stats.accepted = self.loops.len();
         self.stats.edges = self.loops.iter().map(|l| (l.query, l.matched)).collect();
-        self.stats.pose_graph_ms += t0.elapsed().as_secs_f64() * 1e3;
-        Ok(Some(o))
+        Ok((new_kept > 0).then_some(o))
     }
 }
 
@@ -283,11 +319,7 @@ mod tests {
                 Se3::exp([0.01 * a, -0.004 * a, 0.006 * a, 0.0, 0.005 * a, 0.002 * a]) * *t
             })
             .collect();
-        let cfg = LoopClosureConfig {
-            window: 3,
-            ..Default::default()
-        };
-        let mut lc = LoopCloser::new(cfg, OdometryParams::default());
+        let mut lc = LoopCloser::new(Default::default(), 3, OdometryParams::default());
         let mut all = Vec::new();
         for (kf, &i) in order.iter().enumerate() {
             let (rgb, rgbd) = working(&ds, i);
@@ -330,11 +362,10 @@ mod tests {
 
         // A candidate from another place fails verification.
         let cfg = LoopClosureConfig {
-            window: 1,
             similarity_threshold: Some(-1.0),
             ..Default::default()
         };
-        let mut lc = LoopCloser::new(cfg, OdometryParams::default());
+        let mut lc = LoopCloser::new(cfg, 1, OdometryParams::default());
         for (kf, &i) in [0usize, 30, 59].iter().enumerate() {
             let (rgb, rgbd) = working(&ds, i);
             let poses: Vec<Se3> = [0usize, 30, 59][..=kf]

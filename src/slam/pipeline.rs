@@ -351,10 +351,9 @@ impl Pipeline {
             received: 0,
             mono: None,
             gaussian_limit: usize::MAX,
-            loop_closer: cfg
-                .loop_closure
-                .enabled
-                .then(|| LoopCloser::new(cfg.loop_closure.clone(), cfg.odometry.clone())),
+            loop_closer: cfg.loop_closure.enabled.then(|| {
+                LoopCloser::new(cfg.loop_closure.clone(), cfg.window, cfg.odometry.clone())
+            }),
             drift: cfg.inject_drift.map(|d| (SeededRng::new(d.seed), d.rate)),
             ctx,
             cfg,

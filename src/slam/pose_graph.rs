@@ -109,14 +109,15 @@ pub struct PoseGraphOptions {
     pub initial_lambda: f64,
     /// A loop edge whose squared Mahalanobis residual exceeds this after optimisation is an
     /// outlier: the worst one is rejected and the graph optimised again without it, until
-    /// none is left. Default: the χ² 99.9 % quantile for 7 degrees of freedom (24.3).
+    /// none is left. `None`: the χ² 99.9 % quantile for the group's degrees of freedom
+    /// (22.46 for SE(3)'s 6, 24.32 for Sim(3)'s 7).
     ///
     /// Not a robust kernel: a true loop after long drift starts with a residual of many
     /// standard deviations of its own measurement (the chain's, not the loop's, is what has
     /// drifted), and a kernel would discount exactly the edges that matter. Least squares
     /// spreads a true loop's discrepancy along the chain within the odometry's information,
     /// while a false one stays far off.
-    pub outlier_chi2: f64,
+    pub outlier_chi2: Option<f64>,
     /// Stop when a step changes the cost by less than this fraction.
     pub relative_tolerance: f64,
 }
@@ -126,7 +127,7 @@ impl Default for PoseGraphOptions {
         Self {
             max_iterations: 50,
             initial_lambda: 1e-4,
-            outlier_chi2: 24.32,
+            outlier_chi2: None,
             relative_tolerance: 1e-10,
         }
     }
@@ -319,6 +320,10 @@ impl PoseGraph {
         let initial_cost = self.cost(&self.poses, &active);
         let mut rejected = Vec::new();
         let mut iterations = 0;
+        let limit = opts.outlier_chi2.unwrap_or(match self.group {
+            Group::Se3 => 22.46,
+            Group::Sim3 => 24.32,
+        });
         let poses = loop {
             let (poses, it) = self.levenberg_marquardt(&self.poses, &active, opts)?;
             iterations += it;
@@ -328,7 +333,7 @@ impl PoseGraph {
                 .enumerate()
                 .filter(|(k, e)| active[*k] && e.kind == EdgeKind::Loop)
                 .map(|(k, e)| (k, self.chi2(e, &self.residual(e, &poses))))
-                .filter(|(_, chi2)| *chi2 > opts.outlier_chi2)
+                .filter(|(_, chi2)| *chi2 > limit)
                 .max_by(|a, b| a.1.total_cmp(&b.1));
             match worst {
                 Some((k, _)) => {
@@ -396,7 +401,11 @@ impl PoseGraph {
                 for i in 0..n {
                     damped.add(i, i, lambda * h.get(i, i).max(1e-12));
                 }
-                let step = damped.solve(&g.iter().map(|v| -v).collect::<Vec<_>>())?;
+                // A numerically singular damped system is a failed step: damp more.
+                let Ok(step) = damped.solve(&g.iter().map(|v| -v).collect::<Vec<_>>()) else {
+                    lambda *= 4.0;
+                    continue;
+                };
                 let candidate: Vec<Sim3> = poses
                     .iter()
                     .zip(&index)

@@ -105,7 +105,6 @@ impl Trainer {
         }
     }
 
-    /// Builds a `levels`-level pyramid for a target.
     /// The map's learning rates (Adam's).
     pub fn map_learning_rates(&self) -> LearningRates {
         self.adam.lr
@@ -117,6 +116,7 @@ impl Trainer {
         self.adam.lr = lr;
     }
 
+    /// Builds a `levels`-level pyramid for a target.
     pub fn pyramid(&self, target: Target, levels: usize) -> Result<Vec<Target>, GpuError> {
         self.pyramid.build(target, levels.max(1))
     }

@@ -302,7 +302,6 @@ fn loop_closure_corrects_injected_drift_on_a_sequence_played_back() {
     cfg.keyframe_threshold_px = 0.0; // every frame a keyframe
     cfg.window = 2;
     cfg.optim.iterations_per_keyframe = 2;
-    cfg.loop_closure.window = 2;
     cfg.loop_closure.global_steps_per_keyframe = 1;
     // Strong drift (30 cm and 3° per metre) so that it stands well above the reference
     // trajectory's own centimetre.

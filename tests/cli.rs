@@ -100,6 +100,17 @@ fn bad_inputs_exit_2_and_name_the_file() {
     assert_eq!(out.status.code(), Some(2));
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.contains("bad.txt:2"), "{err}");
+
+    // Evaluation flags are checked before any work starts.
+    let out = geogs(&["run", "--inject-drift=-0.1", "--out", "/nonexistent/x"]);
+    assert_eq!(out.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("--inject-drift must be a non-negative rate"),
+        "{err}"
+    );
+    let out = geogs(&["run", "--seed", "3"]);
+    assert_eq!(out.status.code(), Some(2), "--seed without --inject-drift");
 }
 
 #[test]

@@ -360,3 +360,40 @@ fn loop_closure_corrects_injected_drift_on_a_sequence_played_back() {
         assert!((f.t_cw.translation - t_cw.translation).length() < 1e-9);
     }
 }
+
+/// The drift random walk: no step at rate 0 or without motion, and steps whose spread grows
+/// with the distance travelled (rate metres and 10·rate degrees per metre).
+#[test]
+fn drift_steps_scale_with_the_distance_travelled() {
+    let previous = Se3::exp([0.1, -0.2, 0.3, 0.05, 0.02, -0.01]);
+    let mut rng = SeededRng::new(1);
+    let same = |a: Se3, b: Se3| {
+        let d = a * b.inverse();
+        d.translation.length() < 1e-12 && d.angle() < 1e-12
+    };
+    assert!(same(drifted(previous, previous, &mut rng, 0.05), previous));
+    let moved = Se3::exp([0.0, 0.0, 1.0, 0.0, 0.0, 0.0]) * previous;
+    assert!(same(drifted(moved, previous, &mut rng, 0.0), moved));
+    let rate = 0.05;
+    let (mut shift, mut angle) = (0.0, 0.0);
+    let n = 2000;
+    for _ in 0..n {
+        let d = drifted(moved, previous, &mut rng, rate);
+        // drifted() returns (T_wc · step)⁻¹ with T_wc = moved⁻¹.
+        let step = moved * d.inverse();
+        shift += step.translation.length_squared();
+        angle += step.angle().powi(2);
+    }
+    // Per axis σ = rate · 1 m and 10 · rate degrees: RMS over three axes is √3 σ.
+    let (shift, angle) = ((shift / n as f64).sqrt(), (angle / n as f64).sqrt());
+    let sigma_t = rate * 3f64.sqrt();
+    let sigma_r = (10.0 * rate).to_radians() * 3f64.sqrt();
+    assert!(
+        (shift / sigma_t - 1.0).abs() < 0.1,
+        "shift RMS {shift} vs {sigma_t}"
+    );
+    assert!(
+        (angle / sigma_r - 1.0).abs() < 0.1,
+        "angle RMS {angle} vs {sigma_r}"
+    );
+}

@@ -217,7 +217,10 @@ pub fn place(
             continue;
         };
         let f = ds.frame(i)?;
-        frames.push((i, t_cw.inverse(), descriptor.describe(&f.rgb)));
+        let d = descriptor
+            .describe(&f.rgb)
+            .map_err(|e| anyhow::anyhow!("frame {i}: {e}"))?;
+        frames.push((i, t_cw.inverse(), d));
     }
     anyhow::ensure!(frames.len() >= 2, "the place benchmark needs posed frames");
     let describe_ms = t0.elapsed().as_secs_f64() * 1e3 / frames.len() as f64;

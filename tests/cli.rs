@@ -111,6 +111,25 @@ fn bad_inputs_exit_2_and_name_the_file() {
     );
     let out = geogs(&["run", "--seed", "3"]);
     assert_eq!(out.status.code(), Some(2), "--seed without --inject-drift");
+    // Models: only megaloc= on `run` (VGGT is a prior), and a missing file says so.
+    for (model, says) in [
+        ("vggt=m.onnx", "--prior vggt:"),
+        ("netvlad=m.onnx", "expected megaloc=PATH.onnx"),
+        ("megaloc=/nonexistent/megaloc.onnx", "does not exist"),
+    ] {
+        let sample = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/icl_mini");
+        let out = geogs(&[
+            "run",
+            sample.to_str().unwrap(),
+            "--model",
+            model,
+            "--out",
+            "/nonexistent/x",
+        ]);
+        assert_ne!(out.status.code(), Some(0), "--model {model}");
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(err.contains(says), "--model {model}: {err}");
+    }
 }
 
 #[test]

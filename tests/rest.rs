@@ -223,6 +223,10 @@ fn rest_serves_a_live_and_a_finished_session() {
         assert_eq!(info["frames_processed"], FRAMES as u64);
         assert!(info["keyframes"].as_u64().unwrap() >= 2, "{info}");
         assert_eq!(info["last_pose"]["position"].as_array().unwrap().len(), 3);
+        // Loop closure is on for RGB-D sessions; this short forward stream revisits nothing.
+        assert_eq!(info["loops"]["accepted"], 0, "{info}");
+        assert_eq!(info["loops"]["corrections"], 0, "{info}");
+        assert!(info["stages_ms_per_keyframe"]["loop_detection_ms"].is_number());
         assert!(info.get("request_id").is_none() && info.get("log_path").is_none());
         let listed: serde_json::Value = get(&http, format!("{base}/v1/sessions"), None)
             .await

@@ -978,3 +978,174 @@ fn listings_page_unused_sessions_close_and_finished_ones_leave_memory() {
         server.stop().await;
     });
 }
+
+/// Loop closure over the service (issue 11): the sample's frames 0, 10, …, 40 and back to 0
+/// with drift injected into the keyframes. The results say which keyframes closed a loop and
+/// how long each correction took, the counts only grow, the session's state reports them,
+/// and the log has one `/loops` record per correction whose edges join the backward half to
+/// the forward half, followed by corrected keyframe poses.
+#[test]
+fn loops_close_over_the_service_and_reach_results_state_and_log() {
+    let Some(ctx) = common::gpu() else {
+        return;
+    };
+    let ds = sample(41);
+    let order: Vec<usize> = (0..=40)
+        .step_by(10)
+        .chain((0..=30).rev().step_by(10))
+        .collect();
+    let mut cfg = test_pipeline();
+    cfg.keyframe_threshold_px = 0.0; // every frame a keyframe
+    cfg.window = 2;
+    cfg.optim.iterations_per_keyframe = 2;
+    cfg.final_iterations = 0;
+    cfg.loop_closure.global_steps_per_keyframe = 1;
+    cfg.inject_drift = Some(geogs::slam::pipeline::DriftInjection { rate: 0.3, seed: 3 });
+    runtime().block_on(async {
+        let server = Server::start(ctx, |c| c.pipeline_override = Some(cfg)).await;
+        let mut c = server.client().await;
+        let s = create(&mut c, "loops").await;
+        let mut msgs = vec![open_message(&s.session_id, &s.session_token)];
+        for (n, &i) in order.iter().enumerate() {
+            let mut f = encode_frame(&ds, i).unwrap();
+            // Increasing, as a stream's must be, also when the frames play back.
+            f.timestamp = n as f64;
+            f.sequence = n as u64;
+            msgs.push(frame_message(f));
+        }
+        let (results, status) = exchange(&mut c, msgs).await;
+        assert!(status.is_none(), "{status:?}");
+        assert_eq!(results.len(), order.len());
+        let closed: Vec<&proto::FrameResult> = results.iter().filter(|r| r.loop_closed).collect();
+        assert!(!closed.is_empty(), "no loop closed: {results:?}");
+        for r in &results {
+            let l = r.loops.as_ref().unwrap();
+            assert!(l.accepted <= l.found && l.found + l.accepted >= l.corrections);
+            assert_eq!(r.loop_closed, r.loop_correction_ms > 0.0, "{r:?}");
+            // Only the backward half revisits.
+            assert!(
+                !r.loop_closed || r.index as usize >= order.len() / 2,
+                "{r:?}"
+            );
+        }
+        for w in results.windows(2) {
+            let (a, b) = (w[0].loops.clone().unwrap(), w[1].loops.clone().unwrap());
+            assert!(b.found >= a.found && b.rejected >= a.rejected);
+            assert_eq!(b.corrections, a.corrections + u64::from(w[1].loop_closed));
+        }
+        let last = results.last().unwrap().loops.clone().unwrap();
+        assert_eq!(last.corrections as usize, closed.len());
+        assert!(last.accepted >= 1);
+        let max = closed
+            .iter()
+            .map(|r| r.loop_correction_ms)
+            .fold(0.0, f64::max);
+        assert_eq!(last.max_correction_ms, max);
+
+        let info = c
+            .get_session(proto::GetSessionRequest {
+                session_id: s.session_id.clone(),
+                session_token: s.session_token.clone(),
+            })
+            .await
+            .unwrap()
+            .into_inner();
+        assert_eq!(info.loops, Some(last));
+        let m = server.manager.metrics();
+        let corrections = m
+            .loop_corrections
+            .load(std::sync::atomic::Ordering::Relaxed);
+        assert_eq!(corrections as usize, closed.len());
+        c.close_session(proto::CloseSessionRequest {
+            session_id: s.session_id.clone(),
+            session_token: s.session_token.clone(),
+        })
+        .await
+        .unwrap();
+
+        // The log: a /loops record per correction, each followed by the keyframe poses.
+        let bytes =
+            std::fs::read(server.data.path().join(&s.session_id).join("session.mcap")).unwrap();
+        let mut records = Vec::new();
+        let mut keyframes_after_loop = 0;
+        let mut expect_keyframes = false;
+        for m in mcap::MessageStream::new(&bytes).unwrap() {
+            let m = m.unwrap();
+            match m.channel.topic.as_str() {
+                "/loops" => {
+                    assert_eq!(m.channel.message_encoding, "json");
+                    records.push(serde_json::from_slice::<serde_json::Value>(&m.data).unwrap());
+                    expect_keyframes = true;
+                }
+                "/keyframes" if expect_keyframes => {
+                    keyframes_after_loop += 1;
+                    expect_keyframes = false;
+                }
+                _ => {}
+            }
+        }
+        assert_eq!(
+            (records.len(), keyframes_after_loop),
+            (closed.len(), closed.len())
+        );
+        let final_record = records.last().unwrap();
+        let edges = final_record["edges"].as_array().unwrap();
+        assert_eq!(
+            edges.len() as u64,
+            final_record["accepted"].as_u64().unwrap()
+        );
+        for e in edges {
+            let (q, m) = (
+                e["query_frame"].as_u64().unwrap(),
+                e["matched_frame"].as_u64().unwrap(),
+            );
+            assert!(q as usize >= order.len() / 2 && m < q, "{e}");
+            // The two frames show about the same place.
+            let apart = order[q as usize].abs_diff(order[m as usize]);
+            assert!(apart <= 10, "{e}");
+            assert!(e["inlier_fraction"].as_f64().unwrap() >= 0.3, "{e}");
+        }
+        server.stop().await;
+    });
+}
+
+/// `--model megaloc=…` (ServiceConfig::megaloc): RGB-D sessions recognise places with the
+/// shared model, and say so in their state; without it, the model-free descriptor.
+#[test]
+fn sessions_use_the_served_megaloc_model() {
+    let Some(ctx) = common::gpu() else {
+        return;
+    };
+    let dir = tempfile::tempdir().unwrap();
+    let Some(model) = common::tiny_megaloc(dir.path(), "megaloc.onnx", &[]) else {
+        return;
+    };
+    let model =
+        Arc::new(geogs::prior::megaloc::MegaLocModel::load(&model, Default::default()).unwrap());
+    let ds = sample(3);
+    runtime().block_on(async {
+        for (megaloc, name) in [(Some(model), "megaloc"), (None, "gradient-thumbnail")] {
+            let server = Server::start(ctx.clone(), |c| c.megaloc = megaloc).await;
+            let mut c = server.client().await;
+            let s = create(&mut c, name).await;
+            let mut msgs = vec![open_message(&s.session_id, &s.session_token)];
+            for i in 0..ds.len() {
+                msgs.push(frame_message(encode_frame(&ds, i).unwrap()));
+            }
+            let (results, status) = exchange(&mut c, msgs).await;
+            assert!(status.is_none(), "{status:?}");
+            let loops = results.last().unwrap().loops.clone().unwrap();
+            assert_eq!(loops.place_descriptor, name);
+            let info = c
+                .get_session(proto::GetSessionRequest {
+                    session_id: s.session_id.clone(),
+                    session_token: s.session_token.clone(),
+                })
+                .await
+                .unwrap()
+                .into_inner();
+            assert_eq!(info.loops.unwrap().place_descriptor, name);
+            server.stop().await;
+        }
+    });
+}

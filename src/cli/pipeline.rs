@@ -1,7 +1,7 @@
 //! `geogs run`, `demo`, `fit`, `replay` and `bench`: the pipeline on the GPU, offline or through
 //! the service in-process.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result};
 use clap::{Args, Subcommand};
@@ -38,8 +38,8 @@ pub struct RunArgs {
     #[arg(long)]
     pipeline_config: Option<PathBuf>,
     /// Evaluation: add a seeded random walk to the keyframe poses, RATE metres and 10·RATE
-    /// degrees of standard deviation per metre travelled, so that loop closure has drift to
-    /// correct (RGB-D).
+    /// degrees of standard deviation per metre travelled (monocular: and each window's scale
+    /// times exp(RATE·N(0, 1))), so that loop closure has drift to correct.
     #[arg(long, value_name = "RATE")]
     inject_drift: Option<f64>,
     /// Seed of `--inject-drift`'s random walk.
@@ -48,6 +48,11 @@ pub struct RunArgs {
     /// Run without loop closure (the ablation of the paper's Table IV).
     #[arg(long)]
     no_loop_closure: bool,
+    /// A model as NAME=PATH: `megaloc=MODEL.onnx` recognises places for loop closure
+    /// (instead of the model-free descriptor; see the README). The monocular prior is chosen
+    /// with `--prior vggt:…`.
+    #[arg(long = "model", value_name = "NAME=PATH")]
+    models: Vec<String>,
 }
 
 #[derive(Args)]
@@ -170,7 +175,23 @@ pub fn run(args: RunArgs) -> Result<()> {
         inject_drift,
         seed,
         no_loop_closure,
+        models,
     } = args;
+    let mut megaloc = None;
+    for m in &models {
+        match m.split_once('=') {
+            Some(("megaloc", path)) => {
+                // Before the GPU starts: a wrong path is the commonest mistake.
+                anyhow::ensure!(
+                    Path::new(path).is_file(),
+                    "--model {m}: the ONNX model file does not exist"
+                );
+                megaloc = Some(PathBuf::from(path));
+            }
+            Some(("vggt", _)) => anyhow::bail!("--model {m}: give VGGT as --prior vggt:PATH.onnx"),
+            _ => anyhow::bail!("--model {m}: expected megaloc=PATH.onnx"),
+        }
+    }
     if let Some(r) = inject_drift {
         anyhow::ensure!(
             r.is_finite() && r >= 0.0,
@@ -191,6 +212,7 @@ pub fn run(args: RunArgs) -> Result<()> {
         config,
         inject_drift: inject_drift.map(|rate| geogs::slam::pipeline::DriftInjection { rate, seed }),
         no_loop_closure,
+        megaloc,
     };
     let progress = super::progress::TerminalProgress::unless(json, "run");
     let r = geogs::slam::run::run_dataset(ctx, ds, &opts, &out, &progress)?;

@@ -63,7 +63,8 @@ pub struct ServeArgs {
     #[arg(long)]
     pipeline_config: Option<PathBuf>,
     /// A model loaded once and shared by every session, as NAME=PATH; `vggt=MODEL.onnx`
-    /// enables monocular sessions (PRIOR_VGGT). Repeatable.
+    /// enables monocular sessions (PRIOR_VGGT), `megaloc=MODEL.onnx` recognises places for
+    /// loop closure (instead of the model-free descriptor). Repeatable.
     #[arg(long = "model", value_name = "NAME=PATH")]
     models: Vec<String>,
     /// ONNX Runtime execution provider for the models (a provider the library lacks is an
@@ -109,7 +110,7 @@ pub struct StreamArgs {
 }
 
 pub fn serve(args: ServeArgs) -> anyhow::Result<()> {
-    let mut vggt = None;
+    let (mut vggt, mut megaloc) = (None, None);
     for m in &args.models {
         match m.split_once('=') {
             Some(("vggt", path)) => {
@@ -117,7 +118,13 @@ pub fn serve(args: ServeArgs) -> anyhow::Result<()> {
                     .with_context(|| format!("--model {m}"))?;
                 vggt = Some(std::sync::Arc::new(model));
             }
-            _ => anyhow::bail!("--model {m}: expected vggt=PATH.onnx"),
+            Some(("megaloc", path)) => {
+                let model =
+                    geogs::prior::megaloc::MegaLocModel::load(path.as_ref(), args.ort_provider)
+                        .with_context(|| format!("--model {m}"))?;
+                megaloc = Some(std::sync::Arc::new(model));
+            }
+            _ => anyhow::bail!("--model {m}: expected vggt=PATH.onnx or megaloc=PATH.onnx"),
         }
     }
     if let Some(d) = args.retain_days {
@@ -146,6 +153,7 @@ pub fn serve(args: ServeArgs) -> anyhow::Result<()> {
             .map(read_pipeline_config)
             .transpose()?,
         vggt,
+        megaloc,
         api_key: args.api_key.filter(|k| !k.is_empty()),
         max_render_pixels: args.max_render_pixels,
         max_concurrent_renders: args.max_concurrent_renders,

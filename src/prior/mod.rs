@@ -2,8 +2,11 @@
 //! window's first frame, intrinsics, depth and a confidence map. The learned VGGT backend and the
 //! depth-sensor backend implement the same trait, so the pipeline does not care which runs.
 
+pub mod megaloc;
 pub mod reference;
 pub mod runtime;
+#[cfg(test)]
+pub(crate) mod test_models;
 pub mod vggt;
 
 use ::image::RgbImage;

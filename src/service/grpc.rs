@@ -18,8 +18,9 @@ use crate::slam::run::Preset;
 use super::proto;
 use super::proto::reconstruction_server::Reconstruction;
 use super::session::{
-    validate_intrinsics, world_from_camera, DecodedFrame, FrameReport, Session, SessionError,
-    SessionManager, SessionOptions, SessionPrior, SessionSnapshot, SessionState, StreamGuard,
+    validate_intrinsics, world_from_camera, DecodedFrame, FrameReport, LoopCounts, Session,
+    SessionError, SessionManager, SessionOptions, SessionPrior, SessionSnapshot, SessionState,
+    StreamGuard,
 };
 
 /// Request metadata that may carry the session token on unary calls.
@@ -137,6 +138,7 @@ pub fn info_to_proto(s: &SessionSnapshot, audience: Audience) -> proto::SessionI
         },
         error: s.error.clone().unwrap_or_default(),
         map_full: s.map_full,
+        loops: Some(loops_to_proto(&s.loops)),
         limits: Some(proto::SessionLimits {
             max_gaussians: s.max_gaussians,
             max_frame_bytes: s.max_frame_bytes as u64,
@@ -171,6 +173,20 @@ fn result_to_proto(r: &FrameReport) -> proto::FrameResult {
         dropped: r.dropped,
         processing_ms: r.processing_ms,
         map_full: r.map_full,
+        loops: Some(loops_to_proto(&r.loops)),
+        loop_closed: r.loop_correction_ms.is_some(),
+        loop_correction_ms: r.loop_correction_ms.unwrap_or(0.0),
+    }
+}
+
+fn loops_to_proto(l: &LoopCounts) -> proto::LoopClosure {
+    proto::LoopClosure {
+        found: l.found,
+        accepted: l.accepted,
+        rejected: l.rejected,
+        corrections: l.corrections,
+        max_correction_ms: l.max_correction_ms,
+        place_descriptor: l.place_descriptor.unwrap_or_default().to_string(),
     }
 }
 

@@ -76,6 +76,9 @@ pub struct Metrics {
     pub keyframe_seconds: Histogram,
     /// REST renders, request to encoded image.
     pub render_seconds: Histogram,
+    /// Loop closures applied, and how long each held up its session's frame intake.
+    pub loop_corrections: AtomicU64,
+    pub loop_correction_seconds: Histogram,
 }
 
 /// The gauges that are read from the sessions at scrape time.
@@ -126,6 +129,11 @@ impl Metrics {
                 "Frames refused (bad input, closed sessions).",
                 &self.frames_refused,
             ),
+            (
+                "geogs_loop_corrections_total",
+                "Loop closures applied to keyframes, frames and maps.",
+                &self.loop_corrections,
+            ),
         ];
         for (name, help, c) in counters {
             head(&mut o, name, "counter", help);
@@ -173,6 +181,15 @@ impl Metrics {
         );
         self.render_seconds
             .write(&mut o, "geogs_render_seconds", "");
+        head(
+            &mut o,
+            "geogs_loop_correction_seconds",
+            "histogram",
+            "Time a loop correction (pose graph, corrections, global map adjustment) held up \
+             its session's frames.",
+        );
+        self.loop_correction_seconds
+            .write(&mut o, "geogs_loop_correction_seconds", "");
         o
     }
 }

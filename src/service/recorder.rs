@@ -13,7 +13,8 @@
 //! (`foxglove.FrameTransform` world → camera), `/camera/pose` (`foxglove.PoseInFrame`),
 //! `/prior/depth` and `/prior/calibration` (monocular sessions: the prior's confident depth in
 //! the map's scale and the camera it gave, per keyframe),
-//! `/keyframes` (`foxglove.PosesInFrame`), `/map/points` (`foxglove.PointCloud` of Gaussian
+//! `/keyframes` (`foxglove.PosesInFrame`, again after a loop correction with the corrected
+//! poses), `/loops` (JSON: the pose graph's loop edges after each correction), `/map/points` (`foxglove.PointCloud` of Gaussian
 //! centres and colours after each keyframe, subsampled), `/log` (`foxglove.Log`),
 //! `/geogs/session` (JSON: preset, camera, pipeline configuration) and `/geogs/frames`
 //! (`geogs.v1.Frame`).
@@ -33,6 +34,9 @@ use super::proto::foxglove as fg;
 
 /// JSON schema of the `/geogs/session` record (what `geogs replay` needs).
 const SESSION_JSON_SCHEMA: &str = r#"{"type":"object","properties":{"session_id":{"type":"string"},"request_id_sha256":{"type":"string"},"name":{"type":"string"},"prior":{"type":"string"},"preset":{"type":"string"},"intrinsics":{"type":["object","null"]},"pipeline_config":{"type":["object","null"]},"created_at":{"type":"number"}}}"#;
+
+/// JSON schema of a `/loops` record (see `Recorder::loops`).
+const LOOPS_JSON_SCHEMA: &str = r#"{"type":"object","properties":{"edges":{"type":"array","items":{"type":"object","properties":{"query_keyframe":{"type":"integer"},"matched_keyframe":{"type":"integer"},"query_frame":{"type":"integer"},"matched_frame":{"type":"integer"},"query_timestamp":{"type":"number"},"matched_timestamp":{"type":"number"},"similarity":{"type":"number"},"inlier_fraction":{"type":"number"},"depth_rmse_m":{"type":"number"},"from_sparse":{"type":"boolean"},"matched_from_query":{"type":"object","properties":{"translation":{"type":"array","items":{"type":"number"}},"quaternion_xyzw":{"type":"array","items":{"type":"number"}}}}}}},"found":{"type":"integer"},"accepted":{"type":"integer"},"rejected":{"type":"integer"},"corrections":{"type":"integer"},"correction_ms":{"type":"number"}}}"#;
 
 /// Most Gaussian centres in one `/map/points` message.
 pub const MAX_CLOUD_POINTS: usize = 50_000;
@@ -67,6 +71,7 @@ struct Channels {
     log: u16,
     prior_depth: u16,
     prior_calibration: u16,
+    loops: u16,
 }
 
 pub struct Recorder {
@@ -143,8 +148,11 @@ impl Recorder {
                 "jsonschema",
                 SESSION_JSON_SCHEMA.as_bytes(),
             )?;
+            let loops_schema =
+                w.add_schema("geogs.Loops", "jsonschema", LOOPS_JSON_SCHEMA.as_bytes())?;
             Ok(Channels {
                 session: w.add_channel(session_schema, "/geogs/session", "json", &none)?,
+                loops: w.add_channel(loops_schema, "/loops", "json", &none)?,
                 frames: channel(&mut w, "geogs.v1.Frame", "/geogs/frames")?,
                 image: channel(&mut w, "foxglove.CompressedImage", "/camera/image")?,
                 image_raw: channel(&mut w, "foxglove.RawImage", "/camera/image_raw")?,
@@ -299,6 +307,14 @@ impl Recorder {
             pose: Some(pose),
         };
         self.put(self.ch.pose, t, &p.encode_to_vec())
+    }
+
+    /// After a loop correction: the pose graph's loop edges and the session's loop counts
+    /// (JSON, [`LOOPS_JSON_SCHEMA`]). The keyframe record that follows holds the corrected
+    /// keyframe poses and map.
+    pub fn loops(&mut self, record: &serde_json::Value) -> Result<(), RecorderError> {
+        let data = serde_json::to_vec(record).unwrap_or_default();
+        self.put(self.ch.loops, now_ns(), &data)
     }
 
     /// After a keyframe: all keyframe poses and the map's centres and colours (every k-th

@@ -4,10 +4,11 @@
 //! verified loops join a pose graph over the keyframes whose optimisation yields the
 //! corrections ΔT_i the pipeline applies to keyframes, frames and Gaussians.
 //!
-//! The registration starts from the current estimate of the relative pose, so it finds loops
+//! The registration starts from the current estimate of the relative pose, which finds loops
 //! whose drift is within the dense alignment's basin (centimetres and a few degrees at the
-//! working resolution); larger offsets need a coarse initialisation (sparse matches), which
-//! is not here yet. A constraint is kept only when enough of the view registers
+//! working resolution), and from a coarse estimate made from the images alone (tracked corners
+//! and their depths, [`super::sparse_init`]), which reaches loops whatever the drift as long
+//! as the two views look alike; the better verified of the two counts. A constraint is kept only when enough of the view registers
 //! ([`LoopClosureConfig::min_inlier_fraction`]) with a small depth residual, and again only
 //! when the optimised graph agrees with it (the pose graph's χ² test).
 
@@ -18,6 +19,7 @@ use crate::geometry::{PinholeIntrinsics, Se3, Sim3};
 use super::odometry::{align, OdometryParams, RgbdImage};
 use super::place::{similarity, GradientThumbnail, PlaceDescriptor};
 use super::pose_graph::{Edge, EdgeKind, Group, Optimized, PoseGraph, PoseGraphOptions};
+use super::sparse_init::{sparse_relative_pose, SparseInitParams};
 
 /// Loop-closure settings.
 #[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
@@ -38,9 +40,16 @@ pub struct LoopClosureConfig {
     pub odometry_sigma: (f64, f64),
     /// Standard deviations (m, rad) of a verified loop edge (a dense registration: mm, 0.1°).
     pub loop_sigma: (f64, f64),
+    /// Monocular (Sim(3) graph): standard deviations of log-scale on odometry edges (how far
+    /// the scale of consecutive keyframes may drift apart) and on loop edges.
+    pub scale_sigma: (f64, f64),
     /// Map-only steps over all keyframes after a correction (the paper's global adjustment),
     /// per keyframe.
     pub global_steps_per_keyframe: usize,
+    /// A coarse relative pose from sparse matches, which verification also starts dense
+    /// registration from (loops whose drift is beyond the dense alignment's reach); `None`
+    /// = from the current estimate only.
+    pub sparse_init: Option<SparseInitParams>,
 }
 
 impl Default for LoopClosureConfig {
@@ -53,7 +62,9 @@ impl Default for LoopClosureConfig {
             max_depth_rmse: 0.03,
             odometry_sigma: (0.02, 0.01),
             loop_sigma: (0.005, 0.003),
+            scale_sigma: (0.02, 0.01),
             global_steps_per_keyframe: 5,
+            sparse_init: Some(SparseInitParams::default()),
         }
     }
 }
@@ -67,6 +78,12 @@ pub struct LoopConstraint {
     pub t_query_matched: Se3,
     pub inlier_fraction: f64,
     pub depth_rmse: f64,
+    /// The registration that verified it started from the sparse estimate (not from the
+    /// current poses).
+    pub from_sparse: bool,
+    /// Monocular: the query keyframe's map scale in units of the matched one's (1 with
+    /// metric depth); the loop edge is the Sim(3) of this scale and `t_query_matched⁻¹`.
+    pub scale: f64,
 }
 
 /// What loop closure did over a session.
@@ -82,6 +99,22 @@ pub struct LoopStats {
     pub pose_graph_ms: f64,
     /// The accepted loops, as (query, matched) keyframe indices.
     pub edges: Vec<(usize, usize)>,
+    /// Corrections applied (keyframes whose loops changed the graph).
+    pub corrections: usize,
+    /// How long the latest and the longest correction held up the keyframe (ms): pose graph,
+    /// correcting poses and Gaussians, and the global map adjustment. A session's frame
+    /// intake waits this long on top of the keyframe's own work.
+    pub last_correction_ms: f64,
+    pub max_correction_ms: f64,
+}
+
+impl LoopStats {
+    /// Counts a correction that took `ms`.
+    pub fn record_correction(&mut self, ms: f64) {
+        self.corrections += 1;
+        self.last_correction_ms = ms;
+        self.max_correction_ms = self.max_correction_ms.max(ms);
+    }
 }
 
 /// The pipeline-independent part of loop closure: descriptors, candidates, verification and
@@ -99,6 +132,14 @@ pub struct LoopCloser {
     /// `odometry[i]`: keyframe i+1 seen from keyframe i, measured before any correction
     /// moved them (a corrected pair would measure the graph's answer, not the odometry).
     odometry: Vec<Sim3>,
+    /// SE(3) with metric depth; Sim(3) on the monocular path, where scale drifts too.
+    group: Group,
+    /// The graph's own units: measurements are kept as first made, so every keyframe's node
+    /// carries the scale its map has been corrected by so far (1 under SE(3)), and a loop or
+    /// odometry edge measured in the maps' current units is divided back into these.
+    units: Vec<f64>,
+    /// The loops' edges in the graph's units, one per `loops` entry.
+    loop_edges: Vec<Sim3>,
     pub stats: LoopStats,
 }
 
@@ -129,12 +170,26 @@ impl LoopCloser {
             keyframes: Vec::new(),
             loops: Vec::new(),
             odometry: Vec::new(),
+            group: Group::Se3,
+            units: Vec::new(),
+            loop_edges: Vec::new(),
             stats: LoopStats::default(),
         }
     }
 
+    /// The pose graph over Sim(3) (monocular maps, whose scale drifts).
+    pub fn with_scale_drift(mut self) -> Self {
+        self.group = Group::Sim3;
+        self
+    }
+
     pub fn descriptor_name(&self) -> &'static str {
         self.descriptor.name()
+    }
+
+    /// The loops in the pose graph (those it rejected are gone).
+    pub fn loops(&self) -> &[LoopConstraint] {
+        &self.loops
     }
 
     /// Registers the next keyframe (its colour image and working-resolution RGB-D) and
@@ -150,7 +205,23 @@ impl LoopCloser {
         let t0 = Instant::now();
         let query = self.descriptors.len();
         assert_eq!(poses_cw.len(), query + 1, "one pose per keyframe");
-        let d = self.descriptor.describe(rgb);
+        let scored = self.propose(rgb);
+        let found = self.verify_rgbd(query, scored, &rgbd, poses_cw, k);
+        self.keyframes.push(rgbd);
+        self.stats.detection_ms += t0.elapsed().as_secs_f64() * 1e3;
+        found
+    }
+
+    /// Describes the next keyframe and returns its loop candidates: (keyframe, similarity)
+    /// above τ_sim among the keyframes of the windows before the previous one, most similar
+    /// first, at most `max_loops`. Counted as candidates; the caller verifies them.
+    pub fn propose(&mut self, rgb: &::image::RgbImage) -> Vec<(usize, f32)> {
+        let query = self.descriptors.len();
+        // A keyframe the descriptor fails on (a learned model's error) takes part in no loop.
+        let d = self.descriptor.describe(rgb).unwrap_or_else(|e| {
+            tracing::warn!(keyframe = query, "no place descriptor: {e}");
+            Vec::new()
+        });
         // Window m holds keyframes m·w − 1 ..= (m+1)·w − 1 (m ≥ 1; each shares its first with
         // the window before): candidates are the keyframes before the previous window's first.
         let w = self.window;
@@ -160,39 +231,73 @@ impl LoopCloser {
             .cfg
             .similarity_threshold
             .unwrap_or(self.descriptor.threshold());
+        let described = |i: &usize| !d.is_empty() && !self.descriptors[*i].is_empty();
         let mut scored: Vec<(usize, f32)> = (0..last_candidate)
+            .filter(described)
             .map(|i| (i, similarity(&d, &self.descriptors[i])))
             .filter(|(_, s)| *s > tau)
             .collect();
         scored.sort_by(|a, b| b.1.total_cmp(&a.1));
         scored.truncate(self.cfg.max_loops);
+        self.descriptors.push(d);
+        self.stats.candidates += scored.len();
+        scored
+    }
+
+    /// Verifies candidates of the RGB-D keyframe `query` by dense registration.
+    fn verify_rgbd(
+        &mut self,
+        query: usize,
+        scored: Vec<(usize, f32)>,
+        rgbd: &RgbdImage,
+        poses_cw: &[Se3],
+        k: &PinholeIntrinsics,
+    ) -> Vec<LoopConstraint> {
         let mut found = Vec::new();
         for (matched, s) in scored {
-            self.stats.candidates += 1;
-            let init = poses_cw[query] * poses_cw[matched].inverse();
-            match align(&self.keyframes[matched], &rgbd, k, init, &self.alignment) {
-                Ok(r)
-                    if r.inlier_fraction >= self.cfg.min_inlier_fraction
-                        && r.depth_rmse <= self.cfg.max_depth_rmse =>
-                {
-                    found.push(LoopConstraint {
+            let reference = &self.keyframes[matched];
+            // Dense registration from the current estimate and, when the images give one,
+            // from the sparse estimate; the better verified result counts.
+            let mut inits = vec![(poses_cw[query] * poses_cw[matched].inverse(), false)];
+            if let Some(p) = &self.cfg.sparse_init {
+                if let Some(e) = sparse_relative_pose(reference, rgbd, k, p) {
+                    inits.push((e.t_cur_ref, true));
+                }
+            }
+            let verified = inits
+                .into_iter()
+                .filter_map(|(init, from_sparse)| {
+                    align(reference, rgbd, k, init, &self.alignment)
+                        .ok()
+                        .map(|r| (r, from_sparse))
+                })
+                .filter(|(r, _)| {
+                    r.inlier_fraction >= self.cfg.min_inlier_fraction
+                        && r.depth_rmse <= self.cfg.max_depth_rmse
+                })
+                .max_by(|a, b| a.0.inlier_fraction.total_cmp(&b.0.inlier_fraction));
+            match verified {
+                Some((r, from_sparse)) => found.push(LoopConstraint {
+                    query,
+                    matched,
+                    similarity: s,
+                    t_query_matched: r.t_cur_ref,
+                    inlier_fraction: r.inlier_fraction,
+                    depth_rmse: r.depth_rmse,
+                    from_sparse,
+                    scale: 1.0,
+                }),
+                None => {
+                    tracing::debug!(
                         query,
                         matched,
-                        similarity: s,
-                        t_query_matched: r.t_cur_ref,
-                        inlier_fraction: r.inlier_fraction,
-                        depth_rmse: r.depth_rmse,
-                    });
-                }
-                other => {
-                    tracing::debug!(query, matched, similarity = s, result = ?other.map(|r| (r.inlier_fraction, r.depth_rmse)), "loop candidate not verified");
+                        similarity = s,
+                        "loop candidate not verified"
+                    );
                     self.stats.rejected += 1;
                 }
             }
         }
-        self.descriptors.push(d);
-        self.keyframes.push(rgbd);
-        self.stats.detection_ms += t0.elapsed().as_secs_f64() * 1e3;
         found
     }
 
@@ -212,30 +317,51 @@ impl LoopCloser {
             return Ok(None);
         }
         let t0 = Instant::now();
+        // A keyframe added since the last graph is in its predecessor's units (it was chained
+        // from it at the map's current scale).
+        while self.units.len() < poses_cw.len() {
+            self.units.push(self.units.last().copied().unwrap_or(1.0));
+        }
         let measured = self.odometry.len();
         for i in measured + 1..poses_cw.len() {
+            let rigid = poses_cw[i - 1] * poses_cw[i].inverse();
+            let c = self.units[i - 1];
             self.odometry
-                .push(Sim3::from_se3(&(poses_cw[i - 1] * poses_cw[i].inverse())));
+                .push(Sim3::new(rigid.rotation, rigid.translation / c, 1.0));
         }
-        let mut g = PoseGraph::new(Group::Se3);
+        // New loops were measured in the maps' current units: into the graph's.
+        for l in &new {
+            let rigid = l.t_query_matched.inverse();
+            let (cq, cm) = (self.units[l.query], self.units[l.matched]);
+            self.loop_edges.push(Sim3::new(
+                rigid.rotation,
+                rigid.translation / cm,
+                l.scale * cq / cm,
+            ));
+        }
+        let mut g = PoseGraph::new(self.group);
         for (i, p) in poses_cw.iter().enumerate() {
-            g.add_node(Sim3::from_se3(&p.inverse()), i == 0);
+            let t_wc = p.inverse();
+            g.add_node(
+                Sim3::new(t_wc.rotation, t_wc.translation, self.units[i]),
+                i == 0,
+            );
         }
         let (ot, orot) = self.cfg.odometry_sigma;
+        let (os, ls) = self.cfg.scale_sigma;
         for (i, z) in self.odometry.iter().enumerate() {
-            g.add_edge(Edge::new(i, i + 1, *z, (ot, orot, 1.0), EdgeKind::Odometry));
+            g.add_edge(Edge::new(i, i + 1, *z, (ot, orot, os), EdgeKind::Odometry));
         }
         let (lt, lrot) = self.cfg.loop_sigma;
         let first_loop = g.edges().len();
         let first_new = self.loops.len();
-        for l in self.loops.iter().chain(&new) {
-            // Z = T_w,matched⁻¹ T_w,query = T_matched←query.
-            let z = Sim3::from_se3(&l.t_query_matched.inverse());
+        for (l, z) in self.loops.iter().chain(&new).zip(&self.loop_edges) {
+            // Z = T_w,matched⁻¹ T_w,query = T_matched←query (with the query's relative scale).
             g.add_edge(Edge::new(
                 l.matched,
                 l.query,
-                z,
-                (lt, lrot, 1.0),
+                *z,
+                (lt, lrot, ls),
                 EdgeKind::Loop,
             ));
         }
@@ -246,15 +372,19 @@ impl LoopCloser {
             Err(e) => {
                 // The new loops are dropped, the graph stays as it was.
                 self.stats.rejected += new.len();
+                self.loop_edges.truncate(first_new);
                 return Err(e);
             }
         };
         let rejected: Vec<usize> = o.rejected.iter().map(|e| e - first_loop).collect();
         let mut kept = Vec::new();
+        let mut kept_edges = Vec::new();
         let mut new_kept = 0;
-        for (i, l) in std::mem::take(&mut self.loops)
+        let edges = std::mem::take(&mut self.loop_edges);
+        for (i, (l, z)) in std::mem::take(&mut self.loops)
             .into_iter()
             .chain(new)
+            .zip(edges)
             .enumerate()
         {
             if rejected.contains(&i) {
@@ -267,12 +397,22 @@ impl LoopCloser {
             } else {
                 new_kept += usize::from(i >= first_new);
                 kept.push(l);
+                kept_edges.push(z);
             }
         }
         self.loops = kept;
+        self.loop_edges = kept_edges;
         self.stats.accepted = self.loops.len();
         self.stats.edges = self.loops.iter().map(|l| (l.query, l.matched)).collect();
-        Ok((new_kept > 0).then_some(o))
+        if new_kept == 0 {
+            return Ok(None);
+        }
+        // The caller applies the corrections: each keyframe's map is then in units of the
+        // graph's optimised scale.
+        for (c, p) in self.units.iter_mut().zip(&o.poses) {
+            *c = p.scale;
+        }
+        Ok(Some(o))
     }
 }
 
@@ -381,5 +521,99 @@ mod tests {
             assert!(found.is_empty(), "a false loop was verified: {found:?}");
         }
         assert_eq!((lc.stats.candidates, lc.stats.rejected), (1, 1));
+    }
+
+    /// Drift beyond dense alignment's reach (5 cm and 1.7° more per keyframe, 0.5 m and 19°
+    /// by the end): from the drifted estimate alone fewer loops verify than with the sparse
+    /// initialisation, whose loops are the true relative poses.
+    #[test]
+    fn sparse_initialisation_finds_loops_beyond_the_dense_basin() {
+        let ds = sample();
+        let k = ds.intrinsics().unwrap().scaled_to(160, 120);
+        let order = [0usize, 10, 20, 30, 40, 50, 50, 40, 30, 20, 10, 0];
+        let truth: Vec<Se3> = order
+            .iter()
+            .map(|&i| ds.reference_pose_cw(i).unwrap())
+            .collect();
+        let drifted: Vec<Se3> = truth
+            .iter()
+            .enumerate()
+            .map(|(i, t)| {
+                let a = i as f64;
+                Se3::exp([0.05 * a, -0.01 * a, 0.02 * a, 0.0, 0.03 * a, 0.0]) * *t
+            })
+            .collect();
+        let loops = |sparse: Option<SparseInitParams>| {
+            let cfg = LoopClosureConfig {
+                sparse_init: sparse,
+                max_loops: 2,
+                ..Default::default()
+            };
+            let mut lc = LoopCloser::new(cfg, 3, OdometryParams::default());
+            let mut all = Vec::new();
+            for (kf, &i) in order.iter().enumerate() {
+                let (rgb, rgbd) = working(&ds, i);
+                all.extend(lc.add_keyframe(&rgb, rgbd, &drifted[..=kf], &k));
+            }
+            all
+        };
+        let (without, with) = (loops(None), loops(Some(SparseInitParams::default())));
+        eprintln!(
+            "loops from the estimate only {}, with sparse initialisation {} ({} from it)",
+            without.len(),
+            with.len(),
+            with.iter().filter(|l| l.from_sparse).count()
+        );
+        assert!(with.len() > without.len(), "{without:?} vs {with:?}");
+        for l in &with {
+            let t = truth[l.query] * truth[l.matched].inverse();
+            let off = (l.t_query_matched.translation - t.translation).length();
+            assert!(off < 0.03, "{off:.3} m off the reference: {l:?}");
+        }
+    }
+
+    /// A learned descriptor behind the same trait (the tiny MegaLoc-contract model, whose
+    /// descriptor is the frame's mean colour: every view of the room scores above τ_sim 0.5):
+    /// candidates come from it, verification keeps only overlapping views, at their true
+    /// relative pose.
+    #[test]
+    fn a_learned_descriptor_proposes_and_verification_decides() {
+        let dir = tempfile::tempdir().unwrap();
+        let Some(path) = crate::prior::test_models::build(
+            "make_test_megaloc.py",
+            dir.path(),
+            "megaloc.onnx",
+            &[],
+        ) else {
+            return;
+        };
+        let model = crate::prior::megaloc::MegaLocModel::load(&path, Default::default()).unwrap();
+        let place = crate::prior::megaloc::MegaLoc::new(std::sync::Arc::new(model));
+        let ds = sample();
+        let k = ds.intrinsics().unwrap().scaled_to(160, 120);
+        let order = [0usize, 10, 20, 30, 40, 50, 50, 40, 30, 20, 10, 0];
+        let cfg = LoopClosureConfig {
+            max_loops: 3,
+            ..Default::default()
+        };
+        let mut lc =
+            LoopCloser::with_descriptor(cfg, 3, OdometryParams::default(), Box::new(place));
+        assert_eq!(lc.descriptor_name(), "megaloc");
+        let mut poses = Vec::new();
+        let mut found = Vec::new();
+        for &i in &order {
+            let (rgb, rgbd) = working(&ds, i);
+            poses.push(ds.reference_pose_cw(i).unwrap());
+            found.extend(lc.add_keyframe(&rgb, rgbd, &poses, &k));
+        }
+        assert!(!found.is_empty(), "{:?}", lc.stats);
+        // What verification keeps is the true relative pose (the poses here are the
+        // reference's), however far apart in the sequence the two frames are.
+        for l in &found {
+            let truth = poses[l.query] * poses[l.matched].inverse();
+            let off = (l.t_query_matched.translation - truth.translation).length();
+            assert!(off < 0.03, "{off:.3} m off the reference: {l:?}");
+        }
+        assert_eq!(lc.stats.candidates, found.len() + lc.stats.rejected);
     }
 }

@@ -12,6 +12,7 @@ pub mod pose_graph;
 pub mod prune;
 pub mod run;
 pub mod scale;
+pub mod sparse_init;
 pub mod tracking;
 pub mod view;
 pub mod window;

@@ -26,8 +26,9 @@ use crate::splat::train::{Trainer, View};
 use crate::splat::GaussianMap;
 
 use super::expand::{fill_holes_far, ExpandParams, Expander};
-use super::loop_closure::{LoopCloser, LoopClosureConfig, LoopStats};
+use super::loop_closure::{LoopCloser, LoopClosureConfig, LoopConstraint, LoopStats};
 use super::odometry::{align, OdometryParams, RgbdImage};
+use super::place::PlaceDescriptor;
 use super::prune::{prune, PruneParams};
 use super::tracking::{track, TrackingError};
 use super::window::SlidingWindows;
@@ -99,7 +100,8 @@ pub struct PipelineConfig {
     /// confident prior depth). Kept only if the loss drops and the correction stays within
     /// pre-alignment's bounds. 0 = off (being measured; BENCHMARKS.md, monocular).
     pub keyframe_pose_warmup: usize,
-    /// Online loop closure (paper §III-E); RGB-D sessions only so far.
+    /// Online loop closure (paper §III-E): SE(3) with a depth sensor, Sim(3) on the
+    /// monocular path.
     pub loop_closure: LoopClosureConfig,
     /// Evaluation only: a seeded random walk added to each new keyframe's tracked pose, so
     /// that loop closure has drift to correct on sequences whose tracking is already good.
@@ -110,7 +112,7 @@ pub struct PipelineConfig {
 /// A random walk on keyframe poses: per metre travelled since the previous keyframe,
 /// `rate` metres and `10 · rate` degrees of standard deviation, in a random direction. Later
 /// frames are tracked against the drifted keyframe and inherit its error, as they would a
-/// tracker's.
+/// tracker's. Monocular, each window's scale also drifts by a factor `exp(rate · N(0, 1))`.
 #[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct DriftInjection {
     pub rate: f64,
@@ -234,6 +236,8 @@ pub struct FrameOutput {
     pub keyframe: bool,
     /// How the pose was found.
     pub tracking: TrackingSource,
+    /// This keyframe closed a loop: keyframe poses, frames and the map were corrected.
+    pub loop_closed: bool,
 }
 
 /// Mean milliseconds per keyframe of the stages (named like the paper's Table III rows).
@@ -376,10 +380,8 @@ impl Pipeline {
         let k = PinholeIntrinsics::new(w, w, w / 2.0, height as f64 / 2.0, width, height);
         let mut p = Self::new(ctx, k, cfg);
         p.mono = Some(mono::Monocular::new(prior));
-        // Loop closure is RGB-D only so far (the monocular extended window of Eq. 12 is not
-        // built yet).
-        p.loop_closer = None;
-        p.drift = None;
+        // Without metric depth the scale drifts too: the pose graph is over Sim(3).
+        p.loop_closer = p.loop_closer.take().map(LoopCloser::with_scale_drift);
         p
     }
 
@@ -558,6 +560,7 @@ impl Pipeline {
             t_cw: view.camera.t_cw,
             keyframe: is_keyframe,
             tracking: source,
+            loop_closed: false,
         };
         if is_keyframe {
             if let (Some((rng, rate)), Some(last)) = (&mut self.drift, self.views.last()) {
@@ -566,7 +569,7 @@ impl Pipeline {
             out.t_cw = self.add_keyframe(index, frame.timestamp, view, &frame.rgb, &depth)?;
             self.keyframe_rgbd = Some(current.clone());
             if self.loop_closer.is_some() {
-                out.t_cw = self.close_loops(&frame.rgb, current.clone())?;
+                (out.t_cw, out.loop_closed) = self.close_loops(&frame.rgb, current.clone())?;
             }
         }
         self.previous = Some((current, out.t_cw));
@@ -706,18 +709,39 @@ impl Pipeline {
     /// Loop closure after a new keyframe (its view is the last): detection and verification
     /// against earlier keyframes, then, for a verified loop, the pose graph's corrections
     /// applied to keyframes, frames and the Gaussians each keyframe spawned (Eq. 13–14), and
-    /// a short map-only adjustment over all keyframes. Returns the new keyframe's pose.
-    fn close_loops(&mut self, rgb: &RgbImage, rgbd: RgbdImage) -> Result<Se3, PipelineError> {
+    /// a short map-only adjustment over all keyframes. Returns the new keyframe's pose and
+    /// whether a correction was applied.
+    fn close_loops(
+        &mut self,
+        rgb: &RgbImage,
+        rgbd: RgbdImage,
+    ) -> Result<(Se3, bool), PipelineError> {
         let lc = self.loop_closer.as_mut().expect("loop closure on");
         let poses: Vec<Se3> = self.views.iter().map(|v| v.camera.t_cw).collect();
         let found = lc.add_keyframe(rgb, rgbd, &poses, &self.intrinsics);
+        let corrected = self.close_and_correct(found)?;
+        let n = self.views.len();
+        Ok((self.views[n - 1].camera.t_cw, corrected.is_some()))
+    }
+
+    /// Adds verified `found` loops to the pose graph and, when it changes, applies its
+    /// corrections to keyframe views, frames and Gaussians (Eq. 13–14), then runs the global
+    /// map-only adjustment. Returns the corrections applied (`None`: nothing changed). The
+    /// time it takes is what a correction holds the session's frames up by.
+    fn close_and_correct(
+        &mut self,
+        found: Vec<LoopConstraint>,
+    ) -> Result<Option<Vec<crate::geometry::Sim3>>, PipelineError> {
+        let correction = Instant::now();
+        let lc = self.loop_closer.as_mut().expect("loop closure on");
+        let poses: Vec<Se3> = self.views.iter().map(|v| v.camera.t_cw).collect();
         let optimized = match lc.close(found, &poses) {
             Ok(Some(o)) => o,
-            Ok(None) => return Ok(*poses.last().expect("a keyframe")),
+            Ok(None) => return Ok(None),
             // A graph that cannot be solved leaves the session as it was.
             Err(e) => {
                 tracing::warn!("loop closure skipped: {e}");
-                return Ok(*poses.last().expect("a keyframe"));
+                return Ok(None);
             }
         };
         tracing::info!(
@@ -737,7 +761,11 @@ impl Pipeline {
             &optimized.corrections,
         );
         self.map.write(&gaussians);
-        // (`previous` is replaced by this keyframe's frame right after.)
+        // A frame's offset from its keyframe is in the keyframe's scale (Sim(3) corrections).
+        for (kf, t_rel) in &mut self.anchors {
+            t_rel.translation *= optimized.corrections[*kf].scale;
+        }
+        // (RGB-D: `previous` is replaced by this keyframe's frame right after.)
         self.refresh_frame_poses(0);
         // Map-only steps over every keyframe, so that the seams between corrected keyframes'
         // Gaussians are refit.
@@ -761,7 +789,41 @@ impl Pipeline {
         }
         result?;
         self.totals.global_adjustment_ms += t0.ms();
-        Ok(self.views[n - 1].camera.t_cw)
+        let ms = correction.elapsed().as_secs_f64() * 1e3;
+        let lc = self.loop_closer.as_mut().expect("loop closure on");
+        lc.stats.record_correction(ms);
+        tracing::info!(correction_ms = ms, "loop correction applied");
+        Ok(Some(optimized.corrections))
+    }
+
+    /// The loops in the pose graph now (empty when loop closure is off).
+    pub fn loops(&self) -> &[LoopConstraint] {
+        self.loop_closer.as_ref().map_or(&[], |l| l.loops())
+    }
+
+    /// Recognises places with `descriptor` (MegaLoc) instead of the model-free one; before
+    /// the first frame. No effect when loop closure is off.
+    pub fn set_place_descriptor(&mut self, descriptor: Box<dyn PlaceDescriptor>) {
+        assert!(self.keyframes.is_empty(), "set before the first keyframe");
+        if self.loop_closer.is_some() {
+            let c = &self.cfg;
+            let lc = LoopCloser::with_descriptor(
+                c.loop_closure.clone(),
+                c.window,
+                c.odometry.clone(),
+                descriptor,
+            );
+            self.loop_closer = Some(if self.mono.is_some() {
+                lc.with_scale_drift()
+            } else {
+                lc
+            });
+        }
+    }
+
+    /// The place descriptor's name, when loop closure is on.
+    pub fn place_descriptor(&self) -> Option<&'static str> {
+        self.loop_closer.as_ref().map(|l| l.descriptor_name())
     }
 
     /// Loop closure's figures so far (`None` when it is off).

@@ -17,8 +17,9 @@ use crate::image::GrayImage;
 pub trait PlaceDescriptor: Send + Sync {
     /// The name reported in outputs (`metrics.json`, logs).
     fn name(&self) -> &'static str;
-    /// An L2-normalised descriptor of `rgb`.
-    fn describe(&self, rgb: &RgbImage) -> Vec<f32>;
+    /// An L2-normalised descriptor of `rgb`, or why there is none (a learned model that
+    /// failed).
+    fn describe(&self, rgb: &RgbImage) -> Result<Vec<f32>, String>;
     /// τ_sim: the cosine similarity above which a candidate is taken as a loop.
     fn threshold(&self) -> f32;
 }
@@ -56,7 +57,7 @@ impl PlaceDescriptor for GradientThumbnail {
         "gradient-thumbnail"
     }
 
-    fn describe(&self, rgb: &RgbImage) -> Vec<f32> {
+    fn describe(&self, rgb: &RgbImage) -> Result<Vec<f32>, String> {
         let gray = GrayImage::from_rgb8(rgb);
         let small = area_resize(&gray, WORK.0, WORK.1);
         let thumb = area_resize(&small, THUMB.0, THUMB.1).data;
@@ -69,7 +70,7 @@ impl PlaceDescriptor for GradientThumbnail {
         if n > 0.0 {
             out.iter_mut().for_each(|v| *v /= n);
         }
-        out
+        Ok(out)
     }
 
     fn threshold(&self) -> f32 {
@@ -202,15 +203,15 @@ mod tests {
     fn descriptors_are_unit_length_and_brightness_invariant() {
         let d = GradientThumbnail::default();
         let img = view(&canvas(1, 400, 300), 0, 0, 160, 120);
-        let a = d.describe(&img);
+        let a = d.describe(&img).unwrap();
         assert!((similarity(&a, &a) - 1.0).abs() < 1e-5);
         let brighter = RgbImage::from_fn(160, 120, |x, y| {
             let p = img.get_pixel(x, y);
             ::image::Rgb(p.0.map(|v| (v as f32 * 0.7 + 40.0) as u8))
         });
-        assert!(similarity(&a, &d.describe(&brighter)) > 0.98);
+        assert!(similarity(&a, &d.describe(&brighter).unwrap()) > 0.98);
         let flat = RgbImage::from_pixel(160, 120, ::image::Rgb([90, 90, 90]));
-        assert!(d.describe(&flat).iter().all(|v| *v == 0.0));
+        assert!(d.describe(&flat).unwrap().iter().all(|v| *v == 0.0));
     }
 
     /// The same place from a slightly shifted viewpoint scores above the threshold; other
@@ -219,10 +220,12 @@ mod tests {
     fn revisits_score_above_the_threshold_and_other_places_below() {
         let d = GradientThumbnail::default();
         let scene = canvas(2, 640, 240);
-        let here = d.describe(&view(&scene, 100, 60, 160, 120));
-        let near = d.describe(&view(&scene, 106, 63, 160, 120));
-        let far = d.describe(&view(&scene, 420, 60, 160, 120));
-        let other = d.describe(&view(&canvas(3, 640, 240), 100, 60, 160, 120));
+        let here = d.describe(&view(&scene, 100, 60, 160, 120)).unwrap();
+        let near = d.describe(&view(&scene, 106, 63, 160, 120)).unwrap();
+        let far = d.describe(&view(&scene, 420, 60, 160, 120)).unwrap();
+        let other = d
+            .describe(&view(&canvas(3, 640, 240), 100, 60, 160, 120))
+            .unwrap();
         let (s_near, s_far, s_other) = (
             similarity(&here, &near),
             similarity(&here, &far),

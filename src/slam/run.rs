@@ -213,6 +213,11 @@ pub struct RunReport {
     pub loops: usize,
     pub loops_rejected: usize,
     pub loop_edges: Vec<[usize; 2]>,
+    /// The place descriptor loop closure used (`None` when it was off).
+    pub place_descriptor: Option<&'static str>,
+    /// Corrections applied, and the longest time one held up the frames (ms).
+    pub loop_corrections: usize,
+    pub max_loop_correction_ms: f64,
     /// Everything the run was configured with.
     pub config: PipelineConfig,
 }
@@ -263,15 +268,23 @@ impl std::fmt::Display for RunReport {
             s.tracking_ms, s.keyframe_selection_ms, s.map_expansion_ms, s.joint_optimization_ms
         )?;
         writeln!(f, "  final adjust.  {:.1} s", s.final_adjustment_ms / 1e3)?;
+        let Some(place) = self.place_descriptor else {
+            return writeln!(f, "  loops          off");
+        };
         writeln!(
             f,
-            "  loops          {} (rejected {}){}",
+            "  loops          {} (rejected {}; {place}){}",
             self.loops,
             self.loops_rejected,
-            if self.loops > 0 {
+            if self.loop_corrections > 0 {
                 format!(
-                    "; ms/keyframe detection {:.0}  pose graph {:.0}  global adjustment {:.0}",
-                    s.loop_detection_ms, s.pose_graph_ms, s.global_adjustment_ms
+                    "; {} corrections, longest {:.0} ms; ms/keyframe detection {:.0}  pose \
+                     graph {:.0}  global adjustment {:.0}",
+                    self.loop_corrections,
+                    self.max_loop_correction_ms,
+                    s.loop_detection_ms,
+                    s.pose_graph_ms,
+                    s.global_adjustment_ms
                 )
             } else {
                 String::new()
@@ -341,12 +354,22 @@ pub fn run_dataset(
             depth: if monocular { None } else { f.depth },
         })
     });
+    let place = match &opts.megaloc {
+        Some(path) => {
+            let model = crate::prior::megaloc::MegaLocModel::load(path, provider)
+                .with_context(|| format!("--model megaloc={}", path.display()))?;
+            let d = crate::prior::megaloc::MegaLoc::new(Arc::new(model));
+            Some(Box::new(d) as Box<dyn crate::slam::place::PlaceDescriptor>)
+        }
+        None => None,
+    };
     let setup = RunSetup {
         cfg,
         camera: k,
         prior: mono,
         prior_description: prior.describe(),
         preset,
+        place,
     };
     run_frames(ctx, setup, frames, &reference, out, progress)
 }
@@ -363,6 +386,9 @@ pub struct RunOptions {
     pub inject_drift: Option<crate::slam::pipeline::DriftInjection>,
     /// The ablation without loop closure (`--no-loop-closure`), over the configuration.
     pub no_loop_closure: bool,
+    /// A MegaLoc export for place recognition (`--model megaloc=PATH`); `None` = the
+    /// model-free descriptor.
+    pub megaloc: Option<std::path::PathBuf>,
 }
 
 impl RunOptions {
@@ -374,6 +400,7 @@ impl RunOptions {
             config: None,
             inject_drift: None,
             no_loop_closure: false,
+            megaloc: None,
         }
     }
 }
@@ -386,6 +413,8 @@ pub struct RunSetup {
     pub prior: Option<Box<dyn GeometryPrior>>,
     pub prior_description: serde_json::Value,
     pub preset: Preset,
+    /// Place recognition for loop closure; `None` = the model-free descriptor.
+    pub place: Option<Box<dyn crate::slam::place::PlaceDescriptor>>,
 }
 
 impl RunSetup {
@@ -397,6 +426,7 @@ impl RunSetup {
             prior: None,
             prior_description: PriorSpec::Depth.describe(),
             preset,
+            place: None,
         }
     }
 }
@@ -486,6 +516,7 @@ pub fn run_frames(
         prior,
         prior_description,
         preset,
+        place,
     } = setup;
     let (w, h) = (k.width, k.height);
     let start = Instant::now();
@@ -495,6 +526,9 @@ pub fn run_frames(
         Some(p) => Pipeline::monocular(ctx, w, h, cfg, p),
         None => Pipeline::new(ctx, k, cfg),
     };
+    if let Some(d) = place {
+        pipeline.set_place_descriptor(d);
+    }
     // Originals of keyframes (for the full-resolution figure) and working-size images of the
     // held-out candidates; keyframe flags are known when `process` returns, even when pending.
     let mut originals = std::collections::HashMap::new();
@@ -638,6 +672,9 @@ pub fn run_frames(
             let kfs = pipeline.keyframe_poses();
             l.edges.iter().map(|&(q, m)| [kfs[q].0, kfs[m].0]).collect()
         }),
+        place_descriptor: pipeline.place_descriptor(),
+        loop_corrections: pipeline.loop_stats().map_or(0, |l| l.corrections),
+        max_loop_correction_ms: pipeline.loop_stats().map_or(0.0, |l| l.max_correction_ms),
         config,
     };
     std::fs::write(

@@ -92,15 +92,29 @@ pub fn gpu() -> Option<std::sync::Arc<geogs::gpu::GpuContext>> {
 /// (outputs: pose_enc per frame [mean, 0, 0, 0, 0, 0, 1, 0.9, 1.2], depth 1 + R, confidence
 /// 1 + 2G). `None` (with a message) where the venv lacks `onnx`, unless CI requires it.
 pub fn tiny_vggt(dir: &Path, name: &str, args: &[&str]) -> Option<PathBuf> {
+    tiny_model("make_test_vggt.py", dir, name, args)
+}
+
+/// A tiny model with MegaLoc's contract built by `scripts/make_test_megaloc.py ARGS` into
+/// `dir` (the descriptor: mean colour and input size, L2-normalised), as [`tiny_vggt`].
+pub fn tiny_megaloc(dir: &Path, name: &str, args: &[&str]) -> Option<PathBuf> {
+    tiny_model("make_test_megaloc.py", dir, name, args)
+}
+
+fn tiny_model(script: &str, dir: &Path, name: &str, args: &[&str]) -> Option<PathBuf> {
     let py = python_with("onnx")?;
     let out = dir.join(name);
     let status = Command::new(py)
-        .arg(Path::new(env!("CARGO_MANIFEST_DIR")).join("scripts/make_test_vggt.py"))
+        .arg(
+            Path::new(env!("CARGO_MANIFEST_DIR"))
+                .join("scripts")
+                .join(script),
+        )
         .arg(&out)
         .args(args)
         .status()
-        .expect("cannot run make_test_vggt.py");
-    assert!(status.success(), "make_test_vggt.py {args:?} failed");
+        .unwrap_or_else(|e| panic!("cannot run {script}: {e}"));
+    assert!(status.success(), "{script} {args:?} failed");
     Some(out)
 }
 

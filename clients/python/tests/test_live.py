@@ -49,6 +49,8 @@ def main():
     keyframes = [r.sequence for r in results if r.keyframe]
     assert keyframes and keyframes[0] == 0, keyframes
     assert all(len(r.pose) == 7 for r in results)
+    # Loop closure runs (RGB-D) but a short forward stream closes no loop.
+    assert all(not r.loop_closed and r.loops.corrections == 0 for r in results)
     ids = [s["session_id"] for s in client.list_sessions()]
     assert session.id in ids
 
@@ -56,6 +58,8 @@ def main():
     assert closed["state"] == "SESSION_STATE_CLOSED", closed
     info = session.info()
     assert info["frames_processed"] == n and info["state"] == "closed", info
+    assert info["loops"]["place_descriptor"] == "gradient-thumbnail", info
+    assert closed["loops"]["accepted"] == 0, closed
 
     traj = session.trajectory()
     assert len(traj) == n and traj.positions.shape == (n, 3)

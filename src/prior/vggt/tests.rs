@@ -1,51 +1,11 @@
 use super::*;
-use crate::prior::runtime::{self, Dim};
+use crate::prior::runtime::Dim;
 use ::image::Rgb;
 use std::path::PathBuf;
-use std::process::Command;
 
-/// A missing venv skips (with one line) unless GEOGS_REQUIRE_CROSSCHECK=1 makes it a failure.
-fn skip(reason: &str) {
-    if std::env::var("GEOGS_REQUIRE_CROSSCHECK").as_deref() == Ok("1") {
-        panic!("GEOGS_REQUIRE_CROSSCHECK=1 but {reason} (run `make setup` to create .venv)");
-    }
-    crate::skips::skipped(&format!("{reason}; run `make setup` to create .venv"));
-}
-
-/// Builds a tiny VGGT-contract model with `scripts/make_test_vggt.py ARGS` into `dir`, and
-/// makes sure ONNX Runtime is loaded; `None` (after [`skip`]) without the venv.
+/// A tiny VGGT-contract model built by `scripts/make_test_vggt.py ARGS` into `dir`.
 fn tiny_model(dir: &Path, name: &str, args: &[&str]) -> Option<PathBuf> {
-    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
-    let py = std::env::var_os("GEOGS_PYTHON")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| root.join(".venv/bin/python"));
-    let probe = Command::new(&py)
-        .args(["-c", "import onnx, onnxruntime"])
-        .output();
-    if !probe.is_ok_and(|o| o.status.success()) {
-        skip(&format!(
-            "{} cannot import onnx and onnxruntime",
-            py.display()
-        ));
-        return None;
-    }
-    if let Err(e) = runtime::init() {
-        skip(&e.to_string());
-        return None;
-    }
-    let path = dir.join(name);
-    let out = Command::new(&py)
-        .arg(root.join("scripts/make_test_vggt.py"))
-        .arg(&path)
-        .args(args)
-        .output()
-        .expect("cannot run make_test_vggt.py");
-    assert!(
-        out.status.success(),
-        "make_test_vggt.py {args:?}: {}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    Some(path)
+    crate::prior::test_models::build("make_test_vggt.py", dir, name, args)
 }
 
 fn solid(w: u32, h: u32, c: [u8; 3]) -> RgbImage {

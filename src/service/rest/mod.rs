@@ -538,11 +538,13 @@ async fn log_mcap(
 }
 
 /// Server-sent events from now on: `frame` per processed frame (pose camera-to-world,
-/// keyframe flag, tracking source, Gaussians, queue depth, worker time), `keyframe` after a
-/// keyframe grew the map, `lagged` when this watcher fell behind and skipped events, and `end`
-/// (the session's final state) last. A finished session sends `end` at once.
+/// keyframe flag, tracking source, Gaussians, queue depth, worker time), `loop` when a
+/// keyframe closed a loop (poses and map corrected: the correction's time and the loop
+/// counts), `keyframe` after a keyframe grew the map, `lagged` when this watcher fell behind
+/// and skipped events, and `end` (the session's final state) last. A finished session sends
+/// `end` at once.
 #[utoipa::path(get, path = "/v1/sessions/{id}/events", tag = "results", params(("id" = String, Path, description = "The session id")), security(("bearer" = [])), responses(
-    (status = 200, description = "Server-sent events: frame, keyframe, lagged, end (JSON data)", content_type = "text/event-stream"),
+    (status = 200, description = "Server-sent events: frame, loop, keyframe, lagged, end (JSON data)", content_type = "text/event-stream"),
     (status = 401, description = "No token or API key", body = ProblemBody, content_type = "application/problem+json"), (status = 403, description = "A token of another session", body = ProblemBody, content_type = "application/problem+json"), (status = 404, description = "No such session", body = ProblemBody, content_type = "application/problem+json")))]
 async fn events(
     State(st): State<AppState>,
@@ -584,6 +586,16 @@ async fn events(
                     }
                     if tx.send(json("frame", v)).await.is_err() {
                         return;
+                    }
+                    if let Some(ms) = r.loop_correction_ms {
+                        let l = serde_json::json!({
+                            "sequence": r.sequence,
+                            "correction_ms": ms,
+                            "loops": r.loops,
+                        });
+                        if tx.send(json("loop", l)).await.is_err() {
+                            return;
+                        }
                     }
                     if !o.keyframe {
                         continue;

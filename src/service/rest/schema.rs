@@ -139,6 +139,10 @@ pub struct Stages {
     pub prior_ms: f64,
     /// In total, not per keyframe.
     pub final_adjustment_ms: f64,
+    /// Loop closure: place recognition with verification, pose graph, global map adjustment.
+    pub loop_detection_ms: f64,
+    pub pose_graph_ms: f64,
+    pub global_adjustment_ms: f64,
 }
 
 impl From<&StageTimes> for Stages {
@@ -150,6 +154,9 @@ impl From<&StageTimes> for Stages {
             joint_optimization_ms: t.joint_optimization_ms,
             prior_ms: t.prior_ms,
             final_adjustment_ms: t.final_adjustment_ms,
+            loop_detection_ms: t.loop_detection_ms,
+            pose_graph_ms: t.pose_graph_ms,
+            global_adjustment_ms: t.global_adjustment_ms,
         }
     }
 }
@@ -174,6 +181,8 @@ pub struct SessionDetail {
     /// The newest resolved frame's pose.
     pub last_pose: Option<PoseJson>,
     pub stages_ms_per_keyframe: Option<Stages>,
+    /// Loop closure so far.
+    pub loops: crate::service::session::LoopCounts,
     pub limits: Limits,
 }
 
@@ -187,6 +196,7 @@ impl From<&SessionSnapshot> for SessionDetail {
             camera: s.intrinsics.as_ref().map(Camera::from),
             last_pose: s.last_pose.map(|(t, p)| PoseJson::new(t, &p)),
             stages_ms_per_keyframe: s.stages.as_ref().map(Stages::from),
+            loops: s.loops,
             limits: Limits {
                 max_gaussians: s.max_gaussians,
                 max_frame_bytes: s.max_frame_bytes,

@@ -57,6 +57,9 @@ pub struct ServiceConfig {
     /// The VGGT model monocular sessions share (`--model vggt=PATH`); without it they are
     /// refused.
     pub vggt: Option<Arc<VggtModel>>,
+    /// The MegaLoc model RGB-D sessions recognise places with (`--model megaloc=PATH`);
+    /// without it, the model-free descriptor.
+    pub megaloc: Option<Arc<crate::prior::megaloc::MegaLocModel>>,
     /// The server's API key (`--api-key` / `GEOGS_API_KEY`): when set, creating and listing
     /// sessions need it, and it opens every session as its token does.
     pub api_key: Option<String>,
@@ -81,6 +84,7 @@ impl Default for ServiceConfig {
             queue_capacity: 8,
             pipeline_override: None,
             vggt: None,
+            megaloc: None,
             api_key: None,
             max_render_pixels: 2048 * 2048,
             max_concurrent_renders: 4,
@@ -201,6 +205,42 @@ pub struct FrameReport {
     pub queue_depth: u32,
     pub dropped: u64,
     pub processing_ms: f64,
+    /// Loop closure in the session so far.
+    pub loops: LoopCounts,
+    /// This keyframe closed a loop: how long the correction took (ms).
+    pub loop_correction_ms: Option<f64>,
+}
+
+/// Loop closure in a session so far (all zero when it is off).
+#[derive(Clone, Copy, Debug, Default, PartialEq, serde::Serialize, utoipa::ToSchema)]
+pub struct LoopCounts {
+    /// Candidates above the place-recognition threshold that were verified.
+    pub found: u64,
+    /// Loops in the pose graph.
+    pub accepted: u64,
+    /// Candidates that failed verification or whose edge the pose graph rejected.
+    pub rejected: u64,
+    /// Corrections applied to keyframes, frames and the map.
+    pub corrections: u64,
+    /// The longest time a correction held up the session's frames (ms).
+    pub max_correction_ms: f64,
+    /// The place descriptor (`gradient-thumbnail` or `megaloc`); `None` while loop closure is
+    /// off or the pipeline has not started.
+    #[schema(value_type = Option<String>)]
+    pub place_descriptor: Option<&'static str>,
+}
+
+impl LoopCounts {
+    pub fn new(l: &crate::slam::loop_closure::LoopStats, descriptor: &'static str) -> Self {
+        Self {
+            found: l.candidates as u64,
+            accepted: l.accepted as u64,
+            rejected: l.rejected as u64,
+            corrections: l.corrections as u64,
+            max_correction_ms: l.max_correction_ms,
+            place_descriptor: Some(descriptor),
+        }
+    }
 }
 
 /// A snapshot of a session's state for listings.
@@ -229,6 +269,7 @@ pub struct SessionSnapshot {
     /// The newest resolved frame's timestamp and pose (world→camera).
     pub last_pose: Option<(f64, Se3)>,
     pub stages: Option<StageTimes>,
+    pub loops: LoopCounts,
 }
 
 pub type ReplySender = mpsc::Sender<Result<FrameReport, SessionError>>;
@@ -260,6 +301,7 @@ struct Status {
     last_pose: Option<(f64, Se3)>,
     /// Mean stage times per keyframe so far.
     stages: Option<StageTimes>,
+    loops: LoopCounts,
 }
 
 pub struct Session {
@@ -380,6 +422,7 @@ impl Session {
                 ended: Some(Instant::now()),
                 last_pose: None,
                 stages: None,
+                loops: LoopCounts::default(),
             }),
             queue: Mutex::new(None),
             control: None,
@@ -458,6 +501,7 @@ impl Session {
             idle_timeout: self.idle_timeout,
             last_pose: s.last_pose,
             stages: s.stages.clone(),
+            loops: s.loops,
         }
     }
 

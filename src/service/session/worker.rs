@@ -13,14 +13,15 @@ use crate::prior::vggt::{VggtModel, VggtPrior};
 use crate::service::metrics::Metrics;
 use crate::service::proto::foxglove::log::Level;
 use crate::service::recorder::Recorder;
+use crate::slam::loop_closure::{LoopConstraint, LoopStats};
 use crate::slam::pipeline::{FrameOutput, Pipeline, PipelineConfig};
 use crate::slam::run::{prepare_frame, write_outputs};
 use crate::trajectory::Trajectory;
 
 use super::view::{resolve, Control};
 use super::{
-    sha256_hex, DecodedFrame, FrameReport, Job, Session, SessionError, SessionEvent, SessionPrior,
-    SessionState, LOG_FILE,
+    sha256_hex, DecodedFrame, FrameReport, Job, LoopCounts, Session, SessionError, SessionEvent,
+    SessionPrior, SessionState, LOG_FILE,
 };
 
 /// What the worker's loop received next.
@@ -35,6 +36,7 @@ pub(super) struct Worker {
     pub(super) session: Arc<Session>,
     pub(super) config_override: Option<PipelineConfig>,
     pub(super) vggt: Option<Arc<VggtModel>>,
+    pub(super) megaloc: Option<Arc<crate::prior::megaloc::MegaLocModel>>,
     pub(super) pipeline: Option<Pipeline>,
     pub(super) recorder: Option<Recorder>,
     pub(super) metrics: Arc<Metrics>,
@@ -234,6 +236,10 @@ impl Worker {
                 }
                 None => Pipeline::new(self.ctx.clone(), work, cfg),
             };
+            if let Some(m) = &self.megaloc {
+                let place = crate::prior::megaloc::MegaLoc::new(m.clone());
+                pipeline.set_place_descriptor(Box::new(place));
+            }
             // The limit bounds the map itself; a full map stops growing, tracking goes on.
             pipeline.set_gaussian_limit(self.session.max_gaussians.min(usize::MAX as u64) as usize);
             self.pipeline = Some(pipeline);
@@ -264,7 +270,18 @@ impl Worker {
                     s.last_pose = Some((output.timestamp, output.t_cw));
                 }
                 s.stages = Some(pipeline.stage_times());
+                if let (Some(l), Some(d)) = (pipeline.loop_stats(), pipeline.place_descriptor()) {
+                    s.loops = LoopCounts::new(l, d);
+                }
+                let loop_correction_ms = pipeline
+                    .loop_stats()
+                    .filter(|_| output.loop_closed)
+                    .map(|l| l.last_correction_ms);
                 let m = &self.metrics;
+                if let Some(ms) = loop_correction_ms {
+                    m.loop_corrections.fetch_add(1, Ordering::Relaxed);
+                    m.loop_correction_seconds.observe(ms / 1e3);
+                }
                 m.frames_processed.fetch_add(1, Ordering::Relaxed);
                 let took = t0.elapsed().as_secs_f64();
                 if output.keyframe {
@@ -281,6 +298,8 @@ impl Worker {
                     queue_depth: queued,
                     dropped: s.frames_dropped,
                     processing_ms: t0.elapsed().as_secs_f64() * 1e3,
+                    loops: s.loops,
+                    loop_correction_ms,
                 })
             }
             Err(crate::slam::pipeline::PipelineError::Gpu(e)) => Err(self.fail(e)),
@@ -308,6 +327,19 @@ impl Worker {
             return Ok(());
         }
         rec.frame_pose(out.timestamp, &out.t_cw)?;
+        if out.loop_closed {
+            // Before the keyframe's record, which then holds the corrected poses and map.
+            let kfs = p.keyframe_poses();
+            let stats = p.loop_stats().cloned().unwrap_or_default();
+            rec.loops(&loops_record(p.loops(), &kfs, &stats))?;
+            rec.log(
+                Level::Info,
+                &format!(
+                    "frame {}: loop closed ({} in the graph, {} rejected so far), correction {:.0} ms",
+                    out.index, stats.accepted, stats.rejected, stats.last_correction_ms
+                ),
+            )?;
+        }
         if out.keyframe {
             let kfs: Vec<Se3> = p.keyframe_poses().iter().map(|k| k.2).collect();
             rec.keyframe(out.timestamp, &kfs, &p.map().read()?)?;
@@ -372,4 +404,46 @@ impl Worker {
         s.ended.get_or_insert_with(Instant::now);
         Ok(())
     }
+}
+
+/// The `/loops` record after a correction: every loop in the pose graph, by keyframe and by
+/// frame, with its verification and relative pose, and the session's counts.
+fn loops_record(
+    loops: &[LoopConstraint],
+    keyframes: &[(usize, f64, Se3)],
+    stats: &LoopStats,
+) -> serde_json::Value {
+    let edges: Vec<serde_json::Value> = loops
+        .iter()
+        .map(|l| {
+            let (q, m) = (&keyframes[l.query], &keyframes[l.matched]);
+            // T_matched←query as camera-to-camera translation and quaternion (xyzw).
+            let t = l.t_query_matched.inverse();
+            let r = t.rotation;
+            serde_json::json!({
+                "query_keyframe": l.query,
+                "matched_keyframe": l.matched,
+                "query_frame": q.0,
+                "matched_frame": m.0,
+                "query_timestamp": q.1,
+                "matched_timestamp": m.1,
+                "similarity": l.similarity,
+                "inlier_fraction": l.inlier_fraction,
+                "depth_rmse_m": l.depth_rmse,
+                "from_sparse": l.from_sparse,
+                "matched_from_query": {
+                    "translation": [t.translation.x, t.translation.y, t.translation.z],
+                    "quaternion_xyzw": [r.x, r.y, r.z, r.w],
+                },
+            })
+        })
+        .collect();
+    serde_json::json!({
+        "edges": edges,
+        "found": stats.candidates,
+        "accepted": stats.accepted,
+        "rejected": stats.rejected,
+        "corrections": stats.corrections,
+        "correction_ms": stats.last_correction_ms,
+    })
 }

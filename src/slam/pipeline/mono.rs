@@ -25,6 +25,7 @@ use super::{
     fill_holes_far, ExpansionDepth, FrameInput, FrameOutput, Pipeline, PipelineError, StageTimer,
     TrackingReference, TrackingSource,
 };
+use crate::slam::loop_closure::LoopConstraint;
 
 pub(super) struct Monocular {
     pub prior: Box<dyn GeometryPrior>,
@@ -40,6 +41,9 @@ pub(super) struct Monocular {
     /// Per keyframe: intensity and confident prior depth, the reference that frames between
     /// keyframes are aligned against.
     keyframe_rgbd: Vec<RgbdImage>,
+    /// Per keyframe: its colour image, which loop verification sends through the prior
+    /// again with the loop keyframe's (the extended window of Eq. 12).
+    keyframe_rgb: Vec<RgbImage>,
     /// What the prior predicted for keyframes since the caller last took them (for logs).
     pub records: Vec<PriorRecord>,
 }
@@ -81,6 +85,7 @@ impl Monocular {
             prior_only: Vec::new(),
             scales: Vec::new(),
             keyframe_rgbd: Vec::new(),
+            keyframe_rgb: Vec::new(),
             records: Vec::new(),
         }
     }
@@ -184,6 +189,7 @@ impl Pipeline {
             t_cw: self.frames.last().map_or(Se3::IDENTITY, |f| f.t_cw),
             keyframe,
             tracking: TrackingSource::Pending,
+            loop_closed: false,
         })
     }
 
@@ -223,6 +229,7 @@ impl Pipeline {
             t_cw,
             keyframe,
             tracking,
+            loop_closed: false,
         };
         self.anchors
             .push((anchor, t_cw * self.views[anchor].camera.t_cw.inverse()));
@@ -449,6 +456,11 @@ impl Pipeline {
                 }),
             None => 1.0,
         };
+        // Evaluation: the window's scale drifts by a log-normal step of σ = RATE.
+        let rho = match (&mut self.drift, &m.shared) {
+            (Some((rng, rate)), Some(_)) => rho * (*rate * rng.normal()).exp(),
+            _ => rho,
+        };
         m.scales.push(rho);
 
         let levels = self.cfg.optim.pyramid_levels;
@@ -461,6 +473,9 @@ impl Pipeline {
             }
             fp.intrinsics = self.intrinsics;
             let mut t_cw = fp.t_cw * t_first;
+            if let (Some((rng, rate)), Some(last)) = (&mut self.drift, self.views.last()) {
+                t_cw = super::drifted(t_cw, last.camera.t_cw, rng, *rate);
+            }
             let prior_only = fp.t_cw * t_first_prior;
             let depth = confident_depth(&fp, drop);
             let f = &m.pending[pi];
@@ -488,6 +503,7 @@ impl Pipeline {
             });
             m.keyframe_rgbd
                 .push(RgbdImage::new(w, h, gray.data, depth.data));
+            m.keyframe_rgb.push(f.rgb.clone());
             last = Some((pi, fp, prior_only));
         }
 
@@ -554,8 +570,176 @@ impl Pipeline {
                 prior_only,
             });
         }
+        if self.loop_closer.is_some() {
+            self.close_loops_monocular(m, first_new_view)?;
+        }
         Ok(())
     }
+
+    /// Loop closure after a window (paper §III-E): each new keyframe's candidates are sent
+    /// through the prior together with it (the extended window of Eq. 12, here one loop
+    /// keyframe at a time), the prediction is scaled to the loop keyframe's map (and the
+    /// query's, for their relative scale), checked photometrically, and verified loops join a
+    /// Sim(3) pose graph. Its corrections move keyframes, frames and Gaussians (scale too),
+    /// and the keyframes' depths and the shared keyframe's prior with them.
+    fn close_loops_monocular(
+        &mut self,
+        m: &mut Monocular,
+        first_new: usize,
+    ) -> Result<(), PipelineError> {
+        let t0 = std::time::Instant::now();
+        let mut found = Vec::new();
+        for q in first_new..self.views.len() {
+            let lc = self.loop_closer.as_mut().expect("loop closure on");
+            for (l, similarity) in lc.propose(&m.keyframe_rgb[q]) {
+                match self.verify_monocular(m, l, q, similarity)? {
+                    Some(c) => found.push(c),
+                    None => {
+                        let lc = self.loop_closer.as_mut().expect("loop closure on");
+                        lc.stats.rejected += 1;
+                    }
+                }
+            }
+        }
+        let lc = self.loop_closer.as_mut().expect("loop closure on");
+        lc.stats.detection_ms += t0.elapsed().as_secs_f64() * 1e3;
+        let Some(corrections) = self.close_and_correct(found)? else {
+            return Ok(());
+        };
+        for (rgbd, c) in m.keyframe_rgbd.iter_mut().zip(&corrections) {
+            let s = c.scale as f32;
+            rgbd.depth.iter_mut().for_each(|z| *z *= s);
+        }
+        if let Some(shared) = &mut m.shared {
+            let s = corrections[shared.view].scale;
+            shared
+                .prior
+                .depth
+                .data
+                .iter_mut()
+                .for_each(|z| *z *= s as f32);
+            shared.prior.t_cw.translation *= s;
+        }
+        if let Some(f) = self.frames.last_mut() {
+            f.loop_closed = true;
+        }
+        Ok(())
+    }
+
+    /// Verifies loop keyframe `l` for query keyframe `q` through the prior: both keyframes in
+    /// one prediction (`l` first), scaled to each keyframe's map by the median ratio of its
+    /// stored depth to the predicted one, then the query's image aligned photometrically
+    /// against `l` from the predicted relative pose; the loop holds when enough of the view
+    /// aligns and the alignment stays near the prediction. `None` when it does not verify (a
+    /// failing prior too: loop closure must not fail the session).
+    fn verify_monocular(
+        &self,
+        m: &mut Monocular,
+        l: usize,
+        q: usize,
+        similarity: f32,
+    ) -> Result<Option<LoopConstraint>, PipelineError> {
+        let known = Some(self.intrinsics);
+        let input = |i: usize| PriorInput {
+            frame: self.keyframes[i].frame,
+            timestamp: self.keyframes[i].timestamp,
+            rgb: &m.keyframe_rgb[i],
+            depth: None,
+            intrinsics: known,
+            pose_guess: None,
+        };
+        // (Timed with loop detection, not with the windows' prior stage.)
+        let predicted = m.prior.predict(&[input(l), input(q)]);
+        let priors = match predicted {
+            Ok(p) if p.len() == 2 => p,
+            Ok(p) => {
+                tracing::warn!(
+                    answers = p.len(),
+                    "loop verification: the prior did not answer 2"
+                );
+                return Ok(None);
+            }
+            Err(e) => {
+                tracing::warn!("loop verification: the prior failed: {e}");
+                return Ok(None);
+            }
+        };
+        let drop = self.cfg.confidence_drop;
+        let (Some(rho_l), Some(rho_q)) = (
+            map_to_prior_scale(&m.keyframe_rgbd[l].depth, &priors[0], drop),
+            map_to_prior_scale(&m.keyframe_rgbd[q].depth, &priors[1], drop),
+        ) else {
+            tracing::debug!(l, q, "loop verification: too little shared confident depth");
+            return Ok(None);
+        };
+        // T_q←l in l's map scale (the prediction's first frame is the identity).
+        let mut t_ql = priors[1].t_cw * priors[0].t_cw.inverse();
+        t_ql.translation *= rho_l;
+        let cfg = &self.cfg.loop_closure;
+        let r = match align(
+            &m.keyframe_rgbd[l],
+            &m.keyframe_rgbd[q],
+            &self.intrinsics,
+            t_ql,
+            &photometric(&self.cfg.odometry),
+        ) {
+            Ok(r) => r,
+            Err(_) => return Ok(None),
+        };
+        let moved = r.t_cur_ref * t_ql.inverse();
+        let shift = moved.translation.length();
+        let turn = moved.rotation.angle_between(glam::DQuat::IDENTITY);
+        let agrees = shift <= MONO_LOOP_MAX_SHIFT.max(0.25 * t_ql.translation.length())
+            && turn <= MONO_LOOP_MAX_ROTATION;
+        tracing::debug!(
+            l,
+            q,
+            rho_l,
+            rho_q,
+            inliers = r.inlier_fraction,
+            shift,
+            turn,
+            "loop verification"
+        );
+        if r.inlier_fraction < cfg.min_inlier_fraction || !agrees {
+            return Ok(None);
+        }
+        Ok(Some(LoopConstraint {
+            query: q,
+            matched: l,
+            similarity,
+            t_query_matched: r.t_cur_ref,
+            inlier_fraction: r.inlier_fraction,
+            depth_rmse: r.depth_rmse,
+            from_sparse: false,
+            scale: rho_l / rho_q,
+        }))
+    }
+}
+
+/// A monocular loop's photometric alignment may move the prior's relative pose by at most
+/// this much (metres, or a quarter of the predicted translation if larger) and this angle
+/// (rad, 5°): farther, the image and the prediction disagree and the loop is not taken.
+const MONO_LOOP_MAX_SHIFT: f64 = 0.05;
+const MONO_LOOP_MAX_ROTATION: f64 = 5.0 * std::f64::consts::PI / 180.0;
+
+/// The factor from `prior`'s depth to the map's (`map_depth`, 0 = none): the median ratio over
+/// pixels both have, the prior's confident ones; `None` under 5 % of the image.
+fn map_to_prior_scale(map_depth: &[f32], prior: &FramePrior, drop: f64) -> Option<f64> {
+    let t = confidence_threshold(&prior.confidence, drop);
+    let mut ratios: Vec<f64> = map_depth
+        .iter()
+        .zip(&prior.depth.data)
+        .zip(&prior.confidence)
+        .filter(|((m, p), c)| **m > 0.0 && **p > 0.0 && p.is_finite() && **c >= t)
+        .map(|((m, p), _)| f64::from(*m) / f64::from(*p))
+        .collect();
+    if ratios.len() * 20 < map_depth.len() || ratios.is_empty() {
+        return None;
+    }
+    let mid = ratios.len() / 2;
+    ratios.select_nth_unstable_by(mid, f64::total_cmp);
+    Some(ratios[mid]).filter(|r| r.is_finite() && *r > 0.0)
 }
 
 #[cfg(test)]
@@ -581,7 +765,7 @@ mod tests {
     }
 
     /// Sim(3) ATE RMSE of (frame, T_cw) pairs against the dataset's reference.
-    fn sim3_ate(ds: &dyn Dataset, est: &[(usize, Se3)]) -> f64 {
+    pub(super) fn sim3_ate(ds: &dyn Dataset, est: &[(usize, Se3)]) -> f64 {
         let t: Vec<f64> = est.iter().map(|e| e.0 as f64).collect();
         let r: Vec<Se3> = est
             .iter()
@@ -766,5 +950,153 @@ mod tests {
     #[test]
     fn guarded_pose_warmup_does_not_diverge() {
         guarded_correction_does_not_diverge("pose warm-up", |c| c.keyframe_pose_warmup = 10);
+    }
+}
+
+#[cfg(test)]
+mod loop_tests {
+    use std::path::Path;
+    use std::sync::Arc;
+
+    use super::*;
+    use crate::dataset::{open_sequence, Dataset, DatasetError, DatasetKind, Frame, OpenOptions};
+    use crate::gpu::test_util::gpu;
+    use crate::prior::reference::{DatasetReference, ReferenceParams, ReferencePrior};
+    use crate::slam::pipeline::{DriftInjection, PipelineConfig};
+
+    /// A dataset's frames in another order (a revisit), timestamped by position.
+    struct Replayed {
+        inner: Box<dyn Dataset + Send + Sync>,
+        order: Vec<usize>,
+    }
+
+    impl Dataset for Replayed {
+        fn kind(&self) -> DatasetKind {
+            self.inner.kind()
+        }
+        fn root(&self) -> &Path {
+            self.inner.root()
+        }
+        fn len(&self) -> usize {
+            self.order.len()
+        }
+        fn frame(&self, i: usize) -> Result<Frame, DatasetError> {
+            let mut f = self.inner.frame(self.order[i])?;
+            (f.index, f.timestamp) = (i, i as f64);
+            Ok(f)
+        }
+        fn timestamp(&self, i: usize) -> f64 {
+            i as f64
+        }
+        fn has_timestamps(&self) -> bool {
+            false
+        }
+        fn intrinsics(&self) -> Option<PinholeIntrinsics> {
+            self.inner.intrinsics()
+        }
+        fn has_depth(&self) -> bool {
+            self.inner.has_depth()
+        }
+        fn depth_scale(&self) -> Option<f64> {
+            self.inner.depth_scale()
+        }
+        fn has_poses(&self) -> bool {
+            self.inner.has_poses()
+        }
+        fn reference_pose_cw(&self, i: usize) -> Option<Se3> {
+            self.inner.reference_pose_cw(self.order[i])
+        }
+        fn rgb_path(&self, i: usize) -> &Path {
+            self.inner.rgb_path(self.order[i])
+        }
+        fn depth_path(&self, i: usize) -> Option<&Path> {
+            self.inner.depth_path(self.order[i])
+        }
+    }
+
+    /// Monocular loop closure (Sim(3)): the sample's frames 0, 10, …, 40 and back to 0 on the
+    /// reference prior (exact relative poses and depth, a random scale per window) with
+    /// drift injected into the keyframes' poses and the windows' scales. The backward half
+    /// closes loops onto the forward one through the prior, the graph's corrections carry a
+    /// scale, and the keyframes end closer to the reference than without loop closure.
+    #[test]
+    fn closes_loops_with_scale_drift() {
+        let Some(ctx) = gpu(&Default::default()) else {
+            return;
+        };
+        let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/icl_livingroom1_60");
+        let inner = open_sequence(&root, &OpenOptions::default()).unwrap();
+        let order: Vec<usize> = (0..=40)
+            .step_by(10)
+            .chain((0..=30).rev().step_by(10))
+            .collect();
+        let ds: Arc<dyn Dataset + Send + Sync> = Arc::new(Replayed {
+            inner: Box::new(inner),
+            order: order.clone(),
+        });
+        let mut cfg = PipelineConfig {
+            window: 2,
+            keyframe_threshold_px: 0.0, // every frame a keyframe
+            ..Default::default()
+        };
+        cfg.optim.iterations_per_keyframe = 2;
+        cfg.final_iterations = 0;
+        cfg.loop_closure.global_steps_per_keyframe = 1;
+        cfg.inject_drift = Some(DriftInjection { rate: 0.2, seed: 3 });
+        let exact = ReferenceParams {
+            trans: 0.0,
+            rot_deg: 0.0,
+            depth: 0.0,
+            seed: 5,
+            ..Default::default()
+        };
+        let run = |cfg: PipelineConfig| {
+            let source = DatasetReference::new(ds.clone()).unwrap();
+            let prior = ReferencePrior::new(Box::new(source), exact.clone());
+            let mut p = Pipeline::monocular(ctx.clone(), 160, 120, cfg, Box::new(prior));
+            for i in 0..ds.len() {
+                let f = ds.frame(i).unwrap();
+                let rgb = ::image::imageops::resize(
+                    &f.rgb,
+                    160,
+                    120,
+                    ::image::imageops::FilterType::Triangle,
+                );
+                p.process(FrameInput {
+                    timestamp: f.timestamp,
+                    rgb,
+                    depth: None,
+                })
+                .unwrap();
+            }
+            p.finish().unwrap();
+            p
+        };
+        let closed = run(cfg.clone());
+        let mut off = cfg;
+        off.loop_closure.enabled = false;
+        let open_loop = run(off);
+        let ate = |p: &Pipeline| {
+            let kfs: Vec<(usize, Se3)> = p.keyframe_poses().iter().map(|k| (k.0, k.2)).collect();
+            super::tests::sim3_ate(&*ds, &kfs)
+        };
+        let stats = closed.loop_stats().unwrap().clone();
+        let (with, without) = (ate(&closed), ate(&open_loop));
+        let scales: Vec<f64> = closed.loops().iter().map(|l| l.scale).collect();
+        eprintln!(
+            "monocular loop closure: {stats:?}, loop scales {scales:?}; keyframe ATE {without:.4} m without, {with:.4} m with"
+        );
+        assert_eq!(closed.place_descriptor(), Some("gradient-thumbnail"));
+        assert!(stats.accepted >= 1 && stats.corrections >= 1, "{stats:?}");
+        assert!(
+            stats.edges.iter().all(|&(q, _)| q >= order.len() / 2),
+            "a loop within the forward half: {stats:?}"
+        );
+        assert!(
+            without > 0.02,
+            "too little drift to correct: {without:.4} m"
+        );
+        assert!(with < 0.8 * without, "{without:.4} m -> {with:.4} m");
+        assert!(closed.frames().iter().any(|f| f.loop_closed));
     }
 }

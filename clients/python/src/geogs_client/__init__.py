@@ -10,8 +10,17 @@
 >>> image = session.render(pose=session.trajectory().pose(5))
 """
 
-from .client import Client, Frame, FrameResult, GeogsError, Session, Trajectory
+from .client import Client, Frame, FrameResult, GeogsError, LoopClosure, Session, Trajectory
 from .datasets import read_folder
 
-__all__ = ["Client", "Frame", "FrameResult", "GeogsError", "Session", "Trajectory", "read_folder"]
+__all__ = [
+    "Client",
+    "Frame",
+    "FrameResult",
+    "GeogsError",
+    "LoopClosure",
+    "Session",
+    "Trajectory",
+    "read_folder",
+]
 __version__ = "0.1.0"

@@ -65,6 +65,20 @@ class FrameResult:
     dropped: int
     processing_ms: float
     map_full: bool
+    # Loop closure so far (zero when off) and whether this keyframe closed a loop (poses and
+    # map corrected: fetch the trajectory again) and how long that held up the session (ms).
+    loops: "LoopClosure" = None
+    loop_closed: bool = False
+    loop_correction_ms: float = 0.0
+
+
+@dataclass
+class LoopClosure:
+    found: int = 0  # candidates verified
+    accepted: int = 0  # loops in the pose graph
+    rejected: int = 0  # failed verification or rejected by the graph
+    corrections: int = 0
+    max_correction_ms: float = 0.0
 
 
 @dataclass
@@ -270,6 +284,12 @@ class Session:
             "frames_processed": r.frames_processed,
             "keyframes": r.keyframes,
             "gaussians": r.gaussians,
+            "loops": {
+                "found": r.loops.found,
+                "accepted": r.loops.accepted,
+                "rejected": r.loops.rejected,
+                "corrections": r.loops.corrections,
+            },
             "error": r.error,
         }
 
@@ -401,6 +421,15 @@ def _result(r) -> FrameResult:
         dropped=r.dropped,
         processing_ms=r.processing_ms,
         map_full=r.map_full,
+        loops=LoopClosure(
+            found=r.loops.found,
+            accepted=r.loops.accepted,
+            rejected=r.loops.rejected,
+            corrections=r.loops.corrections,
+            max_correction_ms=r.loops.max_correction_ms,
+        ),
+        loop_closed=r.loop_closed,
+        loop_correction_ms=r.loop_correction_ms,
     )
 
 

@@ -187,7 +187,7 @@ class Pose(_message.Message):
     def __init__(self, tx: _Optional[float] = ..., ty: _Optional[float] = ..., tz: _Optional[float] = ..., qx: _Optional[float] = ..., qy: _Optional[float] = ..., qz: _Optional[float] = ..., qw: _Optional[float] = ...) -> None: ...
 
 class FrameResult(_message.Message):
-    __slots__ = ("sequence", "timestamp", "index", "pose", "keyframe", "tracking", "gaussians", "queue_depth", "dropped", "processing_ms", "map_full")
+    __slots__ = ("sequence", "timestamp", "index", "pose", "keyframe", "tracking", "gaussians", "queue_depth", "dropped", "processing_ms", "map_full", "loops", "loop_closed", "loop_correction_ms")
     SEQUENCE_FIELD_NUMBER: _ClassVar[int]
     TIMESTAMP_FIELD_NUMBER: _ClassVar[int]
     INDEX_FIELD_NUMBER: _ClassVar[int]
@@ -199,6 +199,9 @@ class FrameResult(_message.Message):
     DROPPED_FIELD_NUMBER: _ClassVar[int]
     PROCESSING_MS_FIELD_NUMBER: _ClassVar[int]
     MAP_FULL_FIELD_NUMBER: _ClassVar[int]
+    LOOPS_FIELD_NUMBER: _ClassVar[int]
+    LOOP_CLOSED_FIELD_NUMBER: _ClassVar[int]
+    LOOP_CORRECTION_MS_FIELD_NUMBER: _ClassVar[int]
     sequence: int
     timestamp: float
     index: int
@@ -210,7 +213,26 @@ class FrameResult(_message.Message):
     dropped: int
     processing_ms: float
     map_full: bool
-    def __init__(self, sequence: _Optional[int] = ..., timestamp: _Optional[float] = ..., index: _Optional[int] = ..., pose: _Optional[_Union[Pose, _Mapping]] = ..., keyframe: _Optional[bool] = ..., tracking: _Optional[str] = ..., gaussians: _Optional[int] = ..., queue_depth: _Optional[int] = ..., dropped: _Optional[int] = ..., processing_ms: _Optional[float] = ..., map_full: _Optional[bool] = ...) -> None: ...
+    loops: LoopClosure
+    loop_closed: bool
+    loop_correction_ms: float
+    def __init__(self, sequence: _Optional[int] = ..., timestamp: _Optional[float] = ..., index: _Optional[int] = ..., pose: _Optional[_Union[Pose, _Mapping]] = ..., keyframe: _Optional[bool] = ..., tracking: _Optional[str] = ..., gaussians: _Optional[int] = ..., queue_depth: _Optional[int] = ..., dropped: _Optional[int] = ..., processing_ms: _Optional[float] = ..., map_full: _Optional[bool] = ..., loops: _Optional[_Union[LoopClosure, _Mapping]] = ..., loop_closed: _Optional[bool] = ..., loop_correction_ms: _Optional[float] = ...) -> None: ...
+
+class LoopClosure(_message.Message):
+    __slots__ = ("found", "accepted", "rejected", "corrections", "max_correction_ms", "place_descriptor")
+    FOUND_FIELD_NUMBER: _ClassVar[int]
+    ACCEPTED_FIELD_NUMBER: _ClassVar[int]
+    REJECTED_FIELD_NUMBER: _ClassVar[int]
+    CORRECTIONS_FIELD_NUMBER: _ClassVar[int]
+    MAX_CORRECTION_MS_FIELD_NUMBER: _ClassVar[int]
+    PLACE_DESCRIPTOR_FIELD_NUMBER: _ClassVar[int]
+    found: int
+    accepted: int
+    rejected: int
+    corrections: int
+    max_correction_ms: float
+    place_descriptor: str
+    def __init__(self, found: _Optional[int] = ..., accepted: _Optional[int] = ..., rejected: _Optional[int] = ..., corrections: _Optional[int] = ..., max_correction_ms: _Optional[float] = ..., place_descriptor: _Optional[str] = ...) -> None: ...
 
 class StreamFramesResponse(_message.Message):
     __slots__ = ("opened", "result")
@@ -221,7 +243,7 @@ class StreamFramesResponse(_message.Message):
     def __init__(self, opened: _Optional[_Union[SessionInfo, _Mapping]] = ..., result: _Optional[_Union[FrameResult, _Mapping]] = ...) -> None: ...
 
 class SessionInfo(_message.Message):
-    __slots__ = ("session_id", "request_id", "name", "state", "prior", "preset", "intrinsics", "frames_received", "frames_processed", "frames_dropped", "keyframes", "gaussians", "created_at", "last_activity_at", "log_path", "error", "limits", "map_full")
+    __slots__ = ("session_id", "request_id", "name", "state", "prior", "preset", "intrinsics", "frames_received", "frames_processed", "frames_dropped", "keyframes", "gaussians", "created_at", "last_activity_at", "log_path", "error", "limits", "map_full", "loops")
     SESSION_ID_FIELD_NUMBER: _ClassVar[int]
     REQUEST_ID_FIELD_NUMBER: _ClassVar[int]
     NAME_FIELD_NUMBER: _ClassVar[int]
@@ -240,6 +262,7 @@ class SessionInfo(_message.Message):
     ERROR_FIELD_NUMBER: _ClassVar[int]
     LIMITS_FIELD_NUMBER: _ClassVar[int]
     MAP_FULL_FIELD_NUMBER: _ClassVar[int]
+    LOOPS_FIELD_NUMBER: _ClassVar[int]
     session_id: str
     request_id: str
     name: str
@@ -258,7 +281,8 @@ class SessionInfo(_message.Message):
     error: str
     limits: SessionLimits
     map_full: bool
-    def __init__(self, session_id: _Optional[str] = ..., request_id: _Optional[str] = ..., name: _Optional[str] = ..., state: _Optional[_Union[SessionState, str]] = ..., prior: _Optional[_Union[Prior, str]] = ..., preset: _Optional[_Union[Preset, str]] = ..., intrinsics: _Optional[_Union[Intrinsics, _Mapping]] = ..., frames_received: _Optional[int] = ..., frames_processed: _Optional[int] = ..., frames_dropped: _Optional[int] = ..., keyframes: _Optional[int] = ..., gaussians: _Optional[int] = ..., created_at: _Optional[float] = ..., last_activity_at: _Optional[float] = ..., log_path: _Optional[str] = ..., error: _Optional[str] = ..., limits: _Optional[_Union[SessionLimits, _Mapping]] = ..., map_full: _Optional[bool] = ...) -> None: ...
+    loops: LoopClosure
+    def __init__(self, session_id: _Optional[str] = ..., request_id: _Optional[str] = ..., name: _Optional[str] = ..., state: _Optional[_Union[SessionState, str]] = ..., prior: _Optional[_Union[Prior, str]] = ..., preset: _Optional[_Union[Preset, str]] = ..., intrinsics: _Optional[_Union[Intrinsics, _Mapping]] = ..., frames_received: _Optional[int] = ..., frames_processed: _Optional[int] = ..., frames_dropped: _Optional[int] = ..., keyframes: _Optional[int] = ..., gaussians: _Optional[int] = ..., created_at: _Optional[float] = ..., last_activity_at: _Optional[float] = ..., log_path: _Optional[str] = ..., error: _Optional[str] = ..., limits: _Optional[_Union[SessionLimits, _Mapping]] = ..., map_full: _Optional[bool] = ..., loops: _Optional[_Union[LoopClosure, _Mapping]] = ...) -> None: ...
 
 class GetSessionRequest(_message.Message):
     __slots__ = ("session_id", "session_token")

@@ -3,7 +3,7 @@
 //! the model-free [`GradientThumbnail`](crate::slam::place::GradientThumbnail) when
 //! `--model megaloc=PATH.onnx` is given.
 //!
-//! The contract (what `scripts/export_megaloc.py` writes and `scripts/make_test_megaloc.py`
+//! The contract (what `clients/export_megaloc_onnx.py` writes and `scripts/make_test_megaloc.py`
 //! imitates for the tests): one float32 input `[B, 3, H, W]`, RGB normalised with ImageNet's
 //! mean and standard deviation, H and W multiples of 14 (DINOv2's patch); one float32 output
 //! `[B, 8448]` (SALAD's 64 × 256 clusters plus a 256-d global token), L2-normalised.
@@ -29,7 +29,7 @@ const IMAGENET_MEAN: [f32; 3] = [0.485, 0.456, 0.406];
 const IMAGENET_STD: [f32; 3] = [0.229, 0.224, 0.225];
 
 const EXPECTED: &str = "expected one float32 input [B, 3, H, W] (H, W multiples of 14) and one \
-                        float32 output [B, 8448], as scripts/export_megaloc.py writes";
+                        float32 output [B, 8448], as clients/export_megaloc_onnx.py writes";
 
 /// A loaded MegaLoc export whose signature has been checked; one per server, shared by all its
 /// sessions (see [`OnnxModel`] for why inference is serialised).
@@ -61,6 +61,12 @@ pub fn check_signature(
     }
     if input.dims.len() != 4 || !input.dims[1].admits(3) {
         return Err(format!("the input must be [B, 3, H, W], not {input}"));
+    }
+    // One keyframe at a time.
+    if !input.dims[0].admits(1) || !output.dims.first().is_none_or(|d| d.admits(1)) {
+        return Err(format!(
+            "the batch must admit 1 image, not {input} -> {output}"
+        ));
     }
     let side = |d: &Dim, what: &str| match d.fixed() {
         None => Ok(DEFAULT_SIDE),

@@ -7,8 +7,9 @@
 //! The registration starts from the current estimate of the relative pose, which finds loops
 //! whose drift is within the dense alignment's basin (centimetres and a few degrees at the
 //! working resolution), and from a coarse estimate made from the images alone (tracked corners
-//! and their depths, [`super::sparse_init`]), which reaches loops whatever the drift as long
-//! as the two views look alike; the better verified of the two counts. A constraint is kept only when enough of the view registers
+//! and their depths, [`super::sparse_init`]), which reaches loops however far the drift has
+//! moved the estimate, as long as the two views look alike (image motion within Lucas–Kanade's
+//! reach, ~80 px at the working size); the better verified of the two counts. A constraint is kept only when enough of the view registers
 //! ([`LoopClosureConfig::min_inlier_fraction`]) with a small depth residual, and again only
 //! when the optimised graph agrees with it (the pose graph's χ² test).
 
@@ -81,8 +82,9 @@ pub struct LoopConstraint {
     /// The registration that verified it started from the sparse estimate (not from the
     /// current poses).
     pub from_sparse: bool,
-    /// Monocular: the query keyframe's map scale in units of the matched one's (1 with
-    /// metric depth); the loop edge is the Sim(3) of this scale and `t_query_matched⁻¹`.
+    /// Monocular: the factor the query keyframe's map must be scaled by to agree with the
+    /// matched one's (ρ_matched / ρ_query, ρ = map depth / predicted depth; 1 with metric
+    /// depth); the loop edge is the Sim(3) of this scale and `t_query_matched⁻¹`.
     pub scale: f64,
 }
 

@@ -236,7 +236,8 @@ pub struct FrameOutput {
     pub keyframe: bool,
     /// How the pose was found.
     pub tracking: TrackingSource,
-    /// This keyframe closed a loop: keyframe poses, frames and the map were corrected.
+    /// A loop was closed while processing this frame (RGB-D: this keyframe; monocular: the
+    /// keyframe that completed a window): keyframe poses, frames and the map were corrected.
     pub loop_closed: bool,
 }
 
@@ -719,18 +720,21 @@ impl Pipeline {
         let lc = self.loop_closer.as_mut().expect("loop closure on");
         let poses: Vec<Se3> = self.views.iter().map(|v| v.camera.t_cw).collect();
         let found = lc.add_keyframe(rgb, rgbd, &poses, &self.intrinsics);
-        let corrected = self.close_and_correct(found)?;
+        // Metric depth: nothing else changes scale.
+        let corrected = self.close_and_correct(found, &mut |_, _| Ok(()))?;
         let n = self.views.len();
         Ok((self.views[n - 1].camera.t_cw, corrected.is_some()))
     }
 
     /// Adds verified `found` loops to the pose graph and, when it changes, applies its
-    /// corrections to keyframe views, frames and Gaussians (Eq. 13–14), then runs the global
-    /// map-only adjustment. Returns the corrections applied (`None`: nothing changed). The
-    /// time it takes is what a correction holds the session's frames up by.
+    /// corrections to keyframe views, frames and Gaussians (Eq. 13–14), then `rescale` (what
+    /// else the path keeps in its keyframes' scales), then the global map-only adjustment.
+    /// Returns the corrections applied (`None`: nothing changed). The time it takes is what a
+    /// correction holds the session's frames up by.
     fn close_and_correct(
         &mut self,
         found: Vec<LoopConstraint>,
+        rescale: &mut dyn FnMut(&mut Self, &[crate::geometry::Sim3]) -> Result<(), PipelineError>,
     ) -> Result<Option<Vec<crate::geometry::Sim3>>, PipelineError> {
         let correction = Instant::now();
         let lc = self.loop_closer.as_mut().expect("loop closure on");
@@ -767,6 +771,7 @@ impl Pipeline {
         }
         // (RGB-D: `previous` is replaced by this keyframe's frame right after.)
         self.refresh_frame_poses(0);
+        rescale(self, &optimized.corrections)?;
         // Map-only steps over every keyframe, so that the seams between corrected keyframes'
         // Gaussians are refit.
         let n = self.views.len();

@@ -52,6 +52,11 @@ fn signature_checks_follow_the_contract() {
             "float32",
         ),
         (vec![], output(&[None, Some(8448)]), "0 inputs"),
+        (
+            input(&[Some(2), Some(3), None, None]),
+            output(&[None, Some(8448)]),
+            "batch",
+        ),
     ] {
         let e = check_signature(&inputs, &outputs).unwrap_err();
         assert!(e.contains(says), "{e}");
@@ -119,7 +124,7 @@ fn a_model_breaking_the_contract_is_refused_at_load() {
     let text = e.to_string();
     assert!(matches!(e, RuntimeError::Contract { .. }), "{text}");
     assert!(
-        text.contains("[B, 8448]") && text.contains("export_megaloc.py"),
+        text.contains("[B, 8448]") && text.contains("export_megaloc_onnx.py"),
         "{text}"
     );
     let missing = MegaLocModel::load(&dir.path().join("none.onnx"), ExecutionProvider::Cpu);

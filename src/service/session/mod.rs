@@ -57,8 +57,8 @@ pub struct ServiceConfig {
     /// The VGGT model monocular sessions share (`--model vggt=PATH`); without it they are
     /// refused.
     pub vggt: Option<Arc<VggtModel>>,
-    /// The MegaLoc model RGB-D sessions recognise places with (`--model megaloc=PATH`);
-    /// without it, the model-free descriptor.
+    /// The MegaLoc model sessions recognise places with (`--model megaloc=PATH`); without
+    /// it, the model-free descriptor.
     pub megaloc: Option<Arc<crate::prior::megaloc::MegaLocModel>>,
     /// The server's API key (`--api-key` / `GEOGS_API_KEY`): when set, creating and listing
     /// sessions need it, and it opens every session as its token does.

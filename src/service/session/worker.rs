@@ -431,6 +431,7 @@ fn loops_record(
                 "inlier_fraction": l.inlier_fraction,
                 "depth_rmse_m": l.depth_rmse,
                 "from_sparse": l.from_sparse,
+                "scale": l.scale,
                 "matched_from_query": {
                     "translation": [t.translation.x, t.translation.y, t.translation.z],
                     "quaternion_xyzw": [r.x, r.y, r.z, r.w],

@@ -12,7 +12,7 @@
 
 use ::image::RgbImage;
 
-use crate::geometry::{PinholeIntrinsics, Se3};
+use crate::geometry::{PinholeIntrinsics, Se3, Sim3};
 use crate::image::DepthImage;
 use crate::image::GrayImage;
 use crate::prior::{FramePrior, GeometryPrior, PriorError, PriorInput};
@@ -603,25 +603,37 @@ impl Pipeline {
         }
         let lc = self.loop_closer.as_mut().expect("loop closure on");
         lc.stats.detection_ms += t0.elapsed().as_secs_f64() * 1e3;
-        let Some(corrections) = self.close_and_correct(found)? else {
-            return Ok(());
+        // Every depth kept per keyframe follows its map's scale: the tracking references, the
+        // shared keyframe's prior, and the training targets (whose depth term would pull the
+        // corrected Gaussians back to the old scale).
+        let mut rescale = |p: &mut Pipeline, corrections: &[Sim3]| -> Result<(), PipelineError> {
+            let levels = p.cfg.optim.pyramid_levels;
+            for (i, c) in corrections.iter().enumerate() {
+                if (c.scale - 1.0).abs() < 1e-12 {
+                    continue;
+                }
+                let rgbd = &mut m.keyframe_rgbd[i];
+                rgbd.depth.iter_mut().for_each(|z| *z *= c.scale as f32);
+                let depth = DepthImage::new(rgbd.width, rgbd.height, rgbd.depth.clone());
+                let target = Target::upload(&p.ctx, &m.keyframe_rgb[i], Some(&depth))?;
+                p.views[i].pyramid = p.trainer.pyramid(target, levels)?;
+            }
+            if let Some(shared) = &mut m.shared {
+                let s = corrections[shared.view].scale;
+                shared
+                    .prior
+                    .depth
+                    .data
+                    .iter_mut()
+                    .for_each(|z| *z *= s as f32);
+                shared.prior.t_cw.translation *= s;
+            }
+            Ok(())
         };
-        for (rgbd, c) in m.keyframe_rgbd.iter_mut().zip(&corrections) {
-            let s = c.scale as f32;
-            rgbd.depth.iter_mut().for_each(|z| *z *= s);
-        }
-        if let Some(shared) = &mut m.shared {
-            let s = corrections[shared.view].scale;
-            shared
-                .prior
-                .depth
-                .data
-                .iter_mut()
-                .for_each(|z| *z *= s as f32);
-            shared.prior.t_cw.translation *= s;
-        }
-        if let Some(f) = self.frames.last_mut() {
-            f.loop_closed = true;
+        if self.close_and_correct(found, &mut rescale)?.is_some() {
+            if let Some(f) = self.frames.last_mut() {
+                f.loop_closed = true;
+            }
         }
         Ok(())
     }
@@ -664,6 +676,14 @@ impl Pipeline {
                 return Ok(None);
             }
         };
+        let (w, h) = (self.intrinsics.width, self.intrinsics.height);
+        let wrong_size = |p: &FramePrior| {
+            (p.depth.width, p.depth.height) != (w, h) || p.confidence.len() != p.depth.data.len()
+        };
+        if priors.iter().any(wrong_size) {
+            tracing::warn!("loop verification: the prior answered at another size");
+            return Ok(None);
+        }
         let drop = self.cfg.confidence_drop;
         let (Some(rho_l), Some(rho_q)) = (
             map_to_prior_scale(&m.keyframe_rgbd[l].depth, &priors[0], drop),
@@ -718,8 +738,9 @@ impl Pipeline {
 }
 
 /// A monocular loop's photometric alignment may move the prior's relative pose by at most
-/// this much (metres, or a quarter of the predicted translation if larger) and this angle
-/// (rad, 5°): farther, the image and the prediction disagree and the loop is not taken.
+/// this much (in map units, which are the first window's scale: metres only as far as the
+/// prior's are; or a quarter of the predicted translation if larger) and this angle (rad, 5°):
+/// farther, the image and the prediction disagree and the loop is not taken.
 const MONO_LOOP_MAX_SHIFT: f64 = 0.05;
 const MONO_LOOP_MAX_ROTATION: f64 = 5.0 * std::f64::consts::PI / 180.0;
 

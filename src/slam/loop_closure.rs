@@ -430,6 +430,26 @@ mod tests {
         crate::dataset::open_sequence(&root, &Default::default()).unwrap()
     }
 
+    /// Frames 0, 10, …, 50 and back, their reference poses, and those poses drifted by
+    /// `per_keyframe` (twist, translation first) times the keyframe's index, as odometry
+    /// accumulates drift.
+    fn played_back(
+        ds: &crate::dataset::SequenceDataset,
+        per_keyframe: [f64; 6],
+    ) -> (Vec<usize>, Vec<Se3>, Vec<Se3>) {
+        let order: Vec<usize> = [0, 10, 20, 30, 40, 50, 50, 40, 30, 20, 10, 0].to_vec();
+        let truth: Vec<Se3> = order
+            .iter()
+            .map(|&i| ds.reference_pose_cw(i).unwrap())
+            .collect();
+        let drifted = truth
+            .iter()
+            .enumerate()
+            .map(|(i, t)| Se3::exp(per_keyframe.map(|v| v * i as f64)) * *t)
+            .collect();
+        (order, truth, drifted)
+    }
+
     fn working(ds: &crate::dataset::SequenceDataset, i: usize) -> (::image::RgbImage, RgbdImage) {
         let f = ds.frame(i).unwrap();
         let p = crate::slam::run::prepare_frame(0.0, f.rgb, f.depth, 160, 120);
@@ -446,21 +466,9 @@ mod tests {
     fn closes_loops_on_a_sequence_played_back() {
         let ds = sample();
         let k = ds.intrinsics().unwrap().scaled_to(160, 120);
-        let order: Vec<usize> = [0, 10, 20, 30, 40, 50, 50, 40, 30, 20, 10, 0].to_vec();
-        let truth: Vec<Se3> = order
-            .iter()
-            .map(|&i| ds.reference_pose_cw(i).unwrap())
-            .collect();
         // Drift: each keyframe after the first gets a growing offset (1 cm and 0.3° more
         // each), as odometry accumulates it.
-        let drifted: Vec<Se3> = truth
-            .iter()
-            .enumerate()
-            .map(|(i, t)| {
-                let a = i as f64;
-                Se3::exp([0.01 * a, -0.004 * a, 0.006 * a, 0.0, 0.005 * a, 0.002 * a]) * *t
-            })
-            .collect();
+        let (order, truth, drifted) = played_back(&ds, [0.01, -0.004, 0.006, 0.0, 0.005, 0.002]);
         let mut lc = LoopCloser::new(Default::default(), 3, OdometryParams::default());
         let mut all = Vec::new();
         for (kf, &i) in order.iter().enumerate() {
@@ -532,19 +540,7 @@ mod tests {
     fn sparse_initialisation_finds_loops_beyond_the_dense_basin() {
         let ds = sample();
         let k = ds.intrinsics().unwrap().scaled_to(160, 120);
-        let order = [0usize, 10, 20, 30, 40, 50, 50, 40, 30, 20, 10, 0];
-        let truth: Vec<Se3> = order
-            .iter()
-            .map(|&i| ds.reference_pose_cw(i).unwrap())
-            .collect();
-        let drifted: Vec<Se3> = truth
-            .iter()
-            .enumerate()
-            .map(|(i, t)| {
-                let a = i as f64;
-                Se3::exp([0.05 * a, -0.01 * a, 0.02 * a, 0.0, 0.03 * a, 0.0]) * *t
-            })
-            .collect();
+        let (order, truth, drifted) = played_back(&ds, [0.05, -0.01, 0.02, 0.0, 0.03, 0.0]);
         let loops = |sparse: Option<SparseInitParams>| {
             let cfg = LoopClosureConfig {
                 sparse_init: sparse,

@@ -808,7 +808,7 @@ mod tests {
         .rmse
     }
 
-    fn run(
+    pub(super) fn run(
         ds: &Arc<dyn Dataset + Send + Sync>,
         params: ReferenceParams,
         cfg: PipelineConfig,
@@ -982,7 +982,7 @@ mod loop_tests {
     use super::*;
     use crate::dataset::{open_sequence, Dataset, DatasetError, DatasetKind, Frame, OpenOptions};
     use crate::gpu::test_util::gpu;
-    use crate::prior::reference::{DatasetReference, ReferenceParams, ReferencePrior};
+    use crate::prior::reference::ReferenceParams;
     use crate::slam::pipeline::{DriftInjection, PipelineConfig};
 
     /// A dataset's frames in another order (a revisit), timestamped by position.
@@ -1071,28 +1071,7 @@ mod loop_tests {
             seed: 5,
             ..Default::default()
         };
-        let run = |cfg: PipelineConfig| {
-            let source = DatasetReference::new(ds.clone()).unwrap();
-            let prior = ReferencePrior::new(Box::new(source), exact.clone());
-            let mut p = Pipeline::monocular(ctx.clone(), 160, 120, cfg, Box::new(prior));
-            for i in 0..ds.len() {
-                let f = ds.frame(i).unwrap();
-                let rgb = ::image::imageops::resize(
-                    &f.rgb,
-                    160,
-                    120,
-                    ::image::imageops::FilterType::Triangle,
-                );
-                p.process(FrameInput {
-                    timestamp: f.timestamp,
-                    rgb,
-                    depth: None,
-                })
-                .unwrap();
-            }
-            p.finish().unwrap();
-            p
-        };
+        let run = |cfg: PipelineConfig| super::tests::run(&ds, exact.clone(), cfg);
         let closed = run(cfg.clone());
         let mut off = cfg;
         off.loop_closure.enabled = false;

@@ -270,6 +270,11 @@ fn drifted(t_cw: Se3, previous_cw: Se3, rng: &mut SeededRng, rate: f64) -> Se3 {
     (t_cw.inverse() * step).inverse()
 }
 
+/// What a correction does to the parts of a path that live in its keyframes' scales, given
+/// every keyframe's correction (see `Pipeline::close_and_correct`).
+type Rescale<'a> =
+    dyn FnMut(&mut Pipeline, &[crate::geometry::Sim3]) -> Result<(), PipelineError> + 'a;
+
 /// A pipeline stage being timed for [`StageTimes`], inside a `debug` span named after it so
 /// that `RUST_LOG=geogs=debug` shows where a frame's time goes.
 pub(super) struct StageTimer {
@@ -734,7 +739,7 @@ impl Pipeline {
     fn close_and_correct(
         &mut self,
         found: Vec<LoopConstraint>,
-        rescale: &mut dyn FnMut(&mut Self, &[crate::geometry::Sim3]) -> Result<(), PipelineError>,
+        rescale: &mut Rescale<'_>,
     ) -> Result<Option<Vec<crate::geometry::Sim3>>, PipelineError> {
         let correction = Instant::now();
         let lc = self.loop_closer.as_mut().expect("loop closure on");

@@ -1042,9 +1042,9 @@ mod loop_tests {
     /// scale, and the keyframes end closer to the reference than without loop closure.
     #[test]
     fn closes_loops_with_scale_drift() {
-        let Some(ctx) = gpu(&Default::default()) else {
+        if gpu(&Default::default()).is_none() {
             return;
-        };
+        }
         let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/icl_livingroom1_60");
         let inner = open_sequence(&root, &OpenOptions::default()).unwrap();
         let order: Vec<usize> = (0..=40)

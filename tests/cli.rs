@@ -413,3 +413,43 @@ fn docker_files_agree_with_the_server() {
     assert!(envoy.contains("path: /healthz") && !envoy.contains("/readyz\n"));
     assert!(k8s.contains("publishNotReadyAddresses: true"));
 }
+
+/// `geogs bench place --model megaloc=…` measures a MegaLoc model through the same benchmark
+/// (here the test-built model of its contract on the embedded sample), and a wrong `--model`
+/// is refused.
+#[test]
+fn bench_place_measures_a_megaloc_model() {
+    let dir = tempfile::tempdir().unwrap();
+    let Some(model) = common::tiny_megaloc(dir.path(), "megaloc.onnx", &[]) else {
+        return;
+    };
+    let data = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/icl_livingroom1_60");
+    let data = data.to_str().unwrap();
+    let flag = format!("megaloc={}", model.display());
+    let args = [
+        "bench",
+        "place",
+        "--data",
+        data,
+        "--stride",
+        "5",
+        "--min-gap",
+        "10",
+        "--model",
+        &flag,
+        "--json",
+    ];
+    let v = json(&args);
+    assert_eq!(v["descriptor"], "megaloc", "{v}");
+    assert_eq!(v["frames"], 12, "{v}");
+    let out = geogs(&[
+        "bench",
+        "place",
+        "--data",
+        data,
+        "--model",
+        "netvlad=x.onnx",
+    ]);
+    assert_ne!(out.status.code(), Some(0));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("expected megaloc=PATH.onnx"));
+}

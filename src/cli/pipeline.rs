@@ -109,9 +109,15 @@ pub enum BenchCommand {
         #[arg(long)]
         json: bool,
     },
-    /// Place recognition on a posed sequence: how the model-free descriptor's similarity
-    /// separates revisits from other places (precision and recall per threshold; τ_sim).
+    /// Place recognition on a posed sequence: how a place descriptor's similarity separates
+    /// revisits from other places (precision and recall per threshold; τ_sim).
     Place {
+        /// `megaloc=MODEL.onnx` measures MegaLoc; without it, the model-free descriptor.
+        #[arg(long = "model", value_name = "NAME=PATH")]
+        model: Option<String>,
+        /// ONNX Runtime execution provider for `--model`.
+        #[arg(long, value_enum, default_value_t = geogs::prior::runtime::ExecutionProvider::Cpu)]
+        ort_provider: geogs::prior::runtime::ExecutionProvider,
         /// A posed dataset folder.
         #[arg(long, default_value = "../shared/data/icl_livingroom1")]
         data: PathBuf,
@@ -265,6 +271,8 @@ pub fn replay(args: ReplayArgs) -> Result<()> {
 pub fn bench(cmd: BenchCommand) -> Result<()> {
     match cmd {
         BenchCommand::Place {
+            model,
+            ort_provider,
             data,
             stride,
             min_gap,
@@ -274,10 +282,23 @@ pub fn bench(cmd: BenchCommand) -> Result<()> {
         } => {
             let ds = geogs::dataset::open(&data, &Default::default())
                 .with_context(|| format!("cannot open {}", data.display()))?;
-            let descriptor = geogs::slam::place::GradientThumbnail::default();
+            let descriptor: Box<dyn geogs::slam::place::PlaceDescriptor> = match model.as_deref() {
+                None => Box::new(geogs::slam::place::GradientThumbnail::default()),
+                Some(m) => match m.split_once('=') {
+                    Some(("megaloc", path)) => {
+                        let model =
+                            geogs::prior::megaloc::MegaLocModel::load(path.as_ref(), ort_provider)
+                                .with_context(|| format!("--model {m}"))?;
+                        Box::new(geogs::prior::megaloc::MegaLoc::new(std::sync::Arc::new(
+                            model,
+                        )))
+                    }
+                    _ => anyhow::bail!("--model {m}: expected megaloc=PATH.onnx"),
+                },
+            };
             let report = geogs::bench::place(
                 ds.as_ref(),
-                &descriptor,
+                descriptor.as_ref(),
                 stride,
                 min_gap,
                 radius,

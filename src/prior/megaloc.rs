@@ -94,15 +94,7 @@ impl MegaLocModel {
 
     /// Wraps a loaded model after checking it has MegaLoc's input and output.
     pub fn new(onnx: OnnxModel) -> Result<Self, RuntimeError> {
-        let (input, output, size) =
-            check_signature(onnx.inputs(), onnx.outputs()).map_err(|problem| {
-                RuntimeError::Contract {
-                    path: onnx.path().to_owned(),
-                    problem,
-                    signature: onnx.signature(),
-                    expected: EXPECTED.into(),
-                }
-            })?;
+        let (input, output, size) = onnx.check_contract(check_signature, EXPECTED)?;
         Ok(Self {
             onnx,
             input,

@@ -544,6 +544,21 @@ impl OnnxModel {
         self.outputs.iter().find(|t| t.name == name)
     }
 
+    /// Checks the model's inputs and outputs with `check` (which says what is wrong); a
+    /// failure names the model, its signature and `expected`.
+    pub fn check_contract<T>(
+        &self,
+        check: impl FnOnce(&[TensorInfo], &[TensorInfo]) -> Result<T, String>,
+        expected: &str,
+    ) -> Result<T, RuntimeError> {
+        check(&self.inputs, &self.outputs).map_err(|problem| RuntimeError::Contract {
+            path: self.path.clone(),
+            problem,
+            signature: self.signature(),
+            expected: expected.into(),
+        })
+    }
+
     /// "inputs [a: f32[…]], outputs [b: f32[…], …]", for error messages.
     pub fn signature(&self) -> String {
         let list = |v: &[TensorInfo]| {

@@ -297,14 +297,7 @@ impl VggtModel {
 
     /// Wraps a loaded model after checking it has VGGT's inputs and outputs.
     pub fn new(onnx: OnnxModel) -> Result<Self, RuntimeError> {
-        let rank = check_signature(onnx.inputs(), onnx.outputs()).map_err(|problem| {
-            RuntimeError::Contract {
-                path: onnx.path().to_owned(),
-                problem,
-                signature: onnx.signature(),
-                expected: EXPECTED.into(),
-            }
-        })?;
+        let rank = onnx.check_contract(check_signature, EXPECTED)?;
         Ok(Self { onnx, rank })
     }
 

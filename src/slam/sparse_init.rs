@@ -152,6 +152,15 @@ mod tests {
     use super::*;
     use crate::dataset::Dataset;
 
+    /// The embedded sample and its camera at the tests' 160 × 120.
+    fn sample() -> (crate::dataset::SequenceDataset, PinholeIntrinsics) {
+        let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("tests/fixtures/icl_livingroom1_60");
+        let ds = crate::dataset::open_sequence(&root, &Default::default()).unwrap();
+        let k = ds.intrinsics().unwrap().scaled_to(160, 120);
+        (ds, k)
+    }
+
     fn working(ds: &dyn Dataset, i: usize) -> RgbdImage {
         let f = ds.frame(i).unwrap();
         let p = crate::slam::run::prepare_frame(0.0, f.rgb, f.depth, 160, 120);
@@ -165,10 +174,7 @@ mod tests {
     /// from the sparse estimate it does.
     #[test]
     fn finds_the_relative_pose_without_a_guess() {
-        let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
-            .join("tests/fixtures/icl_livingroom1_60");
-        let ds = crate::dataset::open_sequence(&root, &Default::default()).unwrap();
-        let k = ds.intrinsics().unwrap().scaled_to(160, 120);
+        let (ds, k) = sample();
         let (a, b) = (working(&ds, 20), working(&ds, 30));
         let truth = ds.reference_pose_cw(30).unwrap() * ds.reference_pose_cw(20).unwrap().inverse();
         let est = sparse_relative_pose(&a, &b, &k, &SparseInitParams::default()).unwrap();
@@ -210,10 +216,7 @@ mod tests {
     /// Unrelated views (a frame and its mirror image) give no estimate rather than a wrong one.
     #[test]
     fn unrelated_views_give_no_estimate() {
-        let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
-            .join("tests/fixtures/icl_livingroom1_60");
-        let ds = crate::dataset::open_sequence(&root, &Default::default()).unwrap();
-        let k = ds.intrinsics().unwrap().scaled_to(160, 120);
+        let (ds, k) = sample();
         let a = working(&ds, 0);
         let flip = |v: &[f32]| -> Vec<f32> {
             (0..v.len())

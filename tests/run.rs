@@ -10,7 +10,8 @@ use common::{geogs_cmd, run_json};
 #[test]
 fn run_writes_the_contracted_outputs() {
     let out = tempfile::tempdir().unwrap();
-    let mut cmd = geogs_cmd(&["run", "--limit", "6", "--json", "--out"]);
+    // Every other frame: outputs name frames by the dataset's numbers (0, 2, …, 10).
+    let mut cmd = geogs_cmd(&["run", "--stride", "2", "--limit", "6", "--json", "--out"]);
     cmd.arg(out.path());
     let Some(v) = run_json(cmd) else { return };
     eprintln!("run: {v}");
@@ -51,15 +52,23 @@ fn run_writes_the_contracted_outputs() {
     }
     let traj = std::fs::read_to_string(out.path().join("trajectory.tum")).unwrap();
     assert_eq!(traj.lines().filter(|l| !l.starts_with('#')).count(), 6);
-    // Keyframes and held-out views (every 5th frame; frame 5 is no keyframe) are rendered
-    // side by side, each named by its frame.
-    let renders = std::fs::read_dir(out.path().join("renders"))
+    // Keyframes and held-out views (every 5th processed frame) are rendered side by side,
+    // each named by its frame in the dataset: the 6th processed frame is dataset frame 10.
+    let names: Vec<String> = std::fs::read_dir(out.path().join("renders"))
         .unwrap()
-        .count() as u64;
+        .map(|e| e.unwrap().file_name().into_string().unwrap())
+        .collect();
     let heldout = v["heldout_views"].as_u64().unwrap();
     assert!(heldout >= 1);
-    assert_eq!(renders, v["keyframes"].as_u64().unwrap() + heldout);
-    assert!(out.path().join("renders/00005.png").exists());
+    assert_eq!(
+        names.len() as u64,
+        v["keyframes"].as_u64().unwrap() + heldout
+    );
+    assert!(out.path().join("renders/00010.png").exists(), "{names:?}");
+    for n in &names {
+        let number: usize = n.trim_end_matches(".png").parse().unwrap();
+        assert!(number % 2 == 0 && number <= 10, "{names:?}");
+    }
 }
 
 #[test]

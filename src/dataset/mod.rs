@@ -198,6 +198,12 @@ pub trait Dataset: Send {
     fn timestamp(&self, i: usize) -> f64;
     /// True when timestamps are seconds from the data; false when they are frame indices.
     fn has_timestamps(&self) -> bool;
+    /// Frame `i`'s index in the full sequence (before stride and limit): the dataset's own
+    /// frame number, by which outputs name frames. Panics if `i >= len()`.
+    fn source_index(&self, i: usize) -> usize {
+        assert!(i < self.len(), "frame {i} of {}", self.len());
+        i
+    }
     /// Calibrated intrinsics at the calibration's resolution, if the dataset has them.
     fn intrinsics(&self) -> Option<PinholeIntrinsics>;
     fn has_depth(&self) -> bool;
@@ -275,6 +281,8 @@ pub struct SequenceDataset {
     kind: DatasetKind,
     root: PathBuf,
     entries: Vec<FrameEntry>,
+    /// `entries[i]`'s position in the full sequence.
+    source: Vec<usize>,
     depth_scale: f64,
     intrinsics: Option<PinholeIntrinsics>,
     has_timestamps: bool,
@@ -292,6 +300,7 @@ impl SequenceDataset {
         Self {
             kind,
             root,
+            source: (0..entries.len()).collect(),
             entries,
             depth_scale,
             intrinsics,
@@ -309,6 +318,8 @@ impl SequenceDataset {
         let limit = limit.unwrap_or(usize::MAX);
         let entries = std::mem::take(&mut self.entries);
         self.entries = entries.into_iter().step_by(stride).take(limit).collect();
+        let source = std::mem::take(&mut self.source);
+        self.source = source.into_iter().step_by(stride).take(limit).collect();
     }
 
     fn entry(&self, i: usize) -> Result<&FrameEntry, DatasetError> {
@@ -381,6 +392,10 @@ impl Dataset for SequenceDataset {
 
     fn has_timestamps(&self) -> bool {
         self.has_timestamps
+    }
+
+    fn source_index(&self, i: usize) -> usize {
+        self.source[i]
     }
 
     fn intrinsics(&self) -> Option<PinholeIntrinsics> {
@@ -575,6 +590,8 @@ mod tests {
         assert_eq!(ds.len(), 3);
         let ts: Vec<f64> = (0..ds.len()).map(|i| ds.timestamp(i)).collect();
         assert_eq!(ts, vec![0.0, 3.0, 6.0]);
+        let source: Vec<usize> = (0..ds.len()).map(|i| ds.source_index(i)).collect();
+        assert_eq!(source, [0, 3, 6]);
         let f = ds.frame(2).unwrap();
         assert_eq!(f.index, 2);
         assert_eq!(f.rgb.get_pixel(0, 0).0[0], 6);

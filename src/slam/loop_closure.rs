@@ -47,6 +47,11 @@ pub struct LoopClosureConfig {
     /// Map-only steps over all keyframes after a correction (the paper's global adjustment),
     /// per keyframe.
     pub global_steps_per_keyframe: usize,
+    /// At most this many global-adjustment steps per correction, so that the time a
+    /// correction holds frame intake up stops growing with the session: past it, the steps go
+    /// to the keyframes the correction moved most (see [`global_adjustment_schedule`]). The
+    /// paper's 21.7 ms per keyframe (Table III) is a few steps on average.
+    pub global_steps_max: usize,
     /// A coarse relative pose from sparse matches, which verification also starts dense
     /// registration from (loops whose drift is beyond the dense alignment's reach); `None`
     /// = from the current estimate only.
@@ -65,9 +70,49 @@ impl Default for LoopClosureConfig {
             loop_sigma: (0.005, 0.003),
             scale_sigma: (0.02, 0.01),
             global_steps_per_keyframe: 5,
+            global_steps_max: 100,
             sparse_init: Some(SparseInitParams::default()),
         }
     }
+}
+
+/// The keyframes the global map adjustment steps over after a correction, in order:
+/// `steps_per_keyframe` rounds over every keyframe while that fits in `max_steps`; otherwise
+/// rounds over the ⌈max_steps / steps_per_keyframe⌉ keyframes whose views the correction moved
+/// most (camera-centre shift plus rotation angle, in map units and radians: their Gaussians moved
+/// with them, so their seams with their neighbours need the refit most), cut at `max_steps`.
+/// `t_cw[k]` is keyframe k's pose before the correction.
+pub fn global_adjustment_schedule(
+    t_cw: &[Se3],
+    corrections: &[Sim3],
+    steps_per_keyframe: usize,
+    max_steps: usize,
+) -> Vec<usize> {
+    let n = t_cw.len().min(corrections.len());
+    if n == 0 || steps_per_keyframe == 0 || max_steps == 0 {
+        return Vec::new();
+    }
+    let mut chosen: Vec<usize> = (0..n).collect();
+    if steps_per_keyframe * n > max_steps {
+        let moved = |k: usize| {
+            let centre = t_cw[k].inverse().translation;
+            let c = &corrections[k];
+            (c.transform_point(centre) - centre).length()
+                + c.rotation.angle_between(glam::DQuat::IDENTITY)
+        };
+        let moves: Vec<f64> = (0..n).map(moved).collect();
+        // Largest first; ties (and NaNs, last) by keyframe index, so schedules are reproducible.
+        chosen.sort_by(|&a, &b| {
+            moves[b]
+                .partial_cmp(&moves[a])
+                .unwrap_or_else(|| moves[a].is_nan().cmp(&moves[b].is_nan()))
+                .then(a.cmp(&b))
+        });
+        chosen.truncate(max_steps.div_ceil(steps_per_keyframe).min(n));
+        chosen.sort_unstable();
+    }
+    let steps = (steps_per_keyframe * chosen.len()).min(max_steps);
+    (0..steps).map(|it| chosen[it % chosen.len()]).collect()
 }
 
 /// A verified loop: keyframe `query` seen from keyframe `matched` as `t_query_matched`.
@@ -448,6 +493,37 @@ mod tests {
             .map(|(i, t)| Se3::exp(per_keyframe.map(|v| v * i as f64)) * *t)
             .collect();
         (order, truth, drifted)
+    }
+
+    /// Under the bound the adjustment is the old rounds over every keyframe; over it, only the
+    /// keyframes the correction moved most are visited, the total is capped, and keyframes the
+    /// correction left in place are skipped.
+    #[test]
+    fn global_adjustment_is_bounded_and_goes_where_the_correction_moved_most() {
+        let poses: Vec<Se3> = (0..6)
+            .map(|i| Se3::exp([0.1 * i as f64, 0.0, 0.0, 0.0, 0.05 * i as f64, 0.0]))
+            .collect();
+        let shift = |m: f64| Sim3::new(glam::DQuat::IDENTITY, glam::DVec3::new(m, 0.0, 0.0), 1.0);
+        let turn = |a: f64| Sim3::new(glam::DQuat::from_rotation_y(a), glam::DVec3::ZERO, 1.0);
+        let corrections = [
+            shift(0.0),
+            shift(0.01),
+            turn(0.2),
+            shift(0.0),
+            shift(0.3),
+            shift(0.05),
+        ];
+        assert_eq!(
+            global_adjustment_schedule(&poses, &corrections, 2, 100),
+            [0, 1, 2, 3, 4, 5, 0, 1, 2, 3, 4, 5]
+        );
+        // 5 steps, 2 per keyframe: the three that moved most (4: 0.3, 2: a turn of 0.2 rad
+        // that also moves its centre, 5: 0.05), in keyframe order.
+        let bounded = global_adjustment_schedule(&poses, &corrections, 2, 5);
+        assert_eq!(bounded, [2, 4, 5, 2, 4]);
+        assert!(global_adjustment_schedule(&poses, &corrections, 0, 5).is_empty());
+        assert!(global_adjustment_schedule(&poses, &corrections, 2, 0).is_empty());
+        assert!(global_adjustment_schedule(&[], &[], 2, 5).is_empty());
     }
 
     fn working(ds: &crate::dataset::SequenceDataset, i: usize) -> (::image::RgbImage, RgbdImage) {

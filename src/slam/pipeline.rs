@@ -26,7 +26,9 @@ use crate::splat::train::{Trainer, View};
 use crate::splat::GaussianMap;
 
 use super::expand::{fill_holes_far, ExpandParams, Expander};
-use super::loop_closure::{LoopCloser, LoopClosureConfig, LoopConstraint, LoopStats};
+use super::loop_closure::{
+    global_adjustment_schedule, LoopCloser, LoopClosureConfig, LoopConstraint, LoopStats,
+};
 use super::odometry::{align, OdometryParams, RgbdImage};
 use super::place::PlaceDescriptor;
 use super::prune::{prune, PruneParams};
@@ -763,6 +765,12 @@ impl Pipeline {
         for (v, c) in self.views.iter_mut().zip(&optimized.corrections) {
             v.camera.t_cw = crate::slam::pose_graph::corrected_camera(&v.camera.t_cw, c);
         }
+        let schedule = global_adjustment_schedule(
+            &poses,
+            &optimized.corrections,
+            self.cfg.loop_closure.global_steps_per_keyframe,
+            self.cfg.loop_closure.global_steps_max,
+        );
         let mut gaussians = self.map.read()?;
         crate::slam::pose_graph::correct_gaussians(
             &mut gaussians,
@@ -777,14 +785,12 @@ impl Pipeline {
         // (RGB-D: `previous` is replaced by this keyframe's frame right after.)
         self.refresh_frame_poses(0);
         rescale(self, &optimized.corrections)?;
-        // Map-only steps over every keyframe, so that the seams between corrected keyframes'
-        // Gaussians are refit.
-        let n = self.views.len();
+        // Map-only steps over the keyframes (bounded), so that the seams between corrected
+        // keyframes' Gaussians are refit.
         let flags: Vec<bool> = self.views.iter().map(|v| v.optimize_pose).collect();
         self.views.iter_mut().for_each(|v| v.optimize_pose = false);
         let mut result = Ok(());
-        for it in 0..self.cfg.loop_closure.global_steps_per_keyframe * n {
-            let k = it % n;
+        for k in schedule {
             let weights = self.cfg.optim.loss;
             if let Err(e) = self
                 .trainer

@@ -207,9 +207,9 @@ pub struct RunReport {
     /// The working camera (monocular: the one the prior's first window gave).
     pub camera: PinholeIntrinsics,
     pub stages_ms_per_keyframe: StageTimes,
-    /// Loop closure (RGB-D): loops in the pose graph at the end, candidates that failed
-    /// verification or that the graph rejected, and the loops as (query, matched) frame
-    /// indices (processed frames, as `renders/`).
+    /// Loop closure: loops in the pose graph at the end, candidates that failed
+    /// verification or that the graph rejected, and the loops as (query, matched) frames
+    /// (the dataset's frame numbers, as `renders/`).
     pub loops: usize,
     pub loops_rejected: usize,
     pub loop_edges: Vec<[usize; 2]>,
@@ -346,6 +346,7 @@ pub fn run_dataset(
         cfg.inject_drift = opts.inject_drift;
     }
     let monocular = mono.is_some();
+    let frame_numbers = (0..ds.len()).map(|i| ds.source_index(i)).collect();
     let frames = (0..ds.len()).map(move |i| {
         let f = ds.frame(i)?;
         Ok(FrameInput {
@@ -370,6 +371,7 @@ pub fn run_dataset(
         prior_description: prior.describe(),
         preset,
         place,
+        frame_numbers: Some(frame_numbers),
     };
     run_frames(ctx, setup, frames, &reference, out, progress)
 }
@@ -415,6 +417,10 @@ pub struct RunSetup {
     pub preset: Preset,
     /// Place recognition for loop closure; `None` = the model-free descriptor.
     pub place: Option<Box<dyn crate::slam::place::PlaceDescriptor>>,
+    /// The dataset's own number of each processed frame (its index in the full sequence,
+    /// [`Dataset::source_index`]): `renders/` and `loop_edges` name frames by it, so that
+    /// they agree with the dataset under `--stride`. `None` = the processed frame's index.
+    pub frame_numbers: Option<Vec<usize>>,
 }
 
 impl RunSetup {
@@ -427,6 +433,7 @@ impl RunSetup {
             prior_description: PriorSpec::Depth.describe(),
             preset,
             place: None,
+            frame_numbers: None,
         }
     }
 }
@@ -517,7 +524,9 @@ pub fn run_frames(
         prior_description,
         preset,
         place,
+        frame_numbers,
     } = setup;
+    let number = |i: usize| frame_numbers.as_ref().map_or(i, |n| n[i]);
     let (w, h) = (k.width, k.height);
     let start = Instant::now();
     let config = cfg.clone();
@@ -589,7 +598,7 @@ pub fn run_frames(
 
     let mut train = Vec::new();
     for (frame, render) in pipeline.render_keyframes()? {
-        render.save(out.join(format!("renders/{frame:05}.png")))?;
+        render.save(out.join(format!("renders/{:05}.png", number(frame))))?;
         let image = working
             .remove(&frame)
             .with_context(|| format!("keyframe {frame} was not flagged when it was processed"))?;
@@ -601,7 +610,7 @@ pub fn run_frames(
         if let Some(image) = heldout.remove(&f.index) {
             // Beside the keyframes' renders, named the same way (the frames never overlap).
             let render = pipeline.render_at(f.t_cw, w, h)?;
-            render.save(out.join(format!("renders/{:05}.png", f.index)))?;
+            render.save(out.join(format!("renders/{:05}.png", number(f.index))))?;
             held.push((image, render));
         }
     }
@@ -670,7 +679,8 @@ pub fn run_frames(
         loops_rejected: pipeline.loop_stats().map_or(0, |l| l.rejected),
         loop_edges: pipeline.loop_stats().map_or(Vec::new(), |l| {
             let kfs = pipeline.keyframe_poses();
-            l.edges.iter().map(|&(q, m)| [kfs[q].0, kfs[m].0]).collect()
+            let n = |k: usize| number(kfs[k].0);
+            l.edges.iter().map(|&(q, m)| [n(q), n(m)]).collect()
         }),
         place_descriptor: pipeline.place_descriptor(),
         loop_corrections: pipeline.loop_stats().map_or(0, |l| l.corrections),

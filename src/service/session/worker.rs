@@ -388,10 +388,21 @@ impl Worker {
         if let Some(p) = self.pipeline.as_mut() {
             let failed = self.session.status.lock().unwrap().state == SessionState::Failed;
             if !failed {
+                let corrections = |p: &Pipeline| p.loop_stats().map_or(0, |l| l.corrections);
+                let before = corrections(p);
                 if let Err(e) = p.finish() {
                     return Err(self.fail(e));
                 }
+                // A monocular session's last window is resolved here, and may close a loop
+                // that no frame result reports.
+                let made = corrections(p) - before;
+                if made > 0 {
+                    if let Err(e) = self.record_final_correction(made) {
+                        return Err(self.fail(e));
+                    }
+                }
             }
+            let p = self.pipeline.as_mut().expect("checked above");
             if let Err(e) = write_outputs(p, &self.session.dir) {
                 return Err(self.fail(format!("{e:#}")));
             }
@@ -402,6 +413,42 @@ impl Worker {
             s.state = SessionState::Closed;
         }
         s.ended.get_or_insert_with(Instant::now);
+        Ok(())
+    }
+
+    /// Counts, reports and logs `n` corrections made while finishing (no frame result
+    /// carries them), as a frame that closed a loop would.
+    fn record_final_correction(&mut self, n: usize) -> Result<(), Box<dyn std::error::Error>> {
+        let p = self.pipeline.as_ref().expect("finishing a pipeline");
+        let Some(stats) = p.loop_stats().cloned() else {
+            return Ok(());
+        };
+        self.metrics
+            .loop_corrections
+            .fetch_add(n as u64, Ordering::Relaxed);
+        self.metrics
+            .loop_correction_seconds
+            .observe(stats.last_correction_ms / 1e3);
+        if let Some(d) = p.place_descriptor() {
+            self.session.status.lock().unwrap().loops = LoopCounts::new(&stats, d);
+        }
+        let Some(rec) = self.recorder.as_mut() else {
+            return Ok(());
+        };
+        let kfs = p.keyframe_poses();
+        rec.loops(&loops_record(p.loops(), &kfs, &stats))?;
+        rec.log(
+            Level::Info,
+            &format!(
+                "finishing: loop closed ({} in the graph, {} rejected so far), correction {:.0} ms",
+                stats.accepted, stats.rejected, stats.last_correction_ms
+            ),
+        )?;
+        if let Some(last) = kfs.last() {
+            let poses: Vec<Se3> = kfs.iter().map(|k| k.2).collect();
+            rec.keyframe(last.1, &poses, &p.map().read()?)?;
+        }
+        rec.flush()?;
         Ok(())
     }
 }

@@ -198,8 +198,9 @@ pub trait Dataset: Send {
     fn timestamp(&self, i: usize) -> f64;
     /// True when timestamps are seconds from the data; false when they are frame indices.
     fn has_timestamps(&self) -> bool;
-    /// Frame `i`'s index in the full sequence (before stride and limit): the dataset's own
-    /// frame number, by which outputs name frames. Panics if `i >= len()`.
+    /// Frame `i`'s index in the full sequence (before stride and limit; for TUM, among the
+    /// colour frames that have a depth match): the dataset's own frame number, by which
+    /// outputs name frames. Panics if `i >= len()`.
     fn source_index(&self, i: usize) -> usize {
         assert!(i < self.len(), "frame {i} of {}", self.len());
         i

@@ -79,8 +79,9 @@ impl Default for LoopClosureConfig {
 /// The keyframes the global map adjustment steps over after a correction, in order:
 /// `steps_per_keyframe` rounds over every keyframe while that fits in `max_steps`; otherwise
 /// rounds over the ⌈max_steps / steps_per_keyframe⌉ keyframes whose views the correction moved
-/// most (camera-centre shift plus rotation angle, in map units and radians: their Gaussians moved
-/// with them, so their seams with their neighbours need the refit most), cut at `max_steps`.
+/// most (camera-centre shift, rotation angle and |log scale|, in map units, radians and
+/// log-units: their Gaussians moved with them, so their seams with their neighbours need the
+/// refit most), cut at `max_steps`.
 /// `t_cw[k]` is keyframe k's pose before the correction.
 pub fn global_adjustment_schedule(
     t_cw: &[Se3],
@@ -99,6 +100,7 @@ pub fn global_adjustment_schedule(
             let c = &corrections[k];
             (c.transform_point(centre) - centre).length()
                 + c.rotation.angle_between(glam::DQuat::IDENTITY)
+                + c.scale.ln().abs()
         };
         let moves: Vec<f64> = (0..n).map(moved).collect();
         // Largest first; ties (and NaNs, last) by keyframe index, so schedules are reproducible.

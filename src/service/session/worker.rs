@@ -423,6 +423,9 @@ impl Worker {
         let Some(stats) = p.loop_stats().cloned() else {
             return Ok(());
         };
+        // Finishing resolves at most one window, so at most one correction: its time is the
+        // latest one's.
+        debug_assert_eq!(n, 1, "one correction while finishing");
         self.metrics
             .loop_corrections
             .fetch_add(n as u64, Ordering::Relaxed);

@@ -35,7 +35,7 @@ struct Camera {
     principal: vec2<f32>,
     img_size: vec2<u32>,
     tile_bounds: vec2<u32>,   // tiles in x and y
-    background: vec4<f32>,
+    background: vec4<f32>,    // rgb: uniform colour behind the map; w = 1: add the per-pixel backdrop
     clamp_lim: vec2<f32>,     // 1.3 · tan(fov/2) in x and y (3DGS's frustum clamp for J)
     num_gaussians: u32,
     capacity: u32,

@@ -14,10 +14,13 @@
 //   6 final_t              storage rw    f32[H * W]      transmittance after the last contributor
 //   7 last_contrib         storage rw    u32[H * W]      1 + position (within the tile's range)
 //                                                        of the last blended entry; 0 when none
+//   8 backdrop             storage read  f32[3 * H * W]  per-pixel background r, g, b (planar),
+//                                                        read only when cam.background.w = 1
 //
 // Per pixel: α = min(0.99, o·exp(−power)); entries with power < 0 or α < 1/255 are skipped;
 // the entry that would take T below 1e-4 ends the pixel and is not blended (as 3DGS).
-// Output colour C = Σ cᵢαᵢTᵢ + T·background, depth D = Σ zᵢαᵢTᵢ.
+// Output colour C = Σ cᵢαᵢTᵢ + T·(background + backdrop), depth D = Σ zᵢαᵢTᵢ: the backdrop (a
+// far-field model's colour along each pixel's ray, splat::far) adds nothing to depth.
 
 #import common
 
@@ -29,6 +32,7 @@
 @group(0) @binding(5) var<storage, read_write> render: array<f32>;
 @group(0) @binding(6) var<storage, read_write> final_t: array<f32>;
 @group(0) @binding(7) var<storage, read_write> last_contrib: array<u32>;
+@group(0) @binding(8) var<storage, read> backdrop: array<f32>;
 
 var<workgroup> s_xy_z_o: array<vec4<f32>, 256>;
 var<workgroup> s_conic: array<vec4<f32>, 256>;
@@ -141,11 +145,21 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_id) lid
     }
     let hw = cam.img_size.x * cam.img_size.y;
     if (inside0) {
-        write_pixel(py0 * cam.img_size.x + px, hw, color0 + t0 * cam.background.xyz, depth0, t0, last0);
+        let p0 = py0 * cam.img_size.x + px;
+        write_pixel(p0, hw, color0 + t0 * background_at(p0, hw), depth0, t0, last0);
     }
     if (inside1) {
-        write_pixel(py1 * cam.img_size.x + px, hw, color1 + t1 * cam.background.xyz, depth1, t1, last1);
+        let p1 = py1 * cam.img_size.x + px;
+        write_pixel(p1, hw, color1 + t1 * background_at(p1, hw), depth1, t1, last1);
     }
+}
+
+fn background_at(p: u32, hw: u32) -> vec3<f32> {
+    var b = cam.background.xyz;
+    if (cam.background.w > 0.5) {
+        b += vec3<f32>(backdrop[p], backdrop[hw + p], backdrop[2u * hw + p]);
+    }
+    return b;
 }
 
 fn write_pixel(p: u32, hw: u32, c: vec3<f32>, depth: f32, t: f32, last: u32) {

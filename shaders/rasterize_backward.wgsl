@@ -23,8 +23,10 @@
 //   6 last_contrib         storage read  u32[H * W]
 //   7 v_render             storage read  f32[4 * H * W]  dL/d(r, g, b, depth) per pixel, planar
 //   8 slots                storage rw    f32[SLOT_STRIDE * M] (atomic<f32> with FLOAT_ATOMICS)
+//   9 backdrop             storage read  f32[3 * H * W]  as rasterize.wgsl's (cam.background.w = 1)
 //
-// With T_i the transmittance in front of entry i and S_i = Σ_{k>i} c_k α_k T_k + T_final·bg:
+// With T_i the transmittance in front of entry i and S_i = Σ_{k>i} c_k α_k T_k + T_final·bg
+// (bg: the uniform background plus the pixel's backdrop):
 //   ∂C/∂c_i = α_i T_i,  ∂C/∂α_i = c_i T_i − S_i / (1 − α_i)   (likewise for depth, bg = 0),
 // and T_i is recovered back to front as T_{i+1} / (1 − α_i).
 
@@ -38,6 +40,7 @@
 @group(0) @binding(5) var<storage, read> final_t: array<f32>;
 @group(0) @binding(6) var<storage, read> last_contrib: array<u32>;
 @group(0) @binding(7) var<storage, read> v_render: array<f32>;
+@group(0) @binding(9) var<storage, read> backdrop: array<f32>;
 
 #ifdef FLOAT_ATOMICS
 @group(0) @binding(8) var<storage, read_write> slots: array<atomic<f32>>;
@@ -79,14 +82,18 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_id) lid
     var last = 0u;
     var v_c = vec3<f32>(0.0);
     var v_d = 0.0;
+    var bg = cam.background.xyz;
     if (inside) {
         let p = py * cam.img_size.x + px;
         t = final_t[p];
         last = last_contrib[p];
         v_c = vec3<f32>(v_render[p], v_render[hw + p], v_render[2u * hw + p]);
         v_d = v_render[3u * hw + p];
+        if (cam.background.w > 0.5) {
+            bg += vec3<f32>(backdrop[p], backdrop[hw + p], backdrop[2u * hw + p]);
+        }
     }
-    var acc_c = t * cam.background.xyz;
+    var acc_c = t * bg;
     var acc_d = 0.0;
 
     var batch_end = end;

@@ -27,6 +27,11 @@ fn run_writes_the_contracted_outputs() {
     );
     assert_eq!(v["loop_edges"], serde_json::json!([]));
     assert_eq!(v["config"]["loop_closure"]["enabled"], true);
+    // The far field is on for RGB-D and saved beside the map; the worst keyframe is reported.
+    assert_eq!(v["config"]["far_field"]["enabled"], true);
+    let coverage = v["far_field_coverage"].as_f64().unwrap();
+    assert!((0.0..=1.0).contains(&coverage), "{coverage}");
+    assert!(v["psnr_keyframe_min"].as_f64().unwrap() <= v["psnr"].as_f64().unwrap());
     for stage in [
         "tracking_ms",
         "keyframe_selection_ms",
@@ -45,6 +50,7 @@ fn run_writes_the_contracted_outputs() {
         "trajectory.tum",
         "keyframes.tum",
         "map.ply",
+        "far_field.png",
         "metrics.json",
         "renders/00000.png",
     ] {

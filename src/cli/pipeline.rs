@@ -48,6 +48,10 @@ pub struct RunArgs {
     /// Run without loop closure (the ablation of the paper's Table IV).
     #[arg(long)]
     no_loop_closure: bool,
+    /// Run without the far field (pixels without depth get Gaussians at the frame's far
+    /// depth instead, as before it): the ablation of the far field.
+    #[arg(long)]
+    no_far_field: bool,
     /// A model as NAME=PATH: `megaloc=MODEL.onnx` recognises places for loop closure
     /// (instead of the model-free descriptor; see the README). The monocular prior is chosen
     /// with `--prior vggt:…`.
@@ -181,6 +185,7 @@ pub fn run(args: RunArgs) -> Result<()> {
         inject_drift,
         seed,
         no_loop_closure,
+        no_far_field,
         models,
     } = args;
     let mut megaloc = None;
@@ -218,6 +223,7 @@ pub fn run(args: RunArgs) -> Result<()> {
         config,
         inject_drift: inject_drift.map(|rate| geogs::slam::pipeline::DriftInjection { rate, seed }),
         no_loop_closure,
+        no_far_field,
         megaloc,
     };
     let progress = super::progress::TerminalProgress::unless(json, "run");

@@ -34,6 +34,7 @@ use super::place::PlaceDescriptor;
 use super::prune::{prune, PruneParams};
 use super::tracking::{track, TrackingError};
 use super::window::SlidingWindows;
+use crate::splat::far::{FarField, FarFieldConfig};
 
 #[derive(Clone, Debug, serde::Serialize, serde::Deserialize)]
 #[serde(default)]
@@ -82,6 +83,11 @@ pub struct PipelineConfig {
     pub final_map_lr_decay: Option<f64>,
     pub expand: ExpandParams,
     pub prune: PruneParams,
+    /// The far field behind the map (`splat::far`): with a depth sensor, pixels without depth
+    /// (beyond its range: sky, the view through a window) are given to it instead of spawning
+    /// Gaussians at a guessed depth. The monocular path keeps its dense expansion
+    /// (`expansion_depth`) and has no far field yet.
+    pub far_field: FarFieldConfig,
     /// Fraction of each prior depth map's least confident pixels dropped before scale
     /// alignment, expansion and the geometric loss (τ_conf; reference code: 0.25). Monocular
     /// only: sensor depth has no confidence.
@@ -153,6 +159,7 @@ impl Default for PipelineConfig {
             final_map_lr_decay: None,
             expand: ExpandParams::default(),
             prune: PruneParams::default(),
+            far_field: FarFieldConfig::default(),
             confidence_drop: 0.25,
             expansion_depth: ExpansionDepth::All,
             keyframe_prealignment: false,
@@ -342,8 +349,13 @@ pub struct Pipeline {
 
 impl Pipeline {
     pub fn new(ctx: Arc<GpuContext>, intrinsics: PinholeIntrinsics, cfg: PipelineConfig) -> Self {
+        let mut trainer = Trainer::new(ctx.clone(), cfg.optim.lr);
+        trainer.far_field = cfg
+            .far_field
+            .enabled
+            .then(|| FarField::for_camera(&cfg.far_field, &intrinsics));
         Self {
-            trainer: Trainer::new(ctx.clone(), cfg.optim.lr),
+            trainer,
             raster: Rasterizer::new(ctx.clone()),
             expander: Expander::new(ctx.clone(), cfg.expand.clone()),
             map: GaussianMap::new(ctx.clone(), cfg.initial_map_capacity),
@@ -388,6 +400,7 @@ impl Pipeline {
         let k = PinholeIntrinsics::new(w, w, w / 2.0, height as f64 / 2.0, width, height);
         let mut p = Self::new(ctx, k, cfg);
         p.mono = Some(mono::Monocular::new(prior));
+        p.trainer.far_field = None;
         // Without metric depth the scale drifts too: the pose graph is over Sim(3).
         p.loop_closer = p.loop_closer.take().map(LoopCloser::with_scale_drift);
         p
@@ -660,7 +673,19 @@ impl Pipeline {
         };
         // Window keyframes are the most recent ones, so they are a tail of `views`.
         let first = window[0] as usize;
-        self.expand_and_optimise(frame, timestamp, view, rgb, &fill_holes_far(depth), first)
+        let camera = view.camera;
+        match self.trainer.far_field.as_mut() {
+            // What has no depth is the far field's: no Gaussians at a guessed depth there.
+            Some(far) => {
+                let seen = far.observe(&camera, rgb, |p| !(depth.data[p] > 0.0));
+                tracing::debug!(texels = seen, "far field initialised");
+                self.expand_and_optimise(frame, timestamp, view, rgb, depth, first)
+            }
+            None => {
+                let filled = fill_holes_far(depth);
+                self.expand_and_optimise(frame, timestamp, view, rgb, &filled, first)
+            }
+        }
     }
 
     /// Expands the map from a new keyframe with `depth` (the prior's), then optimises the map
@@ -964,6 +989,7 @@ impl Pipeline {
         crate::slam::view::render_view(
             &self.raster,
             &self.map,
+            self.far_field(),
             &Camera {
                 t_cw,
                 intrinsics,
@@ -972,8 +998,13 @@ impl Pipeline {
         )
     }
 
+    /// The far field composited behind the map (RGB-D sessions with `far_field.enabled`).
+    pub fn far_field(&self) -> Option<&FarField> {
+        self.trainer.far_field.as_ref()
+    }
+
     fn render(&self, camera: &Camera) -> Result<RgbImage, GpuError> {
-        Ok(crate::slam::view::render_view(&self.raster, &self.map, camera)?.rgb)
+        Ok(crate::slam::view::render_view(&self.raster, &self.map, self.far_field(), camera)?.rgb)
     }
 }
 

@@ -121,8 +121,9 @@ impl PriorSpec {
 }
 
 /// Writes a pipeline's results into `out`: `trajectory.tum` (every frame), `keyframes.tum`
-/// `map.ply` (3DGS layout) and `camera.json` (the working camera, which renders of the saved
-/// map need; a monocular run's is the prior's estimate).
+/// `map.ply` (3DGS layout), `far_field.png` (when the pipeline has one) and `camera.json` (the
+/// working camera, which renders of the saved map need; a monocular run's is the prior's
+/// estimate).
 pub fn write_outputs(pipeline: &Pipeline, out: &Path) -> Result<()> {
     std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
     let frames = pipeline.frames();
@@ -137,6 +138,12 @@ pub fn write_outputs(pipeline: &Pipeline, out: &Path) -> Result<()> {
     );
     kf_traj.write(&out.join("keyframes.tum"), TrajectoryFormat::Tum)?;
     crate::splat::ply::save_ply(&out.join("map.ply"), &pipeline.map().read()?)?;
+    if let Some(far) = pipeline.far_field() {
+        let path = out.join(crate::slam::view::FAR_FIELD_FILE);
+        far.to_image()
+            .save(&path)
+            .with_context(|| format!("cannot write {}", path.display()))?;
+    }
     std::fs::write(
         out.join(crate::slam::view::CAMERA_FILE),
         serde_json::to_string_pretty(pipeline.intrinsics())?,
@@ -192,6 +199,12 @@ pub struct RunReport {
     /// Mean over keyframes of their render against their image (training views: flatters).
     pub psnr: f64,
     pub ssim: f64,
+    /// The lowest keyframe PSNR (renders are in the map's own exposure, no per-view
+    /// compensation).
+    pub psnr_keyframe_min: f64,
+    /// Fraction of the far field's directions that observations initialised (`None`: no far
+    /// field; `far_field.png` beside `map.ply` holds it).
+    pub far_field_coverage: Option<f64>,
     /// Held-out views: every 5th frame that is not a keyframe, rendered at its estimated pose
     /// against its image at the working resolution (as MonoGS / Splat-SLAM evaluate).
     pub psnr_heldout: Option<f64>,
@@ -243,9 +256,12 @@ impl std::fmt::Display for RunReport {
         }
         writeln!(
             f,
-            "  keyframe PSNR  {:.2} dB  SSIM {:.4} (training views)",
-            self.psnr, self.ssim
+            "  keyframe PSNR  {:.2} dB  SSIM {:.4} (training views; lowest {:.2} dB)",
+            self.psnr, self.ssim, self.psnr_keyframe_min
         )?;
+        if let Some(c) = self.far_field_coverage {
+            writeln!(f, "  far field      {:.1} % of directions seen", 100.0 * c)?;
+        }
         if let (Some(p), Some(s)) = (self.psnr_heldout, self.ssim_heldout) {
             writeln!(
                 f,
@@ -342,6 +358,9 @@ pub fn run_dataset(
     if opts.no_loop_closure {
         cfg.loop_closure.enabled = false;
     }
+    if opts.no_far_field {
+        cfg.far_field.enabled = false;
+    }
     if opts.inject_drift.is_some() {
         cfg.inject_drift = opts.inject_drift;
     }
@@ -388,6 +407,8 @@ pub struct RunOptions {
     pub inject_drift: Option<crate::slam::pipeline::DriftInjection>,
     /// The ablation without loop closure (`--no-loop-closure`), over the configuration.
     pub no_loop_closure: bool,
+    /// The ablation without the far field (`--no-far-field`), over the configuration.
+    pub no_far_field: bool,
     /// A MegaLoc export for place recognition (`--model megaloc=PATH`); `None` = the
     /// model-free descriptor.
     pub megaloc: Option<std::path::PathBuf>,
@@ -402,6 +423,7 @@ impl RunOptions {
             config: None,
             inject_drift: None,
             no_loop_closure: false,
+            no_far_field: false,
             megaloc: None,
         }
     }
@@ -472,17 +494,24 @@ fn ate_of(
 
 /// Mean PSNR and SSIM of image pairs (None for no pairs).
 fn mean_quality(pairs: &[(RgbImage, RgbImage)]) -> Option<(f64, f64)> {
+    quality(pairs).map(|q| (q.0, q.1))
+}
+
+/// Mean PSNR, mean SSIM and the lowest PSNR of image pairs.
+fn quality(pairs: &[(RgbImage, RgbImage)]) -> Option<(f64, f64, f64)> {
     if pairs.is_empty() {
         return None;
     }
-    let (mut p, mut s) = (0.0, 0.0);
+    let (mut p, mut s, mut worst) = (0.0, 0.0, f64::INFINITY);
     for (a, b) in pairs {
         let (a, b) = (ImageF64::from_rgb8(a), ImageF64::from_rgb8(b));
-        p += psnr(&a, &b);
+        let q = psnr(&a, &b);
+        p += q;
+        worst = worst.min(q);
         s += ssim(&a, &b).unwrap_or(f64::NAN);
     }
     let n = pairs.len() as f64;
-    Some((p / n, s / n))
+    Some((p / n, s / n, worst))
 }
 
 /// What a long run reports as it goes: the CLI draws it on a terminal, the library itself
@@ -604,7 +633,7 @@ pub fn run_frames(
             .with_context(|| format!("keyframe {frame} was not flagged when it was processed"))?;
         train.push((image, render));
     }
-    let (psnr_kf, ssim_kf) = mean_quality(&train).unwrap_or((f64::NAN, f64::NAN));
+    let (psnr_kf, ssim_kf, psnr_kf_min) = quality(&train).unwrap_or((f64::NAN, f64::NAN, f64::NAN));
     let mut held = Vec::new();
     for f in frames.iter().filter(|f| !f.keyframe) {
         if let Some(image) = heldout.remove(&f.index) {
@@ -665,6 +694,8 @@ pub fn run_frames(
         window_scales,
         psnr: psnr_kf,
         ssim: ssim_kf,
+        psnr_keyframe_min: psnr_kf_min,
+        far_field_coverage: pipeline.far_field().map(|f| f.coverage()),
         psnr_heldout: heldout_q.map(|q| q.0),
         ssim_heldout: heldout_q.map(|q| q.1),
         heldout_views: held.len(),

@@ -9,6 +9,7 @@ use ::image::RgbImage;
 
 use crate::geometry::{PinholeIntrinsics, Se3};
 use crate::gpu::{GpuContext, GpuError};
+use crate::splat::far::FarField;
 use crate::splat::map::GaussianMap;
 use crate::splat::ply::{read_ply, PlyError};
 use crate::splat::raster::{Camera, Rasterizer};
@@ -25,15 +26,26 @@ pub struct RenderedView {
 /// The working camera a session's outputs were made with, beside `map.ply`.
 pub const CAMERA_FILE: &str = "camera.json";
 
-/// One forward pass of `raster` over `map` from `camera`, read back.
+/// The far field (`splat::far`) beside `map.ply`: an equirectangular panorama in the world
+/// frame (longitude atan2(x, z) across, polar angle from −y down), black where unseen. PLY
+/// viewers show the Gaussians only; the panorama is what an environment-map background
+/// (Blender's world texture, three.js' equirectangular background) takes.
+pub const FAR_FIELD_FILE: &str = "far_field.png";
+
+/// One forward pass of `raster` over `map` (with the far field behind it, if any) from
+/// `camera`, read back.
 pub fn render_view(
     raster: &Rasterizer,
     map: &GaussianMap,
+    far: Option<&FarField>,
     camera: &Camera,
 ) -> Result<RenderedView, GpuError> {
     let (w, h) = (camera.width(), camera.height());
     let hw = (w * h) as usize;
-    let planes = raster.forward(map, camera)?.read(raster.context())?;
+    let backdrop = far.map(|f| f.backdrop(raster.context(), camera));
+    let planes = raster
+        .forward_over(map, camera, backdrop.as_ref())?
+        .read(raster.context())?;
     let rgb = RgbImage::from_fn(w, h, |x, y| {
         let p = (y * w + x) as usize;
         ::image::Rgb(std::array::from_fn(|c| {
@@ -79,10 +91,13 @@ pub struct StoredMap {
     pub camera: PinholeIntrinsics,
     /// Keyframe poses (world→camera), in keyframe order.
     pub keyframes: Vec<Se3>,
+    /// The far field, when the session wrote one.
+    pub far_field: Option<FarField>,
 }
 
 impl StoredMap {
-    /// Loads `map.ply`, `camera.json` and `keyframes.tum` from `dir`.
+    /// Loads `map.ply`, `camera.json` and `keyframes.tum` from `dir`, and `far_field.png`
+    /// when it is there.
     pub fn load(ctx: Arc<GpuContext>, dir: &Path) -> Result<Self, StoredMapError> {
         let open = |name: &str| {
             let p = dir.join(name);
@@ -101,11 +116,20 @@ impl StoredMap {
         let gaussians = read_ply(std::io::BufReader::new(open("map.ply")?))?;
         let mut map = GaussianMap::new(ctx.clone(), gaussians.len().max(1) as u32);
         map.add(&gaussians, 0);
+        let far_path = dir.join(FAR_FIELD_FILE);
+        let far_field = if far_path.exists() {
+            let img = ::image::open(&far_path)
+                .map_err(|e| StoredMapError::Read(FAR_FIELD_FILE.into(), e.to_string()))?;
+            Some(FarField::from_image(&img.to_rgb8(), 0.0))
+        } else {
+            None
+        };
         Ok(Self {
             map,
             raster: Rasterizer::new(ctx),
             camera,
             keyframes,
+            far_field,
         })
     }
 
@@ -117,6 +141,7 @@ impl StoredMap {
         render_view(
             &self.raster,
             &self.map,
+            self.far_field.as_ref(),
             &Camera {
                 t_cw,
                 intrinsics,

@@ -74,7 +74,7 @@ impl Camera {
         )
     }
 
-    fn uniform(&self, num_gaussians: u32, capacity: u32) -> CameraUniform {
+    fn uniform(&self, num_gaussians: u32, capacity: u32, backdrop: bool) -> CameraUniform {
         let k = &self.intrinsics;
         let m = self.t_cw.to_mat4().as_mat4();
         let (tx, ty) = self.tiles();
@@ -88,7 +88,7 @@ impl Camera {
                 self.background[0],
                 self.background[1],
                 self.background[2],
-                0.0,
+                if backdrop { 1.0 } else { 0.0 },
             ],
             // 3DGS clamps x/z and y/z to 1.3× the half field of view when building J.
             clamp_lim: [
@@ -113,6 +113,8 @@ pub struct RenderOutput {
     pub num_gaussians: u32,
     map_generation: u64,
     camera: wgpu::Buffer,
+    /// The per-pixel background composited behind the map (a placeholder when none was given).
+    backdrop: wgpu::Buffer,
     projected: wgpu::Buffer,
     tile_counts: wgpu::Buffer,
     first_isect_from_gaussian: wgpu::Buffer,
@@ -265,6 +267,19 @@ impl Rasterizer {
     /// rasterization. Waits once for the GPU, to size the intersection list; in debug builds,
     /// small renders also check the intersection list (`debug_check`).
     pub fn forward(&self, map: &GaussianMap, camera: &Camera) -> Result<RenderOutput, GpuError> {
+        self.forward_over(map, camera, None)
+    }
+
+    /// As [`forward`](Self::forward), with a per-pixel background `backdrop` (planar r, g, b,
+    /// `3 × H × W` f32, e.g. [`FarField::backdrop`](super::far::FarField::backdrop)) added to
+    /// the camera's uniform one behind the map: C = Σ cᵢαᵢTᵢ + T·(background + backdrop). The
+    /// backward pass of this render differentiates through it.
+    pub fn forward_over(
+        &self,
+        map: &GaussianMap,
+        camera: &Camera,
+        backdrop: Option<&wgpu::Buffer>,
+    ) -> Result<RenderOutput, GpuError> {
         let _span = tracing::trace_span!(
             "rasterize_forward",
             gaussians = map.len(),
@@ -274,7 +289,7 @@ impl Rasterizer {
         .entered();
         let ctx = &*self.ctx;
         let (w, h) = (camera.width(), camera.height());
-        let projection = self.project(map, camera);
+        let projection = self.project(map, camera, backdrop.is_some());
         let m = if projection.num_gaussians == 0 {
             0
         } else {
@@ -286,6 +301,20 @@ impl Rasterizer {
         let render = ctx.storage_buffer("render", RENDER_PLANES as u64 * hw * 4);
         let final_t = ctx.storage_buffer("final_t", hw * 4);
         let last_contrib = ctx.storage_buffer("last_contrib", hw * 4);
+        let backdrop = match backdrop {
+            Some(b) => {
+                if b.size() < 3 * hw * 4 {
+                    return Err(GpuError::Validation(format!(
+                        "the backdrop has {} bytes, a {w}x{h} view needs {}",
+                        b.size(),
+                        3 * hw * 4
+                    )));
+                }
+                b.clone()
+            }
+            // Never read (background.w = 0), but every binding needs a buffer.
+            None => ctx.storage_buffer("no_backdrop", 16),
+        };
         let bg = ctx.bind(
             &self.raster,
             &[
@@ -297,6 +326,7 @@ impl Rasterizer {
                 &render,
                 &final_t,
                 &last_contrib,
+                &backdrop,
             ],
         );
         let mut enc = isects.encoder;
@@ -314,6 +344,7 @@ impl Rasterizer {
             num_gaussians: projection.num_gaussians,
             map_generation: map.generation(),
             camera: projection.camera,
+            backdrop,
             projected: projection.projected,
             tile_counts: projection.tile_counts,
             first_isect_from_gaussian: isects.first_isect_from_gaussian,
@@ -332,11 +363,12 @@ impl Rasterizer {
     /// Stage 1: projects every Gaussian (2D mean, conic, colour, covered tile rectangle),
     /// sorts them by depth, gathers their tile counts in depth order and scans them into each
     /// Gaussian's first intersection. Submitted; the total count is read by the caller.
-    fn project(&self, map: &GaussianMap, camera: &Camera) -> Projection {
+    fn project(&self, map: &GaussianMap, camera: &Camera, backdrop: bool) -> Projection {
         let ctx = &*self.ctx;
         let n = map.len() as u32;
         let (tiles_x, tiles_y) = camera.tiles();
-        let camera_uniform = ctx.uniform_buffer("camera", &camera.uniform(n, map.capacity()));
+        let camera_uniform =
+            ctx.uniform_buffer("camera", &camera.uniform(n, map.capacity(), backdrop));
         let n64 = n.max(1) as u64;
         let projected = ctx.storage_buffer("projected", n64 * PROJ_STRIDE * 16);
         let tile_rect = ctx.storage_buffer("tile_rect", n64 * 8);
@@ -534,6 +566,7 @@ impl Rasterizer {
                 &fwd.last_contrib,
                 v_render,
                 &slots,
+                &fwd.backdrop,
             ],
         );
         if fwd.num_intersections > 0 {

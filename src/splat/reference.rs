@@ -415,15 +415,48 @@ fn sorted_splats(projected: &[Option<Projected>]) -> Vec<Splat> {
         .collect()
 }
 
+/// What is composited behind the Gaussians: one colour, or one per pixel (row-major), as the
+/// GPU's uniform background plus its per-pixel backdrop.
+#[derive(Clone, Copy, Debug)]
+pub enum RefBackground<'a> {
+    Uniform([f64; 3]),
+    PerPixel(&'a [[f64; 3]]),
+}
+
+impl RefBackground<'_> {
+    fn at(&self, idx: usize) -> [f64; 3] {
+        match self {
+            RefBackground::Uniform(c) => *c,
+            RefBackground::PerPixel(v) => v[idx],
+        }
+    }
+}
+
+impl From<[f64; 3]> for RefBackground<'_> {
+    fn from(c: [f64; 3]) -> Self {
+        RefBackground::Uniform(c)
+    }
+}
+
+impl<'a> From<&'a [[f64; 3]]> for RefBackground<'a> {
+    fn from(v: &'a [[f64; 3]]) -> Self {
+        RefBackground::PerPixel(v)
+    }
+}
+
 /// Composites already projected Gaussians (as returned by [`project`]) over `bg`.
-pub fn rasterize(
+pub fn rasterize<'a>(
     projected: &[Option<Projected>],
     width: u32,
     height: u32,
-    bg: [f64; 3],
+    bg: impl Into<RefBackground<'a>>,
 ) -> RefImage {
-    let splats = sorted_splats(projected);
+    let bg = bg.into();
     let n = width as usize * height as usize;
+    if let RefBackground::PerPixel(v) = bg {
+        assert_eq!(v.len(), n, "the background has one colour per pixel");
+    }
+    let splats = sorted_splats(projected);
     let mut img = RefImage {
         width,
         height,
@@ -470,7 +503,7 @@ pub fn rasterize(
                 depth += s.p.depth * w;
                 t = test_t;
             }
-            for (col, b) in color.iter_mut().zip(bg) {
+            for (col, b) in color.iter_mut().zip(bg.at(idx)) {
                 *col += t * b;
             }
             img.color[idx] = color;
@@ -484,7 +517,12 @@ pub fn rasterize(
 }
 
 /// Renders colour, depth, alpha, transmittance and the near-cutoff flags.
-pub fn render(g: &RefGaussians, t_cw: &Se3, k: &PinholeIntrinsics, bg: [f64; 3]) -> RefImage {
+pub fn render<'a>(
+    g: &RefGaussians,
+    t_cw: &Se3,
+    k: &PinholeIntrinsics,
+    bg: impl Into<RefBackground<'a>>,
+) -> RefImage {
     rasterize(&project(g, t_cw, k), k.width, k.height, bg)
 }
 
@@ -526,11 +564,11 @@ pub fn central_difference(f: impl Fn(f64) -> f64, x: f64, eps: f64) -> f64 {
 /// The scalar `L = Σ_pixels (v_color·C' + v_depth·D)` with `C' = exp(a)·C + b` when `exposure`
 /// is `Some((a, b))`, else `C' = C`. `v_color` and `v_depth` have one entry per pixel
 /// (row-major) or are empty (meaning zero).
-pub fn objective(
+pub fn objective<'a>(
     g: &RefGaussians,
     t_cw: &Se3,
     k: &PinholeIntrinsics,
-    bg: [f64; 3],
+    bg: impl Into<RefBackground<'a>>,
     v_color: &[[f64; 3]],
     v_depth: &[f64],
     exposure: Option<(f64, f64)>,
@@ -588,17 +626,18 @@ enum Param {
 /// scenes away from [`projection_near_threshold`]. Parameters are evaluated on all CPU cores;
 /// the result does not depend on their number.
 #[allow(clippy::too_many_arguments)]
-pub fn fd_gradients(
+pub fn fd_gradients<'a>(
     g: &RefGaussians,
     t_cw: &Se3,
     k: &PinholeIntrinsics,
-    bg: [f64; 3],
+    bg: impl Into<RefBackground<'a>>,
     v_color: &[[f64; 3]],
     v_depth: &[f64],
     exposure: Option<(f64, f64)>,
     eps: f64,
 ) -> RefGradients {
     g.assert_consistent();
+    let bg = bg.into();
     let n = g.len();
     let mut params = Vec::with_capacity(14 * n + 8);
     for i in 0..n {
@@ -1102,6 +1141,20 @@ mod tests {
         assert_close(img.color[p][2], 0.9 * 0.8 + 0.2 * 0.7, 1e-12, "with bg");
         assert_close(img.color[img.index(0, 0)][1], 0.3, 1e-12, "far pixel is bg");
         assert!(!img.near_cutoff[p]);
+        // A per-pixel background (the far field's backdrop) is composited pixel by pixel.
+        let per_pixel: Vec<[f64; 3]> = (0..img.num_pixels())
+            .map(|i| [0.1, 0.3, i as f64 / 1000.0])
+            .collect();
+        let img = render(&g, &Se3::IDENTITY, &k, per_pixel.as_slice());
+        let b = per_pixel[p][2];
+        assert_close(img.color[p][2], 0.9 * 0.8 + 0.2 * b, 1e-12, "per-pixel bg");
+        let q = img.index(0, 0);
+        assert_close(
+            img.color[q][2],
+            per_pixel[q][2],
+            1e-12,
+            "far pixel is its bg",
+        );
     }
 
     #[test]

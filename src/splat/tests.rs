@@ -113,6 +113,17 @@ fn setup(ctx: &Arc<GpuContext>, gaussians: &[Gaussian]) -> (Rasterizer, Gaussian
 
 const BG: [f32; 3] = [0.2, 0.1, 0.3];
 
+/// A seeded per-pixel backdrop (planar r, g, b) for the far-field cases, and the reference's
+/// background for it: the uniform `BG` plus the backdrop, as the GPU composites them.
+fn backdrop(seed: u64, hw: usize) -> (Vec<f32>, Vec<[f64; 3]>) {
+    let mut rng = Lcg::new(seed + 500);
+    let planes: Vec<f32> = (0..3 * hw).map(|_| rng.range(0.0, 0.7) as f32).collect();
+    let per_pixel = (0..hw)
+        .map(|p| std::array::from_fn(|c| BG[c] as f64 + planes[c * hw + p] as f64))
+        .collect();
+    (planes, per_pixel)
+}
+
 #[test]
 fn forward_matches_reference_on_random_scenes() {
     let Some(ctx) = gpu(&Default::default()) else {
@@ -132,10 +143,24 @@ fn forward_matches_reference_on_random_scenes() {
             intrinsics: k,
             background: BG,
         };
-        let out = raster.forward(&map, &cam).unwrap();
-        let got = out.read(&ctx).unwrap();
-        let want = r::render(&to_ref(&gs), &t_cw, &k, BG.map(|v| v as f64));
         let hw = (w * h) as usize;
+        // Seed 2 composites a per-pixel backdrop (the far field's path) over the uniform one.
+        let (out, want) = if seed == 2 {
+            let (planes, per_pixel) = backdrop(seed, hw);
+            let buf = ctx.storage_buffer_init("backdrop", &planes);
+            let out = raster.forward_over(&map, &cam, Some(&buf)).unwrap();
+            (
+                out,
+                r::render(&to_ref(&gs), &t_cw, &k, per_pixel.as_slice()),
+            )
+        } else {
+            let out = raster.forward(&map, &cam).unwrap();
+            (
+                out,
+                r::render(&to_ref(&gs), &t_cw, &k, BG.map(|v| v as f64)),
+            )
+        };
+        let got = out.read(&ctx).unwrap();
         let mut max_err = 0.0f64;
         let mut compared = 0;
         for p in 0..hw {
@@ -216,9 +241,16 @@ fn backward_matches_fd(opts: GpuOptions) {
                 .count();
             assert!(clamped >= 2, "the clamp case must be exercised ({clamped})");
         }
-        let bg = BG.map(|v| v as f64);
-        let img = r::render(&rg, &t_cw, &k, bg);
         let hw = (w * h) as usize;
+        // Seed 12 differentiates through a per-pixel backdrop (T_final·backdrop).
+        let (planes, per_pixel) = backdrop(seed, hw);
+        let with_backdrop = seed == 12;
+        let bg: r::RefBackground = if with_backdrop {
+            per_pixel.as_slice().into()
+        } else {
+            BG.map(|v| v as f64).into()
+        };
+        let img = r::render(&rg, &t_cw, &k, bg);
         let mut rng = Lcg::new(seed + 100);
         let mut v_color = vec![[0.0; 3]; hw];
         let mut v_depth = vec![0.0; hw];
@@ -240,15 +272,18 @@ fn backward_matches_fd(opts: GpuOptions) {
             intrinsics: k,
             background: BG,
         };
-        let fwd = raster.forward(&map, &cam).unwrap();
-        let mut planes = vec![0f32; GRAD_PLANES as usize * hw];
+        let backdrop_buf = ctx.storage_buffer_init("backdrop", &planes);
+        let fwd = raster
+            .forward_over(&map, &cam, with_backdrop.then_some(&backdrop_buf))
+            .unwrap();
+        let mut v_planes = vec![0f32; GRAD_PLANES as usize * hw];
         for p in 0..hw {
             for c in 0..3 {
-                planes[c * hw + p] = v_color[p][c] as f32;
+                v_planes[c * hw + p] = v_color[p][c] as f32;
             }
-            planes[3 * hw + p] = v_depth[p] as f32;
+            v_planes[3 * hw + p] = v_depth[p] as f32;
         }
-        let v_render = ctx.storage_buffer_init("v_render", &planes);
+        let v_render = ctx.storage_buffer_init("v_render", &v_planes);
         let mut enc = ctx.device.create_command_encoder(&Default::default());
         map.clear_grads(&mut enc);
         let pose_buf = raster.backward(&mut enc, &map, &fwd, &v_render).unwrap();

@@ -1,7 +1,8 @@
 //! One optimisation step of the map (and optionally each view's pose and exposure) over a set
 //! of views: the joint photometric + geometric objective of paper Eq. 9, coarse to fine.
 //! Per step the GPU is waited on once per view (to size its intersection list) and once at
-//! the end for a few scalars; images never leave the GPU.
+//! the end for a few scalars; images leave the GPU only for the far field's CPU update
+//! (its backdrop up, dL/dC and T back: a few hundred KiB a view at the fast preset).
 
 use std::sync::Arc;
 
@@ -9,9 +10,11 @@ use crate::config::OptimConfig;
 use crate::geometry::PinholeIntrinsics;
 use crate::gpu::{GpuContext, GpuError};
 
+use super::far::FarField;
 use super::loss::{LossStage, LossWeights, PyramidStage, Target};
 use super::map::GaussianMap;
 use super::optim::{Adam, LearningRates, ViewOptimizer};
+use super::raster::GRAD_PLANES;
 use super::raster::{Camera, Rasterizer};
 
 /// A training view: camera at full resolution, its target pyramid (level l is 2ˡ smaller),
@@ -92,6 +95,9 @@ pub struct Trainer {
     pub loss: LossStage,
     pub pyramid: PyramidStage,
     pub adam: Adam,
+    /// Composited behind the map in every step's render when present; learns in the steps
+    /// that update the map, from target pixels without depth.
+    pub far_field: Option<FarField>,
 }
 
 impl Trainer {
@@ -101,6 +107,7 @@ impl Trainer {
             loss: LossStage::new(ctx.clone()),
             pyramid: PyramidStage::new(ctx.clone()),
             adam: Adam::new(ctx.clone(), lr),
+            far_field: None,
             ctx,
         }
     }
@@ -148,11 +155,13 @@ impl Trainer {
         map.clear_grads(&mut enc);
         ctx.queue.submit([enc.finish()]);
         let mut results = Vec::with_capacity(views.len());
+        let mut far_inputs = Vec::new();
         let mut intersections = 0u64;
         for view in views.iter() {
             let camera = view.camera_at(level);
             let target = &view.pyramid[level.min(view.pyramid.len() - 1)];
-            let fwd = self.raster.forward(map, &camera)?;
+            let backdrop = self.far_field.as_ref().map(|f| f.backdrop(&ctx, &camera));
+            let fwd = self.raster.forward_over(map, &camera, backdrop.as_ref())?;
             intersections += fwd.num_intersections as u64;
             let mut enc = ctx.device.create_command_encoder(&Default::default());
             let loss = self
@@ -160,12 +169,31 @@ impl Trainer {
                 .encode(&mut enc, &fwd.render, target, weights, view.exposure);
             let pose = self.raster.backward(&mut enc, map, &fwd, &loss.v_render)?;
             ctx.queue.submit([enc.finish()]);
+            if update_map && backdrop.is_some() {
+                far_inputs.push((
+                    camera,
+                    loss.v_render.clone(),
+                    fwd.final_t.clone(),
+                    target.planes.clone(),
+                ));
+            }
             results.push((loss.sums, pose));
         }
         if update_map {
             let mut enc = ctx.device.create_command_encoder(&Default::default());
             self.adam.encode(&mut enc, map);
             ctx.queue.submit([enc.finish()]);
+        }
+        if let Some(far) = self.far_field.as_mut().filter(|_| !far_inputs.is_empty()) {
+            for (camera, v_render, final_t, planes) in &far_inputs {
+                let hw = (camera.width() * camera.height()) as usize;
+                let v: Vec<f32> = ctx.read_buffer(v_render, GRAD_PLANES as usize * hw)?;
+                let t: Vec<f32> = ctx.read_buffer(final_t, hw)?;
+                let target: Vec<f32> = ctx.read_buffer(planes, 4 * hw)?;
+                let depth = &target[3 * hw..];
+                far.accumulate(camera, &v, &t, |p| !(depth[p] > 0.0));
+            }
+            far.step();
         }
         let wanted: Vec<(&wgpu::Buffer, usize)> =
             results.iter().flat_map(|(l, p)| [(l, 3), (p, 6)]).collect();

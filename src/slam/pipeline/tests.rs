@@ -397,3 +397,132 @@ fn drift_steps_scale_with_the_distance_travelled() {
         "angle RMS {angle} vs {sigma_r}"
     );
 }
+
+/// A synthetic RGB-D scene: a textured wall 1.6 m ahead filling the lower part of the view
+/// (with depth), and above it a textured backdrop at infinity (a pattern of the ray's
+/// direction, no depth), ray-cast exactly from any pose.
+fn wall_and_sky(t_cw: Se3, k: &PinholeIntrinsics) -> (RgbImage, DepthImage, Vec<bool>) {
+    let t_wc = t_cw.inverse();
+    let centre = t_wc.translation;
+    let (w, h) = (k.width, k.height);
+    let mut depth = Vec::with_capacity((w * h) as usize);
+    let mut far = Vec::with_capacity((w * h) as usize);
+    let rgb = RgbImage::from_fn(w, h, |x, y| {
+        let ray_c = glam::DVec3::new(
+            (x as f64 + 0.5 - k.cx) / k.fx,
+            (y as f64 + 0.5 - k.cy) / k.fy,
+            1.0,
+        );
+        let d = t_wc.rotation * ray_c;
+        // The wall: world z = 1.6, y > −0.05 (image y points down).
+        let s = (1.6 - centre.z) / d.z;
+        let hit = centre + d * s;
+        let c = if s > 0.0 && hit.y > -0.05 {
+            depth.push(s as f32); // ray_c has z = 1: s is the camera-frame depth
+            far.push(false);
+            let v = |a: f64| (0.5 + 0.35 * a).clamp(0.0, 1.0);
+            [
+                v((9.0 * hit.x).sin() * (7.0 * hit.y).cos()),
+                v((5.0 * hit.x + 3.0 * hit.y).sin()),
+                v((11.0 * hit.y).cos()),
+            ]
+        } else {
+            depth.push(0.0);
+            far.push(true);
+            let d = d.normalize();
+            let (lon, up) = (d.x.atan2(d.z), -d.y);
+            let v = |a: f64| (0.5 + 0.4 * a).clamp(0.0, 1.0);
+            [
+                v((14.0 * lon).sin() * (9.0 * up).cos()),
+                v((8.0 * lon + 12.0 * up).cos()),
+                v(0.3 + 0.5 * (20.0 * up).sin()),
+            ]
+        };
+        ::image::Rgb(c.map(|v| (v * 255.0).round() as u8))
+    });
+    (rgb, DepthImage::new(w, h, depth), far)
+}
+
+/// PSNR over the pixels where `mask` holds.
+fn masked_psnr(a: &RgbImage, b: &RgbImage, mask: &[bool]) -> f64 {
+    let (mut se, mut n) = (0.0, 0usize);
+    for (p, keep) in mask.iter().enumerate() {
+        if *keep {
+            for c in 0..3 {
+                let d = (a.as_raw()[3 * p + c] as f64 - b.as_raw()[3 * p + c] as f64) / 255.0;
+                se += d * d;
+            }
+            n += 3;
+        }
+    }
+    10.0 * (n as f64 / se.max(1e-12)).log10()
+}
+
+/// Issue 14's check: a far backdrop without depth, seen from a pose the camera never took
+/// (translated 8 cm sideways and 3 cm up from the path), renders within a few dB of the near
+/// field with the far field; without it (Gaussians at the frame's far depth) it does not.
+#[test]
+fn far_field_renders_a_backdrop_without_depth_from_a_translated_pose() {
+    let Some(ctx) = gpu(&Default::default()) else {
+        return;
+    };
+    let k = PinholeIntrinsics::new(50.0, 50.0, 32.0, 24.0, 64, 48);
+    let path = |i: usize| {
+        let yaw = Se3::exp([0.0, 0.0, 0.0, 0.0, 0.02 * i as f64, 0.0]);
+        Se3::new(yaw.rotation, glam::DVec3::new(-0.02 * i as f64, 0.0, 0.0))
+    };
+    let held_out = Se3::new(
+        path(4).rotation,
+        path(4).translation + glam::DVec3::new(-0.08, 0.03, 0.0),
+    );
+    let (truth, _, far_px) = wall_and_sky(held_out, &k);
+    let near_px: Vec<bool> = far_px.iter().map(|f| !f).collect();
+    let run = |far_field: bool| {
+        let mut cfg = PipelineConfig {
+            keyframe_threshold_px: 20.0,
+            final_iterations: 60,
+            ..Default::default()
+        };
+        cfg.optim.iterations_per_keyframe = 40;
+        cfg.far_field.enabled = far_field;
+        let mut p = Pipeline::new(ctx.clone(), k, cfg);
+        for i in 0..10 {
+            let (rgb, depth, _) = wall_and_sky(path(i), &k);
+            p.process(FrameInput {
+                timestamp: i as f64,
+                rgb,
+                depth: Some(depth),
+            })
+            .unwrap();
+        }
+        p.finish().unwrap();
+        // Render at the held-out pose relative to the pipeline's own first camera, which is
+        // the world frame for both.
+        let img = p.render_at(held_out, k.width, k.height).unwrap();
+        let (near, far) = (
+            masked_psnr(&img, &truth, &near_px),
+            masked_psnr(&img, &truth, &far_px),
+        );
+        eprintln!(
+            "far field {far_field}: {} keyframes, {} Gaussians, near {near:.2} dB, far {far:.2} dB, coverage {:?}",
+            p.keyframe_poses().len(),
+            p.map().len(),
+            p.far_field().map(|f| f.coverage())
+        );
+        (near, far)
+    };
+    let (near, far) = run(true);
+    let (near_off, far_off) = run(false);
+    assert!(
+        far > near - 5.0,
+        "far field {far:.2} dB vs near field {near:.2} dB"
+    );
+    assert!(
+        far > far_off + 3.0,
+        "far field {far:.2} dB, without it {far_off:.2} dB"
+    );
+    assert!(
+        near > near_off - 1.0,
+        "the near field got worse: {near:.2} vs {near_off:.2} dB"
+    );
+}

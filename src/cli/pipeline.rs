@@ -18,7 +18,8 @@ pub struct RunArgs {
     /// the dataset's resolution).
     #[arg(long, value_enum, default_value_t = geogs::slam::run::Preset::Fast)]
     preset: geogs::slam::run::Preset,
-    /// Output folder: trajectory.tum, keyframes.tum, map.ply, renders/, metrics.json.
+    /// Output folder: trajectory.tum, keyframes.tum, map.ply, far_field.png, renders/,
+    /// metrics.json.
     #[arg(long, default_value = "out/run")]
     out: PathBuf,
     /// Print the run report (metrics.json) as one JSON object instead of text.

@@ -32,6 +32,10 @@ pub enum GpuError {
     InvalidInput(String),
 }
 
+/// Storage buffers the widest stage binds (rasterize_backward.wgsl: eight plus the far
+/// field's backdrop); WebGPU guarantees 8, Vulkan, Metal and D3D12 adapters offer more.
+const MIN_STORAGE_BUFFERS: u32 = 9;
+
 /// Options for picking the adapter.
 #[derive(Clone, Debug, Default)]
 pub struct GpuOptions {
@@ -99,6 +103,13 @@ impl GpuContext {
         // Take the adapter's buffer and workgroup limits: maps of a few million Gaussians need
         // more than WebGPU's 128 MiB default binding size.
         let al = adapter.limits();
+        if al.max_storage_buffers_per_shader_stage < MIN_STORAGE_BUFFERS {
+            return Err(GpuError::Device(format!(
+                "{} offers {} storage buffers per shader stage; the rasterizer's backward pass \
+                 binds {MIN_STORAGE_BUFFERS}",
+                info.name, al.max_storage_buffers_per_shader_stage
+            )));
+        }
         let limits = wgpu::Limits {
             max_storage_buffer_binding_size: al.max_storage_buffer_binding_size,
             max_buffer_size: al.max_buffer_size,

@@ -398,9 +398,16 @@ impl Pipeline {
         // Until the first window is predicted: a ~53° horizontal field of view, centred.
         let w = width as f64;
         let k = PinholeIntrinsics::new(w, w, w / 2.0, height as f64 / 2.0, width, height);
+        // No far field yet: the prior is dense and its unconfident pixels keep their primitives.
+        let cfg = PipelineConfig {
+            far_field: FarFieldConfig {
+                enabled: false,
+                ..cfg.far_field
+            },
+            ..cfg
+        };
         let mut p = Self::new(ctx, k, cfg);
         p.mono = Some(mono::Monocular::new(prior));
-        p.trainer.far_field = None;
         // Without metric depth the scale drifts too: the pose graph is over Sim(3).
         p.loop_closer = p.loop_closer.take().map(LoopCloser::with_scale_drift);
         p
@@ -677,7 +684,8 @@ impl Pipeline {
         match self.trainer.far_field.as_mut() {
             // What has no depth is the far field's: no Gaussians at a guessed depth there.
             Some(far) => {
-                let seen = far.observe(&camera, rgb, |p| !(depth.data[p] > 0.0));
+                let measured = |d: f32| d.is_finite() && d > 0.0;
+                let seen = far.observe(&camera, rgb, |p| !measured(depth.data[p]));
                 tracing::debug!(texels = seen, "far field initialised");
                 self.expand_and_optimise(frame, timestamp, view, rgb, depth, first)
             }

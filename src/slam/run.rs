@@ -138,11 +138,16 @@ pub fn write_outputs(pipeline: &Pipeline, out: &Path) -> Result<()> {
     );
     kf_traj.write(&out.join("keyframes.tum"), TrajectoryFormat::Tum)?;
     crate::splat::ply::save_ply(&out.join("map.ply"), &pipeline.map().read()?)?;
-    if let Some(far) = pipeline.far_field() {
-        let path = out.join(crate::slam::view::FAR_FIELD_FILE);
-        far.to_image()
-            .save(&path)
-            .with_context(|| format!("cannot write {}", path.display()))?;
+    let far_path = out.join(crate::slam::view::FAR_FIELD_FILE);
+    match pipeline.far_field() {
+        Some(far) => far
+            .to_image()
+            .save(&far_path)
+            .with_context(|| format!("cannot write {}", far_path.display()))?,
+        // An earlier run's panorama in a reused folder would be composited into this map.
+        None if far_path.exists() => std::fs::remove_file(&far_path)
+            .with_context(|| format!("cannot remove {}", far_path.display()))?,
+        None => {}
     }
     std::fs::write(
         out.join(crate::slam::view::CAMERA_FILE),

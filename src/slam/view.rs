@@ -120,7 +120,10 @@ impl StoredMap {
         let far_field = if far_path.exists() {
             let img = ::image::open(&far_path)
                 .map_err(|e| StoredMapError::Read(FAR_FIELD_FILE.into(), e.to_string()))?;
-            Some(FarField::from_image(&img.to_rgb8(), 0.0))
+            Some(
+                FarField::from_image(&img.to_rgb8(), 0.0)
+                    .map_err(|e| StoredMapError::Read(FAR_FIELD_FILE.into(), e))?,
+            )
         } else {
             None
         };

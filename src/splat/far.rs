@@ -35,9 +35,9 @@ pub struct FarFieldConfig {
     /// spawning Gaussians at a guessed depth there.
     pub enabled: bool,
     /// Texels around the horizon; the height is half. 0 (the default): one texel per pixel
-    /// of the working camera (2π·f, at most [`MAX_AUTO_WIDTH`]): finer texels than pixels
-    /// would leave texels between the rays that no observation reaches, which then render
-    /// black from a turned view.
+    /// of the working camera at the horizon (2π·f, at most [`MAX_AUTO_WIDTH`]): finer texels
+    /// than pixels would leave texels between the rays that no observation reaches, which
+    /// then render black from a turned view.
     pub width: u32,
     /// Adam's step on a texel's colour (3DGS's colour rate is 2.5e-3; the far field starts
     /// from observed colours and gets far fewer updates per texel than a Gaussian).
@@ -61,7 +61,8 @@ pub struct FarField {
     width: u32,
     height: u32,
     texels: Vec<[f32; 3]>,
-    /// Texels that some observation initialised (others render black, as no far field).
+    /// Texels that an observation initialised (only `observe` sets it: a texel the
+    /// optimisation reached first, from black, is still initialised when a view sees it).
     seen: Vec<bool>,
     grad: Vec<[f32; 3]>,
     touched: Vec<u32>,
@@ -108,8 +109,15 @@ impl FarField {
     }
 
     /// A far field from an equirectangular image (as [`FarField::to_image`] writes it); black
-    /// texels count as unseen.
-    pub fn from_image(img: &RgbImage, lr: f32) -> Self {
+    /// texels count as unseen. Fails on an image under 4 × 2 texels.
+    pub fn from_image(img: &RgbImage, lr: f32) -> Result<Self, String> {
+        if img.width() < 4 || img.height() < 2 {
+            return Err(format!(
+                "a far field is at least 4x2 texels, this image is {}x{}",
+                img.width(),
+                img.height()
+            ));
+        }
         let mut f = Self::new(&FarFieldConfig {
             enabled: true,
             width: img.width(),
@@ -125,7 +133,7 @@ impl FarField {
                 f.seen[i] = px != [0, 0, 0];
             }
         }
-        f
+        Ok(f)
     }
 
     pub fn width(&self) -> u32 {
@@ -264,6 +272,8 @@ impl FarField {
             if wsum > 1e-3 {
                 self.texels[i] = sum.map(|s| s / wsum);
                 self.seen[i] = true;
+                // A fresh start for Adam: moments of the black texel would pull it back.
+                (self.m[i], self.v[i], self.steps[i]) = ([0.0; 3], [0.0; 3], 0);
                 n += 1;
             }
         }
@@ -331,7 +341,6 @@ impl FarField {
                 let step = self.lr * (m[ch] / c1) / ((v[ch] / c2).sqrt() + 1e-15);
                 texel[ch] = (texel[ch] - step).clamp(0.0, 1.0);
             }
-            self.seen[i] = true;
         }
         touched.len()
     }
@@ -453,8 +462,9 @@ mod tests {
         assert_eq!(g.step(), 0);
     }
 
-    /// The automatic resolution gives a texel per pixel: a camera's rays then reach every
-    /// texel of the directions it sees, with none left black between them.
+    /// The automatic resolution gives a texel per pixel: near the horizon a camera's rays then
+    /// reach every texel of the directions it sees, with none left black between them (towards
+    /// the poles texels narrow in longitude, and the optimisation fills what rays skip).
     #[test]
     fn automatic_resolution_leaves_no_texel_between_rays() {
         let cfg = FarFieldConfig::default();
@@ -482,7 +492,8 @@ mod tests {
         f.texels[3] = [1.0, 0.0, 0.5];
         f.seen[3] = true;
         let img = f.to_image();
-        let g = FarField::from_image(&img, 0.01);
+        let g = FarField::from_image(&img, 0.01).unwrap();
+        assert!(FarField::from_image(&RgbImage::new(3, 2), 0.01).is_err());
         assert_eq!((g.width, g.height), (f.width, f.height));
         assert!(g.seen[3] && !g.seen[4]);
         assert!((g.texels[3][2] - 128.0 / 255.0).abs() < 1e-6);

@@ -273,7 +273,8 @@ impl Rasterizer {
     /// As [`forward`](Self::forward), with a per-pixel background `backdrop` (planar r, g, b,
     /// `3 × H × W` f32, e.g. [`FarField::backdrop`](super::far::FarField::backdrop)) added to
     /// the camera's uniform one behind the map: C = Σ cᵢαᵢTᵢ + T·(background + backdrop). The
-    /// backward pass of this render differentiates through it.
+    /// backward pass of this render gives the Gaussians' gradients through it (the backdrop's
+    /// own, T·dL/dC, is the far field's business: `FarField::accumulate`).
     pub fn forward_over(
         &self,
         map: &GaussianMap,

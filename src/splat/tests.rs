@@ -655,3 +655,59 @@ fn multi_view_optimisation_reduces_loss_and_pose_error() {
     let err1 = pose_err(&views[1].camera.t_cw);
     assert!(err1 < 0.7 * err0, "pose error {err0:.4} -> {err1:.4}");
 }
+
+/// The far field learns through the trainer's real path (render over its backdrop, loss,
+/// read-back, sparse Adam): with no Gaussians, a target without depth pulls the backdrop to
+/// its colours and the loss falls; the same target with depth everywhere teaches it nothing.
+#[test]
+fn trainer_fits_the_far_field_where_the_target_has_no_depth() {
+    let Some(ctx) = gpu(&Default::default()) else {
+        return;
+    };
+    use super::far::{FarField, FarFieldConfig};
+    use super::loss::{LossWeights, Target};
+    use super::train::{Trainer, View};
+    let (w, h) = (32u32, 24u32);
+    let hw = (w * h) as usize;
+    let k = intrinsics(w, h);
+    let cam = Camera {
+        t_cw: Se3::exp([0.0, 0.0, 0.0, 0.05, 0.3, 0.0]),
+        intrinsics: k,
+        background: [0.0; 3],
+    };
+    let map = GaussianMap::new(ctx.clone(), 16);
+    let fit = |depth: f32| {
+        let mut planes = vec![0f32; 4 * hw];
+        for p in 0..hw {
+            let (x, y) = ((p % w as usize) as f32, (p / w as usize) as f32);
+            planes[p] = 0.2 + 0.6 * x / w as f32;
+            planes[hw + p] = 0.7 - 0.5 * y / h as f32;
+            planes[2 * hw + p] = 0.4;
+            planes[3 * hw + p] = depth;
+        }
+        let mut trainer = Trainer::new(ctx.clone(), Default::default());
+        trainer.far_field = Some(FarField::for_camera(
+            &FarFieldConfig {
+                lr: 0.02,
+                ..Default::default()
+            },
+            &k,
+        ));
+        let target = Target::from_planes(&ctx, w, h, &planes);
+        let mut views = vec![View::new(cam, trainer.pyramid(target, 1).unwrap())];
+        let weights = LossWeights::default();
+        let first = trainer.step(&map, &mut views, 0, &weights).unwrap().losses[0];
+        let mut last = first;
+        for _ in 0..80 {
+            last = trainer.step(&map, &mut views, 0, &weights).unwrap().losses[0];
+        }
+        (first, last)
+    };
+    let (first, last) = fit(0.0);
+    assert!(last < 0.2 * first, "no depth: loss {first} -> {last}");
+    let (first, last) = fit(2.0);
+    assert_eq!(
+        first, last,
+        "with depth everywhere the far field must not learn"
+    );
+}

@@ -1,8 +1,9 @@
 //! One optimisation step of the map (and optionally each view's pose and exposure) over a set
 //! of views: the joint photometric + geometric objective of paper Eq. 9, coarse to fine.
 //! Per step the GPU is waited on once per view (to size its intersection list) and once at
-//! the end for a few scalars; images leave the GPU only for the far field's CPU update
-//! (its backdrop up, dL/dC and T back: a few hundred KiB a view at the fast preset).
+//! the end for a few scalars; images leave the GPU only for the far field's CPU update: its
+//! backdrop goes up with every render, and a map step reads dL/dC, T and the target back
+//! (three more waits a view; about 0.9 MiB a view at 160×120).
 
 use std::sync::Arc;
 
@@ -190,6 +191,7 @@ impl Trainer {
                 let v: Vec<f32> = ctx.read_buffer(v_render, GRAD_PLANES as usize * hw)?;
                 let t: Vec<f32> = ctx.read_buffer(final_t, hw)?;
                 let target: Vec<f32> = ctx.read_buffer(planes, 4 * hw)?;
+                // Target::upload stores 0 for every unmeasured (or non-finite) depth.
                 let depth = &target[3 * hw..];
                 far.accumulate(camera, &v, &t, |p| !(depth[p] > 0.0));
             }

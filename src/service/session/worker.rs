@@ -329,16 +329,7 @@ impl Worker {
         rec.frame_pose(out.timestamp, &out.t_cw)?;
         if out.loop_closed {
             // Before the keyframe's record, which then holds the corrected poses and map.
-            let kfs = p.keyframe_poses();
-            let stats = p.loop_stats().cloned().unwrap_or_default();
-            rec.loops(&loops_record(p.loops(), &kfs, &stats))?;
-            rec.log(
-                Level::Info,
-                &format!(
-                    "frame {}: loop closed ({} in the graph, {} rejected so far), correction {:.0} ms",
-                    out.index, stats.accepted, stats.rejected, stats.last_correction_ms
-                ),
-            )?;
+            log_loop(rec, p, &format!("frame {}", out.index))?;
         }
         if out.keyframe {
             let kfs: Vec<Se3> = p.keyframe_poses().iter().map(|k| k.2).collect();
@@ -438,15 +429,8 @@ impl Worker {
         let Some(rec) = self.recorder.as_mut() else {
             return Ok(());
         };
+        log_loop(rec, p, "finishing")?;
         let kfs = p.keyframe_poses();
-        rec.loops(&loops_record(p.loops(), &kfs, &stats))?;
-        rec.log(
-            Level::Info,
-            &format!(
-                "finishing: loop closed ({} in the graph, {} rejected so far), correction {:.0} ms",
-                stats.accepted, stats.rejected, stats.last_correction_ms
-            ),
-        )?;
         if let Some(last) = kfs.last() {
             let poses: Vec<Se3> = kfs.iter().map(|k| k.2).collect();
             rec.keyframe(last.1, &poses, &p.map().read()?)?;
@@ -454,6 +438,24 @@ impl Worker {
         rec.flush()?;
         Ok(())
     }
+}
+
+/// Logs a correction: the `/loops` record and a log line that begins with `when`.
+fn log_loop(
+    rec: &mut Recorder,
+    p: &Pipeline,
+    when: &str,
+) -> Result<(), Box<dyn std::error::Error>> {
+    let stats = p.loop_stats().cloned().unwrap_or_default();
+    rec.loops(&loops_record(p.loops(), &p.keyframe_poses(), &stats))?;
+    rec.log(
+        Level::Info,
+        &format!(
+            "{when}: loop closed ({} in the graph, {} rejected so far), correction {:.0} ms",
+            stats.accepted, stats.rejected, stats.last_correction_ms
+        ),
+    )?;
+    Ok(())
 }
 
 /// The `/loops` record after a correction: every loop in the pose graph, by keyframe and by

@@ -27,6 +27,10 @@ use super::raster::Camera;
 /// Adam state near 100 MiB even for full-resolution cameras.
 pub const MAX_AUTO_WIDTH: u32 = 2048;
 
+/// How far (a fraction of the map's width: 1/16 is 22.5°) newly observed colours extend into
+/// unseen texels.
+pub const EXTRAPOLATION: f64 = 1.0 / 16.0;
+
 /// Far-field settings (`PipelineConfig::far_field`).
 #[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 #[serde(default)]
@@ -237,7 +241,10 @@ impl FarField {
 
     /// Initialises the texels that `keep` pixels of a view look at and no earlier view has
     /// (their colour: the bilinear-weighted mean of those pixels); texels already seen keep
-    /// what the optimisation made of them. Returns how many texels were initialised.
+    /// what the optimisation made of them. Unseen texels within [`EXTRAPOLATION`] of the new
+    /// ones take the nearest one's colour (a view turned a little beyond what was observed
+    /// then sees a plausible sky rather than black; an observation overrides it later).
+    /// Returns how many texels were initialised.
     pub fn observe(
         &mut self,
         camera: &Camera,
@@ -267,17 +274,57 @@ impl FarField {
                 }
             }
         }
-        let mut n = 0;
+        let mut fresh = Vec::new();
         for (i, (sum, wsum)) in acc {
             if wsum > 1e-3 {
                 self.texels[i] = sum.map(|s| s / wsum);
                 self.seen[i] = true;
-                // A fresh start for Adam: moments of the black texel would pull it back.
-                (self.m[i], self.v[i], self.steps[i]) = ([0.0; 3], [0.0; 3], 0);
-                n += 1;
+                self.restart(i);
+                fresh.push(i);
             }
         }
+        fresh.sort_unstable();
+        let n = fresh.len();
+        self.extrapolate(fresh);
         n
+    }
+
+    /// A fresh start for Adam on texel `i`: the moments of what it was would pull it back.
+    fn restart(&mut self, i: usize) {
+        (self.m[i], self.v[i], self.steps[i]) = ([0.0; 3], [0.0; 3], 0);
+    }
+
+    /// Breadth-first from `sources` over unseen texels (4-neighbours, wrapping in longitude),
+    /// each taking the colour of the texel it was reached from, up to [`EXTRAPOLATION`] of
+    /// the width away.
+    fn extrapolate(&mut self, sources: Vec<usize>) {
+        let (w, h) = (self.width as usize, self.height as usize);
+        let radius = ((w as f64 * EXTRAPOLATION) as u32).max(1);
+        let mut dist = vec![u32::MAX; w * h];
+        let mut queue = std::collections::VecDeque::with_capacity(sources.len());
+        for i in sources {
+            dist[i] = 0;
+            queue.push_back(i);
+        }
+        while let Some(i) = queue.pop_front() {
+            if dist[i] >= radius {
+                continue;
+            }
+            let (x, y) = (i % w, i / w);
+            let mut next = [None; 4];
+            next[0] = Some(y * w + (x + 1) % w);
+            next[1] = Some(y * w + (x + w - 1) % w);
+            next[2] = (y > 0).then(|| i - w);
+            next[3] = (y + 1 < h).then(|| i + w);
+            for j in next.into_iter().flatten() {
+                if !self.seen[j] && dist[j] == u32::MAX {
+                    dist[j] = dist[i] + 1;
+                    self.texels[j] = self.texels[i];
+                    self.restart(j);
+                    queue.push_back(j);
+                }
+            }
+        }
     }
 
     /// Adds one view's gradient: `v_color` the loss's planar dL/dC (at least 3 planes of
@@ -420,12 +467,30 @@ mod tests {
         let rgb = RgbImage::from_pixel(32, 24, ::image::Rgb([200, 100, 50]));
         let n = f.observe(&cam, &rgb, |p| p % 32 < 16);
         assert!(n > 0 && f.coverage() > 0.0);
+        // Just beyond the observed directions (left of the view, here 64 texels around: up to
+        // 4 texels away) the colour is extrapolated, not black; far beyond it stays black.
+        let left = |deg: f64| {
+            let a = -(0.5 * 32.0f64 / 20.0).atan() - deg.to_radians();
+            f.sample(DVec3::new(a.sin(), 0.0, a.cos()))
+        };
+        assert!(
+            (left(10.0)[0] - 200.0 / 255.0).abs() < 1e-3,
+            "{:?}",
+            left(10.0)
+        );
+        assert_eq!(left(90.0), [0.0; 3]);
+        let seen_before = f.coverage();
         let planes = f.backdrop_planes(&cam);
         let hw = 32 * 24;
         // A pixel on the observed (left) side, well inside it, reads the observed colour.
         let p = 12 * 32 + 4;
         assert!((planes[p] - 200.0 / 255.0).abs() < 1e-3, "{}", planes[p]);
         assert_eq!(f.observe(&cam, &rgb, |p| p % 32 < 16), 0, "already seen");
+        assert_eq!(
+            f.coverage(),
+            seen_before,
+            "extrapolated texels are not seen"
+        );
 
         // L = ½ Σ (F − target)² over the right half, T = 1: dL/dC = F − target.
         let target = [0.2f32, 0.9, 0.4];

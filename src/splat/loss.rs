@@ -16,6 +16,9 @@ pub struct Target {
     pub height: u32,
     pub planes: wgpu::Buffer,
     pub valid_depth: u32,
+    /// Per pixel: has a depth measurement (kept on the CPU, where every constructor has the
+    /// depth anyway, so that the far field's gradient mask needs no read-back per step).
+    pub measured: Vec<bool>,
 }
 
 impl Target {
@@ -34,6 +37,7 @@ impl Target {
             }
         }
         let mut valid = 0;
+        let mut measured = vec![false; hw];
         if let Some(d) = depth {
             if (d.width, d.height) != (w, h) {
                 return Err(GpuError::InvalidInput(format!(
@@ -44,6 +48,7 @@ impl Target {
             for (p, &z) in d.data.iter().enumerate() {
                 if z.is_finite() && z > 0.0 {
                     planes[3 * hw + p] = z;
+                    measured[p] = true;
                     valid += 1;
                 }
             }
@@ -53,6 +58,7 @@ impl Target {
             height: h,
             planes: ctx.storage_buffer_init("target", &planes),
             valid_depth: valid,
+            measured,
         })
     }
 
@@ -60,12 +66,13 @@ impl Target {
     pub fn from_planes(ctx: &GpuContext, width: u32, height: u32, planes: &[f32]) -> Self {
         let hw = (width * height) as usize;
         assert_eq!(planes.len(), 4 * hw);
-        let valid = planes[3 * hw..].iter().filter(|z| **z > 0.0).count() as u32;
+        let measured: Vec<bool> = planes[3 * hw..].iter().map(|z| *z > 0.0).collect();
         Self {
             width,
             height,
             planes: ctx.storage_buffer_init("target", planes),
-            valid_depth: valid,
+            valid_depth: measured.iter().filter(|m| **m).count() as u32,
+            measured,
         }
     }
 }
@@ -285,12 +292,13 @@ impl PyramidStage {
             // (targets are built once per keyframe, not per iteration).
             let hw = (w * h) as usize;
             let data: Vec<f32> = ctx.read_buffer(&planes, 4 * hw)?;
-            let valid = data[3 * hw..].iter().filter(|z| **z > 0.0).count() as u32;
+            let measured: Vec<bool> = data[3 * hw..].iter().map(|z| *z > 0.0).collect();
             out.push(Target {
                 width: w,
                 height: h,
                 planes,
-                valid_depth: valid,
+                valid_depth: measured.iter().filter(|m| **m).count() as u32,
+                measured,
             });
         }
         Ok(out)

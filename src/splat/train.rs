@@ -2,8 +2,8 @@
 //! of views: the joint photometric + geometric objective of paper Eq. 9, coarse to fine.
 //! Per step the GPU is waited on once per view (to size its intersection list) and once at
 //! the end for a few scalars; images leave the GPU only for the far field's CPU update: its
-//! backdrop goes up with every render, and a map step reads dL/dC, T and the target back
-//! (three more waits a view; about 0.9 MiB a view at 160×120).
+//! backdrop goes up with every render, and a map step reads dL/dC and T back (two more waits
+//! a view; about 0.6 MiB a view at 160×120).
 
 use std::sync::Arc;
 
@@ -158,7 +158,7 @@ impl Trainer {
         let mut results = Vec::with_capacity(views.len());
         let mut far_inputs = Vec::new();
         let mut intersections = 0u64;
-        for view in views.iter() {
+        for (i, view) in views.iter().enumerate() {
             let camera = view.camera_at(level);
             let target = &view.pyramid[level.min(view.pyramid.len() - 1)];
             let backdrop = self.far_field.as_ref().map(|f| f.backdrop(&ctx, &camera));
@@ -171,12 +171,7 @@ impl Trainer {
             let pose = self.raster.backward(&mut enc, map, &fwd, &loss.v_render)?;
             ctx.queue.submit([enc.finish()]);
             if update_map && backdrop.is_some() {
-                far_inputs.push((
-                    camera,
-                    loss.v_render.clone(),
-                    fwd.final_t.clone(),
-                    target.planes.clone(),
-                ));
+                far_inputs.push((i, camera, loss.v_render.clone(), fwd.final_t.clone()));
             }
             results.push((loss.sums, pose));
         }
@@ -186,14 +181,13 @@ impl Trainer {
             ctx.queue.submit([enc.finish()]);
         }
         if let Some(far) = self.far_field.as_mut().filter(|_| !far_inputs.is_empty()) {
-            for (camera, v_render, final_t, planes) in &far_inputs {
+            for (i, camera, v_render, final_t) in &far_inputs {
                 let hw = (camera.width() * camera.height()) as usize;
                 let v: Vec<f32> = ctx.read_buffer(v_render, GRAD_PLANES as usize * hw)?;
                 let t: Vec<f32> = ctx.read_buffer(final_t, hw)?;
-                let target: Vec<f32> = ctx.read_buffer(planes, 4 * hw)?;
-                // Target::upload stores 0 for every unmeasured (or non-finite) depth.
-                let depth = &target[3 * hw..];
-                far.accumulate(camera, &v, &t, |p| !(depth[p] > 0.0));
+                let pyramid = &views[*i].pyramid;
+                let measured = &pyramid[level.min(pyramid.len() - 1)].measured;
+                far.accumulate(camera, &v, &t, |p| !measured[p]);
             }
             far.step();
         }

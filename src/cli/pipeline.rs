@@ -53,6 +53,10 @@ pub struct RunArgs {
     /// depth instead, as before it): the ablation of the far field.
     #[arg(long)]
     no_far_field: bool,
+    /// Keyframes by optical-flow displacement alone, as the paper (without the test that
+    /// makes a keyframe of a frame the map leaves uncovered): the ablation of that test.
+    #[arg(long)]
+    no_coverage_keyframes: bool,
     /// A model as NAME=PATH: `megaloc=MODEL.onnx` recognises places for loop closure
     /// (instead of the model-free descriptor; see the README). The monocular prior is chosen
     /// with `--prior vggt:…`.
@@ -187,6 +191,7 @@ pub fn run(args: RunArgs) -> Result<()> {
         seed,
         no_loop_closure,
         no_far_field,
+        no_coverage_keyframes,
         models,
     } = args;
     let mut megaloc = None;
@@ -225,6 +230,7 @@ pub fn run(args: RunArgs) -> Result<()> {
         inject_drift: inject_drift.map(|rate| geogs::slam::pipeline::DriftInjection { rate, seed }),
         no_loop_closure,
         no_far_field,
+        no_coverage_keyframes,
         megaloc,
     };
     let progress = super::progress::TerminalProgress::unless(json, "run");

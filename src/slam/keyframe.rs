@@ -156,6 +156,15 @@ impl KeyframeSelector {
         self.observe(frame).is_keyframe
     }
 
+    /// Makes `frame` the reference for the following frames: a keyframe chosen by another
+    /// criterion (the pipeline's coverage test) restarts the displacement from it.
+    pub fn mark_keyframe(&mut self, frame: &GrayImage) {
+        let lk = &self.params.lk;
+        let pyramid = Pyramid::new(frame, lk.max_level, lk.window);
+        let corners = self.params.corners.detect(pyramid.base());
+        self.keyframe = Some(KeyframeRef { pyramid, corners });
+    }
+
     /// [`is_keyframe`](Self::is_keyframe) with the measurement behind the decision.
     pub fn observe(&mut self, frame: &GrayImage) -> KeyframeDecision {
         let threshold_px = self.threshold_for_width(frame.width);

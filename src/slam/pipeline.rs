@@ -49,6 +49,10 @@ pub struct PipelineConfig {
     pub keyframe_reference_width: u32,
     /// Corners and Lucas–Kanade tracking for the keyframe displacement (reference code's).
     pub flow: FlowParams,
+    /// With a depth sensor, a frame the map does not explain becomes a keyframe even when its
+    /// flow is below the threshold (`None`: flow alone, as the paper). Flow misses views that
+    /// turn back and forth, and objects that come into view without moving the corners much.
+    pub coverage_keyframes: Option<CoverageKeyframes>,
     /// Gaussians the map's GPU tables hold before they first grow (×1.5 each time): 65 536
     /// fits a fast-preset run without a reallocation.
     pub initial_map_capacity: u32,
@@ -117,6 +121,29 @@ pub struct PipelineConfig {
     pub inject_drift: Option<DriftInjection>,
 }
 
+/// The coverage test for keyframes: the map, rendered at the tracked pose, must be opaque
+/// (α > `expand.occlusion_alpha`) where the sensor measures depth. Pixels without depth are
+/// the far field's and do not count. Like SplaTAM's silhouette test, it keys on what the map
+/// lacks rather than on how far the image moved. Depth disagreement is not part of it: the
+/// fast preset's maps render in front of the sensor by over 5 % on 15–23 % of even their own
+/// keyframes' pixels (BENCHMARKS.md, "Keyframe coverage"), which would drown the signal.
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(default)]
+pub struct CoverageKeyframes {
+    /// A frame is a keyframe when the map leaves more than this fraction of its measured
+    /// pixels uncovered, beyond what it leaves of the last keyframe. 5 %: on ICL living room 1 (fast preset) the flow criterion fires at
+    /// 5–12 %, and the 50-frame pan it misses peaks at 5.1 % (renders 20–25 dB there).
+    pub max_uncovered: f32,
+}
+
+impl Default for CoverageKeyframes {
+    fn default() -> Self {
+        Self {
+            max_uncovered: 0.05,
+        }
+    }
+}
+
 /// A random walk on keyframe poses: per metre travelled since the previous keyframe,
 /// `rate` metres and `10 · rate` degrees of standard deviation, in a random direction. Later
 /// frames are tracked against the drifted keyframe and inherit its error, as they would a
@@ -146,6 +173,7 @@ impl Default for PipelineConfig {
             keyframe_threshold_px: 50.0,
             keyframe_reference_width: 640,
             flow: FlowParams::default(),
+            coverage_keyframes: Some(CoverageKeyframes::default()),
             initial_map_capacity: 65_536,
             tracking_reference: TrackingReference::Keyframe,
             odometry: OdometryParams::default(),
@@ -345,6 +373,10 @@ pub struct Pipeline {
     loop_closer: Option<LoopCloser>,
     /// `inject_drift`'s random walk.
     drift: Option<(SeededRng, f64)>,
+    /// What the map leaves uncovered of the last keyframe at its own optimised pose: the
+    /// coverage test counts only what frames lack beyond it, so a region the map cannot cover
+    /// (nothing sampled there) does not make every later frame a keyframe.
+    coverage_floor: f32,
 }
 
 impl Pipeline {
@@ -379,6 +411,7 @@ impl Pipeline {
                 LoopCloser::new(cfg.loop_closure.clone(), cfg.window, cfg.odometry.clone())
             }),
             drift: cfg.inject_drift.map(|d| (SeededRng::new(d.seed), d.rate)),
+            coverage_floor: 0.0,
             ctx,
             cfg,
             intrinsics,
@@ -580,7 +613,18 @@ impl Pipeline {
         self.totals.tracking_ms += t0.ms();
 
         let t1 = StageTimer::start("keyframe_selection");
-        let is_keyframe = self.selector.is_keyframe(&GrayImage::from_rgb8(&frame.rgb));
+        let gray = GrayImage::from_rgb8(&frame.rgb);
+        let mut is_keyframe = self.selector.is_keyframe(&gray);
+        let can_grow = self.map.len() < self.gaussian_limit;
+        if let (false, true, Some(c)) = (is_keyframe, can_grow, self.cfg.coverage_keyframes) {
+            let uncovered = self.uncovered_fraction(&view.camera, &depth)?;
+            tracing::debug!(index, uncovered, "coverage");
+            if uncovered > self.coverage_floor + c.max_uncovered {
+                tracing::info!(index, uncovered, "keyframe by coverage");
+                self.selector.mark_keyframe(&gray);
+                is_keyframe = true;
+            }
+        }
         self.totals.keyframe_selection_ms += t1.ms();
         let mut out = FrameOutput {
             index,
@@ -595,6 +639,10 @@ impl Pipeline {
                 view.camera.t_cw = drifted(view.camera.t_cw, last.camera.t_cw, rng, *rate);
             }
             out.t_cw = self.add_keyframe(index, frame.timestamp, view, &frame.rgb, &depth)?;
+            if self.cfg.coverage_keyframes.is_some() {
+                let camera = self.views.last().expect("a keyframe was added").camera;
+                self.coverage_floor = self.uncovered_fraction(&camera, &depth)?;
+            }
             self.keyframe_rgbd = Some(current.clone());
             if self.loop_closer.is_some() {
                 (out.t_cw, out.loop_closed) = self.close_loops(&frame.rgb, current.clone())?;
@@ -647,6 +695,25 @@ impl Pipeline {
             }
         }
         Ok((predicted, TrackingSource::Lost))
+    }
+
+    /// The fraction of `depth`'s measured pixels where the map rendered from `camera` is not
+    /// opaque ([`CoverageKeyframes`]); 0 for an empty map or a frame without depth.
+    fn uncovered_fraction(&self, camera: &Camera, depth: &DepthImage) -> Result<f32, GpuError> {
+        if self.map.is_empty() {
+            return Ok(0.0);
+        }
+        let planes = self.raster.forward(&self.map, camera)?.read(&self.ctx)?;
+        let hw = (camera.width() * camera.height()) as usize;
+        let alpha = &planes[4 * hw..5 * hw];
+        let (mut measured, mut uncovered) = (0usize, 0usize);
+        for (&z, &a) in depth.data.iter().zip(alpha) {
+            if z.is_finite() && z > 0.0 {
+                measured += 1;
+                uncovered += usize::from(!(a > self.cfg.expand.occlusion_alpha));
+            }
+        }
+        Ok(uncovered as f32 / measured.max(1) as f32)
     }
 
     /// The map rendered from `camera` as intensity and depth; depth only where the render is

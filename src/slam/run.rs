@@ -366,6 +366,9 @@ pub fn run_dataset(
     if opts.no_far_field {
         cfg.far_field.enabled = false;
     }
+    if opts.no_coverage_keyframes {
+        cfg.coverage_keyframes = None;
+    }
     if opts.inject_drift.is_some() {
         cfg.inject_drift = opts.inject_drift;
     }
@@ -414,6 +417,8 @@ pub struct RunOptions {
     pub no_loop_closure: bool,
     /// The ablation without the far field (`--no-far-field`), over the configuration.
     pub no_far_field: bool,
+    /// Keyframes by optical flow alone (`--no-coverage-keyframes`), over the configuration.
+    pub no_coverage_keyframes: bool,
     /// A MegaLoc export for place recognition (`--model megaloc=PATH`); `None` = the
     /// model-free descriptor.
     pub megaloc: Option<std::path::PathBuf>,
@@ -429,6 +434,7 @@ impl RunOptions {
             inject_drift: None,
             no_loop_closure: false,
             no_far_field: false,
+            no_coverage_keyframes: false,
             megaloc: None,
         }
     }

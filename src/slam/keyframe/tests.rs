@@ -71,3 +71,22 @@ fn keyframe_selector_triggers_at_threshold() {
     assert_eq!(d.reason, KeyframeReason::BelowThreshold);
     assert!(!d.is_keyframe && d.mean_displacement.unwrap() < 1e-3);
 }
+
+#[test]
+fn a_keyframe_marked_by_another_criterion_restarts_the_displacement() {
+    let (w, h) = (320u32, 240u32);
+    let big = Texture::new(7, 400.0, 280.0, 10.0).render(400, 280, [0.0, 0.0]);
+    let frame = |k: u32| crop(&big, 7 * k, 2 * k, w, h);
+    let mut sel = KeyframeSelector::default();
+    assert!(sel.observe(&frame(0)).is_keyframe);
+    // Frame 3 is 21.8 px from frame 0 (threshold 25 px): no keyframe by flow; marked, frame
+    // 5 is measured from it (14.6 px) and is not one either, where from frame 0 it would be.
+    assert!(!sel.observe(&frame(3)).is_keyframe);
+    sel.mark_keyframe(&frame(3));
+    let d = sel.observe(&frame(5));
+    let m = d.mean_displacement.expect("measured");
+    assert!(
+        !d.is_keyframe && (m - 2.0 * 7.0f32.hypot(2.0)).abs() < 0.2,
+        "mean {m}"
+    );
+}

@@ -526,3 +526,67 @@ fn far_field_renders_a_backdrop_without_depth_from_a_translated_pose() {
         "the near field got worse: {near:.2} vs {near_off:.2} dB"
     );
 }
+
+/// A camera sliding along the wall of [`wall_and_sky`] with the flow criterion out of reach:
+/// the coverage test makes keyframes as the view leaves what the map holds, so the last frame
+/// renders as well as the first; flow alone keeps one keyframe and the new half of the view
+/// is missing. A still camera makes none (the sky, without depth, never counts).
+#[test]
+fn frames_the_map_does_not_explain_become_keyframes() {
+    let Some(ctx) = gpu(&Default::default()) else {
+        return;
+    };
+    let k = PinholeIntrinsics::new(50.0, 50.0, 32.0, 24.0, 64, 48);
+    let slide = |i: usize| {
+        Se3::new(
+            glam::DQuat::IDENTITY,
+            glam::DVec3::new(-0.1 * i as f64, 0.0, 0.0),
+        )
+    };
+    let run = |coverage: Option<CoverageKeyframes>, pose: &dyn Fn(usize) -> Se3| {
+        let mut cfg = PipelineConfig {
+            keyframe_threshold_px: 1e6,
+            coverage_keyframes: coverage,
+            ..Default::default()
+        };
+        cfg.flow.min_tracked = 1;
+        cfg.optim.iterations_per_keyframe = 20;
+        let mut p = Pipeline::new(ctx.clone(), k, cfg);
+        let mut reasons = Vec::new();
+        for i in 0..8 {
+            let (rgb, depth, _) = wall_and_sky(pose(i), &k);
+            let out = p
+                .process(FrameInput {
+                    timestamp: i as f64,
+                    rgb,
+                    depth: Some(depth),
+                })
+                .unwrap();
+            if out.keyframe {
+                reasons.push(i);
+            }
+        }
+        let (truth, _, far_px) = wall_and_sky(pose(7), &k);
+        let near_px: Vec<bool> = far_px.iter().map(|f| !f).collect();
+        let img = p.render_at(p.frames()[7].t_cw, k.width, k.height).unwrap();
+        (reasons, masked_psnr(&img, &truth, &near_px))
+    };
+    let (with, psnr_with) = run(Some(CoverageKeyframes::default()), &slide);
+    let (without, psnr_without) = run(None, &slide);
+    let (still, _) = run(Some(CoverageKeyframes::default()), &|_| Se3::IDENTITY);
+    eprintln!(
+        "keyframes with coverage {with:?} ({psnr_with:.2} dB at the last frame), flow alone \
+         {without:?} ({psnr_without:.2} dB), still camera {still:?}"
+    );
+    assert_eq!(
+        without,
+        vec![0],
+        "the flow criterion was meant to be out of reach"
+    );
+    assert_eq!(still, vec![0], "a still camera made keyframes");
+    assert!(with.len() >= 3, "coverage keyframes {with:?}");
+    assert!(
+        psnr_with > psnr_without + 5.0,
+        "last frame {psnr_with:.2} dB with coverage keyframes, {psnr_without:.2} dB without"
+    );
+}

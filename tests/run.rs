@@ -10,13 +10,25 @@ use common::{geogs_cmd, run_json};
 #[test]
 fn run_writes_the_contracted_outputs() {
     let out = tempfile::tempdir().unwrap();
-    // Every other frame: outputs name frames by the dataset's numbers (0, 2, …, 10).
-    let mut cmd = geogs_cmd(&["run", "--stride", "2", "--limit", "6", "--json", "--out"]);
+    // Every other frame: outputs name frames by the dataset's numbers (0, 2, …, 10). Flow
+    // keyframes only, so that frame 10 (the only held-out view of six) stays held out: the
+    // coverage test makes it a keyframe (the view has moved past what frame 0 covers).
+    let mut cmd = geogs_cmd(&[
+        "run",
+        "--stride",
+        "2",
+        "--limit",
+        "6",
+        "--no-coverage-keyframes",
+        "--json",
+        "--out",
+    ]);
     cmd.arg(out.path());
     let Some(v) = run_json(cmd) else { return };
     eprintln!("run: {v}");
     assert_eq!(v["frames"], 6);
     assert!(v["keyframes"].as_u64().unwrap() >= 1);
+    assert!(v["config"]["coverage_keyframes"].is_null(), "{v}");
     assert!(v["gaussians"].as_u64().unwrap() > 0);
     assert!(v["ate_rmse"].as_f64().unwrap().is_finite());
     assert!(v["psnr"].as_f64().unwrap() > 10.0);

@@ -160,7 +160,11 @@ impl KeyframeSelector {
     /// criterion (the pipeline's coverage test) restarts the displacement from it.
     pub fn mark_keyframe(&mut self, frame: &GrayImage) {
         let lk = &self.params.lk;
-        let pyramid = Pyramid::new(frame, lk.max_level, lk.window);
+        self.set_reference(Pyramid::new(frame, lk.max_level, lk.window));
+    }
+
+    /// The keyframe's pyramid and corners become what later frames are tracked from.
+    fn set_reference(&mut self, pyramid: Pyramid) {
         let corners = self.params.corners.detect(pyramid.base());
         self.keyframe = Some(KeyframeRef { pyramid, corners });
     }
@@ -188,8 +192,7 @@ impl KeyframeSelector {
         };
         let is_keyframe = reason != KeyframeReason::BelowThreshold;
         if is_keyframe {
-            let corners = self.params.corners.detect(pyramid.base());
-            self.keyframe = Some(KeyframeRef { pyramid, corners });
+            self.set_reference(pyramid);
         }
         KeyframeDecision {
             is_keyframe,

@@ -126,13 +126,15 @@ pub struct PipelineConfig {
 /// the far field's and do not count. Like SplaTAM's silhouette test, it keys on what the map
 /// lacks rather than on how far the image moved. Depth disagreement is not part of it: the
 /// fast preset's maps render in front of the sensor by over 5 % on 15–23 % of even their own
-/// keyframes' pixels (BENCHMARKS.md, "Keyframe coverage"), which would drown the signal.
+/// keyframes' pixels (BENCHMARKS.md, Far field, "keyframes by coverage"), which would drown
+/// the signal.
 #[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 #[serde(default)]
 pub struct CoverageKeyframes {
     /// A frame is a keyframe when the map leaves more than this fraction of its measured
-    /// pixels uncovered, beyond what it leaves of the last keyframe. 5 %: on ICL living room 1 (fast preset) the flow criterion fires at
-    /// 5–12 %, and the 50-frame pan it misses peaks at 5.1 % (renders 20–25 dB there).
+    /// pixels uncovered, beyond what it leaves of the last keyframe. 5 %: on ICL living room 1
+    /// (fast preset) the flow criterion fires at 5–12 %, and the 50-frame pan it misses peaks
+    /// at 5.1 % (renders 20–25 dB there).
     pub max_uncovered: f32,
 }
 

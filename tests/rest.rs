@@ -365,6 +365,27 @@ fn rest_serves_a_live_and_a_finished_session() {
         let gaussians = geogs::splat::ply::read_ply(&ply[..]).unwrap();
         assert_eq!(gaussians.len() as u64, info["gaussians"].as_u64().unwrap());
         check_ply_with_plyfile(&ply, gaussians.len());
+        // The live far field: the offline pipeline's after the same frames.
+        let r = get(&http, format!("{s}/far_field.png"), tok).await;
+        assert_eq!(r.status(), 200);
+        assert_eq!(r.headers()[reqwest::header::CONTENT_TYPE], "image/png");
+        let far = png(r).await.to_rgb8();
+        let want = offline
+            .far_field()
+            .expect("RGB-D sessions have one")
+            .to_image();
+        assert_eq!(far.dimensions(), want.dimensions());
+        let diff = far
+            .as_raw()
+            .iter()
+            .zip(want.as_raw())
+            .map(|(a, b)| f64::from(a.abs_diff(*b)))
+            .sum::<f64>()
+            / want.as_raw().len() as f64;
+        assert!(
+            diff <= 1.0,
+            "live far field off the offline one by {diff} levels"
+        );
         let log = get(&http, format!("{s}/log.mcap"), tok)
             .await
             .bytes()
@@ -462,6 +483,10 @@ fn rest_serves_a_live_and_a_finished_session() {
         assert_eq!(r.content_length(), Some(on_disk.len()));
         let ply = r.bytes().await.unwrap();
         assert!(!geogs::splat::ply::read_ply(&ply[..]).unwrap().is_empty());
+        let r = get(&http, format!("{s}/far_field.png"), tok).await;
+        let on_disk = std::fs::read(server.data.path().join(&id).join("far_field.png")).unwrap();
+        assert_eq!(r.status(), 200);
+        assert_eq!(&r.bytes().await.unwrap()[..], &on_disk[..]);
         let log = get(&http, format!("{s}/log.mcap"), tok)
             .await
             .bytes()
@@ -725,6 +750,7 @@ fn openapi_document_validates_and_covers_every_route() {
         "/v1/sessions/{id}/trajectory",
         "/v1/sessions/{id}/render",
         "/v1/sessions/{id}/map.ply",
+        "/v1/sessions/{id}/far_field.png",
         "/v1/sessions/{id}/log.mcap",
         "/v1/sessions/{id}/events",
     ];

@@ -113,6 +113,8 @@ def main():
         assert v.count == info["gaussians"], (v.count, info["gaussians"])
         for prop in ["x", "y", "z", "f_dc_0", "opacity", "scale_0", "rot_0"]:
             assert prop in v.data.dtype.names, prop
+        far = Image.open(session.far_field(Path(d) / "far_field.png"))
+        assert far.mode == "RGB" and far.size[0] // 2 == far.size[1], (far.mode, far.size)
         log = session.log(Path(d) / "log.mcap")
         from mcap.reader import make_reader
 

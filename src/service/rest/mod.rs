@@ -70,6 +70,7 @@ fn api_routes() -> OpenApiRouter<AppState> {
         .routes(routes!(trajectory))
         .routes(routes!(render))
         .routes(routes!(map_ply))
+        .routes(routes!(far_field_png))
         .routes(routes!(log_mcap))
         .routes(routes!(events))
 }
@@ -520,6 +521,47 @@ async fn map_ply(
             Ok(([(header::CONTENT_TYPE, PLY)], body).into_response())
         }
         None => file_response(s.dir().join("map.ply"), PLY).await,
+    }
+}
+
+/// The far field composited behind the map (the sky, the view through a window: what has no
+/// depth) as an equirectangular panorama in the world frame (the first camera's axes):
+/// longitude `atan2(x, z)` along the width from −π at column 0 (so the centre column looks
+/// along +z), the polar angle from up (−y) down the height; a live session's current one, a
+/// finished one's saved `far_field.png`. `map.ply` does not hold it.
+#[utoipa::path(get, path = "/v1/sessions/{id}/far_field.png", tag = "results", params(("id" = String, Path, description = "The session id")), security(("bearer" = [])), responses(
+    (status = 200, description = "The far field as an 8-bit RGB equirectangular PNG", content_type = "image/png"),
+    (status = 401, description = "No token or API key", body = ProblemBody, content_type = "application/problem+json"), (status = 403, description = "A token of another session", body = ProblemBody, content_type = "application/problem+json"), (status = 404, description = "No such session", body = ProblemBody, content_type = "application/problem+json"), (status = 409, description = "The session has no far field (monocular, or turned off), or no saved one", body = ProblemBody, content_type = "application/problem+json")))]
+async fn far_field_png(
+    State(st): State<AppState>,
+    Path(id): Path<String>,
+    headers: HeaderMap,
+) -> Result<Response, Problem> {
+    let s = session(&st, &id, &headers)?;
+    const PNG: &str = "image/png";
+    match s.live_far_field().await {
+        Some(Some(img)) => {
+            let png = tokio::task::spawn_blocking(move || {
+                let mut out = std::io::Cursor::new(Vec::new());
+                img.write_to(&mut out, ::image::ImageFormat::Png)
+                    .map(|_| out.into_inner())
+            })
+            .await
+            .map_err(|e| Problem::new(StatusCode::INTERNAL_SERVER_ERROR, e.to_string()))?
+            .map_err(|e| {
+                Problem::new(
+                    StatusCode::INTERNAL_SERVER_ERROR,
+                    format!("encoding the far field: {e}"),
+                )
+            })?;
+            Ok(([(header::CONTENT_TYPE, PNG)], png).into_response())
+        }
+        Some(None) => Err(Problem::new(
+            StatusCode::CONFLICT,
+            "the session has no far field (monocular sessions and sessions with the far \
+             field turned off have none)",
+        )),
+        None => file_response(s.dir().join(crate::slam::view::FAR_FIELD_FILE), PNG).await,
     }
 }
 

@@ -13,6 +13,7 @@ use crate::gpu::GpuContext;
 use crate::slam::view::{RenderedView, StoredMap, StoredMapError};
 use crate::splat::Gaussian;
 use crate::trajectory::{Trajectory, TrajectoryFormat};
+use ::image::RgbImage;
 
 use super::{validate_intrinsics, Session, SessionError};
 
@@ -46,6 +47,8 @@ pub(super) enum Control {
         reply: oneshot::Sender<Trajectory>,
     },
     Map(oneshot::Sender<Result<Vec<Gaussian>, SessionError>>),
+    /// The far field's panorama (`None`: the session has none).
+    FarField(oneshot::Sender<Option<RgbImage>>),
 }
 
 /// The pose and camera of a request, given the session's working camera, the size of its
@@ -137,6 +140,13 @@ impl Session {
     /// is the map then).
     pub async fn live_map(&self) -> Option<Result<Vec<Gaussian>, SessionError>> {
         self.ask(Control::Map).await
+    }
+
+    /// The live far field's equirectangular panorama (`Some(None)`: the session has no far
+    /// field: monocular, or turned off); `None` when the session is finished
+    /// (`far_field.png` in its folder is the far field then).
+    pub async fn live_far_field(&self) -> Option<Option<RgbImage>> {
+        self.ask(Control::FarField).await
     }
 }
 

@@ -185,6 +185,10 @@ impl Worker {
                 };
                 let _ = reply.send(r);
             }
+            Control::FarField(reply) => {
+                let far = self.pipeline.as_ref().and_then(|p| p.far_field());
+                let _ = reply.send(far.map(|f| f.to_image()));
+            }
         }
     }
 

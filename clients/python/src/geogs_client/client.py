@@ -351,6 +351,11 @@ class Session:
         """Saves the map as a 3DGS PLY (streamed to the file)."""
         return self._download("map.ply", path)
 
+    def far_field(self, path: Union[str, Path]) -> Path:
+        """Saves the far field behind the map (sky, views through windows: what has no depth)
+        as its equirectangular PNG; `map_ply` does not hold it. Monocular sessions have none."""
+        return self._download("far_field.png", path)
+
     def log(self, path: Union[str, Path]) -> Path:
         """Saves the session's MCAP log (Foxglove schemas)."""
         return self._download("log.mcap", path)

@@ -2,7 +2,6 @@
 //! map expansion, joint optimisation, pruning, and the pose graph that loop closure corrects
 //! drift with.
 
-pub mod bundle;
 pub mod expand;
 pub mod keyframe;
 pub mod loop_closure;

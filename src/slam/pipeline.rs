@@ -112,11 +112,6 @@ pub struct PipelineConfig {
     /// confident prior depth). Kept only if the loss drops and the correction stays within
     /// pre-alignment's bounds. 0 = off (being measured; BENCHMARKS.md, monocular).
     pub keyframe_pose_warmup: usize,
-    /// Monocular only: before a window's keyframes expand the map, a sparse bundle adjustment
-    /// of their prior poses on Lucas–Kanade corner tracks between them, the window's first
-    /// keyframe held (`slam::bundle`; its time counts in the prior's stage). `None`: the
-    /// prior's poses as they come.
-    pub bundle_adjustment: Option<crate::slam::bundle::BundleParams>,
     /// Online loop closure (paper §III-E): SE(3) with a depth sensor, Sim(3) on the
     /// monocular path.
     pub loop_closure: LoopClosureConfig,
@@ -199,7 +194,6 @@ impl Default for PipelineConfig {
             expansion_depth: ExpansionDepth::All,
             keyframe_prealignment: false,
             keyframe_pose_warmup: 0,
-            bundle_adjustment: None,
             loop_closure: LoopClosureConfig::default(),
             inject_drift: None,
         }
@@ -293,8 +287,7 @@ pub struct StageTimes {
     pub keyframe_selection_ms: f64,
     pub map_expansion_ms: f64,
     pub joint_optimization_ms: f64,
-    /// The geometric prior's inference (monocular; per keyframe, like the others), with the
-    /// window's bundle adjustment when `bundle_adjustment` is on.
+    /// The geometric prior's inference (monocular; per keyframe, like the others).
     pub prior_ms: f64,
     /// The final adjustment in total (not per keyframe).
     pub final_adjustment_ms: f64,

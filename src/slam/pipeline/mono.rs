@@ -464,16 +464,6 @@ impl Pipeline {
         m.scales.push(rho);
 
         let levels = self.cfg.optim.pyramid_levels;
-        let adjusted = match &self.cfg.bundle_adjustment {
-            Some(params) => {
-                let t0 = StageTimer::start("prior");
-                let poses =
-                    self.adjust_window(m, &priors[offset..], &keyframes, rho, t_first, params);
-                self.totals.prior_ms += t0.ms();
-                poses
-            }
-            None => None,
-        };
         let mut last = None;
         for (j, &pi) in keyframes.iter().enumerate() {
             let mut fp = priors[j + offset].clone();
@@ -482,10 +472,7 @@ impl Pipeline {
                 *z *= rho as f32;
             }
             fp.intrinsics = self.intrinsics;
-            let mut t_cw = match &adjusted {
-                Some(poses) => poses[j],
-                None => fp.t_cw * t_first,
-            };
+            let mut t_cw = fp.t_cw * t_first;
             if let (Some((rng, rate)), Some(last)) = (&mut self.drift, self.views.last()) {
                 t_cw = super::drifted(t_cw, last.camera.t_cw, rng, *rate);
             }
@@ -587,73 +574,6 @@ impl Pipeline {
             self.close_loops_monocular(m, first_new_view)?;
         }
         Ok(())
-    }
-
-    /// The window's new keyframes' poses after the sparse bundle adjustment
-    /// (`slam::bundle`) of their chained, `rho`-scaled prior poses, with the window's first
-    /// keyframe (the shared one, or the session's first) held: `None` when it could not run,
-    /// and the prior's poses stand.
-    fn adjust_window(
-        &self,
-        m: &Monocular,
-        priors: &[FramePrior],
-        keyframes: &[usize],
-        rho: f64,
-        t_first: Se3,
-        params: &crate::slam::bundle::BundleParams,
-    ) -> Option<Vec<Se3>> {
-        use crate::slam::bundle::{adjust_window, BundleKeyframe};
-        let started = std::time::Instant::now();
-        let (w, h) = (self.intrinsics.width, self.intrinsics.height);
-        let drop = self.cfg.confidence_drop;
-        let mut grays = Vec::new();
-        let mut depths = Vec::new();
-        let mut poses = Vec::new();
-        if let Some(s) = &m.shared {
-            let rgbd = &m.keyframe_rgbd[s.view];
-            grays.push(GrayImage::new(w, h, rgbd.intensity.clone()));
-            depths.push(DepthImage::new(w, h, rgbd.depth.clone()));
-            poses.push(t_first);
-        }
-        for (fp, &pi) in priors.iter().zip(keyframes) {
-            let mut fp = fp.clone();
-            fp.t_cw.translation *= rho;
-            fp.depth.data.iter_mut().for_each(|z| *z *= rho as f32);
-            grays.push(GrayImage::from_rgb8(&m.pending[pi].rgb));
-            depths.push(confident_depth(&fp, drop));
-            poses.push(fp.t_cw * t_first);
-        }
-        // Without a shared keyframe the first new one is the session's first: held too.
-        let kfs: Vec<BundleKeyframe<'_>> = (0..poses.len())
-            .map(|i| BundleKeyframe {
-                gray: &grays[i],
-                depth: &depths[i],
-                t_cw: poses[i],
-                fixed: i == 0,
-                between: &[],
-            })
-            .collect();
-        let (adjusted, report) = adjust_window(&kfs, &self.intrinsics, params)?;
-        let moved: Vec<String> = adjusted
-            .iter()
-            .zip(&poses)
-            .map(|(a, p)| {
-                let d = (a.inverse().translation - p.inverse().translation).length();
-                format!("{:.1}", d * 1e3)
-            })
-            .collect();
-        tracing::info!(
-            points = report.points,
-            observations = report.observations,
-            rms_before_px = report.rms_before_px,
-            rms_after_px = report.rms_after_px,
-            adjusted = report.adjusted,
-            moved_mm = moved.join(" "),
-            ms = started.elapsed().as_secs_f64() * 1e3,
-            "window bundle adjustment"
-        );
-        let skip = usize::from(m.shared.is_some());
-        Some(adjusted[skip..].to_vec())
     }
 
     /// Loop closure after a window (paper §III-E): each new keyframe's candidates are sent
@@ -1016,31 +936,6 @@ mod tests {
             .iter()
             .filter(|f| !f.keyframe)
             .all(|f| f.tracking == TrackingSource::Keyframe));
-    }
-
-    /// The window's bundle adjustment on the same noisy prior: the keyframes start from poses
-    /// the corner tracks agree with, and end much closer to the reference than the prior
-    /// (the photometric refinement alone: 9.1 -> 8.0 mm).
-    #[test]
-    fn bundle_adjustment_corrects_the_prior_poses() {
-        if gpu(&Default::default()).is_none() {
-            return;
-        }
-        let ds = sample(24);
-        let params = ReferenceParams {
-            seed: 1,
-            ..Default::default()
-        };
-        let mut cfg = quick();
-        cfg.bundle_adjustment = Some(Default::default());
-        let p = run(&ds, params, cfg);
-        let (before, after, all) = ates(&*ds, &p);
-        eprintln!(
-            "bundle adjustment: {} keyframes, ATE prior only {before:.4} m, refined {after:.4} m, all frames {all:.4} m",
-            p.keyframe_poses().len()
-        );
-        assert!(after < 0.5 * before, "{after} vs {before}");
-        assert!(all < 0.05, "{all}");
     }
 
     /// A guarded keyframe correction (`set` switches it on) on a barely optimised map (15

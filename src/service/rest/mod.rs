@@ -561,7 +561,17 @@ async fn far_field_png(
             "the session has no far field (monocular sessions and sessions with the far \
              field turned off have none)",
         )),
-        None => file_response(s.dir().join(crate::slam::view::FAR_FIELD_FILE), PNG).await,
+        None => {
+            let path = s.dir().join(crate::slam::view::FAR_FIELD_FILE);
+            if !path.exists() {
+                return Err(Problem::new(
+                    StatusCode::CONFLICT,
+                    "the session saved no far field (monocular sessions and sessions with the \
+                     far field turned off have none, nor do sessions cut short)",
+                ));
+            }
+            file_response(path, PNG).await
+        }
     }
 }
 

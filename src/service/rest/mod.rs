@@ -469,14 +469,24 @@ fn streamed(
     Body::from_stream(ReceiverStream::new(rx))
 }
 
-/// A file of the session's folder, streamed with its length.
-async fn file_response(path: std::path::PathBuf, mime: &'static str) -> Result<Response, Problem> {
+/// A file of the session's folder, streamed with its length. A missing file is 409 with
+/// `missing`, or "the session has no NAME yet".
+async fn file_response(
+    path: std::path::PathBuf,
+    mime: &'static str,
+    missing: Option<&'static str>,
+) -> Result<Response, Problem> {
     let file = std::fs::File::open(&path).map_err(|e| match e.kind() {
         std::io::ErrorKind::NotFound => Problem::new(
             StatusCode::CONFLICT,
-            format!(
-                "the session has no {} yet",
-                path.file_name().unwrap_or_default().to_string_lossy()
+            missing.map_or_else(
+                || {
+                    format!(
+                        "the session has no {} yet",
+                        path.file_name().unwrap_or_default().to_string_lossy()
+                    )
+                },
+                str::to_string,
             ),
         ),
         _ => Problem::new(StatusCode::INTERNAL_SERVER_ERROR, e.to_string()),
@@ -520,7 +530,7 @@ async fn map_ply(
             });
             Ok(([(header::CONTENT_TYPE, PLY)], body).into_response())
         }
-        None => file_response(s.dir().join("map.ply"), PLY).await,
+        None => file_response(s.dir().join("map.ply"), PLY, None).await,
     }
 }
 
@@ -562,15 +572,15 @@ async fn far_field_png(
              field turned off have none)",
         )),
         None => {
-            let path = s.dir().join(crate::slam::view::FAR_FIELD_FILE);
-            if !path.exists() {
-                return Err(Problem::new(
-                    StatusCode::CONFLICT,
+            file_response(
+                s.dir().join(crate::slam::view::FAR_FIELD_FILE),
+                PNG,
+                Some(
                     "the session saved no far field (monocular sessions and sessions with the \
                      far field turned off have none, nor do sessions cut short)",
-                ));
-            }
-            file_response(path, PNG).await
+                ),
+            )
+            .await
         }
     }
 }
@@ -586,7 +596,7 @@ async fn log_mcap(
     headers: HeaderMap,
 ) -> Result<Response, Problem> {
     let s = session(&st, &id, &headers)?;
-    file_response(s.dir().join(LOG_FILE), "application/octet-stream").await
+    file_response(s.dir().join(LOG_FILE), "application/octet-stream", None).await
 }
 
 /// Server-sent events from now on: `frame` per processed frame (pose camera-to-world,

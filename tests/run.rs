@@ -29,6 +29,7 @@ fn run_writes_the_contracted_outputs() {
     assert_eq!(v["frames"], 6);
     assert!(v["keyframes"].as_u64().unwrap() >= 1);
     assert!(v["config"]["coverage_keyframes"].is_null(), "{v}");
+    assert!(v["config"]["backfill_keyframes"].is_null(), "{v}");
     assert!(v["gaussians"].as_u64().unwrap() > 0);
     assert!(v["ate_rmse"].as_f64().unwrap().is_finite());
     assert!(v["psnr"].as_f64().unwrap() > 10.0);

@@ -53,8 +53,9 @@ pub struct RunArgs {
     /// depth instead, as before it): the ablation of the far field.
     #[arg(long)]
     no_far_field: bool,
-    /// Keyframes by optical-flow displacement alone, as the paper (without the test that
-    /// makes a keyframe of a frame the map leaves uncovered): the ablation of that test.
+    /// Keyframes by optical-flow displacement alone, as the paper (without the tests that
+    /// make a keyframe of a frame the map leaves uncovered, or that no keyframe sees): the
+    /// ablation of those tests.
     #[arg(long)]
     no_coverage_keyframes: bool,
     /// A model as NAME=PATH: `megaloc=MODEL.onnx` recognises places for loop closure

@@ -2,6 +2,7 @@
 //! map expansion, joint optimisation, pruning, and the pose graph that loop closure corrects
 //! drift with.
 
+pub mod backfill;
 pub mod expand;
 pub mod keyframe;
 pub mod loop_closure;

@@ -25,6 +25,7 @@ use crate::splat::raster::{Camera, Rasterizer};
 use crate::splat::train::{Trainer, View};
 use crate::splat::GaussianMap;
 
+use super::backfill::{BackfillKeyframes, DepthView, KeptFrame, KeptFrames};
 use super::expand::{fill_holes_far, ExpandParams, Expander};
 use super::loop_closure::{
     global_adjustment_schedule, LoopCloser, LoopClosureConfig, LoopConstraint, LoopStats,
@@ -53,6 +54,10 @@ pub struct PipelineConfig {
     /// flow is below the threshold (`None`: flow alone, as the paper). Flow misses views that
     /// turn back and forth, and objects that come into view without moving the corners much.
     pub coverage_keyframes: Option<CoverageKeyframes>,
+    /// With a depth sensor, before each new keyframe (and when the session finishes), the
+    /// frame since the last keyframe that the keyframes leave most unseen becomes a keyframe
+    /// when that is too much (`None`: off). See [`super::backfill`].
+    pub backfill_keyframes: Option<BackfillKeyframes>,
     /// Gaussians the map's GPU tables hold before they first grow (×1.5 each time): 65 536
     /// fits a fast-preset run without a reallocation.
     pub initial_map_capacity: u32,
@@ -176,6 +181,7 @@ impl Default for PipelineConfig {
             keyframe_reference_width: 640,
             flow: FlowParams::default(),
             coverage_keyframes: Some(CoverageKeyframes::default()),
+            backfill_keyframes: Some(BackfillKeyframes::default()),
             initial_map_capacity: 65_536,
             tracking_reference: TrackingReference::Keyframe,
             odometry: OdometryParams::default(),
@@ -379,6 +385,13 @@ pub struct Pipeline {
     /// coverage test counts only what frames lack beyond it, so a region the map cannot cover
     /// (nothing sampled there) does not make every later frame a keyframe.
     coverage_floor: f32,
+    /// The frames since the last keyframe (`backfill_keyframes`).
+    kept: KeptFrames,
+    /// The sensor depth of the last `window + 1` keyframes, by view index
+    /// (`backfill_keyframes`).
+    keyframe_depths: std::collections::VecDeque<(usize, DepthImage)>,
+    /// Keyframes made by backfill so far.
+    backfilled: usize,
 }
 
 impl Pipeline {
@@ -414,6 +427,9 @@ impl Pipeline {
             }),
             drift: cfg.inject_drift.map(|d| (SeededRng::new(d.seed), d.rate)),
             coverage_floor: 0.0,
+            kept: KeptFrames::default(),
+            keyframe_depths: Default::default(),
+            backfilled: 0,
             ctx,
             cfg,
             intrinsics,
@@ -637,10 +653,16 @@ impl Pipeline {
             loop_closed: false,
         };
         if is_keyframe {
+            let new = DepthView {
+                t_cw: view.camera.t_cw,
+                depth: &depth,
+            };
+            self.backfill(Some(new))?;
             if let (Some((rng, rate)), Some(last)) = (&mut self.drift, self.views.last()) {
                 view.camera.t_cw = drifted(view.camera.t_cw, last.camera.t_cw, rng, *rate);
             }
             out.t_cw = self.add_keyframe(index, frame.timestamp, view, &frame.rgb, &depth)?;
+            self.keep_keyframe_depth(depth.clone());
             if self.cfg.coverage_keyframes.is_some() {
                 let camera = self.views.last().expect("a keyframe was added").camera;
                 self.coverage_floor = self.uncovered_fraction(&camera, &depth)?;
@@ -650,6 +672,14 @@ impl Pipeline {
                 (out.t_cw, out.loop_closed) = self.close_loops(&frame.rgb, current.clone())?;
             }
         }
+        if let (false, Some(c)) = (is_keyframe, self.cfg.backfill_keyframes) {
+            let kept = KeptFrame {
+                index,
+                rgb: frame.rgb,
+                depth,
+            };
+            self.kept.push(kept, c.max_frames);
+        }
         self.previous = Some((current, out.t_cw));
         self.received += 1;
         let anchor = self.views.len() - 1;
@@ -657,6 +687,95 @@ impl Pipeline {
             .push((anchor, out.t_cw * self.views[anchor].camera.t_cw.inverse()));
         self.frames.push(out);
         Ok(out)
+    }
+
+    /// `backfill_keyframes`: while a frame kept since the last keyframe is too little seen by
+    /// the window's keyframes and `new` (the keyframe about to be added; `None` when the
+    /// session finishes), it becomes a keyframe first, at its tracked pose. Then the kept
+    /// frames are dropped.
+    fn backfill(&mut self, new: Option<DepthView<'_>>) -> Result<(), PipelineError> {
+        let Some(c) = self.cfg.backfill_keyframes else {
+            return Ok(());
+        };
+        for _ in 0..c.max_per_keyframe {
+            if self.kept.is_empty() || self.map.len() >= self.gaussian_limit {
+                break;
+            }
+            let t0 = StageTimer::start("keyframe_selection");
+            let mut keyframes: Vec<DepthView<'_>> = self
+                .keyframe_depths
+                .iter()
+                .map(|(v, depth)| DepthView {
+                    t_cw: self.views[*v].camera.t_cw,
+                    depth,
+                })
+                .collect();
+            keyframes.extend(new);
+            let frames = &self.frames;
+            let taken =
+                self.kept
+                    .take_least_seen(&self.intrinsics, &keyframes, |i| frames[i].t_cw, &c);
+            self.totals.keyframe_selection_ms += t0.ms();
+            let Some((kept, unseen)) = taken else {
+                break;
+            };
+            tracing::info!(index = kept.index, unseen, "keyframe by backfill");
+            self.add_kept_keyframe(kept)?;
+        }
+        self.kept.clear();
+        Ok(())
+    }
+
+    /// A kept frame made a keyframe by [`backfill`](Self::backfill): it is added as a new
+    /// keyframe would be, and its frame record says so from now on.
+    fn add_kept_keyframe(&mut self, kept: KeptFrame) -> Result<(), PipelineError> {
+        let KeptFrame { index, rgb, depth } = kept;
+        let record = self.frames[index];
+        let target = Target::upload(&self.ctx, &rgb, Some(&depth))?;
+        let pyramid = self
+            .trainer
+            .pyramid(target, self.cfg.optim.pyramid_levels)?;
+        let mut view = View::new(self.camera(record.t_cw), pyramid)
+            .with_learning_rates(self.cfg.tracking_lr, self.cfg.optim.exposure_lr);
+        if let (Some((rng, rate)), Some(last)) = (&mut self.drift, self.views.last()) {
+            view.camera.t_cw = drifted(view.camera.t_cw, last.camera.t_cw, rng, *rate);
+        }
+        let mut t_cw = self.add_keyframe(index, record.timestamp, view, &rgb, &depth)?;
+        self.anchors[index] = (self.views.len() - 1, Se3::IDENTITY);
+        self.frames[index].keyframe = true;
+        self.backfilled += 1;
+        let (w, h) = rgb.dimensions();
+        let rgbd = RgbdImage::new(w, h, GrayImage::from_rgb8(&rgb).data, depth.data.clone());
+        self.keep_keyframe_depth(depth);
+        if self.loop_closer.is_some() {
+            let closed;
+            (t_cw, closed) = self.close_loops(&rgb, rgbd)?;
+            self.frames[index].loop_closed |= closed;
+        }
+        self.frames[index].t_cw = t_cw;
+        Ok(())
+    }
+
+    /// Keeps the newest keyframe's sensor depth for the backfill test, the window's worth.
+    fn keep_keyframe_depth(&mut self, depth: DepthImage) {
+        if self.cfg.backfill_keyframes.is_none() {
+            return;
+        }
+        self.keyframe_depths
+            .push_back((self.views.len() - 1, depth));
+        while self.keyframe_depths.len() > self.cfg.window.max(1) + 1 {
+            self.keyframe_depths.pop_front();
+        }
+    }
+
+    /// Keyframes made by backfill so far: earlier frames whose results said "not a keyframe".
+    pub fn backfilled_keyframes(&self) -> usize {
+        self.backfilled
+    }
+
+    /// Frames that a later keyframe (or `finish`) may still make keyframes by backfill.
+    pub fn backfill_candidates(&self) -> Vec<usize> {
+        self.kept.indices()
     }
 
     /// The frame's pose by dense alignment against the configured reference; if that covers
@@ -973,6 +1092,9 @@ impl Pipeline {
     ) -> Result<(), PipelineError> {
         if self.mono.is_some() {
             self.flush_monocular()?;
+        } else {
+            // Frames past the last keyframe that it leaves unseen.
+            self.backfill(None)?;
         }
         let n = self.views.len();
         if n == 0 || self.map.is_empty() || self.cfg.final_iterations == 0 {

@@ -368,6 +368,7 @@ pub fn run_dataset(
     }
     if opts.no_coverage_keyframes {
         cfg.coverage_keyframes = None;
+        cfg.backfill_keyframes = None;
     }
     if opts.inject_drift.is_some() {
         cfg.inject_drift = opts.inject_drift;
@@ -417,7 +418,8 @@ pub struct RunOptions {
     pub no_loop_closure: bool,
     /// The ablation without the far field (`--no-far-field`), over the configuration.
     pub no_far_field: bool,
-    /// Keyframes by optical flow alone (`--no-coverage-keyframes`), over the configuration.
+    /// Keyframes by optical flow alone (`--no-coverage-keyframes`: neither coverage nor
+    /// backfill keyframes), over the configuration.
     pub no_coverage_keyframes: bool,
     /// A MegaLoc export for place recognition (`--model megaloc=PATH`); `None` = the
     /// model-free descriptor.
@@ -579,10 +581,13 @@ pub fn run_frames(
         pipeline.set_place_descriptor(d);
     }
     // Originals of keyframes (for the full-resolution figure) and working-size images of the
-    // held-out candidates; keyframe flags are known when `process` returns, even when pending.
+    // held-out candidates; keyframe flags are known when `process` returns, even when pending,
+    // except for frames a later keyframe backfills (`backfill_candidates`), kept until then.
     let mut originals = std::collections::HashMap::new();
     let mut heldout = std::collections::HashMap::new();
     let mut working = std::collections::HashMap::new();
+    let mut candidates = std::collections::HashMap::new();
+
     let mut full = [w, h];
     let total = match frames.size_hint() {
         (lo, Some(hi)) if lo == hi => Some(hi),
@@ -611,9 +616,21 @@ pub fn run_frames(
             if let Some(o) = original {
                 originals.insert(i, o);
             }
-        } else if i % HELDOUT_INTERVAL == 0 {
-            heldout.insert(i, rgb);
+        } else {
+            if i % HELDOUT_INTERVAL == 0 {
+                heldout.insert(i, rgb.clone());
+            }
+            if pipeline.backfill_candidates().last() == Some(&i) {
+                candidates.insert(i, (rgb, original));
+            }
         }
+        adopt_backfilled(
+            &pipeline,
+            &mut candidates,
+            &mut working,
+            &mut originals,
+            &mut heldout,
+        );
         progress.frame(i, total, working.len(), pipeline.map().len());
     }
     anyhow::ensure!(pipeline.received() > 0, "no frames to run on");
@@ -626,6 +643,13 @@ pub fn run_frames(
     pipeline
         .finish_with(&mut |done, steps| progress.final_step(done, steps))
         .context("final adjustment")?;
+    adopt_backfilled(
+        &pipeline,
+        &mut candidates,
+        &mut working,
+        &mut originals,
+        &mut heldout,
+    );
     progress.evaluating();
     let wall_s = start.elapsed().as_secs_f64();
     tracing::info!(wall_s = wall_s.round(), "finished; evaluating");
@@ -734,4 +758,30 @@ pub fn run_frames(
         serde_json::to_string_pretty(&report)? + "\n",
     )?;
     Ok(report)
+}
+
+type Images = std::collections::HashMap<usize, RgbImage>;
+
+/// Moves the images of `candidates` (working size, original) that the pipeline has since made
+/// keyframes by backfill into the keyframes' maps, and drops those it no longer may.
+fn adopt_backfilled(
+    pipeline: &Pipeline,
+    candidates: &mut std::collections::HashMap<usize, (RgbImage, Option<RgbImage>)>,
+    working: &mut Images,
+    originals: &mut Images,
+    heldout: &mut Images,
+) {
+    let still: std::collections::HashSet<usize> =
+        pipeline.backfill_candidates().into_iter().collect();
+    candidates.retain(|&i, (rgb, original)| {
+        if pipeline.frames()[i].keyframe {
+            heldout.remove(&i);
+            working.insert(i, std::mem::take(rgb));
+            if let Some(o) = original.take() {
+                originals.insert(i, o);
+            }
+            return false;
+        }
+        still.contains(&i)
+    });
 }

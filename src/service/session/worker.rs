@@ -259,6 +259,7 @@ impl Worker {
         }
         let f = frame.input;
         let input = prepare_frame(f.timestamp, f.rgb, f.depth, work.width, work.height);
+        let backfilled = pipeline.backfilled_keyframes();
         match pipeline.process(input) {
             Ok(output) => {
                 if let Err(e) = self.record_result(&output) {
@@ -267,7 +268,9 @@ impl Worker {
                 let pipeline = self.pipeline.as_ref().expect("created above");
                 let mut s = self.session.status.lock().unwrap();
                 s.frames_processed += 1;
-                s.keyframes += output.keyframe as u64;
+                // Earlier frames this keyframe backfilled count too (their results are sent).
+                let backfilled = pipeline.backfilled_keyframes() - backfilled;
+                s.keyframes += output.keyframe as u64 + backfilled as u64;
                 s.gaussians = pipeline.map().len() as u64;
                 s.map_full = pipeline.map_full();
                 if output.tracking != crate::slam::pipeline::TrackingSource::Pending {
@@ -401,7 +404,12 @@ impl Worker {
             if let Err(e) = write_outputs(p, &self.session.dir) {
                 return Err(self.fail(format!("{e:#}")));
             }
-            self.session.status.lock().unwrap().gaussians = p.map().len() as u64;
+            let mut s = self.session.status.lock().unwrap();
+            s.gaussians = p.map().len() as u64;
+            // Finishing can backfill keyframes among the last frames.
+            if !p.is_monocular() {
+                s.keyframes = p.keyframe_poses().len() as u64;
+            }
         }
         let mut s = self.session.status.lock().unwrap();
         if s.state != SessionState::Failed {

@@ -590,3 +590,76 @@ fn frames_the_map_does_not_explain_become_keyframes() {
         "last frame {psnr_with:.2} dB with coverage keyframes, {psnr_without:.2} dB without"
     );
 }
+
+/// A camera sliding along [`wall_and_sky`]'s wall with flow and coverage out of reach keeps
+/// one keyframe; when the session finishes, backfill makes the frame that keyframe leaves most
+/// unseen (the last, about half unseen) a keyframe too, so that it renders as the first does.
+#[test]
+fn finishing_backfills_a_keyframe_for_frames_no_keyframe_sees() {
+    let Some(ctx) = gpu(&Default::default()) else {
+        return;
+    };
+    let k = PinholeIntrinsics::new(50.0, 50.0, 32.0, 24.0, 64, 48);
+    let pose = |i: usize| {
+        Se3::new(
+            glam::DQuat::IDENTITY,
+            glam::DVec3::new(-0.1 * i as f64, 0.0, 0.0),
+        )
+    };
+    let run = |backfill: Option<BackfillKeyframes>| {
+        let mut cfg = PipelineConfig {
+            keyframe_threshold_px: 1e6,
+            coverage_keyframes: None,
+            backfill_keyframes: backfill,
+            ..Default::default()
+        };
+        cfg.flow.min_tracked = 1;
+        cfg.optim.iterations_per_keyframe = 20;
+        cfg.final_iterations = 10;
+        let mut p = Pipeline::new(ctx.clone(), k, cfg);
+        for i in 0..12 {
+            let (rgb, depth, _) = wall_and_sky(pose(i), &k);
+            let out = p
+                .process(FrameInput {
+                    timestamp: i as f64,
+                    rgb,
+                    depth: Some(depth),
+                })
+                .unwrap();
+            assert_eq!(out.keyframe, i == 0, "frame {i}");
+        }
+        let candidates = p.backfill_candidates();
+        p.finish().unwrap();
+        let keyframes: Vec<usize> = p.keyframe_poses().iter().map(|k| k.0).collect();
+        let flags: Vec<usize> = p
+            .frames()
+            .iter()
+            .filter(|f| f.keyframe)
+            .map(|f| f.index)
+            .collect();
+        assert_eq!(keyframes, flags, "keyframes and frame records disagree");
+        let (truth, _, far_px) = wall_and_sky(pose(11), &k);
+        let near_px: Vec<bool> = far_px.iter().map(|f| !f).collect();
+        let img = p.render_at(p.frames()[11].t_cw, k.width, k.height).unwrap();
+        (
+            candidates,
+            keyframes,
+            p.backfilled_keyframes(),
+            masked_psnr(&img, &truth, &near_px),
+        )
+    };
+    let (candidates, with, made, psnr_with) = run(Some(BackfillKeyframes::default()));
+    let (_, without, _, psnr_without) = run(None);
+    eprintln!(
+        "candidates {candidates:?}; keyframes with backfill {with:?} ({psnr_with:.2} dB at the \
+         last frame), without {without:?} ({psnr_without:.2} dB)"
+    );
+    assert_eq!(candidates, (1..12).collect::<Vec<_>>());
+    assert_eq!(without, vec![0]);
+    assert_eq!(with, vec![0, 11]);
+    assert_eq!(made, 1);
+    assert!(
+        psnr_with > psnr_without + 5.0,
+        "last frame {psnr_with:.2} dB with backfill, {psnr_without:.2} dB without"
+    );
+}

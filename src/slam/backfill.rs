@@ -30,7 +30,8 @@ pub struct BackfillKeyframes {
     /// (the sensor's noise and the tracked poses' error at a few metres).
     pub depth_tolerance: f32,
     /// At most this many frames are kept between keyframes; past it every other one is dropped,
-    /// so a long gap stays sampled evenly in bounded memory.
+    /// so a long gap stays sampled evenly in bounded memory (64 frames of colour and depth:
+    /// 8.6 MB at the fast preset's 160 × 120, 135 MB at 640 × 480).
     pub max_frames: usize,
     /// At most this many backfilled keyframes before each new one.
     pub max_per_keyframe: usize,

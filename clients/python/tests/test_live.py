@@ -66,7 +66,8 @@ def main():
     assert np.allclose(np.linalg.norm(traj.quaternions_xyzw, axis=1), 1.0)
     tum = [l for l in session.trajectory_text("tum").splitlines() if not l.startswith("#")]
     assert len(tum) == n
-    assert len(session.trajectory(keyframes=True)) == len(keyframes)
+    # Keyframes backfilled later (README, Keyframes) are in the trajectory, not in the results.
+    assert len(session.trajectory(keyframes=True)) == info["keyframes"] >= len(keyframes), info
 
     # Keyframe 0 at its own pose, and a held-out frame at its estimated pose (4x4 matrix form).
     image0 = np.asarray(Image.open(sample / "image" / "00000.jpg").convert("RGB"))

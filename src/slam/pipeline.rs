@@ -56,7 +56,10 @@ pub struct PipelineConfig {
     pub coverage_keyframes: Option<CoverageKeyframes>,
     /// With a depth sensor, before each new keyframe (and when the session finishes), the
     /// frame since the last keyframe that the keyframes leave most unseen becomes a keyframe
-    /// when that is too much (`None`: off). See [`super::backfill`].
+    /// when that is too much. See [`super::backfill`]. Off (`None`) by default: on ICL living
+    /// room 1 it lifts the pan's views by 5–6 dB but, with the constant depth loss it was
+    /// measured with, the run ends below the coverage keyframes' figures (BENCHMARKS.md, Far
+    /// field, "keyframes by backfill").
     pub backfill_keyframes: Option<BackfillKeyframes>,
     /// Gaussians the map's GPU tables hold before they first grow (×1.5 each time): 65 536
     /// fits a fast-preset run without a reallocation.
@@ -181,7 +184,7 @@ impl Default for PipelineConfig {
             keyframe_reference_width: 640,
             flow: FlowParams::default(),
             coverage_keyframes: Some(CoverageKeyframes::default()),
-            backfill_keyframes: Some(BackfillKeyframes::default()),
+            backfill_keyframes: None,
             initial_map_capacity: 65_536,
             tracking_reference: TrackingReference::Keyframe,
             odometry: OdometryParams::default(),

@@ -27,7 +27,7 @@ use super::pipeline::{FrameInput, Pipeline, PipelineConfig, StageTimes};
 #[serde(rename_all = "lowercase")]
 pub enum Preset {
     /// CPU-only machines: at most 160 px wide, 50 steps per keyframe, 500 final-adjustment
-    /// steps; with a depth sensor, a constant depth term.
+    /// steps.
     Fast,
     /// The paper's / reference code's settings at the dataset's resolution.
     Paper,
@@ -43,13 +43,6 @@ impl Preset {
                 // final adjustment give 26.1 dB; 50 and 500 give 29.9 dB.
                 cfg.optim.iterations_per_keyframe = 50;
                 cfg.final_iterations = 500;
-                // A sensor's depth is right where it measures: its term stays on at 0.05 rather
-                // than the reference code's 0.01 decaying ×0.9 a step (made for a prior's
-                // distorted depth, gone after ~20 of 50 steps). On icl_livingroom1: ATE, keyframe
-                // and full-resolution PSNR better, held-out better with backfill keyframes
-                // (BENCHMARKS.md, Far field, "a constant depth loss", "keyframes by backfill").
-                cfg.optim.loss.depth = 0.05;
-                cfg.optim.depth_weight_decay = 1.0;
                 let w = k.width.min(FAST_MAX_WIDTH);
                 let h = ((k.height as f64 * w as f64 / k.width as f64).round() as u32).max(1);
                 (cfg, k.scaled_to(w, h))
@@ -75,10 +68,6 @@ impl Preset {
             width,
             height,
         ));
-        // A prior's depth is distorted: the reference code's decaying depth term.
-        let optim = crate::config::OptimConfig::default();
-        cfg.optim.loss.depth = optim.loss.depth;
-        cfg.optim.depth_weight_decay = optim.depth_weight_decay;
         cfg.final_pose_refinement = true;
         cfg.final_pose_lr = Some(1e-3);
         cfg.final_lr_decay = 0.1;
@@ -795,26 +784,4 @@ fn adopt_backfilled(
         }
         still.contains(&i)
     });
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    /// The fast preset keeps a constant depth term with a sensor's depth, and the reference
-    /// code's decaying one for a monocular prior's.
-    #[test]
-    fn the_fast_preset_keeps_the_depth_term_on_only_for_sensor_depth() {
-        let k = PinholeIntrinsics::new(525.0, 525.0, 320.0, 240.0, 640, 480);
-        let (rgbd, _) = Preset::Fast.configure(&k);
-        assert_eq!(
-            (rgbd.optim.loss.depth, rgbd.optim.depth_weight_decay),
-            (0.05, 1.0)
-        );
-        let (mono, _) = Preset::Fast.configure_size(640, 480);
-        let reference = crate::config::OptimConfig::default();
-        assert_eq!(mono.optim.loss, reference.loss);
-        assert_eq!(mono.optim.depth_weight_decay, reference.depth_weight_decay);
-        assert_eq!(mono.optim.iterations_per_keyframe, 50);
-    }
 }

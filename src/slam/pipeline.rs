@@ -665,7 +665,7 @@ impl Pipeline {
                 view.camera.t_cw = drifted(view.camera.t_cw, last.camera.t_cw, rng, *rate);
             }
             out.t_cw = self.add_keyframe(index, frame.timestamp, view, &frame.rgb, &depth)?;
-            self.keep_keyframe_depth(depth.clone());
+            self.keep_keyframe_depth(&depth);
             if self.cfg.coverage_keyframes.is_some() {
                 let camera = self.views.last().expect("a keyframe was added").camera;
                 self.coverage_floor = self.uncovered_fraction(&camera, &depth)?;
@@ -749,7 +749,7 @@ impl Pipeline {
         self.backfilled += 1;
         let (w, h) = rgb.dimensions();
         let rgbd = RgbdImage::new(w, h, GrayImage::from_rgb8(&rgb).data, depth.data.clone());
-        self.keep_keyframe_depth(depth);
+        self.keep_keyframe_depth(&depth);
         if self.loop_closer.is_some() {
             let closed;
             (t_cw, closed) = self.close_loops(&rgb, rgbd)?;
@@ -760,12 +760,12 @@ impl Pipeline {
     }
 
     /// Keeps the newest keyframe's sensor depth for the backfill test, the window's worth.
-    fn keep_keyframe_depth(&mut self, depth: DepthImage) {
+    fn keep_keyframe_depth(&mut self, depth: &DepthImage) {
         if self.cfg.backfill_keyframes.is_none() {
             return;
         }
         self.keyframe_depths
-            .push_back((self.views.len() - 1, depth));
+            .push_back((self.views.len() - 1, depth.clone()));
         while self.keyframe_depths.len() > self.cfg.window.max(1) + 1 {
             self.keyframe_depths.pop_front();
         }

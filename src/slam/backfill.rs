@@ -146,6 +146,11 @@ impl KeptFrames {
         self.frames.iter().map(|f| f.index).collect()
     }
 
+    /// Whether frame `index` is kept (the frames are few: at most `capacity`).
+    pub fn contains(&self, index: usize) -> bool {
+        self.frames.iter().any(|f| f.index == index)
+    }
+
     /// The kept frame that `keyframes` leave most unseen, with its fraction, when that is over
     /// `max_unseen`; `pose(index)` gives a kept frame's current pose. Removes it.
     pub fn take_least_seen(
@@ -266,9 +271,12 @@ mod tests {
                 depth: DepthImage::new(1, 1, vec![1.0]),
             };
             kept.push(frame, 4);
+            // The newest frame is always kept (the run loop relies on it).
+            assert!(kept.contains(index));
         }
-        let kept = kept.indices();
-        assert!(kept.len() <= 4, "{kept:?}");
-        assert_eq!((kept[0], *kept.last().unwrap()), (0, 8), "{kept:?}");
+        let indices = kept.indices();
+        assert!(indices.len() <= 4, "{indices:?}");
+        assert_eq!((indices[0], *indices.last().unwrap()), (0, 8), "{indices:?}");
+        assert!((0..9).all(|i| kept.contains(i) == indices.contains(&i)));
     }
 }

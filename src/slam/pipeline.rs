@@ -781,6 +781,12 @@ impl Pipeline {
         self.kept.indices()
     }
 
+    /// Whether frame `index` is among [`backfill_candidates`](Self::backfill_candidates),
+    /// without collecting them (the run loop asks once a frame).
+    pub fn is_backfill_candidate(&self, index: usize) -> bool {
+        self.kept.contains(index)
+    }
+
     /// The frame's pose by dense alignment against the configured reference; if that covers
     /// too little of the view, against the previous frame; else the prediction itself.
     fn track_frame(

@@ -617,11 +617,16 @@ pub fn run_frames(
                 originals.insert(i, o);
             }
         } else {
-            if i % HELDOUT_INTERVAL == 0 {
-                heldout.insert(i, rgb.clone());
-            }
-            if pipeline.backfill_candidates().last() == Some(&i) {
+            // A candidate keeps its own copy: it may become a keyframe, and then it is no
+            // held-out view.
+            let held = (i % HELDOUT_INTERVAL == 0).then_some(i);
+            if pipeline.is_backfill_candidate(i) {
+                if let Some(i) = held {
+                    heldout.insert(i, rgb.clone());
+                }
                 candidates.insert(i, (rgb, original));
+            } else if let Some(i) = held {
+                heldout.insert(i, rgb);
             }
         }
         adopt_backfilled(
@@ -771,8 +776,6 @@ fn adopt_backfilled(
     originals: &mut Images,
     heldout: &mut Images,
 ) {
-    let still: std::collections::HashSet<usize> =
-        pipeline.backfill_candidates().into_iter().collect();
     candidates.retain(|&i, (rgb, original)| {
         if pipeline.frames()[i].keyframe {
             heldout.remove(&i);
@@ -782,6 +785,6 @@ fn adopt_backfilled(
             }
             return false;
         }
-        still.contains(&i)
+        pipeline.is_backfill_candidate(i)
     });
 }

@@ -276,7 +276,11 @@ mod tests {
         }
         let indices = kept.indices();
         assert!(indices.len() <= 4, "{indices:?}");
-        assert_eq!((indices[0], *indices.last().unwrap()), (0, 8), "{indices:?}");
+        assert_eq!(
+            (indices[0], *indices.last().unwrap()),
+            (0, 8),
+            "{indices:?}"
+        );
         assert!((0..9).all(|i| kept.contains(i) == indices.contains(&i)));
     }
 }

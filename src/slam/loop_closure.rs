@@ -52,6 +52,12 @@ pub struct LoopClosureConfig {
     /// to the keyframes the correction moved most (see [`global_adjustment_schedule`]). The
     /// paper's 21.7 ms per keyframe (Table III) is a few steps on average.
     pub global_steps_max: usize,
+    /// 0: a correction runs its global adjustment before the frame that triggered it returns
+    /// (the paper's order; on a CPU Vulkan device that held one frame up 124 s, BENCHMARKS).
+    /// N > 0: the steps are queued and each later frame runs N of them after its own work
+    /// (the session's finish runs what is left), so a correction holds no frame up by more
+    /// than N steps.
+    pub global_steps_per_frame: usize,
     /// A coarse relative pose from sparse matches, which verification also starts dense
     /// registration from (loops whose drift is beyond the dense alignment's reach); `None`
     /// = from the current estimate only.
@@ -71,6 +77,7 @@ impl Default for LoopClosureConfig {
             scale_sigma: (0.02, 0.01),
             global_steps_per_keyframe: 5,
             global_steps_max: 100,
+            global_steps_per_frame: 0,
             sparse_init: Some(SparseInitParams::default()),
         }
     }

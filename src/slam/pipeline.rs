@@ -390,6 +390,9 @@ pub struct Pipeline {
     coverage_floor: f32,
     /// The frames since the last keyframe (`backfill_keyframes`).
     kept: KeptFrames,
+    /// Global-adjustment steps (keyframe view indices) that loop corrections left to the
+    /// frames after them (`loop_closure.global_steps_per_frame`), oldest first.
+    deferred_global: std::collections::VecDeque<usize>,
     /// The sensor depth of the last `window + 1` keyframes, by view index
     /// (`backfill_keyframes`).
     keyframe_depths: std::collections::VecDeque<(usize, DepthImage)>,
@@ -431,6 +434,7 @@ impl Pipeline {
             drift: cfg.inject_drift.map(|d| (SeededRng::new(d.seed), d.rate)),
             coverage_floor: 0.0,
             kept: KeptFrames::default(),
+            deferred_global: Default::default(),
             keyframe_depths: Default::default(),
             backfilled: 0,
             ctx,
@@ -580,9 +584,24 @@ impl Pipeline {
                 h: kh,
             });
         }
-        if self.mono.is_some() {
-            return self.process_monocular(frame);
-        }
+        let out = if self.mono.is_some() {
+            self.process_monocular(frame)?
+        } else {
+            self.process_depth(frame, index)?
+        };
+        // After the frame's own work, so that its result is not held up by them.
+        self.run_deferred_global_steps(self.cfg.loop_closure.global_steps_per_frame)?;
+        Ok(out)
+    }
+
+    /// [`process`](Self::process) for a frame with sensor depth (`index`: its number; the
+    /// size is checked).
+    fn process_depth(
+        &mut self,
+        frame: FrameInput,
+        index: usize,
+    ) -> Result<FrameOutput, PipelineError> {
+        let (w, h) = frame.rgb.dimensions();
         let depth = frame.depth.ok_or(PipelineError::MissingDepth { index })?;
         if (depth.width, depth.height) != (w, h) {
             return Err(PipelineError::DepthSize {
@@ -1015,13 +1034,40 @@ impl Pipeline {
         // (RGB-D: `previous` is replaced by this keyframe's frame right after.)
         self.refresh_frame_poses(0);
         rescale(self, &optimized.corrections)?;
+        self.totals.global_adjustment_ms += t0.ms();
         // Map-only steps over the keyframes (bounded), so that the seams between corrected
-        // keyframes' Gaussians are refit.
+        // keyframes' Gaussians are refit: now, or queued behind what earlier corrections
+        // left (the newest kept within the bound) for the frames that follow.
+        let max = self.cfg.loop_closure.global_steps_max;
+        self.deferred_global.extend(schedule);
+        while self.deferred_global.len() > max {
+            self.deferred_global.pop_front();
+        }
+        if self.cfg.loop_closure.global_steps_per_frame == 0 {
+            self.run_deferred_global_steps(usize::MAX)?;
+        }
+        let ms = correction.elapsed().as_secs_f64() * 1e3;
+        let lc = self.loop_closer.as_mut().expect("loop closure on");
+        lc.stats.record_correction(ms);
+        tracing::info!(correction_ms = ms, "loop correction applied");
+        Ok(Some(optimized.corrections))
+    }
+
+    /// Runs up to `budget` of the queued global-adjustment steps (map only, one keyframe a
+    /// step, at full resolution).
+    fn run_deferred_global_steps(&mut self, budget: usize) -> Result<(), PipelineError> {
+        if self.deferred_global.is_empty() || budget == 0 {
+            return Ok(());
+        }
+        let t0 = StageTimer::start("global_adjustment");
         let flags: Vec<bool> = self.views.iter().map(|v| v.optimize_pose).collect();
         self.views.iter_mut().for_each(|v| v.optimize_pose = false);
+        let weights = self.cfg.optim.loss;
         let mut result = Ok(());
-        for k in schedule {
-            let weights = self.cfg.optim.loss;
+        for _ in 0..budget {
+            let Some(k) = self.deferred_global.pop_front() else {
+                break;
+            };
             if let Err(e) = self
                 .trainer
                 .step(&self.map, &mut self.views[k..k + 1], 0, &weights)
@@ -1033,13 +1079,13 @@ impl Pipeline {
         for (v, f) in self.views.iter_mut().zip(flags) {
             v.optimize_pose = f;
         }
-        result?;
         self.totals.global_adjustment_ms += t0.ms();
-        let ms = correction.elapsed().as_secs_f64() * 1e3;
-        let lc = self.loop_closer.as_mut().expect("loop closure on");
-        lc.stats.record_correction(ms);
-        tracing::info!(correction_ms = ms, "loop correction applied");
-        Ok(Some(optimized.corrections))
+        Ok(result?)
+    }
+
+    /// Global-adjustment steps that loop corrections have left for the frames after them.
+    pub fn deferred_global_steps(&self) -> usize {
+        self.deferred_global.len()
     }
 
     /// The loops in the pose graph now (empty when loop closure is off).
@@ -1105,6 +1151,7 @@ impl Pipeline {
             // Frames past the last keyframe that it leaves unseen.
             self.backfill(None)?;
         }
+        self.run_deferred_global_steps(usize::MAX)?;
         let n = self.views.len();
         if n == 0 || self.map.is_empty() || self.cfg.final_iterations == 0 {
             return Ok(());

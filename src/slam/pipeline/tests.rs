@@ -284,15 +284,14 @@ fn final_pose_refinement_pulls_a_displaced_keyframe_back() {
     }
 }
 
-/// Loop closure in the pipeline: the sample's frames 0, 4, …, 40 played forward and back with
-/// drift injected into the keyframes; the backward half closes loops onto the forward one,
-/// the corrections move keyframes, frames and Gaussians together, and the keyframes end
-/// closer to the reference than without loop closure.
-#[test]
-fn loop_closure_corrects_injected_drift_on_a_sequence_played_back() {
-    let Some(ctx) = gpu(&Default::default()) else {
-        return;
-    };
+/// The sample's frames 0, 10, …, 40 and back to 0, every frame a keyframe, with strong drift
+/// injected into the keyframes: what the loop-closure tests play back.
+fn played_back_sequence() -> (
+    Box<dyn crate::dataset::Dataset>,
+    PinholeIntrinsics,
+    PipelineConfig,
+    Vec<usize>,
+) {
     let (ds, k, mut cfg) = sample(41);
     // 0, 10, …, 40, then 30, …, 0 (the turn is not repeated: an unmoved frame is no keyframe).
     let order: Vec<usize> = (0..=40)
@@ -306,40 +305,68 @@ fn loop_closure_corrects_injected_drift_on_a_sequence_played_back() {
     // Strong drift (30 cm and 3° per metre) so that it stands well above the reference
     // trajectory's own centimetre.
     cfg.inject_drift = Some(DriftInjection { rate: 0.3, seed: 3 });
-    let run = |cfg: PipelineConfig| {
-        let mut p = Pipeline::new(ctx.clone(), k, cfg);
-        for &i in &order {
-            let f = ds.frame(i).unwrap();
-            let (rgb, depth) = half(&f.rgb, f.depth.as_ref().unwrap());
-            p.process(FrameInput {
+    (ds, k, cfg, order)
+}
+
+/// Plays `order` through a pipeline, calling `after(pipeline, result)` after each frame.
+fn play_back(
+    ctx: &Arc<crate::gpu::GpuContext>,
+    ds: &dyn crate::dataset::Dataset,
+    k: PinholeIntrinsics,
+    order: &[usize],
+    cfg: PipelineConfig,
+    after: &mut dyn FnMut(&Pipeline, &FrameOutput),
+) -> Pipeline {
+    let mut p = Pipeline::new(ctx.clone(), k, cfg);
+    for &i in order {
+        let f = ds.frame(i).unwrap();
+        let (rgb, depth) = half(&f.rgb, f.depth.as_ref().unwrap());
+        let out = p
+            .process(FrameInput {
                 // Increasing, as a stream's must be, also when the frames play back.
                 timestamp: p.frames().len() as f64,
                 rgb,
                 depth: Some(depth),
             })
             .unwrap();
-        }
-        p
+        after(&p, &out);
+    }
+    p
+}
+
+/// RMS distance of the keyframe centres from the reference's, both in the first camera's
+/// frame.
+fn played_back_error(ds: &dyn crate::dataset::Dataset, order: &[usize], p: &Pipeline) -> f64 {
+    let c0 = ds.reference_pose_cw(0).unwrap();
+    let kfs = p.keyframe_poses();
+    let s: f64 = kfs
+        .iter()
+        .map(|(frame, _, t_cw)| {
+            let r = ds.reference_pose_cw(order[*frame]).unwrap() * c0.inverse();
+            (t_cw.inverse().translation - r.inverse().translation).length_squared()
+        })
+        .sum();
+    (s / kfs.len() as f64).sqrt()
+}
+
+/// Loop closure in the pipeline: the played-back sequence closes loops in its backward half
+/// onto the forward one, the corrections move keyframes, frames and Gaussians together, and
+/// the keyframes end closer to the reference than without loop closure.
+#[test]
+fn loop_closure_corrects_injected_drift_on_a_sequence_played_back() {
+    let Some(ctx) = gpu(&Default::default()) else {
+        return;
     };
-    let closed = run(cfg.clone());
+    let (ds, k, cfg, order) = played_back_sequence();
+    let closed = play_back(&ctx, &*ds, k, &order, cfg.clone(), &mut |_, _| {});
     let mut off = cfg;
     off.loop_closure.enabled = false;
-    let open_loop = run(off);
-    // Keyframe centres against the reference, both in the first camera's frame.
-    let c0 = ds.reference_pose_cw(0).unwrap();
-    let error = |p: &Pipeline| {
-        let kfs = p.keyframe_poses();
-        let s: f64 = kfs
-            .iter()
-            .map(|(frame, _, t_cw)| {
-                let r = ds.reference_pose_cw(order[*frame]).unwrap() * c0.inverse();
-                (t_cw.inverse().translation - r.inverse().translation).length_squared()
-            })
-            .sum();
-        (s / kfs.len() as f64).sqrt()
-    };
+    let open_loop = play_back(&ctx, &*ds, k, &order, off, &mut |_, _| {});
     let stats = closed.loop_stats().unwrap().clone();
-    let (with, without) = (error(&closed), error(&open_loop));
+    let (with, without) = (
+        played_back_error(&*ds, &order, &closed),
+        played_back_error(&*ds, &order, &open_loop),
+    );
     eprintln!("loop closure: {stats:?}; keyframe error {without:.4} m without, {with:.4} m with");
     assert_eq!(closed.keyframe_poses().len(), order.len());
     assert!(stats.accepted >= 1, "no loop closed: {stats:?}");
@@ -355,10 +382,60 @@ fn loop_closure_corrects_injected_drift_on_a_sequence_played_back() {
     // its revisits (measured 0.104 -> 0.069 m on lavapipe).
     assert!(with < 0.8 * without, "{without:.4} m -> {with:.4} m");
     assert!(open_loop.loop_stats().is_none());
+    assert_eq!(closed.deferred_global_steps(), 0);
     // Frames follow their keyframes (every frame is a keyframe here).
     for (f, (_, _, t_cw)) in closed.frames().iter().zip(closed.keyframe_poses()) {
         assert!((f.t_cw.translation - t_cw.translation).length() < 1e-9);
     }
+}
+
+/// `global_steps_per_frame`: a correction queues its global adjustment, each later frame runs
+/// at most that many steps of it, finishing runs the rest, and the loops still correct the
+/// drift (against the same open-loop run as above).
+#[test]
+fn deferred_global_adjustment_runs_a_few_steps_a_frame() {
+    let Some(ctx) = gpu(&Default::default()) else {
+        return;
+    };
+    let (ds, k, mut cfg, mut order) = played_back_sequence();
+    // Then two frames that do not move (no keyframes, no loops): they only drain the queue.
+    order.extend([0, 0]);
+    // Two rounds over the keyframes, so that the queue outlasts a frame.
+    cfg.loop_closure.global_steps_per_keyframe = 2;
+    cfg.loop_closure.global_steps_per_frame = 1;
+    let mut queued = Vec::new();
+    let mut p = play_back(&ctx, &*ds, k, &order, cfg.clone(), &mut |p, out| {
+        queued.push((out.loop_closed, p.deferred_global_steps()));
+    });
+    eprintln!("deferred global steps after each frame (loop closed, queued): {queued:?}");
+    assert!(
+        queued.iter().any(|&(closed, n)| closed && n > 0),
+        "no correction was deferred: {queued:?}"
+    );
+    // A correction queues at most global_steps_max; a frame without one runs exactly one.
+    for w in queued.windows(2) {
+        let ((_, before), (closed, after)) = (w[0], w[1]);
+        assert!(after <= cfg.loop_closure.global_steps_max);
+        if !closed {
+            assert_eq!(after, before.saturating_sub(1), "{queued:?}");
+        }
+    }
+    let (_, last) = queued[queued.len() - 1];
+    assert!(last > 0 && !queued[queued.len() - 1].0, "{queued:?}");
+    let stats = p.loop_stats().unwrap().clone();
+    eprintln!("deferred: {stats:?}");
+    p.finish().unwrap();
+    assert_eq!(p.deferred_global_steps(), 0);
+    // Map-only steps do not move keyframes: the error is the corrections'.
+    let mut off = cfg;
+    off.loop_closure.enabled = false;
+    let open_loop = play_back(&ctx, &*ds, k, &order, off, &mut |_, _| {});
+    let (with, without) = (
+        played_back_error(&*ds, &order, &p),
+        played_back_error(&*ds, &order, &open_loop),
+    );
+    eprintln!("deferred: keyframe error {without:.4} m without, {with:.4} m with");
+    assert!(with < 0.8 * without, "{without:.4} m -> {with:.4} m");
 }
 
 /// The drift random walk: no step at rate 0 or without motion, and steps whose spread grows

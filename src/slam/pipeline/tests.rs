@@ -351,15 +351,20 @@ fn played_back_error(ds: &dyn crate::dataset::Dataset, order: &[usize], p: &Pipe
 
 /// Loop closure in the pipeline: the played-back sequence closes loops in its backward half
 /// onto the forward one, the corrections move keyframes, frames and Gaussians together, and
-/// the keyframes end closer to the reference than without loop closure.
+/// the keyframes end closer to the reference than without loop closure. The same with the
+/// global adjustment deferred (`global_steps_per_frame`): each later frame runs at most that
+/// many of its steps, finishing runs the rest (one test, to share the open-loop run).
 #[test]
 fn loop_closure_corrects_injected_drift_on_a_sequence_played_back() {
     let Some(ctx) = gpu(&Default::default()) else {
         return;
     };
-    let (ds, k, cfg, order) = played_back_sequence();
+    let (ds, k, cfg, mut order) = played_back_sequence();
+    // Then two frames that do not move (no keyframes, no loops): with deferral they only
+    // drain the queue.
+    order.extend([0, 0]);
     let closed = play_back(&ctx, &*ds, k, &order, cfg.clone(), &mut |_, _| {});
-    let mut off = cfg;
+    let mut off = cfg.clone();
     off.loop_closure.enabled = false;
     let open_loop = play_back(&ctx, &*ds, k, &order, off, &mut |_, _| {});
     let stats = closed.loop_stats().unwrap().clone();
@@ -368,10 +373,11 @@ fn loop_closure_corrects_injected_drift_on_a_sequence_played_back() {
         played_back_error(&*ds, &order, &open_loop),
     );
     eprintln!("loop closure: {stats:?}; keyframe error {without:.4} m without, {with:.4} m with");
-    assert_eq!(closed.keyframe_poses().len(), order.len());
+    let keyframes = order.len() - 2;
+    assert_eq!(closed.keyframe_poses().len(), keyframes);
     assert!(stats.accepted >= 1, "no loop closed: {stats:?}");
     assert!(
-        stats.edges.iter().all(|&(q, _)| q >= order.len() / 2),
+        stats.edges.iter().all(|&(q, _)| q >= keyframes / 2),
         "a loop within the forward half: {stats:?}"
     );
     assert!(
@@ -383,31 +389,24 @@ fn loop_closure_corrects_injected_drift_on_a_sequence_played_back() {
     assert!(with < 0.8 * without, "{without:.4} m -> {with:.4} m");
     assert!(open_loop.loop_stats().is_none());
     assert_eq!(closed.deferred_global_steps(), 0);
-    // Frames follow their keyframes (every frame is a keyframe here).
+    // Frames follow their keyframes (every moving frame is a keyframe here).
     for (f, (_, _, t_cw)) in closed.frames().iter().zip(closed.keyframe_poses()) {
         assert!((f.t_cw.translation - t_cw.translation).length() < 1e-9);
     }
-}
 
-/// `global_steps_per_frame`: a correction queues its global adjustment, each later frame runs
-/// at most that many steps of it, finishing runs the rest, and the loops still correct the
-/// drift (against the same open-loop run as above).
-#[test]
-fn deferred_global_adjustment_runs_a_few_steps_a_frame() {
-    let Some(ctx) = gpu(&Default::default()) else {
-        return;
-    };
-    let (ds, k, mut cfg, mut order) = played_back_sequence();
-    // Then two frames that do not move (no keyframes, no loops): they only drain the queue.
-    order.extend([0, 0]);
-    // Two rounds over the keyframes, so that the queue outlasts a frame.
-    cfg.loop_closure.global_steps_per_keyframe = 2;
-    cfg.loop_closure.global_steps_per_frame = 1;
+    // Deferred, with two rounds over the keyframes so that the queue outlasts a frame.
+    let mut deferred = cfg;
+    deferred.loop_closure.global_steps_per_keyframe = 2;
+    deferred.loop_closure.global_steps_per_frame = 1;
+    let max = deferred.loop_closure.global_steps_max;
     let mut queued = Vec::new();
-    let mut p = play_back(&ctx, &*ds, k, &order, cfg.clone(), &mut |p, out| {
+    let mut p = play_back(&ctx, &*ds, k, &order, deferred, &mut |p, out| {
         queued.push((out.loop_closed, p.deferred_global_steps()));
     });
-    eprintln!("deferred global steps after each frame (loop closed, queued): {queued:?}");
+    eprintln!(
+        "deferred: {:?}; after each frame (loop closed, queued): {queued:?}",
+        p.loop_stats()
+    );
     assert!(
         queued.iter().any(|&(closed, n)| closed && n > 0),
         "no correction was deferred: {queued:?}"
@@ -415,25 +414,17 @@ fn deferred_global_adjustment_runs_a_few_steps_a_frame() {
     // A correction queues at most global_steps_max; a frame without one runs exactly one.
     for w in queued.windows(2) {
         let ((_, before), (closed, after)) = (w[0], w[1]);
-        assert!(after <= cfg.loop_closure.global_steps_max);
+        assert!(after <= max);
         if !closed {
             assert_eq!(after, before.saturating_sub(1), "{queued:?}");
         }
     }
-    let (_, last) = queued[queued.len() - 1];
-    assert!(last > 0 && !queued[queued.len() - 1].0, "{queued:?}");
-    let stats = p.loop_stats().unwrap().clone();
-    eprintln!("deferred: {stats:?}");
+    let (closed_last, left) = queued[queued.len() - 1];
+    assert!(left > 0 && !closed_last, "{queued:?}");
     p.finish().unwrap();
     assert_eq!(p.deferred_global_steps(), 0);
     // Map-only steps do not move keyframes: the error is the corrections'.
-    let mut off = cfg;
-    off.loop_closure.enabled = false;
-    let open_loop = play_back(&ctx, &*ds, k, &order, off, &mut |_, _| {});
-    let (with, without) = (
-        played_back_error(&*ds, &order, &p),
-        played_back_error(&*ds, &order, &open_loop),
-    );
+    let with = played_back_error(&*ds, &order, &p);
     eprintln!("deferred: keyframe error {without:.4} m without, {with:.4} m with");
     assert!(with < 0.8 * without, "{without:.4} m -> {with:.4} m");
 }

@@ -619,13 +619,13 @@ pub fn run_frames(
         } else {
             // A candidate keeps its own copy: it may become a keyframe, and then it is no
             // held-out view.
-            let held = (i % HELDOUT_INTERVAL == 0).then_some(i);
+            let held = i % HELDOUT_INTERVAL == 0;
             if pipeline.is_backfill_candidate(i) {
-                if let Some(i) = held {
+                if held {
                     heldout.insert(i, rgb.clone());
                 }
                 candidates.insert(i, (rgb, original));
-            } else if let Some(i) = held {
+            } else if held {
                 heldout.insert(i, rgb);
             }
         }

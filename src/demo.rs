@@ -21,7 +21,7 @@ use crate::gpu::GpuContext;
 use crate::service::client::{stream_dataset, StreamEvent, StreamOptions};
 use crate::service::server::{HttpListen, Listeners};
 use crate::service::{ServiceConfig, SessionManager};
-use crate::slam::pipeline::PipelineConfig;
+use crate::slam::pipeline::ConfigPatch;
 use crate::slam::run::Preset;
 use crate::trajectory::{Trajectory, TrajectoryFormat};
 
@@ -30,8 +30,8 @@ pub struct DemoOptions {
     /// Everything is written here (the server's session folders under `sessions/`).
     pub out: PathBuf,
     pub preset: Preset,
-    /// Replaces the preset's pipeline configuration (tests use a short one).
-    pub pipeline: Option<PipelineConfig>,
+    /// Laid over the preset's pipeline configuration (tests use a short one).
+    pub pipeline: Option<ConfigPatch>,
 }
 
 /// What the demo measured and wrote (also `summary.json`).

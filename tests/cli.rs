@@ -109,6 +109,23 @@ fn bad_inputs_exit_2_and_name_the_file() {
         err.contains("--inject-drift must be a non-negative rate"),
         "{err}"
     );
+    // A pipeline configuration is checked when it is read: the message names the file and
+    // where in it the wrong value is.
+    let cfg = dir.path().join("pipeline.json");
+    std::fs::write(&cfg, "{\n  \"optim\": {\"pose_lr\": \"fast\"}\n}\n").unwrap();
+    let out = geogs(&[
+        "run",
+        "--pipeline-config",
+        cfg.to_str().unwrap(),
+        "--out",
+        "/nonexistent/x",
+    ]);
+    assert_eq!(out.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("pipeline.json") && err.contains("expected f64 at line 2"),
+        "{err}"
+    );
     let out = geogs(&["run", "--seed", "3"]);
     assert_eq!(out.status.code(), Some(2), "--seed without --inject-drift");
     // Models: only megaloc= on `run` (VGGT is a prior), and a missing file says so.

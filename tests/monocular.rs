@@ -12,17 +12,12 @@ fn sample() -> PathBuf {
 }
 
 /// A quick pipeline (windows of 2 keyframes, few steps) so that the runs stay short on
-/// lavapipe.
+/// lavapipe: a partial file, laid over the monocular preset's configuration.
 fn quick_config(dir: &Path) -> PathBuf {
-    let mut cfg = geogs::slam::pipeline::PipelineConfig {
-        window: 2,
-        keyframe_threshold_px: 15.0,
-        final_iterations: 4,
-        ..Default::default()
-    };
-    cfg.optim.iterations_per_keyframe = 4;
     let path = dir.join("pipeline.json");
-    std::fs::write(&path, serde_json::to_string(&cfg).unwrap()).unwrap();
+    let cfg = r#"{"window": 2, "keyframe_threshold_px": 15.0, "final_iterations": 4,
+                  "optim": {"iterations_per_keyframe": 4}}"#;
+    std::fs::write(&path, cfg).unwrap();
     path
 }
 
@@ -96,6 +91,13 @@ fn reference_prior_is_named_and_measured() {
     assert_eq!(r["prior"]["name"], "reference");
     assert_eq!(r["prior"]["evaluation_only"], true);
     assert_eq!(r["prior"]["params"]["seed"], 5);
+    // The file's settings over the monocular preset's, which it does not name.
+    let cfg = &r["config"];
+    assert_eq!(cfg["window"], 2);
+    assert_eq!(cfg["optim"]["iterations_per_keyframe"], 4);
+    assert_eq!(cfg["optim"]["pyramid_levels"], 2, "{cfg}");
+    assert_eq!(cfg["final_pose_refinement"], true, "{cfg}");
+    assert_eq!(cfg["final_pose_lr"], 0.001, "{cfg}");
     assert_eq!(r["ate_align"], "sim3, keyframes");
     let (refined, prior_only) = (
         r["ate_rmse"].as_f64().unwrap(),

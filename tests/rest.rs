@@ -14,7 +14,7 @@ use geogs::service::client::{stream_dataset, StreamOptions};
 use geogs::service::proto::{self, reconstruction_client::ReconstructionClient};
 use geogs::service::server::{HttpListen, Listeners, RunningServer};
 use geogs::service::{ServiceConfig, SessionManager};
-use geogs::slam::pipeline::{Pipeline, PipelineConfig};
+use geogs::slam::pipeline::{ConfigPatch, Pipeline, PipelineConfig};
 use geogs::slam::run::{prepare_frame, Preset};
 use reqwest::StatusCode;
 
@@ -55,7 +55,7 @@ impl Server {
         let data = tempfile::tempdir().unwrap();
         let mut cfg = ServiceConfig {
             data_dir: data.path().to_path_buf(),
-            pipeline_override: Some(test_pipeline()),
+            pipeline_override: Some(ConfigPatch::whole(&test_pipeline())),
             ..Default::default()
         };
         tweak(&mut cfg);

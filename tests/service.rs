@@ -15,7 +15,7 @@ use geogs::service::client::{
 };
 use geogs::service::proto::{self, reconstruction_client::ReconstructionClient};
 use geogs::service::{ServiceConfig, SessionManager};
-use geogs::slam::pipeline::{Pipeline, PipelineConfig};
+use geogs::slam::pipeline::{ConfigPatch, Pipeline, PipelineConfig};
 use geogs::slam::run::{prepare_frame, Preset};
 use tokio::sync::mpsc;
 use tokio_stream::wrappers::ReceiverStream;
@@ -55,7 +55,7 @@ impl Server {
         let data = tempfile::tempdir().unwrap();
         let mut cfg = ServiceConfig {
             data_dir: data.path().to_path_buf(),
-            pipeline_override: Some(test_pipeline()),
+            pipeline_override: Some(ConfigPatch::whole(&test_pipeline())),
             ..Default::default()
         };
         tweak(&mut cfg);
@@ -788,7 +788,7 @@ fn monocular_session_runs_on_the_vggt_prior() {
             let mut p = test_pipeline();
             p.window = 2;
             p.keyframe_threshold_px = 15.0;
-            c.pipeline_override = Some(p);
+            c.pipeline_override = Some(ConfigPatch::whole(&p));
         })
         .await;
         let mut c = server.client().await;
@@ -1002,7 +1002,10 @@ fn loops_close_over_the_service_and_reach_results_state_and_log() {
     cfg.loop_closure.global_steps_per_keyframe = 1;
     cfg.inject_drift = Some(geogs::slam::pipeline::DriftInjection { rate: 0.3, seed: 3 });
     runtime().block_on(async {
-        let server = Server::start(ctx, |c| c.pipeline_override = Some(cfg)).await;
+        let server = Server::start(ctx, |c| {
+            c.pipeline_override = Some(ConfigPatch::whole(&cfg))
+        })
+        .await;
         let mut c = server.client().await;
         let s = create(&mut c, "loops").await;
         let mut msgs = vec![open_message(&s.session_id, &s.session_token)];

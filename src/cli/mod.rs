@@ -32,12 +32,13 @@ impl DatasetArgs {
     }
 }
 
-/// A `--pipeline-config` file: a JSON `slam::pipeline::PipelineConfig`.
-pub fn read_pipeline_config(path: &Path) -> Result<geogs::slam::pipeline::PipelineConfig> {
+/// A `--pipeline-config` file: a JSON object with any part of a
+/// `slam::pipeline::PipelineConfig`, laid over the preset's.
+pub fn read_pipeline_config(path: &Path) -> Result<geogs::slam::pipeline::ConfigPatch> {
     let text =
         std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
-    serde_json::from_str(&text)
-        .with_context(|| format!("{} is no pipeline configuration", path.display()))
+    geogs::slam::pipeline::ConfigPatch::from_json(&text)
+        .with_context(|| format!("--pipeline-config {}", path.display()))
 }
 
 pub fn parse_size(s: &str) -> Result<(u32, u32)> {

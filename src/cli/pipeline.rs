@@ -34,8 +34,9 @@ pub struct RunArgs {
     /// ONNX Runtime execution provider for `--prior vggt:…`.
     #[arg(long, value_enum, default_value_t = geogs::prior::runtime::ExecutionProvider::Cpu)]
     ort_provider: geogs::prior::runtime::ExecutionProvider,
-    /// JSON pipeline configuration replacing the preset's (`slam::pipeline::PipelineConfig`;
-    /// the working resolution still follows the preset).
+    /// JSON pipeline configuration laid over the preset's: any part of a
+    /// `slam::pipeline::PipelineConfig` (objects merge, other values replace; the working
+    /// resolution still follows the preset).
     #[arg(long)]
     pipeline_config: Option<PathBuf>,
     /// Evaluation: add a seeded random walk to the keyframe poses, RATE metres and 10·RATE
@@ -87,7 +88,7 @@ pub struct DemoArgs {
     /// Output folder: trajectory, renders, map.ply, log.mcap, summary.json.
     #[arg(long, default_value = "geogs-out")]
     out: PathBuf,
-    /// JSON pipeline configuration replacing the preset's (as `geogs run`).
+    /// JSON pipeline configuration laid over the preset's (as `geogs run`).
     #[arg(long)]
     pipeline_config: Option<PathBuf>,
     /// Print the summary as one JSON object instead of text.

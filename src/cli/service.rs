@@ -59,7 +59,8 @@ pub struct ServeArgs {
     /// Frames a session may have queued for its worker.
     #[arg(long, default_value_t = 8)]
     queue: usize,
-    /// JSON pipeline configuration replacing the preset's (`slam::pipeline::PipelineConfig`).
+    /// JSON pipeline configuration laid over each session's preset configuration (any part
+    /// of a `slam::pipeline::PipelineConfig`, as `geogs run`).
     #[arg(long)]
     pipeline_config: Option<PathBuf>,
     /// A model loaded once and shared by every session, as NAME=PATH; `vggt=MODEL.onnx`

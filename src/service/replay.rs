@@ -8,7 +8,7 @@ use std::sync::Arc;
 use anyhow::{Context, Result};
 
 use crate::gpu::GpuContext;
-use crate::slam::pipeline::PipelineConfig;
+use crate::slam::pipeline::ConfigPatch;
 use crate::slam::run::{run_frames, Preset, RunReport, RunSetup};
 
 use super::grpc::decode_frame;
@@ -41,9 +41,8 @@ pub fn replay(
     }
     let preset: Preset = serde_json::from_value(l.session["preset"].clone())
         .context("the log's /geogs/session record has no valid preset")?;
-    let config: Option<PipelineConfig> =
-        serde_json::from_value(l.session["pipeline_config"].clone())
-            .context("the log's pipeline configuration does not parse")?;
+    let config: Option<ConfigPatch> = serde_json::from_value(l.session["pipeline_config"].clone())
+        .context("the log's pipeline configuration does not parse")?;
     let from_session: Option<crate::geometry::PinholeIntrinsics> =
         serde_json::from_value(l.session["intrinsics"].clone()).unwrap_or(None);
     let first = l.frames.first().context("the log holds no frames")?;
@@ -55,7 +54,9 @@ pub fn replay(
         .context("neither the session nor its first frame has intrinsics")?;
     let (mut cfg, k) = preset.configure(&k0);
     if let Some(c) = config {
-        cfg = c;
+        cfg = c
+            .apply(&cfg)
+            .context("the log's pipeline configuration does not apply to its preset's")?;
     }
     let n = l.frames.len();
     let frames = l.frames.into_iter().map(|f| {

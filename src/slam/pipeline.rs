@@ -1,11 +1,14 @@
 //! The per-session pipeline, frames in one at a time (the API the server drives): tracking
 //! against the map, optical-flow keyframing, map expansion and windowed joint optimisation
 //! (paper §III-B–D), on the depth-sensor prior (RGB-D frames, known camera) or, monocular, on
-//! a [`GeometryPrior`] per window of keyframes (`mono`). Loop closure is not part of this yet.
+//! a [`GeometryPrior`] per window of keyframes (`mono`); loop closure and pose-graph
+//! correction after keyframes (paper §III-E).
 
 mod mono;
+mod patch;
 
 pub use mono::PriorRecord;
+pub use patch::{ConfigPatch, ConfigPatchError};
 
 use std::sync::Arc;
 use std::time::Instant;

@@ -359,7 +359,12 @@ pub fn run_dataset(
             (cfg, k, Some(Box::new(prior) as Box<dyn GeometryPrior>))
         }
     };
-    let mut cfg = opts.config.clone().unwrap_or(cfg);
+    let mut cfg = match &opts.config {
+        Some(patch) => patch
+            .apply(&cfg)
+            .context("the pipeline configuration does not apply to the preset's")?,
+        None => cfg,
+    };
     if opts.no_loop_closure {
         cfg.loop_closure.enabled = false;
     }
@@ -410,8 +415,9 @@ pub struct RunOptions {
     pub preset: Preset,
     pub prior: PriorSpec,
     pub provider: crate::prior::runtime::ExecutionProvider,
-    /// Replaces the preset's pipeline configuration (the working size still follows it).
-    pub config: Option<PipelineConfig>,
+    /// Laid over the preset's pipeline configuration (`--pipeline-config`; the working size
+    /// still follows the preset).
+    pub config: Option<super::pipeline::ConfigPatch>,
     /// Evaluation: drift added to the keyframes (`--inject-drift`), over the configuration.
     pub inject_drift: Option<crate::slam::pipeline::DriftInjection>,
     /// The ablation without loop closure (`--no-loop-closure`), over the configuration.

@@ -12,7 +12,7 @@ use tokio::sync::{mpsc, oneshot};
 
 use crate::geometry::{PinholeIntrinsics, Se3};
 use crate::prior::vggt::VggtModel;
-use crate::slam::pipeline::{FrameInput, FrameOutput, PipelineConfig, StageTimes};
+use crate::slam::pipeline::{ConfigPatch, FrameInput, FrameOutput, StageTimes};
 use crate::slam::run::Preset;
 
 use super::metrics::Metrics;
@@ -51,9 +51,9 @@ pub struct ServiceConfig {
     pub retain: Option<Duration>,
     /// Frames a session may have waiting for its worker.
     pub queue_capacity: usize,
-    /// Replaces the preset's pipeline configuration (the working resolution still follows the
-    /// preset); for tests and tuning.
-    pub pipeline_override: Option<PipelineConfig>,
+    /// Laid over each session's preset configuration (`--pipeline-config`; the working
+    /// resolution still follows the preset); for tests and tuning.
+    pub pipeline_override: Option<ConfigPatch>,
     /// The VGGT model monocular sessions share (`--model vggt=PATH`); without it they are
     /// refused.
     pub vggt: Option<Arc<VggtModel>>,

@@ -14,7 +14,7 @@ use crate::service::metrics::Metrics;
 use crate::service::proto::foxglove::log::Level;
 use crate::service::recorder::Recorder;
 use crate::slam::loop_closure::{LoopConstraint, LoopStats};
-use crate::slam::pipeline::{FrameOutput, Pipeline, PipelineConfig};
+use crate::slam::pipeline::{ConfigPatch, FrameOutput, Pipeline};
 use crate::slam::run::{prepare_frame, write_outputs};
 use crate::trajectory::Trajectory;
 
@@ -34,7 +34,7 @@ enum Next {
 pub(super) struct Worker {
     pub(super) ctx: Arc<GpuContext>,
     pub(super) session: Arc<Session>,
-    pub(super) config_override: Option<PipelineConfig>,
+    pub(super) config_override: Option<ConfigPatch>,
     pub(super) vggt: Option<Arc<VggtModel>>,
     pub(super) megaloc: Option<Arc<crate::prior::megaloc::MegaLocModel>>,
     pub(super) pipeline: Option<Pipeline>,
@@ -225,7 +225,9 @@ impl Worker {
                 }
             };
             if let Some(o) = &self.config_override {
-                cfg = o.clone();
+                cfg = o.apply(&cfg).map_err(|e| {
+                    SessionError::Failed(format!("the server's pipeline configuration: {e}"))
+                })?;
             }
             // Every session says how it was configured (the log's /geogs/session holds only an
             // override; the preset's configuration depends on the first frame's size).

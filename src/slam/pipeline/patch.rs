@@ -1,0 +1,184 @@
+//! A partial pipeline configuration (`--pipeline-config`, a server's override, a session
+//! log's record) laid over a preset's: what the file names changes, everything else keeps the
+//! preset's value. Replacing the preset's configuration with the file's (the behaviour until
+//! 2026-12-19) silently dropped what the preset sets (the fast preset's 50 steps a keyframe and
+//! 500 final steps, the monocular presets' final pose refinement) from any file that set only,
+//! say, `loop_closure`.
+
+use super::PipelineConfig;
+
+/// A JSON object merged over a [`PipelineConfig`]: objects merge key by key, recursively; any
+/// other value, `null` and arrays included, replaces the base's (so `"coverage_keyframes":
+/// null` turns the coverage test off, as it did in a whole file; unlike RFC 7386, where `null`
+/// would delete the key and bring back the default).
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(try_from = "serde_json::Value", into = "serde_json::Value")]
+pub struct ConfigPatch(serde_json::Map<String, serde_json::Value>);
+
+/// A patch that is not a JSON object, or that does not give a valid configuration.
+#[derive(Debug, thiserror::Error)]
+pub enum ConfigPatchError {
+    #[error("a pipeline configuration must be a JSON object, not {0}")]
+    NotAnObject(&'static str),
+    #[error("not a pipeline configuration: {0}")]
+    Invalid(#[from] serde_json::Error),
+}
+
+impl ConfigPatch {
+    /// Parses `text` and checks that it gives a valid configuration (so a wrong type is
+    /// reported, with its line and column, when the file is read, not when a session starts).
+    pub fn from_json(text: &str) -> Result<Self, ConfigPatchError> {
+        let patch = Self::try_from(serde_json::from_str::<serde_json::Value>(text)?)?;
+        // Every part of the configuration has defaults, so a partial file parses whole.
+        serde_json::from_str::<PipelineConfig>(text)?;
+        Ok(patch)
+    }
+
+    /// A patch that sets every field: applied, it gives `cfg` whatever the base.
+    pub fn whole(cfg: &PipelineConfig) -> Self {
+        match serde_json::to_value(cfg).expect("a configuration serialises") {
+            serde_json::Value::Object(m) => Self(m),
+            _ => unreachable!("a configuration serialises to an object"),
+        }
+    }
+
+    /// `base` with this patch laid over it.
+    pub fn apply(&self, base: &PipelineConfig) -> Result<PipelineConfig, ConfigPatchError> {
+        let mut merged = serde_json::to_value(base)?;
+        for (k, v) in &self.0 {
+            merge(&mut merged, k, v);
+        }
+        Ok(serde_json::from_value(merged)?)
+    }
+}
+
+fn merge(target: &mut serde_json::Value, key: &str, value: &serde_json::Value) {
+    let serde_json::Value::Object(t) = target else {
+        unreachable!("merge descends only into objects");
+    };
+    match (t.get_mut(key), value) {
+        (Some(existing @ serde_json::Value::Object(_)), serde_json::Value::Object(patch)) => {
+            for (k, v) in patch {
+                merge(existing, k, v);
+            }
+        }
+        _ => {
+            t.insert(key.to_owned(), value.clone());
+        }
+    }
+}
+
+impl TryFrom<serde_json::Value> for ConfigPatch {
+    type Error = ConfigPatchError;
+
+    fn try_from(value: serde_json::Value) -> Result<Self, Self::Error> {
+        match value {
+            serde_json::Value::Object(m) => Ok(Self(m)),
+            serde_json::Value::Null => Err(ConfigPatchError::NotAnObject("null")),
+            serde_json::Value::Bool(_) => Err(ConfigPatchError::NotAnObject("a boolean")),
+            serde_json::Value::Number(_) => Err(ConfigPatchError::NotAnObject("a number")),
+            serde_json::Value::String(_) => Err(ConfigPatchError::NotAnObject("a string")),
+            serde_json::Value::Array(_) => Err(ConfigPatchError::NotAnObject("an array")),
+        }
+    }
+}
+
+impl From<ConfigPatch> for serde_json::Value {
+    fn from(p: ConfigPatch) -> Self {
+        serde_json::Value::Object(p.0)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::slam::run::Preset;
+
+    /// What a file leaves out keeps the preset's value: a file that only turns loop closure
+    /// off keeps the monocular fast preset's steps and final pose refinement.
+    #[test]
+    fn a_partial_file_keeps_what_the_preset_set() {
+        let (preset, _) = Preset::Fast.configure_size(640, 480);
+        assert!(preset.final_pose_refinement && preset.final_iterations > 0);
+        let patch = ConfigPatch::from_json(
+            r#"{"loop_closure":{"enabled":false},"optim":{"pose_lr":0.002},"window":5}"#,
+        )
+        .unwrap();
+        let cfg = patch.apply(&preset).unwrap();
+        assert!(!cfg.loop_closure.enabled);
+        assert_eq!(cfg.window, 5);
+        assert_eq!(cfg.optim.pose_lr, 0.002);
+        // Siblings of a patched field inside a nested object are the preset's.
+        assert_eq!(
+            cfg.optim.iterations_per_keyframe,
+            preset.optim.iterations_per_keyframe
+        );
+        assert_eq!(
+            cfg.loop_closure.global_steps_max,
+            preset.loop_closure.global_steps_max
+        );
+        assert!(cfg.final_pose_refinement);
+        assert_eq!(cfg.final_iterations, preset.final_iterations);
+        assert_eq!(cfg.final_pose_lr, preset.final_pose_lr);
+        // Nothing else moved.
+        let mut expect = preset.clone();
+        expect.loop_closure.enabled = false;
+        expect.optim.pose_lr = 0.002;
+        expect.window = 5;
+        assert_eq!(
+            serde_json::to_value(&cfg).unwrap(),
+            serde_json::to_value(&expect).unwrap()
+        );
+    }
+
+    /// `null` turns an optional part off (it does not bring the default back), and a whole
+    /// configuration applied over anything gives itself (old session logs hold whole ones).
+    #[test]
+    fn null_clears_and_a_whole_configuration_replaces() {
+        let base = PipelineConfig::default();
+        assert!(base.coverage_keyframes.is_some());
+        let off = ConfigPatch::from_json(r#"{"coverage_keyframes":null,"final_pose_lr":0.001}"#)
+            .unwrap()
+            .apply(&base)
+            .unwrap();
+        assert!(off.coverage_keyframes.is_none());
+        assert_eq!(off.final_pose_lr, Some(0.001));
+        let back = ConfigPatch::from_json(r#"{"final_pose_lr":null}"#)
+            .unwrap()
+            .apply(&off)
+            .unwrap();
+        assert_eq!(back.final_pose_lr, None);
+
+        let (preset, _) = Preset::Fast.configure_size(640, 480);
+        let whole = ConfigPatch::whole(&off);
+        assert!(ConfigPatch::from_json(&serde_json::to_string(&whole).unwrap()).is_ok());
+        assert_eq!(
+            serde_json::to_value(whole.apply(&preset).unwrap()).unwrap(),
+            serde_json::to_value(&off).unwrap()
+        );
+        // As a server's override and a session log carry it.
+        let value = serde_json::to_value(&whole).unwrap();
+        assert_eq!(serde_json::from_value::<ConfigPatch>(value).unwrap(), whole);
+        assert!(serde_json::from_value::<ConfigPatch>(serde_json::json!(3)).is_err());
+    }
+
+    /// A file that is no object, or whose values have the wrong type, is refused when read,
+    /// with a message that says so.
+    #[test]
+    fn a_bad_file_is_refused_when_read() {
+        let e = ConfigPatch::from_json("[1, 2]").unwrap_err();
+        assert!(e.to_string().contains("JSON object, not an array"), "{e}");
+        let e = ConfigPatch::from_json(r#"{"window":"eight"}"#).unwrap_err();
+        assert!(
+            e.to_string().contains("not a pipeline configuration"),
+            "{e}"
+        );
+        let e = ConfigPatch::from_json(r#"{"optim":{"pose_lr":"fast"}}"#).unwrap_err();
+        assert!(
+            e.to_string().contains("not a pipeline configuration"),
+            "{e}"
+        );
+        assert!(ConfigPatch::from_json("{").is_err());
+        assert!(ConfigPatch::from_json("{}").is_ok());
+    }
+}

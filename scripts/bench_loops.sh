@@ -2,17 +2,21 @@
 # Loop closure on a real revisit (issue 11): ICL-NUIM living room played forward then backward
 # (scripts/forward_backward.py), with drift injected into the keyframes, with and without loop
 # closure, run side by side (compare their wall times with each other only).
-# usage: scripts/bench_loops.sh [STRIDE] [RATE] [SEED]   (defaults 1 0.05 0; prints one line
-# per run; record them in BENCHMARKS.md)
+# usage: scripts/bench_loops.sh [STRIDE] [RATE] [SEED] [REFERENCE]   (defaults 1 0.05 0, and the
+# dataset's own trajectory; REFERENCE e.g. scripts/references/icl_livingroom1_icp.tum, nearer
+# the truth than the Open3D estimate the dataset ships; prints one line per run; record them
+# in BENCHMARKS.md)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 stride=${1:-1}
 rate=${2:-0.05}
 seed=${3:-0}
+reference=()
+[ -n "${4:-}" ] && reference=(--reference "$4")
 cargo build --release -q
 bin=target/release/geogs
 data=out/icl_fb_s$stride
-scripts/forward_backward.py ../shared/data/icl_livingroom1 "$data" --stride "$stride"
+scripts/forward_backward.py ../shared/data/icl_livingroom1 "$data" --stride "$stride" "${reference[@]}"
 for variant in loops no_loops; do
   flags=()
   [ "$variant" = no_loops ] && flags=(--no-loop-closure)

@@ -128,6 +128,19 @@ fn bad_inputs_exit_2_and_name_the_file() {
     );
     let out = geogs(&["run", "--seed", "3"]);
     assert_eq!(out.status.code(), Some(2), "--seed without --inject-drift");
+    // A --reference trajectory is paired with the frames before any work starts: one that
+    // matches no frame, or is missing, is an error that names it.
+    let late = dir.path().join("late.tum");
+    std::fs::write(&late, "1000 0 0 0 0 0 0 1\n").unwrap();
+    for (file, says) in [
+        (late.to_str().unwrap(), "no pose in"),
+        ("/nonexistent/ref.tum", "/nonexistent/ref.tum"),
+    ] {
+        let out = geogs(&["run", "--reference", file, "--out", "/nonexistent/x"]);
+        assert_eq!(out.status.code(), Some(2), "--reference {file}");
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(err.contains(file) && err.contains(says), "{err}");
+    }
     // Models: only megaloc= on `run` (VGGT is a prior), and a missing file says so.
     for (model, says) in [
         ("vggt=m.onnx", "--prior vggt:"),

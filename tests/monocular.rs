@@ -99,6 +99,7 @@ fn reference_prior_is_named_and_measured() {
     assert_eq!(cfg["final_pose_refinement"], true, "{cfg}");
     assert_eq!(cfg["final_pose_lr"], 0.001, "{cfg}");
     assert_eq!(r["ate_align"], "sim3, keyframes");
+    assert_eq!(r["reference"], "dataset");
     let (refined, prior_only) = (
         r["ate_rmse"].as_f64().unwrap(),
         r["ate_rmse_prior_only"].as_f64().unwrap(),

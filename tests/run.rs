@@ -10,6 +10,28 @@ use common::{geogs_cmd, run_json};
 #[test]
 fn run_writes_the_contracted_outputs() {
     let out = tempfile::tempdir().unwrap();
+    // The ATE is against a `--reference` file: the sample's own trajectory with frame 10
+    // moved 20 cm, which no rigid alignment can absorb (the sample's own ATE is ~3 mm).
+    let sample = concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/tests/fixtures/icl_livingroom1_60"
+    );
+    let own = std::fs::read_to_string(format!("{sample}/open3d_trajectory.tum")).unwrap();
+    let moved: String = own
+        .lines()
+        .map(
+            |l| match l.split_whitespace().collect::<Vec<_>>().as_slice() {
+                [t, x, rest @ ..] if t.parse::<f64>() == Ok(10.0) => {
+                    let x = x.parse::<f64>().unwrap() + 0.2;
+                    format!("{t} {x} {}\n", rest.join(" "))
+                }
+                _ => format!("{l}\n"),
+            },
+        )
+        .collect();
+    assert_ne!(moved, own);
+    let reference = out.path().join("reference.tum");
+    std::fs::write(&reference, moved).unwrap();
     // Every other frame: outputs name frames by the dataset's numbers (0, 2, …, 10). Flow
     // keyframes only, so that frame 10 (the only held-out view of six) stays held out: the
     // coverage test makes it a keyframe (the view has moved past what frame 0 covers).
@@ -21,9 +43,9 @@ fn run_writes_the_contracted_outputs() {
         "6",
         "--no-coverage-keyframes",
         "--json",
-        "--out",
+        "--reference",
     ]);
-    cmd.arg(out.path());
+    cmd.arg(&reference).arg("--out").arg(out.path());
     let Some(v) = run_json(cmd) else { return };
     eprintln!("run: {v}");
     assert_eq!(v["frames"], 6);
@@ -31,7 +53,12 @@ fn run_writes_the_contracted_outputs() {
     assert!(v["config"]["coverage_keyframes"].is_null(), "{v}");
     assert!(v["config"]["backfill_keyframes"].is_null(), "{v}");
     assert!(v["gaussians"].as_u64().unwrap() > 0);
-    assert!(v["ate_rmse"].as_f64().unwrap().is_finite());
+    assert_eq!(v["reference"], reference.display().to_string());
+    let ate = v["ate_rmse"].as_f64().unwrap();
+    assert!(
+        (0.03..0.2).contains(&ate),
+        "ATE {ate} m against the moved reference"
+    );
     assert!(v["psnr"].as_f64().unwrap() > 10.0);
     // Loop closure is on for RGB-D, with nothing to close in six frames.
     assert_eq!(

@@ -64,6 +64,12 @@ pub struct RunArgs {
     /// with `--prior vggt:…`.
     #[arg(long = "model", value_name = "NAME=PATH")]
     models: Vec<String>,
+    /// Evaluation: a trajectory file (TUM, .log, KITTI, JSON, EuRoC by extension) that replaces
+    /// the dataset's reference poses, paired by timestamp (frame index where the dataset has
+    /// none) within 0.02 s, for the ATE and for `--prior reference`. For a dataset that ships
+    /// an estimate rather than ground truth (see scripts/icp_reference.py).
+    #[arg(long, value_name = "FILE")]
+    reference: Option<PathBuf>,
 }
 
 #[derive(Args)]
@@ -195,6 +201,7 @@ pub fn run(args: RunArgs) -> Result<()> {
         no_far_field,
         no_coverage_keyframes,
         models,
+        reference,
     } = args;
     let mut megaloc = None;
     for m in &models {
@@ -217,7 +224,21 @@ pub fn run(args: RunArgs) -> Result<()> {
             "--inject-drift must be a non-negative rate, got {r}"
         );
     }
-    let (path, ds) = frames.open()?;
+    let (path, mut ds) = frames.open()?;
+    if let Some(file) = &reference {
+        let format = geogs::trajectory::TrajectoryFormat::from_path(file);
+        let traj = geogs::trajectory::Trajectory::read(file, format)
+            .with_context(|| format!("--reference {}", file.display()))?;
+        let matched = ds
+            .set_reference(&traj, 0.02, file)
+            .with_context(|| format!("--reference {}", file.display()))?;
+        tracing::info!(
+            matched,
+            frames = geogs::dataset::Dataset::len(&ds),
+            "reference poses from {}",
+            file.display()
+        );
+    }
     let config = pipeline_config
         .as_deref()
         .map(read_pipeline_config)
@@ -234,6 +255,7 @@ pub fn run(args: RunArgs) -> Result<()> {
         no_far_field,
         no_coverage_keyframes,
         megaloc,
+        reference,
     };
     let progress = super::progress::TerminalProgress::unless(json, "run");
     let r = geogs::slam::run::run_dataset(ctx, ds, &opts, &out, &progress)?;

@@ -158,6 +158,16 @@ pub enum DatasetError {
          (Replica), image/ or color/ with depth/ (ICL / Open3D), or image files (.png .jpg .jpeg .ppm)"
     )]
     Unrecognized(PathBuf),
+    #[error(
+        "no pose in {path} within {max_dt} s of a frame (the frames' timestamps {frames}, the \
+         file's {file})"
+    )]
+    NoMatchingPoses {
+        path: PathBuf,
+        max_dt: f64,
+        frames: String,
+        file: String,
+    },
     #[error("frame index {index} out of range (dataset has {len} frames)")]
     OutOfRange { index: usize, len: usize },
     #[error("unknown dataset kind '{0}' (expected tum, replica, icl or images)")]
@@ -321,6 +331,46 @@ impl SequenceDataset {
         self.entries = entries.into_iter().step_by(stride).take(limit).collect();
         let source = std::mem::take(&mut self.source);
         self.source = source.into_iter().step_by(stride).take(limit).collect();
+    }
+
+    /// Replaces every frame's reference pose by the pose of `reference` nearest its timestamp
+    /// within `max_dt` (none when there is none): evaluation and the reference prior against
+    /// a better trajectory than the one the dataset ships (e.g. ICL-NUIM's as Open3D estimated
+    /// it). Returns how many frames got a pose; none is an error that names `path`.
+    pub fn set_reference(
+        &mut self,
+        reference: &Trajectory,
+        max_dt: f64,
+        path: &Path,
+    ) -> Result<usize, DatasetError> {
+        let poses: Vec<Option<Se3>> = self
+            .entries
+            .iter()
+            .map(|e| {
+                reference
+                    .nearest(e.timestamp, max_dt)
+                    .map(|j| reference.pose_cw(j))
+            })
+            .collect();
+        let matched = poses.iter().filter(|p| p.is_some()).count();
+        if matched == 0 {
+            let span = |t: &mut dyn Iterator<Item = f64>| {
+                let (lo, hi) = t.fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), x| {
+                    (lo.min(x), hi.max(x))
+                });
+                format!("{lo} .. {hi}")
+            };
+            return Err(DatasetError::NoMatchingPoses {
+                path: path.to_owned(),
+                max_dt,
+                frames: span(&mut self.entries.iter().map(|e| e.timestamp)),
+                file: span(&mut reference.timestamps.iter().copied()),
+            });
+        }
+        for (e, p) in self.entries.iter_mut().zip(poses) {
+            e.pose_cw = p;
+        }
+        Ok(matched)
     }
 
     fn entry(&self, i: usize) -> Result<&FrameEntry, DatasetError> {
@@ -570,6 +620,54 @@ mod tests {
         );
         let err = "kitti".parse::<DatasetKind>().unwrap_err().to_string();
         assert!(err.contains("kitti"), "{err}");
+    }
+
+    #[test]
+    fn a_reference_file_replaces_the_poses_by_timestamp() {
+        let dir = tempfile::tempdir().unwrap();
+        for i in 0..6 {
+            write_rgb(&dir.path().join(format!("{i}.png")), 4, 3, i as u8);
+        }
+        let opts = OpenOptions {
+            stride: 2,
+            ..Default::default()
+        };
+        let mut ds = open_sequence(dir.path(), &opts).unwrap();
+        assert!(!ds.has_poses());
+        // Poses for frames 0..=3 only (timestamps are frame indices here): frames 0 and 2 of
+        // the strided 0, 2, 4 match, 4 does not.
+        let text: String = (0..4)
+            .map(|i| format!("{i} {}.5 0 0 0 0 0 1\n", i))
+            .collect();
+        let traj = Trajectory::parse(&text, crate::trajectory::TrajectoryFormat::Tum).unwrap();
+        let path = dir.path().join("better.tum");
+        assert_eq!(ds.set_reference(&traj, 0.02, &path).unwrap(), 2);
+        // Camera centre x = i + 0.5, so T_cw's translation is its negative.
+        let x = |ds: &SequenceDataset, i: usize| ds.reference_pose_cw(i).map(|p| p.translation.x);
+        assert_eq!(
+            (x(&ds, 0), x(&ds, 1), x(&ds, 2)),
+            (Some(-0.5), Some(-2.5), None)
+        );
+        assert!(ds.frame(1).unwrap().reference_pose_cw.is_some());
+        // A file for other timestamps is an error that names it and both spans.
+        let late = Trajectory::parse(
+            "100 0 0 0 0 0 0 1\n",
+            crate::trajectory::TrajectoryFormat::Tum,
+        )
+        .unwrap();
+        let err = ds
+            .set_reference(&late, 0.02, &path)
+            .unwrap_err()
+            .to_string();
+        assert!(
+            err.contains("better.tum") && err.contains("0 .. 4") && err.contains("100 .. 100"),
+            "{err}"
+        );
+        assert_eq!(
+            x(&ds, 0),
+            Some(-0.5),
+            "a failed replacement keeps the poses"
+        );
     }
 
     #[test]

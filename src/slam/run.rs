@@ -193,6 +193,9 @@ pub struct RunReport {
     /// the paper and evo's `-as` evaluate), after refinement.
     pub ate_rmse: Option<f64>,
     pub ate_align: &'static str,
+    /// The trajectory the ATE is against (and the reference prior's poses come from):
+    /// `dataset`, or the `--reference` file given instead.
+    pub reference: String,
     /// Monocular: the same over every frame.
     pub ate_rmse_all_frames: Option<f64>,
     /// Monocular: the keyframes' poses from the chained, scale-aligned prior alone (Sim(3)).
@@ -405,6 +408,10 @@ pub fn run_dataset(
         preset,
         place,
         frame_numbers: Some(frame_numbers),
+        reference_name: opts
+            .reference
+            .as_ref()
+            .map_or("dataset".into(), |p| p.display().to_string()),
     };
     run_frames(ctx, setup, frames, &reference, out, progress)
 }
@@ -430,6 +437,9 @@ pub struct RunOptions {
     /// A MegaLoc export for place recognition (`--model megaloc=PATH`); `None` = the
     /// model-free descriptor.
     pub megaloc: Option<std::path::PathBuf>,
+    /// The trajectory file that replaced the dataset's reference poses (`--reference`), named
+    /// in the report; the caller has applied it to the dataset.
+    pub reference: Option<std::path::PathBuf>,
 }
 
 impl RunOptions {
@@ -444,6 +454,7 @@ impl RunOptions {
             no_far_field: false,
             no_coverage_keyframes: false,
             megaloc: None,
+            reference: None,
         }
     }
 }
@@ -462,6 +473,9 @@ pub struct RunSetup {
     /// [`Dataset::source_index`]): `renders/` and `loop_edges` name frames by it, so that
     /// they agree with the dataset under `--stride`. `None` = the processed frame's index.
     pub frame_numbers: Option<Vec<usize>>,
+    /// What the ATE is measured against, for the report: `dataset` (its own trajectory) or
+    /// the `--reference` file that replaced it.
+    pub reference_name: String,
 }
 
 impl RunSetup {
@@ -475,6 +489,7 @@ impl RunSetup {
             preset,
             place: None,
             frame_numbers: None,
+            reference_name: "dataset".into(),
         }
     }
 }
@@ -573,6 +588,7 @@ pub fn run_frames(
         preset,
         place,
         frame_numbers,
+        reference_name,
     } = setup;
     let number = |i: usize| frame_numbers.as_ref().map_or(i, |n| n[i]);
     let (w, h) = (k.width, k.height);
@@ -734,6 +750,7 @@ pub fn run_frames(
         } else {
             "se3, all frames"
         },
+        reference: reference_name,
         ate_rmse_all_frames: ate_all,
         ate_rmse_prior_only: prior_only,
         scale,

@@ -47,12 +47,12 @@ def bilinear(img, u, v):
     )
 
 
-def warp_error(folder, k, i, j, t_wi, t_wj):
+def warp_error(folder, names, k, i, j, t_wi, t_wj):
+    """`names`: (depth, image) file names in frame order."""
     fx, fy, cx, cy = k
+    dnames, inames = names
     depth = lambda n: np.array(Image.open(os.path.join(folder, "depth", n)))
     gray = lambda n: np.array(Image.open(os.path.join(folder, "image", n)).convert("L"), float)
-    dnames = sorted(os.listdir(os.path.join(folder, "depth")))
-    inames = sorted(os.listdir(os.path.join(folder, "image")))
     p = points(depth(dnames[i]), k, 1).reshape(-1, 3)
     t = np.linalg.inv(t_wj) @ t_wi
     q = p @ t[:3, :3].T + t[:3, 3]
@@ -72,11 +72,12 @@ def main():
         sys.exit(__doc__)
     folder, pairs = sys.argv[1], sys.argv[2]
     k = intrinsics(folder)
+    names = tuple(sorted(os.listdir(os.path.join(folder, d))) for d in ("depth", "image"))
     trajs = [(n, read_tum(p)) for n, p in (a.split("=", 1) for a in sys.argv[3:])]
     wins = {n: 0 for n, _ in trajs}
     for pair in pairs.split(","):
         i, j = map(int, pair.split(":"))
-        errs = [(n, warp_error(folder, k, i, j, t[i], t[j])) for n, t in trajs if i in t and j in t]
+        errs = [(n, warp_error(folder, names, k, i, j, t[i], t[j])) for n, t in trajs if i in t and j in t]
         wins[min(errs, key=lambda e: e[1][0])[0]] += 1
         print(f"{pair:>8}  " + "  ".join(f"{n}: rms {e[0]:.3f} mae {e[1]:.3f}" for n, e in errs))
     print("lowest RMS: " + ", ".join(f"{n} {c}" for n, c in wins.items()))

@@ -1,6 +1,6 @@
 //! Online loop closure for maps with metric depth (paper §III-E): each new keyframe is
-//! described ([`PlaceDescriptor`]), compared with the keyframes of every earlier window except
-//! the most recent, the most similar above τ_sim is verified by dense RGB-D registration, and
+//! described ([`PlaceDescriptor`]), compared with the keyframes of every earlier window (paper
+//! Eq. 10, j < k), the most similar above τ_sim is verified by dense RGB-D registration, and
 //! verified loops join a pose graph over the keyframes whose optimisation yields the
 //! corrections ΔT_i the pipeline applies to keyframes, frames and Gaussians.
 //!
@@ -32,6 +32,13 @@ pub struct LoopClosureConfig {
     pub similarity_threshold: Option<f32>,
     /// At most this many loops are verified per keyframe (the most similar candidates).
     pub max_loops: usize,
+    /// Candidates are the keyframes of the windows before the query's (paper Eq. 10:
+    /// `I_i^j, j < k`), less this many of the most recent of those windows. 0 is the paper's
+    /// equation; 1 is the reference code's `ignore_last_submap` and issue 11's wording, which
+    /// on the 19-keyframe revisit of ICL living room left a whole window's returns unmatched
+    /// (BENCHMARKS, "Loop closure"). The query's own window is never searched: its keyframes
+    /// are optimised together.
+    pub skip_recent_windows: usize,
     /// Verification: at least this fraction of the query keyframe's pixels must register.
     pub min_inlier_fraction: f64,
     /// Verification: the registered pixels' depth residual RMS (metres) must be below this.
@@ -70,6 +77,7 @@ impl Default for LoopClosureConfig {
             enabled: true,
             similarity_threshold: None,
             max_loops: 1,
+            skip_recent_windows: 0,
             min_inlier_fraction: 0.3,
             max_depth_rmse: 0.03,
             odometry_sigma: (0.02, 0.01),
@@ -81,6 +89,17 @@ impl Default for LoopClosureConfig {
             sparse_init: Some(SparseInitParams::default()),
         }
     }
+}
+
+/// Loop candidates for keyframe `query` are the keyframes before the returned index: those of
+/// the windows before the one `query` is new in, less the `skip_recent` most recent of them.
+/// Window 0 holds keyframes 0 … w − 1; window m ≥ 1 starts with the last keyframe of window
+/// m − 1 (paper §III-A: shared for scale alignment) and adds m·w … (m + 1)·w − 1, so keyframe q
+/// is new in window ⌊q / w⌋, and window m's first keyframe (shared) is m·w − 1.
+pub fn first_candidate_excluded(query: usize, window: usize, skip_recent: usize) -> usize {
+    let w = window.max(1);
+    let first_of = |m: usize| if m == 0 { 0 } else { m * w - 1 };
+    (query / w).checked_sub(skip_recent).map_or(0, first_of)
 }
 
 /// The keyframes the global map adjustment steps over after a correction, in order:
@@ -269,7 +288,7 @@ impl LoopCloser {
     }
 
     /// Describes the next keyframe and returns its loop candidates: (keyframe, similarity)
-    /// above τ_sim among the keyframes of the windows before the previous one, most similar
+    /// above τ_sim among the keyframes of the earlier windows ([`first_candidate_excluded`]), most similar
     /// first, at most `max_loops`. Counted as candidates; the caller verifies them.
     pub fn propose(&mut self, rgb: &::image::RgbImage) -> Vec<(usize, f32)> {
         let query = self.descriptors.len();
@@ -278,11 +297,8 @@ impl LoopCloser {
             tracing::warn!(keyframe = query, "no place descriptor: {e}");
             Vec::new()
         });
-        // Window m holds keyframes m·w − 1 ..= (m+1)·w − 1 (m ≥ 1; each shares its first with
-        // the window before): candidates are the keyframes before the previous window's first.
-        let w = self.window;
-        let m = (query + 1) / w;
-        let last_candidate = if m >= 2 { (m - 1) * w - 1 } else { 0 };
+        let last_candidate =
+            first_candidate_excluded(query, self.window, self.cfg.skip_recent_windows);
         let tau = self
             .cfg
             .similarity_threshold
@@ -502,6 +518,34 @@ mod tests {
             .map(|(i, t)| Se3::exp(per_keyframe.map(|v| v * i as f64)) * *t)
             .collect();
         (order, truth, drifted)
+    }
+
+    /// Windows of 8 (paper §III-A): 0 … 7, then 7 … 15 (7 shared), 15 … 23. A keyframe new in
+    /// window m is compared with the windows before m (paper Eq. 10), never with its own,
+    /// whose shared first keyframe included.
+    #[test]
+    fn loop_candidates_come_from_the_earlier_windows() {
+        let last = |q, skip| first_candidate_excluded(q, 8, skip);
+        for q in 0..8 {
+            assert_eq!(last(q, 0), 0, "window 0 has no earlier window");
+        }
+        for q in 8..16 {
+            assert_eq!(
+                last(q, 0),
+                7,
+                "keyframe {q}: window 0 but its last (shared)"
+            );
+            assert_eq!(last(q, 1), 0, "keyframe {q}");
+        }
+        for q in 16..24 {
+            assert_eq!(last(q, 0), 15, "keyframe {q}");
+            assert_eq!(last(q, 1), 7, "keyframe {q}");
+            assert_eq!(last(q, 2), 0, "keyframe {q}");
+        }
+        // Windows of one keyframe: each shares the one before, so the query's predecessor is
+        // never a candidate.
+        assert_eq!(first_candidate_excluded(5, 1, 0), 4);
+        assert_eq!(first_candidate_excluded(0, 0, 0), 0);
     }
 
     /// Under the bound the adjustment is the old rounds over every keyframe; over it, only the

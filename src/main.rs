@@ -88,15 +88,52 @@ fn main() -> ExitCode {
     match run(cli) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
-            eprintln!("error: {e:#}");
+            eprintln!("error: {}", error_chain(&e));
             ExitCode::from(2)
         }
     }
 }
 
+/// The error and its causes joined by ": ", as anyhow's `{:#}` does, less a cause whose text
+/// the message before it already ends with: the library's errors carry their source in their
+/// own message (so that gRPC and problem+json, which show one message, keep the cause) and
+/// also return it as `source()`, which `{:#}` would print twice.
+fn error_chain(e: &anyhow::Error) -> String {
+    let mut out = String::new();
+    for cause in e.chain() {
+        let text = cause.to_string();
+        if out.is_empty() {
+            out = text;
+        } else if !out.ends_with(&text) {
+            out = format!("{out}: {text}");
+        }
+    }
+    out
+}
+
 #[cfg(test)]
 mod tests {
     use clap::CommandFactory;
+
+    /// A cause already in its error's message is printed once; context and causes that add
+    /// something are all kept, in order.
+    #[test]
+    fn error_chain_prints_each_cause_once() {
+        let io = || std::io::Error::new(std::io::ErrorKind::NotFound, "no such file");
+        let e = anyhow::Error::new(geogs::trajectory::TrajectoryError::Io {
+            path: "ref.tum".into(),
+            source: io(),
+        });
+        assert_eq!(
+            super::error_chain(&e),
+            "cannot read trajectory ref.tum: no such file"
+        );
+        let e = anyhow::Error::new(io()).context("reading the reference");
+        assert_eq!(
+            super::error_chain(&e),
+            "reading the reference: no such file"
+        );
+    }
 
     /// Every argument of every subcommand says what it is for in `--help`.
     #[test]

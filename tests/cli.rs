@@ -140,6 +140,10 @@ fn bad_inputs_exit_2_and_name_the_file() {
         assert_eq!(out.status.code(), Some(2), "--reference {file}");
         let err = String::from_utf8_lossy(&out.stderr);
         assert!(err.contains(file) && err.contains(says), "{err}");
+        // Each cause once (the I/O error is in the trajectory error's message and its source).
+        let lines: Vec<&str> = err.lines().filter(|l| l.starts_with("error:")).collect();
+        assert_eq!(lines.len(), 1, "{err}");
+        assert!(lines[0].matches("os error").count() <= 1, "{err}");
     }
     // Models: only megaloc= on `run` (VGGT is a prior), and a missing file says so.
     for (model, says) in [

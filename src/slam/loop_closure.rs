@@ -48,6 +48,12 @@ pub struct LoopClosureConfig {
     pub odometry_sigma: (f64, f64),
     /// Standard deviations (m, rad) of a verified loop edge (a dense registration: mm, 0.1°).
     pub loop_sigma: (f64, f64),
+    /// Standard deviations (m, rad) of a monocular loop edge: the prior's prediction refined
+    /// photometrically on the prior's own depth is no more exact than a window's relative poses,
+    /// so it is weighted as an odometry edge. With `loop_sigma` instead, the monocular revisit
+    /// of ICL living room ended at keyframe ATE 17.35 mm; with this, 13.63 mm (BENCHMARKS,
+    /// "Loop closure", 2026-12-20 morning).
+    pub mono_loop_sigma: (f64, f64),
     /// Monocular (Sim(3) graph): standard deviations of log-scale on odometry edges (how far
     /// the scale of consecutive keyframes may drift apart) and on loop edges.
     pub scale_sigma: (f64, f64),
@@ -82,6 +88,7 @@ impl Default for LoopClosureConfig {
             max_depth_rmse: 0.03,
             odometry_sigma: (0.02, 0.01),
             loop_sigma: (0.005, 0.003),
+            mono_loop_sigma: (0.02, 0.01),
             scale_sigma: (0.02, 0.01),
             global_steps_per_keyframe: 5,
             global_steps_max: 100,
@@ -258,6 +265,15 @@ impl LoopCloser {
         self
     }
 
+    /// σ (m, rad) of this closer's loop edges: dense registrations with depth, prior
+    /// predictions monocular.
+    fn loop_sigma(&self) -> (f64, f64) {
+        match self.group {
+            Group::Sim3 => self.cfg.mono_loop_sigma,
+            _ => self.cfg.loop_sigma,
+        }
+    }
+
     pub fn descriptor_name(&self) -> &'static str {
         self.descriptor.name()
     }
@@ -424,7 +440,7 @@ impl LoopCloser {
         for (i, z) in self.odometry.iter().enumerate() {
             g.add_edge(Edge::new(i, i + 1, *z, (ot, orot, os), EdgeKind::Odometry));
         }
-        let (lt, lrot) = self.cfg.loop_sigma;
+        let (lt, lrot) = self.loop_sigma();
         let first_loop = g.edges().len();
         let first_new = self.loops.len();
         for (l, z) in self.loops.iter().chain(&new).zip(&self.loop_edges) {
@@ -546,6 +562,23 @@ mod tests {
         // never a candidate.
         assert_eq!(first_candidate_excluded(5, 1, 0), 4);
         assert_eq!(first_candidate_excluded(0, 0, 0), 0);
+    }
+
+    /// Loop edges are weighted as what made them: dense registrations with depth, the prior's
+    /// predictions on the monocular (Sim(3)) path.
+    #[test]
+    fn monocular_loop_edges_carry_their_own_sigma() {
+        let lc = LoopCloser::new(Default::default(), 8, OdometryParams::default());
+        assert_eq!(lc.loop_sigma(), LoopClosureConfig::default().loop_sigma);
+        let mono = lc.with_scale_drift();
+        assert_eq!(
+            mono.loop_sigma(),
+            LoopClosureConfig::default().mono_loop_sigma
+        );
+        assert!(
+            LoopClosureConfig::default().mono_loop_sigma.0
+                > LoopClosureConfig::default().loop_sigma.0
+        );
     }
 
     /// Under the bound the adjustment is the old rounds over every keyframe; over it, only the

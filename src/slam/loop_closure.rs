@@ -304,8 +304,9 @@ impl LoopCloser {
     }
 
     /// Describes the next keyframe and returns its loop candidates: (keyframe, similarity)
-    /// above τ_sim among the keyframes of the earlier windows ([`first_candidate_excluded`]), most similar
-    /// first, at most `max_loops`. Counted as candidates; the caller verifies them.
+    /// above τ_sim among the keyframes of the earlier windows ([`first_candidate_excluded`]),
+    /// most similar first, at most `max_loops`. Counted as candidates; the caller verifies
+    /// them.
     pub fn propose(&mut self, rgb: &::image::RgbImage) -> Vec<(usize, f32)> {
         let query = self.descriptors.len();
         // A keyframe the descriptor fails on (a learned model's error) takes part in no loop.

@@ -270,7 +270,7 @@ impl LoopCloser {
     fn loop_sigma(&self) -> (f64, f64) {
         match self.group {
             Group::Sim3 => self.cfg.mono_loop_sigma,
-            _ => self.cfg.loop_sigma,
+            Group::Se3 => self.cfg.loop_sigma,
         }
     }
 

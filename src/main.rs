@@ -14,8 +14,18 @@ use clap::{Parser, Subcommand};
     about = "Online 3D Gaussian Splatting SLAM (GeoGS-SLAM)"
 )]
 struct Cli {
+    /// Log lines on stderr: `text` (for people) or `json` (one JSON object a line, for log
+    /// collectors). Either way client text inside a line is escaped and cannot start another.
+    #[arg(long, global = true, value_enum, default_value_t = LogFormat::Text, env = "GEOGS_LOG_FORMAT")]
+    log_format: LogFormat,
     #[command(subcommand)]
     command: Command,
+}
+
+#[derive(Clone, Copy, Debug, clap::ValueEnum)]
+enum LogFormat {
+    Text,
+    Json,
 }
 
 #[derive(Subcommand)]
@@ -77,14 +87,24 @@ fn main() -> ExitCode {
     }
     // Logs go to stderr (stdout stays for results and `--json`), above a progress bar while one
     // is drawn; RUST_LOG refines the filter.
+    let cli = Cli::parse();
     let filter = tracing_subscriber::EnvFilter::try_from_default_env()
         .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("warn,geogs=info"));
-    tracing_subscriber::fmt()
-        .with_env_filter(filter)
-        .with_writer(cli::progress::LogWriter)
-        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
-        .init();
-    let cli = Cli::parse();
+    let builder = tracing_subscriber::fmt().with_env_filter(filter);
+    match cli.log_format {
+        LogFormat::Text => {
+            let ansi = std::io::IsTerminal::is_terminal(&std::io::stderr());
+            builder
+                .with_writer(cli::progress::LogWriter { ansi })
+                .with_ansi(ansi)
+                .init()
+        }
+        LogFormat::Json => builder
+            .json()
+            .with_writer(cli::progress::LogWriter { ansi: false })
+            .with_ansi(false)
+            .init(),
+    }
     match run(cli) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {

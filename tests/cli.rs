@@ -145,6 +145,23 @@ fn bad_inputs_exit_2_and_name_the_file() {
         assert_eq!(lines.len(), 1, "{err}");
         assert!(lines[0].matches("os error").count() <= 1, "{err}");
     }
+    // Server durations are checked by the parser: `inf` used to panic at start (exit 101) and
+    // `nan` to behave as 0 (issue 36).
+    for (flag, value) in [
+        ("--drain-timeout-s", "inf"),
+        ("--drain-timeout-s", "nan"),
+        ("--drain-timeout-s", "1e30"),
+        ("--drain-timeout-s", "-1"),
+        ("--header-timeout-s", "0"),
+        ("--idle-connection-timeout-s", "inf"),
+        ("--open-timeout-s", "nan"),
+        ("--create-rate", "inf"),
+    ] {
+        let out = geogs(&["serve", &format!("{flag}={value}")]);
+        assert_eq!(out.status.code(), Some(2), "{flag} {value}");
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(err.contains(flag) && !err.contains("panicked"), "{err}");
+    }
     // Models: only megaloc= on `run` (VGGT is a prior), and a missing file says so.
     for (model, says) in [
         ("vggt=m.onnx", "--prior vggt:"),

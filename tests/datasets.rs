@@ -253,3 +253,35 @@ fn assert_camera(k: &geogs::geometry::PinholeIntrinsics, (fx, fy, cx, cy): (f64,
         "{k:?} vs OpenCV ({cx}, {cy})"
     );
 }
+
+/// Camera photos (the Photo Tourism images: baseline and progressive JPEGs from many cameras)
+/// pass the service's strict JPEG decoding with the pixels the `image` crate decodes: the
+/// check that refuses streams with missing rows (issue 36) refuses no real photo.
+#[test]
+fn real_jpegs_pass_the_strict_frame_decoder() {
+    use geogs::service::proto;
+    let Some(root) = shared_data() else {
+        return;
+    };
+    let dir = root.join("phototourism_unposed/images");
+    let mut n = 0;
+    for e in std::fs::read_dir(&dir).unwrap() {
+        let path = e.unwrap().path();
+        if path.extension().and_then(|x| x.to_str()) != Some("jpg") {
+            continue;
+        }
+        let bytes = std::fs::read(&path).unwrap();
+        let reference = ::image::load_from_memory(&bytes).unwrap().into_rgb8();
+        let frame = proto::Frame {
+            image: Some(proto::Image {
+                data: Some(proto::image::Data::Encoded(bytes)),
+            }),
+            ..Default::default()
+        };
+        let decoded = geogs::service::grpc::decode_frame(frame, 1 << 26, None)
+            .unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+        assert!(decoded.input.rgb == reference, "{}", path.display());
+        n += 1;
+    }
+    assert!(n >= 10, "{n} photos in {}", dir.display());
+}

@@ -239,3 +239,51 @@ proptest! {
         let _ = geogs::service::recorder::read_header(&path, 1 << 20);
     }
 }
+
+proptest! {
+    #![proptest_config(config())]
+
+    /// The HTTP edge's parsers (issue 36): `Authorization` values, `Accept` values, every REST
+    /// query type from any query string, and the rewriting of hyper's own error answers. Each
+    /// answers, and what it accepts is what it was given.
+    #[test]
+    fn request_heads_and_query_strings(
+        text in "\\PC{0,80}", bytes in proptest::collection::vec(any::<u8>(), 0..256),
+        status in 100u16..700, with_type in any::<bool>(),
+    ) {
+        use geogs::service::rest::schema::{FramesQuery, ListQuery, RenderQuery, TrajectoryQuery};
+        if let Some(secret) = geogs::service::auth::bearer(&text) {
+            prop_assert!(!secret.is_empty() && text.contains(secret));
+            prop_assert_eq!(secret.trim(), secret);
+        }
+        for subtype in ["png", "jpeg"] {
+            let q = geogs::service::rest::accept_weight(&text, subtype);
+            prop_assert!((0.0..=1.0).contains(&q), "{q}");
+        }
+        for q in [text.as_str(), &String::from_utf8_lossy(&bytes)] {
+            if let Ok(uri) = format!("/x?{q}").parse::<axum::http::Uri>() {
+                let _ = axum::extract::Query::<RenderQuery>::try_from_uri(&uri);
+                let _ = axum::extract::Query::<TrajectoryQuery>::try_from_uri(&uri);
+                let _ = axum::extract::Query::<ListQuery>::try_from_uri(&uri);
+                let _ = axum::extract::Query::<FramesQuery>::try_from_uri(&uri);
+            }
+        }
+        let _ = geogs::service::conn::replace_automatic_error(&bytes);
+        let head = format!(
+            "HTTP/1.1 {status} X\r\n{}content-length: 0\r\n\r\n",
+            if with_type { "content-type: text/plain\r\n" } else { "" }
+        );
+        match geogs::service::conn::replace_automatic_error(head.as_bytes()) {
+            Some(r) => {
+                let r = String::from_utf8(r).unwrap();
+                prop_assert!((400..600).contains(&status) && !with_type);
+                prop_assert!(r.starts_with(&format!("HTTP/1.1 {status} ")), "{r}");
+                prop_assert!(r.contains("content-type: application/problem+json\r\n"), "{r}");
+                let body = r.split("\r\n\r\n").nth(1).unwrap();
+                let p: serde_json::Value = serde_json::from_str(body).unwrap();
+                prop_assert_eq!(p["status"].as_u64(), Some(status as u64));
+            }
+            None => prop_assert!(!(400..600).contains(&status) || with_type),
+        }
+    }
+}

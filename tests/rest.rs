@@ -181,6 +181,36 @@ fn rest_serves_a_live_and_a_finished_session() {
         let s = format!("{base}/v1/sessions/{id}");
         let tok = Some(token.as_str());
 
+        // The results the stream sent, kept for a client that missed some: paged by
+        // sequence number, the same poses.
+        let page: serde_json::Value = get(&http, format!("{s}/frames?from=3&limit=2"), tok)
+            .await
+            .json()
+            .await
+            .unwrap();
+        let seqs: Vec<u64> = page["frames"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|f| f["sequence"].as_u64().unwrap())
+            .collect();
+        assert_eq!(seqs, vec![3, 4], "{page}");
+        assert_eq!(page["next_from"], 5);
+        assert_eq!(page["oldest_kept"], 0);
+        let streamed = &run.results[3].pose.unwrap();
+        let kept = &page["frames"][0]["position"];
+        assert!(
+            (kept[0].as_f64().unwrap() - streamed.tx).abs() < 1e-12,
+            "{page}"
+        );
+        let all: serde_json::Value = get(&http, format!("{s}/frames"), tok)
+            .await
+            .json()
+            .await
+            .unwrap();
+        assert_eq!(all["frames"].as_array().unwrap().len(), FRAMES);
+        assert!(all["next_from"].is_null(), "{all}");
+
         // Errors: no token, another session's token, unknown session.
         let other = stream_dataset(
             &url,
@@ -748,6 +778,7 @@ fn openapi_document_validates_and_covers_every_route() {
         "/v1/sessions",
         "/v1/sessions/{id}",
         "/v1/sessions/{id}/trajectory",
+        "/v1/sessions/{id}/frames",
         "/v1/sessions/{id}/render",
         "/v1/sessions/{id}/map.ply",
         "/v1/sessions/{id}/far_field.png",
@@ -803,4 +834,230 @@ fn openapi_document_validates_and_covers_every_route() {
         String::from_utf8_lossy(&out.stdout),
         String::from_utf8_lossy(&out.stderr)
     );
+}
+
+/// Sends `request` on a new connection and reads until the server closes it (at most 10 s).
+async fn raw_exchange(addr: SocketAddr, request: &[u8]) -> String {
+    use tokio::io::{AsyncReadExt, AsyncWriteExt};
+    let mut s = tokio::net::TcpStream::connect(addr).await.unwrap();
+    s.write_all(request).await.unwrap();
+    let mut out = Vec::new();
+    let _ = tokio::time::timeout(std::time::Duration::from_secs(10), s.read_to_end(&mut out))
+        .await
+        .expect("the server answers and closes");
+    String::from_utf8_lossy(&out).into_owned()
+}
+
+/// A raw HTTP/1.1 answer's status and its problem document.
+fn raw_problem(answer: &str) -> (u16, serde_json::Value) {
+    let (head, body) = answer.split_once("\r\n\r\n").expect("a head");
+    let status = head.split(' ').nth(1).unwrap().parse().unwrap();
+    assert!(
+        head.to_ascii_lowercase()
+            .contains("content-type: application/problem+json"),
+        "{head}"
+    );
+    (status, serde_json::from_str(body).expect("a JSON body"))
+}
+
+/// Whether the server closes `s` within `within` (EOF or reset), reading what it sends.
+async fn closed_within(s: &mut tokio::net::TcpStream, within: std::time::Duration) -> bool {
+    use tokio::io::AsyncReadExt;
+    let mut buf = [0u8; 1024];
+    let end = tokio::time::Instant::now() + within;
+    loop {
+        match tokio::time::timeout_at(end, s.read(&mut buf)).await {
+            Err(_) => return false,
+            Ok(Ok(0)) | Ok(Err(_)) => return true,
+            Ok(Ok(_)) => continue,
+        }
+    }
+}
+
+/// Issue 36's HTTP findings: every error the HTTP side emits is problem+json (axum's
+/// extractor rejections, the router's 405, hyper's own 400/414/431), the bearer scheme is
+/// case-insensitive, a deleted session's request id says so, and connections that never send
+/// a whole request (slowloris), idle ones and ones past the cap are closed, on both ports.
+#[test]
+fn hostile_http_clients_get_problems_and_cannot_hold_connections() {
+    use std::time::Duration;
+    use tokio::io::AsyncWriteExt;
+    let Some(ctx) = common::gpu() else {
+        return;
+    };
+    runtime().block_on(async {
+        let any: SocketAddr = "127.0.0.1:0".parse().unwrap();
+        let server = Server::start(ctx, HttpListen::Addr(any), |c| {
+            c.connections = geogs::service::conn::ConnectionLimits {
+                header_timeout: Duration::from_millis(800),
+                idle_timeout: Duration::from_millis(1500),
+                max_connections: 6,
+            };
+        })
+        .await;
+        let http = reqwest::Client::new();
+        let base = server.http.clone();
+        let rest_addr: SocketAddr = base.trim_start_matches("http://").parse().unwrap();
+        let mut grpc = ReconstructionClient::connect(format!("http://{}", server.grpc))
+            .await
+            .unwrap();
+        let request_id = "hostile-http-request-0001";
+        let created = grpc
+            .create_session(proto::CreateSessionRequest {
+                request_id: request_id.into(),
+                ..Default::default()
+            })
+            .await
+            .unwrap()
+            .into_inner();
+        let (id, token) = (created.session_id.clone(), created.session_token.clone());
+        let s = format!("{base}/v1/sessions/{id}");
+
+        // Extractor rejections (malformed numbers, duplicates, booleans) are problems.
+        for q in [
+            "render?keyframe=-1",
+            "render?keyframe=abc",
+            "render?pose=0,0,0,0,0,0,1&width=-1&height=1",
+            "render?pose=0,0,0,0,0,0,1&width=4294967296&height=1",
+            "render?keyframe=1&keyframe=2",
+            "trajectory?keyframes=maybe",
+            "frames?from=x",
+        ] {
+            let d = problem(
+                get(&http, format!("{s}/{q}"), Some(&token)).await,
+                StatusCode::BAD_REQUEST,
+            )
+            .await;
+            assert!(!d.is_empty(), "{q}");
+        }
+        problem(
+            get(&http, format!("{base}/v1/sessions/%FF%FE"), Some(&token)).await,
+            StatusCode::BAD_REQUEST,
+        )
+        .await;
+        problem(
+            http.post(s.clone())
+                .bearer_auth(&token)
+                .send()
+                .await
+                .unwrap(),
+            StatusCode::METHOD_NOT_ALLOWED,
+        )
+        .await;
+        // hyper's own answers to requests it cannot parse.
+        let long = format!("GET /{} HTTP/1.1\r\nHost: x\r\n\r\n", "a".repeat(70_000));
+        let many: String = (0..120).map(|i| format!("X-H{i}: v\r\n")).collect();
+        for (request, want) in [
+            (long, 414),
+            (
+                format!("GET /healthz HTTP/1.1\r\nHost: x\r\n{many}\r\n"),
+                431,
+            ),
+            ("GARBAGE\r\n\r\n".to_string(), 400),
+        ] {
+            let (status, p) = raw_problem(&raw_exchange(rest_addr, request.as_bytes()).await);
+            assert_eq!(
+                (status, p["status"].as_u64()),
+                (want, Some(want as u64)),
+                "{p}"
+            );
+        }
+        // RFC 9110: the scheme is case-insensitive.
+        let r = http
+            .get(s.clone())
+            .header("authorization", format!("bearer {token}"))
+            .send()
+            .await
+            .unwrap();
+        assert_eq!(r.status(), 200);
+        // No frame yet: no results kept.
+        let f: serde_json::Value = get(&http, format!("{s}/frames"), Some(&token))
+            .await
+            .json()
+            .await
+            .unwrap();
+        assert_eq!(f["frames"], serde_json::json!([]), "{f}");
+
+        // Slowloris on both listeners: six connections that never finish their request
+        // fill the cap of 6; a seventh is closed at once; the six are closed at the header
+        // timeout; then clients get in again. (First the test's own idle connections go, at
+        // the idle timeout, so that the six hold every slot.)
+        tokio::time::sleep(Duration::from_millis(1700)).await;
+        for (addr, partial) in [
+            (rest_addr, &b"GET /healthz HT"[..]),
+            (server.grpc, &b"PRI * HTTP/2.0\r\n\r\nS"[..]),
+        ] {
+            let mut held = Vec::new();
+            for _ in 0..6 {
+                let mut c = tokio::net::TcpStream::connect(addr).await.unwrap();
+                c.write_all(partial).await.unwrap();
+                held.push(c);
+            }
+            tokio::time::sleep(Duration::from_millis(100)).await;
+            let mut extra = tokio::net::TcpStream::connect(addr).await.unwrap();
+            assert!(
+                closed_within(&mut extra, Duration::from_millis(500)).await,
+                "{addr}: a connection past the cap stays open"
+            );
+            for c in &mut held {
+                assert!(
+                    closed_within(c, Duration::from_secs(3)).await,
+                    "{addr}: a half-open request outlived the header timeout"
+                );
+            }
+        }
+        assert_eq!(
+            get(&http, format!("{base}/healthz"), None).await.status(),
+            200
+        );
+        let ok = grpc
+            .get_session(proto::GetSessionRequest {
+                session_id: id.clone(),
+                session_token: token.clone(),
+            })
+            .await;
+        assert!(ok.is_ok(), "{ok:?}");
+        // A keep-alive connection with nothing in flight is closed after the idle timeout.
+        let mut idle = tokio::net::TcpStream::connect(rest_addr).await.unwrap();
+        idle.write_all(b"GET /healthz HTTP/1.1\r\nHost: x\r\n\r\n")
+            .await
+            .unwrap();
+        assert!(closed_within(&mut idle, Duration::from_secs(4)).await);
+        let metrics = get(&http, format!("{base}/metrics"), None)
+            .await
+            .text()
+            .await
+            .unwrap();
+        let counter = |name: &str| -> u64 {
+            let line = metrics.lines().find(|l| l.starts_with(name)).unwrap();
+            line.split(' ').nth(1).unwrap().parse().unwrap()
+        };
+        assert!(
+            counter("geogs_connections_timed_out_total ") >= 6,
+            "{metrics}"
+        );
+        assert!(
+            counter("geogs_connections_refused_total ") >= 1,
+            "{metrics}"
+        );
+
+        // A deleted session's request id says it was deleted.
+        let r = http
+            .delete(s.clone())
+            .bearer_auth(&token)
+            .send()
+            .await
+            .unwrap();
+        assert_eq!(r.status(), StatusCode::NO_CONTENT);
+        let e = grpc
+            .create_session(proto::CreateSessionRequest {
+                request_id: request_id.into(),
+                ..Default::default()
+            })
+            .await
+            .unwrap_err();
+        assert_eq!(e.code(), tonic::Code::FailedPrecondition);
+        assert!(e.message().contains("deleted"), "{}", e.message());
+        server.stop().await;
+    });
 }

@@ -726,22 +726,22 @@ fn listings_leak_no_secret_and_request_ids_are_checked() {
         assert_eq!(err.code(), Code::NotFound);
         assert!(err.message().len() < 200, "{} bytes", err.message().len());
 
-        // The session log names the request id only by its digest.
-        server
-            .manager
-            .get(&created.session_id, &created.session_token)
-            .unwrap()
-            .close()
-            .await
-            .unwrap();
-        let log = geogs::service::recorder::read_frames(
-            &server
-                .data
-                .path()
-                .join(&created.session_id)
-                .join("session.mcap"),
-        )
-        .unwrap();
+        // The session log names the request id only by its digest (read while the session is
+        // open: an empty session's folder goes when it closes).
+        let path = server
+            .data
+            .path()
+            .join(&created.session_id)
+            .join("session.mcap");
+        let mut log = geogs::service::recorder::read_frames(&path);
+        for _ in 0..50 {
+            if log.is_ok() {
+                break;
+            }
+            tokio::time::sleep(std::time::Duration::from_millis(100)).await;
+            log = geogs::service::recorder::read_frames(&path);
+        }
+        let log = log.unwrap();
         assert!(log.session.get("request_id").is_none(), "{}", log.session);
         assert_eq!(
             log.session["request_id_sha256"],
@@ -963,8 +963,8 @@ fn listings_page_unused_sessions_close_and_finished_ones_leave_memory() {
             .await
             .unwrap_err();
         assert_eq!(err.code(), Code::NotFound);
-        // Its folder stays.
-        assert!(server.data.path().join(&gone.session_id).is_dir());
+        // It never took a frame: its folder went with it (create/close churn leaves nothing).
+        assert!(!server.data.path().join(&gone.session_id).exists());
         // Its request id does not make a new session.
         let err = c
             .create_session(proto::CreateSessionRequest {
@@ -1150,5 +1150,283 @@ fn sessions_use_the_served_megaloc_model() {
             assert_eq!(info.loops.unwrap().place_descriptor, name);
             server.stop().await;
         }
+    });
+}
+
+/// 64×48 RGB-D frames of a textured plane 1.5 m away, for tests that need many cheap frames.
+fn plane_frame(sequence: u64) -> proto::StreamFramesRequest {
+    let (w, h) = (64u32, 48u32);
+    let rgb: Vec<u8> = (0..w * h)
+        .flat_map(|i| {
+            let (x, y) = (i % w, i / w);
+            [(x * 4) as u8, (y * 5) as u8, ((x ^ y) * 7) as u8]
+        })
+        .collect();
+    let depth: Vec<u8> = (0..w * h).flat_map(|_| 1.5f32.to_le_bytes()).collect();
+    proto::StreamFramesRequest {
+        message: Some(proto::stream_frames_request::Message::Frame(proto::Frame {
+            sequence,
+            timestamp: sequence as f64 / 30.0,
+            image: Some(proto::Image {
+                data: Some(proto::image::Data::RawRgb8(proto::RawRgb8 {
+                    width: w,
+                    height: h,
+                    data: rgb,
+                })),
+            }),
+            depth: Some(proto::Depth {
+                data: Some(proto::depth::Data::RawF32(proto::RawDepthF32 {
+                    width: w,
+                    height: h,
+                    data: depth,
+                })),
+            }),
+            intrinsics: Some(plane_camera()),
+        })),
+    }
+}
+
+fn plane_camera() -> proto::Intrinsics {
+    proto::Intrinsics {
+        fx: 60.0,
+        fy: 60.0,
+        cx: 32.0,
+        cy: 24.0,
+        width: 64,
+        height: 48,
+    }
+}
+
+/// Issue 36, defect 2: a client that sends 200 frames on a 1 KB HTTP/2 stream window and reads
+/// only afterwards got 137 results and a clean end. Now every frame is answered by its result
+/// or inside a `gap`, in order, the gap's results are kept by the session, and the stream
+/// (in flight, quiet on the client's side) outlives the idle-connection timeout.
+#[test]
+fn a_slow_reader_gets_a_gap_and_every_frame_is_accounted_for() {
+    use std::time::Duration;
+    const N: u64 = 200;
+    let Some(ctx) = common::gpu() else {
+        return;
+    };
+    runtime().block_on(async {
+        let server = Server::start(ctx, |c| {
+            c.connections.idle_timeout = Duration::from_secs(1);
+        })
+        .await;
+        let mut c = server.client().await;
+        let s = c
+            .create_session(proto::CreateSessionRequest {
+                request_id: rid("slow-reader"),
+                intrinsics: Some(plane_camera()),
+                ..Default::default()
+            })
+            .await
+            .unwrap()
+            .into_inner();
+        let slow = tonic::transport::Endpoint::from_shared(server.url())
+            .unwrap()
+            .initial_stream_window_size(Some(1024))
+            .connect()
+            .await
+            .unwrap();
+        let (tx, rx) = mpsc::channel(N as usize + 1);
+        tx.send(open_message(&s.session_id, &s.session_token))
+            .await
+            .unwrap();
+        for i in 0..N {
+            tx.send(plane_frame(i)).await.unwrap();
+        }
+        let mut stream = ReconstructionClient::new(slow)
+            .stream_frames(ReceiverStream::new(rx))
+            .await
+            .unwrap()
+            .into_inner();
+        // Read nothing until the session has processed every frame.
+        let deadline = tokio::time::Instant::now() + Duration::from_secs(300);
+        loop {
+            let info = c
+                .get_session(proto::GetSessionRequest {
+                    session_id: s.session_id.clone(),
+                    session_token: s.session_token.clone(),
+                })
+                .await
+                .unwrap()
+                .into_inner();
+            if info.frames_processed == N {
+                break;
+            }
+            assert!(tokio::time::Instant::now() < deadline, "{info:?}");
+            tokio::time::sleep(Duration::from_millis(200)).await;
+        }
+        let (mut next, mut gaps) = (0u64, Vec::new());
+        while next < N {
+            let m = tokio::time::timeout(Duration::from_secs(30), stream.message())
+                .await
+                .expect("every frame is answered or announced as left out")
+                .unwrap()
+                .unwrap();
+            match m.message {
+                Some(proto::stream_frames_response::Message::Result(r)) => {
+                    assert_eq!(r.sequence, next, "results in order");
+                    next += 1;
+                }
+                Some(proto::stream_frames_response::Message::Gap(g)) => {
+                    assert_eq!(g.from_sequence, next, "{g:?}");
+                    assert_eq!(g.count, g.to_sequence - g.from_sequence + 1, "{g:?}");
+                    next = g.to_sequence + 1;
+                    gaps.push(g);
+                }
+                _ => {}
+            }
+        }
+        assert!(!gaps.is_empty(), "a reader this slow misses answers");
+        drop(tx);
+        assert!(stream.message().await.unwrap().is_none(), "a clean end");
+        // What the gap left out is kept.
+        let session = server.manager.get(&s.session_id, &s.session_token).unwrap();
+        for g in &gaps {
+            let (kept, oldest) = session.results(g.from_sequence, 1000);
+            assert_eq!(oldest, Some(0));
+            let seqs: Vec<u64> = kept
+                .iter()
+                .map(|r| r.sequence)
+                .take(g.count as usize)
+                .collect();
+            assert_eq!(seqs, (g.from_sequence..=g.to_sequence).collect::<Vec<_>>());
+        }
+        let metrics = server.manager.metrics();
+        let gapped = metrics
+            .results_gapped
+            .load(std::sync::atomic::Ordering::Relaxed);
+        assert_eq!(gapped, gaps.iter().map(|g| g.count).sum::<u64>());
+        server.stop().await;
+    });
+}
+
+/// Issue 36's other gRPC findings: a frame refused from its header against its own camera
+/// when the session has none yet; one status (RESOURCE_EXHAUSTED) for a message over the
+/// decoding limit on every call; a stream that never opens ends; session creation is rate
+/// limited per client (a repeated request id is not a new session); an empty session leaves
+/// no folder behind.
+#[test]
+fn hostile_grpc_calls_get_one_answer_each() {
+    use std::time::Duration;
+    let Some(ctx) = common::gpu() else {
+        return;
+    };
+    runtime().block_on(async {
+        let server = Server::start(ctx, |c| {
+            c.max_frame_bytes = 64 << 10;
+            c.open_timeout = Duration::from_millis(500);
+            c.create_rate = Some((0.01, 3));
+        })
+        .await;
+        let mut c = server.client().await;
+        // A PNG whose header says 4096×4096 under a frame camera of 64×48, on a session
+        // created without one: refused from the header, nothing decoded.
+        let no_camera = create(&mut c, "no-camera").await;
+        let mut bomb = Vec::new();
+        ::image::RgbImage::new(1, 1)
+            .write_to(
+                &mut std::io::Cursor::new(&mut bomb),
+                ::image::ImageFormat::Png,
+            )
+            .unwrap();
+        bomb[16..20].copy_from_slice(&4096u32.to_be_bytes());
+        bomb[20..24].copy_from_slice(&4096u32.to_be_bytes());
+        // The IHDR chunk's CRC (over its type and data), so the header reads as valid.
+        let crc = bomb[12..29].iter().fold(!0u32, |mut c, &b| {
+            c ^= b as u32;
+            for _ in 0..8 {
+                c = if c & 1 == 1 {
+                    (c >> 1) ^ 0xedb8_8320
+                } else {
+                    c >> 1
+                };
+            }
+            c
+        });
+        bomb[29..33].copy_from_slice(&(!crc).to_be_bytes());
+        let Some(proto::stream_frames_request::Message::Frame(mut f)) = plane_frame(0).message
+        else {
+            unreachable!()
+        };
+        f.image = Some(proto::Image {
+            data: Some(proto::image::Data::Encoded(bomb)),
+        });
+        let frame = proto::StreamFramesRequest {
+            message: Some(proto::stream_frames_request::Message::Frame(f)),
+        };
+        let (_, status) = exchange(
+            &mut c,
+            vec![
+                open_message(&no_camera.session_id, &no_camera.session_token),
+                frame,
+            ],
+        )
+        .await;
+        let status = status.unwrap();
+        assert_eq!(status.code(), Code::InvalidArgument, "{status:?}");
+        let m = status.message();
+        assert!(
+            m.contains("4096x4096") && m.contains("64x48") && m.contains("from its header"),
+            "{m}"
+        );
+        // Over the decoding limit: the same status for unary calls as for frames.
+        let e = c
+            .create_session(proto::CreateSessionRequest {
+                request_id: rid("big-name"),
+                name: "n".repeat(100 << 10),
+                ..Default::default()
+            })
+            .await
+            .unwrap_err();
+        assert_eq!(e.code(), Code::ResourceExhausted, "{e:?}");
+        let e = c
+            .get_session(proto::GetSessionRequest {
+                session_id: "i".repeat(100 << 10),
+                session_token: String::new(),
+            })
+            .await
+            .unwrap_err();
+        assert_eq!(e.code(), Code::ResourceExhausted, "{e:?}");
+        // A stream that never sends `open` ends at the open timeout.
+        let (_tx, rx) = mpsc::channel::<proto::StreamFramesRequest>(1);
+        let t0 = std::time::Instant::now();
+        let r = tokio::time::timeout(
+            Duration::from_secs(10),
+            c.stream_frames(ReceiverStream::new(rx)),
+        )
+        .await
+        .expect("the server ends a stream that never opens");
+        let e = r.unwrap_err();
+        assert_eq!(e.code(), Code::DeadlineExceeded, "{e:?}");
+        assert!(t0.elapsed() < Duration::from_secs(5));
+        // An empty session closes without leaving its folder.
+        let empty = create(&mut c, "empty").await;
+        let dir = server.data.path().join(&empty.session_id);
+        assert!(dir.is_dir());
+        c.close_session(proto::CloseSessionRequest {
+            session_id: empty.session_id.clone(),
+            session_token: empty.session_token.clone(),
+        })
+        .await
+        .unwrap();
+        assert!(!dir.exists(), "an empty session's folder stays");
+        // Three sessions were created (burst 3): the next new one is refused, a repeated
+        // request id is still answered.
+        create(&mut c, "third").await;
+        let e = c
+            .create_session(proto::CreateSessionRequest {
+                request_id: rid("one-too-many"),
+                ..Default::default()
+            })
+            .await
+            .unwrap_err();
+        assert_eq!(e.code(), Code::ResourceExhausted, "{e:?}");
+        assert!(e.message().contains("retry in"), "{}", e.message());
+        let again = create(&mut c, "empty").await;
+        assert_eq!(again.session_id, empty.session_id);
+        server.stop().await;
     });
 }

@@ -267,6 +267,12 @@ fn logs_survive_close_and_sigkill_and_replay() {
         assert_eq!(closed_state, proto::SessionState::Closed);
         assert!(closed_keyframes >= 1);
         assert_eq!(state(&id).0, proto::SessionState::Interrupted);
+        // Its counts come from its log (issue 36: they read 0): every acknowledged frame.
+        let killed = listed.iter().find(|s| s.session_id == id).unwrap();
+        assert!(
+            killed.frames_received as usize >= acked && killed.frames_processed as usize >= acked,
+            "{killed:?} for {acked} acknowledged frames"
+        );
         let own = c
             .get_session(proto::GetSessionRequest {
                 session_id: id.clone(),
@@ -414,4 +420,98 @@ fn sigterm_drains_with_a_deadline() {
     assert!(exit.success(), "{exit:?}");
     let traj = tmp.path().join("sessions").join(&id).join("trajectory.tum");
     assert!(traj.is_file(), "the session was finished");
+}
+
+/// Issue 36, defect 3: client text reached the log unescaped, so a request for
+/// `/v1/sessions/x%0A2026-… ERROR geogs: FORGED-LINE` wrote a line of its own, and ANSI
+/// escapes in names reached the terminal. Every echoed string is quoted and escaped now (ids
+/// over REST and gRPC, names), and `--log-format json` writes one JSON object per line.
+#[test]
+fn client_text_cannot_forge_log_lines() {
+    const FORGED: &str = "2026-01-01T00:00:00Z ERROR geogs: FORGED-LINE";
+    for format in ["text", "json"] {
+        let tmp = tempfile::tempdir().unwrap();
+        let Some(server) = serve_with(
+            tmp.path(),
+            &["--log-format", format, "--http", "127.0.0.1:0"],
+        ) else {
+            return;
+        };
+        let http = server.http.clone().unwrap();
+        let rt = tokio::runtime::Runtime::new().unwrap();
+        rt.block_on(async {
+            let r = reqwest::Client::new()
+                .get(format!(
+                    "{http}/v1/sessions/x%0A2026-01-01T00:00:00Z%20ERROR%20geogs:%20FORGED-LINE"
+                ))
+                .bearer_auth("0123456789abcdef")
+                .send()
+                .await
+                .unwrap();
+            assert_eq!(r.status(), 404);
+            let mut c = ReconstructionClient::connect(server.url.clone())
+                .await
+                .unwrap();
+            let e = c
+                .get_session(proto::GetSessionRequest {
+                    session_id: format!("x\n{FORGED}"),
+                    session_token: "0123456789abcdef".into(),
+                })
+                .await
+                .unwrap_err();
+            assert_eq!(e.code(), tonic::Code::NotFound);
+            // A flood of refusals costs the log a bounded number of lines (20 per 10 s).
+            for i in 0..60 {
+                let e = c
+                    .get_session(proto::GetSessionRequest {
+                        session_id: format!("flood-{i}"),
+                        session_token: "0123456789abcdef".into(),
+                    })
+                    .await
+                    .unwrap_err();
+                assert_eq!(e.code(), tonic::Code::NotFound);
+            }
+            c.create_session(proto::CreateSessionRequest {
+                request_id: format!("test-request-id-forge-{format}"),
+                name: format!("name\n{FORGED}\u{1b}[31mred"),
+                ..Default::default()
+            })
+            .await
+            .unwrap();
+        });
+        // The server logs asynchronously: wait for the session's line.
+        let mut log = String::new();
+        for _ in 0..50 {
+            log = server.stderr();
+            if log.contains("session created") {
+                break;
+            }
+            std::thread::sleep(std::time::Duration::from_millis(100));
+        }
+        assert!(log.contains("session created"), "{log}");
+        assert!(
+            log.contains("FORGED-LINE"),
+            "the attempts are logged: {log}"
+        );
+        for line in log.lines() {
+            assert!(!line.starts_with(FORGED), "forged line ({format}): {log}");
+            assert!(!line.contains('\u{1b}'), "raw ESC ({format}): {line:?}");
+            if format == "json" && line.starts_with('{') {
+                let v: serde_json::Value =
+                    serde_json::from_str(line).unwrap_or_else(|e| panic!("{e}: {line}"));
+                assert!(v["level"].is_string() && v["fields"].is_object(), "{line}");
+            }
+        }
+        if format == "json" {
+            assert!(
+                log.lines().filter(|l| l.starts_with('{')).count() >= 3,
+                "{log}"
+            );
+        }
+        let refused = log.lines().filter(|l| l.contains("refused")).count();
+        assert!(
+            (1..=21).contains(&refused),
+            "{refused} refusal lines: {log}"
+        );
+    }
 }

@@ -140,15 +140,47 @@ impl Drop for TerminalProgress {
     }
 }
 
-/// The log writer of the binary: stderr, above the progress bar while one is shown.
-pub struct LogWriter;
+/// The log writer of the binary: stderr, above the progress bar while one is shown. Each
+/// write is one formatted event (tracing-subscriber formats an event whole, then writes it);
+/// [`one_line`] keeps it one line whatever text it carries.
+pub struct LogWriter {
+    /// Terminal colours are the formatter's own (`--log-format text` on a terminal); without
+    /// them every ESC byte in an event came from its text and is escaped.
+    pub ansi: bool,
+}
+
+/// `event` with every line break but its last, and every other control character, written as
+/// an escape (`\n`, `\r`, `\u{1b}`): the backstop for text that reaches a log line without
+/// [`geogs::service::session::echo`] (a library's error message, say), so that no client text
+/// can start a line of its own. ESC stays when `ansi` (the formatter's colours) is on.
+pub fn one_line(event: &[u8], ansi: bool) -> std::borrow::Cow<'_, [u8]> {
+    let body = event.strip_suffix(b"\n").unwrap_or(event);
+    let bad = |b: u8| (b < 0x20 && b != b'\t' && !(ansi && b == 0x1b)) || b == 0x7f;
+    if !body.iter().any(|&b| bad(b)) {
+        return std::borrow::Cow::Borrowed(event);
+    }
+    let mut out = Vec::with_capacity(event.len() + 16);
+    for &b in body {
+        match b {
+            b'\n' => out.extend_from_slice(b"\\n"),
+            b'\r' => out.extend_from_slice(b"\\r"),
+            b if bad(b) => out.extend_from_slice(format!("\\u{{{b:x}}}").as_bytes()),
+            b => out.push(b),
+        }
+    }
+    if body.len() < event.len() {
+        out.push(b'\n');
+    }
+    std::borrow::Cow::Owned(out)
+}
 
 impl Write for LogWriter {
     fn write(&mut self, buf: &[u8]) -> std::io::Result<usize> {
+        let line = one_line(buf, self.ansi);
         let active = ACTIVE.lock().unwrap().clone();
         match active {
-            Some(bar) => bar.suspend(|| std::io::stderr().write_all(buf))?,
-            None => std::io::stderr().write_all(buf)?,
+            Some(bar) => bar.suspend(|| std::io::stderr().write_all(&line))?,
+            None => std::io::stderr().write_all(&line)?,
         }
         Ok(buf.len())
     }
@@ -162,7 +194,7 @@ impl<'a> tracing_subscriber::fmt::MakeWriter<'a> for LogWriter {
     type Writer = LogWriter;
 
     fn make_writer(&'a self) -> Self::Writer {
-        LogWriter
+        LogWriter { ansi: self.ansi }
     }
 }
 
@@ -170,6 +202,27 @@ impl<'a> tracing_subscriber::fmt::MakeWriter<'a> for LogWriter {
 mod tests {
     use super::*;
     use geogs::slam::run::Progress;
+
+    /// A forged line (issue 36: `GET /v1/sessions/x%0A2026-… ERROR geogs: FORGED-LINE`) stays
+    /// inside the event that carried it; the event's own newline and the formatter's colours
+    /// stay.
+    #[test]
+    fn log_events_stay_one_line() {
+        let event = b"WARN refused session=x\n2026-01-01T00:00:00Z ERROR geogs: FORGED\r\x1b[31m\n";
+        let plain = one_line(event, false);
+        assert_eq!(
+            std::str::from_utf8(&plain).unwrap(),
+            "WARN refused session=x\\n2026-01-01T00:00:00Z ERROR geogs: FORGED\\r\\u{1b}[31m\n"
+        );
+        assert_eq!(plain.iter().filter(|&&b| b == b'\n').count(), 1);
+        let coloured = one_line(event, true);
+        assert!(coloured.contains(&0x1b) && coloured.iter().filter(|&&b| b == b'\n').count() == 1);
+        let fine = b"INFO session created name=\"a\tb\"\n";
+        assert!(matches!(
+            one_line(fine, false),
+            std::borrow::Cow::Borrowed(_)
+        ));
+    }
 
     /// Without a terminal (or with --json) nothing is drawn and nothing is registered for the
     /// log writer; a shown bar follows frames, then the final steps, and unregisters on drop.
@@ -193,7 +246,7 @@ mod tests {
         assert!(ACTIVE.lock().unwrap().is_some());
         shown.waiting("closing");
         assert_eq!(bar.message(), "closing");
-        let mut w = LogWriter;
+        let mut w = LogWriter { ansi: false };
         assert_eq!(w.write(b"").unwrap(), 0);
         drop(shown);
         assert!(ACTIVE.lock().unwrap().is_none() && bar.is_finished());

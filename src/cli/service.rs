@@ -75,8 +75,107 @@ pub struct ServeArgs {
     /// After SIGTERM/Ctrl-C: seconds open streams may go on before they end with UNAVAILABLE
     /// (health is NOT_SERVING and new sessions are refused at once); then every session is
     /// finished and the process exits.
-    #[arg(long, default_value_t = geogs::service::DEFAULT_DRAIN_TIMEOUT.as_secs_f64())]
+    #[arg(long, default_value_t = geogs::service::DEFAULT_DRAIN_TIMEOUT.as_secs_f64(), value_parser = drain_seconds)]
     drain_timeout_s: f64,
+    /// Seconds a connection may take to send a request's headers (HTTP/1.1) or its preface
+    /// (HTTP/2, gRPC) after it connects; then it is closed. Both listeners.
+    #[arg(long, default_value_t = default_limits().header_timeout.as_secs_f64(), value_parser = timeout_seconds)]
+    header_timeout_s: f64,
+    /// Seconds a connection may stay open with no request in flight; then it is shut down
+    /// gracefully (HTTP/2 GOAWAY; clients reconnect). Both listeners.
+    #[arg(long, default_value_t = default_limits().idle_timeout.as_secs_f64(), value_parser = timeout_seconds)]
+    idle_connection_timeout_s: f64,
+    /// Connections open at once, both listeners together each counting their own (more are
+    /// closed at accept). Lowered at start to fit the process's open-file limit.
+    #[arg(long, default_value_t = default_limits().max_connections)]
+    max_connections: usize,
+    /// Sessions one client (its API key, else its address) may create per second on average;
+    /// more: RESOURCE_EXHAUSTED / 429. 0: no limit.
+    #[arg(long, default_value_t = default_create_rate().0, value_parser = rate_per_second)]
+    create_rate: f64,
+    /// Sessions one client may create at once before `--create-rate` applies.
+    #[arg(long, default_value_t = default_create_rate().1)]
+    create_burst: u32,
+    /// Seconds a frame stream may take to send its first (`open`) message; then it ends with
+    /// DEADLINE_EXCEEDED.
+    #[arg(long, default_value_t = geogs::service::ServiceConfig::default().open_timeout.as_secs_f64(), value_parser = timeout_seconds)]
+    open_timeout_s: f64,
+}
+
+fn default_limits() -> geogs::service::conn::ConnectionLimits {
+    Default::default()
+}
+
+fn default_create_rate() -> (f64, u32) {
+    geogs::service::ServiceConfig::default()
+        .create_rate
+        .unwrap_or((0.0, 1))
+}
+
+/// A number of seconds in `lo..=hi`: `inf`, `nan` and absurd values are a usage error, not a
+/// panic at start (issue 36: `--drain-timeout-s inf` exited 101) or a silent 0.
+fn seconds_in(text: &str, lo: f64, hi: f64) -> Result<f64, String> {
+    let v: f64 = text
+        .trim()
+        .parse()
+        .map_err(|_| format!("{text:?} is not a number of seconds"))?;
+    if !v.is_finite() || !(lo..=hi).contains(&v) {
+        return Err(format!("{v} s: give a number of seconds from {lo} to {hi}"));
+    }
+    Ok(v)
+}
+
+/// Drains longer than an hour would outlive any orchestrator's grace period.
+fn drain_seconds(text: &str) -> Result<f64, String> {
+    seconds_in(text, 0.0, 3600.0)
+}
+
+/// Connection and stream timeouts: at least 0.1 s (0 would close every connection), at most
+/// a day.
+fn timeout_seconds(text: &str) -> Result<f64, String> {
+    seconds_in(text, 0.1, 86_400.0)
+}
+
+fn rate_per_second(text: &str) -> Result<f64, String> {
+    let v: f64 = text
+        .trim()
+        .parse()
+        .map_err(|_| format!("{text:?} is not a number"))?;
+    if !v.is_finite() || !(0.0..=1e6).contains(&v) {
+        return Err(format!(
+            "{v}: give a rate from 0 (no limit) to 1e6 per second"
+        ));
+    }
+    Ok(v)
+}
+
+/// `wanted` connections, or fewer when the process may not open that many files: a quarter
+/// of the limit stays for session logs, outputs, the GPU and the listeners.
+fn connections_within_open_files(wanted: usize) -> usize {
+    #[cfg(unix)]
+    {
+        let mut lim = libc::rlimit {
+            rlim_cur: 0,
+            rlim_max: 0,
+        };
+        // SAFETY: getrlimit writes the struct it is given and nothing else.
+        if unsafe { libc::getrlimit(libc::RLIMIT_NOFILE, &mut lim) } == 0
+            && lim.rlim_cur != libc::RLIM_INFINITY
+        {
+            let fit = (lim.rlim_cur as usize).saturating_sub(64) * 3 / 4;
+            if fit < wanted {
+                let fit = fit.max(8);
+                tracing::warn!(
+                    wanted,
+                    open_file_limit = lim.rlim_cur,
+                    max_connections = fit,
+                    "--max-connections lowered to fit the open-file limit (raise `ulimit -n`)"
+                );
+                return fit;
+            }
+        }
+    }
+    wanted
 }
 
 #[derive(clap::Args)]
@@ -128,6 +227,11 @@ pub fn serve(args: ServeArgs) -> anyhow::Result<()> {
             _ => anyhow::bail!("--model {m}: expected vggt=PATH.onnx or megaloc=PATH.onnx"),
         }
     }
+    let connections = geogs::service::conn::ConnectionLimits {
+        header_timeout: std::time::Duration::from_secs_f64(args.header_timeout_s),
+        idle_timeout: std::time::Duration::from_secs_f64(args.idle_connection_timeout_s),
+        max_connections: connections_within_open_files(args.max_connections.max(1)),
+    };
     if let Some(d) = args.retain_days {
         anyhow::ensure!(
             d.is_finite() && d > 0.0,
@@ -158,6 +262,10 @@ pub fn serve(args: ServeArgs) -> anyhow::Result<()> {
         api_key: args.api_key.filter(|k| !k.is_empty()),
         max_render_pixels: args.max_render_pixels,
         max_concurrent_renders: args.max_concurrent_renders,
+        connections,
+        create_rate: (args.create_rate > 0.0)
+            .then_some((args.create_rate, args.create_burst.max(1))),
+        open_timeout: std::time::Duration::from_secs_f64(args.open_timeout_s),
     };
     if cfg.api_key.is_none() {
         eprintln!(
@@ -200,7 +308,7 @@ pub fn serve(args: ServeArgs) -> anyhow::Result<()> {
                 "geogs serve: draining (open streams end within {drain_s} s, then every session is finished)"
             );
         };
-        let drain = std::time::Duration::from_secs_f64(args.drain_timeout_s.max(0.0));
+        let drain = std::time::Duration::from_secs_f64(args.drain_timeout_s);
         listeners.serve(manager, shutdown, drain).await?;
         anyhow::Ok(())
     })

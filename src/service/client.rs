@@ -49,6 +49,9 @@ pub struct StreamSummary {
     pub session_id: String,
     pub session_token: String,
     pub results: Vec<proto::FrameResult>,
+    /// Runs of frames whose results the server left out because this client read too slowly
+    /// (`results` lacks them; REST `…/frames?from=` has them).
+    pub gaps: Vec<proto::ResultsGap>,
     /// From the first frame sent to the last result (the sustained streaming rate's base).
     pub streaming_s: f64,
     /// Including the close (final adjustment and flushing on the server).
@@ -195,14 +198,28 @@ pub async fn stream_dataset(
         .await
         .context("StreamFrames")?
         .into_inner();
-    let mut results = Vec::with_capacity(n);
-    while results.len() < n {
+    let (mut results, mut gaps) = (Vec::with_capacity(n), Vec::new());
+    // Every frame is answered by a result or inside a gap.
+    let answered = |results: &Vec<_>, gaps: &Vec<proto::ResultsGap>| {
+        results.len() + gaps.iter().map(|g| g.count as usize).sum::<usize>()
+    };
+    while answered(&results, &gaps) < n {
         match responses.message().await {
             Ok(Some(m)) => match m.message {
                 Some(proto::stream_frames_response::Message::Result(r)) => {
                     on_event(StreamEvent::Result(&r));
                     results.push(r);
                     window.add_permits(1);
+                }
+                Some(proto::stream_frames_response::Message::Gap(g)) => {
+                    tracing::warn!(
+                        from = g.from_sequence,
+                        to = g.to_sequence,
+                        "the server left out {} results: this client read too slowly",
+                        g.count
+                    );
+                    window.add_permits(g.count as usize);
+                    gaps.push(g);
                 }
                 Some(proto::stream_frames_response::Message::Opened(_)) | None => {}
             },
@@ -245,6 +262,7 @@ pub async fn stream_dataset(
         session_id: created.session_id,
         session_token: created.session_token,
         results,
+        gaps,
         streaming_s,
         wall_s: start.elapsed().as_secs_f64(),
         session,

@@ -18,9 +18,9 @@ use crate::slam::run::Preset;
 use super::proto;
 use super::proto::reconstruction_server::Reconstruction;
 use super::session::{
-    validate_intrinsics, world_from_camera, DecodedFrame, FrameReport, LoopCounts, Session,
-    SessionError, SessionManager, SessionOptions, SessionPrior, SessionSnapshot, SessionState,
-    StreamGuard,
+    echo, validate_intrinsics, world_from_camera, DecodedFrame, FrameReport, LoopCounts, Replies,
+    Reply, ReplySender, Session, SessionError, SessionManager, SessionOptions, SessionPrior,
+    SessionSnapshot, SessionState, StreamGuard,
 };
 
 /// Request metadata that may carry the session token on unary calls.
@@ -235,6 +235,50 @@ fn jpeg_is_complete(bytes: &[u8]) -> bool {
     end >= 4 && bytes[end - 2..end] == [0xFF, 0xD9]
 }
 
+/// A complete JPEG (see [`jpeg_is_complete`]) whose header declared `w × h`, decoded so that
+/// data which does not reach the last row is an error. Decoders fill the rows their data does
+/// not reach (libjpeg-turbo and zune-jpeg both read an end-of-image marker inside the scan as
+/// "the rest is zero"), so a stream cut short with the marker appended, or a header patched to
+/// more rows than its scan holds (issue 36), would enter the map with flat grey rows. Decoded
+/// without its final marker and in strict mode, such a stream runs out of data before its last
+/// row, which zune-jpeg reports as a premature end; a whole one never reads past its data.
+/// (Progressive JPEGs are decoded whole in strict mode: their scans need the final marker, and
+/// one cut short loses the detail of its later scans first.)
+fn decode_jpeg_strict(bytes: &[u8], w: u32, h: u32) -> Result<::image::RgbImage, String> {
+    use zune_core::bytestream::ZCursor;
+    use zune_core::colorspace::ColorSpace;
+    use zune_core::options::DecoderOptions;
+    let options = DecoderOptions::default()
+        .set_strict_mode(true)
+        .set_max_width(w as usize)
+        .set_max_height(h as usize)
+        .jpeg_set_out_colorspace(ColorSpace::RGB);
+    let mut head = zune_jpeg::JpegDecoder::new_with_options(ZCursor::new(bytes), options);
+    head.decode_headers()
+        .map_err(|e| format!("image is not a decodable JPEG: {e:?}"))?;
+    let progressive = head.info().is_some_and(|i| i.sof.is_progressive());
+    let end = bytes.iter().rposition(|&b| b != 0).map_or(0, |i| i + 1);
+    let body = if progressive {
+        bytes
+    } else {
+        &bytes[..end.saturating_sub(2)]
+    };
+    let mut d = zune_jpeg::JpegDecoder::new_with_options(ZCursor::new(body), options);
+    let pixels = d.decode().map_err(|e| {
+        format!(
+            "image is not a complete JPEG (refused rather than mapped with missing rows): {e:?}"
+        )
+    })?;
+    let (dw, dh) = d.dimensions().ok_or("JPEG without dimensions")?;
+    if (dw, dh) != (w as usize, h as usize) || d.output_colorspace() != Some(ColorSpace::RGB) {
+        return Err(format!(
+            "JPEG decoded to {dw}x{dh} {:?}, its header says {w}x{h}",
+            d.output_colorspace()
+        ));
+    }
+    ::image::RgbImage::from_raw(w, h, pixels).ok_or_else(|| "JPEG decoded short".into())
+}
+
 /// Decoder limits for a declared `w × h` image: at most 8 bytes a pixel (16-bit RGBA) plus
 /// slack, so a header that lies about its size cannot make the decoder allocate more.
 fn limits_for(w: u32, h: u32) -> ::image::Limits {
@@ -306,11 +350,15 @@ fn decode_parts(
                 .into_dimensions()
                 .map_err(|e| bad(format!("image is not a decodable JPEG/PNG: {e}")))?;
             check_size(w, h)?;
-            let mut r = reader()?;
-            r.limits(limits_for(w, h));
-            r.decode()
-                .map_err(|e| bad(format!("image is not a decodable JPEG/PNG: {e}")))?
-                .into_rgb8()
+            if reader()?.format() == Some(::image::ImageFormat::Jpeg) {
+                decode_jpeg_strict(bytes, w, h).map_err(bad)?
+            } else {
+                let mut r = reader()?;
+                r.limits(limits_for(w, h));
+                r.decode()
+                    .map_err(|e| bad(format!("image is not a decodable JPEG/PNG: {e}")))?
+                    .into_rgb8()
+            }
         }
         Some(proto::image::Data::RawRgb8(raw)) => {
             check_size(raw.width, raw.height)?;
@@ -405,7 +453,7 @@ fn token_from<T>(req: &Request<T>, in_message: &str) -> String {
     }
     let meta = |k: &str| req.metadata().get(k).and_then(|v| v.to_str().ok());
     meta(TOKEN_HEADER)
-        .or_else(|| meta("authorization").and_then(|v| v.strip_prefix("Bearer ")))
+        .or_else(|| meta("authorization").and_then(super::auth::bearer))
         .unwrap_or_default()
         .trim()
         .to_string()
@@ -425,9 +473,8 @@ fn require_api_key<T>(
         .metadata()
         .get("authorization")
         .and_then(|v| v.to_str().ok())
-        .and_then(|v| v.strip_prefix("Bearer "))
-        .unwrap_or_default()
-        .trim();
+        .and_then(super::auth::bearer)
+        .unwrap_or_default();
     if manager.is_api_key(given) {
         return Ok(());
     }
@@ -454,9 +501,18 @@ async fn open_stream(
     routed: Option<String>,
     token_in_metadata: String,
 ) -> Result<Arc<Session>, Status> {
-    let first = inbound.message().await?.ok_or_else(|| {
-        Status::invalid_argument("empty stream: the first message must be `open`")
-    })?;
+    let timeout = manager.config().open_timeout;
+    let first = tokio::time::timeout(timeout, inbound.message())
+        .await
+        .map_err(|_| {
+            Status::deadline_exceeded(format!(
+                "no `open` message within {:.0} s of the stream's start",
+                timeout.as_secs_f64()
+            ))
+        })??
+        .ok_or_else(|| {
+            Status::invalid_argument("empty stream: the first message must be `open`")
+        })?;
     let open = match first.message {
         Some(proto::stream_frames_request::Message::Open(o)) => o,
         _ => {
@@ -467,8 +523,9 @@ async fn open_stream(
     };
     if let Some(routed) = routed.filter(|r| *r != open.session_id) {
         return Err(Status::invalid_argument(format!(
-            "x-session-id {routed} differs from the opened session {}",
-            open.session_id
+            "x-session-id {} differs from the opened session {}",
+            echo(&routed),
+            echo(&open.session_id)
         )));
     }
     let secret = match open.session_token.as_str() {
@@ -497,7 +554,7 @@ async fn run_stream(
 ) {
     let mut ending_signal = manager.streams_ending();
     // Per-frame results come from the session's worker on this channel, in order.
-    let (reply_tx, reply_rx) = mpsc::channel::<Result<FrameReport, SessionError>>(64);
+    let (reply_tx, reply_rx) = ReplySender::channel(Some(manager.metrics().clone()));
     let forward = tokio::spawn(forward_results(reply_rx, out.clone()));
     // The status a stream ends with is sent after the answers to every frame that was queued
     // before it, so the client learns about all of them.
@@ -530,19 +587,34 @@ async fn run_stream(
 }
 
 /// Sends the session's answers to the client until the first error (which ends the stream)
-/// or until the client stops listening.
+/// or until the client stops listening; a run of answers the client was too slow for is sent
+/// as one `gap`.
 async fn forward_results(
-    mut answers: mpsc::Receiver<Result<FrameReport, SessionError>>,
+    mut answers: Replies,
     out: mpsc::Sender<Result<proto::StreamFramesResponse, Status>>,
 ) {
-    while let Some(r) = answers.recv().await {
-        let msg = r.map(|rep| proto::StreamFramesResponse {
-            message: Some(proto::stream_frames_response::Message::Result(
-                result_to_proto(&rep),
-            )),
-        });
+    use proto::stream_frames_response::Message;
+    while let Some(r) = answers.next().await {
+        let msg = match r {
+            Reply::Result(Ok(rep)) => Ok(Message::Result(result_to_proto(&rep))),
+            Reply::Result(Err(e)) => Err(Status::from(e)),
+            Reply::Gap(g) => {
+                tracing::info!(
+                    from = g.from_sequence,
+                    to = g.to_sequence,
+                    count = g.count,
+                    "answers left out for a client that reads too slowly"
+                );
+                Ok(Message::Gap(proto::ResultsGap {
+                    from_sequence: g.from_sequence,
+                    to_sequence: g.to_sequence,
+                    count: g.count,
+                }))
+            }
+        };
         let failed = msg.is_err();
-        if out.send(msg.map_err(Status::from)).await.is_err() || failed {
+        let msg = msg.map(|m| proto::StreamFramesResponse { message: Some(m) });
+        if out.send(msg).await.is_err() || failed {
             break;
         }
     }
@@ -592,8 +664,13 @@ async fn decode_for(
             session.max_frame_bytes()
         )));
     }
+    // Refused from the headers whatever the session knows: the frame's own camera stands in
+    // for one the session does not have yet.
+    let expected = session
+        .size_to_expect(&frame)
+        .inspect_err(|_| session.count_dropped())?;
     let permit = manager.decode_permit().await;
-    let (max_pixels, expected) = (manager.config().max_frame_pixels, session.expected_size());
+    let max_pixels = manager.config().max_frame_pixels;
     let decoded =
         tokio::task::spawn_blocking(move || decode_frame(frame, max_pixels, expected)).await;
     drop(permit);
@@ -616,6 +693,11 @@ impl Reconstruction for ReconstructionService {
         request: Request<proto::CreateSessionRequest>,
     ) -> Result<Response<proto::CreateSessionResponse>, Status> {
         require_api_key(&self.manager, &request, "CreateSession")?;
+        // Whose creation budget a new session takes: the key's holder, else the address.
+        let client = match self.manager.config().api_key {
+            Some(_) => Some("api-key".to_string()),
+            None => request.remote_addr().map(|a| a.ip().to_string()),
+        };
         let r = request.into_inner();
         let prior = match proto::Prior::try_from(r.prior) {
             Ok(proto::Prior::Unspecified | proto::Prior::DepthSensor) => SessionPrior::DepthSensor,
@@ -638,7 +720,7 @@ impl Reconstruction for ReconstructionService {
             max_frame_bytes: Some(limits.max_frame_bytes as usize),
             idle_timeout: Some(Duration::from_secs(limits.idle_timeout_s as u64)),
         };
-        let (session, _created) = self.manager.create(opts)?;
+        let (session, _created) = self.manager.create_for(client.as_deref(), opts)?;
         let resp = proto::CreateSessionResponse {
             session_id: session.id.clone(),
             session_token: session.token().to_string(),

@@ -79,6 +79,15 @@ pub struct Metrics {
     /// Loop closures applied, and how long each held up its session's frame intake.
     pub loop_corrections: AtomicU64,
     pub loop_correction_seconds: Histogram,
+    /// Connections closed at accept because the server's connection limit was reached.
+    pub connections_refused: AtomicU64,
+    /// Connections closed for sending no request within the header timeout.
+    pub connections_timed_out: AtomicU64,
+    /// Sessions refused by the creation rate limit.
+    pub sessions_rate_limited: AtomicU64,
+    /// Frame results a stream could not hold for a client that stopped reading (announced
+    /// to it as a gap, fetchable over REST).
+    pub results_gapped: AtomicU64,
 }
 
 /// The gauges that are read from the sessions at scrape time.
@@ -133,6 +142,27 @@ impl Metrics {
                 "geogs_loop_corrections_total",
                 "Loop closures applied to keyframes, frames and maps.",
                 &self.loop_corrections,
+            ),
+            (
+                "geogs_connections_refused_total",
+                "Connections closed at accept: the connection limit was reached.",
+                &self.connections_refused,
+            ),
+            (
+                "geogs_connections_timed_out_total",
+                "Connections closed for sending no request within the header timeout.",
+                &self.connections_timed_out,
+            ),
+            (
+                "geogs_sessions_rate_limited_total",
+                "Session creations refused by the per-client rate limit.",
+                &self.sessions_rate_limited,
+            ),
+            (
+                "geogs_results_gapped_total",
+                "Frame results not delivered on a stream whose client stopped reading \
+                 (announced as a gap; fetchable over REST).",
+                &self.results_gapped,
             ),
         ];
         for (name, help, c) in counters {

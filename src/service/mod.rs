@@ -2,7 +2,9 @@
 //! reflection), the REST endpoints beside them (`rest`), one pipeline worker per session on the
 //! shared GPU, and the Rust client behind `geogs stream`. Knows pipelines only through `slam`'s public API, nothing of kernels.
 
+pub mod auth;
 pub mod client;
+pub mod conn;
 pub mod grpc;
 pub mod metrics;
 pub mod problem;
@@ -12,13 +14,12 @@ pub mod replay;
 pub mod rest;
 pub mod server;
 pub mod session;
+pub mod throttle;
 
 use std::future::Future;
 use std::net::SocketAddr;
 use std::sync::Arc;
 use std::time::Duration;
-
-use tokio_stream::wrappers::TcpListenerStream;
 
 pub use session::{ServiceConfig, SessionManager};
 
@@ -45,22 +46,27 @@ pub const DEFAULT_DRAIN_TIMEOUT: Duration = Duration::from_secs(10);
 /// returns regardless (a client that ignores GOAWAY must not keep the process alive).
 pub(crate) const CLOSE_GRACE: Duration = Duration::from_secs(2);
 
-/// Serves the gRPC API on `listener` until `shutdown` resolves; then drains: health turns
-/// NOT_SERVING and new sessions and streams are refused (UNAVAILABLE) at once, open streams get
-/// `drain_timeout` to end, then are ended with UNAVAILABLE, every session is finished and the
-/// function returns.
+/// Serves the gRPC API on `listener` (through [`conn::serve`], under the server's connection
+/// limits) until `shutdown` resolves; then drains: health turns NOT_SERVING and new sessions
+/// and streams are refused (UNAVAILABLE) at once, open streams get `drain_timeout` to end,
+/// then are ended with UNAVAILABLE, every session is finished and the function returns.
 pub async fn serve_grpc(
     manager: Arc<SessionManager>,
     listener: tokio::net::TcpListener,
     shutdown: impl Future<Output = ()> + Send + 'static,
     drain_timeout: Duration,
-) -> Result<(), tonic::transport::Error> {
+) -> std::io::Result<()> {
     let (routes, reporter) = grpc_routes(&manager, tonic::service::Routes::default()).await;
     let (drain, finished) = drain_on(manager.clone(), reporter, shutdown, drain_timeout);
-    let idle = spawn_housekeeping(manager);
-    let serve = tonic::transport::Server::builder()
-        .add_routes(routes)
-        .serve_with_incoming_shutdown(TcpListenerStream::new(listener), drain);
+    let idle = spawn_housekeeping(manager.clone());
+    let serve = conn::serve(
+        listener,
+        grpc_app(routes),
+        conn::Protocols::Http2,
+        manager.config().connections,
+        manager.metrics().clone(),
+        drain,
+    );
     let result = tokio::select! {
         r = serve => r,
         _ = close_grace(finished) => Ok(()),
@@ -92,6 +98,32 @@ pub(crate) async fn grpc_routes(
 }
 
 type ApiServer = proto::reconstruction_server::ReconstructionServer<grpc::ReconstructionService>;
+
+/// `routes` as the router a listener serves. A message over the decoding limit is
+/// RESOURCE_EXHAUSTED on every call, as gRPC itself reports it: tonic answers unary calls
+/// with OUT_OF_RANGE before any handler runs, which is rewritten here (frame streams map it
+/// themselves, see `grpc::receive_frame`).
+pub(crate) fn grpc_app(routes: tonic::service::Routes) -> axum::Router {
+    routes
+        .into_axum_router()
+        .layer(axum::middleware::map_response(too_large_is_exhausted))
+}
+
+async fn too_large_is_exhausted(mut r: axum::response::Response) -> axum::response::Response {
+    let h = r.headers();
+    let too_large = h.get("grpc-status").is_some_and(|v| v == "11")
+        && h.get("grpc-message")
+            .and_then(|v| v.to_str().ok())
+            .is_some_and(|m| {
+                m.contains("decoded%20message%20length%20too%20large")
+                    || m.contains("decoded message length too large")
+            });
+    if too_large {
+        r.headers_mut()
+            .insert("grpc-status", axum::http::HeaderValue::from_static("8"));
+    }
+    r
+}
 
 /// Closes idle sessions every 5 s and prunes retained folders hourly, until aborted.
 pub(crate) fn spawn_housekeeping(manager: Arc<SessionManager>) -> tokio::task::JoinHandle<()> {

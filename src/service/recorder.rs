@@ -527,6 +527,24 @@ pub fn read_frames(path: &Path) -> Result<SessionLog, RecorderError> {
     })
 }
 
+/// Messages per topic in a session log, tolerating a missing end: what a log cut short holds
+/// (a restarted server lists an interrupted session with these counts).
+pub fn count_messages(
+    path: &Path,
+) -> Result<std::collections::HashMap<String, u64>, RecorderError> {
+    let bytes = std::fs::read(path).map_err(|source| RecorderError::Io {
+        path: path.display().to_string(),
+        source,
+    })?;
+    let mut counts = std::collections::HashMap::new();
+    // A torn last record: the counts up to it stand.
+    let _ = for_each_message(&bytes, |topic, _| {
+        *counts.entry(topic.to_string()).or_insert(0) += 1;
+        std::ops::ControlFlow::Continue(())
+    });
+    Ok(counts)
+}
+
 /// A session log's header as a restarted server needs it: the `/geogs/session` record and
 /// whether the log was finished (its end magic written), read without decoding the frames.
 pub struct LogHeader {

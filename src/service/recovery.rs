@@ -32,8 +32,12 @@ pub struct Recovered {
     pub token_sha256: Option<String>,
     /// The log was finished (the session closed or failed); false: interrupted.
     pub complete: bool,
-    /// From the outputs a closed session wrote (0 when absent).
+    /// Frames received: from the outputs a closed session wrote, from the log of an
+    /// interrupted one (0 when absent).
     pub frames: u64,
+    /// Frames processed (with a pose): the same as `frames` for a closed session; the poses
+    /// in an interrupted one's log.
+    pub processed: u64,
     pub keyframes: u64,
     pub gaussians: u64,
 }
@@ -88,6 +92,16 @@ pub fn read_session_dir(dir: &Path) -> Option<Recovered> {
         return None;
     }
     let text = |k: &str| s[k].as_str().unwrap_or_default().to_string();
+    // A closed session's outputs say what it holds; an interrupted one wrote none, but every
+    // frame it acknowledged is in its log.
+    let (frames, processed, keyframes) = if header.complete {
+        let frames = tum_lines(&dir.join("trajectory.tum"));
+        (frames, frames, tum_lines(&dir.join("keyframes.tum")))
+    } else {
+        let counts = crate::service::recorder::count_messages(&log).unwrap_or_default();
+        let n = |topic: &str| counts.get(topic).copied().unwrap_or(0);
+        (n("/geogs/frames"), n("/camera/pose"), n("/keyframes"))
+    };
     Some(Recovered {
         name: text("name"),
         prior: serde_json::from_value(s["prior"].clone()).unwrap_or_default(),
@@ -98,8 +112,9 @@ pub fn read_session_dir(dir: &Path) -> Option<Recovered> {
         request_id_sha256: text("request_id_sha256"),
         token_sha256: s["token_sha256"].as_str().map(str::to_string),
         complete: header.complete,
-        frames: tum_lines(&dir.join("trajectory.tum")),
-        keyframes: tum_lines(&dir.join("keyframes.tum")),
+        frames,
+        processed,
+        keyframes,
         gaussians: ply_vertices(&dir.join("map.ply")),
         dir: dir.to_path_buf(),
         id,

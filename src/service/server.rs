@@ -4,7 +4,7 @@
 //! REST router). Used by `geogs serve`, `geogs demo` and the tests, so all three run the same
 //! server.
 
-use std::future::{Future, IntoFuture};
+use std::future::Future;
 use std::net::SocketAddr;
 use std::str::FromStr;
 use std::sync::Arc;
@@ -45,7 +45,7 @@ pub enum ServeError {
         source: std::io::Error,
     },
     #[error("gRPC server: {0}")]
-    Grpc(#[from] tonic::transport::Error),
+    Grpc(#[source] std::io::Error),
     #[error("HTTP server: {0}")]
     Http(#[source] std::io::Error),
     #[error("server task ended abnormally: {0}")]
@@ -118,7 +118,7 @@ impl Listeners {
                 }
             }
         }
-        Ok(grpc?)
+        grpc.map_err(ServeError::Grpc)
     }
 
     /// Serves on a background task until `RunningServer::stop`.
@@ -150,12 +150,19 @@ async fn serve_shared(
 ) -> Result<(), ServeError> {
     let base = tonic::service::Routes::from(rest::router(manager.clone()));
     let (routes, reporter) = grpc_routes(&manager, base).await;
-    let app = routes.into_axum_router();
+    let app = super::grpc_app(routes);
     let (drain, finished) = drain_on(manager.clone(), reporter, shutdown, drain_timeout);
-    let idle = spawn_housekeeping(manager);
-    let serve = axum::serve(listener, app).with_graceful_shutdown(drain);
+    let idle = spawn_housekeeping(manager.clone());
+    let serve = super::conn::serve(
+        listener,
+        app,
+        super::conn::Protocols::Http1And2,
+        manager.config().connections,
+        manager.metrics().clone(),
+        drain,
+    );
     let result = tokio::select! {
-        r = serve.into_future() => r.map_err(ServeError::Http),
+        r = serve => r.map_err(ServeError::Http),
         _ = close_grace(finished) => Ok(()),
     };
     idle.abort();

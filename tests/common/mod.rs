@@ -125,6 +125,15 @@ pub struct Serve {
     pub url: String,
     /// `http://ADDR` of REST when `--http` was given.
     pub http: Option<String>,
+    /// What the server wrote on stderr so far (its log).
+    stderr: std::sync::Arc<std::sync::Mutex<String>>,
+}
+
+impl Serve {
+    /// The server's stderr (its log lines) so far.
+    pub fn stderr(&self) -> String {
+        self.stderr.lock().unwrap().clone()
+    }
 }
 
 /// A test that fails midway must not leave its server running.
@@ -157,13 +166,20 @@ pub fn spawn_serve(
         .spawn()
         .expect("cannot start geogs serve");
     let mut stdout = BufReader::new(child.stdout.take().unwrap());
-    // Drained all along (a full pipe would block the server), kept for a failed start.
+    // Drained all along (a full pipe would block the server), kept for a failed start and
+    // for tests that read the server's log.
+    let log = std::sync::Arc::new(std::sync::Mutex::new(String::new()));
     let stderr = {
-        let mut pipe = child.stderr.take().unwrap();
+        let pipe = child.stderr.take().unwrap();
+        let log = log.clone();
         std::thread::spawn(move || {
-            let mut text = String::new();
-            let _ = std::io::Read::read_to_string(&mut pipe, &mut text);
-            text
+            for line in BufReader::new(pipe).lines() {
+                let Ok(line) = line else { break };
+                let mut l = log.lock().unwrap();
+                l.push_str(&line);
+                l.push('\n');
+            }
+            log.lock().unwrap().clone()
         })
     };
     let mut line = String::new();
@@ -189,5 +205,10 @@ pub fn spawn_serve(
     } else {
         None
     };
-    Some(Serve { child, url, http })
+    Some(Serve {
+        child,
+        url,
+        http,
+        stderr: log,
+    })
 }

@@ -246,3 +246,35 @@ fn absurd_timestamps_and_depth_scales_are_refused() {
     f.timestamp = 1.7e9;
     assert!(decode_frame(f, 1 << 20, None).is_ok());
 }
+
+/// The two JPEGs of issue 36 that decoded with grey rows: cut in half with the end-of-image
+/// marker appended, and a header patched to declare more rows than its scan holds. Refused;
+/// a whole JPEG decodes to the pixels the `image` crate gives.
+#[test]
+fn jpegs_whose_rows_would_be_filled_are_refused() {
+    let img = ::image::RgbImage::from_fn(160, 120, |x, y| {
+        ::image::Rgb([(x * 3) as u8, (y * 2) as u8, ((x ^ y) * 5) as u8])
+    });
+    let mut jpeg = Vec::new();
+    img.write_to(
+        &mut std::io::Cursor::new(&mut jpeg),
+        ::image::ImageFormat::Jpeg,
+    )
+    .unwrap();
+    let ok = decode_frame(encoded(jpeg.clone()), 1 << 26, Some((160, 120))).unwrap();
+    let reference = ::image::load_from_memory(&jpeg).unwrap().into_rgb8();
+    assert_eq!(ok.input.rgb, reference);
+
+    let mut halved = jpeg[..jpeg.len() / 2].to_vec();
+    halved.extend([0xFF, 0xD9]);
+    let err = decode_frame(encoded(halved), 1 << 26, None).err().unwrap();
+    assert!(err.to_string().contains("not a complete JPEG"), "{err}");
+
+    // SOF0 (FF C0, length, precision, then height and width big-endian).
+    let sof = jpeg.windows(2).position(|w| w == [0xFF, 0xC0]).unwrap();
+    let mut tall = jpeg.clone();
+    tall[sof + 5..sof + 7].copy_from_slice(&4000u16.to_be_bytes());
+    tall[sof + 7..sof + 9].copy_from_slice(&4000u16.to_be_bytes());
+    let err = decode_frame(encoded(tall), 1 << 26, None).err().unwrap();
+    assert!(err.to_string().contains("not a complete JPEG"), "{err}");
+}

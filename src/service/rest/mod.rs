@@ -10,7 +10,7 @@ use std::io::Write;
 use std::sync::Arc;
 
 use axum::body::Body;
-use axum::extract::{Path, Query, State};
+use axum::extract::{FromRequestParts, State};
 use axum::http::{header, HeaderMap, HeaderValue, StatusCode};
 use axum::response::{IntoResponse, Response};
 use axum::routing::get;
@@ -28,9 +28,58 @@ use super::session::{Session, SessionManager, LOG_FILE};
 use crate::geometry::Se3;
 use crate::trajectory::TrajectoryFormat;
 use schema::{
-    ListQuery, PoseJson, ProblemBody, Ready, RenderQuery, SessionDetail, SessionList,
-    SessionSummary, TrajectoryQuery,
+    FrameList, FrameResultJson, FramesQuery, ListQuery, PoseJson, ProblemBody, Ready, RenderQuery,
+    SessionDetail, SessionList, SessionSummary, TrajectoryQuery,
 };
+
+/// axum's `Query`, its rejection (a malformed number, a duplicate field, …) answered as
+/// problem+json instead of axum's plain text.
+struct Query<T>(T);
+
+impl<S: Send + Sync, T: serde::de::DeserializeOwned> FromRequestParts<S> for Query<T> {
+    type Rejection = Problem;
+
+    async fn from_request_parts(
+        parts: &mut axum::http::request::Parts,
+        state: &S,
+    ) -> Result<Self, Problem> {
+        axum::extract::Query::<T>::from_request_parts(parts, state)
+            .await
+            .map(|q| Query(q.0))
+            .map_err(|e| Problem::bad_request(bounded(e.body_text())))
+    }
+}
+
+/// axum's `Path`, its rejection (a segment that is not UTF-8, say) answered as problem+json.
+struct Path<T>(T);
+
+impl<S: Send + Sync, T: serde::de::DeserializeOwned + Send> FromRequestParts<S> for Path<T> {
+    type Rejection = Problem;
+
+    async fn from_request_parts(
+        parts: &mut axum::http::request::Parts,
+        state: &S,
+    ) -> Result<Self, Problem> {
+        axum::extract::Path::<T>::from_request_parts(parts, state)
+            .await
+            .map(|p| Path(p.0))
+            .map_err(|e| Problem::bad_request(bounded(e.body_text())))
+    }
+}
+
+/// An extractor's message, which may quote the request, cut to a readable length.
+fn bounded(mut text: String) -> String {
+    const MAX: usize = 300;
+    if text.len() > MAX {
+        let mut end = MAX;
+        while !text.is_char_boundary(end) {
+            end -= 1;
+        }
+        text.truncate(end);
+        text.push('…');
+    }
+    text
+}
 
 /// Shared by the handlers.
 #[derive(Clone)]
@@ -55,6 +104,12 @@ pub fn router(manager: Arc<SessionManager>) -> Router {
             }),
         )
         .fallback(|| async { Problem::new(StatusCode::NOT_FOUND, "no such endpoint") })
+        .method_not_allowed_fallback(|| async {
+            Problem::new(
+                StatusCode::METHOD_NOT_ALLOWED,
+                "this endpoint does not take that method (see /openapi.json)",
+            )
+        })
         .with_state(AppState { manager, renders })
 }
 
@@ -68,6 +123,7 @@ fn api_routes() -> OpenApiRouter<AppState> {
         .routes(routes!(list_sessions))
         .routes(routes!(get_session, delete_session))
         .routes(routes!(trajectory))
+        .routes(routes!(frames))
         .routes(routes!(render))
         .routes(routes!(map_ply))
         .routes(routes!(far_field_png))
@@ -80,15 +136,16 @@ pub fn openapi() -> utoipa::openapi::OpenApi {
     api_routes().split_for_parts().1
 }
 
-/// Serves `router(manager)` on `listener` until `shutdown` resolves.
+/// Serves `router(manager)` on `listener`, under the server's connection limits, until
+/// `shutdown` resolves.
 pub async fn serve_http(
     manager: Arc<SessionManager>,
     listener: tokio::net::TcpListener,
     shutdown: impl std::future::Future<Output = ()> + Send + 'static,
 ) -> std::io::Result<()> {
-    axum::serve(listener, router(manager))
-        .with_graceful_shutdown(shutdown)
-        .await
+    let (limits, metrics) = (manager.config().connections, manager.metrics().clone());
+    let h = super::conn::Protocols::Http1And2;
+    super::conn::serve(listener, router(manager), h, limits, metrics, shutdown).await
 }
 
 /// The bearer secret of a request, or "" without one.
@@ -96,8 +153,7 @@ fn bearer(headers: &HeaderMap) -> &str {
     headers
         .get(header::AUTHORIZATION)
         .and_then(|v| v.to_str().ok())
-        .and_then(|v| v.strip_prefix("Bearer "))
-        .map(str::trim)
+        .and_then(super::auth::bearer)
         .unwrap_or("")
 }
 
@@ -229,7 +285,7 @@ async fn trajectory(
         "json" => (TrajectoryFormat::Json, "application/json"),
         other => {
             return Err(Problem::bad_request(format!(
-                "unknown format {:?}: use tum, kitti or json",
+                "unknown format {}: use tum, kitti or json",
                 super::session::echo(other)
             )))
         }
@@ -239,13 +295,37 @@ async fn trajectory(
     Ok(([(header::CONTENT_TYPE, mime)], t.to_string(format)).into_response())
 }
 
+/// The results of the session's frames from sequence number `from` on, as the stream sent
+/// them: for a client that got a `gap` in its stream (it read too slowly), or that reads them
+/// afterwards. The newest 20 000 are kept, in memory (none for sessions from before a
+/// restart: their poses are in `trajectory`).
+#[utoipa::path(get, path = "/v1/sessions/{id}/frames", tag = "results", params(("id" = String, Path, description = "The session id"), FramesQuery), security(("bearer" = [])), responses(
+    (status = 200, description = "One page of frame results, oldest first", body = FrameList),
+    (status = 400, description = "A malformed parameter", body = ProblemBody, content_type = "application/problem+json"), (status = 401, description = "No token or API key", body = ProblemBody, content_type = "application/problem+json"), (status = 403, description = "A token of another session", body = ProblemBody, content_type = "application/problem+json"), (status = 404, description = "No such session", body = ProblemBody, content_type = "application/problem+json")))]
+async fn frames(
+    State(st): State<AppState>,
+    Path(id): Path<String>,
+    Query(q): Query<FramesQuery>,
+    headers: HeaderMap,
+) -> Result<Json<FrameList>, Problem> {
+    let s = session(&st, &id, &headers)?;
+    let limit = q.limit.unwrap_or(1000).clamp(1, 10_000);
+    let (page, oldest_kept) = s.results(q.from, limit + 1);
+    let next_from = page.get(limit).map(|r| r.sequence);
+    Ok(Json(FrameList {
+        frames: page.iter().take(limit).map(FrameResultJson::from).collect(),
+        oldest_kept,
+        next_from,
+    }))
+}
+
 /// Comma-separated finite numbers, exactly `n` of them.
 fn numbers(name: &str, text: &str, n: usize) -> Result<Vec<f64>, Problem> {
     let v: Result<Vec<f64>, _> = text.split(',').map(|x| x.trim().parse::<f64>()).collect();
     match v {
         Ok(v) if v.len() == n && v.iter().all(|x| x.is_finite()) => Ok(v),
         _ => Err(Problem::bad_request(format!(
-            "{name} must be {n} comma-separated finite numbers, got {:?}",
+            "{name} must be {n} comma-separated finite numbers, got {}",
             super::session::echo(text)
         ))),
     }
@@ -271,19 +351,45 @@ enum Encoding {
     Jpeg,
 }
 
-/// PNG unless the client accepts JPEG and not PNG; `None` when it accepts neither.
+/// The encoding `Accept` prefers (RFC 9110 §12.5.1): each of PNG and JPEG gets the weight of
+/// the most specific range that matches it (`image/png` over `image/*` over `*/*`), `q=0`
+/// refuses it, the higher weight wins and PNG wins a tie; no header means PNG. `None` when
+/// neither is acceptable (406).
 fn encoding(headers: &HeaderMap) -> Option<Encoding> {
     let Some(accept) = headers.get(header::ACCEPT).and_then(|v| v.to_str().ok()) else {
         return Some(Encoding::Png);
     };
-    let has = |m: &str| accept.split(',').any(|p| p.trim().starts_with(m));
-    if has("image/png") || has("image/*") || has("*/*") {
-        Some(Encoding::Png)
-    } else if has("image/jpeg") {
-        Some(Encoding::Jpeg)
-    } else {
-        None
+    let (png, jpeg) = (accept_weight(accept, "png"), accept_weight(accept, "jpeg"));
+    match (png, jpeg) {
+        (p, j) if p > 0.0 && p >= j => Some(Encoding::Png),
+        (_, j) if j > 0.0 => Some(Encoding::Jpeg),
+        _ => None,
     }
+}
+
+/// The weight `accept` gives `image/SUBTYPE`: the `q` of its most specific matching range, 0
+/// when none matches. A malformed `q` counts as 1, as most servers read it.
+pub fn accept_weight(accept: &str, subtype: &str) -> f64 {
+    let mut best: Option<(u8, f64)> = None;
+    for range in accept.split(',') {
+        let mut parts = range.split(';');
+        let media = parts.next().unwrap_or("").trim().to_ascii_lowercase();
+        let specificity = match media.split_once('/') {
+            Some(("image", s)) if s == subtype => 3,
+            Some(("image", "*")) => 2,
+            Some(("*", "*")) => 1,
+            _ => continue,
+        };
+        let q = parts
+            .filter_map(|p| p.split_once('='))
+            .find(|(k, _)| k.trim().eq_ignore_ascii_case("q"))
+            .map_or(1.0, |(_, v)| v.trim().parse::<f64>().unwrap_or(1.0))
+            .clamp(0.0, 1.0);
+        if best.is_none_or(|(s, _)| specificity > s) {
+            best = Some((specificity, q));
+        }
+    }
+    best.map_or(0.0, |(_, q)| q)
 }
 
 /// The map rendered from `pose=` (camera-to-world) or `keyframe=N`, with the session's camera
@@ -333,7 +439,7 @@ async fn render(
         Some("depth") => true,
         Some(o) => {
             return Err(Problem::bad_request(format!(
-                "unknown output {:?}: use color or depth",
+                "unknown output {}: use color or depth",
                 super::session::echo(o)
             )))
         }
@@ -684,4 +790,33 @@ async fn events(
     Ok(Sse::new(ReceiverStream::new(rx))
         .keep_alive(KeepAlive::default())
         .into_response())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn enc(accept: &str) -> Option<Encoding> {
+        let mut h = HeaderMap::new();
+        h.insert(header::ACCEPT, HeaderValue::from_str(accept).unwrap());
+        encoding(&h)
+    }
+
+    /// `Accept` weights decide (issue 36: `image/png;q=0, image/jpeg` got PNG).
+    #[test]
+    fn accept_weights_choose_the_encoding() {
+        assert!(enc("image/png;q=0, image/jpeg") == Some(Encoding::Jpeg));
+        assert!(enc("image/jpeg") == Some(Encoding::Jpeg));
+        assert!(enc("image/png") == Some(Encoding::Png));
+        assert!(enc("image/jpeg;q=0.9, image/png;q=0.5") == Some(Encoding::Jpeg));
+        assert!(enc("image/*;q=0.5, image/jpeg;q=0.6") == Some(Encoding::Jpeg));
+        assert!(enc("image/*") == Some(Encoding::Png));
+        assert!(enc("*/*") == Some(Encoding::Png));
+        assert!(enc("IMAGE/JPEG ; Q=1") == Some(Encoding::Jpeg));
+        // The most specific range wins even when it comes last.
+        assert!(enc("*/*;q=1, image/png;q=0") == Some(Encoding::Jpeg));
+        assert!(enc("text/html").is_none());
+        assert!(enc("image/png;q=0, image/jpeg;q=0").is_none());
+        assert!(encoding(&HeaderMap::new()) == Some(Encoding::Png));
+    }
 }

@@ -5,6 +5,8 @@ use serde::{Deserialize, Serialize};
 use utoipa::openapi::security::{HttpAuthScheme, HttpBuilder, SecurityScheme};
 use utoipa::{IntoParams, Modify, OpenApi, ToSchema};
 
+use crate::service::session::FrameReport;
+
 use crate::geometry::{PinholeIntrinsics, Se3};
 use crate::service::session::SessionSnapshot;
 use crate::slam::pipeline::StageTimes;
@@ -243,6 +245,75 @@ pub struct RenderQuery {
     pub height: Option<u32>,
     /// `color` (PNG, or JPEG by `Accept`) or `depth` (16-bit PNG, millimetres, 0 = no surface).
     pub output: Option<String>,
+}
+
+/// `…/frames` query.
+#[derive(Deserialize, IntoParams)]
+#[into_params(parameter_in = Query)]
+pub struct FramesQuery {
+    /// The first frame's sequence number (default 0: the oldest result kept).
+    #[serde(default)]
+    pub from: u64,
+    /// Results per page (default 1000, at most 10 000).
+    pub limit: Option<usize>,
+}
+
+/// One frame's result, as the gRPC stream sent it (`FrameResult`): its pose camera-to-world.
+#[derive(Serialize, Deserialize, ToSchema)]
+pub struct FrameResultJson {
+    pub sequence: u64,
+    /// The frame's index in the session (accepted frames only).
+    pub index: u64,
+    pub timestamp: f64,
+    /// The camera centre in world coordinates, when the frame was processed.
+    pub position: [f64; 3],
+    pub quaternion_xyzw: [f64; 4],
+    pub keyframe: bool,
+    /// How the pose was found (as `FrameResult.tracking`).
+    pub tracking: String,
+    pub gaussians: u64,
+    pub queue_depth: u32,
+    pub dropped: u64,
+    pub processing_ms: f64,
+    pub map_full: bool,
+    pub loop_closed: bool,
+    pub loop_correction_ms: f64,
+}
+
+impl From<&FrameReport> for FrameResultJson {
+    fn from(r: &FrameReport) -> Self {
+        let p = PoseJson::new(r.output.timestamp, &r.output.t_cw);
+        Self {
+            sequence: r.sequence,
+            index: r.output.index as u64,
+            timestamp: r.output.timestamp,
+            position: p.position,
+            quaternion_xyzw: p.quaternion_xyzw,
+            keyframe: r.output.keyframe,
+            tracking: serde_json::to_value(r.output.tracking)
+                .ok()
+                .and_then(|v| v.as_str().map(str::to_string))
+                .unwrap_or_default(),
+            gaussians: r.gaussians,
+            queue_depth: r.queue_depth,
+            dropped: r.dropped,
+            processing_ms: r.processing_ms,
+            map_full: r.map_full,
+            loop_closed: r.loop_correction_ms.is_some(),
+            loop_correction_ms: r.loop_correction_ms.unwrap_or(0.0),
+        }
+    }
+}
+
+/// `…/frames`: kept results from `from` on.
+#[derive(Serialize, Deserialize, ToSchema)]
+pub struct FrameList {
+    pub frames: Vec<FrameResultJson>,
+    /// The oldest sequence number still kept (results before it are gone); absent when none
+    /// is kept (no frame yet, or a session from before a restart).
+    pub oldest_kept: Option<u64>,
+    /// Pass as `from` for the next page; absent on the last.
+    pub next_from: Option<u64>,
 }
 
 /// The document's header and its bearer scheme; the paths come from the routes

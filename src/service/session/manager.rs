@@ -10,6 +10,7 @@ use tokio::sync::mpsc;
 
 use crate::gpu::GpuContext;
 use crate::service::metrics::{Gauges, Metrics};
+use crate::service::throttle::{LogThrottle, RateLimiter};
 use crate::slam::run::Preset;
 
 use super::validate::{options_difference, validate_intrinsics, validate_labels};
@@ -35,6 +36,12 @@ pub struct SessionManager {
     /// Frame decodes in flight at once, server-wide (each holds a decoded frame).
     decodes: tokio::sync::Semaphore,
     metrics: Arc<Metrics>,
+    /// Session creations per client (`ServiceConfig::create_rate`).
+    creations: Option<RateLimiter>,
+    /// Ids of sessions deleted over REST, so their request ids say so.
+    deleted: Mutex<std::collections::HashSet<String>>,
+    /// Bounds the WARN lines refused requests write.
+    refusals: LogThrottle,
 }
 
 /// Counts a frame stream as active while it lives.
@@ -49,7 +56,6 @@ impl Drop for StreamGuard {
 impl SessionManager {
     pub fn new(ctx: Arc<GpuContext>, cfg: ServiceConfig) -> Arc<Self> {
         Arc::new(Self {
-            cfg,
             ctx,
             sessions: Mutex::new(HashMap::new()),
             by_request: Mutex::new(HashMap::new()),
@@ -61,6 +67,12 @@ impl SessionManager {
             decodes: tokio::sync::Semaphore::new(
                 2 * std::thread::available_parallelism().map_or(2, |n| n.get()),
             ),
+            creations: cfg
+                .create_rate
+                .map(|(rate, burst)| RateLimiter::new(rate, burst)),
+            deleted: Default::default(),
+            refusals: LogThrottle::new(std::time::Duration::from_secs(10), 20),
+            cfg,
         })
     }
 
@@ -103,6 +115,17 @@ impl SessionManager {
     /// Creates a session, or returns the one created earlier with the same request id
     /// (`false` then).
     pub fn create(&self, opts: SessionOptions) -> Result<(Arc<Session>, bool), SessionError> {
+        self.create_for(None, opts)
+    }
+
+    /// [`Self::create`] on behalf of `client` (its API key, else its address): a new session
+    /// takes one of the client's creation tokens (`ServiceConfig::create_rate`); repeating
+    /// a request id does not.
+    pub fn create_for(
+        &self,
+        client: Option<&str>,
+        opts: SessionOptions,
+    ) -> Result<(Arc<Session>, bool), SessionError> {
         if self.is_draining() {
             return Err(SessionError::Draining);
         }
@@ -140,11 +163,28 @@ impl SessionManager {
                 }
                 return Ok((s.clone(), false));
             }
+            let fate = if self.deleted.lock().unwrap().contains(id) {
+                "was deleted with its files"
+            } else {
+                "has finished and left the server's memory (its files stay in the data \
+                 directory)"
+            };
             return Err(SessionError::FailedPrecondition(format!(
-                "the session created with this request_id ({id}) has finished and left the \
-                 server's memory (its files stay in the data directory); use a new request_id \
+                "the session created with this request_id ({id}) {fate}; use a new request_id \
                  for a new session"
             )));
+        }
+        if let (Some(client), Some(limiter)) = (client, &self.creations) {
+            if let Err(wait) = limiter.take(client) {
+                self.metrics
+                    .sessions_rate_limited
+                    .fetch_add(1, Ordering::Relaxed);
+                let (rate, burst) = self.cfg.create_rate.unwrap_or_default();
+                return Err(SessionError::ResourceExhausted(format!(
+                    "this client creates sessions faster than the server allows ({rate} a \
+                     second, {burst} at once); retry in {wait:.1} s"
+                )));
+            }
         }
         // Sessions recovered after a restart (closed or interrupted) hold no worker.
         let open = sessions.values().filter(|s| s.is_open()).count();
@@ -208,6 +248,7 @@ impl SessionManager {
             submit: tokio::sync::Mutex::new(()),
             metrics: self.metrics.clone(),
             events: tokio::sync::broadcast::channel(EVENT_BUFFER).0,
+            results: Mutex::new(Default::default()),
             id: id.clone(),
         });
         let worker = Worker {
@@ -355,18 +396,23 @@ impl SessionManager {
         };
         if let Err(e) = &r {
             // The reason, never the secret that was tried.
-            tracing::warn!(session = %super::echo(id), reason = %e, "refused");
+            if let Some(suppressed) = self.refusals.allow() {
+                tracing::warn!(session = %super::echo(id), reason = %e, suppressed, "refused");
+            }
         }
         r
     }
 
     /// Logs a call refused for want of the server's API key (never the key that was tried).
     pub fn refused_api_key(&self, call: &str, given: bool) {
-        tracing::warn!(
-            call,
-            reason = if given { "wrong API key" } else { "no API key" },
-            "refused"
-        );
+        if let Some(suppressed) = self.refusals.allow() {
+            tracing::warn!(
+                call,
+                reason = if given { "wrong API key" } else { "no API key" },
+                suppressed,
+                "refused"
+            );
+        }
     }
 
     /// Whether a new session would be accepted now (readiness).
@@ -383,8 +429,10 @@ impl SessionManager {
             .count()
     }
 
-    /// Forgets session `id` (after it was closed); its request id stays taken.
+    /// Forgets session `id` (after it was closed and its files deleted); its request id stays
+    /// taken and says the session was deleted.
     pub fn remove(&self, id: &str) -> Option<Arc<Session>> {
+        self.deleted.lock().unwrap().insert(id.to_string());
         self.sessions.lock().unwrap().remove(id)
     }
 

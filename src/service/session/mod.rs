@@ -67,6 +67,13 @@ pub struct ServiceConfig {
     pub max_render_pixels: u64,
     /// Renders in flight at once, server-wide (more: 429): each holds GPU buffers.
     pub max_concurrent_renders: usize,
+    /// What one connection may hold and how many there may be (both listeners).
+    pub connections: crate::service::conn::ConnectionLimits,
+    /// Sessions one client (API key, else peer address) may create per second, and at once
+    /// (`--create-rate`, `--create-burst`); `None`: no limit.
+    pub create_rate: Option<(f64, u32)>,
+    /// How long a frame stream may take to send its `open` message (`--open-timeout-s`).
+    pub open_timeout: Duration,
 }
 
 impl Default for ServiceConfig {
@@ -88,6 +95,11 @@ impl Default for ServiceConfig {
             api_key: None,
             max_render_pixels: 2048 * 2048,
             max_concurrent_renders: 4,
+            connections: Default::default(),
+            // Two a second with a burst of 20: a client creates a session per recording,
+            // never hundreds (the churn probe of issue 36 created 300 in 14 s).
+            create_rate: Some((2.0, 20)),
+            open_timeout: Duration::from_secs(30),
         }
     }
 }
@@ -139,16 +151,19 @@ pub enum SessionPrior {
 /// the HTTP/2 metadata limit however long the input was.
 pub const MAX_ECHO: usize = 64;
 
-/// `s`, cut to [`MAX_ECHO`] bytes (at a character boundary) with the original length named.
+/// `s` as a quoted, escaped literal (Rust's `{:?}`), cut to [`MAX_ECHO`] bytes (at a character
+/// boundary) with the original length named. Every client-chosen string that reaches a log
+/// line or an error message goes through here: a newline in it cannot start a forged log line,
+/// nor an ANSI escape recolour a terminal.
 pub fn echo(s: &str) -> String {
     if s.len() <= MAX_ECHO {
-        return s.to_string();
+        return format!("{s:?}");
     }
     let mut end = MAX_ECHO;
     while !s.is_char_boundary(end) {
         end -= 1;
     }
-    format!("{}… ({} bytes)", &s[..end], s.len())
+    format!("{:?}… ({} bytes)", &s[..end], s.len())
 }
 
 /// A request id is a secret-equivalent (it returns the session's token), so it must be long
@@ -272,7 +287,127 @@ pub struct SessionSnapshot {
     pub loops: LoopCounts,
 }
 
-pub type ReplySender = mpsc::Sender<Result<FrameReport, SessionError>>;
+/// What a stream's forwarder hears from the session's worker, in order.
+#[derive(Debug)]
+pub enum Reply {
+    Result(Result<FrameReport, SessionError>),
+    /// Answers that could not be held for a client that stopped reading.
+    Gap(ResultsGap),
+}
+
+/// Consecutive frames of a stream whose answers were not sent (the client read too slowly):
+/// their results are in [`Session::results`] (REST `…/frames?from=`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct ResultsGap {
+    pub from_sequence: u64,
+    pub to_sequence: u64,
+    /// Answers left out (results and refusals).
+    pub count: u64,
+}
+
+impl ResultsGap {
+    fn of(sequence: u64) -> Self {
+        Self {
+            from_sequence: sequence,
+            to_sequence: sequence,
+            count: 1,
+        }
+    }
+
+    fn extend(&mut self, sequence: u64) {
+        self.to_sequence = self.to_sequence.max(sequence);
+        self.count += 1;
+    }
+}
+
+/// Answers a stream can hold for a client that does not read them; past it they become a
+/// [`ResultsGap`].
+pub const REPLY_BUFFER: usize = 64;
+
+/// The worker's side of a stream's answers. It never waits for the client (a stalled reader
+/// must not stall the worker, closing or shutdown): an answer with no room is left out, the
+/// run left out is announced as a gap as soon as there is room again (or when the stream's
+/// answers end), and the results stay fetchable from the session.
+#[derive(Clone)]
+pub struct ReplySender {
+    tx: mpsc::Sender<Reply>,
+    gap: Arc<Mutex<Option<ResultsGap>>>,
+    metrics: Option<Arc<Metrics>>,
+}
+
+/// The forwarder's side of [`ReplySender`].
+pub struct Replies {
+    rx: mpsc::Receiver<Reply>,
+    gap: Arc<Mutex<Option<ResultsGap>>>,
+}
+
+impl ReplySender {
+    pub fn channel(metrics: Option<Arc<Metrics>>) -> (Self, Replies) {
+        let (tx, rx) = mpsc::channel(REPLY_BUFFER);
+        let gap = Arc::new(Mutex::new(None));
+        (
+            Self {
+                tx,
+                gap: gap.clone(),
+                metrics,
+            },
+            Replies { rx, gap },
+        )
+    }
+
+    /// Delivers the answer to frame `sequence`, or counts it into the pending gap.
+    pub fn deliver(&self, sequence: u64, answer: Result<FrameReport, SessionError>) {
+        use mpsc::error::TrySendError;
+        let mut gap = self.gap.lock().unwrap();
+        if let Some(g) = *gap {
+            match self.tx.try_send(Reply::Gap(g)) {
+                Ok(()) => *gap = None,
+                Err(TrySendError::Closed(_)) => return,
+                Err(TrySendError::Full(_)) => {}
+            }
+        }
+        if gap.is_none() {
+            match self.tx.try_send(Reply::Result(answer)) {
+                Ok(()) | Err(TrySendError::Closed(_)) => return,
+                Err(TrySendError::Full(_)) => {}
+            }
+        }
+        match gap.as_mut() {
+            Some(g) => g.extend(sequence),
+            None => *gap = Some(ResultsGap::of(sequence)),
+        }
+        if let Some(m) = &self.metrics {
+            m.results_gapped
+                .fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+        }
+    }
+}
+
+impl Replies {
+    /// The next answer: what is queued, then a pending gap as soon as the queue is empty (the
+    /// worker sends nothing past a pending gap, so it follows every answer queued before it);
+    /// after the last answer the gap still pending, once; then `None`.
+    pub async fn next(&mut self) -> Option<Reply> {
+        use mpsc::error::TryRecvError;
+        let pending = |gap: &Mutex<Option<ResultsGap>>| gap.lock().unwrap().take().map(Reply::Gap);
+        match self.rx.try_recv() {
+            Ok(r) => return Some(r),
+            Err(TryRecvError::Disconnected) => return pending(&self.gap),
+            Err(TryRecvError::Empty) => {}
+        }
+        if let Some(g) = pending(&self.gap) {
+            return Some(g);
+        }
+        match self.rx.recv().await {
+            Some(r) => Some(r),
+            None => pending(&self.gap),
+        }
+    }
+}
+
+/// Frame results a session keeps for REST `…/frames` (a client that missed some, or reads
+/// them afterwards): about 200 bytes each, the newest this many.
+pub const RESULT_HISTORY: usize = 20_000;
 
 enum Job {
     Frame(Box<DecodedFrame>, ReplySender),
@@ -332,6 +467,8 @@ pub struct Session {
     /// Per-frame results and the end of the session, for any number of watchers (REST
     /// server-sent events); a watcher that falls behind skips events, never slows the worker.
     events: tokio::sync::broadcast::Sender<SessionEvent>,
+    /// The newest [`RESULT_HISTORY`] frame results, oldest first.
+    results: Mutex<std::collections::VecDeque<FrameReport>>,
 }
 
 /// What a session's watchers are told.
@@ -409,7 +546,7 @@ impl Session {
                 intrinsics: r.intrinsics,
                 frame_size: None,
                 frames_received: r.frames,
-                frames_processed: r.frames,
+                frames_processed: r.processed,
                 frames_dropped: 0,
                 keyframes: r.keyframes,
                 gaussians: r.gaussians,
@@ -429,7 +566,28 @@ impl Session {
             submit: tokio::sync::Mutex::new(()),
             metrics,
             events: tokio::sync::broadcast::channel(1).0,
+            results: Mutex::new(Default::default()),
         }
+    }
+
+    /// Keeps a frame's result for [`Self::results`] and tells the watchers.
+    fn keep_result(&self, r: &FrameReport) {
+        let mut kept = self.results.lock().unwrap();
+        if kept.len() == RESULT_HISTORY {
+            kept.pop_front();
+        }
+        kept.push_back(*r);
+        drop(kept);
+        let _ = self.events.send(SessionEvent::Frame(*r));
+    }
+
+    /// Up to `limit` kept results of frames with sequence numbers from `from_sequence` on,
+    /// oldest first, and the oldest sequence number still kept (`None`: none kept).
+    pub fn results(&self, from_sequence: u64, limit: usize) -> (Vec<FrameReport>, Option<u64>) {
+        let kept = self.results.lock().unwrap();
+        let oldest = kept.front().map(|r| r.sequence);
+        let start = kept.partition_point(|r| r.sequence < from_sequence);
+        (kept.range(start..).take(limit).copied().collect(), oldest)
     }
 
     /// Subscribes to the session's events from now on; `None` once it has ended (nothing will
@@ -469,6 +627,27 @@ impl Session {
     pub fn expected_size(&self) -> Option<(u32, u32)> {
         let s = self.status.lock().unwrap();
         s.intrinsics.map(|k| (k.width, k.height)).or(s.frame_size)
+    }
+
+    /// The size a frame's image must have, known before anything is decoded: the session's
+    /// (see [`Self::expected_size`]); for an RGB-D session without a camera yet, the size of
+    /// the camera the frame carries, which it must (issue 36: a 4096×4096 PNG with 160×120
+    /// intrinsics was decoded before it was refused). `None`: only the server's pixel limit
+    /// applies (a monocular session's first frame).
+    pub fn size_to_expect(
+        &self,
+        frame: &super::proto::Frame,
+    ) -> Result<Option<(u32, u32)>, SessionError> {
+        if let Some(size) = self.expected_size() {
+            return Ok(Some(size));
+        }
+        if self.requested.prior == SessionPrior::Vggt {
+            return Ok(None);
+        }
+        match &frame.intrinsics {
+            Some(k) => Ok(Some((k.width, k.height))),
+            None => Err(SessionError::InvalidArgument(NO_CAMERA_YET.into())),
+        }
     }
 
     /// The camera the session's frames must have, once known.
@@ -628,11 +807,7 @@ impl Session {
                 )));
             }
             (Some(k), _) | (None, Some(k)) => k,
-            (None, None) => {
-                return Err(SessionError::InvalidArgument(
-                    "the session has no intrinsics yet: the first frame must carry them".into(),
-                ))
-            }
+            (None, None) => return Err(SessionError::InvalidArgument(NO_CAMERA_YET.into())),
         };
         if (w, h) != (k.width, k.height) {
             return Err(SessionError::InvalidArgument(format!(
@@ -687,6 +862,8 @@ impl Session {
             .unwrap_or_else(|_| Err(SessionError::Failed("the session's worker stopped".into())))
     }
 }
+
+const NO_CAMERA_YET: &str = "the session has no intrinsics yet: the first frame must carry them";
 
 fn same_camera(a: &PinholeIntrinsics, b: &PinholeIntrinsics) -> bool {
     let close = |x: f64, y: f64| (x - y).abs() <= 1e-6 * x.abs().max(1.0);

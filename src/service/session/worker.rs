@@ -70,9 +70,7 @@ impl Worker {
                 let e = self.fail(e);
                 while let Some(job) = rx.blocking_recv() {
                     match job {
-                        Job::Frame(_, reply) => {
-                            let _ = reply.blocking_send(Err(e.clone()));
-                        }
+                        Job::Frame(frame, reply) => reply.deliver(frame.sequence, Err(e.clone())),
                         Job::Close(reply) => {
                             let _ = reply.send(Err(e.clone()));
                             return;
@@ -101,20 +99,18 @@ impl Worker {
             };
             match job {
                 Job::Frame(frame, reply) => {
-                    let queued = rx.len() as u32;
+                    let (queued, sequence) = (rx.len() as u32, frame.sequence);
                     // A bug must fail this session only, not leave it "active" forever.
                     let result = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
                         self.process(*frame, queued)
                     }))
                     .unwrap_or_else(|_| Err(self.fail("internal error while processing a frame")));
-                    // A client that went away just does not get its answer. Never block on a
-                    // client that stops reading its answers (that would stall closing and
-                    // shutdown): past 64 unread answers, later ones are dropped; the frames
-                    // themselves are in the session and its log.
+                    // A client that went away just does not get its answer; one that stops
+                    // reading gets a gap (see `ReplySender`) and the results stay kept.
                     if let Ok(r) = &result {
-                        let _ = self.session.events.send(SessionEvent::Frame(*r));
+                        self.session.keep_result(r);
                     }
-                    let _ = reply.try_send(result);
+                    reply.deliver(sequence, result);
                 }
                 Job::Close(reply) => {
                     let r = self.finish();
@@ -379,6 +375,15 @@ impl Worker {
             let logged = rec.log(level, &msg).and_then(|_| rec.finish());
             if let Err(e) = logged {
                 return Err(self.fail(e));
+            }
+        }
+        // A session that never took a frame leaves nothing behind: create/close churn must
+        // not fill the disk (issue 36: 80 kB a session, kept forever by default).
+        if self.session.status.lock().unwrap().frames_received == 0 {
+            match std::fs::remove_dir_all(&self.session.dir) {
+                Ok(()) => tracing::debug!("empty session: its folder removed"),
+                Err(e) if e.kind() == std::io::ErrorKind::NotFound => {}
+                Err(e) => tracing::warn!(error = %e, "cannot remove an empty session's folder"),
             }
         }
         result

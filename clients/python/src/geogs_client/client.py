@@ -255,6 +255,13 @@ class Session:
                 if m.HasField("result"):
                     slots.release()
                     yield _result(m.result)
+                elif m.HasField("gap"):
+                    # This reader fell more than 64 answers behind: the server left those out
+                    # of the stream and keeps them; fetch them over REST, in order.
+                    g = m.gap
+                    for _ in range(g.count):
+                        slots.release()
+                    yield from self.frames(g.from_sequence, g.to_sequence)
         except grpc.RpcError as e:
             if failed:
                 raise failed[0] from None
@@ -264,6 +271,21 @@ class Session:
             call.cancel()
         if failed:
             raise failed[0]
+
+    def frames(self, first: int = 0, last: Optional[int] = None) -> list:
+        """The results of frames `first` to `last` (sequence numbers, inclusive; `None`: to the
+        newest) as the stream sent them, from the results the server keeps (REST
+        ``…/frames``; the newest 20 000). Refused frames have none."""
+        out: list = []
+        start = first
+        while start is not None:
+            page = json.loads(self._get("frames", **{"from": start}).read())
+            for f in page["frames"]:
+                if last is not None and f["sequence"] > last:
+                    return out
+                out.append(_result_json(f))
+            start = page.get("next_from")
+        return out
 
     def info(self) -> dict:
         """The session's state, counts, camera, last pose and stage timings (REST)."""
@@ -435,6 +457,27 @@ def _result(r) -> FrameResult:
         ),
         loop_closed=r.loop_closed,
         loop_correction_ms=r.loop_correction_ms,
+    )
+
+
+def _result_json(f: dict) -> FrameResult:
+    """A result as REST ``…/frames`` serves it (pose camera-to-world); loop counts are not
+    kept per frame there."""
+    return FrameResult(
+        sequence=f["sequence"],
+        timestamp=f["timestamp"],
+        index=f["index"],
+        pose=tuple(f["position"]) + tuple(f["quaternion_xyzw"]),
+        keyframe=f["keyframe"],
+        tracking=f["tracking"],
+        gaussians=f["gaussians"],
+        queue_depth=f["queue_depth"],
+        dropped=f["dropped"],
+        processing_ms=f["processing_ms"],
+        map_full=f["map_full"],
+        loops=LoopClosure(),
+        loop_closed=f["loop_closed"],
+        loop_correction_ms=f["loop_correction_ms"],
     )
 
 

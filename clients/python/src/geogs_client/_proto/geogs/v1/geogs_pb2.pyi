@@ -235,12 +235,24 @@ class LoopClosure(_message.Message):
     def __init__(self, found: _Optional[int] = ..., accepted: _Optional[int] = ..., rejected: _Optional[int] = ..., corrections: _Optional[int] = ..., max_correction_ms: _Optional[float] = ..., place_descriptor: _Optional[str] = ...) -> None: ...
 
 class StreamFramesResponse(_message.Message):
-    __slots__ = ("opened", "result")
+    __slots__ = ("opened", "result", "gap")
     OPENED_FIELD_NUMBER: _ClassVar[int]
     RESULT_FIELD_NUMBER: _ClassVar[int]
+    GAP_FIELD_NUMBER: _ClassVar[int]
     opened: SessionInfo
     result: FrameResult
-    def __init__(self, opened: _Optional[_Union[SessionInfo, _Mapping]] = ..., result: _Optional[_Union[FrameResult, _Mapping]] = ...) -> None: ...
+    gap: ResultsGap
+    def __init__(self, opened: _Optional[_Union[SessionInfo, _Mapping]] = ..., result: _Optional[_Union[FrameResult, _Mapping]] = ..., gap: _Optional[_Union[ResultsGap, _Mapping]] = ...) -> None: ...
+
+class ResultsGap(_message.Message):
+    __slots__ = ("from_sequence", "to_sequence", "count")
+    FROM_SEQUENCE_FIELD_NUMBER: _ClassVar[int]
+    TO_SEQUENCE_FIELD_NUMBER: _ClassVar[int]
+    COUNT_FIELD_NUMBER: _ClassVar[int]
+    from_sequence: int
+    to_sequence: int
+    count: int
+    def __init__(self, from_sequence: _Optional[int] = ..., to_sequence: _Optional[int] = ..., count: _Optional[int] = ...) -> None: ...
 
 class SessionInfo(_message.Message):
     __slots__ = ("session_id", "request_id", "name", "state", "prior", "preset", "intrinsics", "frames_received", "frames_processed", "frames_dropped", "keyframes", "gaussians", "created_at", "last_activity_at", "log_path", "error", "limits", "map_full", "loops")

@@ -79,8 +79,10 @@ class ReconstructionServicer:
 
     def StreamFrames(self, request_iterator, context):
         """Streams frames into a session. The first message must be `open` (naming the session and
-        carrying its token); every later message is a `frame`. The server answers `open` with the
-        session's state, then every frame with its result, in order. The server reads the next
+        carrying its token), within the server's open timeout (`geogs serve --open-timeout-s`,
+        default 30 s; then DEADLINE_EXCEEDED); every later message is a `frame`. The server
+        answers `open` with the session's state, then every frame with its result, in order (a
+        client that reads too slowly gets a `gap` in place of the results it missed). The server reads the next
         frame only when the session's queue has room, so HTTP/2 flow control is the back-pressure.
         Ending the request stream does not close the session: a client may reconnect and go on.
         """

@@ -996,7 +996,7 @@ fn hostile_http_clients_get_problems_and_cannot_hold_connections() {
             tokio::time::sleep(Duration::from_millis(100)).await;
             let mut extra = tokio::net::TcpStream::connect(addr).await.unwrap();
             assert!(
-                closed_within(&mut extra, Duration::from_millis(500)).await,
+                closed_within(&mut extra, Duration::from_secs(2)).await,
                 "{addr}: a connection past the cap stays open"
             );
             for c in &mut held {

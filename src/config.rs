@@ -5,14 +5,14 @@
 //! depends on nothing; `splat::loss` and `splat::optim` re-export them for their stages.
 
 #[derive(Clone, Debug, Default, PartialEq, serde::Serialize, serde::Deserialize)]
-#[serde(default)]
+#[serde(default, deny_unknown_fields)]
 pub struct Config {
     pub optim: OptimConfig,
 }
 
 /// The joint photometric + geometric optimisation (paper §III-D).
 #[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
-#[serde(default)]
+#[serde(default, deny_unknown_fields)]
 pub struct OptimConfig {
     /// 0.8·L1 + 0.2·(1 − SSIM) + w·L1_depth, w starting at 0.01 (reference code; λ_SSIM = 0.2
     /// as 3DGS).

@@ -126,6 +126,23 @@ fn bad_inputs_exit_2_and_name_the_file() {
         err.contains("pipeline.json") && err.contains("expected f64 at line 2"),
         "{err}"
     );
+    // A typo is an error that names the file, the key, its line and the key meant.
+    std::fs::write(&cfg, "{\n  \"windw\": 5\n}\n").unwrap();
+    let out = geogs(&[
+        "run",
+        "--pipeline-config",
+        cfg.to_str().unwrap(),
+        "--out",
+        "/nonexistent/x",
+    ]);
+    assert_eq!(out.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("pipeline.json")
+            && err.contains("unknown key `windw` at line 2")
+            && err.contains("did you mean `window`"),
+        "{err}"
+    );
     let out = geogs(&["run", "--seed", "3"]);
     assert_eq!(out.status.code(), Some(2), "--seed without --inject-drift");
     // A --reference trajectory is paired with the frames before any work starts: one that

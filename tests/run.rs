@@ -32,6 +32,14 @@ fn run_writes_the_contracted_outputs() {
     assert_ne!(moved, own);
     let reference = out.path().join("reference.tum");
     std::fs::write(&reference, moved).unwrap();
+    // What is checked is the output contract, not the fast preset's quality (its values are
+    // held by `slam::run::tests::presets_hold_their_documented_values`): a few steps.
+    let quick = out.path().join("quick.json");
+    std::fs::write(
+        &quick,
+        r#"{"optim": {"iterations_per_keyframe": 6}, "final_iterations": 4}"#,
+    )
+    .unwrap();
     // Every other frame: outputs name frames by the dataset's numbers (0, 2, …, 10). Flow
     // keyframes only, so that frame 10 (the only held-out view of six) stays held out: the
     // coverage test makes it a keyframe (the view has moved past what frame 0 covers).
@@ -45,7 +53,11 @@ fn run_writes_the_contracted_outputs() {
         "--json",
         "--reference",
     ]);
-    cmd.arg(&reference).arg("--out").arg(out.path());
+    cmd.arg(&reference)
+        .arg("--pipeline-config")
+        .arg(&quick)
+        .arg("--out")
+        .arg(out.path());
     let Some(v) = run_json(cmd) else { return };
     eprintln!("run: {v}");
     assert_eq!(v["frames"], 6);

@@ -384,8 +384,29 @@ pub fn grid_1d(n: u32, per_group: u32) -> (u32, u32, u32) {
 pub(crate) mod test_util {
     use super::*;
 
-    /// The test GPU, or `None` with a message when the machine has no adapter at all.
+    /// The test GPU for `opts`, one per test process (each new context would compile every
+    /// shader again: naga at opt-level 0 plus lavapipe's JIT, seconds a test), or `None` with
+    /// a message when the machine has no adapter at all.
     pub fn gpu(opts: &GpuOptions) -> Option<Arc<GpuContext>> {
+        type Key = (bool, bool, bool);
+        static SHARED: std::sync::Mutex<Vec<(Key, Arc<GpuContext>)>> =
+            std::sync::Mutex::new(Vec::new());
+        let key = (
+            opts.disable_float_atomics,
+            opts.disable_subgroups,
+            opts.force_subgroups,
+        );
+        let mut shared = SHARED.lock().unwrap();
+        if let Some((_, ctx)) = shared.iter().find(|(k, _)| *k == key) {
+            return Some(ctx.clone());
+        }
+        let ctx = fresh_gpu(opts)?;
+        shared.push((key, ctx.clone()));
+        Some(ctx)
+    }
+
+    /// A context of its own, for a test that counts what a device compiled.
+    pub fn fresh_gpu(opts: &GpuOptions) -> Option<Arc<GpuContext>> {
         match GpuContext::new(opts) {
             Ok(g) => Some(g),
             Err(e) => {

@@ -52,7 +52,7 @@ use crate::gpu::{dispatch, grid_1d, GpuContext};
 /// Parameters of the placement probability. Defaults: the paper's σ1 = 0.5, σ2 = 1.5 and the
 /// reference code's gain 8 (`init_proba_scaler`), 4-px border and radius-3 disc.
 #[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
-#[serde(default)]
+#[serde(default, deny_unknown_fields)]
 pub struct DogParams {
     pub sigma1: f32,
     pub sigma2: f32,

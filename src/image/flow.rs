@@ -205,7 +205,7 @@ pub fn shi_tomasi(
 
 /// Corner detector settings ([`shi_tomasi`]'s arguments). Defaults are the reference code's.
 #[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
-#[serde(default)]
+#[serde(default, deny_unknown_fields)]
 pub struct CornerParams {
     /// 1000 (0 = no limit).
     pub max_corners: usize,
@@ -256,7 +256,7 @@ const MAX_UNCONVERGED_STEP: f32 = 0.5;
 /// Pyramidal Lucas–Kanade settings. Defaults follow the reference (`winSize 21`, `maxLevel 3`,
 /// 30 iterations, eps 0.01) plus a forward–backward check.
 #[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
-#[serde(default)]
+#[serde(default, deny_unknown_fields)]
 pub struct LkParams {
     /// Window side in px (21); an even value is rounded up to the next odd one, minimum 3.
     pub window: usize,

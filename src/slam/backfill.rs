@@ -21,7 +21,7 @@ use ::image::RgbImage;
 
 /// Settings of the backfill test (`PipelineConfig::backfill_keyframes`).
 #[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
-#[serde(default)]
+#[serde(default, deny_unknown_fields)]
 pub struct BackfillKeyframes {
     /// A kept frame becomes a keyframe when more than this fraction of its measured pixels is
     /// seen by no keyframe. 5 %: between ICL living room 1's 3.6 % everywhere but the pan and

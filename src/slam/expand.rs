@@ -18,7 +18,7 @@ use crate::splat::{Gaussian, GaussianMap};
 
 /// Sampling parameters; defaults from the reference code (DESIGN.md).
 #[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
-#[serde(default)]
+#[serde(default, deny_unknown_fields)]
 pub struct ExpandParams {
     pub dog: DogParams,
     /// Initial opacity of a new Gaussian (reference code: 0.07).

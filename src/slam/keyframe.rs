@@ -6,7 +6,7 @@ use crate::image::GrayImage;
 
 /// Corner detection + tracking settings for displacement measurement.
 #[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
-#[serde(default)]
+#[serde(default, deny_unknown_fields)]
 pub struct FlowParams {
     pub corners: CornerParams,
     pub lk: LkParams,

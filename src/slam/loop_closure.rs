@@ -24,7 +24,7 @@ use super::sparse_init::{sparse_relative_pose, SparseInitParams};
 
 /// Loop-closure settings.
 #[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
-#[serde(default)]
+#[serde(default, deny_unknown_fields)]
 pub struct LoopClosureConfig {
     pub enabled: bool,
     /// τ_sim of the place descriptor; `None` = the descriptor's own (0.85 for the model-free

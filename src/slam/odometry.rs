@@ -18,7 +18,7 @@ use crate::geometry::{PinholeIntrinsics, Se3};
 
 /// Parameters of the alignment (defaults follow Open3D's `OdometryOption` / hybrid Jacobian).
 #[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
-#[serde(default)]
+#[serde(default, deny_unknown_fields)]
 pub struct OdometryParams {
     /// Gauss–Newton iterations per pyramid level, coarsest first (Open3D: 20, 10, 5 on 3 levels).
     pub iterations: Vec<usize>,

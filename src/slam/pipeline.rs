@@ -41,7 +41,7 @@ use super::window::SlidingWindows;
 use crate::splat::far::{FarField, FarFieldConfig};
 
 #[derive(Clone, Debug, serde::Serialize, serde::Deserialize)]
-#[serde(default)]
+#[serde(default, deny_unknown_fields)]
 pub struct PipelineConfig {
     /// New keyframes per window (reference code: 8 on TUM).
     pub window: usize,
@@ -140,7 +140,7 @@ pub struct PipelineConfig {
 /// keyframes' pixels (BENCHMARKS.md, Far field, "keyframes by coverage"), which would drown
 /// the signal.
 #[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
-#[serde(default)]
+#[serde(default, deny_unknown_fields)]
 pub struct CoverageKeyframes {
     /// A frame is a keyframe when the map leaves more than this fraction of its measured
     /// pixels uncovered, beyond what it leaves of the last keyframe. 5 %: on ICL living room 1

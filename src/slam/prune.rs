@@ -6,7 +6,7 @@ use crate::splat::raster::Camera;
 use crate::splat::{Gaussian, GaussianMap};
 
 #[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
-#[serde(default)]
+#[serde(default, deny_unknown_fields)]
 pub struct PruneParams {
     pub min_opacity: f32,
     /// Largest on-screen extent (3σ of the largest axis) as a fraction of the image width.

@@ -811,3 +811,32 @@ fn adopt_backfilled(
         pipeline.is_backfill_candidate(i)
     });
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The presets' values. Contract tests (`tests/run.rs`, the service tests) run on quick
+    /// configurations to stay fast, so the figures BENCHMARKS.md measured the presets with
+    /// are held here.
+    #[test]
+    fn presets_hold_their_documented_values() {
+        let k = PinholeIntrinsics::new(481.2, 480.0, 319.5, 239.5, 640, 480);
+        let (cfg, work) = Preset::Fast.configure(&k);
+        assert_eq!(cfg.optim.iterations_per_keyframe, 50);
+        assert_eq!(cfg.final_iterations, 500);
+        assert_eq!((work.width, work.height), (FAST_MAX_WIDTH, 120));
+        let default = PipelineConfig::default();
+        let (cfg, work) = Preset::Paper.configure(&k);
+        assert_eq!(
+            cfg.optim.iterations_per_keyframe,
+            default.optim.iterations_per_keyframe
+        );
+        assert_eq!(cfg.final_iterations, default.final_iterations);
+        assert_eq!((work.width, work.height), (640, 480));
+        let (cfg, work) = Preset::Fast.configure_size(640, 480);
+        assert!(cfg.final_pose_refinement);
+        assert_eq!(cfg.final_pose_lr, Some(1e-3));
+        assert_eq!((work.width, work.height), (FAST_MAX_WIDTH, 120));
+    }
+}

@@ -19,7 +19,7 @@ use super::odometry::RgbdImage;
 
 /// Settings of [`sparse_relative_pose`].
 #[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
-#[serde(default)]
+#[serde(default, deny_unknown_fields)]
 pub struct SparseInitParams {
     pub corners: CornerParams,
     pub lk: LkParams,

@@ -33,7 +33,7 @@ pub const EXTRAPOLATION: f64 = 1.0 / 16.0;
 
 /// Far-field settings (`PipelineConfig::far_field`).
 #[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
-#[serde(default)]
+#[serde(default, deny_unknown_fields)]
 pub struct FarFieldConfig {
     /// Composite a far field behind the map and give pixels without depth to it instead of
     /// spawning Gaussians at a guessed depth there.

@@ -162,16 +162,16 @@ struct Intersections {
     ranges: wgpu::Buffer,
 }
 
-/// Renders with at most this many intersections are checked in debug builds (the check reads
-/// the list back: cheap for test-sized images, not for benchmarks).
-#[cfg(debug_assertions)]
+/// Renders with at most this many intersections are checked in the library's unit tests (the
+/// check reads the list back: cheap for test-sized images, not for benchmarks).
+#[cfg(test)]
 const DEBUG_CHECK_MAX_ISECTS: u32 = 1 << 16;
 
-/// Debug builds: the intersection list of a forward pass is well formed — the tile ranges
+/// Unit tests (every render the library's tests make): the intersection list of a forward pass is well formed — the tile ranges
 /// tile the sorted list in order (every entry in exactly one tile's range, tiles in
 /// increasing order), `isect_from_sorted` is a permutation, and every entry names a Gaussian
 /// of the map. A broken sort or scan would otherwise show up only as a wrong image.
-#[cfg(debug_assertions)]
+#[cfg(test)]
 fn debug_check(ctx: &GpuContext, out: &RenderOutput) -> Result<(), GpuError> {
     let m = out.num_intersections as usize;
     let tiles = (out.tiles.0 * out.tiles.1) as usize;
@@ -264,7 +264,7 @@ impl Rasterizer {
 
     /// Renders `map` from `camera`: [`project`](Self::project) (and depth sort),
     /// [`intersect`](Self::intersect) (the tile-sorted intersection list), then the tile
-    /// rasterization. Waits once for the GPU, to size the intersection list; in debug builds,
+    /// rasterization. Waits once for the GPU, to size the intersection list; in the unit tests,
     /// small renders also check the intersection list (`debug_check`).
     pub fn forward(&self, map: &GaussianMap, camera: &Camera) -> Result<RenderOutput, GpuError> {
         self.forward_over(map, camera, None)
@@ -354,7 +354,9 @@ impl Rasterizer {
             ranges: isects.ranges,
             tiles: (tiles_x, tiles_y),
         };
-        #[cfg(debug_assertions)]
+        // Three readbacks and a wait per forward pass: in the unit tests only, not in debug
+        // binaries and the integration tests that spawn them.
+        #[cfg(test)]
         if m <= DEBUG_CHECK_MAX_ISECTS {
             debug_check(ctx, &out)?;
         }

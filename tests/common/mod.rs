@@ -72,11 +72,17 @@ pub fn geogs_cmd<S: AsRef<std::ffi::OsStr>>(args: &[S]) -> Command {
     c
 }
 
-/// The GPU for in-process tests, or `None` (with a message) when the machine has no adapter
-/// and `GEOGS_REQUIRE_GPU` is not set.
+/// The GPU for in-process tests, one per test binary (a new context compiles every shader
+/// again), or `None` (with a message) when the machine has no adapter and `GEOGS_REQUIRE_GPU`
+/// is not set.
 pub fn gpu() -> Option<std::sync::Arc<geogs::gpu::GpuContext>> {
+    static SHARED: std::sync::OnceLock<std::sync::Arc<geogs::gpu::GpuContext>> =
+        std::sync::OnceLock::new();
+    if let Some(g) = SHARED.get() {
+        return Some(g.clone());
+    }
     match geogs::gpu::GpuContext::new(&Default::default()) {
-        Ok(g) => Some(g),
+        Ok(g) => Some(SHARED.get_or_init(|| g).clone()),
         Err(e) => {
             assert!(
                 !required("GEOGS_REQUIRE_GPU"),

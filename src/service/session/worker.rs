@@ -225,13 +225,16 @@ impl Worker {
                     SessionError::Failed(format!("the server's pipeline configuration: {e}"))
                 })?;
             }
-            // Every session says how it was configured (the log's /geogs/session holds only an
-            // override; the preset's configuration depends on the first frame's size).
-            tracing::info!(
-                session = %self.session.id,
-                config = %serde_json::to_string(&cfg).unwrap_or_default(),
-                "pipeline configured"
-            );
+            // Every session records how it was configured in its own log (/geogs/session
+            // holds only an override; the preset's configuration depends on the first frame's
+            // size); the server's log has it at debug level, not one long line per session.
+            let config = serde_json::to_string(&cfg).unwrap_or_default();
+            tracing::debug!(session = %self.session.id, %config, "pipeline configured");
+            if let Some(rec) = self.recorder.as_mut() {
+                if let Err(e) = rec.log(Level::Info, &format!("pipeline configured: {config}")) {
+                    return Err(self.fail(e));
+                }
+            }
             let mut pipeline = match prior {
                 Some(p) => {
                     Pipeline::monocular(self.ctx.clone(), work.width, work.height, cfg, Box::new(p))

@@ -22,6 +22,61 @@ pub enum ConfigPatchError {
     NotAnObject(&'static str),
     #[error("not a pipeline configuration: {0}")]
     Invalid(#[from] serde_json::Error),
+    /// A key no part of the configuration has (a typo would otherwise be ignored): where it
+    /// is, and the valid key nearest to it.
+    #[error("unknown key `{key}` at line {line} column {column}{}", nearest.as_ref().map(|n| format!(" (did you mean `{n}`?)")).unwrap_or_default())]
+    UnknownKey {
+        key: String,
+        nearest: Option<String>,
+        line: usize,
+        column: usize,
+    },
+}
+
+impl ConfigPatchError {
+    /// serde's "unknown field `k`, expected one of `a`, `b`" as [`Self::UnknownKey`], with
+    /// the expected key nearest to `k`.
+    fn from_serde(e: serde_json::Error) -> Self {
+        let msg = e.to_string();
+        let Some(rest) = msg.strip_prefix("unknown field `") else {
+            return Self::Invalid(e);
+        };
+        let Some((key, expected)) = rest.split_once('`') else {
+            return Self::Invalid(e);
+        };
+        let nearest = expected
+            .split('`')
+            .skip(1)
+            .step_by(2)
+            .map(|k| (edit_distance(key, k), k))
+            .filter(|(d, k)| *d <= key.len().max(k.len()) / 2)
+            .min()
+            .map(|(_, k)| k.to_string());
+        Self::UnknownKey {
+            key: key.to_string(),
+            nearest,
+            line: e.line(),
+            column: e.column(),
+        }
+    }
+}
+
+/// Levenshtein distance between `a` and `b` (by characters).
+fn edit_distance(a: &str, b: &str) -> usize {
+    let b: Vec<char> = b.chars().collect();
+    let mut row: Vec<usize> = (0..=b.len()).collect();
+    for (i, ca) in a.chars().enumerate() {
+        let mut diag = row[0];
+        row[0] = i + 1;
+        for (j, &cb) in b.iter().enumerate() {
+            let next = (diag + usize::from(ca != cb))
+                .min(row[j] + 1)
+                .min(row[j + 1] + 1);
+            diag = row[j + 1];
+            row[j + 1] = next;
+        }
+    }
+    row[b.len()]
 }
 
 impl ConfigPatch {
@@ -29,8 +84,9 @@ impl ConfigPatch {
     /// reported, with its line and column, when the file is read, not when a session starts).
     pub fn from_json(text: &str) -> Result<Self, ConfigPatchError> {
         let patch = Self::try_from(serde_json::from_str::<serde_json::Value>(text)?)?;
-        // Every part of the configuration has defaults, so a partial file parses whole.
-        serde_json::from_str::<PipelineConfig>(text)?;
+        // Every part of the configuration has defaults, so a partial file parses whole; every
+        // part denies keys it does not have.
+        serde_json::from_str::<PipelineConfig>(text).map_err(ConfigPatchError::from_serde)?;
         Ok(patch)
     }
 
@@ -93,6 +149,40 @@ impl From<ConfigPatch> for serde_json::Value {
 mod tests {
     use super::*;
     use crate::slam::run::Preset;
+
+    /// A typo is an error naming the key, where it is and the key meant (issue 40:
+    /// `{"windw": 5}` was accepted and ignored), at the top level and inside a part.
+    #[test]
+    fn unknown_keys_are_errors_with_the_nearest_key() {
+        let e = ConfigPatch::from_json("{\n  \"windw\": 5\n}").unwrap_err();
+        match &e {
+            ConfigPatchError::UnknownKey {
+                key, nearest, line, ..
+            } => {
+                assert_eq!(
+                    (key.as_str(), nearest.as_deref(), *line),
+                    ("windw", Some("window"), 2)
+                );
+            }
+            other => panic!("{other}"),
+        }
+        assert!(e.to_string().contains("did you mean `window`"), "{e}");
+        let e = ConfigPatch::from_json(r#"{"optim": {"pose_lrr": 0.1}}"#).unwrap_err();
+        assert!(
+            e.to_string().contains("`pose_lrr`") && e.to_string().contains("`pose_lr`"),
+            "{e}"
+        );
+        let e = ConfigPatch::from_json(r#"{"zzzzzzzzzz": 1}"#).unwrap_err();
+        assert!(
+            matches!(e, ConfigPatchError::UnknownKey { nearest: None, .. }),
+            "{e}"
+        );
+        // What the configuration serialises to reads back (no key it writes is unknown).
+        let whole = serde_json::to_string(&PipelineConfig::default()).unwrap();
+        assert!(ConfigPatch::from_json(&whole).is_ok());
+        assert_eq!(edit_distance("windw", "window"), 1);
+        assert_eq!(edit_distance("", "abc"), 3);
+    }
 
     /// What a file leaves out keeps the preset's value: a file that only turns loop closure
     /// off keeps the monocular fast preset's steps and final pose refinement.

@@ -60,7 +60,8 @@ fn pipeline_config_round_trips_and_fills_in_defaults() {
 /// (each session used to compile every shader again; see BENCHMARKS.md, Reliability).
 #[test]
 fn pipelines_on_one_device_share_compiled_shaders() {
-    let Some(ctx) = gpu(&Default::default()) else {
+    // Its own device: other tests compile on the shared one meanwhile.
+    let Some(ctx) = crate::gpu::test_util::fresh_gpu(&Default::default()) else {
         return;
     };
     let k = PinholeIntrinsics::new(50.0, 50.0, 32.0, 24.0, 64, 48);

@@ -112,31 +112,25 @@ fn bad_inputs_exit_2_and_name_the_file() {
     // A pipeline configuration is checked when it is read: the message names the file and
     // where in it the wrong value is.
     let cfg = dir.path().join("pipeline.json");
-    std::fs::write(&cfg, "{\n  \"optim\": {\"pose_lr\": \"fast\"}\n}\n").unwrap();
-    let out = geogs(&[
-        "run",
-        "--pipeline-config",
-        cfg.to_str().unwrap(),
-        "--out",
-        "/nonexistent/x",
-    ]);
-    assert_eq!(out.status.code(), Some(2));
-    let err = String::from_utf8_lossy(&out.stderr);
+    let run_with_config = |text: &str| {
+        std::fs::write(&cfg, text).unwrap();
+        let out = geogs(&[
+            "run",
+            "--pipeline-config",
+            cfg.to_str().unwrap(),
+            "--out",
+            "/nonexistent/x",
+        ]);
+        assert_eq!(out.status.code(), Some(2));
+        String::from_utf8_lossy(&out.stderr).into_owned()
+    };
+    let err = run_with_config("{\n  \"optim\": {\"pose_lr\": \"fast\"}\n}\n");
     assert!(
         err.contains("pipeline.json") && err.contains("expected f64 at line 2"),
         "{err}"
     );
     // A typo is an error that names the file, the key, its line and the key meant.
-    std::fs::write(&cfg, "{\n  \"windw\": 5\n}\n").unwrap();
-    let out = geogs(&[
-        "run",
-        "--pipeline-config",
-        cfg.to_str().unwrap(),
-        "--out",
-        "/nonexistent/x",
-    ]);
-    assert_eq!(out.status.code(), Some(2));
-    let err = String::from_utf8_lossy(&out.stderr);
+    let err = run_with_config("{\n  \"windw\": 5\n}\n");
     assert!(
         err.contains("pipeline.json")
             && err.contains("unknown key `windw` at line 2")

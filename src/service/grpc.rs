@@ -164,10 +164,7 @@ fn result_to_proto(r: &FrameReport) -> proto::FrameResult {
             qw: q.w,
         }),
         keyframe: r.output.keyframe,
-        tracking: serde_json::to_value(r.output.tracking)
-            .ok()
-            .and_then(|v| v.as_str().map(str::to_string))
-            .unwrap_or_default(),
+        tracking: r.tracking_name(),
         gaussians: r.gaussians,
         queue_depth: r.queue_depth,
         dropped: r.dropped,

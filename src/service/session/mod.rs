@@ -226,6 +226,16 @@ pub struct FrameReport {
     pub loop_correction_ms: Option<f64>,
 }
 
+impl FrameReport {
+    /// How the pose was found, as the wire names it (`FrameResult.tracking`).
+    pub fn tracking_name(&self) -> String {
+        serde_json::to_value(self.output.tracking)
+            .ok()
+            .and_then(|v| v.as_str().map(str::to_string))
+            .unwrap_or_default()
+    }
+}
+
 /// Loop closure in a session so far (all zero when it is off).
 #[derive(Clone, Copy, Debug, Default, PartialEq, serde::Serialize, utoipa::ToSchema)]
 pub struct LoopCounts {

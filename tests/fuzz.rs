@@ -249,7 +249,8 @@ proptest! {
     #[test]
     fn request_heads_and_query_strings(
         text in "\\PC{0,80}", bytes in proptest::collection::vec(any::<u8>(), 0..256),
-        status in 100u16..700, with_type in any::<bool>(),
+        status in prop_oneof![100u16..700, Just(400u16), Just(414u16), Just(431u16)],
+        with_type in any::<bool>(),
     ) {
         use geogs::service::rest::schema::{FramesQuery, ListQuery, RenderQuery, TrajectoryQuery};
         if let Some(secret) = geogs::service::auth::bearer(&text) {
@@ -276,14 +277,14 @@ proptest! {
         match geogs::service::conn::replace_automatic_error(head.as_bytes()) {
             Some(r) => {
                 let r = String::from_utf8(r).unwrap();
-                prop_assert!((400..600).contains(&status) && !with_type);
+                prop_assert!(matches!(status, 400 | 414 | 431) && !with_type);
                 prop_assert!(r.starts_with(&format!("HTTP/1.1 {status} ")), "{r}");
                 prop_assert!(r.contains("content-type: application/problem+json\r\n"), "{r}");
                 let body = r.split("\r\n\r\n").nth(1).unwrap();
                 let p: serde_json::Value = serde_json::from_str(body).unwrap();
                 prop_assert_eq!(p["status"].as_u64(), Some(status as u64));
             }
-            None => prop_assert!(!(400..600).contains(&status) || with_type),
+            None => prop_assert!(!matches!(status, 400 | 414 | 431) || with_type),
         }
     }
 }

@@ -3,15 +3,21 @@
 //! connects and then stalls cannot outlast:
 //!
 //! - at most `max_connections` at once: past it a new socket is closed at once, so the
-//!   process keeps file descriptors for its sessions and a flood cannot lock clients out for
-//!   longer than the header timeout;
+//!   process keeps file descriptors for its sessions, and a flood of connections that never
+//!   send a request cannot lock clients out for longer than the header timeout;
 //! - `header_timeout`: a connection must speak within it: send its first request's headers
 //!   (HTTP/1.1, and every later request's too through hyper's own timer), or the HTTP/2
 //!   connection preface; else it is closed;
 //! - `idle_timeout`: a connection with no request in flight for that long is shut down
-//!   gracefully (HTTP/2 GOAWAY, or the HTTP/1.1 keep-alive ends); a request in flight (a
-//!   frame stream, a long CloseSession) keeps it however quiet it is, and HTTP/2 keep-alive
-//!   pings end connections whose peer has vanished.
+//!   gracefully (HTTP/2 GOAWAY); a request in flight (a frame stream, a long CloseSession)
+//!   keeps it however quiet it is, and HTTP/2 keep-alive pings end connections whose peer has
+//!   vanished. An idle HTTP/1.1 keep-alive connection goes sooner, at the header timeout:
+//!   hyper times the next request's headers from the end of the previous response.
+//!
+//! Not bounded here: how long a request in flight may take. An anonymous client can hold its
+//! connections with calls that never end (`grpc.health.v1.Health/Watch`, a reflection stream,
+//! a unary call whose message never comes), so the cap, not the timeouts, is what protects the
+//! process from such a client (see the notes of issue 36).
 //!
 //! hyper answers requests it cannot parse itself (400, 414, 431, with an empty body): those
 //! answers are rewritten here into `application/problem+json` like every other error.
@@ -217,7 +223,10 @@ impl AsyncWrite for EdgeIo {
         if self.replaced {
             return Poll::Ready(Ok(buf.len()));
         }
-        if let Some(problem) = replace_automatic_error(buf) {
+        // Only on HTTP/1 connections (hyper's HTTP/2 errors are frames, and a DATA frame's
+        // payload could begin with anything).
+        let http1 = self.state.preface.load(Ordering::Relaxed) == usize::MAX;
+        if let Some(problem) = replace_automatic_error(buf).filter(|_| http1) {
             self.pending = problem;
             self.replaced = true;
             // Written (or failed) on the next write, flush or shutdown.
@@ -238,19 +247,19 @@ impl AsyncWrite for EdgeIo {
     }
 }
 
-/// A replacement for `head` if it is an HTTP/1 error response hyper wrote by itself: status
-/// 4xx or 5xx with no `content-type` (every response of the service has one; hyper's answers
-/// to unparsable requests have none and an empty body). hyper writes such a head in one
-/// write, as the writer is not vectored.
+/// A replacement for `head` if it is an HTTP/1 error response hyper wrote by itself: one of
+/// the statuses hyper answers unparsable requests with (400, 414, 431), `content-length: 0`,
+/// no `content-type` (every response of the service has one) and nothing after the head.
+/// hyper writes such a head in one write, as the writer is not vectored.
 pub fn replace_automatic_error(head: &[u8]) -> Option<Vec<u8>> {
     let rest = head.strip_prefix(b"HTTP/1.")?;
     let end = head.windows(4).position(|w| w == b"\r\n\r\n")?;
     let status: u16 = std::str::from_utf8(rest.get(2..5)?).ok()?.parse().ok()?;
-    if !(400..600).contains(&status) {
+    if !matches!(status, 400 | 414 | 431) || head.len() != end + 4 {
         return None;
     }
     let text = String::from_utf8_lossy(&head[..end]).to_ascii_lowercase();
-    if text.contains("\r\ncontent-type:") {
+    if text.contains("\r\ncontent-type:") || !text.contains("\r\ncontent-length: 0") {
         return None;
     }
     let status = axum::http::StatusCode::from_u16(status).ok()?;
@@ -335,6 +344,8 @@ pub async fn serve(
             drop(permit);
         });
     }
+    // New clients get a refusal at once, not a handshake nobody accepts.
+    drop(listener);
     let _ = stop_tx.send(true);
     while connections.join_next().await.is_some() {}
     Ok(())
@@ -428,11 +439,25 @@ async fn serve_one(
                 return;
             }
             _ = stop.wait_for(|s| *s), if !going_away => {
+                // A connection that has not spoken has nothing in flight, and on the shared
+                // listener its protocol is not known yet (a shutdown then would reach only
+                // the HTTP/1 side): closed at once.
+                if !state.spoke.load(Ordering::SeqCst) {
+                    return;
+                }
                 conn.as_mut().graceful_shutdown();
                 going_away = true;
                 *state.idle_since.lock().unwrap() = Some(Instant::now());
             }
             _ = sleep => {
+                // The connection may have moved on in the poll that woke this branch.
+                let now = match going_away {
+                    true => state.in_flight.load(Ordering::SeqCst) == 0,
+                    false => state.deadline(accepted, &limits) == deadline,
+                };
+                if !now {
+                    continue;
+                }
                 if going_away {
                     // GOAWAY sent and ignored past its grace.
                     return;

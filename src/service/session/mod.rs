@@ -305,13 +305,13 @@ pub enum Reply {
     Gap(ResultsGap),
 }
 
-/// Consecutive frames of a stream whose answers were not sent (the client read too slowly):
-/// their results are in [`Session::results`] (REST `…/frames?from=`).
+/// Consecutive frames of a stream whose results were not sent (the client read too slowly):
+/// they are in [`Session::results`] (REST `…/frames?from=`).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct ResultsGap {
     pub from_sequence: u64,
     pub to_sequence: u64,
-    /// Answers left out (results and refusals).
+    /// Results left out.
     pub count: u64,
 }
 
@@ -335,82 +335,117 @@ impl ResultsGap {
 pub const REPLY_BUFFER: usize = 64;
 
 /// The worker's side of a stream's answers. It never waits for the client (a stalled reader
-/// must not stall the worker, closing or shutdown): an answer with no room is left out, the
+/// must not stall the worker, closing or shutdown): a result with no room is left out, the
 /// run left out is announced as a gap as soon as there is room again (or when the stream's
-/// answers end), and the results stay fetchable from the session.
+/// answers end), and the results stay fetchable from the session. An error with no room is
+/// kept (not folded into a gap): it follows the gap, and nothing is sent after it, as the
+/// first error ends the stream.
 #[derive(Clone)]
 pub struct ReplySender {
     tx: mpsc::Sender<Reply>,
-    gap: Arc<Mutex<Option<ResultsGap>>>,
+    pending: Arc<Mutex<Pending>>,
     metrics: Option<Arc<Metrics>>,
+}
+
+/// What a stream's answers hold back while the client reads too slowly.
+#[derive(Default)]
+struct Pending {
+    gap: Option<ResultsGap>,
+    error: Option<SessionError>,
+}
+
+impl Pending {
+    /// The next held-back answer, in order: the gap, then the error.
+    fn take(&mut self) -> Option<Reply> {
+        match self.gap.take() {
+            Some(g) => Some(Reply::Gap(g)),
+            None => self.error.take().map(|e| Reply::Result(Err(e))),
+        }
+    }
 }
 
 /// The forwarder's side of [`ReplySender`].
 pub struct Replies {
     rx: mpsc::Receiver<Reply>,
-    gap: Arc<Mutex<Option<ResultsGap>>>,
+    pending: Arc<Mutex<Pending>>,
 }
 
 impl ReplySender {
     pub fn channel(metrics: Option<Arc<Metrics>>) -> (Self, Replies) {
         let (tx, rx) = mpsc::channel(REPLY_BUFFER);
-        let gap = Arc::new(Mutex::new(None));
+        let pending = Arc::new(Mutex::new(Pending::default()));
         (
             Self {
                 tx,
-                gap: gap.clone(),
+                pending: pending.clone(),
                 metrics,
             },
-            Replies { rx, gap },
+            Replies { rx, pending },
         )
     }
 
-    /// Delivers the answer to frame `sequence`, or counts it into the pending gap.
+    /// Delivers the answer to frame `sequence`, or holds it back (see [`ReplySender`]).
     pub fn deliver(&self, sequence: u64, answer: Result<FrameReport, SessionError>) {
         use mpsc::error::TrySendError;
-        let mut gap = self.gap.lock().unwrap();
-        if let Some(g) = *gap {
+        let mut p = self.pending.lock().unwrap();
+        if p.error.is_some() {
+            // The stream ends with that error; nothing follows it.
+            return;
+        }
+        if let Some(g) = p.gap {
             match self.tx.try_send(Reply::Gap(g)) {
-                Ok(()) => *gap = None,
+                Ok(()) => p.gap = None,
                 Err(TrySendError::Closed(_)) => return,
                 Err(TrySendError::Full(_)) => {}
             }
         }
-        if gap.is_none() {
+        let answer = if p.gap.is_none() {
             match self.tx.try_send(Reply::Result(answer)) {
                 Ok(()) | Err(TrySendError::Closed(_)) => return,
-                Err(TrySendError::Full(_)) => {}
+                Err(TrySendError::Full(Reply::Result(a))) => a,
+                Err(TrySendError::Full(Reply::Gap(_))) => unreachable!("a result was sent"),
             }
-        }
-        match gap.as_mut() {
-            Some(g) => g.extend(sequence),
-            None => *gap = Some(ResultsGap::of(sequence)),
-        }
-        if let Some(m) = &self.metrics {
-            m.results_gapped
-                .fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+        } else {
+            answer
+        };
+        match answer {
+            Err(e) => p.error = Some(e),
+            Ok(_) => {
+                match p.gap.as_mut() {
+                    Some(g) => g.extend(sequence),
+                    None => p.gap = Some(ResultsGap::of(sequence)),
+                }
+                if let Some(m) = &self.metrics {
+                    m.results_gapped
+                        .fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+                }
+            }
         }
     }
 }
 
 impl Replies {
-    /// The next answer: what is queued, then a pending gap as soon as the queue is empty (the
-    /// worker sends nothing past a pending gap, so it follows every answer queued before it);
-    /// after the last answer the gap still pending, once; then `None`.
+    /// The next answer: what is queued, then what was held back as soon as the queue is empty
+    /// (the worker sends nothing past a held-back answer, so it follows every answer queued
+    /// before it); after the last answer what is still held back; then `None`.
     pub async fn next(&mut self) -> Option<Reply> {
         use mpsc::error::TryRecvError;
-        let pending = |gap: &Mutex<Option<ResultsGap>>| gap.lock().unwrap().take().map(Reply::Gap);
-        match self.rx.try_recv() {
-            Ok(r) => return Some(r),
-            Err(TryRecvError::Disconnected) => return pending(&self.gap),
-            Err(TryRecvError::Empty) => {}
-        }
-        if let Some(g) = pending(&self.gap) {
-            return Some(g);
+        {
+            // Under the lock every send happens under, so that "the queue is empty" and
+            // "this is held back" are one observation.
+            let mut p = self.pending.lock().unwrap();
+            match self.rx.try_recv() {
+                Ok(r) => return Some(r),
+                Err(TryRecvError::Disconnected) => return p.take(),
+                Err(TryRecvError::Empty) => {}
+            }
+            if let Some(r) = p.take() {
+                return Some(r);
+            }
         }
         match self.rx.recv().await {
             Some(r) => Some(r),
-            None => pending(&self.gap),
+            None => self.pending.lock().unwrap().take(),
         }
     }
 }

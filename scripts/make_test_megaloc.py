@@ -13,11 +13,12 @@ which is the mean over all pixels), scaled to unit length. So the tests see whet
 resized to a multiple of 14, normalised with ImageNet's statistics, kept RGB order and NCHW
 layout, and batched correctly.
 
---dim N gives N-dimensional descriptors and --fixed H W fixes the input size; both exist so the
-tests can check that a model breaking the contract is refused at load, and that a fixed-size
-export is fed at its size.
+--dim N gives N-dimensional descriptors (a model breaking the contract, refused at load).
+--fixed H W fixes the input size and writes it into the metadata (`geogs_input_size` = "WxH"),
+as real exports (clients/export_megaloc_onnx.py) do; --metadata-size H W writes only the
+metadata (H and W declared dynamic though the export froze them).
 
-Usage: make_test_megaloc.py OUT.onnx [--dim N] [--fixed H W] [--check]
+Usage: make_test_megaloc.py OUT.onnx [--dim N] [--fixed H W] [--metadata-size H W] [--check]
 """
 
 import argparse
@@ -46,7 +47,7 @@ def const(name, values, dtype=np.float32):
     )
 
 
-def build(dim=DIM, fixed=None):
+def build(dim=DIM, fixed=None, metadata_size=None):
     h, w = fixed if fixed else ("H", "W")
     images = helper.make_tensor_value_info("images", TensorProto.FLOAT, ["B", 3, h, w])
     nodes = [
@@ -81,6 +82,9 @@ def build(dim=DIM, fixed=None):
         opset_imports=[helper.make_opsetid("", OPSET)],
     )
     model.ir_version = IR_VERSION
+    size = fixed or metadata_size
+    if size:
+        model.metadata_props.add(key="geogs_input_size", value=f"{size[1]}x{size[0]}")
     onnx.checker.check_model(model, full_check=True)
     return model
 
@@ -113,11 +117,12 @@ def main():
     p.add_argument("out", help="where to write the .onnx file")
     p.add_argument("--dim", type=int, default=DIM, help=f"descriptor size (default {DIM})")
     p.add_argument("--fixed", type=int, nargs=2, metavar=("H", "W"), help="a fixed input size")
+    p.add_argument("--metadata-size", type=int, nargs=2, metavar=("H", "W"), help="only say H x W in the metadata")
     p.add_argument("--check", action="store_true", help="run it with onnxruntime and verify outputs")
     a = p.parse_args()
-    onnx.save(build(a.dim, a.fixed), a.out)
+    onnx.save(build(a.dim, a.fixed, a.metadata_size), a.out)
     if a.check:
-        check(a.out, a.fixed)
+        check(a.out, a.fixed or a.metadata_size)
 
 
 if __name__ == "__main__":

@@ -6,61 +6,74 @@ stand-in instead. It has the same names, ranks and dynamic axes (S frames, H x W
 computes outputs the tests can predict exactly from the input colours:
 
   images      float32 [1, S, 3, H, W]   (or [S, 3, H, W] with --rank 4)
-  pose_enc    float32 [1, S, 9]          per frame [m, 0, 0,  0, 0, 0, 1,  FOV_H, FOV_W]
-                                         (T = (m, 0, 0), quaternion XYZW identity, fovs in
-                                         radians), m = the frame's mean over channels and pixels
+  pose_enc    float32 [1, S, 9]          per frame [m, 0, 0,  ROT m, 0, 0, 1,  FOV_H, FOV_W]
+                                         (T = (m, 0, 0), quaternion XYZW unnormalised: a
+                                         rotation about x of 2 atan(ROT m), fovs in radians),
+                                         m = the frame's mean over channels and pixels
   depth       float32 [1, S, H, W, 1]    1 + R
   depth_conf  float32 [1, S, H, W]       1 + 2 G
+
+Like real exports (clients/export_vggt_onnx.py), --static H W fixes the input's H and W and
+writes them into the metadata (`geogs_input_size` = "WxH"), --metadata-size H W writes only the
+metadata (an export whose H and W are declared dynamic though tracing froze them), and
+--external stores the weights (here the constant tensors) in OUT.data beside OUT.
 
 --bad-names renames `depth` to `depth_map`; --bad-shape gives pose_enc 7 values per frame. Both
 exist so the tests can check that a model breaking the contract is rejected at load.
 
-Usage: make_test_vggt.py OUT.onnx [--rank 4|5] [--bad-names] [--bad-shape] [--check]
+Usage: make_test_vggt.py OUT.onnx [--rank 4|5] [--static H W] [--metadata-size H W] [--external]
+                         [--bad-names] [--bad-shape] [--check]
 """
 
 import argparse
 
 import numpy as np
 import onnx
-from onnx import TensorProto, helper
+from onnx import TensorProto, helper, numpy_helper
 
 FOV_H = 0.9
 FOV_W = 1.2
+# The quaternion's x per unit of mean colour: rotations differ between frames of other colours,
+# so that the order in which poses are composed shows.
+ROT = 0.5
 OPSET = 17
 # IR 8 is the oldest that carries opset 17; ONNX Runtime 1.22 reads it (newer onnx packages
 # default to IRs that older runtimes refuse).
 IR_VERSION = 8
 
 
+INITIALIZERS = []
+
+
 def const(name, values, dtype=np.float32):
+    """A float constant as an initializer (a "weight": what --external moves into the data file,
+    no node); an integer one (axes, slice bounds) as a Constant node, as exporters keep them in
+    the graph where ONNX Runtime's shape inference can read them."""
     arr = np.asarray(values, dtype=dtype)
-    return helper.make_node(
-        "Constant",
-        [],
-        [name],
-        value=helper.make_tensor(
-            name + "_value",
-            helper.np_dtype_to_tensor_dtype(arr.dtype),
-            arr.shape,
-            arr.flatten().tolist(),
-        ),
-    )
+    if arr.dtype == np.float32:
+        INITIALIZERS.append(numpy_helper.from_array(arr, name))
+        return None
+    return helper.make_node("Constant", [], [name], value=numpy_helper.from_array(arr, name + "_value"))
 
 
-def build(rank=5, bad_names=False, bad_shape=False):
+def build(rank=5, bad_names=False, bad_shape=False, static=None, metadata_size=None):
+    INITIALIZERS.clear()
     nodes = []
+    h, w = static if static else ("H", "W")
     if rank == 5:
-        images = helper.make_tensor_value_info("images", TensorProto.FLOAT, [1, "S", 3, "H", "W"])
+        images = helper.make_tensor_value_info("images", TensorProto.FLOAT, [1, "S", 3, h, w])
         x = "images"
     elif rank == 4:
-        images = helper.make_tensor_value_info("images", TensorProto.FLOAT, ["S", 3, "H", "W"])
+        images = helper.make_tensor_value_info("images", TensorProto.FLOAT, ["S", 3, h, w])
         nodes += [const("axis0", [0], np.int64), helper.make_node("Unsqueeze", ["images", "axis0"], ["x5"])]
         x = "x5"
     else:
         raise SystemExit(f"--rank must be 4 or 5, not {rank}")
 
-    # pose_enc: the per-frame mean, then the constant tail [0, 0 | 0, 0, 0, 1 | FOV_H, FOV_W].
+    # pose_enc: the per-frame mean m, then [0, 0 | ROT m, 0, 0, 1 | FOV_H, FOV_W]: a mean times
+    # [0, 0, ROT, 0, 0, 0, 0, 0] plus the constant tail.
     tail = [0.0, 0.0, 0.0, 0.0, 0.0, 1.0] if bad_shape else [0.0, 0.0, 0.0, 0.0, 0.0, 1.0, FOV_H, FOV_W]
+    gain = [0.0, 0.0, ROT] + [0.0] * (len(tail) - 3)
     width = 1 + len(tail)
     nodes += [
         # One axis at a time: f32 sums over a whole 518x392x3 frame at once drift by ~1e-4.
@@ -69,10 +82,10 @@ def build(rank=5, bad_names=False, bad_shape=False):
         helper.make_node("ReduceMean", ["mean_hw"], ["mean"], axes=[2], keepdims=0),  # [1, S]
         const("axis2", [2], np.int64),
         helper.make_node("Unsqueeze", ["mean", "axis2"], ["mean3"]),  # [1, S, 1]
-        const("zeros_tail", [0.0] * len(tail)),
+        const("gain", gain),
         const("tail", tail),
-        helper.make_node("Mul", ["mean3", "zeros_tail"], ["tail_zero"]),  # [1, S, len(tail)]
-        helper.make_node("Add", ["tail_zero", "tail"], ["tail_s"]),
+        helper.make_node("Mul", ["mean3", "gain"], ["tail_m"]),  # [1, S, len(tail)]
+        helper.make_node("Add", ["tail_m", "tail"], ["tail_s"]),
         helper.make_node("Concat", ["mean3", "tail_s"], ["pose_enc"], axis=2),
     ]
 
@@ -96,16 +109,20 @@ def build(rank=5, bad_names=False, bad_shape=False):
 
     outputs = [
         helper.make_tensor_value_info("pose_enc", TensorProto.FLOAT, [1, "S", width]),
-        helper.make_tensor_value_info(depth_name, TensorProto.FLOAT, [1, "S", "H", "W", 1]),
-        helper.make_tensor_value_info("depth_conf", TensorProto.FLOAT, [1, "S", "H", "W"]),
+        helper.make_tensor_value_info(depth_name, TensorProto.FLOAT, [1, "S", h, w, 1]),
+        helper.make_tensor_value_info("depth_conf", TensorProto.FLOAT, [1, "S", h, w]),
     ]
-    graph = helper.make_graph(nodes, "tiny_vggt_contract", [images], outputs)
+    nodes = [n for n in nodes if n is not None]
+    graph = helper.make_graph(nodes, "tiny_vggt_contract", [images], outputs, initializer=list(INITIALIZERS))
     model = helper.make_model(
         graph,
         producer_name="geogs scripts/make_test_vggt.py",
         opset_imports=[helper.make_opsetid("", OPSET)],
     )
     model.ir_version = IR_VERSION
+    size = static or metadata_size
+    if size:
+        model.metadata_props.add(key="geogs_input_size", value=f"{size[1]}x{size[0]}")
     onnx.checker.check_model(model, full_check=True)
     return model
 
@@ -115,7 +132,9 @@ def check(path, rank):
     import onnxruntime as ort
 
     rng = np.random.default_rng(0)
-    s, h, w = 2, 28, 42
+    s = 2
+    inputs = sess_inputs(path)
+    h, w = [d if isinstance(d, int) else n for d, n in zip(inputs[-2:], (28, 42))]
     x = rng.random((1, s, 3, h, w), dtype=np.float32)
     feed = x if rank == 5 else x[0]
     sess = ort.InferenceSession(path, providers=["CPUExecutionProvider"])
@@ -123,13 +142,21 @@ def check(path, rank):
     out = dict(zip(names, sess.run(None, {"images": feed})))
     pose = out["pose_enc"]
     want = np.zeros((1, s, pose.shape[-1]), np.float32)
-    want[..., 0] = x.mean(axis=(2, 3, 4))
+    m = x.mean(axis=(2, 3, 4))
+    want[..., 0] = m
     want[..., 1:] = np.array([0, 0, 0, 0, 0, 1, FOV_H, FOV_W][: pose.shape[-1] - 1], np.float32)
+    want[..., 3] = ROT * m
     np.testing.assert_allclose(pose, want, rtol=0, atol=1e-6)
     depth = out.get("depth", out.get("depth_map"))
     np.testing.assert_allclose(depth, 1 + x[:, :, 0, :, :, None], rtol=0, atol=1e-6)
     np.testing.assert_allclose(out["depth_conf"], 1 + 2 * x[:, :, 1], rtol=0, atol=1e-6)
     print(f"{path}: ok ({', '.join(f'{k} {list(v.shape)}' for k, v in out.items())})")
+
+
+def sess_inputs(path):
+    import onnxruntime as ort
+
+    return ort.InferenceSession(path, providers=["CPUExecutionProvider"]).get_inputs()[0].shape
 
 
 def main():
@@ -138,9 +165,19 @@ def main():
     p.add_argument("--rank", type=int, choices=[4, 5], default=5, help="rank of `images` (default 5)")
     p.add_argument("--bad-names", action="store_true", help="name the depth output `depth_map`")
     p.add_argument("--bad-shape", action="store_true", help="give pose_enc 7 values per frame")
+    p.add_argument("--static", type=int, nargs=2, metavar=("H", "W"), help="fix H x W, as real exports")
+    p.add_argument("--metadata-size", type=int, nargs=2, metavar=("H", "W"), help="only say H x W in the metadata")
+    p.add_argument("--external", action="store_true", help="store the constants in OUT.data")
     p.add_argument("--check", action="store_true", help="run it with onnxruntime and verify outputs")
     a = p.parse_args()
-    onnx.save(build(a.rank, a.bad_names, a.bad_shape), a.out)
+    model = build(a.rank, a.bad_names, a.bad_shape, a.static, a.metadata_size)
+    if a.external:
+        import os
+
+        data = os.path.basename(a.out) + ".data"
+        onnx.save_model(model, a.out, save_as_external_data=True, all_tensors_to_one_file=True, location=data, size_threshold=0)
+    else:
+        onnx.save(model, a.out)
     if a.check:
         check(a.out, a.rank)
 

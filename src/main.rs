@@ -57,10 +57,13 @@ enum Command {
     Fit(cli::pipeline::FitArgs),
     /// Convert a trajectory between TUM, KITTI, Open3D .log and JSON.
     Convert(cli::eval::ConvertArgs),
+    /// Check an ONNX export of a learned prior (VGGT, MegaLoc) on your own frames.
+    #[command(subcommand)]
+    Prior(cli::prior::PriorCommand),
 }
 
 fn run(cli: Cli) -> anyhow::Result<()> {
-    use cli::{eval, pipeline, service};
+    use cli::{eval, pipeline, prior, service};
     match cli.command {
         Command::Eval(c) => eval::eval(c),
         Command::Dataset(c) => eval::dataset(c),
@@ -72,6 +75,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Replay(a) => pipeline::replay(a),
         Command::Fit(a) => pipeline::fit(a),
         Command::Convert(a) => eval::convert(a),
+        Command::Prior(c) => prior::prior(c),
     }
 }
 

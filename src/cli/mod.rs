@@ -2,6 +2,7 @@
 
 pub mod eval;
 pub mod pipeline;
+pub mod prior;
 pub mod progress;
 pub mod service;
 

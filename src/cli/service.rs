@@ -207,6 +207,10 @@ pub struct StreamArgs {
     /// summary, e.g. to fetch its renders over REST afterwards.
     #[arg(long, requires = "json")]
     show_token: bool,
+    /// A monocular session on the server's VGGT model (`geogs serve --model vggt=…`): images
+    /// only, without the dataset's depth and intrinsics.
+    #[arg(long)]
+    monocular: bool,
 }
 
 pub fn serve(args: ServeArgs) -> anyhow::Result<()> {
@@ -340,6 +344,7 @@ pub fn stream(args: StreamArgs) -> anyhow::Result<()> {
         name: args.name.unwrap_or_default(),
         close: !args.no_close,
         api_key: args.api_key.filter(|k| !k.is_empty()),
+        monocular: args.monocular,
         ..Default::default()
     };
     let rt = tokio::runtime::Runtime::new()?;

@@ -7,22 +7,27 @@
 //! imitates for the tests): one float32 input `[B, 3, H, W]`, RGB normalised with ImageNet's
 //! mean and standard deviation, H and W multiples of 14 (DINOv2's patch); one float32 output
 //! `[B, 8448]` (SALAD's 64 × 256 clusters plus a 256-d global token), L2-normalised.
-//! Frames are resized to 322 × 322, MegaLoc's inference size, unless the export fixes another.
+//! Real exports fix H × W (tracing freezes DINOv2's position-embedding resize), chosen for the
+//! frames' aspect and written into the model's metadata; frames are resized to it. A model
+//! that takes any size gets each frame at its own aspect, 24 patches on the short side.
 
 use std::path::Path;
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 
 use ::image::{imageops, RgbImage};
 
-use super::runtime::{Dim, ExecutionProvider, OnnxModel, RuntimeError, TensorF32, TensorInfo};
+use super::runtime::{ExecutionProvider, OnnxModel, RuntimeError, TensorF32, TensorInfo};
 use crate::slam::place::PlaceDescriptor;
 
 /// MegaLoc's descriptor size.
 pub const DESCRIPTOR_DIM: usize = 8448;
 /// DINOv2's patch size: input sides must be multiples of it.
 pub const PATCH: u32 = 14;
-/// The input side MegaLoc is evaluated at (its authors resize to 322 × 322 for inference).
-pub const DEFAULT_SIDE: u32 = 322;
+/// The short side a frame is resized to for a model that takes any size: 24 patches, the
+/// export script's default (448 × 336 for 4:3 frames). MegaLoc's authors evaluate at the
+/// images' own sizes rounded to multiples of 14; this keeps the aspect at a cost a CPU bears.
+pub const SHORT_SIDE: u32 = 336;
 /// τ_sim for MegaLoc (paper §III-E).
 pub const THRESHOLD: f32 = 0.5;
 const IMAGENET_MEAN: [f32; 3] = [0.485, 0.456, 0.406];
@@ -38,16 +43,18 @@ pub struct MegaLocModel {
     onnx: OnnxModel,
     input: String,
     output: String,
-    /// The input's (width, height).
-    size: (u32, u32),
+    /// The (width, height) it was exported for, if it says; else each frame's own aspect.
+    export_size: Option<(u32, u32)>,
+    /// Whether a frame of another aspect than the export's has been reported yet.
+    warned_aspect: AtomicBool,
 }
 
 /// Checks the model's inputs and outputs against the contract; returns the input and output
-/// names and the input size to feed (the export's if fixed, else 322 × 322).
+/// names.
 pub fn check_signature(
     inputs: &[TensorInfo],
     outputs: &[TensorInfo],
-) -> Result<(String, String, (u32, u32)), String> {
+) -> Result<(String, String), String> {
     let [input] = inputs else {
         return Err(format!("it has {} inputs, not one", inputs.len()));
     };
@@ -68,23 +75,30 @@ pub fn check_signature(
             "the batch must admit 1 image, not {input} -> {output}"
         ));
     }
-    let side = |d: &Dim, what: &str| match d.fixed() {
-        None => Ok(DEFAULT_SIDE),
-        Some(n) if n > 0 && n % PATCH as i64 == 0 => Ok(n as u32),
-        Some(n) => Err(format!(
-            "the input's {what} is fixed to {n}, not a multiple of {PATCH}"
-        )),
-    };
-    let size = (
-        side(&input.dims[3], "width")?,
-        side(&input.dims[2], "height")?,
-    );
+    for (d, what) in [(&input.dims[3], "width"), (&input.dims[2], "height")] {
+        if let Some(n) = d.fixed().filter(|&n| n <= 0 || n % PATCH as i64 != 0) {
+            return Err(format!(
+                "the input's {what} is fixed to {n}, not a multiple of {PATCH}"
+            ));
+        }
+    }
     if output.dims.len() != 2 || !output.dims[1].admits(DESCRIPTOR_DIM as i64) {
         return Err(format!(
             "the output must be [B, {DESCRIPTOR_DIM}], not {output}"
         ));
     }
-    Ok((input.name.clone(), output.name.clone(), size))
+    Ok((input.name.clone(), output.name.clone()))
+}
+
+/// A frame of `width × height` at its own aspect with [`SHORT_SIDE`] pixels on its short side,
+/// each side a multiple of [`PATCH`] (what MegaLoc itself rounds to).
+pub fn aspect_size(width: u32, height: u32) -> (u32, u32) {
+    let short = width.min(height).max(1) as f64;
+    let side = |n: u32| {
+        let patches = (n as f64 * SHORT_SIDE as f64 / short / PATCH as f64).round();
+        patches.max(1.0) as u32 * PATCH
+    };
+    (side(width), side(height))
 }
 
 impl MegaLocModel {
@@ -94,12 +108,22 @@ impl MegaLocModel {
 
     /// Wraps a loaded model after checking it has MegaLoc's input and output.
     pub fn new(onnx: OnnxModel) -> Result<Self, RuntimeError> {
-        let (input, output, size) = onnx.check_contract(check_signature, EXPECTED)?;
+        let (input, output) = onnx.check_contract(check_signature, EXPECTED)?;
+        let export_size = onnx.export_size(&input, 2, 3)?;
+        if let Some((w, h)) = export_size.filter(|(w, h)| w % PATCH != 0 || h % PATCH != 0) {
+            return Err(RuntimeError::Contract {
+                path: onnx.path().to_owned(),
+                problem: format!("it was exported for {w}x{h} input"),
+                signature: onnx.signature(),
+                expected: format!("sides that are multiples of {PATCH}"),
+            });
+        }
         Ok(Self {
             onnx,
             input,
             output,
-            size,
+            export_size,
+            warned_aspect: AtomicBool::new(false),
         })
     }
 
@@ -107,15 +131,36 @@ impl MegaLocModel {
         &self.onnx
     }
 
-    /// The input size frames are resized to, (width, height).
-    pub fn input_size(&self) -> (u32, u32) {
-        self.size
+    /// The (width, height) the model was exported for, if it says.
+    pub fn export_size(&self) -> Option<(u32, u32)> {
+        self.export_size
     }
 
-    /// `rgb` as the model's input: resized (bilinear) to the input size, ImageNet-normalised,
-    /// channels first.
-    pub fn preprocess(&self, rgb: &RgbImage) -> Vec<f32> {
-        let (w, h) = self.size;
+    /// The input size a frame of `width × height` is resized to: the export's, or the frame's
+    /// own aspect ([`aspect_size`]) for a model that takes any.
+    pub fn input_size(&self, width: u32, height: u32) -> (u32, u32) {
+        match self.export_size {
+            Some(size) => {
+                let (ew, eh) = size;
+                let off = (width as f64 * eh as f64) / (height.max(1) as f64 * ew as f64);
+                if (off - 1.0).abs() > 0.05 && !self.warned_aspect.swap(true, Ordering::Relaxed) {
+                    tracing::warn!(
+                        "{} was exported for {ew}x{eh} input; frames of {width}x{height} are \
+                         squashed to it (re-export with clients/export_megaloc_onnx.py --width \
+                         and --height at the frames' aspect)",
+                        self.onnx.path().display()
+                    );
+                }
+                size
+            }
+            None => aspect_size(width, height),
+        }
+    }
+
+    /// `rgb` as the model's input at `size` (width, height): resized (bilinear),
+    /// ImageNet-normalised, channels first.
+    pub fn preprocess(&self, rgb: &RgbImage, size: (u32, u32)) -> Vec<f32> {
+        let (w, h) = size;
         let resized = imageops::resize(rgb, w, h, imageops::FilterType::Triangle);
         let hw = (w * h) as usize;
         let mut out = vec![0.0f32; 3 * hw];
@@ -128,11 +173,13 @@ impl MegaLocModel {
     }
 
     /// The L2-normalised descriptor of each image (one batch).
+    /// A model that takes any size gets the batch at its first image's aspect.
     pub fn describe_batch(&self, images: &[&RgbImage]) -> Result<Vec<Vec<f32>>, RuntimeError> {
-        let (w, h) = self.size;
+        let (fw, fh) = images.first().map_or((1, 1), |im| im.dimensions());
+        let (w, h) = self.input_size(fw, fh);
         let mut data = Vec::with_capacity(images.len() * 3 * (w * h) as usize);
         for im in images {
-            data.extend(self.preprocess(im));
+            data.extend(self.preprocess(im, (w, h)));
         }
         let shape = vec![images.len(), 3, h as usize, w as usize];
         let out = self

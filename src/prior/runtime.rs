@@ -6,6 +6,7 @@
 //! `.venv` (the `onnxruntime` wheel of `requirements-dev.txt`, whose version matches the ONNX
 //! Runtime API that `ort` targets).
 
+use std::collections::BTreeMap;
 use std::ffi::{CStr, OsStr};
 use std::fmt;
 use std::path::{Path, PathBuf};
@@ -452,6 +453,20 @@ impl fmt::Display for TensorInfo {
     }
 }
 
+/// The metadata key under which `clients/export_*_onnx.py` record the export size, "WxH".
+pub const INPUT_SIZE_KEY: &str = "geogs_input_size";
+
+fn read_metadata(session: &Session) -> ort::Result<BTreeMap<String, String>> {
+    let meta = session.metadata()?;
+    let mut out = BTreeMap::new();
+    for key in meta.custom_keys()? {
+        if let Some(value) = meta.custom(&key)? {
+            out.insert(key, value);
+        }
+    }
+    Ok(out)
+}
+
 /// A dense f32 tensor in row-major order.
 #[derive(Clone, Debug, PartialEq)]
 pub struct TensorF32 {
@@ -470,6 +485,9 @@ pub struct OnnxModel {
     provider: ExecutionProvider,
     inputs: Vec<TensorInfo>,
     outputs: Vec<TensorInfo>,
+    /// The model's custom metadata (`metadata_props`), e.g. the `geogs_input_size` the export
+    /// scripts write.
+    metadata: BTreeMap<String, String>,
     session: Mutex<Session>,
 }
 
@@ -480,6 +498,7 @@ impl fmt::Debug for OnnxModel {
             .field("provider", &self.provider)
             .field("inputs", &self.inputs)
             .field("outputs", &self.outputs)
+            .field("metadata", &self.metadata)
             .finish_non_exhaustive()
     }
 }
@@ -511,11 +530,13 @@ impl OnnxModel {
             .iter()
             .map(|o| TensorInfo::from_ort(&o.name, &o.output_type))
             .collect();
+        let metadata = read_metadata(&session).map_err(fail)?;
         Ok(Self {
             path: path.to_owned(),
             provider,
             inputs,
             outputs,
+            metadata,
             session: Mutex::new(session),
         })
     }
@@ -534,6 +555,11 @@ impl OnnxModel {
 
     pub fn outputs(&self) -> &[TensorInfo] {
         &self.outputs
+    }
+
+    /// A custom metadata entry of the model, if it has one.
+    pub fn metadata(&self, key: &str) -> Option<&str> {
+        self.metadata.get(key).map(String::as_str)
     }
 
     pub fn input(&self, name: &str) -> Option<&TensorInfo> {
@@ -557,6 +583,51 @@ impl OnnxModel {
             signature: self.signature(),
             expected: expected.into(),
         })
+    }
+
+    /// The image size (width, height) the model was exported for: its input's fixed H and W
+    /// axes and the [`INPUT_SIZE_KEY`] metadata the export scripts write ("WxH"), which must
+    /// agree; the metadata alone also covers an export that declares H and W dynamic though
+    /// tracing froze them. `None` when neither says: any size is taken.
+    pub fn export_size(
+        &self,
+        input: &str,
+        h_axis: usize,
+        w_axis: usize,
+    ) -> Result<Option<(u32, u32)>, RuntimeError> {
+        let contract = |problem: String| RuntimeError::Contract {
+            path: self.path.clone(),
+            problem,
+            signature: self.signature(),
+            expected: format!("its input's H and W to agree with its `{INPUT_SIZE_KEY}` metadata"),
+        };
+        let fixed = |axis: usize| {
+            self.input(input)
+                .and_then(|t| t.dims.get(axis))
+                .and_then(Dim::fixed)
+                .and_then(|n| u32::try_from(n).ok())
+        };
+        let (h, w) = (fixed(h_axis), fixed(w_axis));
+        let Some(text) = self.metadata(INPUT_SIZE_KEY) else {
+            return Ok(w.zip(h));
+        };
+        let parsed = text
+            .split_once('x')
+            .and_then(|(a, b)| Some((a.trim().parse::<u32>().ok()?, b.trim().parse::<u32>().ok()?)))
+            .filter(|&(a, b)| a > 0 && b > 0);
+        let Some((mw, mh)) = parsed else {
+            return Err(contract(format!(
+                "its metadata `{INPUT_SIZE_KEY}` is {text:?}, not WIDTHxHEIGHT"
+            )));
+        };
+        if w.is_some_and(|w| w != mw) || h.is_some_and(|h| h != mh) {
+            return Err(contract(format!(
+                "its metadata says it was exported for {mw}x{mh} but `{input}` is fixed to {}x{}",
+                w.map_or("W".into(), |v| v.to_string()),
+                h.map_or("H".into(), |v| v.to_string())
+            )));
+        }
+        Ok(Some((mw, mh)))
     }
 
     /// "inputs [a: f32[…]], outputs [b: f32[…], …]", for error messages.

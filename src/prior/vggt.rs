@@ -177,10 +177,16 @@ impl Preprocess {
     }
 }
 
+/// The narrowest field of view a prediction is clamped to: 5° (a 300 mm lens on full frame).
+pub const FOV_MIN: f64 = 5.0 * std::f64::consts::PI / 180.0;
+/// The widest: 170°, short of the 180° a pinhole cannot reach.
+pub const FOV_MAX: f64 = 170.0 * std::f64::consts::PI / 180.0;
+
 /// VGGT's `pose_encoding_to_extri_intri` ("absT_quaR_FoV") for one frame at the model's input
 /// size `width × height`: `enc = [T (3), quaternion XYZW (4), fov_h, fov_w]` gives the
 /// camera-from-world extrinsic `[R | T]` (OpenCV axes) and intrinsics with `fy = (H/2)/tan(fov_h/2)`,
-/// `fx = (W/2)/tan(fov_w/2)` and the principal point at the image centre.
+/// `fx = (W/2)/tan(fov_w/2)` and the principal point at the image centre; fields of view are
+/// clamped to [`FOV_MIN`, `FOV_MAX`].
 pub fn decode_pose_encoding(
     enc: &[f32],
     width: u32,
@@ -198,17 +204,17 @@ pub fn decode_pose_encoding(
     if q.length() < 1e-9 {
         return Err(bad("zero quaternion"));
     }
-    let (fov_h, fov_w) = (e[7], e[8]);
-    let fov_ok = |f: f64| f > 0.0 && f < std::f64::consts::PI;
-    if !fov_ok(fov_h) || !fov_ok(fov_w) {
-        return Err(bad("field of view outside (0, π)"));
-    }
+    // The camera head's ReLU can give exactly 0 (or, untrained, anything): clamp to a range of
+    // real lenses rather than fail the window and with it the session.
+    let (fov_h, fov_w) = (e[7].clamp(FOV_MIN, FOV_MAX), e[8].clamp(FOV_MIN, FOV_MAX));
     let (w, h) = (width as f64, height as f64);
+    // Upstream puts the principal point at (W/2, H/2) with pixel centres at integers (its
+    // unprojection meshes `arange(W)`); here pixel centres are at +0.5.
     let k = PinholeIntrinsics::new(
         (w / 2.0) / (fov_w / 2.0).tan(),
         (h / 2.0) / (fov_h / 2.0).tan(),
-        w / 2.0,
-        h / 2.0,
+        w / 2.0 + 0.5,
+        h / 2.0 + 0.5,
         width,
         height,
     );
@@ -282,12 +288,70 @@ pub fn check_signature(inputs: &[TensorInfo], outputs: &[TensorInfo]) -> Result<
     Ok(rank)
 }
 
+/// One forward pass over a window: the preprocessing, the model's input and its raw outputs.
+#[derive(Clone, Debug)]
+pub struct WindowRun {
+    pub prep: Preprocess,
+    /// `[S, 3, H, W]` (or `[1, S, 3, H, W]`) RGB in [0, 1].
+    pub input: TensorF32,
+    /// `[1, S, 9]`.
+    pub pose_enc: TensorF32,
+    /// `[1, S, H, W, 1]`.
+    pub depth: TensorF32,
+    /// `[1, S, H, W]`.
+    pub depth_conf: TensorF32,
+}
+
+impl WindowRun {
+    pub fn frames(&self) -> usize {
+        self.pose_enc.shape[1]
+    }
+
+    /// Each frame's camera-from-world extrinsic and intrinsics at the model's input size, as
+    /// upstream's `pose_encoding_to_extri_intri` gives them (principal point in this crate's
+    /// pixel-centre convention).
+    pub fn cameras(&self) -> Result<Vec<(Se3, PinholeIntrinsics)>, PriorError> {
+        let (w, h) = (self.prep.width, self.prep.height);
+        self.pose_enc
+            .data
+            .chunks(9)
+            .map(|enc| decode_pose_encoding(enc, w, h))
+            .collect()
+    }
+
+    /// The window's priors at the frames' resolution, poses relative to frame 0.
+    pub fn decode(&self) -> Result<Vec<FramePrior>, PriorError> {
+        let poses = self.cameras()?;
+        let first_inv = poses[0].0.inverse();
+        let plane = (self.prep.width * self.prep.height) as usize;
+        Ok(poses
+            .iter()
+            .enumerate()
+            .map(|(i, (extrinsic, k))| {
+                let (depth, confidence) = self.prep.to_frame(
+                    &self.depth.data[i * plane..(i + 1) * plane],
+                    &self.depth_conf.data[i * plane..(i + 1) * plane],
+                );
+                FramePrior {
+                    // Relative to the first: E_i · E_0⁻¹ maps the first camera into this one.
+                    t_cw: *extrinsic * first_inv,
+                    intrinsics: self.prep.intrinsics_to_frame(k),
+                    depth,
+                    confidence,
+                }
+            })
+            .collect())
+    }
+}
+
 /// A loaded VGGT export whose signature has been checked; one per server, shared by all its
 /// sessions through `Arc` (see [`OnnxModel`] for why inference is serialised).
 #[derive(Debug)]
 pub struct VggtModel {
     onnx: OnnxModel,
     rank: usize,
+    /// The (width, height) the model was exported for, if it says (real exports do).
+    export_size: Option<(u32, u32)>,
 }
 
 impl VggtModel {
@@ -298,7 +362,30 @@ impl VggtModel {
     /// Wraps a loaded model after checking it has VGGT's inputs and outputs.
     pub fn new(onnx: OnnxModel) -> Result<Self, RuntimeError> {
         let rank = onnx.check_contract(check_signature, EXPECTED)?;
-        Ok(Self { onnx, rank })
+        let export_size = onnx.export_size(INPUT, rank - 2, rank - 1)?;
+        if let Some((w, h)) = export_size {
+            if w != TARGET_WIDTH || h % PATCH != 0 || h > TARGET_WIDTH {
+                return Err(RuntimeError::Contract {
+                    path: onnx.path().to_owned(),
+                    problem: format!("it was exported for {w}x{h} input"),
+                    signature: onnx.signature(),
+                    expected: format!(
+                        "VGGT's crop mode: {TARGET_WIDTH} columns and a multiple of {PATCH} rows, \
+                         at most {TARGET_WIDTH}"
+                    ),
+                });
+            }
+        }
+        Ok(Self {
+            onnx,
+            rank,
+            export_size,
+        })
+    }
+
+    /// The (width, height) of the model's input it was exported for; `None` takes any.
+    pub fn export_size(&self) -> Option<(u32, u32)> {
+        self.export_size
     }
 
     pub fn onnx(&self) -> &OnnxModel {
@@ -312,6 +399,12 @@ impl VggtModel {
 
     /// Predicts a window of frames (all of one size); entry 0 is the reference with identity pose.
     pub fn predict(&self, frames: &[&RgbImage]) -> Result<Vec<FramePrior>, PriorError> {
+        self.run(frames)?.decode()
+    }
+
+    /// Runs the model on a window (all frames of one size) and returns what went in and came
+    /// out, undecoded: what `geogs prior check` compares with PyTorch.
+    pub fn run(&self, frames: &[&RgbImage]) -> Result<WindowRun, PriorError> {
         let first = frames.first().ok_or(PriorError::EmptyWindow)?;
         let (w0, h0) = first.dimensions();
         if let Some((i, f)) = frames
@@ -326,6 +419,19 @@ impl VggtModel {
             )));
         }
         let prep = Preprocess::new(w0, h0)?;
+        if let Some((ew, eh)) = self.export_size {
+            if (prep.width, prep.height) != (ew, eh) {
+                return Err(PriorError::Model(format!(
+                    "{} was exported for {ew}x{eh} input (frames of that aspect); VGGT's \
+                     preprocessing makes these {w0}x{h0} frames {}x{}: re-export with \
+                     `clients/export_vggt_onnx.py --height {}`",
+                    self.onnx.path().display(),
+                    prep.width,
+                    prep.height,
+                    prep.height
+                )));
+            }
+        }
         let (s, h, w) = (frames.len(), prep.height as usize, prep.width as usize);
         let mut shape = vec![s, 3, h, w];
         if self.rank == 5 {
@@ -336,14 +442,13 @@ impl VggtModel {
             shape,
             data: prep.images(frames),
         };
-        let out = self
+        let mut out = self
             .onnx
-            .run_f32(INPUT, input, &[POSE_ENC, DEPTH, DEPTH_CONF])?;
-        let (pose, depth, conf) = (&out[0], &out[1], &out[2]);
+            .run_f32(INPUT, input.clone(), &[POSE_ENC, DEPTH, DEPTH_CONF])?;
         for (t, name, want) in [
-            (pose, POSE_ENC, vec![1, s, 9]),
-            (depth, DEPTH, vec![1, s, h, w, 1]),
-            (conf, DEPTH_CONF, vec![1, s, h, w]),
+            (&out[0], POSE_ENC, vec![1, s, 9]),
+            (&out[1], DEPTH, vec![1, s, h, w, 1]),
+            (&out[2], DEPTH_CONF, vec![1, s, h, w]),
         ] {
             if t.shape != want {
                 return Err(PriorError::Model(format!(
@@ -353,28 +458,16 @@ impl VggtModel {
                 )));
             }
         }
-        let poses = (0..s)
-            .map(|i| decode_pose_encoding(&pose.data[i * 9..(i + 1) * 9], prep.width, prep.height))
-            .collect::<Result<Vec<_>, _>>()?;
-        let first_inv = poses[0].0.inverse();
-        let plane = h * w;
-        Ok(poses
-            .iter()
-            .enumerate()
-            .map(|(i, (extrinsic, k))| {
-                let (depth, confidence) = prep.to_frame(
-                    &depth.data[i * plane..(i + 1) * plane],
-                    &conf.data[i * plane..(i + 1) * plane],
-                );
-                FramePrior {
-                    // Relative to the first: E_i · E_0⁻¹ maps the first camera into this one.
-                    t_cw: *extrinsic * first_inv,
-                    intrinsics: prep.intrinsics_to_frame(k),
-                    depth,
-                    confidence,
-                }
-            })
-            .collect())
+        let depth_conf = out.pop().expect("three outputs");
+        let depth = out.pop().expect("three outputs");
+        let pose_enc = out.pop().expect("three outputs");
+        Ok(WindowRun {
+            prep,
+            input,
+            pose_enc,
+            depth,
+            depth_conf,
+        })
     }
 
     /// A model exported with fixed S, H or W only takes windows of exactly that size.
@@ -392,7 +485,7 @@ impl VggtModel {
         }
         Err(PriorError::Model(format!(
             "{} was exported for fixed input sizes ({images}) but this window needs {shape:?}; \
-             re-export with dynamic axes (clients/export_vggt_onnx.py does)",
+             re-export with a dynamic frame count (clients/export_vggt_onnx.py does)",
             self.onnx.path().display()
         )))
     }

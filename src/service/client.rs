@@ -28,6 +28,8 @@ pub struct StreamOptions {
     pub close: bool,
     /// The server's API key, sent as `authorization: Bearer KEY` when creating the session.
     pub api_key: Option<String>,
+    /// A monocular session (the server's VGGT prior): images only, no depth, no intrinsics.
+    pub monocular: bool,
 }
 
 impl Default for StreamOptions {
@@ -40,6 +42,7 @@ impl Default for StreamOptions {
             stop_after: None,
             close: true,
             api_key: None,
+            monocular: false,
         }
     }
 }
@@ -139,6 +142,11 @@ pub async fn stream_dataset(
             Preset::Paper => proto::Preset::Paper,
         } as i32,
         name: opts.name.clone(),
+        prior: if opts.monocular {
+            proto::Prior::Vggt
+        } else {
+            proto::Prior::Unspecified
+        } as i32,
         ..Default::default()
     });
     if let Some(key) = &opts.api_key {
@@ -161,6 +169,7 @@ pub async fn stream_dataset(
         .ok();
     let producer = {
         let (ds, window, rate) = (ds.clone(), window.clone(), opts.rate);
+        let opts_monocular = opts.monocular;
         tokio::spawn(async move {
             for i in 0..n {
                 let t = Instant::now();
@@ -171,8 +180,15 @@ pub async fn stream_dataset(
                     }
                 }
                 let ds = ds.clone();
-                let frame =
-                    tokio::task::spawn_blocking(move || encode_frame(ds.as_ref(), i)).await??;
+                let monocular = opts_monocular;
+                let frame = tokio::task::spawn_blocking(move || {
+                    let mut f = encode_frame(ds.as_ref(), i)?;
+                    if monocular {
+                        (f.depth, f.intrinsics) = (None, None);
+                    }
+                    anyhow::Ok(f)
+                })
+                .await??;
                 if tx.send(frame_message(frame)).await.is_err() {
                     break;
                 }

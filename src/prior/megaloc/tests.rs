@@ -24,11 +24,9 @@ fn signature_checks_follow_the_contract() {
     let output = |dims: &[Option<i64>]| vec![info("descriptors", "f32", dims)];
     let dynamic = [None, Some(3), None, None];
     let ok = check_signature(&input(&dynamic), &output(&[None, Some(8448)])).unwrap();
-    assert_eq!(ok, ("images".into(), "descriptors".into(), (322, 322)));
-    // A fixed export is fed at its own size.
+    assert_eq!(ok, ("images".into(), "descriptors".into()));
     let fixed = [Some(1), Some(3), Some(238), Some(322)];
-    let (_, _, size) = check_signature(&input(&fixed), &output(&[None, None])).unwrap();
-    assert_eq!(size, (322, 238));
+    assert!(check_signature(&input(&fixed), &output(&[None, None])).is_ok());
     for (inputs, outputs, says) in [
         (
             input(&[None, Some(3), Some(100), None]),
@@ -63,9 +61,20 @@ fn signature_checks_follow_the_contract() {
     }
 }
 
+#[test]
+fn frames_keep_their_aspect_at_24_patches_on_the_short_side() {
+    assert_eq!(aspect_size(640, 480), (448, 336));
+    assert_eq!(aspect_size(320, 240), (448, 336));
+    assert_eq!(aspect_size(640, 360), (602, 336)); // 597.3 rounds to 43 patches
+    assert_eq!(aspect_size(480, 640), (336, 448));
+    assert_eq!(aspect_size(50, 50), (336, 336));
+    assert_eq!(aspect_size(4000, 10), (134400, 336));
+}
+
 /// The tiny model's descriptor is [mean R, G, B of the normalised input, H/1000, W/1000, 1,
 /// 0…] scaled to unit length (scripts/make_test_megaloc.py): what comes back shows that frames
-/// were resized to 322 × 322, ImageNet-normalised, kept in RGB order and channels-first.
+/// were resized to their aspect at 448 × 336 (a model of any size) or to the export's fixed
+/// size, ImageNet-normalised, kept in RGB order and channels-first.
 #[test]
 fn describes_frames_as_the_contract_says() {
     let dir = tempfile::tempdir().unwrap();
@@ -73,7 +82,8 @@ fn describes_frames_as_the_contract_says() {
         return;
     };
     let model = Arc::new(MegaLocModel::load(&path, ExecutionProvider::Cpu).unwrap());
-    assert_eq!(model.input_size(), (322, 322));
+    assert_eq!(model.export_size(), None);
+    assert_eq!(model.input_size(160, 120), (448, 336));
     let red = RgbImage::from_pixel(160, 120, Rgb([255, 0, 0]));
     let grey = RgbImage::from_pixel(64, 48, Rgb([128, 128, 128]));
     let expected = |c: [u8; 3]| {
@@ -81,7 +91,7 @@ fn describes_frames_as_the_contract_says() {
         for i in 0..3 {
             v[i] = (c[i] as f64 / 255.0 - IMAGENET_MEAN[i] as f64) / IMAGENET_STD[i] as f64;
         }
-        v[3..6].copy_from_slice(&[0.322, 0.322, 1.0]);
+        v[3..6].copy_from_slice(&[0.336, 0.448, 1.0]);
         let n = v.iter().map(|x| x * x).sum::<f64>().sqrt();
         v.iter().map(|x| x / n).collect::<Vec<_>>()
     };
@@ -99,7 +109,7 @@ fn describes_frames_as_the_contract_says() {
     let norm: f32 = a.iter().map(|v| v * v).sum();
     assert!((norm - 1.0).abs() < 1e-5);
     let b = place
-        .describe(&RgbImage::from_pixel(32, 32, Rgb([255, 0, 0])))
+        .describe(&RgbImage::from_pixel(64, 48, Rgb([255, 0, 0])))
         .unwrap();
     assert!(crate::slam::place::similarity(&a, &b) > 0.9999);
 
@@ -108,10 +118,20 @@ fn describes_frames_as_the_contract_says() {
         return;
     };
     let fixed = MegaLocModel::load(&fixed, ExecutionProvider::Cpu).unwrap();
-    assert_eq!(fixed.input_size(), (322, 238));
+    assert_eq!(fixed.export_size(), Some((322, 238)));
+    assert_eq!(fixed.input_size(160, 120), (322, 238));
     let d = fixed.describe_batch(&[&red]).unwrap();
     let ratio = d[0][3] / d[0][4]; // H/1000 over W/1000
     assert!((ratio - 238.0 / 322.0).abs() < 1e-5, "{ratio}");
+    // Frames of another aspect are squashed to the export's size (with a warning), not refused.
+    assert_eq!(fixed.input_size(160, 90), (322, 238));
+
+    // An export whose metadata names its size (H and W declared dynamic) is fed at that size.
+    let meta = tiny_model(dir.path(), "meta.onnx", &["--metadata-size", "336", "602"]).unwrap();
+    let meta = MegaLocModel::load(&meta, ExecutionProvider::Cpu).unwrap();
+    assert_eq!(meta.export_size(), Some((602, 336)));
+    let d = meta.describe_batch(&[&red]).unwrap();
+    assert!((d[0][3] / d[0][4] - 336.0 / 602.0).abs() < 1e-5);
 }
 
 #[test]

@@ -69,15 +69,25 @@ fn pose_encoding_decodes_like_vggt() {
         (k.fy - fy).abs() < 1e-4 && (k.fx - fx).abs() < 1e-4,
         "{k:?}"
     );
-    assert_eq!((k.cx, k.cy, k.width, k.height), (259.0, 196.0, 518, 392));
+    // Upstream's (W/2, H/2) has pixel centres at integers; here they are at +0.5.
+    assert_eq!((k.cx, k.cy, k.width, k.height), (259.5, 196.5, 518, 392));
     assert!(e.angle() < 1e-12);
     assert!((e.translation - DVec3::new(0.5, -1.0, 2.0)).length() < 1e-12);
-    // At the 160x120 frame: fy maps by 120/392, fx by 160/518, centre to the frame's centre.
+    // At the 160x120 frame: fy maps by 120/392, fx by 160/518, and so does the centre: half a
+    // model pixel right of and below the frame's centre.
     let k0 = Preprocess::new(160, 120).unwrap().intrinsics_to_frame(&k);
     assert!((k0.fy - fy * 120.0 / 392.0).abs() < 1e-4);
     assert!((k0.fy - 60.0 / 0.45f64.tan()).abs() < 1e-4);
     assert!((k0.fx - 80.0 / 0.6f64.tan()).abs() < 1e-4);
-    assert!((k0.cx - 80.0).abs() < 1e-9 && (k0.cy - 60.0).abs() < 1e-9);
+    assert!((k0.cx - 259.5 * 160.0 / 518.0).abs() < 1e-9);
+    assert!((k0.cy - 196.5 * 120.0 / 392.0).abs() < 1e-9);
+
+    // A ReLU's 0 and an impossible 4 rad are clamped to lenses that exist, not refused.
+    let (_, k) =
+        decode_pose_encoding(&[0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 4.0], 518, 392).unwrap();
+    assert!((k.fy - 196.0 / (FOV_MIN / 2.0).tan()).abs() < 1e-6, "{k:?}");
+    assert!((k.fx - 259.0 / (FOV_MAX / 2.0).tan()).abs() < 1e-6, "{k:?}");
+    assert!(k.fx.is_finite() && k.fx > 0.0 && k.fy.is_finite());
 
     // A rotation, given unnormalised (VGGT's quat_to_mat normalises with 2/|q|²): XYZW order.
     let (i, j, kk, r) = (0.2, -0.4, 0.6, 1.8);
@@ -116,6 +126,7 @@ fn pose_encoding_decodes_like_vggt() {
     assert!(decode_pose_encoding(&[0.0; 9], 518, 518).is_err());
     assert!(decode_pose_encoding(&[0.0; 7], 518, 518).is_err());
     assert!(decode_pose_encoding(&[f32::NAN, 0., 0., 0., 0., 0., 1., 1., 1.], 518, 518).is_err());
+    assert!(decode_pose_encoding(&[0., 0., 0., 0., 0., 0., 1., f32::NAN, 1.], 518, 518).is_err());
 }
 
 #[test]
@@ -195,7 +206,8 @@ fn signature_check_names_the_problem() {
 }
 
 /// Three solid frames through a tiny model: depth 1 + R, confidence 1 + 2G, the fixed fields
-/// of view, and translations from each frame's mean colour.
+/// of view, and each frame's extrinsic from its mean colour m: T = (m, 0, 0), quaternion
+/// XYZW (0.5 m, 0, 0, 1). The rotations differ, so the composition E_i · E_0⁻¹ is checked.
 fn check_end_to_end(model: Arc<VggtModel>) {
     let colours = [[200u8, 50, 10], [30, 120, 250], [100, 100, 100]];
     let frames: Vec<RgbImage> = colours.iter().map(|&c| solid(160, 120, c)).collect();
@@ -233,17 +245,23 @@ fn check_end_to_end(model: Arc<VggtModel>) {
         assert_eq!((k.width, k.height), (160, 120));
         assert!((k.fy - (392.0 / 2.0) / 0.45f64.tan() * 120.0 / 392.0).abs() < 1e-4);
         assert!((k.fx - (518.0 / 2.0) / 0.6f64.tan() * 160.0 / 518.0).abs() < 1e-4);
-        assert!((k.cx - 80.0).abs() < 1e-9 && (k.cy - 60.0).abs() < 1e-9);
-        let want_t = mean(c) - mean(colours[0]);
-        assert!(f.t_cw.angle() < 1e-6);
-        let err = (f.t_cw.translation - DVec3::new(want_t, 0.0, 0.0)).length();
-        assert!(
-            err < 1e-5,
-            "{c:?}: t {:?} vs {want_t} ({err})",
-            f.t_cw.translation
-        );
+        assert!((k.cx - 259.5 * 160.0 / 518.0).abs() < 1e-9);
+        assert!((k.cy - 196.5 * 120.0 / 392.0).abs() < 1e-9);
+        let extrinsic = |c: [u8; 3]| {
+            let m = mean(c);
+            Se3::new(
+                DQuat::from_xyzw(0.5 * m, 0.0, 0.0, 1.0).normalize(),
+                DVec3::new(m, 0.0, 0.0),
+            )
+        };
+        let want = extrinsic(c) * extrinsic(colours[0]).inverse();
+        let p = glam::DVec3::new(0.3, -0.2, 2.0);
+        let err = (f.t_cw.transform_point(p) - want.transform_point(p)).length();
+        assert!(err < 1e-5, "{c:?}: {:?} vs {want:?} ({err})", f.t_cw);
     }
-    assert_eq!(out[0].t_cw.translation, DVec3::ZERO);
+    // The window's frames are rotated against each other (by ~5° and ~9°), as real ones are.
+    assert!(out[1].t_cw.angle() > 0.05 && out[2].t_cw.angle() > 0.05);
+    assert!(out[0].t_cw.translation.length() < 1e-12 && out[0].t_cw.angle() < 1e-12);
 }
 
 #[test]
@@ -273,7 +291,8 @@ fn tall_frames_are_cropped_and_mapped_back() {
     let out = model.predict(&[&img, &img]).unwrap();
     let f = &out[1];
     assert!(f.t_cw.translation.length() < 1e-6);
-    assert!((f.intrinsics.cx - 60.0).abs() < 1e-9 && (f.intrinsics.cy - 80.0).abs() < 1e-9);
+    let (cx, cy) = (259.5 * 120.0 / 518.0, (259.5 + 84.0) * 160.0 / 686.0);
+    assert!((f.intrinsics.cx - cx).abs() < 1e-9 && (f.intrinsics.cy - cy).abs() < 1e-9);
     let mut inside = 0;
     for y in 0..h {
         for x in 0..w {
@@ -322,6 +341,50 @@ fn tall_frames_are_cropped_and_mapped_back() {
     let err = model.predict(&[&img, &other]).unwrap_err().to_string();
     assert!(err.contains("frame 1 of the window is 160x120"), "{err}");
     assert_eq!(model.predict(&[]).unwrap_err(), PriorError::EmptyWindow);
+}
+
+/// Like real exports: H × W fixed (and in the metadata), weights in an external-data file. A
+/// window of another aspect gets this crate's message naming the export size, before ONNX
+/// Runtime sees it; so does an export that declares H and W dynamic but whose metadata says.
+#[test]
+fn fixed_size_exports_name_their_size_when_a_window_does_not_fit() {
+    let dir = tempfile::tempdir().unwrap();
+    let Some(path) = tiny_model(
+        dir.path(),
+        "static.onnx",
+        &["--static", "392", "518", "--external"],
+    ) else {
+        return;
+    };
+    assert!(dir.path().join("static.onnx.data").is_file());
+    let model = Arc::new(VggtModel::load(&path, ExecutionProvider::Cpu).unwrap());
+    assert_eq!(model.export_size(), Some((518, 392)));
+    assert_eq!(model.onnx().metadata("geogs_input_size"), Some("518x392"));
+    check_end_to_end(model.clone());
+
+    let wide = solid(160, 90, [10, 20, 30]);
+    let msg = model.predict(&[&wide, &wide]).unwrap_err().to_string();
+    assert!(msg.contains("exported for 518x392 input"), "{msg}");
+    assert!(msg.contains("160x90 frames 518x294"), "{msg}");
+    assert!(msg.contains("--height 294"), "{msg}");
+
+    let meta = tiny_model(
+        dir.path(),
+        "meta.onnx",
+        &["--rank", "4", "--metadata-size", "392", "518"],
+    )
+    .unwrap();
+    let model = VggtModel::load(&meta, ExecutionProvider::Cpu).unwrap();
+    assert_eq!(model.export_size(), Some((518, 392)));
+    let msg = model.predict(&[&wide]).unwrap_err().to_string();
+    assert!(msg.contains("exported for 518x392 input"), "{msg}");
+
+    // An export for a width VGGT's crop mode never feeds is refused at load.
+    let odd = tiny_model(dir.path(), "odd.onnx", &["--static", "392", "392"]).unwrap();
+    let msg = VggtModel::load(&odd, ExecutionProvider::Cpu)
+        .unwrap_err()
+        .to_string();
+    assert!(msg.contains("exported for 392x392 input"), "{msg}");
 }
 
 #[test]

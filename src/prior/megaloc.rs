@@ -245,6 +245,10 @@ impl PlaceDescriptor for MegaLoc {
     fn threshold(&self) -> f32 {
         self.threshold
     }
+
+    fn wants_full_resolution(&self) -> bool {
+        true
+    }
 }
 
 #[cfg(test)]

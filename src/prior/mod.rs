@@ -43,6 +43,9 @@ pub struct PriorInput<'a> {
     pub frame: usize,
     pub timestamp: f64,
     pub rgb: &'a RgbImage,
+    /// The frame as it arrived, when `rgb` is a reduced copy: a learned prior predicts from it
+    /// (upstream feeds VGGT the original images) and answers at `rgb`'s size all the same.
+    pub full_rgb: Option<&'a RgbImage>,
     pub depth: Option<&'a DepthImage>,
     pub intrinsics: Option<PinholeIntrinsics>,
     /// The pipeline's current estimate of `T_cw` (tracking), used by priors that do not predict
@@ -54,16 +57,65 @@ pub struct PriorInput<'a> {
 #[derive(Clone, Debug)]
 pub struct FramePrior {
     /// `T_cw` of this frame relative to the window's first frame (whose entry is identity):
-    /// maps points from the first frame's camera into this frame's camera.
+    /// maps points from the first frame's camera into this frame's camera; its translation in
+    /// the same units as `depth`.
     pub t_cw: Se3,
     pub intrinsics: PinholeIntrinsics,
-    /// Depth in metres (0 where unknown) at the frame's resolution.
+    /// Depth in the prior's units (0 where unknown) at the frame's resolution: metres for the
+    /// depth sensor and the reference prior, VGGT's scene-normalised units for VGGT (the
+    /// window's scale; the first window fixes the map's).
     pub depth: DepthImage,
     /// Per-pixel confidence (higher is better; 0 = no information), same size as `depth`.
     pub confidence: Vec<f32>,
 }
 
 impl FramePrior {
+    /// The same prediction at `width × height`: intrinsics scaled, depth by
+    /// [`DepthImage::resize_area`] (one surface averaged, edges kept), confidence averaged over
+    /// each target pixel's footprint (the same footprints).
+    pub fn resized(&self, width: u32, height: u32) -> FramePrior {
+        let (w0, h0) = (self.depth.width, self.depth.height);
+        if (width, height) == (w0, h0) {
+            return self.clone();
+        }
+        let (sx, sy) = (w0 as f64 / width as f64, h0 as f64 / height as f64);
+        let mut confidence = Vec::with_capacity((width * height) as usize);
+        for y in 0..height {
+            let (y0, y1) = (
+                (y as f64 * sy).floor() as u32,
+                ((y + 1) as f64 * sy).ceil() as u32,
+            );
+            for x in 0..width {
+                let (x0, x1) = (
+                    (x as f64 * sx).floor() as u32,
+                    ((x + 1) as f64 * sx).ceil() as u32,
+                );
+                let (mut sum, mut n) = (0.0f64, 0usize);
+                for yy in y0..y1.min(h0).max(y0 + 1) {
+                    for xx in x0..x1.min(w0).max(x0 + 1) {
+                        let c = self.confidence[(yy.min(h0 - 1) * w0 + xx.min(w0 - 1)) as usize];
+                        if !c.is_nan() {
+                            // VGGT's 1 + exp(x) can be f32::MAX or more.
+                            sum += c.min(f32::MAX) as f64;
+                            n += 1;
+                        }
+                    }
+                }
+                confidence.push(if n == 0 {
+                    0.0
+                } else {
+                    ((sum / n as f64) as f32).min(f32::MAX)
+                });
+            }
+        }
+        FramePrior {
+            t_cw: self.t_cw,
+            intrinsics: self.intrinsics.scaled_to(width, height),
+            depth: self.depth.resize_area(width, height),
+            confidence,
+        }
+    }
+
     /// The point map in this frame's camera coordinates at pixel (x, y), if its depth is known.
     pub fn point(&self, x: u32, y: u32) -> Option<glam::DVec3> {
         let z = self.depth.get(x, y);
@@ -76,6 +128,12 @@ impl FramePrior {
 
 pub trait GeometryPrior: Send {
     fn name(&self) -> &str;
+    /// Whether it predicts from the frames as they arrived ([`PriorInput::full_rgb`]) rather
+    /// than at the working resolution: true for learned models, so the pipeline keeps the
+    /// originals of keyframes it may show it again (loop verification).
+    fn wants_full_resolution(&self) -> bool {
+        false
+    }
     /// Predicts all frames of a window; the first entry is the window's reference frame.
     fn predict(&mut self, window: &[PriorInput<'_>]) -> Result<Vec<FramePrior>, PriorError>;
 }
@@ -134,6 +192,28 @@ impl GeometryPrior for DepthSensorPrior {
 mod tests {
     use super::*;
 
+    /// Halving: intrinsics scale, one surface averages, an edge keeps the nearer depth, and
+    /// confidence averages over the same 2×2 footprints.
+    #[test]
+    fn a_prediction_resizes_with_its_depth_and_confidence_aligned() {
+        let k = PinholeIntrinsics::new(40.0, 40.0, 2.0, 1.0, 4, 2);
+        let depth = DepthImage::new(4, 2, vec![2.0, 2.02, 1.0, 5.0, 2.0, 2.02, 1.0, 5.0]);
+        let p = FramePrior {
+            t_cw: Se3::IDENTITY,
+            intrinsics: k,
+            depth,
+            confidence: vec![1.0, 3.0, 0.0, f32::MAX, 1.0, 3.0, 2.0, f32::MAX],
+        };
+        let r = p.resized(2, 1);
+        assert_eq!((r.depth.width, r.depth.height), (2, 1));
+        assert_eq!(r.intrinsics, k.scaled_to(2, 1));
+        assert!((r.depth.data[0] - 2.01).abs() < 1e-6, "{:?}", r.depth.data);
+        assert_eq!(r.depth.data[1], 1.0);
+        assert_eq!(r.confidence[0], 2.0);
+        assert!(r.confidence[1].is_finite() && r.confidence[1] > 1e37);
+        assert_eq!(p.resized(4, 2).depth.data, p.depth.data);
+    }
+
     #[test]
     fn depth_sensor_prior_checks_inputs_and_relates_poses() {
         let rgb = RgbImage::new(4, 3);
@@ -148,6 +228,7 @@ mod tests {
             timestamp: 0.0,
             rgb: &rgb,
             depth: Some(&depth),
+            full_rgb: None,
             intrinsics: Some(k),
             pose_guess: Some(pose),
         };

@@ -323,6 +323,7 @@ mod tests {
                 timestamp: frame as f64,
                 rgb,
                 depth: None,
+                full_rgb: None,
                 intrinsics: None,
                 pose_guess: None,
             })

@@ -516,9 +516,24 @@ impl GeometryPrior for VggtPrior {
         "vggt"
     }
 
+    fn wants_full_resolution(&self) -> bool {
+        true
+    }
+
+    /// From the frames as they arrived when every frame of the window has them, answered at
+    /// the working resolution.
     fn predict(&mut self, window: &[PriorInput<'_>]) -> Result<Vec<FramePrior>, PriorError> {
-        let frames: Vec<&RgbImage> = window.iter().map(|f| f.rgb).collect();
-        self.model.predict(&frames)
+        let full: Option<Vec<&RgbImage>> = window.iter().map(|f| f.full_rgb).collect();
+        let Some(frames) = full else {
+            let frames: Vec<&RgbImage> = window.iter().map(|f| f.rgb).collect();
+            return self.model.predict(&frames);
+        };
+        let priors = self.model.predict(&frames)?;
+        Ok(priors
+            .iter()
+            .zip(window)
+            .map(|(p, f)| p.resized(f.rgb.width(), f.rgb.height()))
+            .collect())
     }
 }
 

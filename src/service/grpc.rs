@@ -204,6 +204,7 @@ pub fn decode_frame(
             timestamp: f.timestamp,
             rgb: decoded.0,
             depth: decoded.1,
+            full_rgb: None,
         },
         intrinsics: f.intrinsics.as_ref().map(intrinsics_from_proto),
         wire: f,

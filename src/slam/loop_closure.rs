@@ -278,6 +278,12 @@ impl LoopCloser {
         self.descriptor.name()
     }
 
+    /// Whether the place descriptor wants keyframes as they arrived rather than at the working
+    /// resolution ([`PlaceDescriptor::wants_full_resolution`]).
+    pub fn wants_full_resolution(&self) -> bool {
+        self.descriptor.wants_full_resolution()
+    }
+
     /// The loops in the pose graph (those it rejected are gone).
     pub fn loops(&self) -> &[LoopConstraint] {
         &self.loops

@@ -241,8 +241,14 @@ pub enum PipelineError {
 /// One frame handed to the pipeline.
 pub struct FrameInput {
     pub timestamp: f64,
+    /// The frame at the working resolution: the map and tracking use it.
     pub rgb: RgbImage,
     pub depth: Option<DepthImage>,
+    /// The frame as it arrived, when `rgb` is a reduced copy of it
+    /// ([`prepare_frame`](crate::slam::run::prepare_frame)): the learned models (VGGT, MegaLoc)
+    /// see it, as upstream feeds them the original images; their answers come back at `rgb`'s
+    /// resolution.
+    pub full_rgb: Option<Arc<RgbImage>>,
 }
 
 /// What a frame is aligned against.
@@ -694,7 +700,8 @@ impl Pipeline {
             }
             self.keyframe_rgbd = Some(current.clone());
             if self.loop_closer.is_some() {
-                (out.t_cw, out.loop_closed) = self.close_loops(&frame.rgb, current.clone())?;
+                let place_rgb = self.place_image(&frame.rgb, frame.full_rgb.as_deref());
+                (out.t_cw, out.loop_closed) = self.close_loops(place_rgb, current.clone())?;
             }
         }
         if let (false, Some(c)) = (is_keyframe, self.cfg.backfill_keyframes) {
@@ -971,6 +978,17 @@ impl Pipeline {
     /// applied to keyframes, frames and the Gaussians each keyframe spawned (Eq. 13–14), and
     /// a short map-only adjustment over all keyframes. Returns the new keyframe's pose and
     /// whether a correction was applied.
+    /// The image the place descriptor describes a keyframe by: the frame as it arrived for a
+    /// learned descriptor (MegaLoc), the working one for the model-free descriptor (its τ_sim
+    /// is calibrated there).
+    fn place_image<'a>(&self, rgb: &'a RgbImage, full: Option<&'a RgbImage>) -> &'a RgbImage {
+        let wants = self
+            .loop_closer
+            .as_ref()
+            .is_some_and(|lc| lc.wants_full_resolution());
+        full.filter(|_| wants).unwrap_or(rgb)
+    }
+
     fn close_loops(
         &mut self,
         rgb: &RgbImage,

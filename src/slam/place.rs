@@ -19,6 +19,11 @@ pub trait PlaceDescriptor: Send + Sync {
     fn name(&self) -> &'static str;
     /// An L2-normalised descriptor of `rgb`, or why there is none (a learned model that
     /// failed).
+    /// Whether it describes frames as they arrived (a learned model, fed the original images
+    /// as upstream does) rather than at the pipeline's working resolution.
+    fn wants_full_resolution(&self) -> bool {
+        false
+    }
     fn describe(&self, rgb: &RgbImage) -> Result<Vec<f32>, String>;
     /// τ_sim: the cosine similarity above which a candidate is taken as a loop.
     fn threshold(&self) -> f32;

@@ -169,15 +169,17 @@ pub fn prepare_frame(
     w: u32,
     h: u32,
 ) -> FrameInput {
-    let rgb = if rgb.dimensions() == (w, h) {
-        rgb
+    let (rgb, full_rgb) = if rgb.dimensions() == (w, h) {
+        (rgb, None)
     } else {
-        ::image::imageops::resize(&rgb, w, h, ::image::imageops::FilterType::Triangle)
+        let small = ::image::imageops::resize(&rgb, w, h, ::image::imageops::FilterType::Triangle);
+        (small, Some(Arc::new(rgb)))
     };
     FrameInput {
         timestamp,
         rgb,
         depth: depth.map(|d| d.resize_area(w, h)),
+        full_rgb,
     }
 }
 
@@ -389,6 +391,7 @@ pub fn run_dataset(
             timestamp: f.timestamp,
             rgb: f.rgb,
             depth: if monocular { None } else { f.depth },
+            full_rgb: None,
         })
     });
     let place = match &opts.megaloc {

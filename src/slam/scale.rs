@@ -1,5 +1,10 @@
 //! Scale alignment of a new window's predictions to the previous window through their shared
 //! keyframe (paper Eq. 5): ρ = mean over confident pixels of ‖X_prev(u,v)‖ / ‖X_cur(u,v)‖.
+//!
+//! Both points of a pixel lie on one viewing ray when they are unprojected with one camera, so
+//! the ratio of their norms is the ratio of their depths; that is what is computed. Unprojecting
+//! each with its own window's predicted camera (the pipeline keeps the first window's) would put
+//! a ray-length factor into ρ wherever the focal lengths differ, and compound it over windows.
 
 use crate::prior::FramePrior;
 
@@ -45,12 +50,9 @@ pub fn align_scale(prev: &FramePrior, cur: &FramePrior, drop: f64) -> Option<Sca
             if !(prev.confidence[i] >= tp && cur.confidence[i] >= tc) {
                 continue;
             }
-            let (Some(a), Some(b)) = (prev.point(x, y), cur.point(x, y)) else {
-                continue;
-            };
-            let nb = b.length();
-            if nb > 0.0 {
-                sum += a.length() / nb;
+            let (a, b) = (prev.depth.get(x, y), cur.depth.get(x, y));
+            if a.is_finite() && a > 0.0 && b.is_finite() && b > 0.0 {
+                sum += a as f64 / b as f64;
                 n += 1;
             }
         }
@@ -100,6 +102,25 @@ mod tests {
         // No confident overlap → no estimate.
         let zero = vec![0.0; n];
         assert!(align_scale(&prior(d.clone(), zero, k), &prior(d, conf, k), 0.25).is_none());
+    }
+
+    /// The two windows predict the shared keyframe with different cameras (focal lengths 20 and
+    /// 30 px): ρ is still the depth scale between them, with no ray-length factor in it.
+    #[test]
+    fn two_cameras_give_the_true_scale() {
+        let k_prev = PinholeIntrinsics::new(20.0, 20.0, 8.0, 6.0, 16, 12);
+        let k_cur = PinholeIntrinsics::new(30.0, 28.0, 8.5, 5.5, 16, 12);
+        let n = 16 * 12;
+        let d: Vec<f32> = (0..n).map(|i| 1.0 + (i % 5) as f32 * 0.4).collect();
+        let cur: Vec<f32> = d.iter().map(|z| z / 0.4).collect();
+        let conf = vec![1.0; n];
+        let est = align_scale(
+            &prior(d, conf.clone(), k_prev),
+            &prior(cur, conf, k_cur),
+            0.25,
+        )
+        .unwrap();
+        assert!((est.rho - 0.4).abs() < 1e-6, "{}", est.rho);
     }
 
     #[test]

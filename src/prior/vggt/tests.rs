@@ -219,6 +219,7 @@ fn check_end_to_end(model: Arc<VggtModel>) {
             timestamp: i as f64,
             rgb,
             depth: None,
+            full_rgb: None,
             intrinsics: None,
             pose_guess: None,
         })
@@ -277,6 +278,47 @@ fn tiny_models_of_rank_4_and_5_run_end_to_end() {
     }
 }
 
+/// With originals beside the working frames, the model sees the originals (a red 320×240
+/// frame: depth 1 + R = 2, where the black working frame would give 1) and answers at the
+/// working size, with the intrinsics that size has.
+#[test]
+fn the_prior_predicts_from_originals_and_answers_at_the_working_size() {
+    let dir = tempfile::tempdir().unwrap();
+    let Some(path) = tiny_model(dir.path(), "m.onnx", &["--static", "392", "518"]) else {
+        return;
+    };
+    let model = Arc::new(VggtModel::load(&path, ExecutionProvider::Cpu).unwrap());
+    let (small, full) = (solid(160, 120, [0, 0, 0]), solid(320, 240, [255, 0, 0]));
+    let input = PriorInput {
+        frame: 0,
+        timestamp: 0.0,
+        rgb: &small,
+        full_rgb: Some(&full),
+        depth: None,
+        intrinsics: None,
+        pose_guess: None,
+    };
+    let mut prior = VggtPrior::new(model.clone());
+    assert!(prior.wants_full_resolution());
+    let out = prior.predict(&[input, input]).unwrap();
+    let direct = model.predict(&[&small]).unwrap();
+    for f in &out {
+        assert_eq!((f.depth.width, f.depth.height), (160, 120));
+        assert!(f.depth.data.iter().all(|z| (z - 2.0).abs() < 1e-5));
+        assert_eq!(f.confidence.len(), 160 * 120);
+        let (k, want) = (f.intrinsics, direct[0].intrinsics);
+        assert!(
+            (k.fx - want.fx).abs() < 1e-9 && (k.cx - want.cx).abs() < 1e-9,
+            "{k:?}"
+        );
+        assert!(
+            (k.fy - want.fy).abs() < 1e-9 && (k.cy - want.cy).abs() < 1e-9,
+            "{k:?}"
+        );
+    }
+    assert!(direct[0].depth.data.iter().all(|z| (z - 1.0).abs() < 1e-5));
+}
+
 #[test]
 fn tall_frames_are_cropped_and_mapped_back() {
     let dir = tempfile::tempdir().unwrap();
@@ -325,6 +367,7 @@ fn tall_frames_are_cropped_and_mapped_back() {
                     timestamp: 0.0,
                     rgb: &img,
                     depth: None,
+                    full_rgb: None,
                     intrinsics: None,
                     pose_guess: None,
                 };

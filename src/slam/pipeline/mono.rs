@@ -10,6 +10,8 @@
 //! between the keyframes around them. A frame after a keyframe whose window has
 //! not been predicted yet has to wait for it: its output is `Pending` until then.
 
+use std::sync::Arc;
+
 use ::image::RgbImage;
 
 use crate::geometry::{PinholeIntrinsics, Se3, Sim3};
@@ -44,6 +46,9 @@ pub(super) struct Monocular {
     /// Per keyframe: its colour image, which loop verification sends through the prior
     /// again with the loop keyframe's (the extended window of Eq. 12).
     keyframe_rgb: Vec<RgbImage>,
+    /// Per keyframe: the frame as it arrived, kept where the prior or the place descriptor
+    /// predicts from originals ([`GeometryPrior::wants_full_resolution`]).
+    keyframe_full: Vec<Option<Arc<RgbImage>>>,
     /// What the prior predicted for keyframes since the caller last took them (for logs).
     pub records: Vec<PriorRecord>,
 }
@@ -62,6 +67,8 @@ struct PendingFrame {
     index: usize,
     timestamp: f64,
     rgb: RgbImage,
+    /// The original of a keyframe, where a learned model wants it.
+    full_rgb: Option<Arc<RgbImage>>,
     keyframe: bool,
 }
 
@@ -69,6 +76,7 @@ struct SharedKeyframe {
     frame: usize,
     timestamp: f64,
     rgb: RgbImage,
+    full_rgb: Option<Arc<RgbImage>>,
     /// Its prediction in the previous window, already in the map's scale.
     prior: FramePrior,
     /// Its index in `Pipeline::views`.
@@ -86,6 +94,7 @@ impl Monocular {
             scales: Vec::new(),
             keyframe_rgbd: Vec::new(),
             keyframe_rgb: Vec::new(),
+            keyframe_full: Vec::new(),
             records: Vec::new(),
         }
     }
@@ -170,11 +179,17 @@ impl Pipeline {
             self.totals.tracking_ms += t0.ms();
             return Ok(self.push_frame(index, frame.timestamp, t_cw, false, tracking, anchor));
         }
+        let wants_full = self
+            .loop_closer
+            .as_ref()
+            .is_some_and(|lc| lc.wants_full_resolution());
         let mono = self.mono.as_mut().expect("monocular pipeline");
+        let wants_full = keyframe && (wants_full || mono.prior.wants_full_resolution());
         mono.pending.push(PendingFrame {
             index,
             timestamp: frame.timestamp,
             rgb: frame.rgb,
+            full_rgb: frame.full_rgb.filter(|_| wants_full),
             keyframe,
         });
         if keyframe && mono.pending_keyframes() >= self.cfg.window.max(1) {
@@ -395,6 +410,7 @@ impl Pipeline {
                 frame: s.frame,
                 timestamp: s.timestamp,
                 rgb: &s.rgb,
+                full_rgb: s.full_rgb.as_deref(),
                 depth: None,
                 intrinsics: known,
                 pose_guess: None,
@@ -409,6 +425,7 @@ impl Pipeline {
                 frame: f.index,
                 timestamp: f.timestamp,
                 rgb: &f.rgb,
+                full_rgb: f.full_rgb.as_deref(),
                 depth: None,
                 intrinsics: known,
                 pose_guess: None,
@@ -504,6 +521,7 @@ impl Pipeline {
             m.keyframe_rgbd
                 .push(RgbdImage::new(w, h, gray.data, depth.data));
             m.keyframe_rgb.push(f.rgb.clone());
+            m.keyframe_full.push(f.full_rgb.clone());
             last = Some((pi, fp, prior_only));
         }
 
@@ -565,6 +583,7 @@ impl Pipeline {
                 frame: f.index,
                 timestamp: f.timestamp,
                 rgb: f.rgb.clone(),
+                full_rgb: f.full_rgb.clone(),
                 prior: fp,
                 view: self.views.len() - 1,
                 prior_only,
@@ -591,7 +610,11 @@ impl Pipeline {
         let mut found = Vec::new();
         for q in first_new..self.views.len() {
             let lc = self.loop_closer.as_mut().expect("loop closure on");
-            for (l, similarity) in lc.propose(&m.keyframe_rgb[q]) {
+            let place_rgb = m.keyframe_full[q]
+                .as_deref()
+                .filter(|_| lc.wants_full_resolution())
+                .unwrap_or(&m.keyframe_rgb[q]);
+            for (l, similarity) in lc.propose(place_rgb) {
                 match self.verify_monocular(m, l, q, similarity)? {
                     Some(c) => found.push(c),
                     None => {
@@ -656,6 +679,7 @@ impl Pipeline {
             frame: self.keyframes[i].frame,
             timestamp: self.keyframes[i].timestamp,
             rgb: &m.keyframe_rgb[i],
+            full_rgb: m.keyframe_full[i].as_deref(),
             depth: None,
             intrinsics: known,
             pose_guess: None,
@@ -813,29 +837,93 @@ mod tests {
         params: ReferenceParams,
         cfg: PipelineConfig,
     ) -> Pipeline {
-        let ctx = gpu(&Default::default()).unwrap();
         let prior =
             ReferencePrior::new(Box::new(DatasetReference::new(ds.clone()).unwrap()), params);
-        let mut p = Pipeline::monocular(ctx, 160, 120, cfg, Box::new(prior));
+        run_with(ds, Box::new(prior), cfg)
+    }
+
+    /// The pipeline at 160×120 over `ds`'s frames, prepared as the server and `geogs run` do.
+    fn run_with(
+        ds: &Arc<dyn Dataset + Send + Sync>,
+        prior: Box<dyn GeometryPrior>,
+        cfg: PipelineConfig,
+    ) -> Pipeline {
+        let ctx = gpu(&Default::default()).unwrap();
+        let mut p = Pipeline::monocular(ctx, 160, 120, cfg, prior);
         for i in 0..ds.len() {
             let f = ds.frame(i).unwrap();
-            let rgb = ::image::imageops::resize(
-                &f.rgb,
-                160,
-                120,
-                ::image::imageops::FilterType::Triangle,
-            );
-            let out = p
-                .process(FrameInput {
-                    timestamp: f.timestamp,
-                    rgb,
-                    depth: None,
-                })
-                .unwrap();
+            let input = crate::slam::run::prepare_frame(f.timestamp, f.rgb, None, 160, 120);
+            let out = p.process(input).unwrap();
             assert_eq!(out.index, i);
         }
         p.finish().unwrap();
         p
+    }
+
+    /// (working frame, original) sizes of one prior input.
+    type Sizes = ((u32, u32), Option<(u32, u32)>);
+
+    /// Records the sizes of what each window showed it, then answers as the reference prior.
+    struct Spy {
+        inner: ReferencePrior,
+        wants: bool,
+        seen: Arc<std::sync::Mutex<Vec<Sizes>>>,
+    }
+
+    impl GeometryPrior for Spy {
+        fn name(&self) -> &str {
+            "spy"
+        }
+        fn wants_full_resolution(&self) -> bool {
+            self.wants
+        }
+        fn predict(&mut self, window: &[PriorInput<'_>]) -> Result<Vec<FramePrior>, PriorError> {
+            let mut seen = self.seen.lock().unwrap();
+            seen.extend(
+                window
+                    .iter()
+                    .map(|f| (f.rgb.dimensions(), f.full_rgb.map(|o| o.dimensions()))),
+            );
+            self.inner.predict(window)
+        }
+    }
+
+    /// A learned prior is shown every keyframe as it arrived (320×240 here) beside the working
+    /// frame (160×120), and answers at the working size; a prior that does not ask is shown
+    /// no originals, and none are kept.
+    #[test]
+    fn learned_priors_see_the_frames_as_they_arrived() {
+        if gpu(&Default::default()).is_none() {
+            return;
+        }
+        let ds = sample(8);
+        let mut cfg = quick();
+        cfg.keyframe_threshold_px = 8.0;
+        cfg.optim.iterations_per_keyframe = 1;
+        cfg.final_iterations = 0;
+        for wants in [true, false] {
+            let seen = Arc::new(std::sync::Mutex::new(Vec::new()));
+            let inner = ReferencePrior::new(
+                Box::new(DatasetReference::new(ds.clone()).unwrap()),
+                ReferenceParams::default(),
+            );
+            let spy = Spy {
+                inner,
+                wants,
+                seen: seen.clone(),
+            };
+            let p = run_with(&ds, Box::new(spy), cfg.clone());
+            let seen = seen.lock().unwrap();
+            assert!(seen.len() >= 3, "{seen:?}");
+            let original = wants.then_some((320, 240));
+            assert!(
+                seen.iter().all(|s| *s == ((160, 120), original)),
+                "wants {wants}: {seen:?}"
+            );
+            let m = p.mono.as_ref().unwrap();
+            assert_eq!(m.keyframe_full.len(), p.views.len());
+            assert!(m.keyframe_full.iter().all(|o| o.is_some() == wants));
+        }
     }
 
     /// Sim(3) ATE of the keyframes from the chained prior alone, of the refined keyframes,

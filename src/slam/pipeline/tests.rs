@@ -93,6 +93,7 @@ fn tracks_the_embedded_sample_and_rejects_bad_frames() {
                 timestamp: f.timestamp,
                 rgb: rgb.clone(),
                 depth: Some(depth),
+                full_rgb: None,
             })
             .unwrap();
         if out.keyframe {
@@ -149,6 +150,7 @@ fn tracks_the_embedded_sample_and_rejects_bad_frames() {
         timestamp: 9.0,
         rgb: RgbImage::new(10, 10),
         depth: None,
+        full_rgb: None,
     };
     assert!(matches!(
         p.process(wrong),
@@ -158,6 +160,7 @@ fn tracks_the_embedded_sample_and_rejects_bad_frames() {
         timestamp: 9.0,
         rgb: RgbImage::new(160, 120),
         depth: None,
+        full_rgb: None,
     };
     assert!(matches!(
         p.process(no_depth),
@@ -176,6 +179,7 @@ fn tracks_the_embedded_sample_and_rejects_bad_frames() {
             timestamp: 10.0,
             rgb: rgb.clone(),
             depth: Some(blank),
+            full_rgb: None,
         })
         .unwrap();
     assert_eq!(out.tracking, TrackingSource::Lost);
@@ -186,6 +190,7 @@ fn tracks_the_embedded_sample_and_rejects_bad_frames() {
             timestamp: 11.0,
             rgb,
             depth: Some(depth),
+            full_rgb: None,
         })
         .unwrap();
     assert_eq!(out.tracking, TrackingSource::Keyframe, "tracking recovers");
@@ -211,6 +216,7 @@ fn tracks_against_the_rendered_model() {
                 timestamp: f.timestamp,
                 rgb,
                 depth: Some(depth),
+                full_rgb: None,
             })
             .unwrap();
         let expected = if i == 0 {
@@ -251,6 +257,7 @@ fn final_pose_refinement_pulls_a_displaced_keyframe_back() {
             timestamp: f.timestamp,
             rgb,
             depth: Some(depth),
+            full_rgb: None,
         })
         .unwrap();
     }
@@ -328,6 +335,7 @@ fn play_back(
                 timestamp: p.frames().len() as f64,
                 rgb,
                 depth: Some(depth),
+                full_rgb: None,
             })
             .unwrap();
         after(&p, &out);
@@ -561,6 +569,7 @@ fn far_field_renders_a_backdrop_without_depth_from_a_translated_pose() {
                 timestamp: i as f64,
                 rgb,
                 depth: Some(depth),
+                full_rgb: None,
             })
             .unwrap();
         }
@@ -629,6 +638,7 @@ fn frames_the_map_does_not_explain_become_keyframes() {
                     timestamp: i as f64,
                     rgb,
                     depth: Some(depth),
+                    full_rgb: None,
                 })
                 .unwrap();
             if out.keyframe {
@@ -693,6 +703,7 @@ fn finishing_backfills_a_keyframe_for_frames_no_keyframe_sees() {
                     timestamp: i as f64,
                     rgb,
                     depth: Some(depth),
+                    full_rgb: None,
                 })
                 .unwrap();
             assert_eq!(out.keyframe, i == 0, "frame {i}");

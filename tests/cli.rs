@@ -515,3 +515,96 @@ fn bench_place_measures_a_megaloc_model() {
     assert_ne!(out.status.code(), Some(0));
     assert!(String::from_utf8_lossy(&out.stderr).contains("expected megaloc=PATH.onnx"));
 }
+
+/// `geogs prior check` on exports with the real models' contracts (fixed size, metadata,
+/// external data: the test-built models): it prints what the pipeline gets, dumps the tensors
+/// with their shapes, checks a MegaLoc export too, and refuses frames of another aspect with
+/// the message that names the export size.
+#[test]
+fn prior_check_reports_what_an_export_gives() {
+    let dir = tempfile::tempdir().unwrap();
+    let args = ["--rank", "4", "--static", "392", "518", "--external"];
+    let Some(vggt) = common::tiny_vggt(dir.path(), "vggt.onnx", &args) else {
+        return;
+    };
+    let frames: Vec<String> = [0, 10, 20]
+        .iter()
+        .map(|i| {
+            let f = format!("tests/fixtures/icl_livingroom1_60/image/{i:05}.jpg");
+            Path::new(env!("CARGO_MANIFEST_DIR"))
+                .join(f)
+                .display()
+                .to_string()
+        })
+        .collect();
+    let dump = dir.path().join("dump");
+    let mut cmd = vec!["prior", "check", vggt.to_str().unwrap(), "--images"];
+    cmd.extend(frames.iter().map(String::as_str));
+    cmd.extend(["--dump", dump.to_str().unwrap()]);
+    let out = geogs(&cmd);
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success(),
+        "{text}{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(text.contains("geogs_input_size = 518x392"), "{text}");
+    assert!(
+        text.contains("3 frames of 320x240 fed as 518x392"),
+        "{text}"
+    );
+    let report: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dump.join("report.json")).unwrap()).unwrap();
+    assert_eq!(report["kind"], "vggt");
+    assert_eq!(report["frames"].as_array().unwrap().len(), 3);
+    let k = &report["frames"][1]["intrinsics_frame"];
+    assert_eq!(
+        (k["width"].as_u64(), k["height"].as_u64()),
+        (Some(320), Some(240))
+    );
+    for (name, shape) in [
+        ("input", vec![3, 3, 392, 518]),
+        ("depth", vec![1, 3, 392, 518, 1]),
+        ("depth_frame", vec![3, 240, 320]),
+    ] {
+        let t = &report["tensors"][name];
+        let want: Vec<serde_json::Value> = shape.iter().map(|&n| n.into()).collect();
+        assert_eq!(t["shape"], serde_json::Value::from(want.clone()), "{name}");
+        let bytes = std::fs::metadata(dump.join(t["file"].as_str().unwrap()))
+            .unwrap()
+            .len();
+        assert_eq!(bytes, 4 * shape.iter().product::<u64>(), "{name}");
+    }
+
+    // 16:9 frames become 518x294 in VGGT's preprocessing: refused, naming both sizes.
+    let wide = dir.path().join("wide.png");
+    image::RgbImage::from_pixel(64, 36, image::Rgb([1, 2, 3]))
+        .save(&wide)
+        .unwrap();
+    let out = geogs(&[
+        "prior",
+        "check",
+        vggt.to_str().unwrap(),
+        "--images",
+        wide.to_str().unwrap(),
+    ]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(2), "{err}");
+    assert!(
+        err.contains("exported for 518x392 input") && err.contains("--height 294"),
+        "{err}"
+    );
+
+    let megaloc =
+        common::tiny_megaloc(dir.path(), "megaloc.onnx", &["--fixed", "336", "448"]).unwrap();
+    let mut cmd = vec!["prior", "check", megaloc.to_str().unwrap(), "--images"];
+    cmd.extend(frames.iter().map(String::as_str));
+    let out = geogs(&cmd);
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "{text}");
+    assert!(
+        text.contains("MegaLoc, exported for 448x336: 3 frames of 320x240 fed as 448x336"),
+        "{text}"
+    );
+    assert!(text.contains(" 1.000"), "{text}");
+}

@@ -7,9 +7,13 @@
 //!
 //! Per window (all seeded by `seed` and the window's first frame, so a run is reproducible
 //! and a window's draws do not depend on earlier ones):
+//! - its units: by default VGGT's ([`ReferenceUnits::Vggt`]): the window's points divided by
+//!   their mean distance to its first camera, as VGGT is trained to predict them (a room seen
+//!   from 2 m comes out at ~1); `units=metric` keeps the reference's metres;
 //! - one scale factor s ∈ [1 − scale, 1 + scale] applied to depths and translations;
-//! - per frame after the first, pose noise: a translation with RMS norm `trans` (metres, before
-//!   scaling) and a rotation with RMS angle `rot_deg`;
+//! - per frame after the first, pose noise: a translation with RMS norm `trans` (a fraction of
+//!   the window's mean point distance; metres with `units=metric`; before scaling) and a
+//!   rotation with RMS angle `rot_deg`;
 //! - per frame, depth × (1 + smooth low-frequency field of RMS `depth`) × (1 + per-pixel noise
 //!   of RMS `depth`/2), plus a few holes (depth 0);
 //! - confidence 1 + 9·exp(−|relative depth error| / depth) (≥ 1 like VGGT's): low where the
@@ -27,12 +31,24 @@ use crate::rng::SeededRng;
 
 use super::{FramePrior, GeometryPrior, PriorError, PriorInput};
 
+/// The units the reference prior expresses a window in.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ReferenceUnits {
+    /// VGGT's: the window's points over their mean distance to its first camera.
+    Vggt,
+    /// The reference's metres.
+    Metric,
+}
+
 /// How far the reference prior departs from the reference (`--prior reference:…`).
 #[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct ReferenceParams {
+    pub units: ReferenceUnits,
     /// Each window's scale factor is drawn from [1 − scale, 1 + scale].
     pub scale: f64,
-    /// RMS norm of the per-frame translation noise, metres.
+    /// RMS norm of the per-frame translation noise: a fraction of the window's mean point
+    /// distance (metres with [`ReferenceUnits::Metric`]).
     pub trans: f64,
     /// RMS angle of the per-frame rotation noise, degrees.
     pub rot_deg: f64,
@@ -44,10 +60,13 @@ pub struct ReferenceParams {
 impl Default for ReferenceParams {
     /// The defaults: large enough that refinement has something to fix, and in the
     /// range that feed-forward models reach on indoor scenes (a few cm, ~1°, ~5 % depth).
+    /// `trans` 1 % of the mean point distance is the 2 cm these defaults were in metres on ICL
+    /// living room, whose first windows' points lie ~2 m from the camera.
     fn default() -> Self {
         Self {
+            units: ReferenceUnits::Vggt,
             scale: 0.3,
-            trans: 0.02,
+            trans: 0.01,
             rot_deg: 1.0,
             depth: 0.05,
             seed: 0,
@@ -58,8 +77,9 @@ impl Default for ReferenceParams {
 impl FromStr for ReferenceParams {
     type Err = String;
 
-    /// `key=value` pairs separated by commas (`scale=0.3,trans=0.02,rot_deg=1,depth=0.05,seed=0`);
-    /// missing keys keep their defaults; an empty string is all defaults.
+    /// `key=value` pairs separated by commas
+    /// (`units=vggt,scale=0.3,trans=0.01,rot_deg=1,depth=0.05,seed=0`); missing keys keep their
+    /// defaults; an empty string is all defaults.
     fn from_str(s: &str) -> Result<Self, String> {
         let mut p = Self::default();
         for kv in s.split(',').map(str::trim).filter(|kv| !kv.is_empty()) {
@@ -90,9 +110,16 @@ impl FromStr for ReferenceParams {
                     }
                 }
                 "seed" => p.seed = v.parse().map_err(|e| format!("seed={v}: {e}"))?,
+                "units" => {
+                    p.units = match v {
+                        "vggt" => ReferenceUnits::Vggt,
+                        "metric" => ReferenceUnits::Metric,
+                        _ => return Err(format!("units={v}: expected vggt or metric")),
+                    }
+                }
                 _ => {
                     return Err(format!(
-                        "unknown key '{k}' (expected scale, trans, rot_deg, depth, seed)"
+                        "unknown key '{k}' (expected units, scale, trans, rot_deg, depth, seed)"
                     ))
                 }
             }
@@ -203,6 +230,30 @@ impl LowFrequency {
     }
 }
 
+/// The mean distance to the first camera of the window's points (every 4th pixel of every
+/// frame, in the first camera's coordinates); 1 when there are none.
+fn mean_distance(references: &[(DepthImage, Se3)], k: &PinholeIntrinsics, t_first: Se3) -> f64 {
+    let (mut sum, mut n) = (0.0, 0usize);
+    for (depth, t_cw) in references {
+        let first_from_cam = (*t_cw * t_first.inverse()).inverse();
+        for y in (0..depth.height).step_by(4) {
+            for x in (0..depth.width).step_by(4) {
+                let z = depth.get(x, y);
+                if z.is_finite() && z > 0.0 {
+                    let p = k.unproject(glam::DVec2::new(x as f64 + 0.5, y as f64 + 0.5), z as f64);
+                    sum += first_from_cam.transform_point(p).length();
+                    n += 1;
+                }
+            }
+        }
+    }
+    if n == 0 || !(sum > 0.0) {
+        1.0
+    } else {
+        sum / n as f64
+    }
+}
+
 /// A random unit vector.
 fn direction(rng: &mut SeededRng) -> DVec3 {
     loop {
@@ -223,22 +274,39 @@ impl GeometryPrior for ReferencePrior {
         let p = self.params.clone();
         let mut rng = SeededRng::for_stream(p.seed, first.frame as u64 + 1);
         let s = rng.range(1.0 - p.scale, 1.0 + p.scale);
-        let (_, t_first) = self
-            .source
-            .reference(first.frame)
-            .map_err(PriorError::Model)?;
-        window
+        let references = window
             .iter()
-            .enumerate()
-            .map(|(i, f)| {
+            .map(|f| {
                 let (w, h) = f.rgb.dimensions();
                 let (depth, t_cw) = self.source.reference(f.frame).map_err(PriorError::Model)?;
+                Ok((depth.resize_area(w, h), t_cw))
+            })
+            .collect::<Result<Vec<_>, PriorError>>()?;
+        let t_first = references[0].1;
+        let (w0, h0) = first.rgb.dimensions();
+        let k0 = self.source.intrinsics().scaled_to(w0, h0);
+        // The scene's size: the mean distance of the window's points to its first camera.
+        let scene = mean_distance(&references, &k0, t_first);
+        let unit = match p.units {
+            ReferenceUnits::Vggt => 1.0 / scene,
+            ReferenceUnits::Metric => 1.0,
+        };
+        let trans = match p.units {
+            ReferenceUnits::Vggt => p.trans * scene,
+            ReferenceUnits::Metric => p.trans,
+        };
+        let s = s * unit;
+        references
+            .into_iter()
+            .zip(window)
+            .enumerate()
+            .map(|(i, ((depth, t_cw), f))| {
+                let (w, h) = f.rgb.dimensions();
                 let k = self.source.intrinsics().scaled_to(w, h);
-                let depth = depth.resize_area(w, h);
                 // Relative pose as VGGT predicts it, then noise, then the window's scale.
                 let mut rel = t_cw * t_first.inverse();
                 if i > 0 {
-                    let dt = direction(&mut rng) * p.trans * rng.normal().abs();
+                    let dt = direction(&mut rng) * trans * rng.normal().abs();
                     let axis = direction(&mut rng);
                     let angle = p.rot_deg.to_radians() * rng.normal().abs();
                     let th = axis * angle;
@@ -337,8 +405,12 @@ mod tests {
             ReferenceParams::default()
         );
         let p: ReferenceParams = "scale=0.1, seed=4,depth=0".parse().unwrap();
-        assert_eq!((p.scale, p.seed, p.depth, p.trans), (0.1, 4, 0.0, 0.02));
+        assert_eq!((p.scale, p.seed, p.depth, p.trans), (0.1, 4, 0.0, 0.01));
+        assert_eq!(p.units, ReferenceUnits::Vggt);
+        let m: ReferenceParams = "units=metric,trans=0.02".parse().unwrap();
+        assert_eq!((m.units, m.trans), (ReferenceUnits::Metric, 0.02));
         for bad in [
+            "units=feet",
             "scale",
             "scale=1.5",
             "trans=-1",
@@ -357,6 +429,7 @@ mod tests {
     fn expresses_the_reference_relative_to_the_window_at_one_scale() {
         let rgb = RgbImage::new(16, 12);
         let exact = ReferenceParams {
+            units: ReferenceUnits::Metric,
             trans: 0.0,
             rot_deg: 0.0,
             depth: 0.0,
@@ -378,8 +451,45 @@ mod tests {
         assert!(out[0].depth.data.iter().filter(|z| **z > 0.0).count() > 100);
         assert_eq!(out[0].intrinsics.fx, 15.0);
 
+        // In VGGT's units the same window is divided by the mean distance of its points to the
+        // first camera (every 4th pixel of each frame): here the plane at 2 m seen from
+        // cameras 0.1 m apart, recomputed from the geometry.
+        let vggt = ReferenceParams {
+            units: ReferenceUnits::Vggt,
+            ..prior.params().clone()
+        };
+        let v = ReferencePrior::new(Box::new(Plane), vggt)
+            .predict(&inputs(&rgb, &[3, 4, 6]))
+            .unwrap();
+        let (mut sum, mut n) = (0.0, 0);
+        for frame in [3.0, 4.0, 6.0] {
+            for y in (0..12).step_by(4) {
+                for x in (0..16).step_by(4) {
+                    let (u, w) = ((x as f64 + 0.5 - 8.0) / 15.0, (y as f64 + 0.5 - 6.0) / 15.0);
+                    let p = DVec3::new(2.0 * u + 0.1 * (frame - 3.0), 2.0 * w, 2.0);
+                    sum += p.length();
+                    n += 1;
+                }
+            }
+        }
+        let mean = sum / n as f64;
+        let z = v[0].depth.data.iter().copied().fold(0.0f32, f32::max) as f64;
+        assert!(
+            (z - 2.0 * s / mean).abs() < 1e-5,
+            "depth {z}, want {}",
+            2.0 * s / mean
+        );
+        // The shape is the metric one's: translation over depth unchanged.
+        let ratio = |o: &[FramePrior]| {
+            let z = o[0].depth.data.iter().copied().fold(0.0f32, f32::max);
+            o[2].t_cw.translation.x / z as f64
+        };
+        assert!((ratio(&v) - ratio(&out)).abs() < 1e-6);
+
         let noisy = ReferenceParams {
             seed: 9,
+            units: ReferenceUnits::Metric,
+            trans: 0.02,
             ..Default::default()
         };
         let a = ReferencePrior::new(Box::new(Plane), noisy.clone())

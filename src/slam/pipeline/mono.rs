@@ -38,7 +38,8 @@ pub(super) struct Monocular {
     shared: Option<SharedKeyframe>,
     /// Per keyframe: its pose from the chained, scale-aligned prior alone.
     pub prior_only: Vec<Se3>,
-    /// ρ of each window (1 for the first, and where the alignment found no pixel).
+    /// ρ of each window: for the first the factor that sets the map's unit
+    /// ([`MAP_MEDIAN_DEPTH`]); 1 where the alignment found no pixel.
     pub scales: Vec<f64>,
     /// Per keyframe: intensity and confident prior depth, the reference that frames between
     /// keyframes are aligned against.
@@ -121,6 +122,33 @@ fn confident_depth(p: &FramePrior, drop: f64) -> DepthImage {
         })
         .collect();
     DepthImage::new(p.depth.width, p.depth.height, data)
+}
+
+/// The map's unit on the monocular path: the first window is scaled so that the median of its
+/// confident prior depths is this, whatever units the prior predicts in (VGGT's
+/// scene-normalised ones, where a room is ~1; a reference prior's metres times a random
+/// factor). Every later window is aligned to the map (Eq. 5), so the whole map is in these
+/// units, and the pipeline's thresholds and step sizes that are in metres (tracking's depth
+/// gate and range, the near plane, Gaussian sizes, loop closure's σ and shift bounds, the
+/// learning rates of positions) act on every scene as on a room seen from 2 m, where they were
+/// tuned (ICL living room: median depth 1.84 m). A monocular map and trajectory have no metric
+/// scale; these units say so no less than VGGT's.
+pub const MAP_MEDIAN_DEPTH: f64 = 2.0;
+
+/// The factor that brings a first window to [`MAP_MEDIAN_DEPTH`]: over the confident depths of
+/// all its frames; `None` when none is confident.
+fn map_unit(priors: &[FramePrior], drop: f64) -> Option<f64> {
+    let mut z: Vec<f32> = priors
+        .iter()
+        .flat_map(|p| confident_depth(p, drop).data)
+        .filter(|z| *z > 0.0)
+        .collect();
+    if z.is_empty() {
+        return None;
+    }
+    let mid = z.len() / 2;
+    let median = f64::from(*z.select_nth_unstable_by(mid, f32::total_cmp).1);
+    Some(MAP_MEDIAN_DEPTH / median).filter(|c| c.is_finite() && *c > 0.0)
 }
 
 fn photometric(p: &OdometryParams) -> OdometryParams {
@@ -471,7 +499,13 @@ impl Pipeline {
                     tracing::warn!("no confident pixel shared by consecutive windows: scale kept");
                     1.0
                 }),
-            None => 1.0,
+            // The first window sets the map's unit.
+            None => map_unit(&priors, drop).unwrap_or_else(|| {
+                tracing::warn!(
+                    "no confident depth in the first window: the map keeps the prior's units"
+                );
+                1.0
+            }),
         };
         // Evaluation: the window's scale drifts by a log-normal step of σ = RATE.
         let rho = match (&mut self.drift, &m.shared) {
@@ -843,7 +877,7 @@ mod tests {
     }
 
     /// The pipeline at 160×120 over `ds`'s frames, prepared as the server and `geogs run` do.
-    fn run_with(
+    pub(super) fn run_with(
         ds: &Arc<dyn Dataset + Send + Sync>,
         prior: Box<dyn GeometryPrior>,
         cfg: PipelineConfig,
@@ -1070,7 +1104,9 @@ mod loop_tests {
     use super::*;
     use crate::dataset::{open_sequence, Dataset, DatasetError, DatasetKind, Frame, OpenOptions};
     use crate::gpu::test_util::gpu;
-    use crate::prior::reference::ReferenceParams;
+    use crate::prior::reference::{
+        DatasetReference, ReferenceParams, ReferencePrior, ReferenceSource, ReferenceUnits,
+    };
     use crate::slam::pipeline::{DriftInjection, PipelineConfig};
 
     /// A dataset's frames in another order (a revisit), timestamped by position.
@@ -1120,6 +1156,125 @@ mod loop_tests {
         }
         fn depth_path(&self, i: usize) -> Option<&Path> {
             self.inner.depth_path(self.order[i])
+        }
+    }
+
+    /// The reference in other units: depth and trajectory × `factor`, as a scene measured in
+    /// other units would be.
+    struct Scaled {
+        inner: DatasetReference,
+        factor: f64,
+    }
+
+    impl ReferenceSource for Scaled {
+        fn reference(&self, frame: usize) -> Result<(DepthImage, Se3), String> {
+            let (mut depth, mut t_cw) = self.inner.reference(frame)?;
+            for z in &mut depth.data {
+                *z *= self.factor as f32;
+            }
+            t_cw.translation *= self.factor;
+            Ok((depth, t_cw))
+        }
+        fn intrinsics(&self) -> PinholeIntrinsics {
+            self.inner.intrinsics()
+        }
+    }
+
+    /// A scene in other units (depth and trajectory × 4 and × 0.25, through a prior in metric
+    /// units whose noise is scale-free: rotations, relative depth, per-window scale) gives the
+    /// same keyframe trajectory (Sim(3) ATE against the unscaled reference within 10 %) and the
+    /// same renders (keyframe PSNR within 0.5 dB), with loop closure (the replayed
+    /// forward–backward sample with drift, as the loop test below) and without it (its forward
+    /// half): the first window sets the map's unit, so no threshold in metres sees the prior's
+    /// units. (The two scenes are 16× apart; a first run against × 1 as well gave the same
+    /// figures to four digits, at twice the time.)
+    #[test]
+    fn a_scene_in_other_units_gives_the_same_result() {
+        if gpu(&Default::default()).is_none() {
+            return;
+        }
+        let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/icl_livingroom1_60");
+        let inner = open_sequence(&root, &OpenOptions::default()).unwrap();
+        let order: Vec<usize> = (0..=40)
+            .step_by(10)
+            .chain((0..=30).rev().step_by(10))
+            .collect();
+        let ds: Arc<dyn Dataset + Send + Sync> = Arc::new(Replayed {
+            inner: Box::new(inner),
+            order,
+        });
+        let mut cfg = PipelineConfig {
+            window: 2,
+            keyframe_threshold_px: 0.0,
+            ..Default::default()
+        };
+        cfg.optim.iterations_per_keyframe = 2;
+        cfg.final_iterations = 0;
+        cfg.loop_closure.global_steps_per_keyframe = 1;
+        cfg.inject_drift = Some(DriftInjection { rate: 0.2, seed: 3 });
+        let params = ReferenceParams {
+            units: ReferenceUnits::Metric,
+            trans: 0.0,
+            rot_deg: 0.5,
+            seed: 5,
+            ..Default::default()
+        };
+        let frames: Vec<RgbImage> = (0..ds.len())
+            .map(|i| {
+                let rgb = ds.frame(i).unwrap().rgb;
+                ::image::imageops::resize(&rgb, 160, 120, ::image::imageops::FilterType::Triangle)
+            })
+            .collect();
+        for loops in [true, false] {
+            let mut cfg = cfg.clone();
+            cfg.loop_closure.enabled = loops;
+            let ds: Arc<dyn Dataset + Send + Sync> = if loops {
+                ds.clone()
+            } else {
+                let inner = open_sequence(&root, &OpenOptions::default()).unwrap();
+                Arc::new(Replayed {
+                    inner: Box::new(inner),
+                    order: (0..=40).step_by(10).collect(),
+                })
+            };
+            let measure = |factor: f64| {
+                let source = Scaled {
+                    inner: DatasetReference::new(ds.clone()).unwrap(),
+                    factor,
+                };
+                let prior = ReferencePrior::new(Box::new(source), params.clone());
+                let p = super::tests::run_with(&ds, Box::new(prior), cfg.clone());
+                let kfs: Vec<(usize, Se3)> =
+                    p.keyframe_poses().iter().map(|k| (k.0, k.2)).collect();
+                let psnr: Vec<f64> = p
+                    .render_keyframes()
+                    .unwrap()
+                    .iter()
+                    .map(|(f, img)| {
+                        crate::eval::image_metrics::psnr(
+                            &crate::eval::image_metrics::ImageF64::from_rgb8(img),
+                            &crate::eval::image_metrics::ImageF64::from_rgb8(&frames[*f]),
+                        )
+                    })
+                    .collect();
+                let loops = p.loop_stats().map_or(0, |s| s.corrections);
+                (
+                    super::tests::sim3_ate(&*ds, &kfs),
+                    psnr.iter().sum::<f64>() / psnr.len() as f64,
+                    loops,
+                )
+            };
+            let (ate1, psnr1, loops1) = measure(4.0);
+            let (ate, psnr, n) = measure(0.25);
+            eprintln!(
+                "loop closure {loops}: x0.25: ATE {ate:.5} (x4 {ate1:.5}), PSNR {psnr:.2} (x4 {psnr1:.2}) dB, corrections {n} ({loops1})"
+            );
+            assert!((ate / ate1 - 1.0).abs() < 0.1, "{ate} vs {ate1}");
+            assert!((psnr - psnr1).abs() < 0.5, "{psnr} vs {psnr1} dB");
+            assert_eq!(n, loops1, "loop corrections");
+            if loops {
+                assert!(loops1 >= 1, "the loop case closes no loop");
+            }
         }
     }
 

@@ -119,6 +119,11 @@ fn rows(t: &geogs::geometry::Se3) -> Value {
         .collect::<Vec<_>>())
 }
 
+/// "WxH" of an export size, or "any size".
+fn size_text(size: Option<(u32, u32)>) -> String {
+    size.map_or("any size".to_string(), |(w, h)| format!("{w}x{h}"))
+}
+
 fn k_json(k: &PinholeIntrinsics) -> Value {
     json!({ "fx": k.fx, "fy": k.fy, "cx": k.cx, "cy": k.cy, "width": k.width, "height": k.height })
 }
@@ -138,9 +143,7 @@ fn check_vggt(
     frames: &[&image::RgbImage],
     report: &mut Value,
 ) -> Result<Vec<(&'static str, TensorF32)>> {
-    let export = model
-        .export_size()
-        .map_or("any size".to_string(), |(w, h)| format!("{w}x{h}"));
+    let export = size_text(model.export_size());
     let t0 = Instant::now();
     let run = model.run(frames)?;
     let seconds = t0.elapsed().as_secs_f64();
@@ -218,9 +221,7 @@ fn check_megaloc(
         );
     }
     let (w, h) = model.input_size(fw, fh);
-    let export = model
-        .export_size()
-        .map_or("any size".to_string(), |(w, h)| format!("{w}x{h}"));
+    let export = size_text(model.export_size());
     let t0 = Instant::now();
     let descriptors = model.describe_batch(frames)?;
     let seconds = t0.elapsed().as_secs_f64();

@@ -1180,6 +1180,31 @@ mod loop_tests {
         }
     }
 
+    /// The sample's frames 0, 10, …, 40 and back to 0: a revisit.
+    const FORWARD_BACKWARD: [usize; 9] = [0, 10, 20, 30, 40, 30, 20, 10, 0];
+
+    /// The sample's frames in `order`, and a quick configuration that makes every frame a
+    /// keyframe (windows of 2) with drift injected into the keyframes' poses and the windows'
+    /// scales, for loop closure to correct.
+    fn replayed(order: &[usize]) -> (Arc<dyn Dataset + Send + Sync>, PipelineConfig) {
+        let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/icl_livingroom1_60");
+        let inner = open_sequence(&root, &OpenOptions::default()).unwrap();
+        let ds: Arc<dyn Dataset + Send + Sync> = Arc::new(Replayed {
+            inner: Box::new(inner),
+            order: order.to_vec(),
+        });
+        let mut cfg = PipelineConfig {
+            window: 2,
+            keyframe_threshold_px: 0.0, // every frame a keyframe
+            ..Default::default()
+        };
+        cfg.optim.iterations_per_keyframe = 2;
+        cfg.final_iterations = 0;
+        cfg.loop_closure.global_steps_per_keyframe = 1;
+        cfg.inject_drift = Some(DriftInjection { rate: 0.2, seed: 3 });
+        (ds, cfg)
+    }
+
     /// A scene in other units (depth and trajectory × 4 and × 0.25, through a prior in metric
     /// units whose noise is scale-free: rotations, relative depth, per-window scale) gives the
     /// same keyframe trajectory (Sim(3) ATE against the unscaled reference within 10 %) and the
@@ -1193,25 +1218,7 @@ mod loop_tests {
         if gpu(&Default::default()).is_none() {
             return;
         }
-        let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/icl_livingroom1_60");
-        let inner = open_sequence(&root, &OpenOptions::default()).unwrap();
-        let order: Vec<usize> = (0..=40)
-            .step_by(10)
-            .chain((0..=30).rev().step_by(10))
-            .collect();
-        let ds: Arc<dyn Dataset + Send + Sync> = Arc::new(Replayed {
-            inner: Box::new(inner),
-            order,
-        });
-        let mut cfg = PipelineConfig {
-            window: 2,
-            keyframe_threshold_px: 0.0,
-            ..Default::default()
-        };
-        cfg.optim.iterations_per_keyframe = 2;
-        cfg.final_iterations = 0;
-        cfg.loop_closure.global_steps_per_keyframe = 1;
-        cfg.inject_drift = Some(DriftInjection { rate: 0.2, seed: 3 });
+        let (ds, cfg) = replayed(&FORWARD_BACKWARD);
         let params = ReferenceParams {
             units: ReferenceUnits::Metric,
             trans: 0.0,
@@ -1228,14 +1235,10 @@ mod loop_tests {
         for loops in [true, false] {
             let mut cfg = cfg.clone();
             cfg.loop_closure.enabled = loops;
-            let ds: Arc<dyn Dataset + Send + Sync> = if loops {
+            let ds = if loops {
                 ds.clone()
             } else {
-                let inner = open_sequence(&root, &OpenOptions::default()).unwrap();
-                Arc::new(Replayed {
-                    inner: Box::new(inner),
-                    order: (0..=40).step_by(10).collect(),
-                })
+                replayed(&FORWARD_BACKWARD[..5]).0
             };
             let measure = |factor: f64| {
                 let source = Scaled {
@@ -1288,25 +1291,8 @@ mod loop_tests {
         if gpu(&Default::default()).is_none() {
             return;
         }
-        let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/icl_livingroom1_60");
-        let inner = open_sequence(&root, &OpenOptions::default()).unwrap();
-        let order: Vec<usize> = (0..=40)
-            .step_by(10)
-            .chain((0..=30).rev().step_by(10))
-            .collect();
-        let ds: Arc<dyn Dataset + Send + Sync> = Arc::new(Replayed {
-            inner: Box::new(inner),
-            order: order.clone(),
-        });
-        let mut cfg = PipelineConfig {
-            window: 2,
-            keyframe_threshold_px: 0.0, // every frame a keyframe
-            ..Default::default()
-        };
-        cfg.optim.iterations_per_keyframe = 2;
-        cfg.final_iterations = 0;
-        cfg.loop_closure.global_steps_per_keyframe = 1;
-        cfg.inject_drift = Some(DriftInjection { rate: 0.2, seed: 3 });
+        let order = FORWARD_BACKWARD.to_vec();
+        let (ds, cfg) = replayed(&order);
         let exact = ReferenceParams {
             trans: 0.0,
             rot_deg: 0.0,

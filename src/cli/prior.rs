@@ -198,7 +198,18 @@ fn check_vggt(
     let depth_frame = frame_plane(&|p| p.depth.data.clone());
     let conf_frame = frame_plane(&|p| p.confidence.clone());
     Ok(vec![
-        ("input", run.input),
+        (
+            "input",
+            TensorF32 {
+                shape: vec![
+                    priors.len(),
+                    3,
+                    run.prep.height as usize,
+                    run.prep.width as usize,
+                ],
+                data: run.prep.images(frames),
+            },
+        ),
         ("pose_enc", run.pose_enc),
         ("depth", run.depth),
         ("depth_conf", run.depth_conf),

@@ -288,12 +288,11 @@ pub fn check_signature(inputs: &[TensorInfo], outputs: &[TensorInfo]) -> Result<
     Ok(rank)
 }
 
-/// One forward pass over a window: the preprocessing, the model's input and its raw outputs.
+/// One forward pass over a window: the preprocessing and the model's raw outputs (the input
+/// is `prep.images(frames)`, not kept: a window's tensor is megabytes a frame).
 #[derive(Clone, Debug)]
 pub struct WindowRun {
     pub prep: Preprocess,
-    /// `[S, 3, H, W]` (or `[1, S, 3, H, W]`) RGB in [0, 1].
-    pub input: TensorF32,
     /// `[1, S, 9]`.
     pub pose_enc: TensorF32,
     /// `[1, S, H, W, 1]`.
@@ -444,7 +443,7 @@ impl VggtModel {
         };
         let mut out = self
             .onnx
-            .run_f32(INPUT, input.clone(), &[POSE_ENC, DEPTH, DEPTH_CONF])?;
+            .run_f32(INPUT, input, &[POSE_ENC, DEPTH, DEPTH_CONF])?;
         for (t, name, want) in [
             (&out[0], POSE_ENC, vec![1, s, 9]),
             (&out[1], DEPTH, vec![1, s, h, w, 1]),
@@ -463,7 +462,6 @@ impl VggtModel {
         let pose_enc = out.pop().expect("three outputs");
         Ok(WindowRun {
             prep,
-            input,
             pose_enc,
             depth,
             depth_conf,

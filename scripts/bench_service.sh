@@ -1,27 +1,46 @@
 #!/usr/bin/env bash
-# Service throughput: frames/s sustained through gRPC for 1 and 4 concurrent sessions on the
-# embedded sample (fast preset), and `geogs run` on the same frames for the overhead.
-# usage: scripts/bench_service.sh [FRAMES]   (prints JSON lines; record them in BENCHMARKS.md)
+# Service latency and throughput on the embedded sample (fast preset): one session streamed at
+# RATE frames/s, then 4 concurrent sessions at RATE/2 each, each `geogs stream --json` summary
+# (answered fps, latency p50/p95/p99 from when each frame was due, mapping lag, close time),
+# and the ATE of every session's final trajectory next to `geogs run` on the same frames.
+# usage: scripts/bench_service.sh [FRAMES] [RATE] [BIN]   (defaults 60, 10, target/release/geogs
+# built here; prints JSON lines; record them in BENCHMARKS.md with the machine)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 n=${1:-60}
-cargo build --release -q
-bin=target/release/geogs
+rate=${2:-10}
+bin=${3:-}
+if [ -z "$bin" ]; then
+  cargo build --release -q
+  bin=target/release/geogs
+fi
 tmp=$(mktemp -d)
 trap 'kill $srv 2>/dev/null || true; rm -rf "$tmp"' EXIT
-echo "# geogs run --limit $n"
-$bin run --limit "$n" --out "$tmp/run" --json 2>/dev/null
+ref=tests/fixtures/icl_livingroom1_60/open3d_trajectory.tum
+ate() { # the ATE (SE(3)-aligned RMSE, m) of trajectory $1 against the sample's reference
+  $bin eval ate --ref "$ref" --est "$1" --align se3 --json 2>/dev/null |
+    python3 -c 'import json,sys; print(json.load(sys.stdin)["rmse"])' 2>/dev/null || echo null
+}
+t0=$(date +%s.%N)
+$bin run --limit "$n" --out "$tmp/run" --json >/dev/null 2>&1
+echo "{\"run\": true, \"wall_s\": $(echo "$(date +%s.%N) - $t0" | bc), \"ate_m\": $(ate "$tmp/run/trajectory.tum")}"
 $bin serve --grpc 127.0.0.1:0 --data-dir "$tmp/sessions" >"$tmp/serve.out" 2>/dev/null &
 srv=$!
 for _ in $(seq 100); do grep -q "gRPC on" "$tmp/serve.out" && break; sleep 0.1; done
 url="http://$(sed -n 's/.*gRPC on //p' "$tmp/serve.out")"
-echo "# 1 session through $url"
-$bin stream --limit "$n" --server "$url" --json
-echo "# 4 concurrent sessions"
+summary() { # the stream's summary line, with its session's ATE
+  local s id
+  s=$(tail -n 1 "$1")
+  id=$(echo "$s" | python3 -c 'import json,sys; print(json.load(sys.stdin)["session_id"])')
+  echo "$s" | python3 -c "import json,sys; d=json.load(sys.stdin); d['ate_m']=$(ate "$tmp/sessions/$id/trajectory.tum"); d.pop('log_path',None); print(json.dumps(d))"
+}
+$bin stream --limit "$n" --rate "$rate" --server "$url" --json >"$tmp/one.jsonl"
+summary "$tmp/one.jsonl"
 pids=()
+half=$(echo "$rate / 2" | bc -l)
 for i in 1 2 3 4; do
-  $bin stream --limit "$n" --server "$url" --json >"$tmp/s$i.json" &
+  $bin stream --limit "$n" --rate "$half" --server "$url" --json >"$tmp/s$i.jsonl" &
   pids+=($!)
 done
 wait "${pids[@]}"
-cat "$tmp"/s?.json
+for i in 1 2 3 4; do summary "$tmp/s$i.jsonl"; done

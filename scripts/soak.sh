@@ -64,6 +64,8 @@ runs, errors = [], 0
 for f in sorted(glob.glob(os.path.join(tmp, "client*.jsonl"))):
     for line in open(f):
         r = json.loads(line)
+        if "session_id" not in r and not r.get("error"):
+            continue  # a per-frame line; the summary follows
         if r.get("error") or r.get("frames") != frames:
             errors += 1
         else:

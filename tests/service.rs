@@ -108,6 +108,9 @@ fn runtime() -> tokio::runtime::Runtime {
         .unwrap()
 }
 
+/// Sessions map behind tracking; with the coverage keyframes off (their test needs an idle
+/// mapper, so they depend on timing) the sessions' keyframes and final trajectories are the
+/// in-line offline run's, whatever the timing of three sessions on one device.
 #[test]
 fn three_concurrent_sessions_match_offline_runs() {
     let Some(ctx) = common::gpu() else {
@@ -115,22 +118,27 @@ fn three_concurrent_sessions_match_offline_runs() {
     };
     let n = 6;
     let ds: Arc<dyn Dataset + Send + Sync> = Arc::new(sample(n));
-    // Offline reference, processed frame by frame as the server does.
+    let cfg = PipelineConfig {
+        coverage_keyframes: None,
+        ..test_pipeline()
+    };
+    // Offline reference, processed frame by frame as the server does, then finished.
     let reference = {
         let k = ds.intrinsics().unwrap();
         let (_, work) = Preset::Fast.configure(&k);
-        let mut p = Pipeline::new(ctx.clone(), work, test_pipeline());
-        let mut out = Vec::new();
+        let mut p = Pipeline::new(ctx.clone(), work, cfg.clone());
         for i in 0..ds.len() {
             let f = ds.frame(i).unwrap();
             let input = prepare_frame(f.timestamp, f.rgb, f.depth, work.width, work.height);
-            let o = p.process(input).unwrap();
-            out.push((o.keyframe, o.t_cw));
+            p.process(input).unwrap();
         }
+        p.finish().unwrap();
+        let out: Vec<_> = p.frames().iter().map(|o| (o.keyframe, o.t_cw)).collect();
         out
     };
     runtime().block_on(async {
-        let server = Server::start(ctx.clone(), |_| {}).await;
+        let patch = ConfigPatch::whole(&cfg);
+        let server = Server::start(ctx.clone(), |c| c.pipeline_override = Some(patch)).await;
         let url = server.url();
         let runs: Vec<_> = (0..3)
             .map(|i| {
@@ -154,14 +162,16 @@ fn three_concurrent_sessions_match_offline_runs() {
                 "{:?}",
                 summary.session
             );
+            let dir = server.data.path().join(&summary.session_id);
+            let written = std::fs::read_to_string(dir.join("trajectory.tum")).unwrap();
+            let tum = geogs::trajectory::TrajectoryFormat::Tum;
+            let trajectory = geogs::trajectory::Trajectory::parse(&written, tum).unwrap();
+            assert_eq!(trajectory.len(), n);
             let mut worst_t = 0.0f64;
             let mut worst_r = 0.0f64;
-            for (r, (kf, t_cw)) in summary.results.iter().zip(&reference) {
+            for (i, (r, (kf, t_cw))) in summary.results.iter().zip(&reference).enumerate() {
                 assert_eq!(r.keyframe, *kf, "frame {}: keyframe decision differs", r.sequence);
-                let p = r.pose.unwrap();
-                let q = glam::DQuat::from_xyzw(p.qx, p.qy, p.qz, p.qw);
-                let t_wc = geogs::geometry::Se3::new(q, glam::DVec3::new(p.tx, p.ty, p.tz));
-                let off = t_wc * *t_cw;
+                let off = trajectory.pose_cw(i).inverse() * *t_cw;
                 worst_t = worst_t.max(off.translation.length());
                 worst_r = worst_r.max(off.angle().to_degrees());
             }
@@ -1031,13 +1041,20 @@ fn loops_close_over_the_service_and_reach_results_state_and_log() {
                 "{r:?}"
             );
         }
+        // Mapping runs behind tracking: a result reports the corrections that mapping made
+        // since the previous one (there may be several).
         for w in results.windows(2) {
             let (a, b) = (w[0].loops.clone().unwrap(), w[1].loops.clone().unwrap());
             assert!(b.found >= a.found && b.rejected >= a.rejected);
-            assert_eq!(b.corrections, a.corrections + u64::from(w[1].loop_closed));
+            assert_eq!(
+                b.corrections > a.corrections,
+                w[1].loop_closed,
+                "{:?}",
+                w[1]
+            );
         }
         let last = results.last().unwrap().loops.clone().unwrap();
-        assert_eq!(last.corrections as usize, closed.len());
+        assert!(last.corrections as usize >= closed.len());
         assert!(last.accepted >= 1);
         let max = closed
             .iter()
@@ -1053,18 +1070,26 @@ fn loops_close_over_the_service_and_reach_results_state_and_log() {
             .await
             .unwrap()
             .into_inner();
-        assert_eq!(info.loops, Some(last));
+        assert_eq!(info.loops, Some(last.clone()));
         let m = server.manager.metrics();
-        let corrections = m
-            .loop_corrections
-            .load(std::sync::atomic::Ordering::Relaxed);
-        assert_eq!(corrections as usize, closed.len());
-        c.close_session(proto::CloseSessionRequest {
-            session_id: s.session_id.clone(),
-            session_token: s.session_token.clone(),
-        })
-        .await
-        .unwrap();
+        let counted = || {
+            m.loop_corrections
+                .load(std::sync::atomic::Ordering::Relaxed) as usize
+        };
+        assert_eq!(counted(), last.corrections as usize);
+        let info = c
+            .close_session(proto::CloseSessionRequest {
+                session_id: s.session_id.clone(),
+                session_token: s.session_token.clone(),
+            })
+            .await
+            .unwrap()
+            .into_inner();
+        // Corrections mapping made after the last frame's result are counted and logged at
+        // the close.
+        let total = info.loops.unwrap().corrections as usize;
+        assert!(total >= last.corrections as usize);
+        assert_eq!(counted(), total);
 
         // The log: a /loops record per correction, each followed by the keyframe poses.
         let bytes =
@@ -1087,9 +1112,11 @@ fn loops_close_over_the_service_and_reach_results_state_and_log() {
                 _ => {}
             }
         }
+        // One record per result that closed loops, and one at the close for later ones.
+        let late = usize::from(total > last.corrections as usize);
         assert_eq!(
             (records.len(), keyframes_after_loop),
-            (closed.len(), closed.len())
+            (closed.len() + late, closed.len() + late)
         );
         let final_record = records.last().unwrap();
         let edges = final_record["edges"].as_array().unwrap();
@@ -1427,6 +1454,92 @@ fn hostile_grpc_calls_get_one_answer_each() {
         assert!(e.message().contains("retry in"), "{}", e.message());
         let again = create(&mut c, "empty").await;
         assert_eq!(again.session_id, empty.session_id);
+        server.stop().await;
+    });
+}
+
+/// Mapping runs behind tracking (a mapper slowed by 60 steps per keyframe): every frame is
+/// answered, in order, while keyframes wait to be mapped; the revisions of the keyframes that
+/// mapping moved reach the client in later results; and a close while mapping is behind maps
+/// what is left and loses no frame or keyframe.
+#[test]
+fn results_do_not_wait_for_mapping_and_revisions_reach_the_client() {
+    let Some(ctx) = common::gpu() else {
+        return;
+    };
+    let n = 16;
+    let ds: Arc<dyn Dataset + Send + Sync> = Arc::new(sample(n));
+    let mut cfg = test_pipeline();
+    cfg.optim.iterations_per_keyframe = 60;
+    runtime().block_on(async {
+        let patch = ConfigPatch::whole(&cfg);
+        let server = Server::start(ctx, |c| c.pipeline_override = Some(patch)).await;
+        let opts = StreamOptions {
+            window: 16,
+            ..Default::default()
+        };
+        let summary = stream_dataset(&server.url(), ds, &opts, |_| {})
+            .await
+            .unwrap();
+        let results = &summary.results;
+        assert_eq!(results.len(), n);
+        assert!(results
+            .iter()
+            .enumerate()
+            .all(|(i, r)| r.sequence == i as u64));
+        let keyframes: Vec<u64> = results
+            .iter()
+            .filter(|r| r.keyframe)
+            .map(|r| r.index)
+            .collect();
+        assert!(keyframes.len() >= 3, "{keyframes:?}");
+        let lag_max = results.iter().map(|r| r.mapping_lag).max().unwrap();
+        assert!(lag_max >= 1, "mapping never fell behind tracking");
+        assert!(
+            lag_max <= 2,
+            "more keyframes waited than the default limit: {lag_max}"
+        );
+        // Revisions: of keyframes only, each mapped keyframe reported once, in order.
+        let mut mapped = Vec::new();
+        let mut moved = 0;
+        for r in results {
+            let Some(u) = &r.keyframes_updated else {
+                continue;
+            };
+            assert!(
+                u.keyframes.iter().all(|k| keyframes.contains(&k.index)),
+                "{u:?}"
+            );
+            mapped.extend(u.mapped_indices.iter().copied());
+            for k in &u.keyframes {
+                let first = results[k.index as usize].pose.unwrap();
+                let now = k.pose.unwrap();
+                moved += usize::from((first.tx - now.tx).abs() + (first.tz - now.tz).abs() > 0.0);
+            }
+        }
+        assert!(!mapped.is_empty(), "no revision reached the client");
+        assert_eq!(mapped, keyframes[..mapped.len()], "mapped out of order");
+        assert!(moved > 0, "mapping moved no keyframe");
+        // Each frame follows the keyframe it names.
+        for r in results {
+            let anchor = r.anchor_index as usize;
+            assert!(
+                results[anchor].keyframe && anchor <= r.index as usize,
+                "{r:?}"
+            );
+        }
+        assert_eq!(summary.session.state, proto::SessionState::Closed as i32);
+        assert_eq!(summary.session.keyframes as usize, keyframes.len());
+        let dir = server.data.path().join(&summary.session_id);
+        let lines = |f: &str| {
+            std::fs::read_to_string(dir.join(f))
+                .unwrap()
+                .lines()
+                .filter(|l| !l.starts_with('#') && !l.is_empty())
+                .count()
+        };
+        assert_eq!(lines("trajectory.tum"), n);
+        assert_eq!(lines("keyframes.tum"), keyframes.len());
         server.stop().await;
     });
 }

@@ -197,9 +197,18 @@ pub struct StreamArgs {
     /// Leave the session open at the end.
     #[arg(long)]
     no_close: bool,
-    /// One JSON summary line instead of per-frame lines.
+    /// JSON lines instead of text: one per frame (its `latency_ms` from when it was due or
+    /// sent to its answer, `mapping_lag`, …), then one summary object (with `session_id`,
+    /// `answered_fps`, latency percentiles, mapping lag, `keyframes_skipped`).
     #[arg(long)]
     json: bool,
+    /// RGB-D sessions: what happens when mapping falls `--max-pending-keyframes` behind
+    /// tracking (default: the server's, block).
+    #[arg(long, value_enum)]
+    overload: Option<geogs::slam::live::Overload>,
+    /// Keyframes tracked but not yet mapped before `--overload` applies (0: the server's, 2).
+    #[arg(long, default_value_t = 0)]
+    max_pending_keyframes: u32,
     /// The server's API key, if it has one.
     #[arg(long, env = "GEOGS_API_KEY", hide_env_values = true)]
     api_key: Option<String>,
@@ -318,11 +327,26 @@ pub fn serve(args: ServeArgs) -> anyhow::Result<()> {
     })
 }
 
+/// The `p`-th percentile of `values` (nearest rank; NaN when empty).
+fn percentile(values: &[f64], p: f64) -> f64 {
+    let mut v: Vec<f64> = values.iter().copied().filter(|x| x.is_finite()).collect();
+    if v.is_empty() {
+        return f64::NAN;
+    }
+    v.sort_by(f64::total_cmp);
+    let rank = ((p / 100.0) * v.len() as f64).ceil() as usize;
+    v[rank.clamp(1, v.len()) - 1]
+}
+
 /// One line per frame result, as `geogs stream` prints them.
 fn result_line(r: &geogs::service::proto::FrameResult) -> String {
     let p = r.pose.unwrap_or_default();
+    let revised = r
+        .keyframes_updated
+        .as_ref()
+        .map_or(0, |u| u.keyframes.len());
     format!(
-        "frame {:4} t {:.3}  pos [{:+.4} {:+.4} {:+.4}]  {}{}  gaussians {}  queue {}  {:.0} ms",
+        "frame {:4} t {:.3}  pos [{:+.4} {:+.4} {:+.4}]  {}{}  gaussians {}  queue {}  {:.0} ms  mapping lag {}{}",
         r.sequence,
         r.timestamp,
         p.tx,
@@ -332,7 +356,13 @@ fn result_line(r: &geogs::service::proto::FrameResult) -> String {
         if r.keyframe { "  KEYFRAME" } else { "" },
         r.gaussians,
         r.queue_depth,
-        r.processing_ms
+        r.processing_ms,
+        r.mapping_lag,
+        if revised > 0 {
+            format!("  {revised} keyframes revised")
+        } else {
+            String::new()
+        }
     )
 }
 
@@ -345,6 +375,8 @@ pub fn stream(args: StreamArgs) -> anyhow::Result<()> {
         close: !args.no_close,
         api_key: args.api_key.filter(|k| !k.is_empty()),
         monocular: args.monocular,
+        overload: args.overload,
+        max_pending_keyframes: args.max_pending_keyframes,
         ..Default::default()
     };
     let rt = tokio::runtime::Runtime::new()?;
@@ -371,13 +403,40 @@ pub fn stream(args: StreamArgs) -> anyhow::Result<()> {
     drop(progress);
     let fps = summary.results.len() as f64 / summary.streaming_s.max(1e-9);
     if json {
+        for (r, ms) in summary.results.iter().zip(&summary.latency_ms) {
+            let line = serde_json::json!({
+                "sequence": r.sequence,
+                "index": r.index,
+                "latency_ms": ms,
+                "keyframe": r.keyframe,
+                "tracking": r.tracking,
+                "mapping_lag": r.mapping_lag,
+                "keyframes_revised": r.keyframes_updated.as_ref().map_or(0, |u| u.keyframes.len()),
+                "processing_ms": r.processing_ms,
+            });
+            println!("{line}");
+        }
+        let lags: Vec<f64> = summary
+            .results
+            .iter()
+            .map(|r| r.mapping_lag as f64)
+            .collect();
         let mut v = serde_json::json!({
             "session_id": summary.session_id,
             "frames": summary.results.len(),
             "keyframes": summary.results.iter().filter(|r| r.keyframe).count(),
             "streaming_s": summary.streaming_s,
             "wall_s": summary.wall_s,
+            "close_s": summary.wall_s - summary.streaming_s,
             "fps": fps,
+            "answered_fps": fps,
+            "latency_ms_p50": percentile(&summary.latency_ms, 50.0),
+            "latency_ms_p95": percentile(&summary.latency_ms, 95.0),
+            "latency_ms_p99": percentile(&summary.latency_ms, 99.0),
+            "latency_ms_max": percentile(&summary.latency_ms, 100.0),
+            "mapping_lag_max": lags.iter().copied().fold(0.0, f64::max),
+            "mapping_lag_mean": lags.iter().sum::<f64>() / lags.len().max(1) as f64,
+            "keyframes_skipped": summary.results.last().map_or(0, |r| r.keyframes_skipped),
             "gaussians": summary.session.gaussians,
             "log_path": summary.session.log_path,
         });
@@ -387,11 +446,13 @@ pub fn stream(args: StreamArgs) -> anyhow::Result<()> {
         println!("{v}");
     } else {
         println!(
-            "session {}: {} frames, {} keyframes, {:.2} frames/s; outputs on the server under {}",
+            "session {}: {} frames, {} keyframes, {:.2} frames/s, latency p50 {:.0} ms p95 {:.0} ms; outputs on the server under {}",
             summary.session_id,
             summary.results.len(),
             summary.results.iter().filter(|r| r.keyframe).count(),
             fps,
+            percentile(&summary.latency_ms, 50.0),
+            percentile(&summary.latency_ms, 95.0),
             std::path::Path::new(&summary.session.log_path)
                 .parent()
                 .map(|p| p.display().to_string())

@@ -30,6 +30,10 @@ pub struct StreamOptions {
     pub api_key: Option<String>,
     /// A monocular session (the server's VGGT prior): images only, no depth, no intrinsics.
     pub monocular: bool,
+    /// What the session does when mapping falls behind tracking (`None`: the server's
+    /// default, block), and after how many keyframes (0: the server's default).
+    pub overload: Option<crate::slam::live::Overload>,
+    pub max_pending_keyframes: u32,
 }
 
 impl Default for StreamOptions {
@@ -43,6 +47,8 @@ impl Default for StreamOptions {
             close: true,
             api_key: None,
             monocular: false,
+            overload: None,
+            max_pending_keyframes: 0,
         }
     }
 }
@@ -52,6 +58,10 @@ pub struct StreamSummary {
     pub session_id: String,
     pub session_token: String,
     pub results: Vec<proto::FrameResult>,
+    /// Per result (aligned with `results`): milliseconds from when the frame was due (with a
+    /// rate: its slot in the schedule, so that a server that holds the stream back shows as
+    /// latency) or sent (without) to its answer.
+    pub latency_ms: Vec<f64>,
     /// Runs of frames whose results the server left out because this client read too slowly
     /// (`results` lacks them; REST `…/frames?from=` has them).
     pub gaps: Vec<proto::ResultsGap>,
@@ -147,6 +157,12 @@ pub async fn stream_dataset(
         } else {
             proto::Prior::Unspecified
         } as i32,
+        overload: match opts.overload {
+            None => proto::Overload::Unspecified,
+            Some(crate::slam::live::Overload::Block) => proto::Overload::Block,
+            Some(crate::slam::live::Overload::SkipKeyframes) => proto::Overload::SkipKeyframes,
+        } as i32,
+        max_pending_keyframes: opts.max_pending_keyframes,
         ..Default::default()
     });
     if let Some(key) = &opts.api_key {
@@ -162,6 +178,9 @@ pub async fn stream_dataset(
         .into_inner();
     let start = Instant::now();
     let n = opts.stop_after.unwrap_or(ds.len()).min(ds.len());
+    // When each frame was due (rate) or sent, by sequence number.
+    let sent_at: Arc<std::sync::Mutex<Vec<Option<Instant>>>> =
+        Arc::new(std::sync::Mutex::new(vec![None; n]));
     let (tx, rx) = mpsc::channel(2);
     let window = Arc::new(Semaphore::new(opts.window.max(1)));
     tx.send(open_message(&created.session_id, &created.session_token))
@@ -170,9 +189,15 @@ pub async fn stream_dataset(
     let producer = {
         let (ds, window, rate) = (ds.clone(), window.clone(), opts.rate);
         let opts_monocular = opts.monocular;
+        let sent_at = sent_at.clone();
         tokio::spawn(async move {
+            let period = rate.map(|r| Duration::from_secs_f64(1.0 / r.max(1e-3)));
+            let first = Instant::now();
             for i in 0..n {
-                let t = Instant::now();
+                let due = period.map(|p| first + p * i as u32);
+                if let Some(due) = due {
+                    tokio::time::sleep_until(due.into()).await;
+                }
                 if rate.is_none() {
                     match window.acquire().await {
                         Ok(p) => p.forget(),
@@ -189,12 +214,10 @@ pub async fn stream_dataset(
                     anyhow::Ok(f)
                 })
                 .await??;
+                let at = due.unwrap_or_else(Instant::now);
+                sent_at.lock().unwrap()[i] = Some(at);
                 if tx.send(frame_message(frame)).await.is_err() {
                     break;
-                }
-                if let Some(r) = rate {
-                    let period = Duration::from_secs_f64(1.0 / r.max(1e-3));
-                    tokio::time::sleep(period.saturating_sub(t.elapsed())).await;
                 }
             }
             anyhow::Ok(())
@@ -215,6 +238,7 @@ pub async fn stream_dataset(
         .context("StreamFrames")?
         .into_inner();
     let (mut results, mut gaps) = (Vec::with_capacity(n), Vec::new());
+    let mut latency_ms = Vec::with_capacity(n);
     // Every frame is answered by a result or inside a gap.
     let answered = |results: &Vec<_>, gaps: &Vec<proto::ResultsGap>| {
         results.len() + gaps.iter().map(|g| g.count as usize).sum::<usize>()
@@ -223,6 +247,11 @@ pub async fn stream_dataset(
         match responses.message().await {
             Ok(Some(m)) => match m.message {
                 Some(proto::stream_frames_response::Message::Result(r)) => {
+                    let sent = sent_at.lock().unwrap().get(r.sequence as usize).copied();
+                    let ms = sent
+                        .flatten()
+                        .map_or(f64::NAN, |t| t.elapsed().as_secs_f64() * 1e3);
+                    latency_ms.push(ms);
                     on_event(StreamEvent::Result(&r));
                     results.push(r);
                     window.add_permits(1);
@@ -278,6 +307,7 @@ pub async fn stream_dataset(
         session_id: created.session_id,
         session_token: created.session_token,
         results,
+        latency_ms,
         gaps,
         streaming_s,
         wall_s: start.elapsed().as_secs_f64(),

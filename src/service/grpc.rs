@@ -12,6 +12,7 @@ use tracing::Instrument;
 
 use crate::geometry::PinholeIntrinsics;
 use crate::image::DepthImage;
+use crate::slam::live::{LiveConfig, Overload};
 use crate::slam::pipeline::FrameInput;
 use crate::slam::run::Preset;
 
@@ -81,6 +82,34 @@ pub fn preset_from_proto(p: i32) -> Result<Option<Preset>, Status> {
     }
 }
 
+/// The session's mapping-behind-tracking settings from `CreateSessionRequest`.
+fn live_from_proto(overload: i32, max_pending: u32) -> Result<LiveConfig, Status> {
+    let overload = match proto::Overload::try_from(overload) {
+        Ok(proto::Overload::Unspecified | proto::Overload::Block) => Overload::Block,
+        Ok(proto::Overload::SkipKeyframes) => Overload::SkipKeyframes,
+        Err(_) => {
+            return Err(Status::invalid_argument(format!(
+                "unknown overload {overload}"
+            )))
+        }
+    };
+    let default = LiveConfig::default();
+    let max_pending = match max_pending {
+        0 => default.max_pending,
+        n @ 1..=64 => n as usize,
+        n => {
+            return Err(Status::invalid_argument(format!(
+                "max_pending_keyframes {n}: give 1 to 64 (0: the default, {})",
+                default.max_pending
+            )))
+        }
+    };
+    Ok(LiveConfig {
+        max_pending,
+        overload,
+    })
+}
+
 fn preset_to_proto(p: Preset) -> proto::Preset {
     match p {
         Preset::Fast => proto::Preset::Fast,
@@ -148,21 +177,11 @@ pub fn info_to_proto(s: &SessionSnapshot, audience: Audience) -> proto::SessionI
 }
 
 fn result_to_proto(r: &FrameReport) -> proto::FrameResult {
-    let t_wc = world_from_camera(&r.output.t_cw);
-    let q = t_wc.rotation;
     proto::FrameResult {
         sequence: r.sequence,
         timestamp: r.output.timestamp,
         index: r.output.index as u64,
-        pose: Some(proto::Pose {
-            tx: t_wc.translation.x,
-            ty: t_wc.translation.y,
-            tz: t_wc.translation.z,
-            qx: q.x,
-            qy: q.y,
-            qz: q.z,
-            qw: q.w,
-        }),
+        pose: Some(pose_to_proto(&r.output.t_cw)),
         keyframe: r.output.keyframe,
         tracking: r.tracking_name(),
         gaussians: r.gaussians,
@@ -173,6 +192,40 @@ fn result_to_proto(r: &FrameReport) -> proto::FrameResult {
         loops: Some(loops_to_proto(&r.loops)),
         loop_closed: r.loop_correction_ms.is_some(),
         loop_correction_ms: r.loop_correction_ms.unwrap_or(0.0),
+        keyframes_updated: r
+            .keyframes_updated
+            .as_deref()
+            .map(|u| proto::KeyframesUpdated {
+                keyframes: u
+                    .keyframes
+                    .iter()
+                    .map(|&(index, timestamp, t_cw)| proto::KeyframePose {
+                        index: index as u64,
+                        timestamp,
+                        pose: Some(pose_to_proto(&t_cw)),
+                    })
+                    .collect(),
+                loop_closed: u.loop_closed,
+                mapped_indices: u.mapped.iter().map(|&i| i as u64).collect(),
+            }),
+        anchor_index: r.anchor_index as u64,
+        mapping_lag: r.mapping_lag,
+        keyframes_skipped: r.keyframes_skipped,
+    }
+}
+
+/// A camera-from-world pose as the wire's camera centre and camera-to-world rotation.
+fn pose_to_proto(t_cw: &crate::geometry::Se3) -> proto::Pose {
+    let t_wc = world_from_camera(t_cw);
+    let q = t_wc.rotation;
+    proto::Pose {
+        tx: t_wc.translation.x,
+        ty: t_wc.translation.y,
+        tz: t_wc.translation.z,
+        qx: q.x,
+        qy: q.y,
+        qz: q.z,
+        qw: q.w,
     }
 }
 
@@ -717,6 +770,7 @@ impl Reconstruction for ReconstructionService {
             max_gaussians: Some(limits.max_gaussians),
             max_frame_bytes: Some(limits.max_frame_bytes as usize),
             idle_timeout: Some(Duration::from_secs(limits.idle_timeout_s as u64)),
+            live: live_from_proto(r.overload, r.max_pending_keyframes)?,
         };
         let (session, _created) = self.manager.create_for(client.as_deref(), opts)?;
         let resp = proto::CreateSessionResponse {

@@ -4,7 +4,9 @@
 
 pub mod backfill;
 pub mod expand;
+pub mod frontend;
 pub mod keyframe;
+pub mod live;
 pub mod loop_closure;
 pub mod odometry;
 pub mod pipeline;

@@ -22,7 +22,7 @@ use crate::image::DepthImage;
 use crate::image::GrayImage;
 use crate::prior::{GeometryPrior, PriorError};
 use crate::rng::SeededRng;
-use crate::slam::keyframe::{FlowParams, KeyframeSelector};
+use crate::slam::keyframe::FlowParams;
 use crate::splat::loss::Target;
 use crate::splat::raster::{Camera, Rasterizer};
 use crate::splat::train::{Trainer, View};
@@ -30,10 +30,11 @@ use crate::splat::GaussianMap;
 
 use super::backfill::{BackfillKeyframes, DepthView, KeptFrame, KeptFrames};
 use super::expand::{fill_holes_far, ExpandParams, Expander};
+use super::frontend::{DepthTracker, FrameLog};
 use super::loop_closure::{
     global_adjustment_schedule, LoopCloser, LoopClosureConfig, LoopConstraint, LoopStats,
 };
-use super::odometry::{align, OdometryParams, RgbdImage};
+use super::odometry::{OdometryParams, RgbdImage};
 use super::place::PlaceDescriptor;
 use super::prune::{prune, PruneParams};
 use super::tracking::{track, TrackingError};
@@ -236,6 +237,9 @@ pub enum PipelineError {
     Prior(#[from] PriorError),
     #[error(transparent)]
     Gpu(#[from] GpuError),
+    /// Mapping behind tracking stopped (its first error was reported before).
+    #[error("mapping stopped: {0}")]
+    Mapping(String),
 }
 
 /// One frame handed to the pipeline.
@@ -368,19 +372,19 @@ pub struct Pipeline {
     raster: Rasterizer,
     expander: Expander,
     map: GaussianMap,
-    selector: KeyframeSelector,
+    /// RGB-D tracking and (both paths) the optical-flow keyframe selection.
+    tracker: DepthTracker,
     windows: SlidingWindows,
     /// One training view per keyframe (camera = its current pose), aligned with `keyframes`.
     views: Vec<View>,
     keyframes: Vec<KeyframeInfo>,
-    frames: Vec<FrameOutput>,
-    /// Per frame: the keyframe it was tracked from (index into `views`) and its pose relative
-    /// to it, so that frames follow when the joint optimisation moves their keyframe.
-    anchors: Vec<(usize, Se3)>,
-    /// The previous frame's intensity and depth with its pose, for the tracking fallback.
-    previous: Option<(RgbdImage, Se3)>,
-    /// The last keyframe's intensity and depth (its pose is its view's).
-    keyframe_rgbd: Option<RgbdImage>,
+    /// Every frame's pose as an offset from the keyframe it was tracked from, so that frames
+    /// follow when the joint optimisation moves their keyframe. Empty while a
+    /// [`LivePipeline`](super::live::LivePipeline) keeps it on the tracking side.
+    log: FrameLog,
+    /// While the frame log is kept elsewhere: what moved keyframes since the last
+    /// [`take_keyframe_moves`](Self::take_keyframe_moves), for that log to follow.
+    moves: Option<KeyframeMoves>,
     totals: StageTimes,
     /// Frames handed to `process` (monocular frames may not be in `frames` yet).
     received: usize,
@@ -421,7 +425,10 @@ impl Pipeline {
             raster: Rasterizer::new(ctx.clone()),
             expander: Expander::new(ctx.clone(), cfg.expand.clone()),
             map: GaussianMap::new(ctx.clone(), cfg.initial_map_capacity),
-            selector: KeyframeSelector::with_params(
+            tracker: DepthTracker::new(
+                intrinsics,
+                cfg.odometry.clone(),
+                cfg.tracking_reference,
                 cfg.keyframe_threshold_px,
                 cfg.keyframe_reference_width,
                 cfg.flow.clone(),
@@ -429,10 +436,8 @@ impl Pipeline {
             windows: SlidingWindows::new(cfg.window.max(1)),
             views: Vec::new(),
             keyframes: Vec::new(),
-            frames: Vec::new(),
-            anchors: Vec::new(),
-            previous: None,
-            keyframe_rgbd: None,
+            log: FrameLog::default(),
+            moves: None,
             totals: StageTimes::default(),
             received: 0,
             mono: None,
@@ -534,7 +539,14 @@ impl Pipeline {
     /// Every frame processed so far, with its current pose estimate (frames follow their
     /// keyframe when the joint optimisation moves it).
     pub fn frames(&self) -> &[FrameOutput] {
-        &self.frames
+        self.log.frames()
+    }
+
+    /// The frame index of the keyframe frame `index`'s pose follows (`None` for a frame not
+    /// resolved yet).
+    pub fn anchor_frame(&self, index: usize) -> Option<usize> {
+        let view = self.log.anchor(index)?;
+        self.keyframes.get(view).map(|k| k.frame)
     }
 
     /// (frame index, timestamp, current pose) of every keyframe.
@@ -568,12 +580,13 @@ impl Pipeline {
         }
     }
 
+    /// The map rendered from `camera` as intensity and depth (see [`render_rgbd`]).
+    pub(super) fn render_rgbd(&self, camera: &Camera) -> Result<RgbdImage, GpuError> {
+        render_rgbd(&self.ctx, &self.raster, &self.map, camera)
+    }
+
     fn camera(&self, t_cw: Se3) -> Camera {
-        Camera {
-            t_cw,
-            intrinsics: self.intrinsics,
-            background: [0.0; 3],
-        }
+        plain_camera(self.intrinsics, t_cw)
     }
 
     /// Processes the next frame. A bad frame is rejected with an error and leaves the session
@@ -604,48 +617,44 @@ impl Pipeline {
     }
 
     /// [`process`](Self::process) for a frame with sensor depth (`index`: its number; the
-    /// size is checked).
+    /// size is checked): the tracking side ([`DepthTracker`]) then, for a keyframe, the
+    /// mapping side ([`map_keyframe`](Self::map_keyframe)), in line.
     fn process_depth(
         &mut self,
         frame: FrameInput,
         index: usize,
     ) -> Result<FrameOutput, PipelineError> {
         let (w, h) = frame.rgb.dimensions();
-        let depth = frame.depth.ok_or(PipelineError::MissingDepth { index })?;
-        if (depth.width, depth.height) != (w, h) {
-            return Err(PipelineError::DepthSize {
-                index,
-                dw: depth.width,
-                dh: depth.height,
-                w,
-                h,
-            });
-        }
-        let target = Target::upload(&self.ctx, &frame.rgb, Some(&depth))?;
-        let pyramid = self
-            .trainer
-            .pyramid(target, self.cfg.optim.pyramid_levels)?;
+        let depth = checked_depth(&frame, index)?;
 
         // Pose: constant-velocity prediction, refined by rendering-based tracking.
         let t0 = StageTimer::start("tracking");
-        let predicted = match index {
-            0 => Se3::IDENTITY,
-            1 => self.frames[0].t_cw,
-            _ => {
-                let (a, b) = (self.frames[index - 2].t_cw, self.frames[index - 1].t_cw);
-                (b * a.inverse()) * b
-            }
-        };
+        let predicted = self.log.constant_velocity();
         let current = RgbdImage::new(
             w,
             h,
             crate::image::GrayImage::from_rgb8(&frame.rgb).data,
             depth.data.clone(),
         );
-        let (pose, source) = self.track_frame(index, predicted, &current)?;
-        let mut view = View::new(self.camera(pose), pyramid)
-            .with_learning_rates(self.cfg.tracking_lr, self.cfg.optim.exposure_lr);
+        let (mut t_cw, source) = {
+            let (tracker, log) = (&self.tracker, &self.log);
+            let (raster, map, ctx) = (&self.raster, &self.map, &self.ctx);
+            let k = self.intrinsics;
+            let mut model = |t_cw: Se3| {
+                if map.is_empty() {
+                    return Ok(None);
+                }
+                render_rgbd(ctx, raster, map, &plain_camera(k, t_cw)).map(Some)
+            };
+            tracker.track(log, predicted, &current, &mut model)?
+        };
         if source != TrackingSource::First && self.cfg.tracking_iterations > 0 {
+            let target = Target::upload(&self.ctx, &frame.rgb, Some(&depth))?;
+            let pyramid = self
+                .trainer
+                .pyramid(target, self.cfg.optim.pyramid_levels)?;
+            let mut view = View::new(self.camera(t_cw), pyramid)
+                .with_learning_rates(self.cfg.tracking_lr, self.cfg.optim.exposure_lr);
             match track(
                 &mut self.trainer,
                 &self.map,
@@ -653,9 +662,9 @@ impl Pipeline {
                 self.cfg.tracking_iterations,
                 &self.cfg.optim.loss,
             ) {
-                Ok(r) => view.camera.t_cw = r.t_cw,
+                Ok(r) => t_cw = r.t_cw,
                 // Keep the alignment's pose rather than a broken refinement.
-                Err(TrackingError::Diverged) => view.camera.t_cw = pose,
+                Err(TrackingError::Diverged) => {}
                 Err(TrackingError::Gpu(e)) => return Err(e.into()),
             }
         }
@@ -663,48 +672,46 @@ impl Pipeline {
 
         let t1 = StageTimer::start("keyframe_selection");
         let gray = GrayImage::from_rgb8(&frame.rgb);
-        let mut is_keyframe = self.selector.is_keyframe(&gray);
-        let can_grow = self.map.len() < self.gaussian_limit;
-        if let (false, true, Some(c)) = (is_keyframe, can_grow, self.cfg.coverage_keyframes) {
-            let uncovered = self.uncovered_fraction(&view.camera, &depth)?;
-            tracing::debug!(index, uncovered, "coverage");
-            if uncovered > self.coverage_floor + c.max_uncovered {
-                tracing::info!(index, uncovered, "keyframe by coverage");
-                self.selector.mark_keyframe(&gray);
-                is_keyframe = true;
-            }
+        let (mut is_keyframe, _) = self.tracker.flow_keyframe(&gray, true);
+        if !is_keyframe && self.is_uncovered(index, t_cw, &depth)? {
+            self.tracker.mark_keyframe(&gray);
+            is_keyframe = true;
         }
         self.totals.keyframe_selection_ms += t1.ms();
         let mut out = FrameOutput {
             index,
             timestamp: frame.timestamp,
-            t_cw: view.camera.t_cw,
+            t_cw,
             keyframe: is_keyframe,
             tracking: source,
             loop_closed: false,
         };
         if is_keyframe {
             let new = DepthView {
-                t_cw: view.camera.t_cw,
+                t_cw,
                 depth: &depth,
             };
             self.backfill(Some(new))?;
-            if let (Some((rng, rate)), Some(last)) = (&mut self.drift, self.views.last()) {
-                view.camera.t_cw = drifted(view.camera.t_cw, last.camera.t_cw, rng, *rate);
-            }
-            out.t_cw = self.add_keyframe(index, frame.timestamp, view, &frame.rgb, &depth)?;
-            self.keep_keyframe_depth(&depth);
-            if self.cfg.coverage_keyframes.is_some() {
-                let camera = self.views.last().expect("a keyframe was added").camera;
-                self.coverage_floor = self.uncovered_fraction(&camera, &depth)?;
-            }
-            self.keyframe_rgbd = Some(current.clone());
-            if self.loop_closer.is_some() {
-                let place_rgb = self.place_image(&frame.rgb, frame.full_rgb.as_deref());
-                (out.t_cw, out.loop_closed) = self.close_loops(place_rgb, current.clone())?;
-            }
-        }
-        if let (false, Some(c)) = (is_keyframe, self.cfg.backfill_keyframes) {
+            // Backfill may have added keyframes: the offset is from the reference keyframe's
+            // pose as it is now.
+            let reference = self
+                .tracker
+                .reference_view()
+                .map(|v| (v, t_cw * self.views[v].camera.t_cw.inverse()));
+            let job = KeyframeJob {
+                index,
+                timestamp: frame.timestamp,
+                reference,
+                rgb: frame.rgb,
+                full_rgb: frame.full_rgb,
+                depth,
+                rgbd: current.clone(),
+            };
+            let mapped = self.map_keyframe(job)?;
+            (out.t_cw, out.loop_closed) = (mapped.t_cw, mapped.loop_closed);
+            self.tracker
+                .keyframe_made(current.clone(), self.views.len() - 1, index);
+        } else if let Some(c) = self.cfg.backfill_keyframes {
             let kept = KeptFrame {
                 index,
                 rgb: frame.rgb,
@@ -712,13 +719,65 @@ impl Pipeline {
             };
             self.kept.push(kept, c.max_frames);
         }
-        self.previous = Some((current, out.t_cw));
+        self.tracker.set_previous(current);
         self.received += 1;
         let anchor = self.views.len() - 1;
-        self.anchors
-            .push((anchor, out.t_cw * self.views[anchor].camera.t_cw.inverse()));
-        self.frames.push(out);
+        self.log.push(out, anchor, self.views[anchor].camera.t_cw);
         Ok(out)
+    }
+
+    /// The coverage keyframe test ([`CoverageKeyframes`]) for a frame at `t_cw`: whether the
+    /// map leaves too much of its measured depth uncovered (never while the map is full).
+    pub(super) fn is_uncovered(
+        &self,
+        index: usize,
+        t_cw: Se3,
+        depth: &DepthImage,
+    ) -> Result<bool, GpuError> {
+        let Some(c) = self.cfg.coverage_keyframes else {
+            return Ok(false);
+        };
+        if self.map.len() >= self.gaussian_limit {
+            return Ok(false);
+        }
+        let uncovered = self.uncovered_fraction(&self.camera(t_cw), depth)?;
+        tracing::debug!(index, uncovered, "coverage");
+        let is = uncovered > self.coverage_floor + c.max_uncovered;
+        if is {
+            tracing::info!(index, uncovered, "keyframe by coverage");
+        }
+        Ok(is)
+    }
+
+    /// The mapping side of a new RGB-D keyframe: its map expansion and the window's joint
+    /// optimisation (paper §III-C–D), then loop closure (§III-E). Its initial pose is
+    /// `job.reference`'s offset from that keyframe's pose as the mapper has it now, so a job
+    /// queued while earlier keyframes were being mapped starts from where they ended.
+    pub(super) fn map_keyframe(&mut self, job: KeyframeJob) -> Result<Mapped, PipelineError> {
+        let t_cw = job.reference.map_or(Se3::IDENTITY, |(v, t_rel)| {
+            t_rel * self.views[v].camera.t_cw
+        });
+        let target = Target::upload(&self.ctx, &job.rgb, Some(&job.depth))?;
+        let pyramid = self
+            .trainer
+            .pyramid(target, self.cfg.optim.pyramid_levels)?;
+        let mut view = View::new(self.camera(t_cw), pyramid)
+            .with_learning_rates(self.cfg.tracking_lr, self.cfg.optim.exposure_lr);
+        if let (Some((rng, rate)), Some(last)) = (&mut self.drift, self.views.last()) {
+            view.camera.t_cw = drifted(view.camera.t_cw, last.camera.t_cw, rng, *rate);
+        }
+        let mut t_cw = self.add_keyframe(job.index, job.timestamp, view, &job.rgb, &job.depth)?;
+        self.keep_keyframe_depth(&job.depth);
+        if self.cfg.coverage_keyframes.is_some() {
+            let camera = self.views.last().expect("a keyframe was added").camera;
+            self.coverage_floor = self.uncovered_fraction(&camera, &job.depth)?;
+        }
+        let mut loop_closed = false;
+        if self.loop_closer.is_some() {
+            let place_rgb = self.place_image(&job.rgb, job.full_rgb.as_deref());
+            (t_cw, loop_closed) = self.close_loops(place_rgb, job.rgbd)?;
+        }
+        Ok(Mapped { t_cw, loop_closed })
     }
 
     /// `backfill_keyframes`: while a frame kept since the last keyframe is too little seen by
@@ -743,7 +802,7 @@ impl Pipeline {
                 })
                 .collect();
             keyframes.extend(new);
-            let frames = &self.frames;
+            let frames = &self.log.frames;
             let taken =
                 self.kept
                     .take_least_seen(&self.intrinsics, &keyframes, |i| frames[i].t_cw, &c);
@@ -762,7 +821,7 @@ impl Pipeline {
     /// keyframe would be, and its frame record says so from now on.
     fn add_kept_keyframe(&mut self, kept: KeptFrame) -> Result<(), PipelineError> {
         let KeptFrame { index, rgb, depth } = kept;
-        let record = self.frames[index];
+        let record = self.log.frames[index];
         let target = Target::upload(&self.ctx, &rgb, Some(&depth))?;
         let pyramid = self
             .trainer
@@ -773,8 +832,8 @@ impl Pipeline {
             view.camera.t_cw = drifted(view.camera.t_cw, last.camera.t_cw, rng, *rate);
         }
         let mut t_cw = self.add_keyframe(index, record.timestamp, view, &rgb, &depth)?;
-        self.anchors[index] = (self.views.len() - 1, Se3::IDENTITY);
-        self.frames[index].keyframe = true;
+        self.log.anchors[index] = (self.views.len() - 1, Se3::IDENTITY);
+        self.log.frames[index].keyframe = true;
         self.backfilled += 1;
         let (w, h) = rgb.dimensions();
         let rgbd = RgbdImage::new(w, h, GrayImage::from_rgb8(&rgb).data, depth.data.clone());
@@ -782,9 +841,9 @@ impl Pipeline {
         if self.loop_closer.is_some() {
             let closed;
             (t_cw, closed) = self.close_loops(&rgb, rgbd)?;
-            self.frames[index].loop_closed |= closed;
+            self.log.frames[index].loop_closed |= closed;
         }
-        self.frames[index].t_cw = t_cw;
+        self.log.frames[index].t_cw = t_cw;
         Ok(())
     }
 
@@ -816,46 +875,6 @@ impl Pipeline {
         self.kept.contains(index)
     }
 
-    /// The frame's pose by dense alignment against the configured reference; if that covers
-    /// too little of the view, against the previous frame; else the prediction itself.
-    fn track_frame(
-        &self,
-        index: usize,
-        predicted: Se3,
-        current: &RgbdImage,
-    ) -> Result<(Se3, TrackingSource), PipelineError> {
-        if index == 0 {
-            return Ok((predicted, TrackingSource::First));
-        }
-        let k = &self.intrinsics;
-        let p = &self.cfg.odometry;
-        match self.cfg.tracking_reference {
-            TrackingReference::Keyframe => {
-                if let (Some(rgbd), Some(view)) = (&self.keyframe_rgbd, self.views.last()) {
-                    let t_ref = view.camera.t_cw;
-                    if let Ok(r) = align(rgbd, current, k, predicted * t_ref.inverse(), p) {
-                        return Ok((r.t_cur_ref * t_ref, TrackingSource::Keyframe));
-                    }
-                }
-            }
-            TrackingReference::Model if !self.map.is_empty() => {
-                let model = self.render_rgbd(&self.camera(predicted))?;
-                if let Ok(r) = align(&model, current, k, Se3::IDENTITY, p) {
-                    return Ok((r.t_cur_ref * predicted, TrackingSource::Model));
-                }
-            }
-            TrackingReference::Model => {}
-        }
-        if let Some((prev, t_prev)) = &self.previous {
-            // Start from the predicted motion relative to the previous frame.
-            let init = predicted * t_prev.inverse();
-            if let Ok(r) = align(prev, current, k, init, p) {
-                return Ok((r.t_cur_ref * *t_prev, TrackingSource::PreviousFrame));
-            }
-        }
-        Ok((predicted, TrackingSource::Lost))
-    }
-
     /// The fraction of `depth`'s measured pixels where the map rendered from `camera` is not
     /// opaque ([`CoverageKeyframes`]); 0 for an empty map or a frame without depth.
     fn uncovered_fraction(&self, camera: &Camera, depth: &DepthImage) -> Result<f32, GpuError> {
@@ -873,20 +892,6 @@ impl Pipeline {
             }
         }
         Ok(uncovered as f32 / measured.max(1) as f32)
-    }
-
-    /// The map rendered from `camera` as intensity and depth; depth only where the render is
-    /// mostly opaque (α > 0.5), normalised by α (the rasterizer's depth is Σ zᵢαᵢTᵢ).
-    fn render_rgbd(&self, camera: &Camera) -> Result<RgbdImage, GpuError> {
-        let planes = self.raster.forward(&self.map, camera)?.read(&self.ctx)?;
-        let (w, h) = (camera.width(), camera.height());
-        let hw = (w * h) as usize;
-        let c = |ch: usize, p: usize| planes[ch * hw + p].clamp(0.0, 1.0);
-        let intensity = (0..hw)
-            .map(|p| 0.299 * c(0, p) + 0.587 * c(1, p) + 0.114 * c(2, p))
-            .collect();
-        let depth = crate::slam::view::expected_depth(&planes, hw);
-        Ok(RgbdImage::new(w, h, intensity, depth))
     }
 
     /// Expands the map from the keyframe, then optimises map and window poses together (the
@@ -1049,8 +1054,10 @@ impl Pipeline {
         );
         self.map.write(&gaussians);
         // A frame's offset from its keyframe is in the keyframe's scale (Sim(3) corrections).
-        for (kf, t_rel) in &mut self.anchors {
-            t_rel.translation *= optimized.corrections[*kf].scale;
+        let scales: Vec<f64> = optimized.corrections.iter().map(|c| c.scale).collect();
+        self.log.rescale(&scales);
+        if let Some(m) = &mut self.moves {
+            m.rescales.push(scales);
         }
         // (RGB-D: `previous` is replaced by this keyframe's frame right after.)
         self.refresh_frame_poses(0);
@@ -1076,7 +1083,7 @@ impl Pipeline {
 
     /// Runs up to `budget` of the queued global-adjustment steps (map only, one keyframe a
     /// step, at full resolution).
-    fn run_deferred_global_steps(&mut self, budget: usize) -> Result<(), PipelineError> {
+    pub(super) fn run_deferred_global_steps(&mut self, budget: usize) -> Result<(), PipelineError> {
         if self.deferred_global.is_empty() || budget == 0 {
             return Ok(());
         }
@@ -1147,11 +1154,64 @@ impl Pipeline {
     /// Re-derives the pose of every frame anchored at keyframe `first` or later from the
     /// keyframe's current pose.
     fn refresh_frame_poses(&mut self, first: usize) {
-        for (f, (kf, t_rel)) in self.frames.iter_mut().zip(&self.anchors) {
-            if *kf >= first {
-                f.t_cw = *t_rel * self.views[*kf].camera.t_cw;
-            }
+        let poses: Vec<Se3> = self.views.iter().map(|v| v.camera.t_cw).collect();
+        self.log.follow(first, &poses);
+        if let Some(m) = &mut self.moves {
+            m.first = Some(m.first.map_or(first, |f| f.min(first)));
         }
+    }
+
+    /// The keyframe moves since the last call, for a frame log kept elsewhere (`None` while
+    /// the pipeline keeps its own).
+    pub(super) fn take_keyframe_moves(&mut self) -> Option<KeyframeMoves> {
+        self.moves.as_mut().map(std::mem::take)
+    }
+
+    /// Hands the tracking side (the RGB-D tracker and the frame log) to a caller that runs it
+    /// apart from mapping; until [`attach_tracking`](Self::attach_tracking), keyframe moves
+    /// are recorded for it instead.
+    pub(super) fn detach_tracking(&mut self) -> (DepthTracker, FrameLog) {
+        self.moves = Some(KeyframeMoves::default());
+        let placeholder = DepthTracker::new(
+            self.intrinsics,
+            self.cfg.odometry.clone(),
+            self.cfg.tracking_reference,
+            self.cfg.keyframe_threshold_px,
+            self.cfg.keyframe_reference_width,
+            self.cfg.flow.clone(),
+        );
+        let tracker = std::mem::replace(&mut self.tracker, placeholder);
+        (tracker, std::mem::take(&mut self.log))
+    }
+
+    /// Takes the tracking side back (it has followed every move so far), with the number of
+    /// frames it received.
+    pub(super) fn attach_tracking(
+        &mut self,
+        tracker: DepthTracker,
+        log: FrameLog,
+        received: usize,
+    ) {
+        self.tracker = tracker;
+        self.log = log;
+        self.received = received;
+        self.moves = None;
+    }
+
+    /// The configuration it runs with.
+    pub(super) fn cfg(&self) -> &PipelineConfig {
+        &self.cfg
+    }
+
+    /// Adds the time tracking and keyframe selection took apart from the pipeline (ms).
+    pub(super) fn add_tracking_times(&mut self, tracking_ms: f64, selection_ms: f64) {
+        self.totals.tracking_ms += tracking_ms;
+        self.totals.keyframe_selection_ms += selection_ms;
+    }
+
+    /// The current pose of every keyframe, by view index.
+    pub(super) fn view_poses(&self) -> Vec<Se3> {
+        self.views.iter().map(|v| v.camera.t_cw).collect()
     }
 
     /// Finishes the session: `final_iterations` steps over the keyframes (the map, and the
@@ -1282,6 +1342,83 @@ impl Pipeline {
     fn render(&self, camera: &Camera) -> Result<RgbImage, GpuError> {
         Ok(crate::slam::view::render_view(&self.raster, &self.map, self.far_field(), camera)?.rgb)
     }
+}
+
+/// The frame's sensor depth, checked against its size.
+pub(super) fn checked_depth(frame: &FrameInput, index: usize) -> Result<DepthImage, PipelineError> {
+    let (w, h) = frame.rgb.dimensions();
+    let depth = frame
+        .depth
+        .clone()
+        .ok_or(PipelineError::MissingDepth { index })?;
+    if (depth.width, depth.height) != (w, h) {
+        return Err(PipelineError::DepthSize {
+            index,
+            dw: depth.width,
+            dh: depth.height,
+            w,
+            h,
+        });
+    }
+    Ok(depth)
+}
+
+fn plain_camera(intrinsics: PinholeIntrinsics, t_cw: Se3) -> Camera {
+    Camera {
+        t_cw,
+        intrinsics,
+        background: [0.0; 3],
+    }
+}
+
+/// The map rendered from `camera` as intensity and depth; depth only where the render is
+/// mostly opaque (α > 0.5), normalised by α (the rasterizer's depth is Σ zᵢαᵢTᵢ).
+fn render_rgbd(
+    ctx: &GpuContext,
+    raster: &Rasterizer,
+    map: &GaussianMap,
+    camera: &Camera,
+) -> Result<RgbdImage, GpuError> {
+    let planes = raster.forward(map, camera)?.read(ctx)?;
+    let (w, h) = (camera.width(), camera.height());
+    let hw = (w * h) as usize;
+    let c = |ch: usize, p: usize| planes[ch * hw + p].clamp(0.0, 1.0);
+    let intensity = (0..hw)
+        .map(|p| 0.299 * c(0, p) + 0.587 * c(1, p) + 0.114 * c(2, p))
+        .collect();
+    let depth = crate::slam::view::expected_depth(&planes, hw);
+    Ok(RgbdImage::new(w, h, intensity, depth))
+}
+
+/// A new RGB-D keyframe handed from tracking to mapping.
+pub struct KeyframeJob {
+    pub index: usize,
+    pub timestamp: f64,
+    /// The keyframe it was tracked from (view index) and its pose relative to it; `None` for
+    /// the session's first keyframe (the world frame).
+    pub reference: Option<(usize, Se3)>,
+    pub rgb: RgbImage,
+    pub full_rgb: Option<Arc<RgbImage>>,
+    pub depth: DepthImage,
+    /// Its intensity and depth (loop closure keeps them).
+    pub rgbd: RgbdImage,
+}
+
+/// What mapping a keyframe gave: its pose after the joint optimisation (and any loop
+/// correction), and whether a loop was closed.
+#[derive(Clone, Copy, Debug)]
+pub struct Mapped {
+    pub t_cw: Se3,
+    pub loop_closed: bool,
+}
+
+/// What moved keyframes since a frame log kept elsewhere last followed: every keyframe from
+/// `first` on has a new pose, and loop corrections scaled the offsets anchored at each
+/// keyframe (in order).
+#[derive(Clone, Debug, Default)]
+pub struct KeyframeMoves {
+    pub first: Option<usize>,
+    pub rescales: Vec<Vec<f64>>,
 }
 
 #[cfg(test)]

@@ -706,13 +706,14 @@ async fn log_mcap(
 }
 
 /// Server-sent events from now on: `frame` per processed frame (pose camera-to-world,
-/// keyframe flag, tracking source, Gaussians, queue depth, worker time), `loop` when a
-/// keyframe closed a loop (poses and map corrected: the correction's time and the loop
-/// counts), `keyframe` after a keyframe grew the map, `lagged` when this watcher fell behind
-/// and skipped events, and `end` (the session's final state) last. A finished session sends
-/// `end` at once.
+/// keyframe flag, tracking source, Gaussians, queue depth, worker time, anchor keyframe,
+/// mapping lag), `keyframes_updated` after it when mapping (behind tracking) moved keyframes
+/// (their new poses, as `FrameResultJson.keyframes_updated`), `loop` when mapping closed a
+/// loop (poses and map corrected: the correction's time and the loop counts), `keyframe`
+/// after a keyframe frame, `lagged` when this watcher fell behind and skipped events, and
+/// `end` (the session's final state) last. A finished session sends `end` at once.
 #[utoipa::path(get, path = "/v1/sessions/{id}/events", tag = "results", params(("id" = String, Path, description = "The session id")), security(("bearer" = [])), responses(
-    (status = 200, description = "Server-sent events: frame, loop, keyframe, lagged, end (JSON data)", content_type = "text/event-stream"),
+    (status = 200, description = "Server-sent events: frame, keyframes_updated, loop, keyframe, lagged, end (JSON data)", content_type = "text/event-stream"),
     (status = 401, description = "No token or API key", body = ProblemBody, content_type = "application/problem+json"), (status = 403, description = "A token of another session", body = ProblemBody, content_type = "application/problem+json"), (status = 404, description = "No such session", body = ProblemBody, content_type = "application/problem+json")))]
 async fn events(
     State(st): State<AppState>,
@@ -748,12 +749,22 @@ async fn events(
                         "map_full": r.map_full,
                         "queue_depth": r.queue_depth,
                         "processing_ms": r.processing_ms,
+                        "anchor_index": r.anchor_index,
+                        "mapping_lag": r.mapping_lag,
                     });
                     if let (Some(a), serde_json::Value::Object(b)) = (v.as_object_mut(), extra) {
                         a.extend(b);
                     }
                     if tx.send(json("frame", v)).await.is_err() {
                         return;
+                    }
+                    // Mapping behind tracking moved keyframes (and the frames that follow them).
+                    let revised = FrameResultJson::from(r.as_ref()).keyframes_updated;
+                    if let Some(u) = revised {
+                        let u = serde_json::to_value(u).expect("poses serialise");
+                        if tx.send(json("keyframes_updated", u)).await.is_err() {
+                            return;
+                        }
                     }
                     if let Some(ms) = r.loop_correction_ms {
                         let l = serde_json::json!({

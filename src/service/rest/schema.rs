@@ -278,6 +278,36 @@ pub struct FrameResultJson {
     pub map_full: bool,
     pub loop_closed: bool,
     pub loop_correction_ms: f64,
+    /// Keyframe poses that mapping revised since the previous result (as gRPC's
+    /// `KeyframesUpdated`: frames anchored at a moved keyframe move with it).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub keyframes_updated: Option<KeyframesUpdatedJson>,
+    /// The keyframe this frame's pose follows (its frame index).
+    #[serde(default)]
+    pub anchor_index: u64,
+    /// Keyframes tracked but not yet mapped after this frame.
+    #[serde(default)]
+    pub mapping_lag: u32,
+    /// Frames whose keyframe the session's overload policy refused so far.
+    #[serde(default)]
+    pub keyframes_skipped: u64,
+}
+
+/// Revised keyframe poses (gRPC `KeyframesUpdated`).
+#[derive(Serialize, Deserialize, ToSchema)]
+pub struct KeyframesUpdatedJson {
+    pub keyframes: Vec<KeyframePoseJson>,
+    pub loop_closed: bool,
+    /// Frame indices of the keyframes whose mapping finished since the previous result.
+    pub mapped_indices: Vec<u64>,
+}
+
+/// A keyframe's frame index with its pose.
+#[derive(Serialize, Deserialize, ToSchema)]
+pub struct KeyframePoseJson {
+    pub index: u64,
+    #[serde(flatten)]
+    pub pose: PoseJson,
 }
 
 impl From<&FrameReport> for FrameResultJson {
@@ -298,6 +328,24 @@ impl From<&FrameReport> for FrameResultJson {
             map_full: r.map_full,
             loop_closed: r.loop_correction_ms.is_some(),
             loop_correction_ms: r.loop_correction_ms.unwrap_or(0.0),
+            keyframes_updated: r
+                .keyframes_updated
+                .as_deref()
+                .map(|u| KeyframesUpdatedJson {
+                    keyframes: u
+                        .keyframes
+                        .iter()
+                        .map(|&(index, timestamp, t_cw)| KeyframePoseJson {
+                            index: index as u64,
+                            pose: PoseJson::new(timestamp, &t_cw),
+                        })
+                        .collect(),
+                    loop_closed: u.loop_closed,
+                    mapped_indices: u.mapped.iter().map(|&i| i as u64).collect(),
+                }),
+            anchor_index: r.anchor_index as u64,
+            mapping_lag: r.mapping_lag,
+            keyframes_skipped: r.keyframes_skipped,
         }
     }
 }

@@ -258,6 +258,7 @@ impl SessionManager {
             vggt: self.cfg.vggt.clone(),
             megaloc: self.cfg.megaloc.clone(),
             pipeline: None,
+            held_updates: Vec::new(),
             recorder: None,
             metrics: self.metrics.clone(),
         };

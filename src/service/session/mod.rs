@@ -198,6 +198,8 @@ pub struct SessionOptions {
     pub max_gaussians: Option<u64>,
     pub max_frame_bytes: Option<usize>,
     pub idle_timeout: Option<Duration>,
+    /// RGB-D sessions: how far mapping may fall behind tracking, and what happens then.
+    pub live: crate::slam::live::LiveConfig,
 }
 
 /// A decoded frame at the client's resolution, validated against the session.
@@ -210,7 +212,7 @@ pub struct DecodedFrame {
 }
 
 /// What the worker answers per frame.
-#[derive(Clone, Copy, Debug)]
+#[derive(Clone, Debug)]
 pub struct FrameReport {
     pub sequence: u64,
     /// The map has reached the session's Gaussian limit and no longer grows.
@@ -224,6 +226,45 @@ pub struct FrameReport {
     pub loops: LoopCounts,
     /// This keyframe closed a loop: how long the correction took (ms).
     pub loop_correction_ms: Option<f64>,
+    /// Keyframes whose poses mapping revised since the previous result (mapping behind
+    /// tracking), merged.
+    pub keyframes_updated: Option<std::sync::Arc<KeyframeRevision>>,
+    /// The frame index of the keyframe this frame's pose follows.
+    pub anchor_index: usize,
+    /// Keyframes tracked but not mapped yet after this frame.
+    pub mapping_lag: u32,
+    /// Frames whose keyframe the overload policy refused so far.
+    pub keyframes_skipped: u64,
+}
+
+/// Revised keyframe poses, several mapper reports merged (each keyframe at its latest pose).
+#[derive(Clone, Debug, Default)]
+pub struct KeyframeRevision {
+    /// (frame index, timestamp, pose), by frame index.
+    pub keyframes: Vec<(usize, f64, crate::geometry::Se3)>,
+    pub loop_closed: bool,
+    /// Frame indices of the keyframes whose mapping finished.
+    pub mapped: Vec<usize>,
+}
+
+impl KeyframeRevision {
+    /// Merges `updates` (oldest first): `None` when there are none.
+    pub fn merge(updates: &[crate::slam::live::KeyframesUpdated]) -> Option<Self> {
+        if updates.is_empty() {
+            return None;
+        }
+        let mut latest = std::collections::BTreeMap::new();
+        let mut r = Self::default();
+        for u in updates {
+            for &(index, timestamp, t_cw) in &u.keyframes {
+                latest.insert(index, (index, timestamp, t_cw));
+            }
+            r.loop_closed |= u.loop_closed;
+            r.mapped.push(u.mapped_frame);
+        }
+        r.keyframes = latest.into_values().collect();
+        Some(r)
+    }
 }
 
 impl FrameReport {
@@ -519,7 +560,7 @@ pub struct Session {
 /// What a session's watchers are told.
 #[derive(Clone, Debug)]
 pub enum SessionEvent {
-    Frame(FrameReport),
+    Frame(Box<FrameReport>),
     /// The session closed or failed; no event follows.
     Ended(SessionState),
 }
@@ -621,9 +662,9 @@ impl Session {
         if kept.len() == RESULT_HISTORY {
             kept.pop_front();
         }
-        kept.push_back(*r);
+        kept.push_back(r.clone());
         drop(kept);
-        let _ = self.events.send(SessionEvent::Frame(*r));
+        let _ = self.events.send(SessionEvent::Frame(Box::new(r.clone())));
     }
 
     /// Up to `limit` kept results of frames with sequence numbers from `from_sequence` on,
@@ -632,7 +673,7 @@ impl Session {
         let kept = self.results.lock().unwrap();
         let oldest = kept.front().map(|r| r.sequence);
         let start = kept.partition_point(|r| r.sequence < from_sequence);
-        (kept.range(start..).take(limit).copied().collect(), oldest)
+        (kept.range(start..).take(limit).cloned().collect(), oldest)
     }
 
     /// Subscribes to the session's events from now on; `None` once it has ended (nothing will

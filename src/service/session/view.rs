@@ -51,6 +51,22 @@ pub(super) enum Control {
     FarField(oneshot::Sender<Option<RgbImage>>),
 }
 
+impl Control {
+    /// Answers the request with `e` where it can carry an error (renders, map reads), or with
+    /// nothing (the others: their senders see the request dropped).
+    pub(super) fn refuse(self, e: SessionError) {
+        match self {
+            Control::Render(_, reply) => {
+                let _ = reply.send(Err(e));
+            }
+            Control::Map(reply) => {
+                let _ = reply.send(Err(e));
+            }
+            Control::Trajectory { .. } | Control::FarField(_) => {}
+        }
+    }
+}
+
 /// The pose and camera of a request, given the session's working camera, the size of its
 /// frames (if known) and its keyframe poses.
 pub(super) fn resolve(

@@ -13,21 +13,71 @@ use crate::prior::vggt::{VggtModel, VggtPrior};
 use crate::service::metrics::Metrics;
 use crate::service::proto::foxglove::log::Level;
 use crate::service::recorder::Recorder;
+use crate::slam::live::{LiveOutput, LivePipeline, MapperSnapshot};
 use crate::slam::loop_closure::{LoopConstraint, LoopStats};
-use crate::slam::pipeline::{ConfigPatch, FrameOutput, Pipeline};
+use crate::slam::pipeline::{ConfigPatch, FrameOutput, Pipeline, PipelineError, TrackingSource};
 use crate::slam::run::{prepare_frame, write_outputs};
 use crate::trajectory::Trajectory;
 
 use super::view::{resolve, Control};
 use super::{
-    sha256_hex, DecodedFrame, FrameReport, Job, LoopCounts, Session, SessionError, SessionEvent,
-    SessionPrior, SessionState, LOG_FILE,
+    sha256_hex, DecodedFrame, FrameReport, Job, KeyframeRevision, LoopCounts, Session,
+    SessionError, SessionEvent, SessionPrior, SessionState, LOG_FILE,
 };
+
+/// A session's pipeline: RGB-D sessions map behind tracking (frames are answered as soon as
+/// they are tracked); monocular ones resolve frames per window, in line.
+pub(super) enum SessionPipeline {
+    Inline(Box<Pipeline>),
+    Live(Box<LivePipeline>),
+}
+
+impl SessionPipeline {
+    /// Runs `f` on the pipeline itself (a live session's waits for the keyframe being mapped).
+    fn read<R>(&self, f: impl FnOnce(&Pipeline) -> R) -> R {
+        match self {
+            Self::Inline(p) => f(p),
+            Self::Live(l) => f(&l.pipeline()),
+        }
+    }
+
+    fn intrinsics(&self) -> crate::geometry::PinholeIntrinsics {
+        match self {
+            Self::Inline(p) => *p.intrinsics(),
+            Self::Live(l) => *l.intrinsics(),
+        }
+    }
+
+    fn frames(&self) -> &[FrameOutput] {
+        match self {
+            Self::Inline(p) => p.frames(),
+            Self::Live(l) => l.frames(),
+        }
+    }
+
+    fn keyframe_poses(&self) -> Vec<(usize, f64, Se3)> {
+        match self {
+            Self::Inline(p) => p.keyframe_poses(),
+            Self::Live(l) => l.keyframe_poses(),
+        }
+    }
+}
 
 /// What the worker's loop received next.
 enum Next {
     Control(Control),
     Job(Job),
+}
+
+/// What a session's status shows of its pipeline.
+#[derive(Default)]
+struct Figures {
+    gaussians: u64,
+    map_full: bool,
+    stages: crate::slam::pipeline::StageTimes,
+    loops: Option<LoopCounts>,
+    last_correction_ms: Option<f64>,
+    keyframes_skipped: u64,
 }
 
 /// The pipeline side of a session, run on its own thread.
@@ -37,7 +87,10 @@ pub(super) struct Worker {
     pub(super) config_override: Option<ConfigPatch>,
     pub(super) vggt: Option<Arc<VggtModel>>,
     pub(super) megaloc: Option<Arc<crate::prior::megaloc::MegaLocModel>>,
-    pub(super) pipeline: Option<Pipeline>,
+    pub(super) pipeline: Option<SessionPipeline>,
+    /// Keyframe revisions that arrived while a control request waited for mapping: the next
+    /// frame's result carries them.
+    pub(super) held_updates: Vec<crate::slam::live::KeyframesUpdated>,
     pub(super) recorder: Option<Recorder>,
     pub(super) metrics: Arc<Metrics>,
 }
@@ -138,18 +191,30 @@ impl Worker {
     /// a failed render does not fail the session.
     fn serve(&mut self, c: Control) {
         let no_map = || SessionError::FailedPrecondition("the session has no map yet".into());
+        // Renders and reads of a live session see the map after every keyframe answered so
+        // far: wait for the mapper (at most `max_pending` keyframes).
+        let reads_map = !matches!(c, Control::Trajectory { .. });
+        if let (true, Some(SessionPipeline::Live(l))) = (reads_map, self.pipeline.as_mut()) {
+            match l.wait_until_mapped() {
+                Ok(u) => self.held_updates.extend(u),
+                Err(e) => {
+                    let e = self.fail(e);
+                    c.refuse(e);
+                    return;
+                }
+            }
+        }
         match c {
             Control::Render(req, reply) => {
                 let r = match &self.pipeline {
                     None => Err(no_map()),
                     Some(p) => {
                         let kfs: Vec<Se3> = p.keyframe_poses().iter().map(|k| k.2).collect();
-                        resolve(&req, p.intrinsics(), self.session.expected_size(), &kfs).and_then(
-                            |(t_cw, k)| {
-                                p.render_view(t_cw, k)
-                                    .map_err(|e| SessionError::Failed(format!("render: {e}")))
-                            },
-                        )
+                        let size = self.session.expected_size();
+                        resolve(&req, &p.intrinsics(), size, &kfs).and_then(|(t_cw, k)| {
+                            p.read(|p| p.render_view(t_cw, k))
+                                .map_err(|e| SessionError::Failed(format!("render: {e}")))
+                        })
                     }
                 };
                 let _ = reply.send(r);
@@ -175,15 +240,17 @@ impl Worker {
                 let r = match &self.pipeline {
                     None => Ok(Vec::new()),
                     Some(p) => p
-                        .map()
-                        .read()
+                        .read(|p| p.map().read())
                         .map_err(|e| SessionError::Failed(format!("reading the map: {e}"))),
                 };
                 let _ = reply.send(r);
             }
             Control::FarField(reply) => {
-                let far = self.pipeline.as_ref().and_then(|p| p.far_field());
-                let _ = reply.send(far.map(|f| f.to_image()));
+                let far = self
+                    .pipeline
+                    .as_ref()
+                    .and_then(|p| p.read(|p| p.far_field().map(|f| f.to_image())));
+                let _ = reply.send(far);
             }
         }
     }
@@ -247,10 +314,18 @@ impl Worker {
             }
             // The limit bounds the map itself; a full map stops growing, tracking goes on.
             pipeline.set_gaussian_limit(self.session.max_gaussians.min(usize::MAX as u64) as usize);
+            let record_maps = self.recorder.is_some();
+            let pipeline =
+                match LivePipeline::start(pipeline, self.session.requested.live, record_maps) {
+                    Ok(live) => SessionPipeline::Live(Box::new(live)),
+                    Err(inline) => {
+                        tracing::debug!(why = inline.why, "mapping in line with tracking");
+                        SessionPipeline::Inline(inline.pipeline)
+                    }
+                };
             self.pipeline = Some(pipeline);
         }
-        let pipeline = self.pipeline.as_mut().expect("created above");
-        let work = *pipeline.intrinsics();
+        let work = self.pipeline.as_ref().expect("created above").intrinsics();
         if let Some(rec) = self.recorder.as_mut() {
             let raw = prost::Message::encode_to_vec(&frame.wire);
             let depth = frame.input.depth.as_ref();
@@ -260,31 +335,53 @@ impl Worker {
         }
         let f = frame.input;
         let input = prepare_frame(f.timestamp, f.rgb, f.depth, work.width, work.height);
-        let backfilled = pipeline.backfilled_keyframes();
-        match pipeline.process(input) {
-            Ok(output) => {
-                if let Err(e) = self.record_result(&output) {
+        let answered = match self.pipeline.as_mut().expect("created above") {
+            SessionPipeline::Inline(p) => {
+                let backfilled = p.backfilled_keyframes();
+                p.process(input).map(|output| {
+                    let backfilled = p.backfilled_keyframes() - backfilled;
+                    (
+                        LiveOutput {
+                            frame: output,
+                            updates: Vec::new(),
+                            mapping_lag: 0,
+                            keyframe_skipped: false,
+                        },
+                        backfilled,
+                    )
+                })
+            }
+            SessionPipeline::Live(l) => l.process(input).map(|mut out| {
+                let mut held = std::mem::take(&mut self.held_updates);
+                held.append(&mut out.updates);
+                out.updates = held;
+                (out, 0)
+            }),
+        };
+        match answered {
+            Ok((answer, backfilled)) => {
+                let output = answer.frame;
+                if let Err(e) = self.record_result(&answer) {
                     return Err(self.fail(e));
                 }
-                let pipeline = self.pipeline.as_ref().expect("created above");
+                let figures = self.figures();
                 let mut s = self.session.status.lock().unwrap();
                 s.frames_processed += 1;
                 // Earlier frames this keyframe backfilled count too (their results are sent).
-                let backfilled = pipeline.backfilled_keyframes() - backfilled;
                 s.keyframes += output.keyframe as u64 + backfilled as u64;
-                s.gaussians = pipeline.map().len() as u64;
-                s.map_full = pipeline.map_full();
-                if output.tracking != crate::slam::pipeline::TrackingSource::Pending {
+                s.gaussians = figures.gaussians;
+                s.map_full = figures.map_full;
+                if output.tracking != TrackingSource::Pending {
                     s.last_pose = Some((output.timestamp, output.t_cw));
                 }
-                s.stages = Some(pipeline.stage_times());
-                if let (Some(l), Some(d)) = (pipeline.loop_stats(), pipeline.place_descriptor()) {
-                    s.loops = LoopCounts::new(l, d);
+                s.stages = Some(figures.stages);
+                if let Some(l) = figures.loops {
+                    s.loops = l;
                 }
-                let loop_correction_ms = pipeline
-                    .loop_stats()
-                    .filter(|_| output.loop_closed)
-                    .map(|l| l.last_correction_ms);
+                // A loop is closed by mapping a keyframe: in line, this frame's; behind
+                // tracking, one whose revision this result carries.
+                let closed = output.loop_closed || answer.updates.iter().any(|u| u.loop_closed);
+                let loop_correction_ms = figures.last_correction_ms.filter(|_| closed);
                 let m = &self.metrics;
                 if let Some(ms) = loop_correction_ms {
                     m.loop_corrections.fetch_add(1, Ordering::Relaxed);
@@ -298,6 +395,11 @@ impl Worker {
                 } else {
                     m.frame_seconds.observe(took);
                 }
+                let pipeline = self.pipeline.as_ref().expect("created above");
+                let anchor_index = match pipeline {
+                    SessionPipeline::Inline(p) => p.anchor_frame(output.index),
+                    SessionPipeline::Live(l) => l.anchor_frame(output.index),
+                };
                 Ok(FrameReport {
                     map_full: s.map_full,
                     sequence: frame.sequence,
@@ -308,9 +410,14 @@ impl Worker {
                     processing_ms: t0.elapsed().as_secs_f64() * 1e3,
                     loops: s.loops,
                     loop_correction_ms,
+                    keyframes_updated: KeyframeRevision::merge(&answer.updates).map(Arc::new),
+                    anchor_index: anchor_index.unwrap_or(output.index),
+                    mapping_lag: answer.mapping_lag as u32,
+                    keyframes_skipped: figures.keyframes_skipped,
                 })
             }
-            Err(crate::slam::pipeline::PipelineError::Gpu(e)) => Err(self.fail(e)),
+            // The device failed, or mapping behind tracking stopped (at its first error).
+            Err(e @ (PipelineError::Gpu(_) | PipelineError::Mapping(_))) => Err(self.fail(e)),
             // Bad input the checks above did not catch: the pipeline left the session as it
             // was.
             Err(e) => {
@@ -320,15 +427,69 @@ impl Worker {
         }
     }
 
-    /// Logs a processed frame: its pose; for a keyframe, the keyframes and the map.
-    fn record_result(&mut self, out: &FrameOutput) -> Result<(), Box<dyn std::error::Error>> {
+    /// The session's figures for its status: in line from the pipeline, behind tracking from
+    /// the mapper's last report (never waiting for it).
+    fn figures(&self) -> Figures {
+        match self.pipeline.as_ref() {
+            None => Figures::default(),
+            Some(SessionPipeline::Inline(p)) => Figures {
+                gaussians: p.map().len() as u64,
+                map_full: p.map_full(),
+                stages: p.stage_times(),
+                loops: p
+                    .loop_stats()
+                    .zip(p.place_descriptor())
+                    .map(|(l, d)| LoopCounts::new(l, d)),
+                last_correction_ms: p.loop_stats().map(|l| l.last_correction_ms),
+                keyframes_skipped: 0,
+            },
+            Some(SessionPipeline::Live(l)) => {
+                let snap: &MapperSnapshot = l.snapshot();
+                Figures {
+                    gaussians: snap.gaussians as u64,
+                    map_full: snap.map_full,
+                    stages: l.stage_times(),
+                    loops: snap
+                        .loop_stats
+                        .as_ref()
+                        .zip(snap.place_descriptor)
+                        .map(|(l, d)| LoopCounts::new(l, d)),
+                    last_correction_ms: snap.loop_stats.as_ref().map(|l| l.last_correction_ms),
+                    keyframes_skipped: l.keyframes_skipped() as u64,
+                }
+            }
+        }
+    }
+
+    /// Logs a processed frame: its pose; for a keyframe mapped (in line: this one), the
+    /// keyframes and the map.
+    fn record_result(&mut self, answer: &LiveOutput) -> Result<(), Box<dyn std::error::Error>> {
         let (Some(rec), Some(p)) = (self.recorder.as_mut(), self.pipeline.as_mut()) else {
             return Ok(());
+        };
+        let out = &answer.frame;
+        let p = match p {
+            SessionPipeline::Inline(p) => p,
+            SessionPipeline::Live(l) => {
+                rec.frame_pose(out.timestamp, &out.t_cw)?;
+                if !answer.updates.is_empty() {
+                    let snap = l.snapshot();
+                    if answer.updates.iter().any(|u| u.loop_closed) {
+                        let stats = snap.loop_stats.clone().unwrap_or_default();
+                        let when = format!("frame {}", out.index);
+                        log_loop(rec, &snap.loops, &snap.keyframes, &stats, &when)?;
+                    }
+                    record_mapped(rec, snap)?;
+                }
+                log_lost(rec, out)?;
+                rec.flush()?;
+                return Ok(());
+            }
         };
         for r in p.take_prior_records() {
             rec.prior(r.timestamp, &r.depth, &r.intrinsics)?;
         }
-        if out.tracking == crate::slam::pipeline::TrackingSource::Pending {
+        if out.tracking == TrackingSource::Pending {
             // No pose yet: it is logged once the window's prior has run (the trajectory
             // written at close has every frame).
             rec.flush()?;
@@ -337,7 +498,9 @@ impl Worker {
         rec.frame_pose(out.timestamp, &out.t_cw)?;
         if out.loop_closed {
             // Before the keyframe's record, which then holds the corrected poses and map.
-            log_loop(rec, p, &format!("frame {}", out.index))?;
+            let stats = p.loop_stats().cloned().unwrap_or_default();
+            let when = format!("frame {}", out.index);
+            log_loop(rec, p.loops(), &p.keyframe_poses(), &stats, &when)?;
         }
         if out.keyframe {
             let kfs: Vec<Se3> = p.keyframe_poses().iter().map(|k| k.2).collect();
@@ -352,12 +515,7 @@ impl Worker {
                 ),
             )?;
         }
-        if out.tracking == crate::slam::pipeline::TrackingSource::Lost {
-            rec.log(
-                Level::Warning,
-                &format!("frame {}: tracking lost, pose predicted", out.index),
-            )?;
-        }
+        log_lost(rec, out)?;
         // On disk before the frame is acknowledged, pose included.
         rec.flush()?;
         Ok(())
@@ -393,7 +551,8 @@ impl Worker {
     }
 
     fn finish_pipeline(&mut self) -> Result<(), SessionError> {
-        if let Some(p) = self.pipeline.as_mut() {
+        self.take_back_live();
+        if let Some(SessionPipeline::Inline(p)) = self.pipeline.as_mut() {
             let failed = self.session.status.lock().unwrap().state == SessionState::Failed;
             if !failed {
                 let corrections = |p: &Pipeline| p.loop_stats().map_or(0, |l| l.corrections);
@@ -410,7 +569,9 @@ impl Worker {
                     }
                 }
             }
-            let p = self.pipeline.as_mut().expect("checked above");
+            let Some(SessionPipeline::Inline(p)) = self.pipeline.as_mut() else {
+                unreachable!("checked above")
+            };
             if let Err(e) = write_outputs(p, &self.session.dir) {
                 return Err(self.fail(format!("{e:#}")));
             }
@@ -429,29 +590,84 @@ impl Worker {
         Ok(())
     }
 
+    /// Ends mapping behind tracking: the mapper maps the keyframes it still has, the
+    /// pipeline takes the tracking side back, and the session log gets what was mapped since
+    /// the last frame. A mapping error fails the session (its outputs are still written).
+    fn take_back_live(&mut self) {
+        let Some(SessionPipeline::Live(live)) = self.pipeline.take() else {
+            return;
+        };
+        let t0 = Instant::now();
+        let lag = live.mapping_lag();
+        let (p, updates, error) = live.finish();
+        tracing::debug!(
+            lag,
+            ms = t0.elapsed().as_secs_f64() * 1e3,
+            "mapping caught up"
+        );
+        // Loops closed since the last frame's result reported the counts.
+        let reported = self.session.status.lock().unwrap().loops.corrections as usize;
+        let made = p.loop_stats().map_or(0, |l| l.corrections) - reported;
+        self.pipeline = Some(SessionPipeline::Inline(Box::new(p)));
+        if let Some(e) = error {
+            self.fail(e);
+            return;
+        }
+        let logged = if made > 0 {
+            self.record_final_correction(made)
+        } else if !updates.is_empty() {
+            self.record_caught_up()
+        } else {
+            Ok(())
+        };
+        if let Err(e) = logged {
+            self.fail(e);
+        }
+    }
+
+    /// Logs the keyframes and map after mapping caught up at close.
+    fn record_caught_up(&mut self) -> Result<(), Box<dyn std::error::Error>> {
+        let (Some(rec), Some(SessionPipeline::Inline(p))) =
+            (self.recorder.as_mut(), self.pipeline.as_ref())
+        else {
+            return Ok(());
+        };
+        let kfs = p.keyframe_poses();
+        if let Some(last) = kfs.last() {
+            let poses: Vec<Se3> = kfs.iter().map(|k| k.2).collect();
+            rec.keyframe(last.1, &poses, &p.map().read()?)?;
+        }
+        rec.flush()?;
+        Ok(())
+    }
+
     /// Counts, reports and logs `n` corrections made while finishing (no frame result
     /// carries them), as a frame that closed a loop would.
     fn record_final_correction(&mut self, n: usize) -> Result<(), Box<dyn std::error::Error>> {
-        let p = self.pipeline.as_ref().expect("finishing a pipeline");
+        let Some(SessionPipeline::Inline(p)) = self.pipeline.as_ref() else {
+            return Ok(());
+        };
         let Some(stats) = p.loop_stats().cloned() else {
             return Ok(());
         };
-        // Finishing resolves at most one window, so at most one correction: its time is the
-        // latest one's.
-        debug_assert_eq!(n, 1, "one correction while finishing");
+        // A monocular session's finish resolves at most one window, so at most one
+        // correction; mapping behind tracking may close several after the last frame's
+        // result: the latest one's time stands for them.
         self.metrics
             .loop_corrections
             .fetch_add(n as u64, Ordering::Relaxed);
-        self.metrics
-            .loop_correction_seconds
-            .observe(stats.last_correction_ms / 1e3);
+        for _ in 0..n {
+            self.metrics
+                .loop_correction_seconds
+                .observe(stats.last_correction_ms / 1e3);
+        }
         if let Some(d) = p.place_descriptor() {
             self.session.status.lock().unwrap().loops = LoopCounts::new(&stats, d);
         }
         let Some(rec) = self.recorder.as_mut() else {
             return Ok(());
         };
-        log_loop(rec, p, "finishing")?;
+        log_loop(rec, p.loops(), &p.keyframe_poses(), &stats, "finishing")?;
         let kfs = p.keyframe_poses();
         if let Some(last) = kfs.last() {
             let poses: Vec<Se3> = kfs.iter().map(|k| k.2).collect();
@@ -465,11 +681,12 @@ impl Worker {
 /// Logs a correction: the `/loops` record and a log line that begins with `when`.
 fn log_loop(
     rec: &mut Recorder,
-    p: &Pipeline,
+    loops: &[LoopConstraint],
+    keyframes: &[(usize, f64, Se3)],
+    stats: &LoopStats,
     when: &str,
 ) -> Result<(), Box<dyn std::error::Error>> {
-    let stats = p.loop_stats().cloned().unwrap_or_default();
-    rec.loops(&loops_record(p.loops(), &p.keyframe_poses(), &stats))?;
+    rec.loops(&loops_record(loops, keyframes, stats))?;
     rec.log(
         Level::Info,
         &format!(
@@ -477,6 +694,40 @@ fn log_loop(
             stats.accepted, stats.rejected, stats.last_correction_ms
         ),
     )?;
+    Ok(())
+}
+
+/// Logs what mapping a keyframe behind tracking left: the keyframes and the map as the
+/// mapper's last report has them.
+fn record_mapped(
+    rec: &mut Recorder,
+    snap: &MapperSnapshot,
+) -> Result<(), Box<dyn std::error::Error>> {
+    let (Some(last), Some(map)) = (snap.keyframes.last(), snap.map.as_ref()) else {
+        return Ok(());
+    };
+    let kfs: Vec<Se3> = snap.keyframes.iter().map(|k| k.2).collect();
+    rec.keyframe(last.1, &kfs, map)?;
+    rec.log(
+        Level::Info,
+        &format!(
+            "keyframe {} at frame {} mapped ({} Gaussians)",
+            kfs.len() - 1,
+            last.0,
+            snap.gaussians
+        ),
+    )?;
+    Ok(())
+}
+
+/// A warning in the log for a frame whose tracking was lost.
+fn log_lost(rec: &mut Recorder, out: &FrameOutput) -> Result<(), Box<dyn std::error::Error>> {
+    if out.tracking == TrackingSource::Lost {
+        rec.log(
+            Level::Warning,
+            &format!("frame {}: tracking lost, pose predicted", out.index),
+        )?;
+    }
     Ok(())
 }
 

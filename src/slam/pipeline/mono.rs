@@ -194,7 +194,7 @@ impl Pipeline {
         self.received += 1;
         let gray = GrayImage::from_rgb8(&frame.rgb);
         let t1 = StageTimer::start("keyframe_selection");
-        let keyframe = self.selector.is_keyframe(&gray);
+        let keyframe = self.tracker.flow_keyframe(&gray, true).0;
         self.totals.keyframe_selection_ms += t1.ms();
         let mono = self.mono.as_ref().expect("monocular pipeline");
         if !keyframe && mono.pending.is_empty() && !self.views.is_empty() {
@@ -223,13 +223,13 @@ impl Pipeline {
         if keyframe && mono.pending_keyframes() >= self.cfg.window.max(1) {
             self.resolve_window()?;
         }
-        if let Some(out) = self.frames.last().filter(|f| f.index == index) {
+        if let Some(out) = self.log.frames.last().filter(|f| f.index == index) {
             return Ok(*out);
         }
         Ok(FrameOutput {
             index,
             timestamp: frame.timestamp,
-            t_cw: self.frames.last().map_or(Se3::IDENTITY, |f| f.t_cw),
+            t_cw: self.log.frames.last().map_or(Se3::IDENTITY, |f| f.t_cw),
             keyframe,
             tracking: TrackingSource::Pending,
             loop_closed: false,
@@ -247,14 +247,7 @@ impl Pipeline {
     }
 
     fn constant_velocity(&self) -> Se3 {
-        match self.frames.len() {
-            0 => Se3::IDENTITY,
-            1 => self.frames[0].t_cw,
-            n => {
-                let (a, b) = (self.frames[n - 2].t_cw, self.frames[n - 1].t_cw);
-                (b * a.inverse()) * b
-            }
-        }
+        self.log.constant_velocity()
     }
 
     fn push_frame(
@@ -274,9 +267,10 @@ impl Pipeline {
             tracking,
             loop_closed: false,
         };
-        self.anchors
+        self.log
+            .anchors
             .push((anchor, t_cw * self.views[anchor].camera.t_cw.inverse()));
-        self.frames.push(out);
+        self.log.frames.push(out);
         out
     }
 
@@ -688,7 +682,7 @@ impl Pipeline {
             Ok(())
         };
         if self.close_and_correct(found, &mut rescale)?.is_some() {
-            if let Some(f) = self.frames.last_mut() {
+            if let Some(f) = self.log.frames.last_mut() {
                 f.loop_closed = true;
             }
         }

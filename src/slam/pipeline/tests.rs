@@ -272,7 +272,7 @@ fn final_pose_refinement_pulls_a_displaced_keyframe_back() {
     let relative: Vec<Se3> = p
         .frames()
         .iter()
-        .zip(&p.anchors)
+        .zip(&p.log.anchors)
         .map(|(f, (kf, _))| f.t_cw * p.views[*kf].camera.t_cw.inverse())
         .collect();
     p.finish().unwrap();
@@ -286,7 +286,7 @@ fn final_pose_refinement_pulls_a_displaced_keyframe_back() {
     // Without pose refinement it stays at 10 mm.
     assert!(after < 0.0095, "{after} m");
     assert_eq!(p.views[0].camera.t_cw, first);
-    for ((f, (kf, _)), rel) in p.frames().iter().zip(&p.anchors).zip(&relative) {
+    for ((f, (kf, _)), rel) in p.frames().iter().zip(&p.log.anchors).zip(&relative) {
         let now = f.t_cw * p.views[*kf].camera.t_cw.inverse();
         assert!((now.translation - rel.translation).length() < 1e-9);
     }

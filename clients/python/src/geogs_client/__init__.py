@@ -10,7 +10,16 @@
 >>> image = session.render(pose=session.trajectory().pose(5))
 """
 
-from .client import Client, Frame, FrameResult, GeogsError, LoopClosure, Session, Trajectory
+from .client import (
+    Client,
+    Frame,
+    FrameResult,
+    GeogsError,
+    LoopClosure,
+    Session,
+    Trajectory,
+    follow,
+)
 from .datasets import read_folder
 
 __all__ = [
@@ -21,6 +30,7 @@ __all__ = [
     "LoopClosure",
     "Session",
     "Trajectory",
+    "follow",
     "read_folder",
 ]
 __version__ = "0.1.0"

@@ -14,7 +14,7 @@ import urllib.error
 import urllib.parse
 import urllib.request
 import uuid
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Iterable, Iterator, Optional, Sequence, Union
 
@@ -70,6 +70,34 @@ class FrameResult:
     loops: "LoopClosure" = None
     loop_closed: bool = False
     loop_correction_ms: float = 0.0
+    # RGB-D sessions map behind tracking: keyframe poses mapping revised since the previous
+    # result, as {keyframe frame index: camera-to-world 7-tuple}; this frame's pose follows
+    # keyframe `anchor_index` (see `follow`); keyframes waiting for the mapper after it.
+    keyframes_updated: dict = field(default_factory=dict)
+    anchor_index: int = 0
+    mapping_lag: int = 0
+    keyframes_skipped: int = 0
+
+
+def follow(pose, anchor_before, anchor_after) -> tuple:
+    """A frame's camera-to-world pose after its anchor keyframe moved from ``anchor_before``
+    to ``anchor_after`` (all 7-tuples ``tx ty tz qx qy qz qw``): the frame keeps its pose
+    relative to the keyframe (``FrameResult.anchor_index``, proto ``KeyframesUpdated``)."""
+    m = _matrix(anchor_after) @ np.linalg.inv(_matrix(anchor_before)) @ _matrix(pose)
+    return _pose7(m)
+
+
+def _matrix(pose7) -> np.ndarray:
+    tx, ty, tz, qx, qy, qz, qw = pose7
+    x, y, z, w = qx, qy, qz, qw
+    m = np.eye(4)
+    m[:3, :3] = [
+        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+    ]
+    m[:3, 3] = [tx, ty, tz]
+    return m
 
 
 @dataclass
@@ -457,6 +485,13 @@ def _result(r) -> FrameResult:
         ),
         loop_closed=r.loop_closed,
         loop_correction_ms=r.loop_correction_ms,
+        keyframes_updated={
+            k.index: (k.pose.tx, k.pose.ty, k.pose.tz, k.pose.qx, k.pose.qy, k.pose.qz, k.pose.qw)
+            for k in r.keyframes_updated.keyframes
+        },
+        anchor_index=r.anchor_index,
+        mapping_lag=r.mapping_lag,
+        keyframes_skipped=r.keyframes_skipped,
     )
 
 
@@ -478,6 +513,13 @@ def _result_json(f: dict) -> FrameResult:
         loops=LoopClosure(),
         loop_closed=f["loop_closed"],
         loop_correction_ms=f["loop_correction_ms"],
+        keyframes_updated={
+            k["index"]: tuple(k["position"]) + tuple(k["quaternion_xyzw"])
+            for k in (f.get("keyframes_updated") or {}).get("keyframes", [])
+        },
+        anchor_index=f.get("anchor_index", 0),
+        mapping_lag=f.get("mapping_lag", 0),
+        keyframes_skipped=f.get("keyframes_skipped", 0),
     )
 
 

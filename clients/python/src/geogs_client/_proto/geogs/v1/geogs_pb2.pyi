@@ -19,6 +19,12 @@ class Preset(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
     PRESET_FAST: _ClassVar[Preset]
     PRESET_PAPER: _ClassVar[Preset]
 
+class Overload(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
+    __slots__ = ()
+    OVERLOAD_UNSPECIFIED: _ClassVar[Overload]
+    OVERLOAD_BLOCK: _ClassVar[Overload]
+    OVERLOAD_SKIP_KEYFRAMES: _ClassVar[Overload]
+
 class SessionState(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
     __slots__ = ()
     SESSION_STATE_UNSPECIFIED: _ClassVar[SessionState]
@@ -34,6 +40,9 @@ PRIOR_VGGT: Prior
 PRESET_UNSPECIFIED: Preset
 PRESET_FAST: Preset
 PRESET_PAPER: Preset
+OVERLOAD_UNSPECIFIED: Overload
+OVERLOAD_BLOCK: Overload
+OVERLOAD_SKIP_KEYFRAMES: Overload
 SESSION_STATE_UNSPECIFIED: SessionState
 SESSION_STATE_CREATED: SessionState
 SESSION_STATE_ACTIVE: SessionState
@@ -69,20 +78,24 @@ class SessionLimits(_message.Message):
     def __init__(self, max_gaussians: _Optional[int] = ..., max_frame_bytes: _Optional[int] = ..., idle_timeout_s: _Optional[int] = ...) -> None: ...
 
 class CreateSessionRequest(_message.Message):
-    __slots__ = ("request_id", "prior", "intrinsics", "preset", "limits", "name")
+    __slots__ = ("request_id", "prior", "intrinsics", "preset", "limits", "name", "overload", "max_pending_keyframes")
     REQUEST_ID_FIELD_NUMBER: _ClassVar[int]
     PRIOR_FIELD_NUMBER: _ClassVar[int]
     INTRINSICS_FIELD_NUMBER: _ClassVar[int]
     PRESET_FIELD_NUMBER: _ClassVar[int]
     LIMITS_FIELD_NUMBER: _ClassVar[int]
     NAME_FIELD_NUMBER: _ClassVar[int]
+    OVERLOAD_FIELD_NUMBER: _ClassVar[int]
+    MAX_PENDING_KEYFRAMES_FIELD_NUMBER: _ClassVar[int]
     request_id: str
     prior: Prior
     intrinsics: Intrinsics
     preset: Preset
     limits: SessionLimits
     name: str
-    def __init__(self, request_id: _Optional[str] = ..., prior: _Optional[_Union[Prior, str]] = ..., intrinsics: _Optional[_Union[Intrinsics, _Mapping]] = ..., preset: _Optional[_Union[Preset, str]] = ..., limits: _Optional[_Union[SessionLimits, _Mapping]] = ..., name: _Optional[str] = ...) -> None: ...
+    overload: Overload
+    max_pending_keyframes: int
+    def __init__(self, request_id: _Optional[str] = ..., prior: _Optional[_Union[Prior, str]] = ..., intrinsics: _Optional[_Union[Intrinsics, _Mapping]] = ..., preset: _Optional[_Union[Preset, str]] = ..., limits: _Optional[_Union[SessionLimits, _Mapping]] = ..., name: _Optional[str] = ..., overload: _Optional[_Union[Overload, str]] = ..., max_pending_keyframes: _Optional[int] = ...) -> None: ...
 
 class CreateSessionResponse(_message.Message):
     __slots__ = ("session_id", "session_token", "session")
@@ -187,7 +200,7 @@ class Pose(_message.Message):
     def __init__(self, tx: _Optional[float] = ..., ty: _Optional[float] = ..., tz: _Optional[float] = ..., qx: _Optional[float] = ..., qy: _Optional[float] = ..., qz: _Optional[float] = ..., qw: _Optional[float] = ...) -> None: ...
 
 class FrameResult(_message.Message):
-    __slots__ = ("sequence", "timestamp", "index", "pose", "keyframe", "tracking", "gaussians", "queue_depth", "dropped", "processing_ms", "map_full", "loops", "loop_closed", "loop_correction_ms")
+    __slots__ = ("sequence", "timestamp", "index", "pose", "keyframe", "tracking", "gaussians", "queue_depth", "dropped", "processing_ms", "map_full", "loops", "loop_closed", "loop_correction_ms", "keyframes_updated", "anchor_index", "mapping_lag", "keyframes_skipped")
     SEQUENCE_FIELD_NUMBER: _ClassVar[int]
     TIMESTAMP_FIELD_NUMBER: _ClassVar[int]
     INDEX_FIELD_NUMBER: _ClassVar[int]
@@ -202,6 +215,10 @@ class FrameResult(_message.Message):
     LOOPS_FIELD_NUMBER: _ClassVar[int]
     LOOP_CLOSED_FIELD_NUMBER: _ClassVar[int]
     LOOP_CORRECTION_MS_FIELD_NUMBER: _ClassVar[int]
+    KEYFRAMES_UPDATED_FIELD_NUMBER: _ClassVar[int]
+    ANCHOR_INDEX_FIELD_NUMBER: _ClassVar[int]
+    MAPPING_LAG_FIELD_NUMBER: _ClassVar[int]
+    KEYFRAMES_SKIPPED_FIELD_NUMBER: _ClassVar[int]
     sequence: int
     timestamp: float
     index: int
@@ -216,7 +233,31 @@ class FrameResult(_message.Message):
     loops: LoopClosure
     loop_closed: bool
     loop_correction_ms: float
-    def __init__(self, sequence: _Optional[int] = ..., timestamp: _Optional[float] = ..., index: _Optional[int] = ..., pose: _Optional[_Union[Pose, _Mapping]] = ..., keyframe: _Optional[bool] = ..., tracking: _Optional[str] = ..., gaussians: _Optional[int] = ..., queue_depth: _Optional[int] = ..., dropped: _Optional[int] = ..., processing_ms: _Optional[float] = ..., map_full: _Optional[bool] = ..., loops: _Optional[_Union[LoopClosure, _Mapping]] = ..., loop_closed: _Optional[bool] = ..., loop_correction_ms: _Optional[float] = ...) -> None: ...
+    keyframes_updated: KeyframesUpdated
+    anchor_index: int
+    mapping_lag: int
+    keyframes_skipped: int
+    def __init__(self, sequence: _Optional[int] = ..., timestamp: _Optional[float] = ..., index: _Optional[int] = ..., pose: _Optional[_Union[Pose, _Mapping]] = ..., keyframe: _Optional[bool] = ..., tracking: _Optional[str] = ..., gaussians: _Optional[int] = ..., queue_depth: _Optional[int] = ..., dropped: _Optional[int] = ..., processing_ms: _Optional[float] = ..., map_full: _Optional[bool] = ..., loops: _Optional[_Union[LoopClosure, _Mapping]] = ..., loop_closed: _Optional[bool] = ..., loop_correction_ms: _Optional[float] = ..., keyframes_updated: _Optional[_Union[KeyframesUpdated, _Mapping]] = ..., anchor_index: _Optional[int] = ..., mapping_lag: _Optional[int] = ..., keyframes_skipped: _Optional[int] = ...) -> None: ...
+
+class KeyframesUpdated(_message.Message):
+    __slots__ = ("keyframes", "loop_closed", "mapped_indices")
+    KEYFRAMES_FIELD_NUMBER: _ClassVar[int]
+    LOOP_CLOSED_FIELD_NUMBER: _ClassVar[int]
+    MAPPED_INDICES_FIELD_NUMBER: _ClassVar[int]
+    keyframes: _containers.RepeatedCompositeFieldContainer[KeyframePose]
+    loop_closed: bool
+    mapped_indices: _containers.RepeatedScalarFieldContainer[int]
+    def __init__(self, keyframes: _Optional[_Iterable[_Union[KeyframePose, _Mapping]]] = ..., loop_closed: _Optional[bool] = ..., mapped_indices: _Optional[_Iterable[int]] = ...) -> None: ...
+
+class KeyframePose(_message.Message):
+    __slots__ = ("index", "timestamp", "pose")
+    INDEX_FIELD_NUMBER: _ClassVar[int]
+    TIMESTAMP_FIELD_NUMBER: _ClassVar[int]
+    POSE_FIELD_NUMBER: _ClassVar[int]
+    index: int
+    timestamp: float
+    pose: Pose
+    def __init__(self, index: _Optional[int] = ..., timestamp: _Optional[float] = ..., pose: _Optional[_Union[Pose, _Mapping]] = ...) -> None: ...
 
 class LoopClosure(_message.Message):
     __slots__ = ("found", "accepted", "rejected", "corrections", "max_correction_ms", "place_descriptor")

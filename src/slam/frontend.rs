@@ -1,0 +1,196 @@
+//! The tracking side of a session (the paper's Table III rows "tracking" and "keyframe
+//! selection"), apart from the map: what a frame's pose is as soon as it arrives, and whether
+//! it becomes a keyframe. [`Pipeline`](super::pipeline::Pipeline) drives it in line with
+//! mapping; [`LivePipeline`](super::live::LivePipeline) drives it on the caller's thread while
+//! the mapping of earlier keyframes runs behind it.
+//!
+//! Frames are kept as offsets from a keyframe ([`FrameLog`]): RGB-D alignment estimates a
+//! frame's pose relative to its reference keyframe from the two images alone, so when mapping
+//! later moves that keyframe (joint optimisation, loop correction), its frames follow without
+//! being tracked again.
+
+use crate::geometry::{PinholeIntrinsics, Se3};
+use crate::image::GrayImage;
+
+use super::keyframe::{FlowParams, KeyframeSelector};
+use super::odometry::{align, OdometryParams, RgbdImage};
+use super::pipeline::{FrameOutput, TrackingReference, TrackingSource};
+
+/// Every frame so far with its current pose, kept as its anchor keyframe's pose times an
+/// offset.
+#[derive(Default)]
+pub struct FrameLog {
+    pub(super) frames: Vec<FrameOutput>,
+    /// Per frame: the keyframe (view index) it is anchored at and its pose relative to it.
+    pub(super) anchors: Vec<(usize, Se3)>,
+}
+
+impl FrameLog {
+    pub fn frames(&self) -> &[FrameOutput] {
+        &self.frames
+    }
+
+    pub fn len(&self) -> usize {
+        self.frames.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.frames.is_empty()
+    }
+
+    /// The keyframe (view index) frame `index` is anchored at.
+    pub fn anchor(&self, index: usize) -> Option<usize> {
+        self.anchors.get(index).map(|a| a.0)
+    }
+
+    /// Appends `out`, anchored at keyframe `view` whose pose is `view_cw` now.
+    pub(super) fn push(&mut self, out: FrameOutput, view: usize, view_cw: Se3) {
+        self.anchors.push((view, out.t_cw * view_cw.inverse()));
+        self.frames.push(out);
+    }
+
+    /// Re-derives the pose of every frame anchored at keyframe `first` or later from
+    /// `view_cw` (every keyframe's current pose, by view index).
+    pub(super) fn follow(&mut self, first: usize, view_cw: &[Se3]) {
+        for (f, (view, t_rel)) in self.frames.iter_mut().zip(&self.anchors) {
+            if *view >= first {
+                f.t_cw = *t_rel * view_cw[*view];
+            }
+        }
+    }
+
+    /// Scales every offset by its keyframe's Sim(3) correction (the offset is in the
+    /// keyframe's scale); [`follow`](Self::follow) must come after.
+    pub(super) fn rescale(&mut self, scales: &[f64]) {
+        for (view, t_rel) in &mut self.anchors {
+            t_rel.translation *= scales[*view];
+        }
+    }
+
+    /// The next frame's pose by constant velocity from the last two.
+    pub(super) fn constant_velocity(&self) -> Se3 {
+        match self.frames.len() {
+            0 => Se3::IDENTITY,
+            1 => self.frames[0].t_cw,
+            n => {
+                let (a, b) = (self.frames[n - 2].t_cw, self.frames[n - 1].t_cw);
+                (b * a.inverse()) * b
+            }
+        }
+    }
+}
+
+/// The last keyframe as a tracking reference.
+struct ReferenceKeyframe {
+    rgbd: RgbdImage,
+    /// Its view index (the mapper's numbering) and frame index (its pose is its frame's in
+    /// the [`FrameLog`], which follows the mapper).
+    view: usize,
+    frame: usize,
+}
+
+/// RGB-D tracking and keyframe selection: dense alignment of each frame against the last
+/// keyframe's RGB-D (falling back to the previous frame), and the optical-flow keyframe test.
+pub struct DepthTracker {
+    intrinsics: PinholeIntrinsics,
+    odometry: OdometryParams,
+    reference_kind: TrackingReference,
+    selector: KeyframeSelector,
+    /// The previous frame's intensity and depth (its pose is the log's last).
+    previous: Option<RgbdImage>,
+    keyframe: Option<ReferenceKeyframe>,
+}
+
+impl DepthTracker {
+    pub fn new(
+        intrinsics: PinholeIntrinsics,
+        odometry: OdometryParams,
+        reference_kind: TrackingReference,
+        keyframe_threshold_px: f32,
+        keyframe_reference_width: u32,
+        flow: FlowParams,
+    ) -> Self {
+        Self {
+            intrinsics,
+            odometry,
+            reference_kind,
+            selector: KeyframeSelector::with_params(
+                keyframe_threshold_px,
+                keyframe_reference_width,
+                flow,
+            ),
+            previous: None,
+            keyframe: None,
+        }
+    }
+
+    /// The frame's pose by dense alignment against the configured reference; if that
+    /// covers too little of the view, against the previous frame; else the prediction
+    /// itself. `model` renders the map at a pose (`TrackingReference::Model`; `None` when
+    /// the map is empty).
+    pub fn track(
+        &self,
+        log: &FrameLog,
+        predicted: Se3,
+        current: &RgbdImage,
+        model: &mut dyn FnMut(Se3) -> Result<Option<RgbdImage>, crate::gpu::GpuError>,
+    ) -> Result<(Se3, TrackingSource), crate::gpu::GpuError> {
+        if log.is_empty() {
+            return Ok((predicted, TrackingSource::First));
+        }
+        let (k, p) = (&self.intrinsics, &self.odometry);
+        match self.reference_kind {
+            TrackingReference::Keyframe => {
+                if let Some(kf) = &self.keyframe {
+                    let t_ref = log.frames[kf.frame].t_cw;
+                    if let Ok(r) = align(&kf.rgbd, current, k, predicted * t_ref.inverse(), p) {
+                        return Ok((r.t_cur_ref * t_ref, TrackingSource::Keyframe));
+                    }
+                }
+            }
+            TrackingReference::Model => {
+                if let Some(model) = model(predicted)? {
+                    if let Ok(r) = align(&model, current, k, Se3::IDENTITY, p) {
+                        return Ok((r.t_cur_ref * predicted, TrackingSource::Model));
+                    }
+                }
+            }
+        }
+        if let (Some(prev), Some(last)) = (&self.previous, log.frames.last()) {
+            // Start from the predicted motion relative to the previous frame.
+            let t_prev = last.t_cw;
+            if let Ok(r) = align(prev, current, k, predicted * t_prev.inverse(), p) {
+                return Ok((r.t_cur_ref * t_prev, TrackingSource::PreviousFrame));
+            }
+        }
+        Ok((predicted, TrackingSource::Lost))
+    }
+
+    /// The optical-flow keyframe test (`allow`: whether a keyframe may be made now; when not,
+    /// the reference stays the last keyframe, so the displacement keeps growing until one
+    /// may). Returns the decision and whether the selector wanted a keyframe.
+    pub fn flow_keyframe(&mut self, gray: &GrayImage, allow: bool) -> (bool, bool) {
+        let wanted = self.selector.observe_if(gray, allow).is_keyframe;
+        (wanted && allow, wanted)
+    }
+
+    /// Makes the frame a keyframe chosen by another criterion (coverage).
+    pub fn mark_keyframe(&mut self, gray: &GrayImage) {
+        self.selector.mark_keyframe(gray);
+    }
+
+    /// The keyframe just made (view `view`, frame `frame`) is the tracking reference from now.
+    pub fn keyframe_made(&mut self, rgbd: RgbdImage, view: usize, frame: usize) {
+        self.keyframe = Some(ReferenceKeyframe { rgbd, view, frame });
+    }
+
+    /// The reference keyframe's view index (`None` before the first keyframe).
+    pub fn reference_view(&self) -> Option<usize> {
+        self.keyframe.as_ref().map(|k| k.view)
+    }
+
+    /// The frame just tracked is the fallback reference for the next.
+    pub fn set_previous(&mut self, rgbd: RgbdImage) {
+        self.previous = Some(rgbd);
+    }
+}

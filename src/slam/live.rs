@@ -1,0 +1,550 @@
+//! Mapping behind tracking (issue 37): an RGB-D session whose frames are answered as soon as
+//! they are tracked, while a thread of its own maps the keyframes.
+//!
+//! The caller's thread runs the tracking side ([`DepthTracker`], [`FrameLog`]) and hands each
+//! new keyframe to the mapper thread, which owns the [`Pipeline`] (map, views, trainer, loop
+//! closure) behind a mutex. When mapping moves keyframes, the frames anchored at them follow
+//! on the tracking side and the caller gets a [`KeyframesUpdated`].
+//!
+//! Consistency: a frame's first pose is its tracked pose, relative to the last keyframe as
+//! tracking knew it; it changes when mapping moves that keyframe (the window's joint
+//! optimisation, a loop correction), and each change comes as a [`KeyframesUpdated`]. The
+//! final trajectory is the one after [`finish`](LivePipeline::finish) and the final
+//! adjustment. With a mapper that keeps up, the result is the in-line pipeline's (the
+//! alignment only sees images; mapping starts each keyframe from its offset to the keyframe
+//! before, composed with that keyframe's mapped pose). What differs behind a busy mapper:
+//! the coverage keyframe test needs the map and is skipped while the mapper holds it (the
+//! optical-flow test, the paper's, always runs), and past `max_pending` keyframes the
+//! [`Overload`] policy applies.
+
+use std::sync::mpsc::{self, Receiver, Sender, TryRecvError};
+use std::sync::{Arc, Mutex, MutexGuard};
+use std::thread::JoinHandle;
+
+use crate::geometry::{PinholeIntrinsics, Se3};
+use crate::image::GrayImage;
+use crate::splat::map::Gaussian;
+
+use super::frontend::{DepthTracker, FrameLog};
+use super::loop_closure::{LoopConstraint, LoopStats};
+use super::odometry::RgbdImage;
+use super::pipeline::{
+    FrameInput, FrameOutput, KeyframeJob, KeyframeMoves, Mapped, Pipeline, PipelineError,
+    StageTimer, StageTimes, TrackingReference,
+};
+
+/// What a session does when mapping falls `max_pending` keyframes behind tracking.
+#[derive(
+    Clone,
+    Copy,
+    Debug,
+    Default,
+    PartialEq,
+    Eq,
+    clap::ValueEnum,
+    serde::Serialize,
+    serde::Deserialize,
+)]
+#[serde(rename_all = "snake_case")]
+pub enum Overload {
+    /// The next keyframe waits until mapping has taken one (back-pressure on the stream):
+    /// every keyframe is mapped, frames after it wait.
+    #[default]
+    Block,
+    /// Keyframes are not made while mapping is that far behind: tracking goes on against the
+    /// last keyframe and the next keyframe is made once mapping has caught up (fewer, more
+    /// distant keyframes; each refused one is counted).
+    SkipKeyframes,
+}
+
+/// Mapping behind tracking: the limit on keyframes waiting for the mapper, and what happens
+/// past it.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct LiveConfig {
+    /// Keyframes tracked but not mapped yet (the one being mapped included) before
+    /// `overload` applies. 2: one being mapped, one waiting, so that the mapper never idles
+    /// while tracking runs ahead by more than a keyframe's mapping.
+    pub max_pending: usize,
+    pub overload: Overload,
+}
+
+impl Default for LiveConfig {
+    fn default() -> Self {
+        Self {
+            max_pending: 2,
+            overload: Overload::Block,
+        }
+    }
+}
+
+/// Keyframes whose poses mapping revised: `keyframes` from the first moved one on, as
+/// (frame index, timestamp, pose); the frames anchored at them moved with them.
+#[derive(Clone, Debug)]
+pub struct KeyframesUpdated {
+    /// The keyframe whose mapping produced this update (its frame index).
+    pub mapped_frame: usize,
+    pub keyframes: Vec<(usize, f64, Se3)>,
+    /// A loop was closed: every keyframe is in `keyframes`.
+    pub loop_closed: bool,
+}
+
+/// The mapped side as it stood after the last keyframe it mapped (what status displays and
+/// the session log need, without waiting for the mapper).
+#[derive(Clone, Debug, Default)]
+pub struct MapperSnapshot {
+    pub keyframes_mapped: usize,
+    pub gaussians: usize,
+    pub map_full: bool,
+    pub stages: StageTimes,
+    pub loop_stats: Option<LoopStats>,
+    pub place_descriptor: Option<&'static str>,
+    pub loops: Vec<LoopConstraint>,
+    /// (frame index, timestamp, pose) of every keyframe.
+    pub keyframes: Vec<(usize, f64, Se3)>,
+    /// The map's Gaussians, read after the keyframe (only when asked for: `record_maps`).
+    pub map: Option<Vec<Gaussian>>,
+}
+
+/// One frame's answer.
+#[derive(Clone, Debug)]
+pub struct LiveOutput {
+    pub frame: FrameOutput,
+    /// Keyframe revisions that arrived since the previous answer (oldest first).
+    pub updates: Vec<KeyframesUpdated>,
+    /// Keyframes tracked but not yet mapped, after this frame.
+    pub mapping_lag: usize,
+    /// The optical-flow test wanted a keyframe that [`Overload::SkipKeyframes`] refused.
+    pub keyframe_skipped: bool,
+}
+
+/// What the mapper thread reports per keyframe.
+struct Report {
+    mapped: Mapped,
+    frame: usize,
+    poses: Vec<Se3>,
+    moves: KeyframeMoves,
+    snapshot: MapperSnapshot,
+}
+
+/// An RGB-D session with mapping behind tracking (see the module docs).
+pub struct LivePipeline {
+    shared: Arc<Mutex<Pipeline>>,
+    tracker: DepthTracker,
+    log: FrameLog,
+    intrinsics: PinholeIntrinsics,
+    cfg: LiveConfig,
+    /// Frame index and timestamp of every keyframe, by view index.
+    keyframes: Vec<(usize, f64)>,
+    jobs: Option<Sender<KeyframeJob>>,
+    reports: Receiver<Result<Report, PipelineError>>,
+    thread: Option<JoinHandle<()>>,
+    /// Keyframes handed to the mapper, and mapped.
+    sent: usize,
+    mapped: usize,
+    skipped: usize,
+    snapshot: MapperSnapshot,
+    /// Why mapping stopped, once it has.
+    stopped: Option<String>,
+    /// Tracking and keyframe-selection time, summed (ms).
+    tracking_ms: f64,
+    selection_ms: f64,
+}
+
+/// A pipeline that [`LivePipeline::start`] gave back: it maps in line, for this reason.
+pub struct StaysInline {
+    pub pipeline: Box<Pipeline>,
+    pub why: &'static str,
+}
+
+/// Why a pipeline cannot run its mapping behind tracking (`None`: it can).
+pub fn cannot_run_behind(p: &Pipeline) -> Option<&'static str> {
+    let c = p.cfg();
+    if p.is_monocular() {
+        Some("monocular sessions resolve frames per window of keyframes")
+    } else if c.tracking_reference != TrackingReference::Keyframe {
+        Some("tracking against the map needs the map at every frame")
+    } else if c.tracking_iterations > 0 {
+        Some("photometric tracking refinement needs the map at every frame")
+    } else if c.backfill_keyframes.is_some() {
+        Some("keyframes by backfill revise earlier frames' results")
+    } else if p.received() > 0 {
+        Some("the pipeline has already taken frames")
+    } else {
+        None
+    }
+}
+
+impl LivePipeline {
+    /// Starts mapping behind tracking for `pipeline` (fresh, RGB-D: see
+    /// [`cannot_run_behind`]); `record_maps`: every report carries the map as it stands.
+    pub fn start(
+        mut pipeline: Pipeline,
+        cfg: LiveConfig,
+        record_maps: bool,
+    ) -> Result<Self, StaysInline> {
+        if let Some(why) = cannot_run_behind(&pipeline) {
+            let pipeline = Box::new(pipeline);
+            return Err(StaysInline { pipeline, why });
+        }
+        let intrinsics = *pipeline.intrinsics();
+        let (tracker, log) = pipeline.detach_tracking();
+        let shared = Arc::new(Mutex::new(pipeline));
+        let (jobs, job_rx) = mpsc::channel();
+        let (report_tx, reports) = mpsc::channel();
+        let mapper = shared.clone();
+        let span = tracing::Span::current();
+        let thread = std::thread::Builder::new()
+            .name("geogs-mapper".into())
+            .spawn(move || {
+                let _span = span.entered();
+                run_mapper(&mapper, &job_rx, &report_tx, record_maps)
+            })
+            .expect("spawning the mapper thread");
+        Ok(Self {
+            shared,
+            tracker,
+            log,
+            intrinsics,
+            cfg,
+            keyframes: Vec::new(),
+            jobs: Some(jobs),
+            reports,
+            thread: Some(thread),
+            sent: 0,
+            mapped: 0,
+            skipped: 0,
+            snapshot: MapperSnapshot::default(),
+            stopped: None,
+            tracking_ms: 0.0,
+            selection_ms: 0.0,
+        })
+    }
+
+    /// Tracks the next frame and answers it; a new keyframe goes to the mapper (waiting for
+    /// it first only under [`Overload::Block`] past `max_pending`). A bad frame is rejected
+    /// with an error and changes nothing.
+    pub fn process(&mut self, frame: FrameInput) -> Result<LiveOutput, PipelineError> {
+        let mut updates = self.poll()?;
+        let index = self.log.len();
+        let _span = tracing::debug_span!("frame", index).entered();
+        let k = self.intrinsics;
+        let (w, h) = frame.rgb.dimensions();
+        if (w, h) != (k.width, k.height) {
+            return Err(PipelineError::WrongSize {
+                index,
+                got_w: w,
+                got_h: h,
+                w: k.width,
+                h: k.height,
+            });
+        }
+        let depth = super::pipeline::checked_depth(&frame, index)?;
+        let t0 = StageTimer::start("tracking");
+        let gray = GrayImage::from_rgb8(&frame.rgb);
+        let current = RgbdImage::new(w, h, gray.data.clone(), depth.data.clone());
+        let predicted = self.log.constant_velocity();
+        let no_model = &mut |_: Se3| Ok(None);
+        let (t_cw, source) = self
+            .tracker
+            .track(&self.log, predicted, &current, no_model)?;
+        self.tracking_ms += t0.ms();
+
+        let t1 = StageTimer::start("keyframe_selection");
+        let behind = self.sent - self.mapped >= self.cfg.max_pending.max(1);
+        let allow = !(behind && self.cfg.overload == Overload::SkipKeyframes);
+        let (mut is_keyframe, wanted) = self.tracker.flow_keyframe(&gray, allow);
+        if !is_keyframe && allow && self.sent == self.mapped {
+            // The map is the mapper's: test coverage only if it is idle now, never wait.
+            if let Ok(p) = self.shared.try_lock() {
+                if p.is_uncovered(index, t_cw, &depth)? {
+                    self.tracker.mark_keyframe(&gray);
+                    is_keyframe = true;
+                }
+            }
+        }
+        self.selection_ms += t1.ms();
+        let skipped = wanted && !allow;
+        self.skipped += usize::from(skipped);
+        if skipped {
+            tracing::debug!(index, lag = self.sent - self.mapped, "keyframe skipped");
+        }
+        let out = FrameOutput {
+            index,
+            timestamp: frame.timestamp,
+            t_cw,
+            keyframe: is_keyframe,
+            tracking: source,
+            loop_closed: false,
+        };
+        if is_keyframe {
+            while self.sent - self.mapped >= self.cfg.max_pending.max(1) {
+                // Overload::Block: back-pressure until mapping takes this keyframe's place.
+                updates.extend(self.wait_for_report()?);
+            }
+            let reference = self.tracker.reference_view().map(|v| {
+                let t_ref = self.log.frames()[self.keyframes[v].0].t_cw;
+                (v, t_cw * t_ref.inverse())
+            });
+            let job = KeyframeJob {
+                index,
+                timestamp: frame.timestamp,
+                reference,
+                rgb: frame.rgb,
+                full_rgb: frame.full_rgb,
+                depth,
+                rgbd: current.clone(),
+            };
+            let sent = self.jobs.as_ref().is_some_and(|j| j.send(job).is_ok());
+            if !sent {
+                return Err(self.stopped_error());
+            }
+            let view = self.keyframes.len();
+            self.keyframes.push((index, frame.timestamp));
+            self.sent += 1;
+            self.tracker.keyframe_made(current.clone(), view, index);
+            self.log.push(out, view, t_cw);
+        } else {
+            let view = self
+                .tracker
+                .reference_view()
+                .expect("frame 0 is a keyframe");
+            let t_ref = self.log.frames()[self.keyframes[view].0].t_cw;
+            self.log.push(out, view, t_ref);
+        }
+        self.tracker.set_previous(current);
+        Ok(LiveOutput {
+            frame: out,
+            updates,
+            mapping_lag: self.sent - self.mapped,
+            keyframe_skipped: skipped,
+        })
+    }
+
+    /// The keyframe revisions that have arrived (without waiting); an error once mapping
+    /// failed.
+    pub fn poll(&mut self) -> Result<Vec<KeyframesUpdated>, PipelineError> {
+        let mut updates = Vec::new();
+        loop {
+            match self.reports.try_recv() {
+                Ok(r) => updates.push(self.apply(r)?),
+                Err(TryRecvError::Empty) => break,
+                Err(TryRecvError::Disconnected) => {
+                    if self.sent > self.mapped || self.stopped.is_some() {
+                        return Err(self.stopped_error());
+                    }
+                    break;
+                }
+            }
+        }
+        Ok(updates)
+    }
+
+    /// Blocks for the mapper's next report.
+    fn wait_for_report(&mut self) -> Result<Option<KeyframesUpdated>, PipelineError> {
+        match self.reports.recv() {
+            Ok(r) => self.apply(r).map(Some),
+            Err(_) => Err(self.stopped_error()),
+        }
+    }
+
+    fn apply(
+        &mut self,
+        r: Result<Report, PipelineError>,
+    ) -> Result<KeyframesUpdated, PipelineError> {
+        let r = match r {
+            Ok(r) => r,
+            Err(e) => {
+                self.stopped = Some(e.to_string());
+                return Err(e);
+            }
+        };
+        self.mapped += 1;
+        for scales in &r.moves.rescales {
+            self.log.rescale(scales);
+        }
+        let first = r.moves.first.unwrap_or(r.poses.len());
+        self.log.follow(first, &r.poses);
+        if r.mapped.loop_closed {
+            self.log.frames[r.frame].loop_closed = true;
+        }
+        let keyframes = (first..r.poses.len())
+            .map(|v| (self.keyframes[v].0, self.keyframes[v].1, r.poses[v]))
+            .collect();
+        self.snapshot = r.snapshot;
+        Ok(KeyframesUpdated {
+            mapped_frame: r.frame,
+            keyframes,
+            loop_closed: r.mapped.loop_closed,
+        })
+    }
+
+    fn stopped_error(&self) -> PipelineError {
+        PipelineError::Mapping(
+            self.stopped
+                .clone()
+                .unwrap_or_else(|| "the mapper thread ended".into()),
+        )
+    }
+
+    /// Waits until every keyframe handed over is mapped (a client's close, or a test's
+    /// sync point), returning the revisions.
+    pub fn wait_until_mapped(&mut self) -> Result<Vec<KeyframesUpdated>, PipelineError> {
+        let mut updates = self.poll()?;
+        while self.sent > self.mapped {
+            updates.extend(self.wait_for_report()?);
+        }
+        Ok(updates)
+    }
+
+    /// Every frame so far with its current pose.
+    pub fn frames(&self) -> &[FrameOutput] {
+        self.log.frames()
+    }
+
+    /// (frame index, timestamp, current pose) of every keyframe made so far.
+    pub fn keyframe_poses(&self) -> Vec<(usize, f64, Se3)> {
+        let frames = self.log.frames();
+        self.keyframes
+            .iter()
+            .map(|&(i, t)| (i, t, frames[i].t_cw))
+            .collect()
+    }
+
+    /// The frame index of the keyframe frame `index`'s pose follows.
+    pub fn anchor_frame(&self, index: usize) -> Option<usize> {
+        let view = self.log.anchor(index)?;
+        self.keyframes.get(view).map(|k| k.0)
+    }
+
+    /// Keyframes tracked but not yet mapped.
+    pub fn mapping_lag(&self) -> usize {
+        self.sent - self.mapped
+    }
+
+    /// Frames whose keyframe [`Overload::SkipKeyframes`] refused.
+    pub fn keyframes_skipped(&self) -> usize {
+        self.skipped
+    }
+
+    /// Keyframes made so far (mapped or not).
+    pub fn keyframes(&self) -> usize {
+        self.keyframes.len()
+    }
+
+    pub fn intrinsics(&self) -> &PinholeIntrinsics {
+        &self.intrinsics
+    }
+
+    /// The mapped side after the last keyframe mapped.
+    pub fn snapshot(&self) -> &MapperSnapshot {
+        &self.snapshot
+    }
+
+    /// Mean stage times per keyframe: tracking's from here, mapping's from the last report.
+    pub fn stage_times(&self) -> StageTimes {
+        let n = self.keyframes.len().max(1) as f64;
+        StageTimes {
+            tracking_ms: self.tracking_ms / n,
+            keyframe_selection_ms: self.selection_ms / n,
+            ..self.snapshot.stages.clone()
+        }
+    }
+
+    /// The pipeline itself (for renders and reads of the map): waits for the keyframe being
+    /// mapped, if any.
+    pub fn pipeline(&self) -> MutexGuard<'_, Pipeline> {
+        self.shared.lock().unwrap_or_else(|e| e.into_inner())
+    }
+
+    /// Lets the mapper finish what it has, takes the pipeline back with the tracking side
+    /// (every frame, at its keyframe's final pose) and returns it, with the updates that
+    /// arrived meanwhile and mapping's error, if it failed. The final adjustment
+    /// ([`Pipeline::finish`]) is the caller's.
+    pub fn finish(mut self) -> (Pipeline, Vec<KeyframesUpdated>, Option<PipelineError>) {
+        self.jobs = None;
+        if let Some(t) = self.thread.take() {
+            let _ = t.join();
+        }
+        let mut updates = Vec::new();
+        let mut error = None;
+        while let Ok(r) = self.reports.try_recv() {
+            match self.apply(r) {
+                Ok(u) => updates.push(u),
+                Err(e) => error = Some(e),
+            }
+        }
+        if error.is_none() && self.sent > self.mapped {
+            error = Some(self.stopped_error());
+        }
+        let shared = Arc::try_unwrap(self.shared)
+            .ok()
+            .expect("the mapper thread has ended");
+        let mut p = shared.into_inner().unwrap_or_else(|e| e.into_inner());
+        let received = self.log.len();
+        p.attach_tracking(self.tracker, self.log, received);
+        p.add_tracking_times(self.tracking_ms, self.selection_ms);
+        (p, updates, error)
+    }
+}
+
+/// The mapper thread: maps each keyframe it is handed and reports it. Ends when the sender
+/// is dropped (after the keyframes queued) or at the first error (reported).
+fn run_mapper(
+    shared: &Mutex<Pipeline>,
+    jobs: &Receiver<KeyframeJob>,
+    reports: &Sender<Result<Report, PipelineError>>,
+    record_maps: bool,
+) {
+    let lock = || shared.lock().unwrap_or_else(|e| e.into_inner());
+    // The frame index of the previous keyframe: in line, every frame since ran its slice of
+    // the global-adjustment steps that loop corrections queued; they run here before the
+    // next keyframe, so that the map each keyframe meets is the in-line pipeline's.
+    let mut previous: Option<usize> = None;
+    while let Ok(job) = jobs.recv() {
+        let frame = job.index;
+        let slices = previous.map_or(0, |i| frame - i);
+        previous = Some(frame);
+        let mut p = lock();
+        let result = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+            let per_frame = p.cfg().loop_closure.global_steps_per_frame;
+            p.run_deferred_global_steps(slices * per_frame)?;
+            let mapped = p.map_keyframe(job)?;
+            let map = if record_maps {
+                Some(p.map().read()?)
+            } else {
+                None
+            };
+            Ok(Report {
+                mapped,
+                frame,
+                poses: p.view_poses(),
+                moves: p.take_keyframe_moves().unwrap_or_default(),
+                snapshot: MapperSnapshot {
+                    keyframes_mapped: p.keyframe_poses().len(),
+                    gaussians: p.map().len(),
+                    map_full: p.map_full(),
+                    stages: p.stage_times(),
+                    loop_stats: p.loop_stats().cloned(),
+                    place_descriptor: p.place_descriptor(),
+                    loops: p.loops().to_vec(),
+                    keyframes: p.keyframe_poses(),
+                    map,
+                },
+            })
+        }))
+        .unwrap_or_else(|_| {
+            Err(PipelineError::Mapping(format!(
+                "internal error while mapping keyframe at frame {frame}"
+            )))
+        });
+        drop(p);
+        let failed = result.is_err();
+        if reports.send(result).is_err() || failed {
+            return;
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests;

@@ -1,0 +1,193 @@
+use std::time::{Duration, Instant};
+
+use super::*;
+use crate::dataset::{open, OpenOptions};
+use crate::gpu::test_util::gpu;
+use crate::slam::pipeline::PipelineConfig;
+use crate::slam::run::prepare_frame;
+
+/// The embedded sample's first `n` frames at 80×60 (as the server prepares them), its camera
+/// there, and a quick configuration: 10 steps per keyframe, a low flow threshold (several
+/// keyframes in a few frames), no loop closure, no final adjustment.
+fn sample(n: usize) -> (Vec<FrameInput>, PinholeIntrinsics, PipelineConfig) {
+    let dir =
+        std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/icl_livingroom1_60");
+    let opts = OpenOptions {
+        limit: Some(n),
+        ..Default::default()
+    };
+    let ds = open(&dir, &opts).unwrap();
+    let k = ds.intrinsics().unwrap().scaled_to(80, 60);
+    let frames = (0..ds.len())
+        .map(|i| {
+            let f = ds.frame(i).unwrap();
+            prepare_frame(f.timestamp, f.rgb, f.depth, 80, 60)
+        })
+        .collect();
+    let mut cfg = PipelineConfig::default();
+    cfg.optim.iterations_per_keyframe = 10;
+    cfg.keyframe_threshold_px = 15.0;
+    cfg.loop_closure.enabled = false;
+    cfg.final_iterations = 0;
+    (frames, k, cfg)
+}
+
+fn copy(f: &FrameInput) -> FrameInput {
+    FrameInput {
+        timestamp: f.timestamp,
+        rgb: f.rgb.clone(),
+        depth: f.depth.clone(),
+        full_rgb: f.full_rgb.clone(),
+    }
+}
+
+/// With a mapper that keeps up (each frame waits for it here), mapping behind tracking gives
+/// the in-line pipeline's keyframes, poses and map exactly: the split moved work between
+/// threads, not the method.
+#[test]
+fn a_mapper_that_keeps_up_gives_the_inline_result() {
+    let Some(ctx) = gpu(&Default::default()) else {
+        return;
+    };
+    let (frames, k, cfg) = sample(14);
+    let mut inline = Pipeline::new(ctx.clone(), k, cfg.clone());
+    for f in &frames {
+        inline.process(copy(f)).unwrap();
+    }
+    let mut live = LivePipeline::start(Pipeline::new(ctx, k, cfg), LiveConfig::default(), false)
+        .unwrap_or_else(|s| panic!("{}", s.why));
+    let mut revised = 0;
+    for f in &frames {
+        let out = live.process(copy(f)).unwrap();
+        revised += out.updates.len();
+        revised += live.wait_until_mapped().unwrap().len();
+        assert_eq!(live.mapping_lag(), 0);
+    }
+    let keyframes = inline.keyframe_poses().len();
+    assert!(
+        keyframes >= 3,
+        "{keyframes} keyframes: lower the flow threshold"
+    );
+    assert_eq!(revised, keyframes, "one revision per keyframe mapped");
+    let (p, late, error) = live.finish();
+    assert!(late.is_empty() && error.is_none());
+    assert_eq!(p.frames().len(), inline.frames().len());
+    for (a, b) in p.frames().iter().zip(inline.frames()) {
+        assert_eq!(
+            (a.index, a.keyframe, a.tracking),
+            (b.index, b.keyframe, b.tracking)
+        );
+        let d = (a.t_cw.inverse().translation - b.t_cw.inverse().translation).length();
+        assert!(d < 1e-9, "frame {}: {d} m apart", a.index);
+    }
+    assert_eq!(p.map().len(), inline.map().len());
+}
+
+/// While the mapper is busy (its pipeline held here), every frame is still answered at
+/// once, in order; with `skip_keyframes` the keyframes tracking wants meanwhile are counted
+/// and refused, and the next one is made once mapping has caught up. The revision of the
+/// first keyframe then arrives and the frames anchored at it follow.
+#[test]
+fn frames_are_answered_while_mapping_is_busy() {
+    let Some(ctx) = gpu(&Default::default()) else {
+        return;
+    };
+    let (frames, k, cfg) = sample(12);
+    let live_cfg = LiveConfig {
+        max_pending: 1,
+        overload: Overload::SkipKeyframes,
+    };
+    let mut live = LivePipeline::start(Pipeline::new(ctx, k, cfg), live_cfg, false)
+        .unwrap_or_else(|s| panic!("{}", s.why));
+    let shared = live.shared.clone();
+    let busy = shared.lock().unwrap();
+    let mut skipped = 0;
+    for (i, f) in frames[..8].iter().enumerate() {
+        let t0 = Instant::now();
+        let out = live.process(copy(f)).unwrap();
+        assert_eq!(out.frame.index, i);
+        assert!(
+            out.updates.is_empty(),
+            "nothing is mapped while the map is held"
+        );
+        assert_eq!(out.mapping_lag, 1);
+        assert_eq!(out.frame.keyframe, i == 0);
+        assert!(t0.elapsed() < Duration::from_secs(20));
+        skipped += usize::from(out.keyframe_skipped);
+    }
+    assert!(skipped > 0, "the flow test wanted no keyframe in 8 frames");
+    assert_eq!(live.keyframes_skipped(), skipped);
+    let before: Vec<Se3> = live.frames().iter().map(|f| f.t_cw).collect();
+    drop(busy);
+    drop(shared);
+    let updates = live.wait_until_mapped().unwrap();
+    assert_eq!(updates.len(), 1);
+    assert_eq!(updates[0].mapped_frame, 0);
+    // The first keyframe is the world frame: its pose stays, and so do its frames'.
+    assert_eq!(live.frames()[0].t_cw, before[0]);
+    // The next frame is a keyframe again (its displacement from frame 0 kept growing).
+    let out = live.process(copy(&frames[8])).unwrap();
+    assert!(out.frame.keyframe && !out.keyframe_skipped);
+    let (p, _, error) = live.finish();
+    assert!(error.is_none());
+    assert_eq!(p.frames().len(), 9);
+    assert_eq!(p.keyframe_poses().len(), 2);
+}
+
+/// Under `block`, the keyframe past `max_pending` waits for the mapper (back-pressure),
+/// and no more than `max_pending` keyframes are ever waiting.
+#[test]
+fn block_waits_for_the_mapper_past_the_limit() {
+    let Some(ctx) = gpu(&Default::default()) else {
+        return;
+    };
+    let (frames, k, cfg) = sample(10);
+    let live_cfg = LiveConfig {
+        max_pending: 1,
+        overload: Overload::Block,
+    };
+    let mut live = LivePipeline::start(Pipeline::new(ctx, k, cfg), live_cfg, false)
+        .unwrap_or_else(|s| panic!("{}", s.why));
+    let shared = live.shared.clone();
+    let (held_tx, held_rx) = mpsc::channel();
+    let holder = std::thread::spawn(move || {
+        let _busy = shared.lock().unwrap();
+        held_tx.send(()).unwrap();
+        std::thread::sleep(Duration::from_millis(600));
+    });
+    held_rx.recv().unwrap();
+    let mut waited = Duration::ZERO;
+    let mut keyframes = 0;
+    for f in &frames {
+        let t0 = Instant::now();
+        let out = live.process(copy(f)).unwrap();
+        keyframes += usize::from(out.frame.keyframe);
+        if keyframes == 2 && out.frame.keyframe {
+            waited = t0.elapsed();
+        }
+        assert!(out.mapping_lag <= 1);
+        assert!(!out.keyframe_skipped);
+    }
+    holder.join().unwrap();
+    assert!(keyframes >= 2, "{keyframes} keyframes");
+    assert!(waited > Duration::from_millis(300), "waited {waited:?}");
+    let (p, _, error) = live.finish();
+    assert!(error.is_none());
+    assert_eq!(p.keyframe_poses().len(), keyframes);
+}
+
+/// Sessions the split cannot serve say why, and give the pipeline back.
+#[test]
+fn monocular_and_map_tracking_pipelines_stay_inline() {
+    let Some(ctx) = gpu(&Default::default()) else {
+        return;
+    };
+    let (_, k, mut cfg) = sample(1);
+    cfg.tracking_reference = TrackingReference::Model;
+    let p = Pipeline::new(ctx, k, cfg);
+    let Err(inline) = LivePipeline::start(p, LiveConfig::default(), false) else {
+        panic!("a pipeline tracking against the map cannot run its mapping behind");
+    };
+    assert!(inline.why.contains("map"), "{}", inline.why);
+    assert_eq!(inline.pipeline.received(), 0);
+}

@@ -453,8 +453,10 @@ fn bad_input_gets_its_status_and_other_sessions_go_on() {
             vec![open_message(&sid, &stoken), frame_message(f0.clone())],
         )
         .await;
+        // (Mapping runs behind tracking: the first result may come before its keyframe is
+        // mapped.)
         assert!(
-            s.is_none() && r.len() == 1 && r[0].gaussians <= 10 && r[0].gaussians > 0,
+            s.is_none() && r.len() == 1 && r[0].gaussians <= 10,
             "{r:?} {s:?}"
         );
         let (r, s) = exchange(
@@ -511,13 +513,17 @@ fn bad_input_gets_its_status_and_other_sessions_go_on() {
             tokio::time::sleep(std::time::Duration::from_millis(100)).await;
         }
         assert_eq!(state, proto::SessionState::Closed as i32);
-        // The Gaussian-limited session is closed by hand, freeing its slot too.
-        c.close_session(proto::CloseSessionRequest {
-            session_id: sid.clone(),
-            session_token: stoken.clone(),
-        })
-        .await
-        .unwrap();
+        // The Gaussian-limited session is closed by hand, freeing its slot too; its first
+        // keyframe filled the map to the limit.
+        let closed = c
+            .close_session(proto::CloseSessionRequest {
+                session_id: sid.clone(),
+                session_token: stoken.clone(),
+            })
+            .await
+            .unwrap()
+            .into_inner();
+        assert!(closed.gaussians > 0 && closed.gaussians <= 10, "{closed:?}");
 
         // Session limit: 3 open sessions at most.
         create(&mut c, "second").await;
@@ -1458,7 +1464,7 @@ fn hostile_grpc_calls_get_one_answer_each() {
     });
 }
 
-/// Mapping runs behind tracking (a mapper slowed by 60 steps per keyframe): every frame is
+/// Mapping runs behind tracking (a mapper slowed by 20 steps per keyframe): every frame is
 /// answered, in order, while keyframes wait to be mapped; the revisions of the keyframes that
 /// mapping moved reach the client in later results; and a close while mapping is behind maps
 /// what is left and loses no frame or keyframe.
@@ -1467,10 +1473,13 @@ fn results_do_not_wait_for_mapping_and_revisions_reach_the_client() {
     let Some(ctx) = common::gpu() else {
         return;
     };
-    let n = 16;
+    let n = 10;
     let ds: Arc<dyn Dataset + Send + Sync> = Arc::new(sample(n));
     let mut cfg = test_pipeline();
-    cfg.optim.iterations_per_keyframe = 60;
+    cfg.optim.iterations_per_keyframe = 20;
+    // Keyframes every few frames: a keyframe past the limit waits for the mapper, and the
+    // revisions of the keyframes mapped meanwhile come with the results after it.
+    cfg.keyframe_threshold_px = 8.0;
     runtime().block_on(async {
         let patch = ConfigPatch::whole(&cfg);
         let server = Server::start(ctx, |c| c.pipeline_override = Some(patch)).await;
@@ -1492,7 +1501,7 @@ fn results_do_not_wait_for_mapping_and_revisions_reach_the_client() {
             .filter(|r| r.keyframe)
             .map(|r| r.index)
             .collect();
-        assert!(keyframes.len() >= 3, "{keyframes:?}");
+        assert!(keyframes.len() >= 4, "{keyframes:?}");
         let lag_max = results.iter().map(|r| r.mapping_lag).max().unwrap();
         assert!(lag_max >= 1, "mapping never fell behind tracking");
         assert!(
@@ -1519,6 +1528,7 @@ fn results_do_not_wait_for_mapping_and_revisions_reach_the_client() {
         }
         assert!(!mapped.is_empty(), "no revision reached the client");
         assert_eq!(mapped, keyframes[..mapped.len()], "mapped out of order");
+        eprintln!("keyframes {keyframes:?}, mapped {mapped:?}, lag max {lag_max}, moved {moved}");
         assert!(moved > 0, "mapping moved no keyframe");
         // Each frame follows the keyframe it names.
         for r in results {

@@ -50,10 +50,11 @@ impl FrameLog {
     }
 
     /// Re-derives the pose of every frame anchored at keyframe `first` or later from
-    /// `view_cw` (every keyframe's current pose, by view index).
+    /// `view_cw` (the current pose of every keyframe mapped so far, by view index; frames at
+    /// keyframes not mapped yet stay as they are).
     pub(super) fn follow(&mut self, first: usize, view_cw: &[Se3]) {
         for (f, (view, t_rel)) in self.frames.iter_mut().zip(&self.anchors) {
-            if *view >= first {
+            if *view >= first && *view < view_cw.len() {
                 f.t_cw = *t_rel * view_cw[*view];
             }
         }
@@ -63,7 +64,9 @@ impl FrameLog {
     /// keyframe's scale); [`follow`](Self::follow) must come after.
     pub(super) fn rescale(&mut self, scales: &[f64]) {
         for (view, t_rel) in &mut self.anchors {
-            t_rel.translation *= scales[*view];
+            if let Some(s) = scales.get(*view) {
+                t_rel.translation *= s;
+            }
         }
     }
 

@@ -188,6 +188,13 @@ impl LivePipeline {
             return Err(StaysInline { pipeline, why });
         }
         let intrinsics = *pipeline.intrinsics();
+        // What status shows before the first keyframe is mapped.
+        let snapshot = MapperSnapshot {
+            map_full: pipeline.map_full(),
+            loop_stats: pipeline.loop_stats().cloned(),
+            place_descriptor: pipeline.place_descriptor(),
+            ..Default::default()
+        };
         let (tracker, log) = pipeline.detach_tracking();
         let shared = Arc::new(Mutex::new(pipeline));
         let (jobs, job_rx) = mpsc::channel();
@@ -214,7 +221,7 @@ impl LivePipeline {
             sent: 0,
             mapped: 0,
             skipped: 0,
-            snapshot: MapperSnapshot::default(),
+            snapshot,
             stopped: None,
             tracking_ms: 0.0,
             selection_ms: 0.0,

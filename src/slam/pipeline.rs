@@ -2,7 +2,9 @@
 //! against the map, optical-flow keyframing, map expansion and windowed joint optimisation
 //! (paper §III-B–D), on the depth-sensor prior (RGB-D frames, known camera) or, monocular, on
 //! a [`GeometryPrior`] per window of keyframes (`mono`); loop closure and pose-graph
-//! correction after keyframes (paper §III-E).
+//! correction after keyframes (paper §III-E). The RGB-D tracking side lives in
+//! [`super::frontend`]; [`super::live::LivePipeline`] runs it apart from this pipeline's
+//! mapping side ([`Pipeline::map_keyframe`]).
 
 mod mono;
 mod patch;

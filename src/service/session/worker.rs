@@ -1,5 +1,7 @@
-//! The pipeline side of a session: one thread per session that owns its [`Pipeline`] and its
-//! log, and works through the session's queue of frames.
+//! The pipeline side of a session: one thread per session that owns its pipeline and its
+//! log, and works through the session's queue of frames. RGB-D sessions track on this thread
+//! and map on a thread of their own ([`LivePipeline`]), so that a frame's answer does not wait
+//! for the mapping of earlier keyframes.
 
 use std::sync::atomic::Ordering;
 use std::sync::Arc;
@@ -594,8 +596,11 @@ impl Worker {
     /// pipeline takes the tracking side back, and the session log gets what was mapped since
     /// the last frame. A mapping error fails the session (its outputs are still written).
     fn take_back_live(&mut self) {
-        let Some(SessionPipeline::Live(live)) = self.pipeline.take() else {
+        if !matches!(self.pipeline, Some(SessionPipeline::Live(_))) {
             return;
+        }
+        let Some(SessionPipeline::Live(live)) = self.pipeline.take() else {
+            unreachable!("checked above")
         };
         let t0 = Instant::now();
         let lag = live.mapping_lag();

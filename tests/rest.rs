@@ -393,6 +393,9 @@ fn rest_serves_a_live_and_a_finished_session() {
             .await
             .unwrap();
         let gaussians = geogs::splat::ply::read_ply(&ply[..]).unwrap();
+        // (Mapping runs behind tracking: the map served is the one after every answered
+        // keyframe is mapped, and so is the status from then on.)
+        let info: serde_json::Value = get(&http, s.clone(), tok).await.json().await.unwrap();
         assert_eq!(gaussians.len() as u64, info["gaussians"].as_u64().unwrap());
         check_ply_with_plyfile(&ply, gaussians.len());
         // The live far field: the offline pipeline's after the same frames.

@@ -151,6 +151,9 @@ pub struct LivePipeline {
     selection_ms: f64,
 }
 
+/// Called on the mapper thread after each keyframe it mapped.
+pub type OnMapped = Box<dyn Fn(&MapperSnapshot) + Send>;
+
 /// A pipeline that [`LivePipeline::start`] gave back: it maps in line, for this reason.
 pub struct StaysInline {
     pub pipeline: Box<Pipeline>,
@@ -179,9 +182,20 @@ impl LivePipeline {
     /// Starts mapping behind tracking for `pipeline` (fresh, RGB-D: see
     /// [`cannot_run_behind`]); `record_maps`: every report carries the map as it stands.
     pub fn start(
+        pipeline: Pipeline,
+        cfg: LiveConfig,
+        record_maps: bool,
+    ) -> Result<Self, StaysInline> {
+        Self::start_with(pipeline, cfg, record_maps, None)
+    }
+
+    /// [`start`](Self::start), calling `on_mapped` on the mapper thread after each keyframe
+    /// (a server's status shows the map's progress between frames).
+    pub fn start_with(
         mut pipeline: Pipeline,
         cfg: LiveConfig,
         record_maps: bool,
+        on_mapped: Option<OnMapped>,
     ) -> Result<Self, StaysInline> {
         if let Some(why) = cannot_run_behind(&pipeline) {
             let pipeline = Box::new(pipeline);
@@ -205,7 +219,7 @@ impl LivePipeline {
             .name("geogs-mapper".into())
             .spawn(move || {
                 let _span = span.entered();
-                run_mapper(&mapper, &job_rx, &report_tx, record_maps)
+                run_mapper(&mapper, &job_rx, &report_tx, record_maps, on_mapped)
             })
             .expect("spawning the mapper thread");
         Ok(Self {
@@ -502,6 +516,7 @@ fn run_mapper(
     jobs: &Receiver<KeyframeJob>,
     reports: &Sender<Result<Report, PipelineError>>,
     record_maps: bool,
+    on_mapped: Option<OnMapped>,
 ) {
     let lock = || shared.lock().unwrap_or_else(|e| e.into_inner());
     // The frame index of the previous keyframe: in line, every frame since ran its slice of
@@ -546,6 +561,9 @@ fn run_mapper(
             )))
         });
         drop(p);
+        if let (Some(f), Ok(r)) = (&on_mapped, &result) {
+            f(&r.snapshot);
+        }
         let failed = result.is_err();
         if reports.send(result).is_err() || failed {
             return;

@@ -317,8 +317,16 @@ impl Worker {
             // The limit bounds the map itself; a full map stops growing, tracking goes on.
             pipeline.set_gaussian_limit(self.session.max_gaussians.min(usize::MAX as u64) as usize);
             let record_maps = self.recorder.is_some();
+            // The map's size in the session's status follows mapping between frames.
+            let session = self.session.clone();
+            let on_mapped: crate::slam::live::OnMapped = Box::new(move |snap| {
+                let mut s = session.status.lock().unwrap();
+                s.gaussians = snap.gaussians as u64;
+                s.map_full = snap.map_full;
+            });
+            let live = self.session.requested.live;
             let pipeline =
-                match LivePipeline::start(pipeline, self.session.requested.live, record_maps) {
+                match LivePipeline::start_with(pipeline, live, record_maps, Some(on_mapped)) {
                     Ok(live) => SessionPipeline::Live(Box::new(live)),
                     Err(inline) => {
                         tracing::debug!(why = inline.why, "mapping in line with tracking");

@@ -1464,7 +1464,7 @@ fn hostile_grpc_calls_get_one_answer_each() {
     });
 }
 
-/// Mapping runs behind tracking (a mapper slowed by 20 steps per keyframe): every frame is
+/// Mapping runs behind tracking (10 steps per keyframe: far slower than tracking on lavapipe): every frame is
 /// answered, in order, while keyframes wait to be mapped; the revisions of the keyframes that
 /// mapping moved reach the client in later results; and a close while mapping is behind maps
 /// what is left and loses no frame or keyframe.
@@ -1476,7 +1476,7 @@ fn results_do_not_wait_for_mapping_and_revisions_reach_the_client() {
     let n = 10;
     let ds: Arc<dyn Dataset + Send + Sync> = Arc::new(sample(n));
     let mut cfg = test_pipeline();
-    cfg.optim.iterations_per_keyframe = 20;
+    cfg.optim.iterations_per_keyframe = 10;
     // Keyframes every few frames: a keyframe past the limit waits for the mapper, and the
     // revisions of the keyframes mapped meanwhile come with the results after it.
     cfg.keyframe_threshold_px = 8.0;

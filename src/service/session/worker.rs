@@ -645,11 +645,7 @@ impl Worker {
         else {
             return Ok(());
         };
-        let kfs = p.keyframe_poses();
-        if let Some(last) = kfs.last() {
-            let poses: Vec<Se3> = kfs.iter().map(|k| k.2).collect();
-            rec.keyframe(last.1, &poses, &p.map().read()?)?;
-        }
+        record_keyframes(rec, p)?;
         rec.flush()?;
         Ok(())
     }
@@ -681,14 +677,21 @@ impl Worker {
             return Ok(());
         };
         log_loop(rec, p.loops(), &p.keyframe_poses(), &stats, "finishing")?;
-        let kfs = p.keyframe_poses();
-        if let Some(last) = kfs.last() {
-            let poses: Vec<Se3> = kfs.iter().map(|k| k.2).collect();
-            rec.keyframe(last.1, &poses, &p.map().read()?)?;
-        }
+        record_keyframes(rec, p)?;
         rec.flush()?;
         Ok(())
     }
+}
+
+/// Logs every keyframe's pose and the map as the pipeline has them now (stamped with the
+/// last keyframe's time; nothing before the first keyframe).
+fn record_keyframes(rec: &mut Recorder, p: &Pipeline) -> Result<(), Box<dyn std::error::Error>> {
+    let kfs = p.keyframe_poses();
+    if let Some(last) = kfs.last() {
+        let poses: Vec<Se3> = kfs.iter().map(|k| k.2).collect();
+        rec.keyframe(last.1, &poses, &p.map().read()?)?;
+    }
+    Ok(())
 }
 
 /// Logs a correction: the `/loops` record and a log line that begins with `when`.

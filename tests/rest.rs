@@ -465,6 +465,7 @@ fn rest_serves_a_live_and_a_finished_session() {
         grpc.close_session(proto::CloseSessionRequest {
             session_id: id.clone(),
             session_token: token.clone(),
+            ..Default::default()
         })
         .await
         .unwrap();

@@ -519,6 +519,7 @@ fn bad_input_gets_its_status_and_other_sessions_go_on() {
             .close_session(proto::CloseSessionRequest {
                 session_id: sid.clone(),
                 session_token: stoken.clone(),
+                ..Default::default()
             })
             .await
             .unwrap()
@@ -542,6 +543,7 @@ fn bad_input_gets_its_status_and_other_sessions_go_on() {
             .close_session(proto::CloseSessionRequest {
                 session_id: id.clone(),
                 session_token: token.clone(),
+                ..Default::default()
             })
             .await
             .unwrap()
@@ -627,6 +629,7 @@ fn a_vanished_client_leaves_the_session_usable() {
             .close_session(proto::CloseSessionRequest {
                 session_id: id.clone(),
                 session_token: token.clone(),
+                ..Default::default()
             })
             .await
             .unwrap()
@@ -860,6 +863,7 @@ fn monocular_session_runs_on_the_vggt_prior() {
             .close_session(proto::CloseSessionRequest {
                 session_id: created.session_id.clone(),
                 session_token: created.session_token.clone(),
+                ..Default::default()
             })
             .await
             .unwrap()
@@ -1087,6 +1091,7 @@ fn loops_close_over_the_service_and_reach_results_state_and_log() {
             .close_session(proto::CloseSessionRequest {
                 session_id: s.session_id.clone(),
                 session_token: s.session_token.clone(),
+                ..Default::default()
             })
             .await
             .unwrap()
@@ -1442,6 +1447,7 @@ fn hostile_grpc_calls_get_one_answer_each() {
         c.close_session(proto::CloseSessionRequest {
             session_id: empty.session_id.clone(),
             session_token: empty.session_token.clone(),
+            ..Default::default()
         })
         .await
         .unwrap();

@@ -515,3 +515,147 @@ fn client_text_cannot_forge_log_lines() {
         );
     }
 }
+
+/// Issue 37: SIGTERM while a session maps (here: a keyframe of a million steps, then a final
+/// adjustment of a million) exits within the drain deadline + 5 s: at the deadline the
+/// optimisation is cut short, the session is finished as it stands (every acknowledged
+/// frame in its trajectory) and marked finishable, and a restarted server lists it so. The
+/// close itself was asked with `return_at_once`, which answers CLOSING without waiting.
+#[test]
+fn sigterm_cuts_mapping_short_and_the_session_is_finishable() {
+    const DRAIN_S: u64 = 2;
+    let tmp = tempfile::tempdir().unwrap();
+    let mut cfg = PipelineConfig::default();
+    cfg.optim.iterations_per_keyframe = 1_000_000;
+    cfg.final_iterations = 1_000_000;
+    let drain = DRAIN_S.to_string();
+    let Some(mut server) = common::spawn_serve(tmp.path(), &cfg, &["--drain-timeout-s", &drain])
+    else {
+        return;
+    };
+    let dir = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/icl_livingroom1_60");
+    let ds = open_sequence(
+        &dir,
+        &OpenOptions {
+            limit: Some(4),
+            ..Default::default()
+        },
+    )
+    .unwrap();
+    let rt = tokio::runtime::Runtime::new().unwrap();
+    let (id, token, closing, close_s) = rt.block_on(async {
+        let mut c = ReconstructionClient::connect(server.url.clone())
+            .await
+            .unwrap();
+        let created = c
+            .create_session(proto::CreateSessionRequest {
+                request_id: "test-request-id-cut-short".into(),
+                ..Default::default()
+            })
+            .await
+            .unwrap()
+            .into_inner();
+        let (tx, rx) = mpsc::channel(8);
+        tx.send(open_message(&created.session_id, &created.session_token))
+            .await
+            .unwrap();
+        for i in 0..ds.len() {
+            tx.send(frame_message(encode_frame(&ds, i).unwrap()))
+                .await
+                .unwrap();
+        }
+        drop(tx);
+        let mut stream = c
+            .stream_frames(ReceiverStream::new(rx))
+            .await
+            .unwrap()
+            .into_inner();
+        let mut results = 0;
+        while let Some(m) = stream.message().await.unwrap() {
+            if let Some(proto::stream_frames_response::Message::Result(_)) = m.message {
+                results += 1;
+            }
+        }
+        assert_eq!(results, ds.len(), "every frame answered while mapping");
+        let t0 = std::time::Instant::now();
+        let info = c
+            .close_session(proto::CloseSessionRequest {
+                session_id: created.session_id.clone(),
+                session_token: created.session_token.clone(),
+                return_at_once: true,
+            })
+            .await
+            .unwrap()
+            .into_inner();
+        (
+            created.session_id,
+            created.session_token,
+            info.state,
+            t0.elapsed().as_secs_f64(),
+        )
+    });
+    assert_eq!(closing, proto::SessionState::Closing as i32);
+    assert!(close_s < 5.0, "return_at_once took {close_s:.1} s");
+    let pid = server.child.id().to_string();
+    let term = std::time::Instant::now();
+    assert!(Command::new("kill")
+        .args(["-TERM", &pid])
+        .status()
+        .unwrap()
+        .success());
+    let exit = loop {
+        if let Some(s) = server.child.try_wait().unwrap() {
+            break s;
+        }
+        assert!(
+            term.elapsed().as_secs() < 60,
+            "geogs serve still alive 60 s after SIGTERM"
+        );
+        std::thread::sleep(std::time::Duration::from_millis(50));
+    };
+    let exit_s = term.elapsed().as_secs_f64();
+    eprintln!("SIGTERM with a session mapping: exited after {exit_s:.2} s (drain {DRAIN_S} s)");
+    assert!(exit.success(), "{exit:?}");
+    assert!(
+        exit_s < (DRAIN_S + 5) as f64,
+        "exited {exit_s:.1} s after SIGTERM, the bound is drain + 5 s"
+    );
+    let sdir = tmp.path().join("sessions").join(&id);
+    let traj = std::fs::read_to_string(sdir.join("trajectory.tum")).unwrap();
+    assert_eq!(
+        traj.lines().filter(|l| !l.starts_with('#')).count(),
+        ds.len()
+    );
+    assert!(sdir.join("map.ply").is_file());
+    let skipped: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(sdir.join("finishable.json")).unwrap())
+            .unwrap();
+    assert!(skipped["keyframe_steps"].as_u64().unwrap() > 0, "{skipped}");
+    assert_eq!(skipped["final_steps_planned"], 1_000_000, "{skipped}");
+    assert!(
+        skipped["final_steps_done"].as_u64().unwrap() < 1_000,
+        "{skipped}"
+    );
+
+    // A restarted server lists it as closed and finishable.
+    let Some(mut restarted) = common::spawn_serve(tmp.path(), &cfg, &[]) else {
+        return;
+    };
+    let info = rt.block_on(async {
+        let mut c = ReconstructionClient::connect(restarted.url.clone())
+            .await
+            .unwrap();
+        c.get_session(proto::GetSessionRequest {
+            session_id: id.clone(),
+            session_token: token.clone(),
+        })
+        .await
+        .unwrap()
+        .into_inner()
+    });
+    assert_eq!(info.state, proto::SessionState::Closed as i32);
+    assert!(info.finishable);
+    assert_eq!(info.frames_processed, ds.len() as u64);
+    restarted.child.kill().unwrap();
+    restarted.child.wait().unwrap();
+}

@@ -73,8 +73,9 @@ pub struct ServeArgs {
     #[arg(long, value_enum, default_value_t = geogs::prior::runtime::ExecutionProvider::Cpu)]
     ort_provider: geogs::prior::runtime::ExecutionProvider,
     /// After SIGTERM/Ctrl-C: seconds open streams may go on before they end with UNAVAILABLE
-    /// (health is NOT_SERVING and new sessions are refused at once); then every session is
-    /// finished and the process exits.
+    /// (health is NOT_SERVING and new sessions are refused at once), and sessions may go on
+    /// optimising; at this deadline their optimisation is cut short, every session is finished
+    /// as it stands (marked finishable when cut) and the process exits.
     #[arg(long, default_value_t = geogs::service::DEFAULT_DRAIN_TIMEOUT.as_secs_f64(), value_parser = drain_seconds)]
     drain_timeout_s: f64,
     /// Seconds a connection may take to send a request's headers (HTTP/1.1) or its preface
@@ -318,7 +319,7 @@ pub fn serve(args: ServeArgs) -> anyhow::Result<()> {
             #[cfg(not(unix))]
             let _ = tokio::signal::ctrl_c().await;
             eprintln!(
-                "geogs serve: draining (open streams end within {drain_s} s, then every session is finished)"
+                "geogs serve: draining (within {drain_s} s open streams end and optimisation is cut short, then every session is finished as it stands)"
             );
         };
         let drain = std::time::Duration::from_secs_f64(args.drain_timeout_s);

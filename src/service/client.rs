@@ -283,6 +283,7 @@ pub async fn stream_dataset(
         let mut req = tonic::Request::new(proto::CloseSessionRequest {
             session_id: created.session_id.clone(),
             session_token: created.session_token.clone(),
+            ..Default::default()
         });
         req.set_timeout(Duration::from_secs(3600));
         routed(req.metadata_mut());

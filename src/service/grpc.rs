@@ -167,6 +167,7 @@ pub fn info_to_proto(s: &SessionSnapshot, audience: Audience) -> proto::SessionI
         },
         error: s.error.clone().unwrap_or_default(),
         map_full: s.map_full,
+        finishable: s.unfinished.is_some(),
         loops: Some(loops_to_proto(&s.loops)),
         limits: Some(proto::SessionLimits {
             max_gaussians: s.max_gaussians,
@@ -857,9 +858,14 @@ impl Reconstruction for ReconstructionService {
         request: Request<proto::CloseSessionRequest>,
     ) -> Result<Response<proto::SessionInfo>, Status> {
         let token = token_from(&request, &request.get_ref().session_token);
-        let id = request.into_inner().session_id;
+        let req = request.into_inner();
+        let id = req.session_id;
         let s = self.manager.authorize(&id, &token)?;
-        s.close().await?;
+        if req.return_at_once {
+            s.close_in_background().await?;
+        } else {
+            s.close().await?;
+        }
         Ok(with_session_header(
             Response::new(info_to_proto(&s.snapshot(), Audience::Owner)),
             &id,

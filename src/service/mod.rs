@@ -167,7 +167,17 @@ pub(crate) fn drain_on(
                 "drain deadline passed: ending open streams with UNAVAILABLE"
             );
         }
-        manager.shutdown().await;
+        // Sessions finish until the drain deadline; then their optimisation is cut short
+        // and they finish as they stand, so the process exits within the documented time.
+        let cut_at_deadline = async {
+            tokio::time::sleep_until(deadline).await;
+            manager.cut_all_short();
+            std::future::pending::<()>().await
+        };
+        tokio::select! {
+            () = manager.shutdown() => {}
+            () = cut_at_deadline => unreachable!("pending"),
+        }
         let _ = finished_tx.send(());
     };
     (drain, finished_rx)

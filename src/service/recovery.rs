@@ -10,7 +10,8 @@ use crate::geometry::PinholeIntrinsics;
 use crate::slam::run::Preset;
 
 use super::recorder::read_header;
-use super::session::{SessionPrior, LOG_FILE};
+use super::session::{SessionPrior, FINISHABLE_FILE, LOG_FILE};
+use crate::slam::cut::SkippedSteps;
 
 /// The session record is the log's first message; its chunk is far smaller than this.
 const HEADER_BYTES: u64 = 4 << 20;
@@ -40,6 +41,9 @@ pub struct Recovered {
     pub processed: u64,
     pub keyframes: u64,
     pub gaussians: u64,
+    /// A closed session the shutdown deadline cut short (its `finishable.json`): what was
+    /// left undone.
+    pub unfinished: Option<SkippedSteps>,
 }
 
 fn unix(t: SystemTime) -> f64 {
@@ -116,9 +120,20 @@ pub fn read_session_dir(dir: &Path) -> Option<Recovered> {
         processed,
         keyframes,
         gaussians: ply_vertices(&dir.join("map.ply")),
+        unfinished: read_unfinished(dir),
         dir: dir.to_path_buf(),
         id,
     })
+}
+
+/// A session folder's `finishable.json`; an unreadable one still marks it finishable (with
+/// nothing known of what was skipped).
+fn read_unfinished(dir: &Path) -> Option<SkippedSteps> {
+    let text = std::fs::read_to_string(dir.join(FINISHABLE_FILE)).ok()?;
+    Some(serde_json::from_str(&text).unwrap_or_else(|e| {
+        tracing::warn!(dir = %dir.display(), "unreadable {FINISHABLE_FILE}: {e}");
+        SkippedSteps::default()
+    }))
 }
 
 /// Every earlier session in `data_dir`, oldest first.

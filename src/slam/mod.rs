@@ -3,6 +3,7 @@
 //! drift with.
 
 pub mod backfill;
+pub mod cut;
 pub mod expand;
 pub mod frontend;
 pub mod keyframe;

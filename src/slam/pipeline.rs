@@ -31,6 +31,7 @@ use crate::splat::train::{Trainer, View};
 use crate::splat::GaussianMap;
 
 use super::backfill::{BackfillKeyframes, DepthView, KeptFrame, KeptFrames};
+use super::cut::{CutShort, SkippedSteps};
 use super::expand::{fill_holes_far, ExpandParams, Expander};
 use super::frontend::{DepthTracker, FrameLog};
 use super::loop_closure::{
@@ -413,6 +414,9 @@ pub struct Pipeline {
     keyframe_depths: std::collections::VecDeque<(usize, DepthImage)>,
     /// Keyframes made by backfill so far.
     backfilled: usize,
+    /// Set by a shutdown deadline: optimisation loops stop, what they skipped is counted.
+    cut: CutShort,
+    skipped: SkippedSteps,
 }
 
 impl Pipeline {
@@ -453,6 +457,8 @@ impl Pipeline {
             deferred_global: Default::default(),
             keyframe_depths: Default::default(),
             backfilled: 0,
+            cut: CutShort::default(),
+            skipped: SkippedSteps::default(),
             ctx,
             cfg,
             intrinsics,
@@ -968,6 +974,10 @@ impl Pipeline {
         let mut weights = o.loss;
         let levels = o.pyramid_levels.max(1);
         for it in 0..o.iterations_per_keyframe {
+            if self.cut.is_cut() {
+                self.skipped.keyframe_steps += o.iterations_per_keyframe - it;
+                break;
+            }
             let level = (levels - 1).saturating_sub(it / o.steps_per_level.max(1));
             self.trainer
                 .step(&self.map, &mut self.views[first..], level, &weights)?;
@@ -1095,6 +1105,11 @@ impl Pipeline {
         let weights = self.cfg.optim.loss;
         let mut result = Ok(());
         for _ in 0..budget {
+            if self.cut.is_cut() {
+                self.skipped.global_steps += self.deferred_global.len();
+                self.deferred_global.clear();
+                break;
+            }
             let Some(k) = self.deferred_global.pop_front() else {
                 break;
             };
@@ -1200,6 +1215,17 @@ impl Pipeline {
         self.moves = None;
     }
 
+    /// Shares `cut` with this pipeline: once it is cut, optimisation stops early (see
+    /// [`super::cut`]).
+    pub fn share_cut(&mut self, cut: CutShort) {
+        self.cut = cut;
+    }
+
+    /// What a cut left undone; `None` when every planned optimisation step ran.
+    pub fn skipped_steps(&self) -> Option<SkippedSteps> {
+        self.skipped.any().then_some(self.skipped)
+    }
+
     /// The configuration it runs with.
     pub(super) fn cfg(&self) -> &PipelineConfig {
         &self.cfg
@@ -1260,7 +1286,12 @@ impl Pipeline {
             .final_map_lr_decay
             .unwrap_or(self.cfg.final_lr_decay)
             .clamp(1e-6, 1.0);
+        self.skipped.final_steps_planned += steps;
         for it in 0..steps {
+            if self.cut.is_cut() {
+                break;
+            }
+            self.skipped.final_steps_done += 1;
             let progress = it as f64 / (steps - 1).max(1) as f64;
             self.trainer
                 .set_map_learning_rates(map_lr.scaled(map_decay.powf(progress) as f32));

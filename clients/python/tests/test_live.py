@@ -54,8 +54,11 @@ def main():
     ids = [s["session_id"] for s in client.list_sessions()]
     assert session.id in ids
 
+    # Answered at once (the final adjustment goes on); a second close waits for it to end.
+    closing = session.close(wait=False)
+    assert closing["state"] in ("SESSION_STATE_CLOSING", "SESSION_STATE_CLOSED"), closing
     closed = session.close()
-    assert closed["state"] == "SESSION_STATE_CLOSED", closed
+    assert closed["state"] == "SESSION_STATE_CLOSED" and not closed["finishable"], closed
     info = session.info()
     assert info["frames_processed"] == n and info["state"] == "closed", info
     assert info["loops"]["place_descriptor"] == "gradient-thumbnail", info

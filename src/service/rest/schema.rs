@@ -178,6 +178,9 @@ pub struct SessionDetail {
     pub frames_dropped: u64,
     /// The map holds `limits.max_gaussians` and no longer grows.
     pub map_full: bool,
+    /// The server's shutdown deadline cut the session's optimisation short: CLOSED with the
+    /// map as it stood; `geogs replay` finishes an RGB-D session (gRPC `SessionInfo.finishable`).
+    pub finishable: bool,
     pub error: Option<String>,
     pub camera: Option<Camera>,
     /// The newest resolved frame's pose.
@@ -194,6 +197,7 @@ impl From<&SessionSnapshot> for SessionDetail {
             summary: s.into(),
             frames_dropped: s.frames_dropped,
             map_full: s.map_full,
+            finishable: s.unfinished.is_some(),
             error: s.error.clone(),
             camera: s.intrinsics.as_ref().map(Camera::from),
             last_pose: s.last_pose.map(|(t, p)| PoseJson::new(t, &p)),

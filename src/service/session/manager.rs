@@ -242,6 +242,7 @@ impl SessionManager {
                 last_pose: None,
                 stages: None,
                 loops: Default::default(),
+                unfinished: None,
             }),
             queue: Mutex::new(Some(tx)),
             control: Some(control_tx),
@@ -249,6 +250,8 @@ impl SessionManager {
             metrics: self.metrics.clone(),
             events: tokio::sync::broadcast::channel(EVENT_BUFFER).0,
             results: Mutex::new(Default::default()),
+            cut: Default::default(),
+            worker_done: tokio::sync::watch::Sender::new(false),
             id: id.clone(),
         });
         let worker = Worker {
@@ -533,6 +536,21 @@ impl SessionManager {
         self.streams_end.send_replace(true);
         let all: Vec<Arc<Session>> = self.sessions.lock().unwrap().values().cloned().collect();
         close_all(&all).await;
+    }
+
+    /// Cuts every session's optimisation short (the drain deadline): sessions still mapping
+    /// or in their final adjustment finish with the map as it stands, marked finishable.
+    pub fn cut_all_short(&self) {
+        let all: Vec<Arc<Session>> = self.sessions.lock().unwrap().values().cloned().collect();
+        for s in &all {
+            s.cut_short();
+        }
+        if !all.is_empty() {
+            tracing::info!(
+                sessions = all.len(),
+                "drain deadline: optimisation cut short, sessions finish as they stand"
+            );
+        }
     }
 }
 

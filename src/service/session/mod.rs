@@ -12,6 +12,7 @@ use tokio::sync::{mpsc, oneshot};
 
 use crate::geometry::{PinholeIntrinsics, Se3};
 use crate::prior::vggt::VggtModel;
+use crate::slam::cut::{CutShort, SkippedSteps};
 use crate::slam::pipeline::{ConfigPatch, FrameInput, FrameOutput, StageTimes};
 use crate::slam::run::Preset;
 
@@ -27,6 +28,10 @@ pub use validate::{validate_intrinsics, world_from_camera, MIN_SIDE};
 
 /// The session log's name inside the session's directory.
 pub const LOG_FILE: &str = "session.mcap";
+
+/// Written beside the outputs when the shutdown deadline cut a session's optimisation short
+/// (JSON: the steps left undone); a restarted server lists the session as finishable.
+pub const FINISHABLE_FILE: &str = "finishable.json";
 
 /// Server-wide limits and defaults (`geogs serve` flags).
 #[derive(Clone, Debug)]
@@ -336,6 +341,9 @@ pub struct SessionSnapshot {
     pub last_pose: Option<(f64, Se3)>,
     pub stages: Option<StageTimes>,
     pub loops: LoopCounts,
+    /// The shutdown deadline cut the session's optimisation short (outputs as the map stood;
+    /// `geogs replay` finishes RGB-D sessions): what was left undone.
+    pub unfinished: Option<SkippedSteps>,
 }
 
 /// What a stream's forwarder hears from the session's worker, in order.
@@ -523,6 +531,8 @@ struct Status {
     /// Mean stage times per keyframe so far.
     stages: Option<StageTimes>,
     loops: LoopCounts,
+    /// The shutdown deadline cut its optimisation short: what was left undone.
+    unfinished: Option<SkippedSteps>,
 }
 
 pub struct Session {
@@ -555,6 +565,11 @@ pub struct Session {
     events: tokio::sync::broadcast::Sender<SessionEvent>,
     /// The newest [`RESULT_HISTORY`] frame results, oldest first.
     results: Mutex<std::collections::VecDeque<FrameReport>>,
+    /// Shared with the session's pipeline: a drain deadline cuts its optimisation short.
+    cut: CutShort,
+    /// True once the worker has stopped (always, for recovered sessions): what a second
+    /// closer waits for.
+    worker_done: tokio::sync::watch::Sender<bool>,
 }
 
 /// What a session's watchers are told.
@@ -646,6 +661,7 @@ impl Session {
                 last_pose: None,
                 stages: None,
                 loops: LoopCounts::default(),
+                unfinished: r.unfinished,
             }),
             queue: Mutex::new(None),
             control: None,
@@ -653,6 +669,8 @@ impl Session {
             metrics,
             events: tokio::sync::broadcast::channel(1).0,
             results: Mutex::new(Default::default()),
+            cut: CutShort::default(),
+            worker_done: tokio::sync::watch::Sender::new(true),
         }
     }
 
@@ -767,7 +785,14 @@ impl Session {
             last_pose: s.last_pose,
             stages: s.stages.clone(),
             loops: s.loops,
+            unfinished: s.unfinished,
         }
+    }
+
+    /// Cuts the session's optimisation short (the server's drain deadline): its pipeline
+    /// stops optimising before the next step and the session finishes as it stands.
+    pub(crate) fn cut_short(&self) {
+        self.cut.cut();
     }
 
     fn check_token(&self, token: &str) -> Result<(), SessionError> {
@@ -915,21 +940,51 @@ impl Session {
     /// Finishes the session: waits for queued frames, runs the final adjustment and writes
     /// the outputs. Closing a closed session returns at once.
     pub async fn close(&self) -> Result<(), SessionError> {
+        if let Some(done) = self.start_close().await? {
+            return done.await.unwrap_or_else(|_| {
+                Err(SessionError::Failed("the session's worker stopped".into()))
+            });
+        }
+        // Closed, or closing on another caller's behalf (a background close, then shutdown):
+        // return only once the worker is done, so that shutdown never exits mid-finish.
+        let mut done = self.worker_done.subscribe();
+        let _ = done.wait_for(|d| *d).await;
+        let s = self.status.lock().unwrap();
+        match s.state {
+            SessionState::Failed => Err(SessionError::Failed(s.error.clone().unwrap_or_default())),
+            _ => Ok(()),
+        }
+    }
+
+    /// Called once the worker has stopped (its outputs written, or it failed).
+    pub(super) fn worker_stopped(&self) {
+        self.worker_done.send_replace(true);
+    }
+
+    /// Starts finishing the session and returns without waiting for it: the state is CLOSING
+    /// from here until the worker has written the outputs (then CLOSED, and watchers get
+    /// `end`). Closing a closed (or closing) session is a no-op; a failed one is its error.
+    pub async fn close_in_background(&self) -> Result<(), SessionError> {
+        self.start_close().await.map(drop)
+    }
+
+    /// Takes the queue (no later frame is accepted), marks the session CLOSING and queues
+    /// the close after the frames already queued. `None`: it was closed (or is closing)
+    /// already; `Some`: answered when the worker has finished.
+    async fn start_close(
+        &self,
+    ) -> Result<Option<oneshot::Receiver<Result<(), SessionError>>>, SessionError> {
         // No frame can be half-submitted while the queue goes away, and a second close waits
         // for the first to finish (shutdown must not return while a session is finishing).
         let _order = self.submit.lock().await;
         let queue = self.queue.lock().unwrap().take();
         let Some(queue) = queue else {
-            return match self.status.lock().unwrap().state {
-                SessionState::Failed => Err(SessionError::Failed(
-                    self.status
-                        .lock()
-                        .unwrap()
-                        .error
-                        .clone()
-                        .unwrap_or_default(),
-                )),
-                _ => Ok(()),
+            let s = self.status.lock().unwrap();
+            return match s.state {
+                SessionState::Failed => {
+                    Err(SessionError::Failed(s.error.clone().unwrap_or_default()))
+                }
+                _ => Ok(None),
             };
         };
         {
@@ -944,8 +999,7 @@ impl Session {
                 "the session's worker has stopped".into(),
             ));
         }
-        rx.await
-            .unwrap_or_else(|_| Err(SessionError::Failed("the session's worker stopped".into())))
+        Ok(Some(rx))
     }
 }
 

@@ -15,6 +15,7 @@ use crate::prior::vggt::{VggtModel, VggtPrior};
 use crate::service::metrics::Metrics;
 use crate::service::proto::foxglove::log::Level;
 use crate::service::recorder::Recorder;
+use crate::slam::cut::SkippedSteps;
 use crate::slam::live::{LiveOutput, LivePipeline, MapperSnapshot};
 use crate::slam::loop_closure::{LoopConstraint, LoopStats};
 use crate::slam::pipeline::{ConfigPatch, FrameOutput, Pipeline, PipelineError, TrackingSource};
@@ -24,7 +25,7 @@ use crate::trajectory::Trajectory;
 use super::view::{resolve, Control};
 use super::{
     sha256_hex, DecodedFrame, FrameReport, Job, KeyframeRevision, LoopCounts, Session,
-    SessionError, SessionEvent, SessionPrior, SessionState, LOG_FILE,
+    SessionError, SessionEvent, SessionPrior, SessionState, FINISHABLE_FILE, LOG_FILE,
 };
 
 /// A session's pipeline: RGB-D sessions map behind tracking (frames are answered as soon as
@@ -95,6 +96,14 @@ pub(super) struct Worker {
     pub(super) held_updates: Vec<crate::slam::live::KeyframesUpdated>,
     pub(super) recorder: Option<Recorder>,
     pub(super) metrics: Arc<Metrics>,
+}
+
+/// Whatever way the worker ends (its close, a failure, a panic), closers waiting for it
+/// are released.
+impl Drop for Worker {
+    fn drop(&mut self) {
+        self.session.worker_stopped();
+    }
 }
 
 impl Worker {
@@ -314,6 +323,8 @@ impl Worker {
                 let place = crate::prior::megaloc::MegaLoc::new(m.clone());
                 pipeline.set_place_descriptor(Box::new(place));
             }
+            // The server's drain deadline can cut its optimisation short.
+            pipeline.share_cut(self.session.cut.clone());
             // The limit bounds the map itself; a full map stops growing, tracking goes on.
             pipeline.set_gaussian_limit(self.session.max_gaussians.min(usize::MAX as u64) as usize);
             let record_maps = self.recorder.is_some();
@@ -585,7 +596,17 @@ impl Worker {
             if let Err(e) = write_outputs(p, &self.session.dir) {
                 return Err(self.fail(format!("{e:#}")));
             }
+            let unfinished = p.skipped_steps();
+            if let Some(skipped) = unfinished {
+                if let Err(e) = self.record_unfinished(skipped) {
+                    return Err(self.fail(e));
+                }
+            }
+            let Some(SessionPipeline::Inline(p)) = self.pipeline.as_ref() else {
+                unreachable!("checked above")
+            };
             let mut s = self.session.status.lock().unwrap();
+            s.unfinished = unfinished;
             s.gaussians = p.map().len() as u64;
             // Finishing can backfill keyframes among the last frames.
             if !p.is_monocular() {
@@ -598,6 +619,24 @@ impl Worker {
         }
         s.ended.get_or_insert_with(Instant::now);
         Ok(())
+    }
+
+    /// A session the drain deadline cut short: `finishable.json` in its folder (what a
+    /// restarted server lists it by) and a warning in its log say what was left undone.
+    fn record_unfinished(&mut self, skipped: SkippedSteps) -> Result<(), String> {
+        let msg = format!(
+            "optimisation cut short by the shutdown deadline ({}): the outputs are the map as it \
+             stood; `geogs replay {LOG_FILE} --out DIR` finishes an RGB-D session",
+            skipped.describe()
+        );
+        tracing::warn!(session = %self.session.id, "{msg}");
+        let path = self.session.dir.join(FINISHABLE_FILE);
+        let json = serde_json::to_string_pretty(&skipped).expect("counts serialise");
+        std::fs::write(&path, json).map_err(|e| format!("cannot write {}: {e}", path.display()))?;
+        match self.recorder.as_mut() {
+            Some(rec) => rec.log(Level::Warning, &msg).map_err(|e| e.to_string()),
+            None => Ok(()),
+        }
     }
 
     /// Ends mapping behind tracking: the mapper maps the keyframes it still has, the

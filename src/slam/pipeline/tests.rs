@@ -743,3 +743,51 @@ fn finishing_backfills_a_keyframe_for_frames_no_keyframe_sees() {
         "last frame {psnr_with:.2} dB with backfill, {psnr_without:.2} dB without"
     );
 }
+
+/// A cut (the server's drain deadline) stops the final adjustment before its next step and
+/// the keyframe optimisation of frames mapped after it; tracking goes on, and what was
+/// skipped is counted. Without a cut every planned step runs and nothing is reported.
+#[test]
+fn a_cut_stops_optimisation_and_counts_what_it_skipped() {
+    let Some(ctx) = gpu(&Default::default()) else {
+        return;
+    };
+    let (ds, k, mut cfg) = sample(3);
+    cfg.optim.iterations_per_keyframe = 4;
+    cfg.keyframe_threshold_px = 1.0;
+    cfg.final_iterations = 3;
+    let frame = |i: usize| {
+        let f = ds.frame(i).unwrap();
+        let (rgb, depth) = half(&f.rgb, f.depth.as_ref().unwrap());
+        FrameInput {
+            timestamp: f.timestamp,
+            rgb,
+            depth: Some(depth),
+            full_rgb: None,
+        }
+    };
+    let mut whole = Pipeline::new(ctx.clone(), k, cfg.clone());
+    whole.process(frame(0)).unwrap();
+    whole.finish().unwrap();
+    assert_eq!(whole.skipped_steps(), None);
+
+    cfg.final_iterations = 1_000_000;
+    let mut p = Pipeline::new(ctx, k, cfg);
+    let cut = CutShort::default();
+    p.share_cut(cut.clone());
+    p.process(frame(0)).unwrap();
+    let keyframes_before = p.views.len();
+    cut.cut();
+    for i in 1..ds.len() {
+        p.process(frame(i)).unwrap();
+    }
+    let t0 = Instant::now();
+    p.finish().unwrap();
+    assert!(t0.elapsed().as_secs() < 30, "{:?}", t0.elapsed());
+    let s = p.skipped_steps().expect("the cut skipped steps");
+    assert_eq!((s.final_steps_done, s.final_steps_planned), (0, 1_000_000));
+    let added = p.views.len() - keyframes_before;
+    assert!(added > 0, "a keyframe after the cut (threshold 1 px)");
+    assert_eq!(s.keyframe_steps, 4 * added, "{s:?}");
+    assert_eq!(p.frames().len(), ds.len(), "every frame tracked");
+}

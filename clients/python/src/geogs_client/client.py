@@ -319,11 +319,16 @@ class Session:
         """The session's state, counts, camera, last pose and stage timings (REST)."""
         return json.loads(self._get("").read())
 
-    def close(self, timeout: float = 3600.0) -> dict:
-        """Finishes the session (final adjustment, outputs written); returns its state."""
+    def close(self, timeout: float = 3600.0, wait: bool = True) -> dict:
+        """Finishes the session (final adjustment, outputs written); returns its state.
+        ``wait=False`` returns at once with state ``SESSION_STATE_CLOSING``: ``info()`` shows
+        ``SESSION_STATE_CLOSED`` (REST: ``closed``) when the outputs are written.
+        ``finishable`` is true when a server shutdown cut the optimisation short."""
         try:
             r = self.client._stub.CloseSession(
-                pb.CloseSessionRequest(session_id=self.id, session_token=self.token),
+                pb.CloseSessionRequest(
+                    session_id=self.id, session_token=self.token, return_at_once=not wait
+                ),
                 timeout=timeout,
                 metadata=[("x-session-id", self.id)],
             )
@@ -341,6 +346,7 @@ class Session:
                 "corrections": r.loops.corrections,
             },
             "error": r.error,
+            "finishable": r.finishable,
         }
 
     def delete(self) -> None:

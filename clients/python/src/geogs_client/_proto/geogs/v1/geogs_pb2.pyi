@@ -296,7 +296,7 @@ class ResultsGap(_message.Message):
     def __init__(self, from_sequence: _Optional[int] = ..., to_sequence: _Optional[int] = ..., count: _Optional[int] = ...) -> None: ...
 
 class SessionInfo(_message.Message):
-    __slots__ = ("session_id", "request_id", "name", "state", "prior", "preset", "intrinsics", "frames_received", "frames_processed", "frames_dropped", "keyframes", "gaussians", "created_at", "last_activity_at", "log_path", "error", "limits", "map_full", "loops")
+    __slots__ = ("session_id", "request_id", "name", "state", "prior", "preset", "intrinsics", "frames_received", "frames_processed", "frames_dropped", "keyframes", "gaussians", "created_at", "last_activity_at", "log_path", "error", "limits", "map_full", "loops", "finishable")
     SESSION_ID_FIELD_NUMBER: _ClassVar[int]
     REQUEST_ID_FIELD_NUMBER: _ClassVar[int]
     NAME_FIELD_NUMBER: _ClassVar[int]
@@ -316,6 +316,7 @@ class SessionInfo(_message.Message):
     LIMITS_FIELD_NUMBER: _ClassVar[int]
     MAP_FULL_FIELD_NUMBER: _ClassVar[int]
     LOOPS_FIELD_NUMBER: _ClassVar[int]
+    FINISHABLE_FIELD_NUMBER: _ClassVar[int]
     session_id: str
     request_id: str
     name: str
@@ -335,7 +336,8 @@ class SessionInfo(_message.Message):
     limits: SessionLimits
     map_full: bool
     loops: LoopClosure
-    def __init__(self, session_id: _Optional[str] = ..., request_id: _Optional[str] = ..., name: _Optional[str] = ..., state: _Optional[_Union[SessionState, str]] = ..., prior: _Optional[_Union[Prior, str]] = ..., preset: _Optional[_Union[Preset, str]] = ..., intrinsics: _Optional[_Union[Intrinsics, _Mapping]] = ..., frames_received: _Optional[int] = ..., frames_processed: _Optional[int] = ..., frames_dropped: _Optional[int] = ..., keyframes: _Optional[int] = ..., gaussians: _Optional[int] = ..., created_at: _Optional[float] = ..., last_activity_at: _Optional[float] = ..., log_path: _Optional[str] = ..., error: _Optional[str] = ..., limits: _Optional[_Union[SessionLimits, _Mapping]] = ..., map_full: _Optional[bool] = ..., loops: _Optional[_Union[LoopClosure, _Mapping]] = ...) -> None: ...
+    finishable: bool
+    def __init__(self, session_id: _Optional[str] = ..., request_id: _Optional[str] = ..., name: _Optional[str] = ..., state: _Optional[_Union[SessionState, str]] = ..., prior: _Optional[_Union[Prior, str]] = ..., preset: _Optional[_Union[Preset, str]] = ..., intrinsics: _Optional[_Union[Intrinsics, _Mapping]] = ..., frames_received: _Optional[int] = ..., frames_processed: _Optional[int] = ..., frames_dropped: _Optional[int] = ..., keyframes: _Optional[int] = ..., gaussians: _Optional[int] = ..., created_at: _Optional[float] = ..., last_activity_at: _Optional[float] = ..., log_path: _Optional[str] = ..., error: _Optional[str] = ..., limits: _Optional[_Union[SessionLimits, _Mapping]] = ..., map_full: _Optional[bool] = ..., loops: _Optional[_Union[LoopClosure, _Mapping]] = ..., finishable: _Optional[bool] = ...) -> None: ...
 
 class GetSessionRequest(_message.Message):
     __slots__ = ("session_id", "session_token")
@@ -362,9 +364,11 @@ class ListSessionsResponse(_message.Message):
     def __init__(self, sessions: _Optional[_Iterable[_Union[SessionInfo, _Mapping]]] = ..., next_page_token: _Optional[str] = ...) -> None: ...
 
 class CloseSessionRequest(_message.Message):
-    __slots__ = ("session_id", "session_token")
+    __slots__ = ("session_id", "session_token", "return_at_once")
     SESSION_ID_FIELD_NUMBER: _ClassVar[int]
     SESSION_TOKEN_FIELD_NUMBER: _ClassVar[int]
+    RETURN_AT_ONCE_FIELD_NUMBER: _ClassVar[int]
     session_id: str
     session_token: str
-    def __init__(self, session_id: _Optional[str] = ..., session_token: _Optional[str] = ...) -> None: ...
+    return_at_once: bool
+    def __init__(self, session_id: _Optional[str] = ..., session_token: _Optional[str] = ..., return_at_once: _Optional[bool] = ...) -> None: ...

@@ -111,6 +111,8 @@ class ReconstructionServicer:
     def CloseSession(self, request, context):
         """Finishes a session: queued frames are processed, the final adjustment runs, the map,
         trajectory and log are flushed. Later frames are refused with FAILED_PRECONDITION.
+        Waits for all that unless `return_at_once`. During a server's shutdown the final
+        adjustment ends at the drain deadline (the session is then `finishable`).
         """
         context.set_code(grpc.StatusCode.UNIMPLEMENTED)
         context.set_details('Method not implemented!')

@@ -13,6 +13,8 @@ use anyhow::{Context, Result};
 use crate::geometry::{PinholeIntrinsics, Se3};
 use crate::gpu::GpuContext;
 use crate::image::{load_depth, load_rgb};
+use crate::splat::far::{FarField, FarFieldConfig};
+use crate::splat::far_gpu::GpuFarField;
 use crate::splat::fit::init_from_rgbd;
 use crate::splat::loss::{LossWeights, Target};
 use crate::splat::optim::LearningRates;
@@ -30,6 +32,8 @@ pub struct RasterCase {
     pub backward_ms: f64,
     pub loss_ms: f64,
     pub step_ms: f64,
+    /// The same step with a far field behind the map (backdrop, gradient and update).
+    pub far_step_ms: f64,
 }
 
 #[derive(Clone, Debug, serde::Serialize)]
@@ -81,9 +85,24 @@ pub fn raster(
         };
         let mut views = vec![View::new(camera, pyramid)];
         let weights = LossWeights::default();
+        // A second trainer with a far field seen from this frame (where the frame has no
+        // depth it learns; its cost is the same everywhere).
+        let mut far_trainer = Trainer::new(ctx.clone(), LearningRates::default());
+        let mut far = GpuFarField::new(
+            ctx.clone(),
+            FarField::for_camera(&FarFieldConfig::default(), &k),
+        );
+        far.observe(&camera, &rgb, |_| true)?;
+        far_trainer.far_field = Some(far);
+        let mut far_map = GaussianMap::new(ctx.clone(), n as u32);
+        far_map.add(&gs, 0);
+        let far_pyramid = far_trainer.pyramid(Target::upload(&ctx, &rgb, Some(&depth))?, 1)?;
+        let mut far_views = vec![View::new(camera, far_pyramid)];
+        far_trainer.step(&far_map, &mut far_views, 0, &weights)?;
         // Warm-up: pipeline compilation happened at construction; one step settles allocations.
         trainer.step(&step_map, &mut views, 0, &weights)?;
         let (mut fwd_t, mut bwd_t, mut loss_t, mut step_t) = (vec![], vec![], vec![], vec![]);
+        let mut far_t = vec![];
         let mut intersections = 0;
         for _ in 0..repeats {
             let t0 = Instant::now();
@@ -118,6 +137,11 @@ pub fn raster(
             trainer.step(&step_map, &mut views, 0, &weights)?;
             ctx.wait()?;
             step_t.push(t0.elapsed().as_secs_f64() * 1e3);
+
+            let t0 = Instant::now();
+            far_trainer.step(&far_map, &mut far_views, 0, &weights)?;
+            ctx.wait()?;
+            far_t.push(t0.elapsed().as_secs_f64() * 1e3);
         }
         out.push(RasterCase {
             width: w,
@@ -128,6 +152,7 @@ pub fn raster(
             backward_ms: median(bwd_t),
             loss_ms: median(loss_t),
             step_ms: median(step_t),
+            far_step_ms: median(far_t),
         });
     }
     Ok(RasterBench {
@@ -149,20 +174,28 @@ impl std::fmt::Display for RasterBench {
         writeln!(f, "frame:   {}", self.frame)?;
         writeln!(
             f,
-            "{:>9} {:>9} {:>10} {:>11} {:>11} {:>9} {:>10}",
-            "size", "gaussians", "isects", "forward ms", "backward ms", "loss ms", "step ms"
+            "{:>9} {:>9} {:>10} {:>11} {:>11} {:>9} {:>10} {:>14}",
+            "size",
+            "gaussians",
+            "isects",
+            "forward ms",
+            "backward ms",
+            "loss ms",
+            "step ms",
+            "far step ms"
         )?;
         for c in &self.cases {
             writeln!(
                 f,
-                "{:>9} {:>9} {:>10} {:>11.1} {:>11.1} {:>9.1} {:>10.1}",
+                "{:>9} {:>9} {:>10} {:>11.1} {:>11.1} {:>9.1} {:>10.1} {:>14.1}",
                 format!("{}x{}", c.width, c.height),
                 c.gaussians,
                 c.intersections,
                 c.forward_ms,
                 c.backward_ms,
                 c.loss_ms,
-                c.step_ms
+                c.step_ms,
+                c.far_step_ms
             )?;
         }
         Ok(())

@@ -406,6 +406,8 @@ fn rest_serves_a_live_and_a_finished_session() {
         let want = offline
             .far_field()
             .expect("RGB-D sessions have one")
+            .snapshot()
+            .unwrap()
             .to_image();
         assert_eq!(far.dimensions(), want.dimensions());
         let diff = far

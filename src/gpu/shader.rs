@@ -25,6 +25,16 @@ const FILES: &[(&str, &str)] = &[
     ("dog_common", include_str!("../../shaders/dog_common.wgsl")),
     ("dog_v", include_str!("../../shaders/dog_v.wgsl")),
     (
+        "far_accumulate",
+        include_str!("../../shaders/far_accumulate.wgsl"),
+    ),
+    ("far_adam", include_str!("../../shaders/far_adam.wgsl")),
+    (
+        "far_backdrop",
+        include_str!("../../shaders/far_backdrop.wgsl"),
+    ),
+    ("far_common", include_str!("../../shaders/far_common.wgsl")),
+    (
         "gather_counts",
         include_str!("../../shaders/gather_counts.wgsl"),
     ),

@@ -43,6 +43,7 @@ use super::prune::{prune, PruneParams};
 use super::tracking::{track, TrackingError};
 use super::window::SlidingWindows;
 use crate::splat::far::{FarField, FarFieldConfig};
+use crate::splat::far_gpu::GpuFarField;
 
 #[derive(Clone, Debug, serde::Serialize, serde::Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -422,10 +423,12 @@ pub struct Pipeline {
 impl Pipeline {
     pub fn new(ctx: Arc<GpuContext>, intrinsics: PinholeIntrinsics, cfg: PipelineConfig) -> Self {
         let mut trainer = Trainer::new(ctx.clone(), cfg.optim.lr);
-        trainer.far_field = cfg
-            .far_field
-            .enabled
-            .then(|| FarField::for_camera(&cfg.far_field, &intrinsics));
+        trainer.far_field = cfg.far_field.enabled.then(|| {
+            GpuFarField::new(
+                ctx.clone(),
+                FarField::for_camera(&cfg.far_field, &intrinsics),
+            )
+        });
         Self {
             trainer,
             raster: Rasterizer::new(ctx.clone()),
@@ -924,7 +927,7 @@ impl Pipeline {
             // What has no depth is the far field's: no Gaussians at a guessed depth there.
             Some(far) => {
                 let measured = |d: f32| d.is_finite() && d > 0.0;
-                let seen = far.observe(&camera, rgb, |p| !measured(depth.data[p]));
+                let seen = far.observe(&camera, rgb, |p| !measured(depth.data[p]))?;
                 tracing::debug!(texels = seen, "far field initialised");
                 self.expand_and_optimise(frame, timestamp, view, rgb, depth, first)
             }
@@ -1355,25 +1358,26 @@ impl Pipeline {
         t_cw: Se3,
         intrinsics: PinholeIntrinsics,
     ) -> Result<crate::slam::view::RenderedView, GpuError> {
-        crate::slam::view::render_view(
-            &self.raster,
-            &self.map,
-            self.far_field(),
-            &Camera {
-                t_cw,
-                intrinsics,
-                background: [0.0; 3],
-            },
-        )
+        self.render_full(&Camera {
+            t_cw,
+            intrinsics,
+            background: [0.0; 3],
+        })
     }
 
-    /// The far field composited behind the map (RGB-D sessions with `far_field.enabled`).
-    pub fn far_field(&self) -> Option<&FarField> {
+    /// The far field composited behind the map (RGB-D sessions with `far_field.enabled`);
+    /// [`GpuFarField::snapshot`] reads it back.
+    pub fn far_field(&self) -> Option<&GpuFarField> {
         self.trainer.far_field.as_ref()
     }
 
+    fn render_full(&self, camera: &Camera) -> Result<crate::slam::view::RenderedView, GpuError> {
+        let backdrop = self.far_field().map(|f| f.backdrop(camera));
+        crate::slam::view::render_view(&self.raster, &self.map, backdrop, camera)
+    }
+
     fn render(&self, camera: &Camera) -> Result<RgbImage, GpuError> {
-        Ok(crate::slam::view::render_view(&self.raster, &self.map, self.far_field(), camera)?.rgb)
+        Ok(self.render_full(camera)?.rgb)
     }
 }
 

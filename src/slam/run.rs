@@ -141,6 +141,7 @@ pub fn write_outputs(pipeline: &Pipeline, out: &Path) -> Result<()> {
     let far_path = out.join(crate::slam::view::FAR_FIELD_FILE);
     match pipeline.far_field() {
         Some(far) => far
+            .snapshot()?
             .to_image()
             .save(&far_path)
             .with_context(|| format!("cannot write {}", far_path.display()))?,

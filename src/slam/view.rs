@@ -32,17 +32,16 @@ pub const CAMERA_FILE: &str = "camera.json";
 /// (Blender's world texture, three.js' equirectangular background) takes.
 pub const FAR_FIELD_FILE: &str = "far_field.png";
 
-/// One forward pass of `raster` over `map` (with the far field behind it, if any) from
-/// `camera`, read back.
+/// One forward pass of `raster` over `map` (with `backdrop` behind it: the far field's view
+/// from `camera`, if any) from `camera`, read back.
 pub fn render_view(
     raster: &Rasterizer,
     map: &GaussianMap,
-    far: Option<&FarField>,
+    backdrop: Option<wgpu::Buffer>,
     camera: &Camera,
 ) -> Result<RenderedView, GpuError> {
     let (w, h) = (camera.width(), camera.height());
     let hw = (w * h) as usize;
-    let backdrop = far.map(|f| f.backdrop(raster.context(), camera));
     let planes = raster
         .forward_over(map, camera, backdrop.as_ref())?
         .read(raster.context())?;
@@ -141,15 +140,15 @@ impl StoredMap {
         t_cw: Se3,
         intrinsics: PinholeIntrinsics,
     ) -> Result<RenderedView, GpuError> {
-        render_view(
-            &self.raster,
-            &self.map,
-            self.far_field.as_ref(),
-            &Camera {
-                t_cw,
-                intrinsics,
-                background: [0.0; 3],
-            },
-        )
+        let camera = Camera {
+            t_cw,
+            intrinsics,
+            background: [0.0; 3],
+        };
+        let backdrop = self
+            .far_field
+            .as_ref()
+            .map(|f| f.backdrop(self.raster.context(), &camera));
+        render_view(&self.raster, &self.map, backdrop, &camera)
     }
 }

@@ -11,6 +11,9 @@
 //! without depth, so it never stands in for near geometry the Gaussians should explain
 //! (a learnable background that may fit everything ghosts in novel views).
 //!
+//! This CPU version initialises texels from observations and is the oracle of the GPU one
+//! ([`super::far_gpu::GpuFarField`]), which does the per-step work (backdrop, gradient, Adam).
+//!
 //! Frame: world axes (the first camera's: x right, y down, z forward). Longitude
 //! `atan2(x, z)` runs along the map's width (column 0 at −π), the polar angle from up (−y)
 //! along its height. Texel centres at half-integers, bilinear, wrapping in longitude.
@@ -64,15 +67,15 @@ impl Default for FarFieldConfig {
 pub struct FarField {
     width: u32,
     height: u32,
-    texels: Vec<[f32; 3]>,
+    pub(super) texels: Vec<[f32; 3]>,
     /// Texels that an observation initialised (only `observe` sets it: a texel the
     /// optimisation reached first, from black, is still initialised when a view sees it).
     seen: Vec<bool>,
-    grad: Vec<[f32; 3]>,
-    touched: Vec<u32>,
-    m: Vec<[f32; 3]>,
-    v: Vec<[f32; 3]>,
-    steps: Vec<u32>,
+    pub(super) grad: Vec<[f32; 3]>,
+    pub(super) touched: Vec<u32>,
+    pub(super) m: Vec<[f32; 3]>,
+    pub(super) v: Vec<[f32; 3]>,
+    pub(super) steps: Vec<u32>,
     pub lr: f32,
 }
 
@@ -154,6 +157,30 @@ impl FarField {
             let t = self.texels[(y * self.width + x) as usize];
             ::image::Rgb(t.map(|c| (c.clamp(0.0, 1.0) * 255.0).round() as u8))
         })
+    }
+
+    /// Texels, first and second moments (interleaved rgb, as `f32`s) and Adam step counts:
+    /// the state [`GpuFarField`](super::far_gpu::GpuFarField) mirrors on the device.
+    pub(super) fn adam_state(&self) -> (&[f32], &[f32], &[f32], &[u32]) {
+        (
+            bytemuck::cast_slice(&self.texels),
+            bytemuck::cast_slice(&self.m),
+            bytemuck::cast_slice(&self.v),
+            &self.steps,
+        )
+    }
+
+    /// Replaces the texels (interleaved rgb, `3 × width × height`).
+    pub(super) fn set_texels(&mut self, rgb: &[f32]) {
+        assert_eq!(rgb.len(), 3 * self.texels.len(), "far-field size");
+        self.texels.copy_from_slice(bytemuck::cast_slice(rgb));
+    }
+
+    /// Replaces Adam's moments and step counts (as [`FarField::adam_state`] gives them).
+    pub(super) fn set_adam_state(&mut self, m: &[f32], v: &[f32], steps: &[u32]) {
+        self.m.copy_from_slice(bytemuck::cast_slice(m));
+        self.v.copy_from_slice(bytemuck::cast_slice(v));
+        self.steps.copy_from_slice(steps);
     }
 
     /// Fraction of texels some observation has initialised.

@@ -2,6 +2,7 @@
 //! reference that the GPU kernels are tested against.
 
 pub mod far;
+pub mod far_gpu;
 pub mod fit;
 pub mod loss;
 pub mod map;

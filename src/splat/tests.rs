@@ -657,7 +657,7 @@ fn multi_view_optimisation_reduces_loss_and_pose_error() {
 }
 
 /// The far field learns through the trainer's real path (render over its backdrop, loss,
-/// read-back, sparse Adam): with no Gaussians, a target without depth pulls the backdrop to
+/// gradient and sparse Adam on the GPU): with no Gaussians, a target without depth pulls the backdrop to
 /// its colours and the loss falls; the same target with depth everywhere teaches it nothing.
 #[test]
 fn trainer_fits_the_far_field_where_the_target_has_no_depth() {
@@ -686,12 +686,15 @@ fn trainer_fits_the_far_field_where_the_target_has_no_depth() {
             planes[3 * hw + p] = depth;
         }
         let mut trainer = Trainer::new(ctx.clone(), Default::default());
-        trainer.far_field = Some(FarField::for_camera(
-            &FarFieldConfig {
-                lr: 0.02,
-                ..Default::default()
-            },
-            &k,
+        trainer.far_field = Some(super::far_gpu::GpuFarField::new(
+            ctx.clone(),
+            FarField::for_camera(
+                &FarFieldConfig {
+                    lr: 0.02,
+                    ..Default::default()
+                },
+                &k,
+            ),
         ));
         let target = Target::from_planes(&ctx, w, h, &planes);
         let mut views = vec![View::new(cam, trainer.pyramid(target, 1).unwrap())];

@@ -1,9 +1,8 @@
 //! One optimisation step of the map (and optionally each view's pose and exposure) over a set
 //! of views: the joint photometric + geometric objective of paper Eq. 9, coarse to fine.
 //! Per step the GPU is waited on once per view (to size its intersection list) and once at
-//! the end for a few scalars; images leave the GPU only for the far field's CPU update: its
-//! backdrop goes up with every render, and a map step reads dL/dC and T back (two more waits
-//! a view; about 0.6 MiB a view at 160×120).
+//! the end for a few scalars; no image leaves the GPU (the far field's backdrop, gradient and
+//! update run there too, see `far_gpu`).
 
 use std::sync::Arc;
 
@@ -11,11 +10,10 @@ use crate::config::OptimConfig;
 use crate::geometry::PinholeIntrinsics;
 use crate::gpu::{GpuContext, GpuError};
 
-use super::far::FarField;
+use super::far_gpu::GpuFarField;
 use super::loss::{LossStage, LossWeights, PyramidStage, Target};
 use super::map::GaussianMap;
 use super::optim::{Adam, LearningRates, ViewOptimizer};
-use super::raster::GRAD_PLANES;
 use super::raster::{Camera, Rasterizer};
 
 /// A training view: camera at full resolution, its target pyramid (level l is 2ˡ smaller),
@@ -98,7 +96,7 @@ pub struct Trainer {
     pub adam: Adam,
     /// Composited behind the map in every step's render when present; learns in the steps
     /// that update the map, from target pixels without depth.
-    pub far_field: Option<FarField>,
+    pub far_field: Option<GpuFarField>,
 }
 
 impl Trainer {
@@ -156,12 +154,11 @@ impl Trainer {
         map.clear_grads(&mut enc);
         ctx.queue.submit([enc.finish()]);
         let mut results = Vec::with_capacity(views.len());
-        let mut far_inputs = Vec::new();
         let mut intersections = 0u64;
-        for (i, view) in views.iter().enumerate() {
+        for view in views.iter() {
             let camera = view.camera_at(level);
             let target = &view.pyramid[level.min(view.pyramid.len() - 1)];
-            let backdrop = self.far_field.as_ref().map(|f| f.backdrop(&ctx, &camera));
+            let backdrop = self.far_field.as_ref().map(|f| f.backdrop(&camera));
             let fwd = self.raster.forward_over(map, &camera, backdrop.as_ref())?;
             intersections += fwd.num_intersections as u64;
             let mut enc = ctx.device.create_command_encoder(&Default::default());
@@ -169,27 +166,21 @@ impl Trainer {
                 .loss
                 .encode(&mut enc, &fwd.render, target, weights, view.exposure);
             let pose = self.raster.backward(&mut enc, map, &fwd, &loss.v_render)?;
-            ctx.queue.submit([enc.finish()]);
-            if update_map && backdrop.is_some() {
-                far_inputs.push((i, camera, loss.v_render.clone(), fwd.final_t.clone()));
+            // The far field learns in the steps that update the map, from its view's pixels
+            // without depth.
+            if let Some(far) = self.far_field.as_ref().filter(|_| update_map) {
+                far.accumulate(&mut enc, &camera, &loss.v_render, &fwd.final_t, target);
             }
+            ctx.queue.submit([enc.finish()]);
             results.push((loss.sums, pose));
         }
         if update_map {
             let mut enc = ctx.device.create_command_encoder(&Default::default());
             self.adam.encode(&mut enc, map);
-            ctx.queue.submit([enc.finish()]);
-        }
-        if let Some(far) = self.far_field.as_mut().filter(|_| !far_inputs.is_empty()) {
-            for (i, camera, v_render, final_t) in &far_inputs {
-                let hw = (camera.width() * camera.height()) as usize;
-                let v: Vec<f32> = ctx.read_buffer(v_render, GRAD_PLANES as usize * hw)?;
-                let t: Vec<f32> = ctx.read_buffer(final_t, hw)?;
-                let pyramid = &views[*i].pyramid;
-                let measured = &pyramid[level.min(pyramid.len() - 1)].measured;
-                far.accumulate(camera, &v, &t, |p| !measured[p]);
+            if let Some(far) = self.far_field.as_mut() {
+                far.step(&mut enc);
             }
-            far.step();
+            ctx.queue.submit([enc.finish()]);
         }
         let wanted: Vec<(&wgpu::Buffer, usize)> =
             results.iter().flat_map(|(l, p)| [(l, 3), (p, 6)]).collect();

@@ -656,7 +656,11 @@ async fn far_field_png(
     let s = session(&st, &id, &headers)?;
     const PNG: &str = "image/png";
     match s.live_far_field().await {
-        Some(Some(img)) => {
+        Some(Some(Err(e))) => Err(Problem::new(
+            StatusCode::INTERNAL_SERVER_ERROR,
+            format!("reading the far field from the GPU: {e}"),
+        )),
+        Some(Some(Ok(img))) => {
             let png = tokio::task::spawn_blocking(move || {
                 let mut out = std::io::Cursor::new(Vec::new());
                 img.write_to(&mut out, ::image::ImageFormat::Png)

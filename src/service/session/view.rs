@@ -48,7 +48,8 @@ pub(super) enum Control {
     },
     Map(oneshot::Sender<Result<Vec<Gaussian>, SessionError>>),
     /// The far field's panorama (`None`: the session has none).
-    FarField(oneshot::Sender<Option<RgbImage>>),
+    /// The live far field, read back from the GPU (`None`: the session has none).
+    FarField(oneshot::Sender<Option<Result<RgbImage, String>>>),
 }
 
 impl Control {
@@ -161,7 +162,7 @@ impl Session {
     /// The live far field's equirectangular panorama (`Some(None)`: the session has no far
     /// field: monocular, or turned off); `None` when the session is finished
     /// (`far_field.png` in its folder is the far field then).
-    pub async fn live_far_field(&self) -> Option<Option<RgbImage>> {
+    pub async fn live_far_field(&self) -> Option<Option<Result<RgbImage, String>>> {
         self.ask(Control::FarField).await
     }
 }

@@ -257,10 +257,15 @@ impl Worker {
                 let _ = reply.send(r);
             }
             Control::FarField(reply) => {
-                let far = self
-                    .pipeline
-                    .as_ref()
-                    .and_then(|p| p.read(|p| p.far_field().map(|f| f.to_image())));
+                let far = self.pipeline.as_ref().and_then(|p| {
+                    p.read(|p| {
+                        p.far_field().map(|f| {
+                            f.snapshot()
+                                .map(|f| f.to_image())
+                                .map_err(|e| e.to_string())
+                        })
+                    })
+                });
                 let _ = reply.send(far);
             }
         }

@@ -409,6 +409,7 @@ mod tests {
         let libraries = [
             "common",
             "dog_common",
+            "far_common",
             "intersections_common",
             "loss_blur_v",
             "loss_common",

@@ -641,12 +641,9 @@ impl Pipeline {
         // Pose: constant-velocity prediction, refined by rendering-based tracking.
         let t0 = StageTimer::start("tracking");
         let predicted = self.log.constant_velocity();
-        let current = RgbdImage::new(
-            w,
-            h,
-            crate::image::GrayImage::from_rgb8(&frame.rgb).data,
-            depth.data.clone(),
-        );
+        // One grey conversion for tracking and keyframe selection.
+        let gray = GrayImage::from_rgb8(&frame.rgb);
+        let current = RgbdImage::new(w, h, gray.data.clone(), depth.data.clone());
         let (mut t_cw, source) = {
             let (tracker, log) = (&self.tracker, &self.log);
             let (raster, map, ctx) = (&self.raster, &self.map, &self.ctx);
@@ -682,7 +679,6 @@ impl Pipeline {
         self.totals.tracking_ms += t0.ms();
 
         let t1 = StageTimer::start("keyframe_selection");
-        let gray = GrayImage::from_rgb8(&frame.rgb);
         let (mut is_keyframe, _) = self.tracker.flow_keyframe(&gray, true);
         if !is_keyframe && self.is_uncovered(index, t_cw, &depth)? {
             self.tracker.mark_keyframe(&gray);

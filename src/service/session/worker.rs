@@ -330,6 +330,8 @@ impl Worker {
             }
             // The server's drain deadline can cut its optimisation short.
             pipeline.share_cut(self.session.cut.clone());
+            // Monocular frames waiting for their window are answered with their best pose.
+            pipeline.set_provisional_poses(true);
             // The limit bounds the map itself; a full map stops growing, tracking goes on.
             pipeline.set_gaussian_limit(self.session.max_gaussians.min(usize::MAX as u64) as usize);
             let record_maps = self.recorder.is_some();

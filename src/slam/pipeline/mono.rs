@@ -8,7 +8,9 @@
 //! Frames between keyframes are tracked photometrically (no depth of their own) against the
 //! nearer keyframe's intensity and confident prior depth, starting from the pose interpolated
 //! between the keyframes around them. A frame after a keyframe whose window has
-//! not been predicted yet has to wait for it: its output is `Pending` until then.
+//! not been predicted yet has to wait for it: its output is `Pending` until then, with the
+//! last resolved pose, or, where the caller asks for provisional poses (a live session), its
+//! photometric alignment against the newest resolved keyframe.
 
 use std::sync::Arc;
 
@@ -52,6 +54,11 @@ pub(super) struct Monocular {
     keyframe_full: Vec<Option<Arc<RgbImage>>>,
     /// What the prior predicted for keyframes since the caller last took them (for logs).
     pub records: Vec<PriorRecord>,
+    /// Pending frames get a provisional pose ([`Pipeline::set_provisional_poses`]).
+    pub provisional: bool,
+    /// The last provisional pose since the last window was resolved: where the next
+    /// pending frame's alignment starts.
+    last_provisional: Option<Se3>,
 }
 
 /// The prior's prediction for one keyframe, as the pipeline used it.
@@ -97,6 +104,8 @@ impl Monocular {
             keyframe_rgb: Vec::new(),
             keyframe_full: Vec::new(),
             records: Vec::new(),
+            provisional: false,
+            last_provisional: None,
         }
     }
 
@@ -226,14 +235,50 @@ impl Pipeline {
         if let Some(out) = self.log.frames.last().filter(|f| f.index == index) {
             return Ok(*out);
         }
+        let t0 = StageTimer::start("tracking");
+        let t_cw = self.provisional_pose(&gray)?;
+        self.totals.tracking_ms += t0.ms();
         Ok(FrameOutput {
             index,
             timestamp: frame.timestamp,
-            t_cw: self.log.frames.last().map_or(Se3::IDENTITY, |f| f.t_cw),
+            t_cw,
             keyframe,
             tracking: TrackingSource::Pending,
             loop_closed: false,
         })
+    }
+
+    /// Asks for provisional poses of pending frames (off by default: an offline run reads
+    /// only the resolved trajectory, and each costs one photometric alignment).
+    pub fn set_provisional_poses(&mut self, on: bool) {
+        if let Some(m) = self.mono.as_mut() {
+            m.provisional = on;
+        }
+    }
+
+    /// A pending frame's pose until its window is resolved: the last resolved one, or with
+    /// provisional poses on, the frame aligned photometrically against the newest resolved
+    /// keyframe's intensity and confident prior depth, from the previous provisional pose
+    /// (the constant-velocity prediction for the first). It never enters the frame log:
+    /// the window's resolution gives the frame its pose.
+    fn provisional_pose(&mut self, gray: &GrayImage) -> Result<Se3, PipelineError> {
+        let last = self.log.frames.last().map_or(Se3::IDENTITY, |f| f.t_cw);
+        let m = self.mono.as_ref().expect("monocular pipeline");
+        let Some(anchor) = self.views.len().checked_sub(1).filter(|_| m.provisional) else {
+            return Ok(last);
+        };
+        let init = m
+            .last_provisional
+            .unwrap_or_else(|| self.constant_velocity());
+        let (t_cw, source) = self.track_monocular(&m.keyframe_rgbd[anchor], anchor, init, gray)?;
+        if source == TrackingSource::Lost {
+            return Ok(last);
+        }
+        self.mono
+            .as_mut()
+            .expect("monocular pipeline")
+            .last_provisional = Some(t_cw);
+        Ok(t_cw)
     }
 
     /// Predicts the waiting keyframes' window, if any, and resolves every pending frame (the
@@ -557,6 +602,7 @@ impl Pipeline {
         // tracked from the keyframe before them.
         let t1 = StageTimer::start("tracking");
         let pending = std::mem::take(&mut m.pending);
+        m.last_provisional = None;
         let first_new_view = self.views.len() - keyframes.len();
         let mut view = first_new_view;
         let mut next_kf = 0usize;
@@ -978,6 +1024,73 @@ mod tests {
         };
         cfg.optim.iterations_per_keyframe = 15;
         cfg
+    }
+
+    /// Pending frames answered with a provisional pose (aligned against the newest resolved
+    /// keyframe) are closer to the pose their window later gives them than the last resolved
+    /// pose the answer repeats otherwise; the resolved trajectory is the same either way.
+    #[test]
+    fn provisional_poses_are_closer_than_the_last_resolved_one() {
+        if gpu(&Default::default()).is_none() {
+            return;
+        }
+        let ds = sample(14);
+        let mut cfg = quick();
+        cfg.keyframe_threshold_px = 8.0;
+        cfg.optim.iterations_per_keyframe = 2;
+        cfg.final_iterations = 0;
+        let exact = ReferenceParams {
+            trans: 0.0,
+            rot_deg: 0.0,
+            depth: 0.0,
+            seed: 3,
+            ..Default::default()
+        };
+        let run = |provisional: bool| {
+            let prior = ReferencePrior::new(
+                Box::new(DatasetReference::new(ds.clone()).unwrap()),
+                exact.clone(),
+            );
+            let ctx = gpu(&Default::default()).unwrap();
+            let mut p = Pipeline::monocular(ctx, 160, 120, cfg.clone(), Box::new(prior));
+            p.set_provisional_poses(provisional);
+            let mut answered = Vec::new();
+            for i in 0..ds.len() {
+                let f = ds.frame(i).unwrap();
+                let input = crate::slam::run::prepare_frame(f.timestamp, f.rgb, None, 160, 120);
+                let resolved_before = !p.views.is_empty();
+                let out = p.process(input).unwrap();
+                if out.tracking == TrackingSource::Pending && resolved_before {
+                    answered.push((i, out.t_cw));
+                }
+            }
+            p.finish().unwrap();
+            let frames: Vec<Se3> = p.frames().iter().map(|f| f.t_cw).collect();
+            // Mean camera-centre distance of the answers from the resolved poses.
+            let error = answered
+                .iter()
+                .map(|(i, t)| (t.inverse().translation - frames[*i].inverse().translation).length())
+                .sum::<f64>()
+                / answered.len().max(1) as f64;
+            (answered.len(), error, frames)
+        };
+        let (n, repeated, frames_off) = run(false);
+        let (m, provisional, frames_on) = run(true);
+        eprintln!(
+            "{n} pending answers: last resolved pose {repeated:.4}, provisional {provisional:.4} (map units)"
+        );
+        assert!(
+            n >= 3 && n == m,
+            "{n} / {m} pending frames after the first window"
+        );
+        assert!(
+            provisional < 0.5 * repeated,
+            "provisional {provisional} vs repeated {repeated}"
+        );
+        assert_eq!(
+            frames_on, frames_off,
+            "provisional answers change nothing resolved"
+        );
     }
 
     /// With an exact prior (no noise, but each window at its own random scale) the chain

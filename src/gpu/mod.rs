@@ -182,7 +182,7 @@ impl GpuContext {
 
     /// Copies byte ranges `(buffer, bytes)` into one staging buffer, back to back, and maps it
     /// with a single wait.
-    fn read_ranges(&self, ranges: &[(&wgpu::Buffer, u64)]) -> Result<Vec<u8>, GpuError> {
+    pub fn read_ranges(&self, ranges: &[(&wgpu::Buffer, u64)]) -> Result<Vec<u8>, GpuError> {
         let total: u64 = ranges.iter().map(|(_, n)| n.next_multiple_of(4)).sum();
         if total == 0 {
             return Ok(Vec::new());

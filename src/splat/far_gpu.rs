@@ -232,16 +232,26 @@ impl GpuFarField {
         Ok(f)
     }
 
-    /// Brings the host copy up to date with the device (texels, moments, step counts).
+    /// Brings the host copy up to date with the device (texels, moments, step counts), with
+    /// one wait.
     fn pull(&mut self) -> Result<(), GpuError> {
         if !self.host_stale {
             return Ok(());
         }
-        let n = (self.width() * self.height()) as usize;
-        let texels: Vec<f32> = self.ctx.read_buffer(&self.texels, 3 * n)?;
-        let m: Vec<f32> = self.ctx.read_buffer(&self.m, 3 * n)?;
-        let v: Vec<f32> = self.ctx.read_buffer(&self.v, 3 * n)?;
-        let steps: Vec<u32> = self.ctx.read_buffer(&self.steps, n)?;
+        let n = (self.width() * self.height()) as u64;
+        let rgb = 3 * 4 * n;
+        let data = self.ctx.read_ranges(&[
+            (&self.texels, rgb),
+            (&self.m, rgb),
+            (&self.v, rgb),
+            (&self.steps, 4 * n),
+        ])?;
+        let (rgb, n) = (rgb as usize, n as usize);
+        let part = |k: usize, len: usize| &data[k * rgb..k * rgb + len];
+        let texels: Vec<f32> = bytemuck::pod_collect_to_vec(part(0, rgb));
+        let m: Vec<f32> = bytemuck::pod_collect_to_vec(part(1, rgb));
+        let v: Vec<f32> = bytemuck::pod_collect_to_vec(part(2, rgb));
+        let steps: Vec<u32> = bytemuck::pod_collect_to_vec(part(3, 4 * n));
         self.host.set_texels(&texels);
         self.host.set_adam_state(&m, &v, &steps);
         self.host_stale = false;

@@ -906,14 +906,31 @@ mod tests {
         .rmse
     }
 
+    /// An exact reference prior (no noise; each window still at its own random scale).
+    pub(super) fn exact_params(seed: u64) -> ReferenceParams {
+        ReferenceParams {
+            trans: 0.0,
+            rot_deg: 0.0,
+            depth: 0.0,
+            seed,
+            ..Default::default()
+        }
+    }
+
+    /// The reference prior over `ds`'s own poses and depth.
+    pub(super) fn reference_prior(
+        ds: &Arc<dyn Dataset + Send + Sync>,
+        params: ReferenceParams,
+    ) -> ReferencePrior {
+        ReferencePrior::new(Box::new(DatasetReference::new(ds.clone()).unwrap()), params)
+    }
+
     pub(super) fn run(
         ds: &Arc<dyn Dataset + Send + Sync>,
         params: ReferenceParams,
         cfg: PipelineConfig,
     ) -> Pipeline {
-        let prior =
-            ReferencePrior::new(Box::new(DatasetReference::new(ds.clone()).unwrap()), params);
-        run_with(ds, Box::new(prior), cfg)
+        run_with(ds, Box::new(reference_prior(ds, params)), cfg)
     }
 
     /// The pipeline at 160×120 over `ds`'s frames, prepared as the server and `geogs run` do.
@@ -977,10 +994,7 @@ mod tests {
         cfg.final_iterations = 0;
         for wants in [true, false] {
             let seen = Arc::new(std::sync::Mutex::new(Vec::new()));
-            let inner = ReferencePrior::new(
-                Box::new(DatasetReference::new(ds.clone()).unwrap()),
-                ReferenceParams::default(),
-            );
+            let inner = reference_prior(&ds, ReferenceParams::default());
             let spy = Spy {
                 inner,
                 wants,
@@ -1039,18 +1053,9 @@ mod tests {
         cfg.keyframe_threshold_px = 8.0;
         cfg.optim.iterations_per_keyframe = 2;
         cfg.final_iterations = 0;
-        let exact = ReferenceParams {
-            trans: 0.0,
-            rot_deg: 0.0,
-            depth: 0.0,
-            seed: 3,
-            ..Default::default()
-        };
+        let exact = exact_params(3);
         let run = |provisional: bool| {
-            let prior = ReferencePrior::new(
-                Box::new(DatasetReference::new(ds.clone()).unwrap()),
-                exact.clone(),
-            );
+            let prior = reference_prior(&ds, exact.clone());
             let ctx = gpu(&Default::default()).unwrap();
             let mut p = Pipeline::monocular(ctx, 160, 120, cfg.clone(), Box::new(prior));
             p.set_provisional_poses(provisional);
@@ -1102,13 +1107,7 @@ mod tests {
             return;
         }
         let ds = sample(24);
-        let exact = ReferenceParams {
-            trans: 0.0,
-            rot_deg: 0.0,
-            depth: 0.0,
-            seed: 3,
-            ..Default::default()
-        };
+        let exact = exact_params(3);
         let mut cfg = quick();
         cfg.keyframe_threshold_px = 8.0;
         cfg.optim.iterations_per_keyframe = 2;
@@ -1400,13 +1399,7 @@ mod loop_tests {
         }
         let order = FORWARD_BACKWARD.to_vec();
         let (ds, cfg) = replayed(&order);
-        let exact = ReferenceParams {
-            trans: 0.0,
-            rot_deg: 0.0,
-            depth: 0.0,
-            seed: 5,
-            ..Default::default()
-        };
+        let exact = super::tests::exact_params(5);
         let run = |cfg: PipelineConfig| super::tests::run(&ds, exact.clone(), cfg);
         let closed = run(cfg.clone());
         let mut off = cfg;

@@ -11,6 +11,7 @@ use std::time::Instant;
 use anyhow::{Context, Result};
 
 use crate::geometry::{PinholeIntrinsics, Se3};
+use crate::gpu::profile::{KernelProfile, KernelTime};
 use crate::gpu::GpuContext;
 use crate::image::{load_depth, load_rgb};
 use crate::splat::far::{FarField, FarFieldConfig};
@@ -34,6 +35,9 @@ pub struct RasterCase {
     pub step_ms: f64,
     /// The same step with a far field behind the map (backdrop, gradient and update).
     pub far_step_ms: f64,
+    /// One more step with every dispatch timed on the device (`--kernels`), by dispatch site,
+    /// largest first; empty otherwise.
+    pub kernels: Vec<KernelTime>,
 }
 
 #[derive(Clone, Debug, serde::Serialize)]
@@ -57,6 +61,7 @@ pub fn raster(
     data: &Path,
     repeats: usize,
     cases: &[(u32, u32, usize)],
+    kernels: bool,
 ) -> Result<RasterBench> {
     let repeats = repeats.max(1);
     let rgb_path = data.join("image/00000.jpg");
@@ -143,7 +148,15 @@ pub fn raster(
             ctx.wait()?;
             far_t.push(t0.elapsed().as_secs_f64() * 1e3);
         }
+        let kernels = if kernels {
+            let profile = KernelProfile::start(&ctx)?;
+            trainer.step(&step_map, &mut views, 0, &weights)?;
+            profile.finish(&ctx)?.0
+        } else {
+            Vec::new()
+        };
         out.push(RasterCase {
+            kernels,
             width: w,
             height: h,
             gaussians: map.len(),
@@ -197,6 +210,24 @@ impl std::fmt::Display for RasterBench {
                 c.step_ms,
                 c.far_step_ms
             )?;
+        }
+        for c in self.cases.iter().filter(|c| !c.kernels.is_empty()) {
+            let total: f64 = c.kernels.iter().map(|k| k.ms).sum();
+            writeln!(
+                f,
+                "kernels of one step at {}x{} / {} (device time, {total:.1} ms in all):",
+                c.width, c.height, c.gaussians
+            )?;
+            for k in &c.kernels {
+                writeln!(
+                    f,
+                    "  {:>9.2} ms {:>5.1} %  {:>4}x  {}",
+                    k.ms,
+                    100.0 * k.ms / total.max(1e-9),
+                    k.dispatches,
+                    k.site
+                )?;
+            }
         }
         Ok(())
     }

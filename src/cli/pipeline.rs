@@ -122,6 +122,9 @@ pub enum BenchCommand {
         /// Use subgroup reductions in the backward pass even on a CPU adapter.
         #[arg(long)]
         force_subgroups: bool,
+        /// Also time one step's kernels on the device, by dispatch site (timestamp queries).
+        #[arg(long)]
+        kernels: bool,
         /// Print one JSON object instead of a table.
         #[arg(long)]
         json: bool,
@@ -359,6 +362,7 @@ fn bench_raster(cmd: BenchCommand) -> Result<()> {
         cases,
         no_float_atomics,
         force_subgroups,
+        kernels,
         json,
     } = cmd
     else {
@@ -391,7 +395,7 @@ fn bench_raster(cmd: BenchCommand) -> Result<()> {
         disable_subgroups: false,
         force_subgroups,
     })?;
-    let report = geogs::bench::raster(ctx, &data, repeats.max(1), &cases)?;
+    let report = geogs::bench::raster(ctx, &data, repeats.max(1), &cases, kernels)?;
     if json {
         println!("{}", serde_json::to_string(&report)?);
     } else {

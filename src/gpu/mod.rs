@@ -7,6 +7,7 @@ use std::sync::Arc;
 
 use wgpu::util::DeviceExt;
 
+pub mod profile;
 mod reduce;
 mod scan;
 pub mod shader;
@@ -100,6 +101,8 @@ impl GpuContext {
         if subgroups {
             features |= wgpu::Features::SUBGROUP;
         }
+        // Kernel timing (gpu::profile) where offered; unused, it costs nothing.
+        features |= adapter.features() & wgpu::Features::TIMESTAMP_QUERY;
         // Take the adapter's buffer and workgroup limits: maps of a few million Gaussians need
         // more than WebGPU's 128 MiB default binding size.
         let al = adapter.limits();
@@ -350,6 +353,8 @@ impl GpuContext {
 
 /// Records one dispatch of `pipeline` with `bind_group` over `groups` workgroups, splitting
 /// large 1-D counts into 2-D grids (shaders rebuild the linear id from `num_workgroups`).
+/// Timed by its caller's line while a [`profile::KernelProfile`] records on this thread.
+#[track_caller]
 pub fn dispatch(
     enc: &mut wgpu::CommandEncoder,
     pipeline: &wgpu::ComputePipeline,
@@ -359,9 +364,16 @@ pub fn dispatch(
     if groups.0 == 0 || groups.1 == 0 || groups.2 == 0 {
         return;
     }
+    let timed = profile::pass_writes(std::panic::Location::caller());
     let mut pass = enc.begin_compute_pass(&wgpu::ComputePassDescriptor {
         label: None,
-        timestamp_writes: None,
+        timestamp_writes: timed
+            .as_ref()
+            .map(|(set, i)| wgpu::ComputePassTimestampWrites {
+                query_set: set,
+                beginning_of_pass_write_index: Some(*i),
+                end_of_pass_write_index: Some(*i + 1),
+            }),
     });
     pass.set_pipeline(pipeline);
     pass.set_bind_group(0, bind_group, &[]);

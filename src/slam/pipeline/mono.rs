@@ -873,6 +873,11 @@ mod tests {
     use crate::slam::pipeline::PipelineConfig;
     use crate::trajectory::Trajectory;
 
+    /// The working size of these tests. A step's cost on lavapipe is about 256 pixel
+    /// evaluations per tile intersection, so it grows with the map: ~6 000 Gaussians a
+    /// keyframe at 160×120, ~1 100 at 80×60 (`geogs bench raster --kernels`).
+    pub(super) const SIZE: (u32, u32) = (80, 60);
+
     fn sample(limit: usize) -> Arc<dyn Dataset + Send + Sync> {
         let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
             .join("tests/fixtures/icl_livingroom1_60");
@@ -933,21 +938,37 @@ mod tests {
         run_with(ds, Box::new(reference_prior(ds, params)), cfg)
     }
 
-    /// The pipeline at 160×120 over `ds`'s frames, prepared as the server and `geogs run` do.
+    /// The pipeline at [`SIZE`] over `ds`'s frames, prepared as the server and `geogs run` do.
     pub(super) fn run_with(
         ds: &Arc<dyn Dataset + Send + Sync>,
         prior: Box<dyn GeometryPrior>,
         cfg: PipelineConfig,
     ) -> Pipeline {
+        run_at(ds, prior, cfg, SIZE)
+    }
+
+    /// [`run_with`] at another working size.
+    fn run_at(
+        ds: &Arc<dyn Dataset + Send + Sync>,
+        prior: Box<dyn GeometryPrior>,
+        cfg: PipelineConfig,
+        (w, h): (u32, u32),
+    ) -> Pipeline {
         let ctx = gpu(&Default::default()).unwrap();
-        let mut p = Pipeline::monocular(ctx, 160, 120, cfg, prior);
+        let mut p = Pipeline::monocular(ctx, w, h, cfg, prior);
         for i in 0..ds.len() {
             let f = ds.frame(i).unwrap();
-            let input = crate::slam::run::prepare_frame(f.timestamp, f.rgb, None, 160, 120);
+            let input = crate::slam::run::prepare_frame(f.timestamp, f.rgb, None, w, h);
             let out = p.process(input).unwrap();
             assert_eq!(out.index, i);
         }
         p.finish().unwrap();
+        eprintln!(
+            "{} keyframes, {} Gaussians, stage times: {:?}",
+            p.keyframe_poses().len(),
+            p.map().len(),
+            p.stage_times()
+        );
         p
     }
 
@@ -980,7 +1001,7 @@ mod tests {
     }
 
     /// A learned prior is shown every keyframe as it arrived (320×240 here) beside the working
-    /// frame (160×120), and answers at the working size; a prior that does not ask is shown
+    /// frame ([`SIZE`]), and answers at the working size; a prior that does not ask is shown
     /// no originals, and none are kept.
     #[test]
     fn learned_priors_see_the_frames_as_they_arrived() {
@@ -1005,7 +1026,7 @@ mod tests {
             assert!(seen.len() >= 3, "{seen:?}");
             let original = wants.then_some((320, 240));
             assert!(
-                seen.iter().all(|s| *s == ((160, 120), original)),
+                seen.iter().all(|s| *s == (SIZE, original)),
                 "wants {wants}: {seen:?}"
             );
             let m = p.mono.as_ref().unwrap();
@@ -1057,12 +1078,13 @@ mod tests {
         let run = |provisional: bool| {
             let prior = reference_prior(&ds, exact.clone());
             let ctx = gpu(&Default::default()).unwrap();
-            let mut p = Pipeline::monocular(ctx, 160, 120, cfg.clone(), Box::new(prior));
+            let mut p = Pipeline::monocular(ctx, SIZE.0, SIZE.1, cfg.clone(), Box::new(prior));
             p.set_provisional_poses(provisional);
             let mut answered = Vec::new();
             for i in 0..ds.len() {
                 let f = ds.frame(i).unwrap();
-                let input = crate::slam::run::prepare_frame(f.timestamp, f.rgb, None, 160, 120);
+                let input =
+                    crate::slam::run::prepare_frame(f.timestamp, f.rgb, None, SIZE.0, SIZE.1);
                 let resolved_before = !p.views.is_empty();
                 let out = p.process(input).unwrap();
                 if out.tracking == TrackingSource::Pending && resolved_before {
@@ -1180,7 +1202,8 @@ mod tests {
         };
         let mut cfg = quick();
         set(&mut cfg);
-        let p = run(&ds, params, cfg);
+        // At 160×120: at 80×60 the photometric pre-alignment is too coarse for its guard.
+        let p = run_at(&ds, Box::new(reference_prior(&ds, params)), cfg, (160, 120));
         let (before, after, all) = ates(&*ds, &p);
         eprintln!(
             "{name}: ATE prior only {before:.4} m, refined {after:.4} m, all frames {all:.4} m"
@@ -1335,7 +1358,8 @@ mod loop_tests {
         let frames: Vec<RgbImage> = (0..ds.len())
             .map(|i| {
                 let rgb = ds.frame(i).unwrap().rgb;
-                ::image::imageops::resize(&rgb, 160, 120, ::image::imageops::FilterType::Triangle)
+                let (w, h) = super::tests::SIZE;
+                ::image::imageops::resize(&rgb, w, h, ::image::imageops::FilterType::Triangle)
             })
             .collect();
         for loops in [true, false] {

@@ -35,6 +35,20 @@ pub enum PriorError {
     Model(String),
 }
 
+impl PriorError {
+    /// Whether the input or the model is at fault (what the service does with it).
+    pub fn cause(&self) -> crate::slam::pipeline::Cause {
+        use crate::slam::pipeline::Cause;
+        match self {
+            Self::MissingDepth { .. }
+            | Self::MissingIntrinsics { .. }
+            | Self::SizeMismatch { .. }
+            | Self::EmptyWindow => Cause::Input,
+            Self::Model(_) => Cause::Model,
+        }
+    }
+}
+
 /// One keyframe handed to a prior.
 #[derive(Clone, Copy)]
 pub struct PriorInput<'a> {

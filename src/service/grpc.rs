@@ -31,19 +31,7 @@ pub const SESSION_HEADER: &str = "x-session-id";
 
 impl From<SessionError> for Status {
     fn from(e: SessionError) -> Self {
-        let msg = e.to_string();
-        match e {
-            SessionError::NotFound(_) => Status::not_found(msg),
-            SessionError::MissingToken => Status::unauthenticated(msg),
-            SessionError::WrongToken => Status::permission_denied(msg),
-            SessionError::Closed(_) => Status::failed_precondition(msg),
-            SessionError::InvalidArgument(_) => Status::invalid_argument(msg),
-            SessionError::ResourceExhausted(_) => Status::resource_exhausted(msg),
-            SessionError::Draining => Status::unavailable(msg),
-            SessionError::Failed(_) => Status::internal(msg),
-            SessionError::AlreadyExists(_) => Status::already_exists(msg),
-            SessionError::FailedPrecondition(_) => Status::failed_precondition(msg),
-        }
+        Status::new(super::status::classify(&e).0, e.to_string())
     }
 }
 
@@ -264,10 +252,6 @@ pub fn decode_frame(
         wire: f,
     })
 }
-
-/// ListSessions page sizes (the proto documents them).
-const DEFAULT_PAGE_SIZE: usize = 100;
-const MAX_PAGE_SIZE: usize = 1000;
 
 type Parts = (::image::RgbImage, Option<DepthImage>);
 
@@ -497,45 +481,13 @@ fn decode_parts(
     Ok((rgb, depth))
 }
 
-/// The secret a per-session call brings: the token in the message, else the
-/// `x-session-token` metadata, else the `authorization: Bearer` metadata (token or API key).
-fn token_from<T>(req: &Request<T>, in_message: &str) -> String {
-    if !in_message.is_empty() {
-        return in_message.to_string();
-    }
-    let meta = |k: &str| req.metadata().get(k).and_then(|v| v.to_str().ok());
-    meta(TOKEN_HEADER)
-        .or_else(|| meta("authorization").and_then(super::auth::bearer))
+/// The credentials the access edge ([`super::auth::GrpcEdge`]) read from the request; a
+/// request that did not pass it (a handler called directly) brings none.
+fn credentials<T>(req: &Request<T>) -> super::auth::Credentials {
+    req.extensions()
+        .get::<super::auth::Credentials>()
+        .cloned()
         .unwrap_or_default()
-        .trim()
-        .to_string()
-}
-
-/// With an API key configured, calls that are not about one session (create, list) need it
-/// as `authorization: Bearer KEY`.
-fn require_api_key<T>(
-    manager: &SessionManager,
-    req: &Request<T>,
-    call: &str,
-) -> Result<(), Status> {
-    if manager.config().api_key.is_none() {
-        return Ok(());
-    }
-    let given = req
-        .metadata()
-        .get("authorization")
-        .and_then(|v| v.to_str().ok())
-        .and_then(super::auth::bearer)
-        .unwrap_or_default();
-    if manager.is_api_key(given) {
-        return Ok(());
-    }
-    manager.refused_api_key(call, !given.is_empty());
-    Err(Status::unauthenticated(if given.is_empty() {
-        "this server needs its API key: send `authorization: Bearer KEY` metadata"
-    } else {
-        "wrong API key"
-    }))
 }
 
 fn with_session_header<T>(mut resp: Response<T>, id: &str) -> Response<T> {
@@ -744,7 +696,6 @@ impl Reconstruction for ReconstructionService {
         &self,
         request: Request<proto::CreateSessionRequest>,
     ) -> Result<Response<proto::CreateSessionResponse>, Status> {
-        require_api_key(&self.manager, &request, "CreateSession")?;
         // Whose creation budget a new session takes: the key's holder, else the address.
         let client = match self.manager.config().api_key {
             Some(_) => Some("api-key".to_string()),
@@ -796,7 +747,7 @@ impl Reconstruction for ReconstructionService {
             .get(SESSION_HEADER)
             .and_then(|v| v.to_str().ok())
             .map(str::to_string);
-        let from_metadata = token_from(&request, "");
+        let from_metadata = credentials(&request).for_session("");
         let mut inbound = request.into_inner();
         let session = open_stream(&self.manager, &mut inbound, routed, from_metadata).await?;
         let (tx, rx) = mpsc::channel(64);
@@ -823,7 +774,7 @@ impl Reconstruction for ReconstructionService {
         &self,
         request: Request<proto::GetSessionRequest>,
     ) -> Result<Response<proto::SessionInfo>, Status> {
-        let token = token_from(&request, &request.get_ref().session_token);
+        let token = credentials(&request).for_session(&request.get_ref().session_token);
         let id = request.into_inner().session_id;
         let s = self.manager.authorize(&id, &token)?;
         Ok(with_session_header(
@@ -836,12 +787,8 @@ impl Reconstruction for ReconstructionService {
         &self,
         request: Request<proto::ListSessionsRequest>,
     ) -> Result<Response<proto::ListSessionsResponse>, Status> {
-        require_api_key(&self.manager, &request, "ListSessions")?;
         let r = request.into_inner();
-        let size = match r.page_size {
-            0 => DEFAULT_PAGE_SIZE,
-            n => (n as usize).min(MAX_PAGE_SIZE),
-        };
+        let size = SessionManager::page_size(Some(r.page_size.into()));
         let (page, next_page_token) = self.manager.list_page(size, &r.page_token)?;
         let sessions = page
             .iter()
@@ -857,7 +804,7 @@ impl Reconstruction for ReconstructionService {
         &self,
         request: Request<proto::CloseSessionRequest>,
     ) -> Result<Response<proto::SessionInfo>, Status> {
-        let token = token_from(&request, &request.get_ref().session_token);
+        let token = credentials(&request).for_session(&request.get_ref().session_token);
         let req = request.into_inner();
         let id = req.session_id;
         let s = self.manager.authorize(&id, &token)?;

@@ -14,6 +14,7 @@ pub mod replay;
 pub mod rest;
 pub mod server;
 pub mod session;
+pub mod status;
 pub mod throttle;
 
 use std::future::Future;
@@ -90,6 +91,7 @@ pub(crate) async fn grpc_routes(
     let max = manager.config().max_frame_bytes + 4096;
     let api = ApiServer::new(grpc::ReconstructionService::new(manager.clone()))
         .max_decoding_message_size(max);
+    let api = auth::GrpcEdge::new(api, manager.clone());
     let routes = base
         .add_service(health)
         .add_service(reflection)

@@ -40,16 +40,7 @@ impl Problem {
 impl From<SessionError> for Problem {
     fn from(e: SessionError) -> Self {
         use SessionError as E;
-        let status = match &e {
-            E::NotFound(_) => StatusCode::NOT_FOUND,
-            E::MissingToken => StatusCode::UNAUTHORIZED,
-            E::WrongToken => StatusCode::FORBIDDEN,
-            E::Closed(_) | E::AlreadyExists(_) | E::FailedPrecondition(_) => StatusCode::CONFLICT,
-            E::InvalidArgument(_) => StatusCode::BAD_REQUEST,
-            E::ResourceExhausted(_) => StatusCode::TOO_MANY_REQUESTS,
-            E::Draining => StatusCode::SERVICE_UNAVAILABLE,
-            E::Failed(_) => StatusCode::INTERNAL_SERVER_ERROR,
-        };
+        let status = super::status::classify(&e).1;
         let detail = match &e {
             E::MissingToken => "a session token or the server's API key is required \
                                 (`Authorization: Bearer ...`)"

@@ -246,6 +246,29 @@ pub enum PipelineError {
     Mapping(String),
 }
 
+/// Who is at fault when the pipeline fails, which decides what a session does: bad `Input`
+/// drops the frame and leaves the session as it was; a failing `Model` (a learned prior or
+/// its runtime) or `Device` (the GPU, or mapping behind tracking that stopped at such an
+/// error) fails the session, whose map can no longer be trusted to grow.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Cause {
+    Input,
+    Model,
+    Device,
+}
+
+impl PipelineError {
+    pub fn cause(&self) -> Cause {
+        match self {
+            Self::WrongSize { .. } | Self::MissingDepth { .. } | Self::DepthSize { .. } => {
+                Cause::Input
+            }
+            Self::Prior(e) => e.cause(),
+            Self::Gpu(_) | Self::Mapping(_) => Cause::Device,
+        }
+    }
+}
+
 /// One frame handed to the pipeline.
 pub struct FrameInput {
     pub timestamp: f64,

@@ -157,8 +157,38 @@ fn bearer(headers: &HeaderMap) -> &str {
         .unwrap_or("")
 }
 
-fn session(st: &AppState, id: &str, headers: &HeaderMap) -> Result<Arc<Session>, Problem> {
-    Ok(st.manager.authorize(id, bearer(headers))?)
+/// The session a route's `{id}` names, opened by the request's bearer secret (the session's
+/// token or the server's API key). Every session route takes it, so none can forget the
+/// check, and it runs before the route's other parameters are read.
+struct AuthorizedSession(Arc<Session>);
+
+impl FromRequestParts<AppState> for AuthorizedSession {
+    type Rejection = Problem;
+
+    async fn from_request_parts(
+        parts: &mut axum::http::request::Parts,
+        st: &AppState,
+    ) -> Result<Self, Problem> {
+        let Path(id) = Path::<String>::from_request_parts(parts, st).await?;
+        Ok(Self(st.manager.authorize(&id, bearer(&parts.headers))?))
+    }
+}
+
+/// Admission to the calls that are not about one session (listing): the server has no API
+/// key, or the request brings it (`SessionManager::admit`, gRPC's rule too).
+struct AdminKey;
+
+impl FromRequestParts<AppState> for AdminKey {
+    type Rejection = Problem;
+
+    async fn from_request_parts(
+        parts: &mut axum::http::request::Parts,
+        st: &AppState,
+    ) -> Result<Self, Problem> {
+        let call = format!("{} {}", parts.method, parts.uri.path());
+        st.manager.admit(&call, bearer(&parts.headers))?;
+        Ok(Self)
+    }
 }
 
 #[utoipa::path(get, path = "/healthz", tag = "server",
@@ -207,19 +237,11 @@ async fn metrics(State(st): State<AppState>) -> Response {
     (status = 400, description = "A malformed page token", body = ProblemBody, content_type = "application/problem+json"),
     (status = 401, description = "The server has an API key and the request lacks it", body = ProblemBody, content_type = "application/problem+json")))]
 async fn list_sessions(
+    _: AdminKey,
     State(st): State<AppState>,
     Query(q): Query<ListQuery>,
-    headers: HeaderMap,
 ) -> Result<Json<SessionList>, Problem> {
-    if st.manager.config().api_key.is_some() && !st.manager.is_api_key(bearer(&headers)) {
-        st.manager
-            .refused_api_key("GET /v1/sessions", !bearer(&headers).is_empty());
-        return Err(Problem::new(
-            StatusCode::UNAUTHORIZED,
-            "listing sessions needs the server's API key (`Authorization: Bearer KEY`)",
-        ));
-    }
-    let size = q.page_size.unwrap_or(100).clamp(1, 1000);
+    let size = SessionManager::page_size(q.page_size);
     let (page, next) = st.manager.list_page(size, &q.page_token)?;
     Ok(Json(SessionList {
         sessions: page.iter().map(SessionSummary::from).collect(),
@@ -230,11 +252,9 @@ async fn list_sessions(
 #[utoipa::path(get, path = "/v1/sessions/{id}", tag = "sessions", params(("id" = String, Path, description = "The session id")), security(("bearer" = [])), responses(
     (status = 200, description = "The session", body = SessionDetail), (status = 401, description = "No token or API key", body = ProblemBody, content_type = "application/problem+json"), (status = 403, description = "A token of another session", body = ProblemBody, content_type = "application/problem+json"), (status = 404, description = "No such session", body = ProblemBody, content_type = "application/problem+json")))]
 async fn get_session(
-    State(st): State<AppState>,
-    Path(id): Path<String>,
-    headers: HeaderMap,
+    AuthorizedSession(s): AuthorizedSession,
 ) -> Result<Json<SessionDetail>, Problem> {
-    let s = session(&st, &id, &headers)?.snapshot();
+    let s = s.snapshot();
     Ok(Json(SessionDetail::from(&s)))
 }
 
@@ -242,11 +262,10 @@ async fn get_session(
 #[utoipa::path(delete, path = "/v1/sessions/{id}", tag = "sessions", params(("id" = String, Path, description = "The session id")), security(("bearer" = [])), responses(
     (status = 204, description = "Closed and removed"), (status = 401, description = "No token or API key", body = ProblemBody, content_type = "application/problem+json"), (status = 403, description = "A token of another session", body = ProblemBody, content_type = "application/problem+json"), (status = 404, description = "No such session", body = ProblemBody, content_type = "application/problem+json")))]
 async fn delete_session(
+    AuthorizedSession(s): AuthorizedSession,
     State(st): State<AppState>,
-    Path(id): Path<String>,
-    headers: HeaderMap,
 ) -> Result<StatusCode, Problem> {
-    let s = session(&st, &id, &headers)?;
+    let id = s.id.clone();
     // A failed session still goes: deleting is what the owner asked for.
     if let Err(e) = s.close().await {
         tracing::info!(session = %id, error = %e, "deleting a session that had failed");
@@ -274,10 +293,8 @@ async fn delete_session(
         (String = "text/plain"), (schema::PoseList = "application/json"))),
     (status = 400, description = "A malformed parameter", body = ProblemBody, content_type = "application/problem+json"), (status = 401, description = "No token or API key", body = ProblemBody, content_type = "application/problem+json"), (status = 403, description = "A token of another session", body = ProblemBody, content_type = "application/problem+json"), (status = 404, description = "No such session", body = ProblemBody, content_type = "application/problem+json")))]
 async fn trajectory(
-    State(st): State<AppState>,
-    Path(id): Path<String>,
+    AuthorizedSession(s): AuthorizedSession,
     Query(q): Query<TrajectoryQuery>,
-    headers: HeaderMap,
 ) -> Result<Response, Problem> {
     let (format, mime) = match q.format.as_deref().unwrap_or("tum") {
         "tum" => (TrajectoryFormat::Tum, "text/plain; charset=utf-8"),
@@ -290,7 +307,6 @@ async fn trajectory(
             )))
         }
     };
-    let s = session(&st, &id, &headers)?;
     let t = s.trajectory(q.keyframes).await?;
     Ok(([(header::CONTENT_TYPE, mime)], t.to_string(format)).into_response())
 }
@@ -303,12 +319,9 @@ async fn trajectory(
     (status = 200, description = "One page of frame results, oldest first", body = FrameList),
     (status = 400, description = "A malformed parameter", body = ProblemBody, content_type = "application/problem+json"), (status = 401, description = "No token or API key", body = ProblemBody, content_type = "application/problem+json"), (status = 403, description = "A token of another session", body = ProblemBody, content_type = "application/problem+json"), (status = 404, description = "No such session", body = ProblemBody, content_type = "application/problem+json")))]
 async fn frames(
-    State(st): State<AppState>,
-    Path(id): Path<String>,
+    AuthorizedSession(s): AuthorizedSession,
     Query(q): Query<FramesQuery>,
-    headers: HeaderMap,
 ) -> Result<Json<FrameList>, Problem> {
-    let s = session(&st, &id, &headers)?;
     let limit = q.limit.unwrap_or(1000).clamp(1, 10_000);
     let (page, oldest_kept) = s.results(q.from, limit + 1);
     let next_from = page.get(limit).map(|r| r.sequence);
@@ -403,12 +416,11 @@ pub fn accept_weight(accept: &str, subtype: &str) -> f64 {
     (status = 413, description = "Larger than the server's render limit", body = ProblemBody, content_type = "application/problem+json"),
     (status = 429, description = "Too many renders in flight (Retry-After)", body = ProblemBody, content_type = "application/problem+json")))]
 async fn render(
+    AuthorizedSession(s): AuthorizedSession,
     State(st): State<AppState>,
-    Path(id): Path<String>,
     Query(q): Query<RenderQuery>,
     headers: HeaderMap,
 ) -> Result<Response, Problem> {
-    let s = session(&st, &id, &headers)?;
     let pose = match (&q.pose, q.keyframe) {
         (Some(p), None) => ViewPose::Pose(parse_pose(p)?),
         (None, Some(k)) => ViewPose::Keyframe(k),
@@ -620,12 +632,7 @@ async fn file_response(
 #[utoipa::path(get, path = "/v1/sessions/{id}/map.ply", tag = "results", params(("id" = String, Path, description = "The session id")), security(("bearer" = [])), responses(
     (status = 200, description = "The map as a standard 3DGS binary PLY, streamed", content_type = "application/octet-stream"),
     (status = 401, description = "No token or API key", body = ProblemBody, content_type = "application/problem+json"), (status = 403, description = "A token of another session", body = ProblemBody, content_type = "application/problem+json"), (status = 404, description = "No such session", body = ProblemBody, content_type = "application/problem+json"), (status = 409, description = "Nothing to serve yet", body = ProblemBody, content_type = "application/problem+json")))]
-async fn map_ply(
-    State(st): State<AppState>,
-    Path(id): Path<String>,
-    headers: HeaderMap,
-) -> Result<Response, Problem> {
-    let s = session(&st, &id, &headers)?;
+async fn map_ply(AuthorizedSession(s): AuthorizedSession) -> Result<Response, Problem> {
     const PLY: &str = "application/octet-stream";
     match s.live_map().await {
         Some(gaussians) => {
@@ -648,12 +655,7 @@ async fn map_ply(
 #[utoipa::path(get, path = "/v1/sessions/{id}/far_field.png", tag = "results", params(("id" = String, Path, description = "The session id")), security(("bearer" = [])), responses(
     (status = 200, description = "The far field as an 8-bit RGB equirectangular PNG", content_type = "image/png"),
     (status = 401, description = "No token or API key", body = ProblemBody, content_type = "application/problem+json"), (status = 403, description = "A token of another session", body = ProblemBody, content_type = "application/problem+json"), (status = 404, description = "No such session", body = ProblemBody, content_type = "application/problem+json"), (status = 409, description = "The session has no far field (monocular, or turned off), or no saved one", body = ProblemBody, content_type = "application/problem+json")))]
-async fn far_field_png(
-    State(st): State<AppState>,
-    Path(id): Path<String>,
-    headers: HeaderMap,
-) -> Result<Response, Problem> {
-    let s = session(&st, &id, &headers)?;
+async fn far_field_png(AuthorizedSession(s): AuthorizedSession) -> Result<Response, Problem> {
     const PNG: &str = "image/png";
     match s.live_far_field().await {
         Some(Some(Err(e))) => Err(Problem::new(
@@ -700,12 +702,7 @@ async fn far_field_png(
 #[utoipa::path(get, path = "/v1/sessions/{id}/log.mcap", tag = "results", params(("id" = String, Path, description = "The session id")), security(("bearer" = [])), responses(
     (status = 200, description = "The session's MCAP log (Foxglove protobuf schemas) as on disk now", content_type = "application/octet-stream"),
     (status = 401, description = "No token or API key", body = ProblemBody, content_type = "application/problem+json"), (status = 403, description = "A token of another session", body = ProblemBody, content_type = "application/problem+json"), (status = 404, description = "No such session", body = ProblemBody, content_type = "application/problem+json"), (status = 409, description = "Nothing to serve yet", body = ProblemBody, content_type = "application/problem+json")))]
-async fn log_mcap(
-    State(st): State<AppState>,
-    Path(id): Path<String>,
-    headers: HeaderMap,
-) -> Result<Response, Problem> {
-    let s = session(&st, &id, &headers)?;
+async fn log_mcap(AuthorizedSession(s): AuthorizedSession) -> Result<Response, Problem> {
     file_response(s.dir().join(LOG_FILE), "application/octet-stream", None).await
 }
 
@@ -719,14 +716,9 @@ async fn log_mcap(
 #[utoipa::path(get, path = "/v1/sessions/{id}/events", tag = "results", params(("id" = String, Path, description = "The session id")), security(("bearer" = [])), responses(
     (status = 200, description = "Server-sent events: frame, keyframes_updated, loop, keyframe, lagged, end (JSON data)", content_type = "text/event-stream"),
     (status = 401, description = "No token or API key", body = ProblemBody, content_type = "application/problem+json"), (status = 403, description = "A token of another session", body = ProblemBody, content_type = "application/problem+json"), (status = 404, description = "No such session", body = ProblemBody, content_type = "application/problem+json")))]
-async fn events(
-    State(st): State<AppState>,
-    Path(id): Path<String>,
-    headers: HeaderMap,
-) -> Result<Response, Problem> {
+async fn events(AuthorizedSession(s): AuthorizedSession) -> Result<Response, Problem> {
     use axum::response::sse::{Event, KeepAlive, Sse};
     use tokio::sync::broadcast::error::RecvError;
-    let s = session(&st, &id, &headers)?;
     let (tx, rx) = mpsc::channel::<Result<Event, std::convert::Infallible>>(16);
     let watch = s.watch();
     let state = s.snapshot().state;

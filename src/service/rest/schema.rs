@@ -216,8 +216,8 @@ impl From<&SessionSnapshot> for SessionDetail {
 #[derive(Deserialize, IntoParams)]
 #[into_params(parameter_in = Query)]
 pub struct ListQuery {
-    /// Sessions per page (default 100, at most 1000).
-    pub page_size: Option<usize>,
+    /// Sessions per page (0 or none: 100; at most 1000), as `ListSessions`.
+    pub page_size: Option<u64>,
     /// `next_page_token` of the previous page.
     #[serde(default)]
     pub page_token: String,

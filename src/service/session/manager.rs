@@ -20,6 +20,11 @@ use super::{
     SessionOptions, SessionPrior, SessionSnapshot, SessionState, Status, EVENT_BUFFER,
 };
 
+/// Page size of a list call that names none (REST and gRPC).
+pub const DEFAULT_PAGE_SIZE: usize = 100;
+/// Largest page a list call gets, whatever it asks.
+pub const MAX_PAGE_SIZE: usize = 1000;
+
 /// All sessions of a server.
 pub struct SessionManager {
     cfg: ServiceConfig,
@@ -407,8 +412,20 @@ impl SessionManager {
         r
     }
 
+    /// The one rule for calls that are not about one session (create, list), REST and gRPC
+    /// alike: open without an API key configured, else only with the key. A refusal is logged
+    /// (never the secret that was tried).
+    pub fn admit(&self, call: &str, secret: &str) -> Result<(), SessionError> {
+        if self.cfg.api_key.is_none() || self.is_api_key(secret) {
+            return Ok(());
+        }
+        let given = !secret.is_empty();
+        self.refused_api_key(call, given);
+        Err(SessionError::ApiKeyRequired { given })
+    }
+
     /// Logs a call refused for want of the server's API key (never the key that was tried).
-    pub fn refused_api_key(&self, call: &str, given: bool) {
+    fn refused_api_key(&self, call: &str, given: bool) {
         if let Some(suppressed) = self.refusals.allow() {
             tracing::warn!(
                 call,
@@ -458,6 +475,15 @@ impl SessionManager {
         self.list_page(usize::MAX, "")
             .expect("an empty page token is valid")
             .0
+    }
+
+    /// The page size a list call gets for the one it asked (`None` or 0: the default), REST
+    /// and gRPC alike.
+    pub fn page_size(requested: Option<u64>) -> usize {
+        match requested {
+            None | Some(0) => DEFAULT_PAGE_SIZE,
+            Some(n) => (n as usize).min(MAX_PAGE_SIZE),
+        }
     }
 
     /// Up to `page_size` sessions after `page_token` (empty: from the start), oldest first

@@ -117,6 +117,10 @@ pub enum SessionError {
     MissingToken,
     #[error("wrong session token")]
     WrongToken,
+    /// A call that is not about one session (create, list) on a server with an API key,
+    /// without it (`given: false`) or with another secret.
+    #[error("{}", if *.given { "wrong API key" } else { "this call needs the server's API key (`authorization: Bearer KEY`)" })]
+    ApiKeyRequired { given: bool },
     #[error("session {0} is closed")]
     Closed(String),
     #[error("{0}")]

@@ -18,7 +18,7 @@ use crate::service::recorder::Recorder;
 use crate::slam::cut::SkippedSteps;
 use crate::slam::live::{LiveOutput, LivePipeline, MapperSnapshot};
 use crate::slam::loop_closure::{LoopConstraint, LoopStats};
-use crate::slam::pipeline::{ConfigPatch, FrameOutput, Pipeline, PipelineError, TrackingSource};
+use crate::slam::pipeline::{Cause, ConfigPatch, FrameOutput, Pipeline, TrackingSource};
 use crate::slam::run::{prepare_frame, write_outputs};
 use crate::trajectory::Trajectory;
 
@@ -444,14 +444,15 @@ impl Worker {
                     keyframes_skipped: figures.keyframes_skipped,
                 })
             }
-            // The device failed, or mapping behind tracking stopped (at its first error).
-            Err(e @ (PipelineError::Gpu(_) | PipelineError::Mapping(_))) => Err(self.fail(e)),
             // Bad input the checks above did not catch: the pipeline left the session as it
-            // was.
-            Err(e) => {
+            // was, the frame is dropped.
+            Err(e) if e.cause() == Cause::Input => {
                 self.session.count_dropped();
                 Err(SessionError::InvalidArgument(e.to_string()))
             }
+            // The model or the device failed (or mapping behind tracking stopped at such an
+            // error): the session fails.
+            Err(e) => Err(self.fail(e)),
         }
     }
 

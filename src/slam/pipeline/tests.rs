@@ -56,6 +56,48 @@ fn pipeline_config_round_trips_and_fills_in_defaults() {
     assert_eq!(partial.keyframe_threshold_px, cfg.keyframe_threshold_px);
 }
 
+/// Every error names who is at fault: the frame (dropped, the session goes on) or the model
+/// or device (the session fails); a prior's model failure is not bad input.
+#[test]
+fn every_error_has_a_cause() {
+    use crate::prior::PriorError;
+    let input = [
+        PipelineError::WrongSize {
+            index: 0,
+            got_w: 1,
+            got_h: 1,
+            w: 2,
+            h: 2,
+        },
+        PipelineError::MissingDepth { index: 0 },
+        PipelineError::DepthSize {
+            index: 0,
+            dw: 1,
+            dh: 1,
+            w: 2,
+            h: 2,
+        },
+        PipelineError::Prior(PriorError::MissingDepth { index: 0 }),
+        PipelineError::Prior(PriorError::MissingIntrinsics { index: 0 }),
+        PipelineError::Prior(PriorError::SizeMismatch {
+            index: 0,
+            depth_w: 1,
+            depth_h: 1,
+            w: 2,
+            h: 2,
+        }),
+        PipelineError::Prior(PriorError::EmptyWindow),
+    ];
+    assert!(input.iter().all(|e| e.cause() == Cause::Input));
+    let model = PipelineError::Prior(PriorError::Model("onnxruntime: out of memory".into()));
+    assert_eq!(model.cause(), Cause::Model);
+    let device = [
+        PipelineError::Gpu(GpuError::Poll("lost".into())),
+        PipelineError::Mapping("stopped".into()),
+    ];
+    assert!(device.iter().all(|e| e.cause() == Cause::Device));
+}
+
 /// Sessions on one device share compiled pipelines: a second pipeline compiles nothing
 /// (each session used to compile every shader again; see BENCHMARKS.md, Reliability).
 #[test]

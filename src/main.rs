@@ -60,6 +60,9 @@ enum Command {
     /// Check an ONNX export of a learned prior (VGGT, MegaLoc) on your own frames.
     #[command(subcommand)]
     Prior(cli::prior::PriorCommand),
+    /// Show the pipeline configuration a run would get (preset and --pipeline-config).
+    #[command(subcommand)]
+    Config(cli::config::ConfigCommand),
 }
 
 fn run(cli: Cli) -> anyhow::Result<()> {
@@ -76,6 +79,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Fit(a) => pipeline::fit(a),
         Command::Convert(a) => eval::convert(a),
         Command::Prior(c) => prior::prior(c),
+        Command::Config(c) => cli::config::config(c),
     }
 }
 

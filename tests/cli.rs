@@ -608,3 +608,52 @@ fn prior_check_reports_what_an_export_gives() {
     );
     assert!(text.contains(" 1.000"), "{text}");
 }
+
+/// `geogs config show` prints what a run would get: the preset's values at the frames' size,
+/// a `--pipeline-config` file laid over them, and an unknown key as an error naming it and
+/// the nearest valid one.
+#[test]
+fn config_show_prints_the_effective_configuration() {
+    let fast = json(&["config", "show", "--preset", "fast", "--size", "640x480"]);
+    assert_eq!(fast["working_size"], serde_json::json!([160, 120]));
+    assert_eq!(fast["pipeline"]["optim"]["iterations_per_keyframe"], 50);
+    assert_eq!(fast["pipeline"]["final_iterations"], 500);
+    let paper = json(&["config", "show", "--preset", "paper", "--size", "640x480"]);
+    assert_eq!(paper["working_size"], serde_json::json!([640, 480]));
+    let mono = json(&["config", "show", "--monocular"]);
+    assert_eq!(mono["pipeline"]["final_pose_refinement"], true);
+
+    let dir = std::env::temp_dir().join(format!("geogs-config-show-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let patch = dir.join("patch.json");
+    std::fs::write(
+        &patch,
+        r#"{"final_iterations": 7, "optim": {"pose_lr": 0.5}}"#,
+    )
+    .unwrap();
+    let patched = json(&[
+        "config",
+        "show",
+        "--pipeline-config",
+        patch.to_str().unwrap(),
+    ]);
+    assert_eq!(patched["pipeline"]["final_iterations"], 7);
+    assert_eq!(patched["pipeline"]["optim"]["pose_lr"], 0.5);
+    assert_eq!(patched["pipeline"]["optim"]["iterations_per_keyframe"], 50);
+
+    let typo = dir.join("typo.json");
+    std::fs::write(&typo, r#"{"windw": 5}"#).unwrap();
+    let out = geogs(&[
+        "config",
+        "show",
+        "--pipeline-config",
+        typo.to_str().unwrap(),
+    ]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(2), "{err}");
+    assert!(
+        err.contains("windw") && err.contains("`window`") && err.contains("typo.json"),
+        "{err}"
+    );
+    std::fs::remove_dir_all(&dir).ok();
+}

@@ -1,5 +1,6 @@
 //! The subcommands of the `geogs` binary, by area; each is a thin shell over the library.
 
+pub mod config;
 pub mod eval;
 pub mod pipeline;
 pub mod prior;

@@ -76,6 +76,35 @@ impl Preset {
     }
 }
 
+/// What a run's configuration is derived from: the camera (RGB-D) or, monocular, only the
+/// size of the frames.
+#[derive(Clone, Copy, Debug)]
+pub enum ConfigInput {
+    Camera(PinholeIntrinsics),
+    FrameSize(u32, u32),
+}
+
+/// The configuration a run gets: the preset's for `input`, with `patch` (`--pipeline-config`)
+/// laid over it, and the working camera (monocular: only its size is meaningful). `geogs
+/// run` and `geogs config show` both come from here.
+pub fn effective_config(
+    preset: Preset,
+    input: ConfigInput,
+    patch: Option<&super::pipeline::ConfigPatch>,
+) -> Result<(PipelineConfig, PinholeIntrinsics)> {
+    let (cfg, k) = match input {
+        ConfigInput::Camera(k) => preset.configure(&k),
+        ConfigInput::FrameSize(w, h) => preset.configure_size(w, h),
+    };
+    let cfg = match patch {
+        Some(patch) => patch
+            .apply(&cfg)
+            .context("the pipeline configuration does not apply to the preset's")?,
+        None => cfg,
+    };
+    Ok((cfg, k))
+}
+
 /// Which geometric prior a run uses (`--prior`).
 #[derive(Clone, Debug, PartialEq)]
 pub enum PriorSpec {
@@ -334,7 +363,7 @@ pub fn run_dataset(
     let reference: Vec<_> = (0..ds.len())
         .filter_map(|i| ds.reference_pose_cw(i).map(|p| (i, p)))
         .collect();
-    let (cfg, k, mono): (_, _, Option<Box<dyn GeometryPrior>>) = match prior {
+    let (input, mono): (_, Option<Box<dyn GeometryPrior>>) = match prior {
         PriorSpec::Depth => {
             anyhow::ensure!(
                 ds.has_depth(),
@@ -345,32 +374,28 @@ pub fn run_dataset(
             let k0 = ds.intrinsics().context(
                 "the depth-sensor pipeline needs intrinsics (a camera file, or a TUM sequence name)",
             )?;
-            let (cfg, k) = preset.configure(&k0);
-            (cfg, k, None)
+            (ConfigInput::Camera(k0), None)
         }
         PriorSpec::Reference(p) => {
             let source = DatasetReference::new(ds.clone()).map_err(anyhow::Error::msg)?;
-            let first = ds.frame(0)?;
-            let (w0, h0) = first.rgb.dimensions();
-            let (cfg, k) = preset.configure_size(w0, h0);
+            let (w0, h0) = ds.frame(0)?.rgb.dimensions();
             let prior = ReferencePrior::new(Box::new(source), p.clone());
-            (cfg, k, Some(Box::new(prior) as Box<dyn GeometryPrior>))
+            (
+                ConfigInput::FrameSize(w0, h0),
+                Some(Box::new(prior) as Box<dyn GeometryPrior>),
+            )
         }
         PriorSpec::Vggt(model) => {
             let prior = crate::prior::vggt::VggtPrior::load(model, provider)
                 .with_context(|| format!("--prior vggt:{}", model.display()))?;
-            let first = ds.frame(0)?;
-            let (w0, h0) = first.rgb.dimensions();
-            let (cfg, k) = preset.configure_size(w0, h0);
-            (cfg, k, Some(Box::new(prior) as Box<dyn GeometryPrior>))
+            let (w0, h0) = ds.frame(0)?.rgb.dimensions();
+            (
+                ConfigInput::FrameSize(w0, h0),
+                Some(Box::new(prior) as Box<dyn GeometryPrior>),
+            )
         }
     };
-    let mut cfg = match &opts.config {
-        Some(patch) => patch
-            .apply(&cfg)
-            .context("the pipeline configuration does not apply to the preset's")?,
-        None => cfg,
-    };
+    let (mut cfg, k) = effective_config(preset, input, opts.config.as_ref())?;
     if opts.no_loop_closure {
         cfg.loop_closure.enabled = false;
     }

@@ -22,42 +22,42 @@ pub struct ServeArgs {
     #[arg(long, env = "GEOGS_API_KEY", hide_env_values = true)]
     api_key: Option<String>,
     /// Largest REST render, pixels (larger: 413).
-    #[arg(long, default_value_t = 2048 * 2048)]
+    #[arg(long, default_value_t = defaults().max_render_pixels)]
     max_render_pixels: u64,
     /// REST renders in flight at once, server-wide (more: 429).
-    #[arg(long, default_value_t = 4)]
+    #[arg(long, default_value_t = defaults().max_concurrent_renders)]
     max_concurrent_renders: usize,
     /// Directory for the sessions' outputs (one folder per session).
-    #[arg(long, default_value = "sessions")]
+    #[arg(long, default_value_os_t = defaults().data_dir)]
     data_dir: PathBuf,
     /// Sessions open at once (more: RESOURCE_EXHAUSTED; /readyz answers 503 at the limit).
-    #[arg(long, default_value_t = 16)]
+    #[arg(long, default_value_t = defaults().max_sessions)]
     max_sessions: usize,
     /// Largest frame message, bytes.
-    #[arg(long, default_value_t = 32 << 20)]
+    #[arg(long, default_value_t = defaults().max_frame_bytes)]
     max_frame_bytes: usize,
     /// Largest image, pixels.
-    #[arg(long, default_value_t = 4096 * 4096)]
+    #[arg(long, default_value_t = defaults().max_frame_pixels)]
     max_frame_pixels: u64,
     /// Largest map per session; a full map stops growing while tracking goes on.
-    #[arg(long, default_value_t = 4_000_000)]
+    #[arg(long, default_value_t = defaults().max_gaussians)]
     max_gaussians: u64,
     /// Seconds without frames before a session is closed.
-    #[arg(long, default_value_t = 600)]
+    #[arg(long, default_value_t = defaults().idle_timeout.as_secs())]
     idle_timeout_s: u64,
     /// Seconds before a session that never received a frame is closed (frees its slot).
-    #[arg(long, default_value_t = 60)]
+    #[arg(long, default_value_t = defaults().unused_timeout.as_secs())]
     unused_timeout_s: u64,
     /// Seconds a finished session stays in memory (listed, GetSession) after it closed or
     /// failed; its folder stays on disk.
-    #[arg(long, default_value_t = 3600)]
+    #[arg(long, default_value_t = defaults().closed_retention.as_secs())]
     closed_retention_s: u64,
     /// Delete session folders (log, trajectory, map) untouched for this many days, checked at
     /// start and hourly; open sessions are never touched. Default: keep them forever.
     #[arg(long)]
     retain_days: Option<f64>,
     /// Frames a session may have queued for its worker.
-    #[arg(long, default_value_t = 8)]
+    #[arg(long, default_value_t = defaults().queue_capacity)]
     queue: usize,
     /// JSON pipeline configuration laid over each session's preset configuration (any part
     /// of a `slam::pipeline::PipelineConfig`, as `geogs run`).
@@ -80,15 +80,15 @@ pub struct ServeArgs {
     drain_timeout_s: f64,
     /// Seconds a connection may take to send a request's headers (HTTP/1.1) or its preface
     /// (HTTP/2, gRPC) after it connects; then it is closed. Both listeners.
-    #[arg(long, default_value_t = default_limits().header_timeout.as_secs_f64(), value_parser = timeout_seconds)]
+    #[arg(long, default_value_t = defaults().connections.header_timeout.as_secs_f64(), value_parser = timeout_seconds)]
     header_timeout_s: f64,
     /// Seconds a connection may stay open with no request in flight; then it is shut down
     /// gracefully (HTTP/2 GOAWAY; clients reconnect). Both listeners.
-    #[arg(long, default_value_t = default_limits().idle_timeout.as_secs_f64(), value_parser = timeout_seconds)]
+    #[arg(long, default_value_t = defaults().connections.idle_timeout.as_secs_f64(), value_parser = timeout_seconds)]
     idle_connection_timeout_s: f64,
     /// Connections open at once, both listeners together each counting their own (more are
     /// closed at accept). Lowered at start to fit the process's open-file limit.
-    #[arg(long, default_value_t = default_limits().max_connections)]
+    #[arg(long, default_value_t = defaults().connections.max_connections)]
     max_connections: usize,
     /// Sessions one client (its API key, else its address) may create per second on average;
     /// more: RESOURCE_EXHAUSTED / 429. 0: no limit.
@@ -99,18 +99,17 @@ pub struct ServeArgs {
     create_burst: u32,
     /// Seconds a frame stream may take to send its first (`open`) message; then it ends with
     /// DEADLINE_EXCEEDED.
-    #[arg(long, default_value_t = geogs::service::ServiceConfig::default().open_timeout.as_secs_f64(), value_parser = timeout_seconds)]
+    #[arg(long, default_value_t = defaults().open_timeout.as_secs_f64(), value_parser = timeout_seconds)]
     open_timeout_s: f64,
 }
 
-fn default_limits() -> geogs::service::conn::ConnectionLimits {
+/// The flags' defaults are the library's (`ServiceConfig::default`), written once there.
+fn defaults() -> geogs::service::ServiceConfig {
     Default::default()
 }
 
 fn default_create_rate() -> (f64, u32) {
-    geogs::service::ServiceConfig::default()
-        .create_rate
-        .unwrap_or((0.0, 1))
+    defaults().create_rate.unwrap_or((0.0, 1))
 }
 
 /// A number of seconds in `lo..=hi`: `inf`, `nan` and absurd values are a usage error, not a
@@ -223,6 +222,56 @@ pub struct StreamArgs {
     monocular: bool,
 }
 
+impl ServeArgs {
+    /// The server's configuration from the flags (`--max-connections` lowered to fit the
+    /// open-file limit).
+    fn service_config(
+        &self,
+        vggt: Option<std::sync::Arc<geogs::prior::vggt::VggtModel>>,
+        megaloc: Option<std::sync::Arc<geogs::prior::megaloc::MegaLocModel>>,
+    ) -> anyhow::Result<geogs::service::ServiceConfig> {
+        let connections = geogs::service::conn::ConnectionLimits {
+            header_timeout: std::time::Duration::from_secs_f64(self.header_timeout_s),
+            idle_timeout: std::time::Duration::from_secs_f64(self.idle_connection_timeout_s),
+            max_connections: connections_within_open_files(self.max_connections.max(1)),
+        };
+        if let Some(d) = self.retain_days {
+            anyhow::ensure!(
+                d.is_finite() && d > 0.0,
+                "--retain-days must be a positive number of days, got {d}"
+            );
+        }
+        Ok(geogs::service::ServiceConfig {
+            data_dir: self.data_dir.clone(),
+            max_sessions: self.max_sessions,
+            max_frame_bytes: self.max_frame_bytes,
+            max_frame_pixels: self.max_frame_pixels,
+            max_gaussians: self.max_gaussians,
+            idle_timeout: std::time::Duration::from_secs(self.idle_timeout_s),
+            unused_timeout: std::time::Duration::from_secs(self.unused_timeout_s),
+            closed_retention: std::time::Duration::from_secs(self.closed_retention_s),
+            retain: self
+                .retain_days
+                .map(|d| std::time::Duration::from_secs_f64(d * 86_400.0)),
+            queue_capacity: self.queue,
+            pipeline_override: self
+                .pipeline_config
+                .as_deref()
+                .map(read_pipeline_config)
+                .transpose()?,
+            vggt,
+            megaloc,
+            api_key: self.api_key.clone().filter(|k| !k.is_empty()),
+            max_render_pixels: self.max_render_pixels,
+            max_concurrent_renders: self.max_concurrent_renders,
+            connections,
+            create_rate: (self.create_rate > 0.0)
+                .then_some((self.create_rate, self.create_burst.max(1))),
+            open_timeout: std::time::Duration::from_secs_f64(self.open_timeout_s),
+        })
+    }
+}
+
 pub fn serve(args: ServeArgs) -> anyhow::Result<()> {
     let (mut vggt, mut megaloc) = (None, None);
     for m in &args.models {
@@ -241,46 +290,8 @@ pub fn serve(args: ServeArgs) -> anyhow::Result<()> {
             _ => anyhow::bail!("--model {m}: expected vggt=PATH.onnx or megaloc=PATH.onnx"),
         }
     }
-    let connections = geogs::service::conn::ConnectionLimits {
-        header_timeout: std::time::Duration::from_secs_f64(args.header_timeout_s),
-        idle_timeout: std::time::Duration::from_secs_f64(args.idle_connection_timeout_s),
-        max_connections: connections_within_open_files(args.max_connections.max(1)),
-    };
-    if let Some(d) = args.retain_days {
-        anyhow::ensure!(
-            d.is_finite() && d > 0.0,
-            "--retain-days must be a positive number of days, got {d}"
-        );
-    }
+    let cfg = args.service_config(vggt, megaloc)?;
     let ctx = geogs::gpu::GpuContext::new(&Default::default())?;
-    let cfg = geogs::service::ServiceConfig {
-        data_dir: args.data_dir,
-        max_sessions: args.max_sessions,
-        max_frame_bytes: args.max_frame_bytes,
-        max_frame_pixels: args.max_frame_pixels,
-        max_gaussians: args.max_gaussians,
-        idle_timeout: std::time::Duration::from_secs(args.idle_timeout_s),
-        unused_timeout: std::time::Duration::from_secs(args.unused_timeout_s),
-        closed_retention: std::time::Duration::from_secs(args.closed_retention_s),
-        retain: args
-            .retain_days
-            .map(|d| std::time::Duration::from_secs_f64(d * 86_400.0)),
-        queue_capacity: args.queue,
-        pipeline_override: args
-            .pipeline_config
-            .as_deref()
-            .map(read_pipeline_config)
-            .transpose()?,
-        vggt,
-        megaloc,
-        api_key: args.api_key.filter(|k| !k.is_empty()),
-        max_render_pixels: args.max_render_pixels,
-        max_concurrent_renders: args.max_concurrent_renders,
-        connections,
-        create_rate: (args.create_rate > 0.0)
-            .then_some((args.create_rate, args.create_burst.max(1))),
-        open_timeout: std::time::Duration::from_secs_f64(args.open_timeout_s),
-    };
     if cfg.api_key.is_none() {
         eprintln!(
             "warning: no --api-key (or GEOGS_API_KEY): anyone who reaches this server can create \
@@ -461,4 +472,33 @@ pub fn stream(args: StreamArgs) -> anyhow::Result<()> {
         );
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use clap::Parser;
+
+    use super::*;
+
+    #[derive(Parser)]
+    struct Serve {
+        #[command(flatten)]
+        args: ServeArgs,
+    }
+
+    /// `geogs serve` without flags configures the server as `ServiceConfig::default()`: the
+    /// flags take their defaults from it, so no default is written twice.
+    #[test]
+    fn serve_flags_default_to_the_service_config() {
+        let args = Serve::try_parse_from(["serve"]).unwrap().args;
+        let want = geogs::service::ServiceConfig::default();
+        assert_eq!(args.max_connections, want.connections.max_connections);
+        let mut got = args.service_config(None, None).unwrap();
+        // Lowered to the open-file limit where that is smaller; checked above.
+        got.connections.max_connections = want.connections.max_connections;
+        if std::env::var_os("GEOGS_API_KEY").is_some() {
+            got.api_key = None;
+        }
+        assert_eq!(format!("{got:?}"), format!("{want:?}"));
+    }
 }

@@ -176,7 +176,7 @@ fn bad_inputs_exit_2_and_name_the_file() {
     // Models: only megaloc= on `run` (VGGT is a prior), and a missing file says so.
     for (model, says) in [
         ("vggt=m.onnx", "--prior vggt:"),
-        ("netvlad=m.onnx", "expected megaloc=PATH.onnx"),
+        ("netvlad=m.onnx", "megaloc=PATH.onnx"),
         ("megaloc=/nonexistent/megaloc.onnx", "does not exist"),
     ] {
         let sample = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/icl_mini");
@@ -513,7 +513,7 @@ fn bench_place_measures_a_megaloc_model() {
         "netvlad=x.onnx",
     ]);
     assert_ne!(out.status.code(), Some(0));
-    assert!(String::from_utf8_lossy(&out.stderr).contains("expected megaloc=PATH.onnx"));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("megaloc=PATH.onnx"));
 }
 
 /// `geogs prior check` on exports with the real models' contracts (fixed size, metadata,

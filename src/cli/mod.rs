@@ -34,6 +34,43 @@ impl DatasetArgs {
     }
 }
 
+/// A `--model NAME=PATH` value (`geogs serve`, `run`, `bench place`): which learned model, and
+/// its ONNX file. Each command says which kinds it takes.
+#[derive(Clone, Debug, PartialEq)]
+pub enum ModelSpec {
+    Vggt(PathBuf),
+    Megaloc(PathBuf),
+}
+
+impl std::str::FromStr for ModelSpec {
+    type Err = String;
+
+    fn from_str(s: &str) -> Result<Self, String> {
+        let (name, path) = s.split_once('=').ok_or_else(|| {
+            format!("{s:?}: expected NAME=PATH (vggt=PATH.onnx or megaloc=PATH.onnx)")
+        })?;
+        if path.is_empty() {
+            return Err(format!("{s:?}: the model's path is empty"));
+        }
+        match name {
+            "vggt" => Ok(Self::Vggt(path.into())),
+            "megaloc" => Ok(Self::Megaloc(path.into())),
+            _ => Err(format!(
+                "unknown model {name:?}: expected vggt=PATH.onnx or megaloc=PATH.onnx"
+            )),
+        }
+    }
+}
+
+impl std::fmt::Display for ModelSpec {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Self::Vggt(p) => write!(f, "vggt={}", p.display()),
+            Self::Megaloc(p) => write!(f, "megaloc={}", p.display()),
+        }
+    }
+}
+
 /// A `--pipeline-config` file: a JSON object with any part of a
 /// `slam::pipeline::PipelineConfig`, laid over the preset's.
 pub fn read_pipeline_config(path: &Path) -> Result<geogs::slam::pipeline::ConfigPatch> {
@@ -95,4 +132,23 @@ pub fn open_spec(
         },
     )?;
     Ok((path, ds))
+}
+
+#[cfg(test)]
+mod model_spec_tests {
+    use super::ModelSpec;
+
+    #[test]
+    fn model_specs_parse_or_name_what_is_wrong() {
+        assert_eq!("vggt=a.onnx".parse(), Ok(ModelSpec::Vggt("a.onnx".into())));
+        assert_eq!(
+            "megaloc=m/b.onnx".parse(),
+            Ok(ModelSpec::Megaloc("m/b.onnx".into()))
+        );
+        assert_eq!(ModelSpec::Vggt("a.onnx".into()).to_string(), "vggt=a.onnx");
+        for bad in ["vggt", "vggt=", "dino=x.onnx", ""] {
+            let e = bad.parse::<ModelSpec>().unwrap_err();
+            assert!(e.contains("vggt=") || e.contains("empty"), "{bad}: {e}");
+        }
+    }
 }

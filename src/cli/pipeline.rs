@@ -1,14 +1,14 @@
 //! `geogs run`, `demo`, `fit`, `replay` and `bench`: the pipeline on the GPU, offline or through
 //! the service in-process.
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 
 use anyhow::{Context, Result};
 use clap::{Args, Subcommand};
 
 use geogs::service::client::StreamEvent;
 
-use super::{parse_size, read_pipeline_config, DatasetArgs};
+use super::{parse_size, read_pipeline_config, DatasetArgs, ModelSpec};
 
 #[derive(Args)]
 pub struct RunArgs {
@@ -63,7 +63,7 @@ pub struct RunArgs {
     /// (instead of the model-free descriptor; see the README). The monocular prior is chosen
     /// with `--prior vggt:…`.
     #[arg(long = "model", value_name = "NAME=PATH")]
-    models: Vec<String>,
+    models: Vec<ModelSpec>,
     /// Evaluation: a trajectory file (TUM, .log, KITTI, JSON, EuRoC by extension) that replaces
     /// the dataset's reference poses, paired by timestamp (frame index where the dataset has
     /// none) within 0.02 s, for the ATE and for `--prior reference`. For a dataset that ships
@@ -134,7 +134,7 @@ pub enum BenchCommand {
     Place {
         /// `megaloc=MODEL.onnx` measures MegaLoc; without it, the model-free descriptor.
         #[arg(long = "model", value_name = "NAME=PATH")]
-        model: Option<String>,
+        model: Option<ModelSpec>,
         /// ONNX Runtime execution provider for `--model`.
         #[arg(long, value_enum, default_value_t = geogs::prior::runtime::ExecutionProvider::Cpu)]
         ort_provider: geogs::prior::runtime::ExecutionProvider,
@@ -208,17 +208,16 @@ pub fn run(args: RunArgs) -> Result<()> {
     } = args;
     let mut megaloc = None;
     for m in &models {
-        match m.split_once('=') {
-            Some(("megaloc", path)) => {
+        match m {
+            ModelSpec::Megaloc(path) => {
                 // Before the GPU starts: a wrong path is the commonest mistake.
                 anyhow::ensure!(
-                    Path::new(path).is_file(),
+                    path.is_file(),
                     "--model {m}: the ONNX model file does not exist"
                 );
-                megaloc = Some(PathBuf::from(path));
+                megaloc = Some(path.clone());
             }
-            Some(("vggt", _)) => anyhow::bail!("--model {m}: give VGGT as --prior vggt:PATH.onnx"),
-            _ => anyhow::bail!("--model {m}: expected megaloc=PATH.onnx"),
+            ModelSpec::Vggt(_) => anyhow::bail!("--model {m}: give VGGT as --prior vggt:PATH.onnx"),
         }
     }
     if let Some(r) = inject_drift {
@@ -322,19 +321,16 @@ pub fn bench(cmd: BenchCommand) -> Result<()> {
         } => {
             let ds = geogs::dataset::open(&data, &Default::default())
                 .with_context(|| format!("cannot open {}", data.display()))?;
-            let descriptor: Box<dyn geogs::slam::place::PlaceDescriptor> = match model.as_deref() {
+            let descriptor: Box<dyn geogs::slam::place::PlaceDescriptor> = match &model {
                 None => Box::new(geogs::slam::place::GradientThumbnail::default()),
-                Some(m) => match m.split_once('=') {
-                    Some(("megaloc", path)) => {
-                        let model =
-                            geogs::prior::megaloc::MegaLocModel::load(path.as_ref(), ort_provider)
-                                .with_context(|| format!("--model {m}"))?;
-                        Box::new(geogs::prior::megaloc::MegaLoc::new(std::sync::Arc::new(
-                            model,
-                        )))
-                    }
-                    _ => anyhow::bail!("--model {m}: expected megaloc=PATH.onnx"),
-                },
+                Some(m @ ModelSpec::Megaloc(path)) => {
+                    let model = geogs::prior::megaloc::MegaLocModel::load(path, ort_provider)
+                        .with_context(|| format!("--model {m}"))?;
+                    Box::new(geogs::prior::megaloc::MegaLoc::new(std::sync::Arc::new(
+                        model,
+                    )))
+                }
+                Some(m) => anyhow::bail!("--model {m}: expected megaloc=PATH.onnx"),
             };
             let report = geogs::bench::place(
                 ds.as_ref(),

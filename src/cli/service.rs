@@ -5,7 +5,7 @@ use std::path::PathBuf;
 use anyhow::Context;
 use geogs::service::client::StreamEvent;
 
-use super::{read_pipeline_config, DatasetArgs};
+use super::{read_pipeline_config, DatasetArgs, ModelSpec};
 
 #[derive(clap::Args)]
 pub struct ServeArgs {
@@ -67,7 +67,7 @@ pub struct ServeArgs {
     /// enables monocular sessions (PRIOR_VGGT), `megaloc=MODEL.onnx` recognises places for
     /// loop closure (instead of the model-free descriptor). Repeatable.
     #[arg(long = "model", value_name = "NAME=PATH")]
-    models: Vec<String>,
+    models: Vec<ModelSpec>,
     /// ONNX Runtime execution provider for the models (a provider the library lacks is an
     /// error, never a silent fallback).
     #[arg(long, value_enum, default_value_t = geogs::prior::runtime::ExecutionProvider::Cpu)]
@@ -275,19 +275,17 @@ impl ServeArgs {
 pub fn serve(args: ServeArgs) -> anyhow::Result<()> {
     let (mut vggt, mut megaloc) = (None, None);
     for m in &args.models {
-        match m.split_once('=') {
-            Some(("vggt", path)) => {
-                let model = geogs::prior::vggt::VggtModel::load(path.as_ref(), args.ort_provider)
+        match m {
+            ModelSpec::Vggt(path) => {
+                let model = geogs::prior::vggt::VggtModel::load(path, args.ort_provider)
                     .with_context(|| format!("--model {m}"))?;
                 vggt = Some(std::sync::Arc::new(model));
             }
-            Some(("megaloc", path)) => {
-                let model =
-                    geogs::prior::megaloc::MegaLocModel::load(path.as_ref(), args.ort_provider)
-                        .with_context(|| format!("--model {m}"))?;
+            ModelSpec::Megaloc(path) => {
+                let model = geogs::prior::megaloc::MegaLocModel::load(path, args.ort_provider)
+                    .with_context(|| format!("--model {m}"))?;
                 megaloc = Some(std::sync::Arc::new(model));
             }
-            _ => anyhow::bail!("--model {m}: expected vggt=PATH.onnx or megaloc=PATH.onnx"),
         }
     }
     let cfg = args.service_config(vggt, megaloc)?;

@@ -21,6 +21,7 @@ pub enum ConfigCommand {
 
 #[derive(Args)]
 pub struct ShowArgs {
+    /// The preset, as `geogs run --preset`.
     #[arg(long, value_enum, default_value_t = Preset::Fast)]
     preset: Preset,
     /// A JSON object with any part of the configuration, laid over the preset's (as `geogs

@@ -278,7 +278,7 @@ fn real_jpegs_pass_the_strict_frame_decoder() {
             }),
             ..Default::default()
         };
-        let decoded = geogs::service::grpc::decode_frame(frame, 1 << 26, None)
+        let decoded = geogs::service::frames::decode_frame(frame, 1 << 26, None)
             .unwrap_or_else(|e| panic!("{}: {e}", path.display()));
         assert!(decoded.input.rgb == reference, "{}", path.display());
         n += 1;

@@ -5,7 +5,7 @@
 //! number of cases (`PROPTEST_CASES`, 64 by default here); `scripts/fuzz.sh SECONDS` runs them
 //! for as long as asked.
 
-use geogs::service::grpc::decode_frame;
+use geogs::service::frames::decode_frame;
 use geogs::service::proto;
 use geogs::splat::map::Gaussian;
 use geogs::splat::ply::{read_ply, write_ply};

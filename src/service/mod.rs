@@ -5,6 +5,7 @@
 pub mod auth;
 pub mod client;
 pub mod conn;
+pub mod frames;
 pub mod grpc;
 pub mod metrics;
 pub mod problem;

@@ -11,7 +11,7 @@ use crate::gpu::GpuContext;
 use crate::slam::pipeline::ConfigPatch;
 use crate::slam::run::{run_frames, Preset, RunReport, RunSetup};
 
-use super::grpc::decode_frame;
+use super::frames::decode_frame;
 use super::recorder::read_frames;
 
 /// What a replay found in the log, besides the run's report.

@@ -1,4 +1,5 @@
 use super::*;
+use crate::geometry::PinholeIntrinsics;
 
 fn png<P: ::image::PixelWithColorType>(img: &::image::ImageBuffer<P, Vec<P::Subpixel>>) -> Vec<u8>
 where

@@ -13,6 +13,7 @@ pub mod eval;
 pub mod geometry;
 pub mod gpu;
 pub mod image;
+pub mod outputs;
 pub mod prior;
 pub mod rng;
 pub mod service;

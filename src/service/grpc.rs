@@ -148,7 +148,10 @@ pub fn info_to_proto(s: &SessionSnapshot, audience: Audience) -> proto::SessionI
         created_at: s.created_at,
         last_activity_at: s.last_activity_at,
         log_path: if owner {
-            s.dir.join(super::session::LOG_FILE).display().to_string()
+            crate::outputs::OutputDir::new(&s.dir)
+                .session_log()
+                .display()
+                .to_string()
         } else {
             String::new()
         },

@@ -10,7 +10,8 @@ use crate::geometry::PinholeIntrinsics;
 use crate::slam::run::Preset;
 
 use super::recorder::read_header;
-use super::session::{SessionPrior, FINISHABLE_FILE, LOG_FILE};
+use super::session::SessionPrior;
+use crate::outputs::OutputDir;
 use crate::slam::cut::SkippedSteps;
 
 /// The session record is the log's first message; its chunk is far smaller than this.
@@ -81,7 +82,8 @@ fn ply_vertices(path: &Path) -> u64 {
 /// Reads one session folder; `None` (with a warning) when it holds no readable log.
 pub fn read_session_dir(dir: &Path) -> Option<Recovered> {
     let id = dir.file_name()?.to_str()?.to_string();
-    let log = dir.join(LOG_FILE);
+    let files = OutputDir::new(dir);
+    let log = files.session_log();
     let meta = std::fs::metadata(&log).ok()?;
     let header = match read_header(&log, HEADER_BYTES) {
         Ok(h) => h,
@@ -99,8 +101,8 @@ pub fn read_session_dir(dir: &Path) -> Option<Recovered> {
     // A closed session's outputs say what it holds; an interrupted one wrote none, but every
     // frame it acknowledged is in its log.
     let (frames, processed, keyframes) = if header.complete {
-        let frames = tum_lines(&dir.join("trajectory.tum"));
-        (frames, frames, tum_lines(&dir.join("keyframes.tum")))
+        let frames = tum_lines(&files.trajectory());
+        (frames, frames, tum_lines(&files.keyframes()))
     } else {
         let counts = crate::service::recorder::count_messages(&log).unwrap_or_default();
         let n = |topic: &str| counts.get(topic).copied().unwrap_or(0);
@@ -119,7 +121,7 @@ pub fn read_session_dir(dir: &Path) -> Option<Recovered> {
         frames,
         processed,
         keyframes,
-        gaussians: ply_vertices(&dir.join("map.ply")),
+        gaussians: ply_vertices(&files.map()),
         unfinished: read_unfinished(dir),
         dir: dir.to_path_buf(),
         id,
@@ -129,9 +131,9 @@ pub fn read_session_dir(dir: &Path) -> Option<Recovered> {
 /// A session folder's `finishable.json`; an unreadable one still marks it finishable (with
 /// nothing known of what was skipped).
 fn read_unfinished(dir: &Path) -> Option<SkippedSteps> {
-    let text = std::fs::read_to_string(dir.join(FINISHABLE_FILE)).ok()?;
+    let text = std::fs::read_to_string(OutputDir::new(dir).finishable()).ok()?;
     Some(serde_json::from_str(&text).unwrap_or_else(|e| {
-        tracing::warn!(dir = %dir.display(), "unreadable {FINISHABLE_FILE}: {e}");
+        tracing::warn!(dir = %dir.display(), "unreadable {}: {e}", OutputDir::FINISHABLE);
         SkippedSteps::default()
     }))
 }
@@ -164,7 +166,7 @@ pub fn prune_old(data_dir: &Path, retain: Duration, keep: &dyn Fn(&str) -> bool)
         let Some(id) = dir.file_name().and_then(|n| n.to_str()).map(str::to_string) else {
             continue;
         };
-        if keep(&id) || !dir.join(LOG_FILE).is_file() {
+        if keep(&id) || !OutputDir::new(&dir).session_log().is_file() {
             continue;
         }
         let newest = std::fs::read_dir(&dir)
@@ -197,7 +199,11 @@ mod tests {
         let make = |name: &str, age_days: u64, log: bool| {
             let dir = tmp.path().join(name);
             std::fs::create_dir_all(&dir).unwrap();
-            let file = dir.join(if log { LOG_FILE } else { "notes.txt" });
+            let file = dir.join(if log {
+                OutputDir::SESSION_LOG
+            } else {
+                "notes.txt"
+            });
             let f = std::fs::File::create(&file).unwrap();
             f.set_modified(SystemTime::now() - Duration::from_secs(age_days * 86_400))
                 .unwrap();

@@ -155,19 +155,19 @@ impl PriorSpec {
 /// estimate).
 pub fn write_outputs(pipeline: &Pipeline, out: &Path) -> Result<()> {
     std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
+    let files = crate::outputs::OutputDir::new(out);
     let frames = pipeline.frames();
     let times: Vec<f64> = frames.iter().map(|f| f.timestamp).collect();
     let poses: Vec<_> = frames.iter().map(|f| f.t_cw).collect();
-    Trajectory::from_poses_cw(times, &poses)
-        .write(&out.join("trajectory.tum"), TrajectoryFormat::Tum)?;
+    Trajectory::from_poses_cw(times, &poses).write(&files.trajectory(), TrajectoryFormat::Tum)?;
     let kfs = pipeline.keyframe_poses();
     let kf_traj = Trajectory::from_poses_cw(
         kfs.iter().map(|k| k.1).collect(),
         &kfs.iter().map(|k| k.2).collect::<Vec<_>>(),
     );
-    kf_traj.write(&out.join("keyframes.tum"), TrajectoryFormat::Tum)?;
-    crate::splat::ply::save_ply(&out.join("map.ply"), &pipeline.map().read()?)?;
-    let far_path = out.join(crate::slam::view::FAR_FIELD_FILE);
+    kf_traj.write(&files.keyframes(), TrajectoryFormat::Tum)?;
+    crate::splat::ply::save_ply(&files.map(), &pipeline.map().read()?)?;
+    let far_path = files.far_field();
     match pipeline.far_field() {
         Some(far) => far
             .snapshot()?
@@ -180,7 +180,7 @@ pub fn write_outputs(pipeline: &Pipeline, out: &Path) -> Result<()> {
         None => {}
     }
     std::fs::write(
-        out.join(crate::slam::view::CAMERA_FILE),
+        files.camera(),
         serde_json::to_string_pretty(pipeline.intrinsics())?,
     )?;
     Ok(())
@@ -811,7 +811,7 @@ pub fn run_frames(
         config,
     };
     std::fs::write(
-        out.join("metrics.json"),
+        crate::outputs::OutputDir::new(out).metrics(),
         serde_json::to_string_pretty(&report)? + "\n",
     )?;
     Ok(report)

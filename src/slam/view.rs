@@ -9,6 +9,7 @@ use ::image::RgbImage;
 
 use crate::geometry::{PinholeIntrinsics, Se3};
 use crate::gpu::{GpuContext, GpuError};
+use crate::outputs::OutputDir;
 use crate::splat::far::FarField;
 use crate::splat::map::GaussianMap;
 use crate::splat::ply::{read_ply, PlyError};
@@ -22,15 +23,6 @@ pub struct RenderedView {
     pub rgb: RgbImage,
     pub depth: Vec<f32>,
 }
-
-/// The working camera a session's outputs were made with, beside `map.ply`.
-pub const CAMERA_FILE: &str = "camera.json";
-
-/// The far field (`splat::far`) beside `map.ply`: an equirectangular panorama in the world
-/// frame (longitude atan2(x, z) across, polar angle from −y down), black where unseen. PLY
-/// viewers show the Gaussians only; the panorama is what an environment-map background
-/// (Blender's world texture, three.js' equirectangular background) takes.
-pub const FAR_FIELD_FILE: &str = "far_field.png";
 
 /// One forward pass of `raster` over `map` (with `backdrop` behind it: the far field's view
 /// from `camera`, if any) from `camera`, read back.
@@ -98,6 +90,7 @@ impl StoredMap {
     /// Loads `map.ply`, `camera.json` and `keyframes.tum` from `dir`, and `far_field.png`
     /// when it is there.
     pub fn load(ctx: Arc<GpuContext>, dir: &Path) -> Result<Self, StoredMapError> {
+        let out = OutputDir::new(dir);
         let open = |name: &str| {
             let p = dir.join(name);
             std::fs::File::open(&p).map_err(|e| match e.kind() {
@@ -106,22 +99,22 @@ impl StoredMap {
             })
         };
         let camera: PinholeIntrinsics =
-            serde_json::from_reader(std::io::BufReader::new(open(CAMERA_FILE)?))
-                .map_err(|e| StoredMapError::Read(CAMERA_FILE.into(), e.to_string()))?;
-        open("keyframes.tum")?;
-        let kfs = Trajectory::read(&dir.join("keyframes.tum"), TrajectoryFormat::Tum)
-            .map_err(|e| StoredMapError::Read("keyframes.tum".into(), e.to_string()))?;
+            serde_json::from_reader(std::io::BufReader::new(open(OutputDir::CAMERA)?))
+                .map_err(|e| StoredMapError::Read(OutputDir::CAMERA.into(), e.to_string()))?;
+        open(OutputDir::KEYFRAMES)?;
+        let kfs = Trajectory::read(&out.keyframes(), TrajectoryFormat::Tum)
+            .map_err(|e| StoredMapError::Read(OutputDir::KEYFRAMES.into(), e.to_string()))?;
         let keyframes = (0..kfs.len()).map(|i| kfs.pose_cw(i)).collect();
-        let gaussians = read_ply(std::io::BufReader::new(open("map.ply")?))?;
+        let gaussians = read_ply(std::io::BufReader::new(open(OutputDir::MAP)?))?;
         let mut map = GaussianMap::new(ctx.clone(), gaussians.len().max(1) as u32);
         map.add(&gaussians, 0);
-        let far_path = dir.join(FAR_FIELD_FILE);
+        let far_path = out.far_field();
         let far_field = if far_path.exists() {
             let img = ::image::open(&far_path)
-                .map_err(|e| StoredMapError::Read(FAR_FIELD_FILE.into(), e.to_string()))?;
+                .map_err(|e| StoredMapError::Read(OutputDir::FAR_FIELD.into(), e.to_string()))?;
             Some(
                 FarField::from_image(&img.to_rgb8(), 0.0)
-                    .map_err(|e| StoredMapError::Read(FAR_FIELD_FILE.into(), e))?,
+                    .map_err(|e| StoredMapError::Read(OutputDir::FAR_FIELD.into(), e))?,
             )
         } else {
             None

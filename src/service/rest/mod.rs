@@ -24,7 +24,7 @@ use utoipa_axum::{router::OpenApiRouter, routes};
 
 use super::problem::Problem;
 use super::session::view::{RenderRequest, ViewPose};
-use super::session::{Session, SessionManager, LOG_FILE};
+use super::session::{Session, SessionManager};
 use crate::geometry::Se3;
 use crate::trajectory::TrajectoryFormat;
 use schema::{
@@ -643,7 +643,7 @@ async fn map_ply(AuthorizedSession(s): AuthorizedSession) -> Result<Response, Pr
             });
             Ok(([(header::CONTENT_TYPE, PLY)], body).into_response())
         }
-        None => file_response(s.dir().join("map.ply"), PLY, None).await,
+        None => file_response(s.files().map(), PLY, None).await,
     }
 }
 
@@ -685,7 +685,7 @@ async fn far_field_png(AuthorizedSession(s): AuthorizedSession) -> Result<Respon
         )),
         None => {
             file_response(
-                s.dir().join(crate::slam::view::FAR_FIELD_FILE),
+                s.files().far_field(),
                 PNG,
                 Some(
                     "the session saved no far field (monocular sessions and sessions with the \
@@ -703,7 +703,7 @@ async fn far_field_png(AuthorizedSession(s): AuthorizedSession) -> Result<Respon
     (status = 200, description = "The session's MCAP log (Foxglove protobuf schemas) as on disk now", content_type = "application/octet-stream"),
     (status = 401, description = "No token or API key", body = ProblemBody, content_type = "application/problem+json"), (status = 403, description = "A token of another session", body = ProblemBody, content_type = "application/problem+json"), (status = 404, description = "No such session", body = ProblemBody, content_type = "application/problem+json"), (status = 409, description = "Nothing to serve yet", body = ProblemBody, content_type = "application/problem+json")))]
 async fn log_mcap(AuthorizedSession(s): AuthorizedSession) -> Result<Response, Problem> {
-    file_response(s.dir().join(LOG_FILE), "application/octet-stream", None).await
+    file_response(s.files().session_log(), "application/octet-stream", None).await
 }
 
 /// Server-sent events from now on: `frame` per processed frame (pose camera-to-world,

@@ -4,6 +4,7 @@
 //! flow control does the rest). Nothing here knows about gRPC: errors are [`SessionError`]s,
 //! mapped to statuses once in `service::grpc`.
 
+use crate::outputs::OutputDir;
 use std::path::{Path, PathBuf};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant, SystemTime};
@@ -25,13 +26,6 @@ mod worker;
 
 pub use manager::{SessionManager, StreamGuard};
 pub use validate::{validate_intrinsics, world_from_camera, MIN_SIDE};
-
-/// The session log's name inside the session's directory.
-pub const LOG_FILE: &str = "session.mcap";
-
-/// Written beside the outputs when the shutdown deadline cut a session's optimisation short
-/// (JSON: the steps left undone); a restarted server lists the session as finishable.
-pub const FINISHABLE_FILE: &str = "finishable.json";
 
 /// Server-wide limits and defaults (`geogs serve` flags).
 #[derive(Clone, Debug)]
@@ -724,6 +718,11 @@ impl Session {
 
     pub fn dir(&self) -> &Path {
         &self.dir
+    }
+
+    /// The session's folder and the names of its files.
+    pub fn files(&self) -> OutputDir {
+        OutputDir::new(&self.dir)
     }
 
     pub fn max_frame_bytes(&self) -> usize {

@@ -136,12 +136,10 @@ impl Session {
         {
             return Ok(t);
         }
-        let name = if keyframes {
-            "keyframes.tum"
-        } else {
-            "trajectory.tum"
+        let path = match keyframes {
+            true => self.files().keyframes(),
+            false => self.files().trajectory(),
         };
-        let path = self.dir.join(name);
         tokio::task::spawn_blocking(move || {
             Trajectory::read(&path, TrajectoryFormat::Tum).map_err(|e| {
                 SessionError::FailedPrecondition(format!(

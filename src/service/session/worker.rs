@@ -25,7 +25,7 @@ use crate::trajectory::Trajectory;
 use super::view::{resolve, Control};
 use super::{
     sha256_hex, DecodedFrame, FrameReport, Job, KeyframeRevision, LoopCounts, Session,
-    SessionError, SessionEvent, SessionPrior, SessionState, FINISHABLE_FILE, LOG_FILE,
+    SessionError, SessionEvent, SessionPrior, SessionState,
 };
 
 /// A session's pipeline: RGB-D sessions map behind tracking (frames are answered as soon as
@@ -127,7 +127,7 @@ impl Worker {
             "pipeline_config": self.config_override,
             "created_at": self.session.created_at,
         });
-        match Recorder::create(&self.session.dir.join(LOG_FILE), &record) {
+        match Recorder::create(&self.session.files().session_log(), &record) {
             Ok(r) => self.recorder = Some(r),
             // Without a log the session would lose data on a crash: refuse to run it.
             Err(e) => {
@@ -634,11 +634,12 @@ impl Worker {
     fn record_unfinished(&mut self, skipped: SkippedSteps) -> Result<(), String> {
         let msg = format!(
             "optimisation cut short by the shutdown deadline ({}): the outputs are the map as it \
-             stood; `geogs replay {LOG_FILE} --out DIR` finishes an RGB-D session",
-            skipped.describe()
+             stood; `geogs replay {} --out DIR` finishes an RGB-D session",
+            skipped.describe(),
+            crate::outputs::OutputDir::SESSION_LOG,
         );
         tracing::warn!(session = %self.session.id, "{msg}");
-        let path = self.session.dir.join(FINISHABLE_FILE);
+        let path = self.session.files().finishable();
         let json = serde_json::to_string_pretty(&skipped).expect("counts serialise");
         std::fs::write(&path, json).map_err(|e| format!("cannot write {}: {e}", path.display()))?;
         match self.recorder.as_mut() {

@@ -148,13 +148,9 @@ pub async fn serve_http(
     super::conn::serve(listener, router(manager), h, limits, metrics, shutdown).await
 }
 
-/// The bearer secret of a request, or "" without one.
-fn bearer(headers: &HeaderMap) -> &str {
-    headers
-        .get(header::AUTHORIZATION)
-        .and_then(|v| v.to_str().ok())
-        .and_then(super::auth::bearer)
-        .unwrap_or("")
+/// The bearer secret of a request, or "" without one (read as gRPC reads it).
+fn bearer(headers: &HeaderMap) -> String {
+    super::auth::Credentials::from_headers(headers).bearer
 }
 
 /// The session a route's `{id}` names, opened by the request's bearer secret (the session's
@@ -170,7 +166,7 @@ impl FromRequestParts<AppState> for AuthorizedSession {
         st: &AppState,
     ) -> Result<Self, Problem> {
         let Path(id) = Path::<String>::from_request_parts(parts, st).await?;
-        Ok(Self(st.manager.authorize(&id, bearer(&parts.headers))?))
+        Ok(Self(st.manager.authorize(&id, &bearer(&parts.headers))?))
     }
 }
 
@@ -186,7 +182,7 @@ impl FromRequestParts<AppState> for AdminKey {
         st: &AppState,
     ) -> Result<Self, Problem> {
         let call = format!("{} {}", parts.method, parts.uri.path());
-        st.manager.admit(&call, bearer(&parts.headers))?;
+        st.manager.admit(&call, &bearer(&parts.headers))?;
         Ok(Self)
     }
 }

@@ -964,10 +964,11 @@ mod tests {
         }
         p.finish().unwrap();
         eprintln!(
-            "{} keyframes, {} Gaussians, stage times: {:?}",
+            "{} keyframes, {} Gaussians, stage times: {:?}, loops: {:?}",
             p.keyframe_poses().len(),
             p.map().len(),
-            p.stage_times()
+            p.stage_times(),
+            p.loop_stats()
         );
         p
     }
@@ -1074,6 +1075,9 @@ mod tests {
         cfg.keyframe_threshold_px = 8.0;
         cfg.optim.iterations_per_keyframe = 2;
         cfg.final_iterations = 0;
+        // Answers and resolved poses come from the windows; loop corrections (`loop_tests`)
+        // would only add their global adjustment's time.
+        cfg.loop_closure.enabled = false;
         let exact = exact_params(3);
         let run = |provisional: bool| {
             let prior = reference_prior(&ds, exact.clone());
@@ -1133,6 +1137,9 @@ mod tests {
         let mut cfg = quick();
         cfg.keyframe_threshold_px = 8.0;
         cfg.optim.iterations_per_keyframe = 2;
+        // The chain is the prior's alone: loop corrections (two on this forward sample, whose
+        // global adjustment was 70 % of the test's time) do not change it; `loop_tests` has them.
+        cfg.loop_closure.enabled = false;
         let p = run(&ds, exact, cfg);
         let (chain, scales) = p.prior_only_poses().unwrap();
         let kfs = p.keyframe_poses();

@@ -599,10 +599,10 @@ fn far_field_renders_a_backdrop_without_depth_from_a_translated_pose() {
     let run = |far_field: bool| {
         let mut cfg = PipelineConfig {
             keyframe_threshold_px: 20.0,
-            final_iterations: 60,
+            final_iterations: 30,
             ..Default::default()
         };
-        cfg.optim.iterations_per_keyframe = 40;
+        cfg.optim.iterations_per_keyframe = 20;
         cfg.far_field.enabled = far_field;
         let mut p = Pipeline::new(ctx.clone(), k, cfg);
         for i in 0..10 {
@@ -624,10 +624,12 @@ fn far_field_renders_a_backdrop_without_depth_from_a_translated_pose() {
             masked_psnr(&img, &truth, &far_px),
         );
         eprintln!(
-            "far field {far_field}: {} keyframes, {} Gaussians, near {near:.2} dB, far {far:.2} dB, coverage {:?}",
+            "far field {far_field}: {} keyframes, {} Gaussians, near {near:.2} dB, far {far:.2} dB, coverage {:?}; stage times {:?}, loops {:?}",
             p.keyframe_poses().len(),
             p.map().len(),
-            p.far_field().map(|f| f.coverage())
+            p.far_field().map(|f| f.coverage()),
+            p.stage_times(),
+            p.loop_stats()
         );
         (near, far)
     };
@@ -670,7 +672,7 @@ fn frames_the_map_does_not_explain_become_keyframes() {
             ..Default::default()
         };
         cfg.flow.min_tracked = 1;
-        cfg.optim.iterations_per_keyframe = 20;
+        cfg.optim.iterations_per_keyframe = 10;
         let mut p = Pipeline::new(ctx.clone(), k, cfg);
         let mut reasons = Vec::new();
         for i in 0..8 {

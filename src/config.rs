@@ -51,6 +51,7 @@ impl Default for OptimConfig {
 /// Weights of `w_l1·L1 + w_ssim·(1 − SSIM) + w_depth·L1_depth`. Defaults: the reference code's
 /// 0.8 / 0.2 photometric split (3DGS's λ = 0.2) and its initial depth weight 0.01.
 #[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(default, deny_unknown_fields)]
 pub struct LossWeights {
     pub l1: f32,
     pub ssim: f32,
@@ -71,6 +72,7 @@ impl Default for LossWeights {
 /// here the reference code's 5e-5; scales 5e-3; rotations 1e-3; colour (f_dc) 2.5e-3;
 /// opacity 5e-2).
 #[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(default, deny_unknown_fields)]
 pub struct LearningRates {
     pub mean: f32,
     pub log_scale: f32,

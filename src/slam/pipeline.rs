@@ -166,7 +166,9 @@ impl Default for CoverageKeyframes {
 /// `rate` metres and `10 · rate` degrees of standard deviation, in a random direction. Later
 /// frames are tracked against the drifted keyframe and inherit its error, as they would a
 /// tracker's. Monocular, each window's scale also drifts by a factor `exp(rate · N(0, 1))`.
+/// Both fields are required when it is given (no rate or seed is a sensible default).
 #[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct DriftInjection {
     pub rate: f64,
     pub seed: u64,

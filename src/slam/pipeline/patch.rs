@@ -184,6 +184,62 @@ mod tests {
         assert_eq!(edit_distance("", "abc"), 3);
     }
 
+    /// Every object of the configuration (optional parts switched on, so that they appear)
+    /// refuses a key it does not have, naming it, and every one but those whose fields are
+    /// all required takes a file that sets one field of it alone (the rest are defaults).
+    #[test]
+    fn every_part_refuses_unknown_keys_and_takes_one_field_alone() {
+        let mut cfg = PipelineConfig {
+            backfill_keyframes: Some(Default::default()),
+            inject_drift: Some(super::super::DriftInjection { rate: 0.1, seed: 1 }),
+            ..Default::default()
+        };
+        cfg.loop_closure.sparse_init = Some(Default::default());
+        let whole = serde_json::to_value(&cfg).unwrap();
+        // (path, object) of every object in the configuration, the root included.
+        fn objects(
+            v: &serde_json::Value,
+            path: Vec<String>,
+            out: &mut Vec<(Vec<String>, serde_json::Map<String, serde_json::Value>)>,
+        ) {
+            if let serde_json::Value::Object(m) = v {
+                out.push((path.clone(), m.clone()));
+                for (k, c) in m {
+                    let mut p = path.clone();
+                    p.push(k.clone());
+                    objects(c, p, out);
+                }
+            }
+        }
+        let mut all = Vec::new();
+        objects(&whole, Vec::new(), &mut all);
+        assert!(all.len() >= 10, "{} objects", all.len());
+        // `path` → `{"a": {"b": inner}}`.
+        let nest = |path: &[String], inner: serde_json::Value| {
+            path.iter().rev().fold(inner, |acc, k| serde_json::json!({ k: acc }))
+        };
+        let all_required = [vec!["inject_drift".to_string()]];
+        for (path, object) in &all {
+            let mut typo = object.clone();
+            typo.insert("zz_not_a_key".into(), serde_json::json!(1));
+            let text = nest(path, serde_json::Value::Object(typo)).to_string();
+            match ConfigPatch::from_json(&text) {
+                Err(ConfigPatchError::UnknownKey { key, .. }) => {
+                    assert_eq!(key, "zz_not_a_key", "at {path:?}")
+                }
+                other => panic!("an unknown key at {path:?}: {other:?}"),
+            }
+            if path.is_empty() || all_required.contains(path) {
+                continue;
+            }
+            let (k, v) = object.iter().next().unwrap();
+            let text = nest(path, serde_json::json!({ k: v })).to_string();
+            if let Err(e) = ConfigPatch::from_json(&text) {
+                panic!("`{k}` alone at {path:?}: {e}");
+            }
+        }
+    }
+
     /// What a file leaves out keeps the preset's value: a file that only turns loop closure
     /// off keeps the monocular fast preset's steps and final pose refinement.
     #[test]

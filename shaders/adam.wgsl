@@ -29,9 +29,9 @@ struct AdamParams {
 @group(0) @binding(3) var<storage, read_write> m1: array<f32>;
 @group(0) @binding(4) var<storage, read_write> m2: array<f32>;
 
-@compute @workgroup_size(256)
+@compute @workgroup_size(WG_1D)
 fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
-    let e = linear_id(gid, nwg, 256u);
+    let e = linear_id(gid, nwg, WG_1D);
     let c = e / ap.capacity;
     let i = e % ap.capacity;
     if (c >= NUM_PARAMS || i >= ap.count) {

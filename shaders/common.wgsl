@@ -2,15 +2,23 @@
 // The numerics are the usual 3DGS ones (gsplat / the original CUDA rasterizer).
 
 const TILE_SIZE: u32 = 16u;
+// Invocations per workgroup of the 1-D kernels (their `@workgroup_size` and `linear_id`'s
+// stride; the block of scan, sort and reduce). The host sizes its grids by the generated
+// `WORKGROUP_SIZE` of each kernel, so this is the one place to change it.
+const WG_1D: u32 = 256u;
 const NEAR_PLANE: f32 = 0.01;
 const ALPHA_MIN: f32 = 0.003921568627; // 1/255: weaker contributions are skipped
 const ALPHA_MAX: f32 = 0.99;
 const T_MIN: f32 = 1e-4;                // a pixel stops once transmittance would drop below
 const COV_DILATION: f32 = 0.3;          // added to the 2D covariance's diagonal (low-pass)
 
-// Number of f32 components per Gaussian in the parameter buffer, stored component-major:
-// params[c * capacity + i]. c: 0-2 mean, 3-5 log-scale, 6-9 quaternion (x, y, z, w),
-// 10-12 colour RGB, 13 opacity logit.
+// The parameter buffer: NUM_PARAMS f32 components per Gaussian, stored component-major,
+// params[c * capacity + i]. The first component c of each group (the host reads these too):
+const PARAM_MEAN: u32 = 0u;       // 3: x, y, z
+const PARAM_LOG_SCALE: u32 = 3u;  // 3
+const PARAM_ROTATION: u32 = 6u;   // 4: quaternion x, y, z, w (unnormalised)
+const PARAM_COLOR: u32 = 10u;     // 3: RGB
+const PARAM_OPACITY: u32 = 13u;   // 1: logit
 const NUM_PARAMS: u32 = 14u;
 
 // Projected Gaussian, three vec4 per Gaussian:

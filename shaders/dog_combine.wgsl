@@ -4,10 +4,10 @@
 #import dog_common
 
 // Disc smoothing of each term, per-term clamp, and the combination.
-@compute @workgroup_size(256)
+@compute @workgroup_size(WG_1D)
 fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
     let hw = dp.width * dp.height;
-    let p = linear_id(gid, nwg, 256u);
+    let p = linear_id(gid, nwg, WG_1D);
     if (p >= hw) {
         return;
     }
@@ -29,11 +29,11 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
                 continue;
             }
             let q = u32(ys) * dp.width + u32(xs);
-            s_img += terms[q];
+            s_img += terms[TERM_IMAGE * hw + q];
             if (dp.use_depth != 0u) {
-                s_dep += terms[hw + q];
+                s_dep += terms[TERM_DEPTH * hw + q];
             }
-            s_ren += terms[2u * hw + q];
+            s_ren += terms[TERM_RENDER * hw + q];
         }
     }
     s_img = clamp(s_img * dp.inv_disc_count, 0.0, 1.0);

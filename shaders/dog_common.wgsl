@@ -56,6 +56,11 @@ struct DogParams {
 
 const MAX_PLANES: u32 = 3u;
 
+// The planes of `terms`, one per source (the host passes one as `term`).
+const TERM_IMAGE: u32 = 0u;
+const TERM_DEPTH: u32 = 1u;
+const TERM_RENDER: u32 = 2u;
+
 fn valid_at(q: u32) -> bool {
     if (dp.depth_mask == 0u) {
         return true;

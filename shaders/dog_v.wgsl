@@ -4,10 +4,10 @@
 #import dog_common
 
 // Vertical pass, the DoG magnitude and the border: B of this source into terms[term].
-@compute @workgroup_size(256)
+@compute @workgroup_size(WG_1D)
 fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
     let hw = dp.width * dp.height;
-    let p = linear_id(gid, nwg, 256u);
+    let p = linear_id(gid, nwg, WG_1D);
     if (p >= hw) {
         return;
     }

@@ -43,10 +43,10 @@ fn add_grad(i: u32, value: f32) {
 #endif
 }
 
-@compute @workgroup_size(256)
+@compute @workgroup_size(WG_1D)
 fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
     let hw = fp.width * fp.height;
-    let p = linear_id(gid, nwg, 256u);
+    let p = linear_id(gid, nwg, WG_1D);
     if (p >= hw) {
         return;
     }

@@ -24,9 +24,9 @@
 const B1: f32 = 0.9;
 const B2: f32 = 0.999;
 
-@compute @workgroup_size(256)
+@compute @workgroup_size(WG_1D)
 fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
-    let i = linear_id(gid, nwg, 256u);
+    let i = linear_id(gid, nwg, WG_1D);
     if (i >= fp.texels || touched[i] == 0u) {
         return;
     }

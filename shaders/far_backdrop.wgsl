@@ -12,10 +12,10 @@
 @group(0) @binding(1) var<storage, read> texels: array<f32>;
 @group(0) @binding(2) var<storage, read_write> backdrop: array<f32>;
 
-@compute @workgroup_size(256)
+@compute @workgroup_size(WG_1D)
 fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
     let hw = fp.width * fp.height;
-    let p = linear_id(gid, nwg, 256u);
+    let p = linear_id(gid, nwg, WG_1D);
     if (p >= hw) {
         return;
     }

@@ -11,7 +11,7 @@
 @group(0) @binding(3) var<storage, read_write> output: array<f32>;
 
 // Horizontal blur, zero padding: `input` → `output`.
-@compute @workgroup_size(256)
+@compute @workgroup_size(WG_1D)
 fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
     let hw = lp.width * lp.height;
     let e = pixel_index(gid, nwg);

@@ -49,5 +49,5 @@ fn tap(t: u32) -> f32 {
 }
 
 fn pixel_index(gid: vec3<u32>, nwg: vec3<u32>) -> u32 {
-    return linear_id(gid, nwg, 256u);
+    return linear_id(gid, nwg, WG_1D);
 }

@@ -25,9 +25,9 @@
 @group(0) @binding(7) var<storage, read_write> gaussian_from_isect: array<u32>;
 @group(0) @binding(8) var<storage, read_write> first_isect_from_gaussian: array<u32>;
 
-@compute @workgroup_size(256)
+@compute @workgroup_size(WG_1D)
 fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
-    let k = linear_id(gid, nwg, 256u);
+    let k = linear_id(gid, nwg, WG_1D);
     if (k >= ip.num_gaussians) {
         return;
     }

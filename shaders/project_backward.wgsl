@@ -32,13 +32,21 @@ fn param(c: u32, i: u32) -> f32 {
     return params[c * cam.capacity + i];
 }
 
+fn param3(c: u32, i: u32) -> vec3<f32> {
+    return vec3<f32>(param(c, i), param(c + 1u, i), param(c + 2u, i));
+}
+
+fn param4(c: u32, i: u32) -> vec4<f32> {
+    return vec4<f32>(param3(c, i), param(c + 3u, i));
+}
+
 fn add_grad(c: u32, i: u32, v: f32) {
     grads[c * cam.capacity + i] += v;
 }
 
-@compute @workgroup_size(256)
+@compute @workgroup_size(WG_1D)
 fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
-    let i = linear_id(gid, nwg, 256u);
+    let i = linear_id(gid, nwg, WG_1D);
     if (i >= cam.num_gaussians) {
         return;
     }
@@ -67,10 +75,10 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
     let v_depth = s[9];
 
     // Recompute the forward quantities (common.wgsl's project_gaussian, as the forward pass).
-    let mean = vec3<f32>(param(0u, i), param(1u, i), param(2u, i));
-    let log_scale = vec3<f32>(param(3u, i), param(4u, i), param(5u, i));
-    let q_raw = vec4<f32>(param(6u, i), param(7u, i), param(8u, i), param(9u, i));
-    let logit = param(13u, i);
+    let mean = param3(PARAM_MEAN, i);
+    let log_scale = param3(PARAM_LOG_SCALE, i);
+    let q_raw = param4(PARAM_ROTATION, i);
+    let logit = param(PARAM_OPACITY, i);
     let q_len = length(q_raw);
     let qn = q_raw / q_len;
     let pr = project_gaussian(cam, mean, log_scale, qn);
@@ -149,20 +157,20 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
     let v_q = (v_qn - qn * dot(qn, v_qn)) / q_len;
     let o = sigmoid(logit);
 
-    add_grad(0u, i, v_mean.x);
-    add_grad(1u, i, v_mean.y);
-    add_grad(2u, i, v_mean.z);
-    add_grad(3u, i, v_log_scale.x);
-    add_grad(4u, i, v_log_scale.y);
-    add_grad(5u, i, v_log_scale.z);
-    add_grad(6u, i, v_q.x);
-    add_grad(7u, i, v_q.y);
-    add_grad(8u, i, v_q.z);
-    add_grad(9u, i, v_q.w);
-    add_grad(10u, i, v_color.x);
-    add_grad(11u, i, v_color.y);
-    add_grad(12u, i, v_color.z);
-    add_grad(13u, i, v_opacity * o * (1.0 - o));
+    add_grad(PARAM_MEAN, i, v_mean.x);
+    add_grad(PARAM_MEAN + 1u, i, v_mean.y);
+    add_grad(PARAM_MEAN + 2u, i, v_mean.z);
+    add_grad(PARAM_LOG_SCALE, i, v_log_scale.x);
+    add_grad(PARAM_LOG_SCALE + 1u, i, v_log_scale.y);
+    add_grad(PARAM_LOG_SCALE + 2u, i, v_log_scale.z);
+    add_grad(PARAM_ROTATION, i, v_q.x);
+    add_grad(PARAM_ROTATION + 1u, i, v_q.y);
+    add_grad(PARAM_ROTATION + 2u, i, v_q.z);
+    add_grad(PARAM_ROTATION + 3u, i, v_q.w);
+    add_grad(PARAM_COLOR, i, v_color.x);
+    add_grad(PARAM_COLOR + 1u, i, v_color.y);
+    add_grad(PARAM_COLOR + 2u, i, v_color.z);
+    add_grad(PARAM_OPACITY, i, v_opacity * o * (1.0 - o));
 
     // Camera pose.
     let comm = cov_c * v_cov_c - v_cov_c * cov_c;

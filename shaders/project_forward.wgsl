@@ -28,6 +28,14 @@ fn param(c: u32, i: u32) -> f32 {
     return params[c * cam.capacity + i];
 }
 
+fn param3(c: u32, i: u32) -> vec3<f32> {
+    return vec3<f32>(param(c, i), param(c + 1u, i), param(c + 2u, i));
+}
+
+fn param4(c: u32, i: u32) -> vec4<f32> {
+    return vec4<f32>(param3(c, i), param(c + 3u, i));
+}
+
 fn cull(i: u32) {
     tile_counts[i] = 0u;
     depth_keys[i] = 0xffffffffu;
@@ -38,18 +46,18 @@ fn cull(i: u32) {
     projected[PROJ_STRIDE * i + 2u] = vec4<f32>(0.0);
 }
 
-@compute @workgroup_size(256)
+@compute @workgroup_size(WG_1D)
 fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
-    let i = linear_id(gid, nwg, 256u);
+    let i = linear_id(gid, nwg, WG_1D);
     if (i >= cam.num_gaussians) {
         return;
     }
     depth_ids[i] = i;
-    let mean = vec3<f32>(param(0u, i), param(1u, i), param(2u, i));
-    let log_scale = vec3<f32>(param(3u, i), param(4u, i), param(5u, i));
-    let q_raw = vec4<f32>(param(6u, i), param(7u, i), param(8u, i), param(9u, i));
-    let color = vec3<f32>(param(10u, i), param(11u, i), param(12u, i));
-    let logit = param(13u, i);
+    let mean = param3(PARAM_MEAN, i);
+    let log_scale = param3(PARAM_LOG_SCALE, i);
+    let q_raw = param4(PARAM_ROTATION, i);
+    let color = param3(PARAM_COLOR, i);
+    let logit = param(PARAM_OPACITY, i);
 
     let q_len = length(q_raw);
     let p = (cam.viewmat * vec4<f32>(mean, 1.0)).xyz;

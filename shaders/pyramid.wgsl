@@ -25,10 +25,10 @@ struct PyramidParams {
 @group(0) @binding(1) var<storage, read> input: array<f32>;
 @group(0) @binding(2) var<storage, read_write> output: array<f32>;
 
-@compute @workgroup_size(256)
+@compute @workgroup_size(WG_1D)
 fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
     let out_hw = pp.out_w * pp.out_h;
-    let e = linear_id(gid, nwg, 256u);
+    let e = linear_id(gid, nwg, WG_1D);
     if (e >= out_hw * pp.planes) {
         return;
     }

@@ -60,7 +60,7 @@ var<workgroup> s_color: array<vec4<f32>, BATCH>;
 var<workgroup> s_slot: array<u32, BATCH>;
 
 #ifdef SUBGROUPS
-@compute @workgroup_size(256)
+@compute @workgroup_size(TILE_SIZE * TILE_SIZE)
 fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) lid: u32,
         @builtin(subgroup_invocation_id) sg_lane: u32) {
     let lid3 = vec2<u32>(lid % TILE_SIZE, lid / TILE_SIZE);

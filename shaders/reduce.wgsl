@@ -1,11 +1,11 @@
 // Deterministic sum of the rows of a row-major f32 table (rows × stride, first `cols` columns),
-// 256 rows per workgroup with a fixed tree order; the caller repeats on the partial sums until
+// WG_1D (256) rows per workgroup with a fixed tree order; the caller repeats on the partial sums until
 // one row is left. Used for the pose gradient, the loss and the exposure gradients.
 //
 // Bindings:
 //   0 params  uniform ReduceParams
 //   1 input   storage read  f32[rows * stride]
-//   2 output  storage rw    f32[ceil(rows / 256) * stride]
+//   2 output  storage rw    f32[ceil(rows / WG_1D) * stride]
 
 #import common
 
@@ -20,13 +20,13 @@ struct ReduceParams {
 @group(0) @binding(1) var<storage, read> input: array<f32>;
 @group(0) @binding(2) var<storage, read_write> output: array<f32>;
 
-var<workgroup> buf: array<f32, 256>;
+var<workgroup> buf: array<f32, WG_1D>;
 
-@compute @workgroup_size(256)
+@compute @workgroup_size(WG_1D)
 fn main(@builtin(local_invocation_index) lid: u32, @builtin(workgroup_id) wid: vec3<u32>,
         @builtin(num_workgroups) nwg: vec3<u32>) {
     let block = wid.y * nwg.x + wid.x;
-    let row = block * 256u + lid;
+    let row = block * WG_1D + lid;
     for (var c = 0u; c < rp.cols; c++) {
         var x = 0.0;
         if (row < rp.rows) {
@@ -34,7 +34,7 @@ fn main(@builtin(local_invocation_index) lid: u32, @builtin(workgroup_id) wid: v
         }
         buf[lid] = x;
         workgroupBarrier();
-        for (var half = 128u; half > 0u; half = half >> 1u) {
+        for (var half = WG_1D / 2u; half > 0u; half = half >> 1u) {
             if (lid < half) {
                 buf[lid] = buf[lid] + buf[lid + half];
             }

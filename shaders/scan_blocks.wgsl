@@ -3,11 +3,11 @@
 #import common
 #import scan_common
 
-@compute @workgroup_size(256)
+@compute @workgroup_size(WG_1D)
 fn main(@builtin(local_invocation_index) lid: u32, @builtin(workgroup_id) wid: vec3<u32>,
                @builtin(num_workgroups) nwg: vec3<u32>) {
     let block = wid.y * nwg.x + wid.x;
-    let idx = block * 256u + lid;
+    let idx = block * WG_1D + lid;
     var x = 0u;
     if (idx < sp.n) {
         x = data[idx];
@@ -15,7 +15,7 @@ fn main(@builtin(local_invocation_index) lid: u32, @builtin(workgroup_id) wid: v
     buf[lid] = x;
     workgroupBarrier();
     // Hillis–Steele inclusive scan.
-    for (var off = 1u; off < 256u; off = off << 1u) {
+    for (var off = 1u; off < WG_1D; off = off << 1u) {
         var v = buf[lid];
         if (lid >= off) {
             v = v + buf[lid - off];
@@ -27,7 +27,7 @@ fn main(@builtin(local_invocation_index) lid: u32, @builtin(workgroup_id) wid: v
     if (idx < sp.n) {
         data[idx] = buf[lid] - x;
     }
-    if (lid == 255u && block < sp.num_blocks) {
-        block_sums[block] = buf[255];
+    if (lid == WG_1D - 1u && block < sp.num_blocks) {
+        block_sums[block] = buf[WG_1D - 1u];
     }
 }

@@ -16,6 +16,8 @@
 //   4 keys_out  storage rw    u32[n]            (scatter only)
 //   5 vals_out  storage rw    u32[n]            (scatter only)
 
+#import common
+
 struct SortParams {
     n: u32,
     shift: u32,
@@ -31,4 +33,4 @@ struct SortParams {
 @group(0) @binding(5) var<storage, read_write> vals_out: array<u32>;
 
 var<workgroup> local_hist: array<atomic<u32>, 16>;
-var<workgroup> ranks: array<vec4<u32>, 256>;
+var<workgroup> ranks: array<vec4<u32>, WG_1D>;

@@ -3,7 +3,7 @@
 #import common
 #import sort_common
 
-@compute @workgroup_size(256)
+@compute @workgroup_size(WG_1D)
 fn main(@builtin(local_invocation_index) lid: u32, @builtin(workgroup_id) wid: vec3<u32>,
          @builtin(num_workgroups) nwg: vec3<u32>) {
     let block = wid.y * nwg.x + wid.x;
@@ -11,7 +11,7 @@ fn main(@builtin(local_invocation_index) lid: u32, @builtin(workgroup_id) wid: v
         atomicStore(&local_hist[lid], 0u);
     }
     workgroupBarrier();
-    let idx = block * 256u + lid;
+    let idx = block * WG_1D + lid;
     if (idx < sp.n && block < sp.num_blocks) {
         let digit = (keys_in[idx] >> sp.shift) & 15u;
         atomicAdd(&local_hist[digit], 1u);

@@ -3,11 +3,11 @@
 #import common
 #import sort_common
 
-@compute @workgroup_size(256)
+@compute @workgroup_size(WG_1D)
 fn main(@builtin(local_invocation_index) lid: u32, @builtin(workgroup_id) wid: vec3<u32>,
            @builtin(num_workgroups) nwg: vec3<u32>) {
     let block = wid.y * nwg.x + wid.x;
-    let idx = block * 256u + lid;
+    let idx = block * WG_1D + lid;
     let valid = idx < sp.n && block < sp.num_blocks;
     var key = 0u;
     var digit = 0u;
@@ -21,7 +21,7 @@ fn main(@builtin(local_invocation_index) lid: u32, @builtin(workgroup_id) wid: v
                            select(0u, bit, lane == 2u), select(0u, bit, lane == 3u));
     ranks[lid] = onehot;
     workgroupBarrier();
-    for (var off = 1u; off < 256u; off = off << 1u) {
+    for (var off = 1u; off < WG_1D; off = off << 1u) {
         var v = ranks[lid];
         if (lid >= off) {
             v = v + ranks[lid - off];

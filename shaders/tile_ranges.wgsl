@@ -11,9 +11,9 @@
 @group(0) @binding(1) var<storage, read> tile_from_sorted: array<u32>;
 @group(0) @binding(2) var<storage, read_write> ranges: array<u32>;
 
-@compute @workgroup_size(256)
+@compute @workgroup_size(WG_1D)
 fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
-    let s = linear_id(gid, nwg, 256u);
+    let s = linear_id(gid, nwg, WG_1D);
     if (s >= ip.num_isects) {
         return;
     }

@@ -1,4 +1,4 @@
-//! The wgpu device shared by all GPU stages, buffer helpers and WGSL loading.
+//! The wgpu device shared by all GPU stages, buffer helpers and the kernels' pipelines.
 //!
 //! Runs on any Vulkan/Metal/DX12 adapter and on Mesa lavapipe. Optional features (float
 //! atomics) are requested only when the adapter has them; every stage has a path without them.
@@ -7,6 +7,7 @@ use std::sync::Arc;
 
 use wgpu::util::DeviceExt;
 
+pub mod kernels;
 pub mod profile;
 mod reduce;
 mod scan;
@@ -262,28 +263,28 @@ impl GpuContext {
             .map_err(|e| GpuError::Poll(e.to_string()))
     }
 
-    /// The compute pipeline of `shaders/FILE.wgsl` (its entry point `main`), composed with the
-    /// definitions `defs` (gpu::shader) and compiled with a layout derived from the shader,
-    /// once per device: later calls with the same file and definitions return the same pipeline.
-    ///
-    /// # Panics
-    /// If the shader does not compose or validate, with the file and line of the error: the
-    /// shaders are compiled into the crate, so this is a bug, found by the tests.
-    pub fn stage_pipeline(&self, file: &str, defs: &[&str]) -> wgpu::ComputePipeline {
-        let key = (file.to_string(), defs.join(" "));
+    /// The definitions the kernels are composed with on this device (`shader::DEF_SETS`).
+    pub fn defs(&self) -> &'static [&'static str] {
+        shader::defs_for(self.float_atomics, self.subgroups)
+    }
+
+    /// The compute pipeline of `kernel` in its variant for this device's features, compiled
+    /// with the layout of its bindings once per device: later calls return the same pipeline.
+    /// The build composed and validated every variant, so nothing here can name a shader error.
+    pub fn stage_pipeline(&self, kernel: &'static kernels::Kernel) -> wgpu::ComputePipeline {
+        let variant = kernel
+            .variant(self.defs())
+            .unwrap_or_else(|| panic!("{} has no variant for {:?}", kernel.name, self.defs()));
+        let key = (kernel.name.to_string(), variant.defs.join(" "));
         if let Some(p) = self.pipelines.lock().unwrap().get(&key) {
             return p.clone();
         }
-        let composed = shader::compose(file, defs).unwrap_or_else(|e| panic!("{e}"));
-        if let Err(e) = composed.check() {
-            panic!("{e}");
-        }
-        let label = if defs.is_empty() {
-            file.to_string()
+        let label = if variant.defs.is_empty() {
+            kernel.name.to_string()
         } else {
-            format!("{file} [{}]", defs.join(" "))
+            format!("{} [{}]", kernel.name, variant.defs.join(" "))
         };
-        let pipeline = self.compile_pipeline(&label, &composed.source);
+        let pipeline = self.compile_pipeline(&label, kernel, variant.source);
         self.pipelines
             .lock()
             .unwrap()
@@ -297,17 +298,37 @@ impl GpuContext {
         self.pipelines.lock().unwrap().len()
     }
 
-    fn compile_pipeline(&self, label: &str, source: &str) -> wgpu::ComputePipeline {
+    fn compile_pipeline(
+        &self,
+        label: &str,
+        kernel: &kernels::Kernel,
+        source: &str,
+    ) -> wgpu::ComputePipeline {
         let module = self
             .device
             .create_shader_module(wgpu::ShaderModuleDescriptor {
                 label: Some(label),
                 source: wgpu::ShaderSource::Wgsl(source.into()),
             });
+        // An explicit layout (not one derived from `main`): every variant of a kernel then
+        // takes the same bind group, whichever bindings it reads.
+        let group = self
+            .device
+            .create_bind_group_layout(&wgpu::BindGroupLayoutDescriptor {
+                label: Some(label),
+                entries: &kernel.layout_entries(),
+            });
+        let layout = self
+            .device
+            .create_pipeline_layout(&wgpu::PipelineLayoutDescriptor {
+                label: Some(label),
+                bind_group_layouts: &[Some(&group)],
+                immediate_size: 0,
+            });
         self.device
             .create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
                 label: Some(label),
-                layout: None,
+                layout: Some(&layout),
                 module: &module,
                 entry_point: Some("main"),
                 compilation_options: Default::default(),
@@ -315,36 +336,23 @@ impl GpuContext {
             })
     }
 
-    /// A bind group for group 0 of `pipeline` with `buffers` at bindings 0, 1, 2, ….
-    pub fn bind(
+    /// The bind group of `pipeline` (compiled from `B::KERNEL`) with each buffer of `bindings`
+    /// at its WGSL binding number.
+    pub fn bind<B: kernels::Bindings>(
         &self,
         pipeline: &wgpu::ComputePipeline,
-        buffers: &[&wgpu::Buffer],
+        bindings: &B,
     ) -> wgpu::BindGroup {
-        let entries: Vec<(u32, &wgpu::Buffer)> = buffers
-            .iter()
-            .enumerate()
-            .map(|(i, b)| (i as u32, *b))
-            .collect();
-        self.bind_at(pipeline, &entries)
-    }
-
-    /// A bind group for group 0 of `pipeline` with explicit binding numbers (entry points of one
-    /// WGSL file that use different subsets of its bindings).
-    pub fn bind_at(
-        &self,
-        pipeline: &wgpu::ComputePipeline,
-        buffers: &[(u32, &wgpu::Buffer)],
-    ) -> wgpu::BindGroup {
-        let entries: Vec<wgpu::BindGroupEntry> = buffers
-            .iter()
-            .map(|(i, b)| wgpu::BindGroupEntry {
-                binding: *i,
+        let entries: Vec<wgpu::BindGroupEntry> = bindings
+            .entries()
+            .into_iter()
+            .map(|(binding, b)| wgpu::BindGroupEntry {
+                binding,
                 resource: b.as_entire_binding(),
             })
             .collect();
         self.device.create_bind_group(&wgpu::BindGroupDescriptor {
-            label: None,
+            label: Some(B::KERNEL.name),
             layout: &pipeline.get_bind_group_layout(0),
             entries: &entries,
         })

@@ -1,18 +1,10 @@
 //! Deterministic column sums of an f32 table on the GPU (`shaders/reduce.wgsl`).
 
+use super::kernels::reduce::{self, ReduceParams};
 use super::{dispatch, grid_1d, GpuContext};
 
-const BLOCK: u32 = 256;
-
-/// reduce.wgsl's `ReduceParams`.
-#[repr(C)]
-#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
-struct ReduceParams {
-    rows: u32,
-    stride: u32,
-    cols: u32,
-    num_blocks: u32,
-}
+/// Rows per workgroup, one per invocation.
+const BLOCK: u32 = reduce::WORKGROUP_SIZE[0];
 
 /// Stage: sums the first `cols` columns of a `rows × stride` table.
 pub struct Reduce {
@@ -22,7 +14,7 @@ pub struct Reduce {
 impl Reduce {
     pub fn new(ctx: &GpuContext) -> Self {
         Self {
-            pipeline: ctx.stage_pipeline("reduce", &[]),
+            pipeline: ctx.stage_pipeline(&reduce::KERNEL),
         }
     }
 
@@ -47,7 +39,14 @@ impl Reduce {
                 num_blocks: blocks,
             },
         );
-        let bg = ctx.bind(&self.pipeline, &[&params, input, &out]);
+        let bg = ctx.bind(
+            &self.pipeline,
+            &reduce::Bindings {
+                rp: &params,
+                input,
+                output: &out,
+            },
+        );
         dispatch(enc, &self.pipeline, &bg, grid_1d(blocks, 1));
         if blocks == 1 {
             out
@@ -61,15 +60,6 @@ impl Reduce {
 mod tests {
     use super::*;
 
-    #[test]
-    fn params_match_their_wgsl_struct() {
-        crate::gpu::shader::assert_wgsl_layout!(
-            ReduceParams,
-            "reduce",
-            "ReduceParams",
-            [rows, stride, cols, num_blocks]
-        );
-    }
     use crate::gpu::test_util::gpu;
 
     #[test]

@@ -1,18 +1,11 @@
 //! Exclusive prefix sum of u32 on the GPU (`shaders/scan_*.wgsl`).
 
+use super::kernels::{scan_add, scan_blocks, scan_common::ScanParams};
 use super::{dispatch, GpuContext};
 
-const BLOCK: u32 = 256;
-
-/// scan_common.wgsl's `ScanParams`.
-#[repr(C)]
-#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
-struct ScanParams {
-    n: u32,
-    num_blocks: u32,
-    _pad1: u32,
-    _pad2: u32,
-}
+/// Elements per workgroup, one per invocation.
+const BLOCK: u32 = scan_blocks::WORKGROUP_SIZE[0];
+const _: () = assert!(BLOCK == scan_add::WORKGROUP_SIZE[0]);
 
 /// Stage: in-place exclusive scan of `data[..n]`; also yields the total.
 pub struct Scan {
@@ -23,8 +16,8 @@ pub struct Scan {
 impl Scan {
     pub fn new(ctx: &GpuContext) -> Self {
         Self {
-            blocks: ctx.stage_pipeline("scan_blocks", &[]),
-            add: ctx.stage_pipeline("scan_add", &[]),
+            blocks: ctx.stage_pipeline(&scan_blocks::KERNEL),
+            add: ctx.stage_pipeline(&scan_add::KERNEL),
         }
     }
 
@@ -51,13 +44,27 @@ impl Scan {
             return sums;
         }
         let grid = super::grid_1d(blocks, 1);
-        let bg = ctx.bind(&self.blocks, &[&params, data, &sums]);
+        let bg = ctx.bind(
+            &self.blocks,
+            &scan_blocks::Bindings {
+                sp: &params,
+                data,
+                block_sums: &sums,
+            },
+        );
         dispatch(enc, &self.blocks, &bg, grid);
         if blocks == 1 {
             return sums;
         }
         let total = self.encode(ctx, enc, &sums, blocks);
-        let bg = ctx.bind(&self.add, &[&params, data, &sums]);
+        let bg = ctx.bind(
+            &self.add,
+            &scan_add::Bindings {
+                sp: &params,
+                data,
+                block_sums: &sums,
+            },
+        );
         dispatch(enc, &self.add, &bg, grid);
         total
     }
@@ -67,16 +74,6 @@ impl Scan {
 mod tests {
     use super::*;
     use crate::gpu::test_util::gpu;
-
-    #[test]
-    fn params_match_their_wgsl_struct() {
-        crate::gpu::shader::assert_wgsl_layout!(
-            ScanParams,
-            "scan_common",
-            "ScanParams",
-            [n, num_blocks]
-        );
-    }
 
     #[test]
     fn scan_matches_cpu_at_block_edges() {

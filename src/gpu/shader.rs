@@ -1,5 +1,9 @@
-//! WGSL composition: every shader is assembled here from the files in `shaders/`, so that a
-//! shared declaration lives in one file and a compile error names the file and line it is in.
+//! WGSL composition: every shader is assembled from the files in `shaders/`, so that a shared
+//! declaration lives in one file and a compile error names the file and line it is in.
+//!
+//! This file is compiled twice: into the crate and, through `#[path]`, into `build.rs`, which
+//! composes and validates every kernel under every variant at build time and generates
+//! [`crate::gpu::kernels`] from them. It may therefore use only `std` and `naga`.
 //!
 //! Directives, each alone on a line starting with `#` (WGSL itself never starts a line so):
 //! - `#import NAME` — the file `shaders/NAME.wgsl` in place, once per shader (a second import
@@ -11,132 +15,59 @@
 //! with naga and reports errors as `shaders/FILE.wgsl:LINE:COL`, which the GPU driver's own
 //! messages (about the concatenated source) cannot.
 
-use std::collections::HashSet;
+use std::collections::{BTreeSet, HashSet};
 
-/// Every WGSL file of the crate, by name (the file stem under `shaders/`).
-const FILES: &[(&str, &str)] = &[
-    ("adam", include_str!("../../shaders/adam.wgsl")),
-    ("common", include_str!("../../shaders/common.wgsl")),
-    ("dog_blur_h", include_str!("../../shaders/dog_blur_h.wgsl")),
-    (
-        "dog_combine",
-        include_str!("../../shaders/dog_combine.wgsl"),
-    ),
-    ("dog_common", include_str!("../../shaders/dog_common.wgsl")),
-    ("dog_v", include_str!("../../shaders/dog_v.wgsl")),
-    (
-        "far_accumulate",
-        include_str!("../../shaders/far_accumulate.wgsl"),
-    ),
-    ("far_adam", include_str!("../../shaders/far_adam.wgsl")),
-    (
-        "far_backdrop",
-        include_str!("../../shaders/far_backdrop.wgsl"),
-    ),
-    ("far_common", include_str!("../../shaders/far_common.wgsl")),
-    (
-        "gather_counts",
-        include_str!("../../shaders/gather_counts.wgsl"),
-    ),
-    (
-        "map_intersections",
-        include_str!("../../shaders/map_intersections.wgsl"),
-    ),
-    (
-        "intersections_common",
-        include_str!("../../shaders/intersections_common.wgsl"),
-    ),
-    (
-        "tile_ranges",
-        include_str!("../../shaders/tile_ranges.wgsl"),
-    ),
-    (
-        "loss_blur_products",
-        include_str!("../../shaders/loss_blur_products.wgsl"),
-    ),
-    (
-        "loss_blur_h",
-        include_str!("../../shaders/loss_blur_h.wgsl"),
-    ),
-    (
-        "loss_blur_v",
-        include_str!("../../shaders/loss_blur_v.wgsl"),
-    ),
-    (
-        "loss_common",
-        include_str!("../../shaders/loss_common.wgsl"),
-    ),
-    (
-        "loss_inputs",
-        include_str!("../../shaders/loss_inputs.wgsl"),
-    ),
-    (
-        "loss_gradient",
-        include_str!("../../shaders/loss_gradient.wgsl"),
-    ),
-    (
-        "loss_ssim_terms",
-        include_str!("../../shaders/loss_ssim_terms.wgsl"),
-    ),
-    (
-        "project_backward",
-        include_str!("../../shaders/project_backward.wgsl"),
-    ),
-    (
-        "project_forward",
-        include_str!("../../shaders/project_forward.wgsl"),
-    ),
-    ("pyramid", include_str!("../../shaders/pyramid.wgsl")),
-    ("rasterize", include_str!("../../shaders/rasterize.wgsl")),
-    (
-        "rasterize_backward",
-        include_str!("../../shaders/rasterize_backward.wgsl"),
-    ),
-    ("reduce", include_str!("../../shaders/reduce.wgsl")),
-    ("scan_add", include_str!("../../shaders/scan_add.wgsl")),
-    (
-        "scan_blocks",
-        include_str!("../../shaders/scan_blocks.wgsl"),
-    ),
-    (
-        "scan_common",
-        include_str!("../../shaders/scan_common.wgsl"),
-    ),
-    (
-        "sort_common",
-        include_str!("../../shaders/sort_common.wgsl"),
-    ),
-    ("sort_count", include_str!("../../shaders/sort_count.wgsl")),
-    (
-        "sort_scatter",
-        include_str!("../../shaders/sort_scatter.wgsl"),
-    ),
-];
+/// The definition sets the runtime can choose (`GpuContext::defs`): float atomics where the
+/// adapter has them, subgroup sums only on top of float atomics. A kernel is built for each
+/// set restricted to the definitions its files test.
+pub const DEF_SETS: &[&[&str]] = &[&[], &["FLOAT_ATOMICS"], &["FLOAT_ATOMICS", "SUBGROUPS"]];
 
-/// The source of `shaders/NAME.wgsl`, as compiled into the crate.
-pub fn file(name: &str) -> Option<&'static str> {
-    FILES.iter().find(|(n, _)| *n == name).map(|(_, s)| *s)
+/// The entry of [`DEF_SETS`] for an adapter's enabled features.
+pub fn defs_for(float_atomics: bool, subgroups: bool) -> &'static [&'static str] {
+    match (float_atomics, subgroups) {
+        (true, true) => DEF_SETS[2],
+        (true, false) => DEF_SETS[1],
+        _ => DEF_SETS[0],
+    }
 }
 
 /// What composition refuses: these are programming errors in the shaders, reported with the
 /// file and line of the directive.
-#[derive(Debug, thiserror::Error, PartialEq, Eq)]
+#[derive(Debug, PartialEq, Eq)]
 pub enum ComposeError {
-    #[error("shaders/{file}.wgsl:{line}: no shader file named `{name}`")]
     UnknownFile {
         file: String,
         line: usize,
         name: String,
     },
-    #[error("shaders/{file}.wgsl:{line}: {message}")]
     Directive {
         file: String,
         line: usize,
         message: String,
     },
-    #[error("no shader file named `{0}`")]
     UnknownRoot(String),
 }
+
+impl std::fmt::Display for ComposeError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Self::UnknownFile { file, line, name } => {
+                write!(
+                    f,
+                    "shaders/{file}.wgsl:{line}: no shader file named `{name}`"
+                )
+            }
+            Self::Directive {
+                file,
+                line,
+                message,
+            } => write!(f, "shaders/{file}.wgsl:{line}: {message}"),
+            Self::UnknownRoot(name) => write!(f, "no shader file named `{name}`"),
+        }
+    }
+}
+
+impl std::error::Error for ComposeError {}
 
 /// A composed shader: the WGSL text and, for each of its lines, the file and line it came from.
 #[derive(Debug, Clone)]
@@ -144,6 +75,8 @@ pub struct Composed {
     pub source: String,
     /// `origin[i]` = (file name, 1-based line) of the source's line `i + 1`.
     origin: Vec<(String, usize)>,
+    /// The definitions tested by `#ifdef`/`#ifndef` in the files composed (any branch).
+    pub tested: BTreeSet<String>,
 }
 
 impl Composed {
@@ -154,9 +87,15 @@ impl Composed {
             .map(|(f, l)| (f.as_str(), *l))
     }
 
+    /// The file that a span of the composed source lies in.
+    pub fn file_of(&self, span: naga::Span) -> Option<&str> {
+        let loc = span.location(&self.source);
+        self.origin(loc.line_number as usize).map(|(f, _)| f)
+    }
+
     /// Parses and validates the source with naga (every capability allowed: the device checks
     /// its own features when it compiles), so that an error names `shaders/FILE.wgsl:LINE:COL`.
-    pub fn check(&self) -> Result<(), String> {
+    pub fn check(&self) -> Result<(naga::Module, naga::valid::ModuleInfo), String> {
         let module = naga::front::wgsl::parse_str(&self.source).map_err(|e| {
             // The first label that marks some text (a few errors carry an empty one first).
             let at = e
@@ -166,7 +105,7 @@ impl Composed {
                 .unwrap_or_default();
             format!("{at}: {}", e.message())
         })?;
-        naga::valid::Validator::new(
+        let info = naga::valid::Validator::new(
             naga::valid::ValidationFlags::all(),
             naga::valid::Capabilities::all(),
         )
@@ -186,7 +125,7 @@ impl Composed {
             }
             format!("{at}: {message}")
         })?;
-        Ok(())
+        Ok((module, info))
     }
 
     fn place(&self, loc: naga::SourceLocation) -> String {
@@ -197,21 +136,18 @@ impl Composed {
     }
 }
 
-/// Composes `shaders/ROOT.wgsl` with the definitions `defs`.
-pub fn compose(root: &str, defs: &[&str]) -> Result<Composed, ComposeError> {
-    compose_with(root, defs, &file)
-}
-
-/// [`compose`] over any set of files (tests use their own).
-pub fn compose_with(
+/// Composes `shaders/ROOT.wgsl` with the definitions `defs`, the files' text given by `files`
+/// (their stem to their text: the build reads them from `shaders/`, tests give their own).
+pub fn compose<'a>(
     root: &str,
     defs: &[&str],
-    files: &dyn Fn(&str) -> Option<&'static str>,
+    files: &dyn Fn(&str) -> Option<&'a str>,
 ) -> Result<Composed, ComposeError> {
     let text = files(root).ok_or_else(|| ComposeError::UnknownRoot(root.to_string()))?;
     let mut out = Composed {
         source: String::new(),
         origin: Vec::new(),
+        tested: BTreeSet::new(),
     };
     let mut imported = HashSet::from([root.to_string()]);
     let defs: HashSet<&str> = defs.iter().copied().collect();
@@ -219,11 +155,11 @@ pub fn compose_with(
     Ok(out)
 }
 
-fn append(
+fn append<'a>(
     name: &str,
     text: &str,
     defs: &HashSet<&str>,
-    files: &dyn Fn(&str) -> Option<&'static str>,
+    files: &dyn Fn(&str) -> Option<&'a str>,
     imported: &mut HashSet<String>,
     out: &mut Composed,
 ) -> Result<(), ComposeError> {
@@ -247,6 +183,7 @@ fn append(
             }
             match (word, arg) {
                 ("ifdef" | "ifndef", Some(def)) => {
+                    out.tested.insert(def.to_string());
                     stack.push(((word == "ifdef") == defs.contains(def), active));
                 }
                 ("else", None) => {
@@ -286,64 +223,6 @@ fn append(
     Ok(())
 }
 
-/// The size and member offsets of struct `name` in the composed `file`, by WGSL's layout rules
-/// (for the tests that hold each Rust uniform to its WGSL struct: [`assert_wgsl_layout`]).
-#[cfg(test)]
-pub(crate) fn struct_layout(file: &str, name: &str) -> (u32, Vec<(String, u32)>) {
-    let source = compose(file, &[]).unwrap().source;
-    let module = naga::front::wgsl::parse_str(&source).unwrap();
-    let mut layouter = naga::proc::Layouter::default();
-    layouter.update(module.to_ctx()).unwrap();
-    let (handle, ty) = module
-        .types
-        .iter()
-        .find(|(_, t)| t.name.as_deref() == Some(name))
-        .unwrap_or_else(|| panic!("{file}.wgsl has no struct {name}"));
-    let naga::TypeInner::Struct { members, span } = &ty.inner else {
-        panic!("{name} is not a struct");
-    };
-    assert_eq!(layouter[handle].size, *span);
-    let members = members
-        .iter()
-        .map(|m| (m.name.clone().unwrap_or_default(), m.offset))
-        .collect();
-    (*span, members)
-}
-
-/// Asserts that Rust struct `$rust` has the size of WGSL struct `$wgsl` in shaders/`$file`.wgsl
-/// and each listed field the offset of the WGSL member of the same name, and that the list
-/// names every WGSL member but padding (`_…`).
-#[cfg(test)]
-macro_rules! assert_wgsl_layout {
-    ($rust:ty, $file:expr, $wgsl:expr, [$($field:ident),* $(,)?]) => {{
-        let (size, members) = $crate::gpu::shader::struct_layout($file, $wgsl);
-        assert_eq!(size as usize, ::std::mem::size_of::<$rust>(), "size of {}", $wgsl);
-        let listed: Vec<&str> = vec![$(stringify!($field)),*];
-        let named: Vec<&str> = members
-            .iter()
-            .map(|(n, _)| n.as_str())
-            .filter(|n| !n.starts_with('_'))
-            .collect();
-        assert_eq!(listed, named, "members of {}", $wgsl);
-        $(
-            let offset = members
-                .iter()
-                .find(|(n, _)| n == stringify!($field))
-                .unwrap()
-                .1;
-            assert_eq!(
-                offset as usize,
-                ::std::mem::offset_of!($rust, $field),
-                "{}.{}",
-                $wgsl,
-                stringify!($field)
-            );
-        )*
-    }};
-}
-#[cfg(test)]
-pub(crate) use assert_wgsl_layout;
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -362,7 +241,7 @@ mod tests {
 
     #[test]
     fn imports_once_and_keeps_the_defined_branch() {
-        let c = compose_with("root", &[], &test_files).unwrap();
+        let c = compose("root", &[], &test_files).unwrap();
         assert_eq!(
             c.source,
             "// base\nconst SLOW: bool = true;\nconst B: u32 = 3u;\nconst A: u32 = 2u;\nfn f() -> u32 { return A + B; }\n"
@@ -373,7 +252,7 @@ mod tests {
         assert_eq!(c.origin(4), Some(("root", 6)));
         assert_eq!(c.origin(5), Some(("root", 8)));
         c.check().unwrap();
-        let fast = compose_with("root", &["FAST"], &test_files).unwrap();
+        let fast = compose("root", &["FAST"], &test_files).unwrap();
         assert_eq!(
             fast.source,
             "// base\nconst B: u32 = 3u;\nconst A: u32 = 1u;\nfn f() -> u32 { return A + B; }\n"
@@ -384,56 +263,21 @@ mod tests {
     /// the line of the concatenated source.
     #[test]
     fn errors_name_the_file_and_line() {
-        let c = compose_with("broken", &[], &test_files).unwrap();
+        let c = compose("broken", &[], &test_files).unwrap();
         let err = c.check().unwrap_err();
         assert!(err.starts_with("shaders/broken.wgsl:3:12: "), "{err}");
         assert_eq!(
-            compose_with("unclosed", &[], &test_files).unwrap_err(),
+            compose("unclosed", &[], &test_files).unwrap_err(),
             ComposeError::Directive {
                 file: "unclosed".into(),
                 line: 2,
                 message: "`#ifdef` without `#endif`".into()
             }
         );
-        let missing = compose_with("missing", &[], &test_files).unwrap_err();
+        let missing = compose("missing", &[], &test_files).unwrap_err();
         assert_eq!(
             missing.to_string(),
             "shaders/missing.wgsl:2: no shader file named `nowhere`"
         );
-    }
-
-    /// Every shader of the crate composes and validates under every set of definitions its
-    /// callers use (no GPU needed: this is naga's own front end and validator).
-    #[test]
-    fn every_crate_shader_composes_and_validates() {
-        let libraries = [
-            "common",
-            "dog_common",
-            "far_common",
-            "intersections_common",
-            "loss_blur_v",
-            "loss_common",
-            "loss_inputs",
-            "scan_common",
-            "sort_common",
-        ];
-        let variants: &[&[&str]] = &[&[], &["FLOAT_ATOMICS"], &["FLOAT_ATOMICS", "SUBGROUPS"]];
-        for (name, _) in FILES {
-            if libraries.contains(name) {
-                continue;
-            }
-            for defs in variants {
-                let c = compose(name, defs).unwrap();
-                c.check()
-                    .unwrap_or_else(|e| panic!("{name} with {defs:?}: {e}"));
-                let module = naga::front::wgsl::parse_str(&c.source).unwrap();
-                let entries: Vec<&str> = module
-                    .entry_points
-                    .iter()
-                    .map(|e| e.name.as_str())
-                    .collect();
-                assert_eq!(entries, ["main"], "{name}: one entry point, named main");
-            }
-        }
     }
 }

@@ -1,20 +1,12 @@
 //! Stable radix sort of (u32 key, u32 value) pairs on the GPU (`shaders/sort_*.wgsl`).
 
+use super::kernels::{sort_common::SortParams, sort_count, sort_scatter};
 use super::{dispatch, grid_1d, GpuContext, Scan};
 
-const BLOCK: u32 = 256;
+/// Keys per workgroup (sort_common.wgsl ranks them in 8-bit lanes: at most 256).
+const BLOCK: u32 = sort_count::WORKGROUP_SIZE[0];
+const _: () = assert!(BLOCK == sort_scatter::WORKGROUP_SIZE[0] && BLOCK <= 256);
 const RADIX_BITS: u32 = 4;
-
-/// sort_common.wgsl's `SortParams`.
-#[repr(C)]
-#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
-struct SortParams {
-    n: u32,
-    /// The pass's lowest key bit.
-    shift: u32,
-    num_blocks: u32,
-    _pad: u32,
-}
 
 /// Stage: sorts `keys[..n]`/`vals[..n]` by the low `bits` bits of the keys, stably.
 pub struct RadixSort {
@@ -32,8 +24,8 @@ pub enum Sorted {
 impl RadixSort {
     pub fn new(ctx: &GpuContext) -> Self {
         Self {
-            count: ctx.stage_pipeline("sort_count", &[]),
-            scatter: ctx.stage_pipeline("sort_scatter", &[]),
+            count: ctx.stage_pipeline(&sort_count::KERNEL),
+            scatter: ctx.stage_pipeline(&sort_scatter::KERNEL),
             scan: Scan::new(ctx),
         }
     }
@@ -74,12 +66,26 @@ impl RadixSort {
                     _pad: 0,
                 },
             );
-            let bg = ctx.bind_at(&self.count, &[(0, &params), (1, ki), (3, &hist)]);
+            let bg = ctx.bind(
+                &self.count,
+                &sort_count::Bindings {
+                    sp: &params,
+                    keys_in: ki,
+                    hist: &hist,
+                },
+            );
             dispatch(enc, &self.count, &bg, grid);
             self.scan.encode(ctx, enc, &hist, 16 * blocks);
-            let bg = ctx.bind_at(
+            let bg = ctx.bind(
                 &self.scatter,
-                &[(0, &params), (1, ki), (2, vi), (3, &hist), (4, ko), (5, vo)],
+                &sort_scatter::Bindings {
+                    sp: &params,
+                    keys_in: ki,
+                    vals_in: vi,
+                    hist: &hist,
+                    keys_out: ko,
+                    vals_out: vo,
+                },
             );
             dispatch(enc, &self.scatter, &bg, grid);
         }
@@ -100,15 +106,6 @@ pub fn bits_for(max_key: u32) -> u32 {
 mod tests {
     use super::*;
 
-    #[test]
-    fn params_match_their_wgsl_struct() {
-        crate::gpu::shader::assert_wgsl_layout!(
-            SortParams,
-            "sort_common",
-            "SortParams",
-            [n, shift, num_blocks]
-        );
-    }
     use crate::gpu::test_util::gpu;
 
     #[test]

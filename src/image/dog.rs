@@ -47,6 +47,10 @@
 
 use std::sync::Arc;
 
+use crate::gpu::kernels::dog_common::{
+    DogParams as DogUniform, TERM_DEPTH, TERM_IMAGE, TERM_RENDER,
+};
+use crate::gpu::kernels::{dog_blur_h, dog_combine, dog_v};
 use crate::gpu::{dispatch, grid_1d, GpuContext};
 
 /// Parameters of the placement probability. Defaults: the paper's σ1 = 0.5, σ2 = 1.5 and the
@@ -269,31 +273,6 @@ pub mod reference {
     }
 }
 
-#[repr(C)]
-#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
-struct DogUniform {
-    width: u32,
-    height: u32,
-    planes: u32,
-    depth_mask: u32,
-    src_offset: u32,
-    term: u32,
-    r1: u32,
-    r2: u32,
-    border: u32,
-    disc_radius: u32,
-    use_depth: u32,
-    _pad0: u32,
-    gain: f32,
-    inv_disc_count: f32,
-    _pad1: [f32; 2],
-}
-
-/// The sources of `terms` (its planes in `shaders/dog_common.wgsl`).
-const TERM_IMAGE: u32 = 0;
-const TERM_DEPTH: u32 = 1;
-const TERM_RENDER: u32 = 2;
-
 /// Stage: the placement probability P (H·W f32) of a keyframe's colour (and optional depth)
 /// against the render of the current map from its pose. Records passes only; nothing is read
 /// back.
@@ -307,9 +286,9 @@ pub struct DogStage {
 impl DogStage {
     pub fn new(ctx: Arc<GpuContext>) -> Self {
         Self {
-            blur_h: ctx.stage_pipeline("dog_blur_h", &[]),
-            dog_v: ctx.stage_pipeline("dog_v", &[]),
-            combine: ctx.stage_pipeline("dog_combine", &[]),
+            blur_h: ctx.stage_pipeline(&dog_blur_h::KERNEL),
+            dog_v: ctx.stage_pipeline(&dog_v::KERNEL),
+            combine: ctx.stage_pipeline(&dog_combine::KERNEL),
             ctx,
         }
     }
@@ -398,11 +377,18 @@ impl DogStage {
             _pad0: 0,
             gain: params.gain,
             inv_disc_count: 1.0 / params.disc_count() as f32,
-            _pad1: [0.0; 2],
+            _pad1: 0.0,
+            _pad2: 0.0,
         };
         let terms = ctx.storage_buffer("dog_terms", bytes(3));
         let tmp = ctx.storage_buffer("dog_tmp", bytes(2 * 3 + 2));
-        let grid = grid_1d((width * height).max(1), 256);
+        let _span = tracing::trace_span!("dog").entered();
+        let pixels = (width * height).max(1);
+        let grid = grid_1d(pixels, dog_blur_h::WORKGROUP_SIZE[0]);
+        const _: () = assert!(
+            dog_blur_h::WORKGROUP_SIZE[0] == dog_v::WORKGROUP_SIZE[0]
+                && dog_v::WORKGROUP_SIZE[0] == dog_combine::WORKGROUP_SIZE[0]
+        );
         let mut source = |src: &wgpu::Buffer, planes: u32, is_depth: bool, offset: u32, term| {
             let u = ctx.uniform_buffer(
                 "dog_params",
@@ -414,11 +400,25 @@ impl DogStage {
                     ..base
                 },
             );
-            let bg = ctx.bind_at(&self.blur_h, &[(0, &u), (1, src), (2, &taps), (3, &tmp)]);
+            let bg = ctx.bind(
+                &self.blur_h,
+                &dog_blur_h::Bindings {
+                    dp: &u,
+                    src,
+                    taps: &taps,
+                    tmp: &tmp,
+                },
+            );
             dispatch(enc, &self.blur_h, &bg, grid);
-            let bg = ctx.bind_at(
+            let bg = ctx.bind(
                 &self.dog_v,
-                &[(0, &u), (1, src), (2, &taps), (3, &tmp), (4, &terms)],
+                &dog_v::Bindings {
+                    dp: &u,
+                    src,
+                    taps: &taps,
+                    tmp: &tmp,
+                    terms: &terms,
+                },
             );
             dispatch(enc, &self.dog_v, &bg, grid);
             u
@@ -428,7 +428,14 @@ impl DogStage {
             source(d, 1, true, k * width * height, TERM_DEPTH);
         }
         source(render, 3, false, 0, TERM_RENDER);
-        let bg = ctx.bind_at(&self.combine, &[(0, &u), (4, &terms), (5, &out)]);
+        let bg = ctx.bind(
+            &self.combine,
+            &dog_combine::Bindings {
+                dp: &u,
+                terms: &terms,
+                out: &out,
+            },
+        );
         dispatch(enc, &self.combine, &bg, grid);
         out
     }
@@ -439,31 +446,6 @@ mod tests {
     use super::reference as r;
     use super::*;
     use crate::gpu::test_util::gpu;
-
-    /// `DogUniform` is laid out as dog_common.wgsl's `DogParams`.
-    #[test]
-    fn uniform_matches_its_wgsl_struct() {
-        crate::gpu::shader::assert_wgsl_layout!(
-            DogUniform,
-            "dog_common",
-            "DogParams",
-            [
-                width,
-                height,
-                planes,
-                depth_mask,
-                src_offset,
-                term,
-                r1,
-                r2,
-                border,
-                disc_radius,
-                use_depth,
-                gain,
-                inv_disc_count,
-            ]
-        );
-    }
 
     /// Deterministic pseudo-random numbers in [0, 1).
     struct Rng(u64);

@@ -10,26 +10,12 @@ use std::sync::Arc;
 
 use ::image::RgbImage;
 
+use crate::gpu::kernels::{far_accumulate, far_adam, far_backdrop, far_common::FarParams};
 use crate::gpu::{dispatch, grid_1d, GpuContext, GpuError};
 
 use super::far::FarField;
 use super::loss::Target;
 use super::raster::Camera;
-
-/// `FarParams` of `far_common.wgsl`.
-#[repr(C)]
-#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
-struct FarUniform {
-    r_wc: [[f32; 4]; 3],
-    intrinsics: [f32; 4],
-    width: u32,
-    height: u32,
-    tex_w: u32,
-    tex_h: u32,
-    lr: f32,
-    texels: u32,
-    _pad: [u32; 2],
-}
 
 /// The far field's three kernels and its device state, beside the host copy.
 ///
@@ -59,11 +45,6 @@ impl GpuFarField {
     pub fn new(ctx: Arc<GpuContext>, host: FarField) -> Self {
         let n = (host.width() * host.height()) as u64;
         let buffer = |label: &str, per_texel: u64| ctx.storage_buffer(label, 4 * per_texel * n);
-        let defs: &[&str] = if ctx.float_atomics {
-            &["FLOAT_ATOMICS"]
-        } else {
-            &[]
-        };
         let s = Self {
             texels: buffer("far_texels", 3),
             m: buffer("far_m", 3),
@@ -72,9 +53,10 @@ impl GpuFarField {
             // Storage buffers start zeroed: no gradient, nothing touched.
             grad: buffer("far_grad", 3),
             touched: buffer("far_touched", 1),
-            backdrop: ctx.stage_pipeline("far_backdrop", &[]),
-            accumulate: ctx.stage_pipeline("far_accumulate", defs),
-            adam: ctx.stage_pipeline("far_adam", &[]),
+            backdrop: ctx.stage_pipeline(&far_backdrop::KERNEL),
+            // Float atomics where the device has them (`GpuContext::defs`).
+            accumulate: ctx.stage_pipeline(&far_accumulate::KERNEL),
+            adam: ctx.stage_pipeline(&far_adam::KERNEL),
             host,
             host_stale: false,
             ctx,
@@ -112,8 +94,10 @@ impl GpuFarField {
         };
         self.ctx.uniform_buffer(
             "far_params",
-            &FarUniform {
-                r_wc: [row(0), row(1), row(2)],
+            &FarParams {
+                r_wc0: row(0),
+                r_wc1: row(1),
+                r_wc2: row(2),
                 intrinsics: [k.fx as f32, k.fy as f32, k.cx as f32, k.cy as f32],
                 width: k.width,
                 height: k.height,
@@ -121,7 +105,8 @@ impl GpuFarField {
                 tex_h: self.height(),
                 lr: self.host.lr,
                 texels: self.width() * self.height(),
-                _pad: [0; 2],
+                _pad0: 0,
+                _pad1: 0,
             },
         )
     }
@@ -132,9 +117,17 @@ impl GpuFarField {
         let hw = camera.width() * camera.height();
         let out = self.ctx.storage_buffer("backdrop", 3 * 4 * hw as u64);
         let u = self.uniform(camera);
-        let bg = self.ctx.bind(&self.backdrop, &[&u, &self.texels, &out]);
+        let bg = self.ctx.bind(
+            &self.backdrop,
+            &far_backdrop::Bindings {
+                fp: &u,
+                texels: &self.texels,
+                backdrop: &out,
+            },
+        );
         let mut enc = self.ctx.device.create_command_encoder(&Default::default());
-        dispatch(&mut enc, &self.backdrop, &bg, grid_1d(hw, 256));
+        let grid = grid_1d(hw, far_backdrop::WORKGROUP_SIZE[0]);
+        dispatch(&mut enc, &self.backdrop, &bg, grid);
         self.ctx.queue.submit([enc.finish()]);
         out
     }
@@ -158,21 +151,18 @@ impl GpuFarField {
         let u = self.uniform(camera);
         let bg = self.ctx.bind(
             &self.accumulate,
-            &[
-                &u,
+            &far_accumulate::Bindings {
+                fp: &u,
                 v_color,
                 final_t,
-                &target.planes,
-                &self.grad,
-                &self.touched,
-            ],
+                target_planes: &target.planes,
+                grad: &self.grad,
+                touched: &self.touched,
+            },
         );
-        dispatch(
-            enc,
-            &self.accumulate,
-            &bg,
-            grid_1d(camera.width() * camera.height(), 256),
-        );
+        let pixels = camera.width() * camera.height();
+        let grid = grid_1d(pixels, far_accumulate::WORKGROUP_SIZE[0]);
+        dispatch(enc, &self.accumulate, &bg, grid);
     }
 
     /// Encodes one Adam update of the texels that received a gradient (and clears it).
@@ -182,7 +172,7 @@ impl GpuFarField {
         // The camera part of the uniform is unused here.
         let u = self.ctx.uniform_buffer(
             "far_params",
-            &FarUniform {
+            &FarParams {
                 lr: self.host.lr,
                 texels: n,
                 tex_w: self.width(),
@@ -192,17 +182,22 @@ impl GpuFarField {
         );
         let bg = self.ctx.bind(
             &self.adam,
-            &[
-                &u,
-                &self.texels,
-                &self.grad,
-                &self.touched,
-                &self.m,
-                &self.v,
-                &self.steps,
-            ],
+            &far_adam::Bindings {
+                fp: &u,
+                texels: &self.texels,
+                grad: &self.grad,
+                touched: &self.touched,
+                m: &self.m,
+                v: &self.v,
+                steps: &self.steps,
+            },
         );
-        dispatch(enc, &self.adam, &bg, grid_1d(n, 256));
+        dispatch(
+            enc,
+            &self.adam,
+            &bg,
+            grid_1d(n, far_adam::WORKGROUP_SIZE[0]),
+        );
         self.host_stale = true;
     }
 

@@ -3,6 +3,12 @@
 
 use std::sync::Arc;
 
+use crate::gpu::kernels::{
+    loss_blur_h, loss_blur_products,
+    loss_common::LossParams,
+    loss_gradient, loss_ssim_terms,
+    pyramid::{self, PyramidParams},
+};
 use crate::gpu::{dispatch, grid_1d, GpuContext, GpuError, Reduce};
 use crate::image::DepthImage;
 
@@ -77,22 +83,6 @@ impl Target {
     }
 }
 
-#[repr(C)]
-#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
-struct LossUniform {
-    width: u32,
-    height: u32,
-    planes: u32,
-    _pad0: u32,
-    w_l1: f32,
-    w_ssim: f32,
-    w_depth: f32,
-    inv_valid_depth: f32,
-    exp_a: f32,
-    b: f32,
-    _pad1: [f32; 2],
-}
-
 /// Result buffers of one view's loss: the gradient image for the rasterizer's backward pass and
 /// three sums (loss, dL/da, dL/db) that stay on the GPU until read.
 pub struct LossOutput {
@@ -122,10 +112,10 @@ pub struct LossStage {
 impl LossStage {
     pub fn new(ctx: Arc<GpuContext>) -> Self {
         Self {
-            blur_products: ctx.stage_pipeline("loss_blur_products", &[]),
-            blur_h: ctx.stage_pipeline("loss_blur_h", &[]),
-            ssim_terms: ctx.stage_pipeline("loss_ssim_terms", &[]),
-            gradient: ctx.stage_pipeline("loss_gradient", &[]),
+            blur_products: ctx.stage_pipeline(&loss_blur_products::KERNEL),
+            blur_h: ctx.stage_pipeline(&loss_blur_h::KERNEL),
+            ssim_terms: ctx.stage_pipeline(&loss_ssim_terms::KERNEL),
+            gradient: ctx.stage_pipeline(&loss_gradient::KERNEL),
             reduce: Reduce::new(&ctx),
             ctx,
         }
@@ -138,7 +128,7 @@ impl LossStage {
         w: &LossWeights,
         exposure: (f32, f32),
     ) -> wgpu::Buffer {
-        let u = LossUniform {
+        let u = LossParams {
             width: t.width,
             height: t.height,
             planes,
@@ -153,7 +143,8 @@ impl LossStage {
             },
             exp_a: exposure.0.exp(),
             b: exposure.1,
-            _pad1: [0.0; 2],
+            _pad1: 0.0,
+            _pad2: 0.0,
         };
         self.ctx.uniform_buffer("loss_params", &u)
     }
@@ -171,13 +162,17 @@ impl LossStage {
         let hw = (t.width * t.height) as u64;
         let u = self.uniform(t, planes, w, (0.0, 0.0));
         let out = ctx.storage_buffer("blur_out", planes as u64 * hw * 4);
-        let bg = ctx.bind_at(&self.blur_h, &[(0, &u), (1, input), (3, &out)]);
-        dispatch(
-            enc,
+        let _span = tracing::trace_span!("loss_blur_h").entered();
+        let bg = ctx.bind(
             &self.blur_h,
-            &bg,
-            grid_1d(planes * t.width * t.height, 256),
+            &loss_blur_h::Bindings {
+                lp: &u,
+                input,
+                output: &out,
+            },
         );
+        let grid = grid_1d(planes * t.width * t.height, loss_blur_h::WORKGROUP_SIZE[0]);
+        dispatch(enc, &self.blur_h, &bg, grid);
         out
     }
 
@@ -194,58 +189,63 @@ impl LossStage {
         let ctx = &*self.ctx;
         let hw = (target.width * target.height) as u64;
         let u = self.uniform(target, 0, weights, exposure);
-        let grid = grid_1d(target.width * target.height, 256);
+        let pixels = target.width * target.height;
         let blurred = ctx.storage_buffer("ssim_maps", 15 * hw * 4);
-        let bg = ctx.bind_at(
-            &self.blur_products,
-            &[(0, &u), (1, render), (2, &target.planes), (3, &blurred)],
-        );
-        dispatch(enc, &self.blur_products, &bg, grid);
+        {
+            let _span = tracing::trace_span!("loss_blur_products").entered();
+            let bg = ctx.bind(
+                &self.blur_products,
+                &loss_blur_products::Bindings {
+                    lp: &u,
+                    render,
+                    target_planes: &target.planes,
+                    products_h: &blurred,
+                },
+            );
+            let grid = grid_1d(pixels, loss_blur_products::WORKGROUP_SIZE[0]);
+            dispatch(enc, &self.blur_products, &bg, grid);
+        }
         let partials = ctx.storage_buffer("ssim_partials", 9 * hw * 4);
         let pixel_terms = ctx.storage_buffer("pixel_terms", 3 * hw * 4);
-        let bg = ctx.bind_at(
-            &self.ssim_terms,
-            &[
-                (0, &u),
-                (1, render),
-                (2, &target.planes),
-                (3, &blurred),
-                (4, &partials),
-                (5, &pixel_terms),
-            ],
-        );
-        dispatch(enc, &self.ssim_terms, &bg, grid);
+        {
+            let _span = tracing::trace_span!("loss_ssim_terms").entered();
+            let bg = ctx.bind(
+                &self.ssim_terms,
+                &loss_ssim_terms::Bindings {
+                    lp: &u,
+                    render,
+                    target_planes: &target.planes,
+                    blurred_h: &blurred,
+                    partials: &partials,
+                    pixel_terms: &pixel_terms,
+                },
+            );
+            let grid = grid_1d(pixels, loss_ssim_terms::WORKGROUP_SIZE[0]);
+            dispatch(enc, &self.ssim_terms, &bg, grid);
+        }
         let blurred_partials = self.blur_h(enc, target, weights, &partials, 9);
         let v_render = ctx.storage_buffer("v_render", GRAD_PLANES as u64 * hw * 4);
-        let bg = ctx.bind_at(
-            &self.gradient,
-            &[
-                (0, &u),
-                (1, render),
-                (2, &target.planes),
-                (3, &blurred_partials),
-                (4, &v_render),
-                (5, &pixel_terms),
-            ],
-        );
-        dispatch(enc, &self.gradient, &bg, grid);
+        {
+            let _span = tracing::trace_span!("loss_gradient").entered();
+            let bg = ctx.bind(
+                &self.gradient,
+                &loss_gradient::Bindings {
+                    lp: &u,
+                    render,
+                    target_planes: &target.planes,
+                    blurred_h: &blurred_partials,
+                    v_render: &v_render,
+                    pixel_terms: &pixel_terms,
+                },
+            );
+            let grid = grid_1d(pixels, loss_gradient::WORKGROUP_SIZE[0]);
+            dispatch(enc, &self.gradient, &bg, grid);
+        }
         let sums = self
             .reduce
             .encode(ctx, enc, &pixel_terms, (hw as u32).max(1), 3, 3);
         LossOutput { v_render, sums }
     }
-}
-
-#[repr(C)]
-#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
-struct PyramidUniform {
-    in_w: u32,
-    in_h: u32,
-    out_w: u32,
-    out_h: u32,
-    planes: u32,
-    depth_from: u32,
-    _pad: [u32; 2],
 }
 
 /// Stage: 2× downsampling of targets (colour by 2×2 mean, depth by the mean of valid samples).
@@ -257,7 +257,7 @@ pub struct PyramidStage {
 impl PyramidStage {
     pub fn new(ctx: Arc<GpuContext>) -> Self {
         Self {
-            pipeline: ctx.stage_pipeline("pyramid", &[]),
+            pipeline: ctx.stage_pipeline(&pyramid::KERNEL),
             ctx,
         }
     }
@@ -273,20 +273,32 @@ impl PyramidStage {
             let (w, h) = ((prev.width / 2).max(1), (prev.height / 2).max(1));
             let u = ctx.uniform_buffer(
                 "pyramid_params",
-                &PyramidUniform {
+                &PyramidParams {
                     in_w: prev.width,
                     in_h: prev.height,
                     out_w: w,
                     out_h: h,
                     planes: 4,
                     depth_from: 3,
-                    _pad: [0; 2],
+                    _pad0: 0,
+                    _pad1: 0,
                 },
             );
             let planes = ctx.storage_buffer("pyramid_level", 4 * (w * h) as u64 * 4);
             let mut enc = ctx.device.create_command_encoder(&Default::default());
-            let bg = ctx.bind(&self.pipeline, &[&u, &prev.planes, &planes]);
-            dispatch(&mut enc, &self.pipeline, &bg, grid_1d(4 * w * h, 256));
+            {
+                let _span = tracing::trace_span!("pyramid").entered();
+                let bg = ctx.bind(
+                    &self.pipeline,
+                    &pyramid::Bindings {
+                        pp: &u,
+                        input: &prev.planes,
+                        output: &planes,
+                    },
+                );
+                let grid = grid_1d(4 * w * h, pyramid::WORKGROUP_SIZE[0]);
+                dispatch(&mut enc, &self.pipeline, &bg, grid);
+            }
             ctx.queue.submit([enc.finish()]);
             // The depth term normalises by the number of valid pixels: count them once here
             // (targets are built once per keyframe, not per iteration).
@@ -312,43 +324,14 @@ mod tests {
     use crate::splat::reference as r;
     use crate::splat::tests::Lcg;
 
-    /// The uniforms of the loss passes and the pyramid are laid out as their WGSL structs.
-    #[test]
-    fn uniforms_match_their_wgsl_structs() {
-        crate::gpu::shader::assert_wgsl_layout!(
-            LossUniform,
-            "loss_common",
-            "LossParams",
-            [
-                width,
-                height,
-                planes,
-                w_l1,
-                w_ssim,
-                w_depth,
-                inv_valid_depth,
-                exp_a,
-                b
-            ]
-        );
-        crate::gpu::shader::assert_wgsl_layout!(
-            PyramidUniform,
-            "pyramid",
-            "PyramidParams",
-            [in_w, in_h, out_w, out_h, planes, depth_from]
-        );
-    }
-
     /// The SSIM window written into loss_common.wgsl is the reference's, tap for tap in f32.
     #[test]
     fn wgsl_ssim_window_is_the_reference_window() {
-        let src = crate::gpu::shader::file("loss_common").unwrap();
-        let start = src.find("const SSIM_WINDOW = array<f32, 11>(").unwrap();
-        let list = &src[start..];
-        let list = &list[list.find('(').unwrap() + 1..list.find(')').unwrap()];
-        let wgsl: Vec<f32> = list.split(',').map(|t| t.trim().parse().unwrap()).collect();
         let reference: Vec<f32> = r::ssim_window().iter().map(|&w| w as f32).collect();
-        assert_eq!(wgsl, reference);
+        assert_eq!(
+            crate::gpu::kernels::loss_common::SSIM_WINDOW.to_vec(),
+            reference
+        );
     }
 
     #[test]

@@ -4,10 +4,21 @@
 
 use std::sync::Arc;
 
+use crate::gpu::kernels::common::{
+    PARAM_COLOR, PARAM_LOG_SCALE, PARAM_MEAN, PARAM_OPACITY, PARAM_ROTATION,
+};
 use crate::gpu::{GpuContext, GpuError};
 
-/// Components per Gaussian: mean 3, log-scale 3, quaternion 4 (x, y, z, w), RGB 3, opacity logit 1.
-pub const NUM_PARAMS: usize = 14;
+/// Components per Gaussian: mean 3, log-scale 3, quaternion 4 (x, y, z, w), RGB 3, opacity
+/// logit 1, at the offsets `PARAM_*` that common.wgsl names.
+pub const NUM_PARAMS: usize = crate::gpu::kernels::common::NUM_PARAMS as usize;
+
+/// Where each group of components starts in [`Gaussian::to_array`] (and in the buffers).
+const MEAN: usize = PARAM_MEAN as usize;
+const LOG_SCALE: usize = PARAM_LOG_SCALE as usize;
+const ROTATION: usize = PARAM_ROTATION as usize;
+const COLOR: usize = PARAM_COLOR as usize;
+const OPACITY: usize = PARAM_OPACITY as usize;
 
 /// One Gaussian's raw parameters (activations are applied in the kernels).
 #[derive(Clone, Copy, Debug, PartialEq, Default)]
@@ -23,21 +34,21 @@ pub struct Gaussian {
 impl Gaussian {
     pub fn to_array(&self) -> [f32; NUM_PARAMS] {
         let mut a = [0.0; NUM_PARAMS];
-        a[0..3].copy_from_slice(&self.mean);
-        a[3..6].copy_from_slice(&self.log_scale);
-        a[6..10].copy_from_slice(&self.rotation);
-        a[10..13].copy_from_slice(&self.color);
-        a[13] = self.opacity_logit;
+        a[MEAN..MEAN + 3].copy_from_slice(&self.mean);
+        a[LOG_SCALE..LOG_SCALE + 3].copy_from_slice(&self.log_scale);
+        a[ROTATION..ROTATION + 4].copy_from_slice(&self.rotation);
+        a[COLOR..COLOR + 3].copy_from_slice(&self.color);
+        a[OPACITY] = self.opacity_logit;
         a
     }
 
     pub fn from_array(a: &[f32; NUM_PARAMS]) -> Self {
         Self {
-            mean: [a[0], a[1], a[2]],
-            log_scale: [a[3], a[4], a[5]],
-            rotation: [a[6], a[7], a[8], a[9]],
-            color: [a[10], a[11], a[12]],
-            opacity_logit: a[13],
+            mean: std::array::from_fn(|k| a[MEAN + k]),
+            log_scale: std::array::from_fn(|k| a[LOG_SCALE + k]),
+            rotation: std::array::from_fn(|k| a[ROTATION + k]),
+            color: std::array::from_fn(|k| a[COLOR + k]),
+            opacity_logit: a[OPACITY],
         }
     }
 

@@ -4,35 +4,26 @@
 use std::sync::Arc;
 
 use crate::geometry::Se3;
+use crate::gpu::kernels::adam::{self, AdamParams};
+use crate::gpu::kernels::common::{
+    PARAM_COLOR, PARAM_LOG_SCALE, PARAM_MEAN, PARAM_OPACITY, PARAM_ROTATION,
+};
 use crate::gpu::{dispatch, grid_1d, GpuContext};
 
 use super::map::{GaussianMap, NUM_PARAMS};
 
 pub use crate::config::LearningRates;
 
-/// The rates as the Adam shader reads them: one per parameter component.
-fn per_component(lr: &LearningRates) -> [f32; 16] {
+/// The rates as the Adam shader reads them: one per parameter component, `lr[c / 4][c % 4]`.
+fn per_component(lr: &LearningRates) -> [[f32; 4]; 4] {
     let mut out = [0f32; 16];
-    out[0..3].fill(lr.mean);
-    out[3..6].fill(lr.log_scale);
-    out[6..10].fill(lr.rotation);
-    out[10..13].fill(lr.color);
-    out[13] = lr.opacity;
-    out
-}
-
-#[repr(C)]
-#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
-struct AdamUniform {
-    lr: [f32; 16],
-    count: u32,
-    capacity: u32,
-    beta1: f32,
-    beta2: f32,
-    bias1: f32,
-    bias2: f32,
-    eps: f32,
-    _pad: u32,
+    let at = |c: u32| c as usize;
+    out[at(PARAM_MEAN)..at(PARAM_MEAN) + 3].fill(lr.mean);
+    out[at(PARAM_LOG_SCALE)..at(PARAM_LOG_SCALE) + 3].fill(lr.log_scale);
+    out[at(PARAM_ROTATION)..at(PARAM_ROTATION) + 4].fill(lr.rotation);
+    out[at(PARAM_COLOR)..at(PARAM_COLOR) + 3].fill(lr.color);
+    out[at(PARAM_OPACITY)] = lr.opacity;
+    bytemuck::cast(out)
 }
 
 /// Stage: one Adam update of every Gaussian parameter from the accumulated gradients.
@@ -50,7 +41,7 @@ pub struct Adam {
 impl Adam {
     pub fn new(ctx: Arc<GpuContext>, lr: LearningRates) -> Self {
         Self {
-            pipeline: ctx.stage_pipeline("adam", &[]),
+            pipeline: ctx.stage_pipeline(&adam::KERNEL),
             ctx,
             lr,
             beta1: 0.9,
@@ -68,7 +59,7 @@ impl Adam {
     pub fn encode(&mut self, enc: &mut wgpu::CommandEncoder, map: &GaussianMap) {
         self.step += 1;
         let t = self.step as f64;
-        let u = AdamUniform {
+        let u = AdamParams {
             lr: per_component(&self.lr),
             count: map.len() as u32,
             capacity: map.capacity(),
@@ -81,16 +72,19 @@ impl Adam {
         };
         let ctx = &*self.ctx;
         let params = ctx.uniform_buffer("adam_params", &u);
+        let _span = tracing::trace_span!("adam").entered();
         let bg = ctx.bind(
             &self.pipeline,
-            &[&params, &map.params, &map.grads, &map.adam_m, &map.adam_v],
+            &adam::Bindings {
+                ap: &params,
+                values: &map.params,
+                grads: &map.grads,
+                m1: &map.adam_m,
+                m2: &map.adam_v,
+            },
         );
-        dispatch(
-            enc,
-            &self.pipeline,
-            &bg,
-            grid_1d(NUM_PARAMS as u32 * map.capacity(), 256),
-        );
+        let grid = grid_1d(NUM_PARAMS as u32 * map.capacity(), adam::WORKGROUP_SIZE[0]);
+        dispatch(enc, &self.pipeline, &bg, grid);
     }
 }
 
@@ -171,17 +165,6 @@ mod tests {
     use crate::gpu::test_util::gpu;
     use crate::splat::Gaussian;
 
-    /// `AdamUniform` is laid out as adam.wgsl's `AdamParams`.
-    #[test]
-    fn uniform_matches_its_wgsl_struct() {
-        crate::gpu::shader::assert_wgsl_layout!(
-            AdamUniform,
-            "adam",
-            "AdamParams",
-            [lr, count, capacity, beta1, beta2, bias1, bias2, eps]
-        );
-    }
-
     #[test]
     fn gpu_adam_matches_cpu_adam_and_ignores_nan() {
         let Some(ctx) = gpu(&Default::default()) else {
@@ -210,7 +193,7 @@ mod tests {
             opacity: 0.3,
         };
         let mut adam = Adam::new(ctx.clone(), lr);
-        let per = per_component(&lr);
+        let per: [f32; 16] = bytemuck::cast(per_component(&lr));
         let mut cpu: Vec<CpuAdam<14>> = (0..n)
             .map(|_| CpuAdam::new(std::array::from_fn(|c| per[c] as f64)))
             .collect();

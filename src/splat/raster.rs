@@ -6,23 +6,27 @@
 use std::sync::Arc;
 
 use crate::geometry::{PinholeIntrinsics, Se3};
+use crate::gpu::kernels::{
+    common, gather_counts, intersections_common::IsectParams, map_intersections, project_backward,
+    project_forward, rasterize, rasterize_backward, tile_ranges,
+};
 use crate::gpu::{
     bits_for, dispatch, grid_1d, GpuContext, GpuError, RadixSort, Reduce, Scan, Sorted,
 };
 
 use super::map::GaussianMap;
 
-pub const TILE_SIZE: u32 = 16;
+pub const TILE_SIZE: u32 = common::TILE_SIZE;
 /// Planes of the forward output: r, g, b, depth, alpha.
 pub const RENDER_PLANES: u32 = 5;
 /// Planes of the backward input: dL/d r, g, b, depth.
 pub const GRAD_PLANES: u32 = 4;
-/// Floats per intersection in the backward slot buffer (common.wgsl `SLOT_STRIDE`).
-const SLOT_STRIDE: u64 = 10;
-/// vec4s per projected Gaussian (common.wgsl `PROJ_STRIDE`).
-const PROJ_STRIDE: u64 = 3;
-/// Floats per Gaussian in the pose partials (common.wgsl `POSE_STRIDE`).
-const POSE_STRIDE: u64 = 8;
+/// Floats per intersection in the backward slot buffer.
+const SLOT_STRIDE: u64 = common::SLOT_STRIDE as u64;
+/// vec4s per projected Gaussian.
+const PROJ_STRIDE: u64 = common::PROJ_STRIDE as u64;
+/// Floats per Gaussian in the pose partials.
+const POSE_STRIDE: u64 = common::POSE_STRIDE as u64;
 
 /// A view to render: pose `T_cw`, intrinsics (their width/height is the image size) and the
 /// background colour composited behind the Gaussians.
@@ -31,31 +35,6 @@ pub struct Camera {
     pub t_cw: Se3,
     pub intrinsics: PinholeIntrinsics,
     pub background: [f32; 3],
-}
-
-/// intersections_common.wgsl's `IsectParams` (the intersection passes' uniform).
-#[repr(C)]
-#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
-struct IsectParams {
-    num_gaussians: u32,
-    /// Zero while counting (gather_counts), the list's length afterwards.
-    num_isects: u32,
-    tiles_x: u32,
-    num_tiles: u32,
-}
-
-#[repr(C)]
-#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
-struct CameraUniform {
-    viewmat: [f32; 16],
-    focal: [f32; 2],
-    principal: [f32; 2],
-    img_size: [u32; 2],
-    tile_bounds: [u32; 2],
-    background: [f32; 4],
-    clamp_lim: [f32; 2],
-    num_gaussians: u32,
-    capacity: u32,
 }
 
 impl Camera {
@@ -74,12 +53,12 @@ impl Camera {
         )
     }
 
-    fn uniform(&self, num_gaussians: u32, capacity: u32, backdrop: bool) -> CameraUniform {
+    fn uniform(&self, num_gaussians: u32, capacity: u32, backdrop: bool) -> common::Camera {
         let k = &self.intrinsics;
         let m = self.t_cw.to_mat4().as_mat4();
         let (tx, ty) = self.tiles();
-        CameraUniform {
-            viewmat: m.to_cols_array(),
+        common::Camera {
+            viewmat: m.to_cols_array_2d(),
             focal: [k.fx as f32, k.fy as f32],
             principal: [k.cx as f32, k.cy as f32],
             img_size: [k.width, k.height],
@@ -212,17 +191,6 @@ fn debug_check(ctx: &GpuContext, out: &RenderOutput) -> Result<(), GpuError> {
     Ok(())
 }
 
-/// The backward rasterizer's variant for this adapter (rasterize_backward.wgsl): float
-/// atomics where offered, with subgroup sums on top where those are offered too, else the
-/// deterministic slot reduction.
-fn backward_defs(ctx: &GpuContext) -> &'static [&'static str] {
-    match (ctx.float_atomics, ctx.subgroups) {
-        (true, true) => &["FLOAT_ATOMICS", "SUBGROUPS"],
-        (true, false) => &["FLOAT_ATOMICS"],
-        _ => &[],
-    }
-}
-
 /// Stage set of the rasterizer; build once per device.
 pub struct Rasterizer {
     ctx: Arc<GpuContext>,
@@ -231,7 +199,8 @@ pub struct Rasterizer {
     map: wgpu::ComputePipeline,
     ranges: wgpu::ComputePipeline,
     raster: wgpu::ComputePipeline,
-    /// Deterministic slot reduction, or the float-atomic variant where the adapter has it.
+    /// Deterministic slot reduction, or the float-atomic variant where the adapter has it
+    /// (with subgroup sums on top where those are enabled: `GpuContext::defs`).
     raster_bwd: wgpu::ComputePipeline,
     atomic_backward: bool,
     project_bwd: wgpu::ComputePipeline,
@@ -243,14 +212,14 @@ pub struct Rasterizer {
 impl Rasterizer {
     pub fn new(ctx: Arc<GpuContext>) -> Self {
         Self {
-            project: ctx.stage_pipeline("project_forward", &[]),
-            gather: ctx.stage_pipeline("gather_counts", &[]),
-            map: ctx.stage_pipeline("map_intersections", &[]),
-            ranges: ctx.stage_pipeline("tile_ranges", &[]),
-            raster: ctx.stage_pipeline("rasterize", &[]),
-            raster_bwd: ctx.stage_pipeline("rasterize_backward", backward_defs(&ctx)),
-            atomic_backward: ctx.float_atomics,
-            project_bwd: ctx.stage_pipeline("project_backward", &[]),
+            project: ctx.stage_pipeline(&project_forward::KERNEL),
+            gather: ctx.stage_pipeline(&gather_counts::KERNEL),
+            map: ctx.stage_pipeline(&map_intersections::KERNEL),
+            ranges: ctx.stage_pipeline(&tile_ranges::KERNEL),
+            raster: ctx.stage_pipeline(&rasterize::KERNEL),
+            raster_bwd: ctx.stage_pipeline(&rasterize_backward::KERNEL),
+            atomic_backward: ctx.defs().contains(&"FLOAT_ATOMICS"),
+            project_bwd: ctx.stage_pipeline(&project_backward::KERNEL),
             sort: RadixSort::new(&ctx),
             scan: Scan::new(&ctx),
             reduce: Reduce::new(&ctx),
@@ -316,23 +285,26 @@ impl Rasterizer {
             // Never read (background.w = 0), but every binding needs a buffer.
             None => ctx.storage_buffer("no_backdrop", 16),
         };
-        let bg = ctx.bind(
-            &self.raster,
-            &[
-                &projection.camera,
-                &isects.ranges,
-                &isects.isect_from_sorted,
-                &isects.gaussian_from_isect,
-                &projection.projected,
-                &render,
-                &final_t,
-                &last_contrib,
-                &backdrop,
-            ],
-        );
         let mut enc = isects.encoder;
         let (tiles_x, tiles_y) = camera.tiles();
-        dispatch(&mut enc, &self.raster, &bg, (tiles_x, tiles_y, 1));
+        {
+            let _span = tracing::trace_span!("rasterize").entered();
+            let bg = ctx.bind(
+                &self.raster,
+                &rasterize::Bindings {
+                    cam: &projection.camera,
+                    ranges: &isects.ranges,
+                    isect_from_sorted: &isects.isect_from_sorted,
+                    gaussian_from_isect: &isects.gaussian_from_isect,
+                    projected: &projection.projected,
+                    render: &render,
+                    final_t: &final_t,
+                    last_contrib: &last_contrib,
+                    backdrop: &backdrop,
+                },
+            );
+            dispatch(&mut enc, &self.raster, &bg, (tiles_x, tiles_y, 1));
+        }
         ctx.queue.submit([enc.finish()]);
 
         let out = RenderOutput {
@@ -383,19 +355,23 @@ impl Rasterizer {
         let isect_offsets = ctx.storage_buffer("isect_offsets", n64 * 4);
 
         let mut enc = ctx.device.create_command_encoder(&Default::default());
-        let bg = ctx.bind(
-            &self.project,
-            &[
-                &camera_uniform,
-                &map.params,
-                &projected,
-                &tile_rect,
-                &tile_counts,
-                &depth_keys,
-                &depth_ids,
-            ],
-        );
-        dispatch(&mut enc, &self.project, &bg, grid_1d(n, 256));
+        {
+            let _span = tracing::trace_span!("project_forward").entered();
+            let bg = ctx.bind(
+                &self.project,
+                &project_forward::Bindings {
+                    cam: &camera_uniform,
+                    params: &map.params,
+                    projected: &projected,
+                    tile_rect: &tile_rect,
+                    tile_counts: &tile_counts,
+                    depth_keys: &depth_keys,
+                    depth_ids: &depth_ids,
+                },
+            );
+            let grid = grid_1d(n, project_forward::WORKGROUP_SIZE[0]);
+            dispatch(&mut enc, &self.project, &bg, grid);
+        }
         let gaussian_from_depth = match self.sort.encode(
             ctx,
             &mut enc,
@@ -418,16 +394,20 @@ impl Rasterizer {
                 num_tiles: tiles_x * tiles_y,
             },
         );
-        let bg = ctx.bind_at(
-            &self.gather,
-            &[
-                (0, &params),
-                (1, &gaussian_from_depth),
-                (2, &tile_counts),
-                (3, &isect_offsets),
-            ],
-        );
-        dispatch(&mut enc, &self.gather, &bg, grid_1d(n, 256));
+        {
+            let _span = tracing::trace_span!("gather_counts").entered();
+            let bg = ctx.bind(
+                &self.gather,
+                &gather_counts::Bindings {
+                    ip: &params,
+                    gaussian_from_depth: &gaussian_from_depth,
+                    tile_counts: &tile_counts,
+                    counts_sorted: &isect_offsets,
+                },
+            );
+            let grid = grid_1d(n, gather_counts::WORKGROUP_SIZE[0]);
+            dispatch(&mut enc, &self.gather, &bg, grid);
+        }
         let total_isects = self.scan.encode(ctx, &mut enc, &isect_offsets, n);
         ctx.queue.submit([enc.finish()]);
         Projection {
@@ -490,21 +470,25 @@ impl Rasterizer {
                 num_tiles,
             },
         );
-        let bg = ctx.bind_at(
-            &self.map,
-            &[
-                (0, &params),
-                (1, &projection.gaussian_from_depth),
-                (2, &projection.tile_counts),
-                (3, &projection.isect_offsets),
-                (4, &projection.tile_rect),
-                (5, &tile_from_isect),
-                (6, &isect_ids),
-                (7, &gaussian_from_isect),
-                (8, &first_isect_from_gaussian),
-            ],
-        );
-        dispatch(&mut enc, &self.map, &bg, grid_1d(n, 256));
+        {
+            let _span = tracing::trace_span!("map_intersections").entered();
+            let bg = ctx.bind(
+                &self.map,
+                &map_intersections::Bindings {
+                    ip: &params,
+                    gaussian_from_depth: &projection.gaussian_from_depth,
+                    tile_counts: &projection.tile_counts,
+                    isect_offsets: &projection.isect_offsets,
+                    tile_rect: &projection.tile_rect,
+                    tile_from_isect: &tile_from_isect,
+                    isect_ids: &isect_ids,
+                    gaussian_from_isect: &gaussian_from_isect,
+                    first_isect_from_gaussian: &first_isect_from_gaussian,
+                },
+            );
+            let grid = grid_1d(n, map_intersections::WORKGROUP_SIZE[0]);
+            dispatch(&mut enc, &self.map, &bg, grid);
+        }
         let tile_bits = bits_for(num_tiles.saturating_sub(1));
         // The sort carries each entry's own index, so its values become isect_from_sorted.
         let (tile_from_sorted, isect_from_sorted) = match self.sort.encode(
@@ -520,11 +504,19 @@ impl Rasterizer {
             Sorted::Input => (tile_from_isect, isect_ids),
             Sorted::Scratch => (keys_scratch, ids_scratch),
         };
-        let bg = ctx.bind_at(
-            &self.ranges,
-            &[(0, &params), (1, &tile_from_sorted), (2, &ranges)],
-        );
-        dispatch(&mut enc, &self.ranges, &bg, grid_1d(m, 256));
+        {
+            let _span = tracing::trace_span!("tile_ranges").entered();
+            let bg = ctx.bind(
+                &self.ranges,
+                &tile_ranges::Bindings {
+                    ip: &params,
+                    tile_from_sorted: &tile_from_sorted,
+                    ranges: &ranges,
+                },
+            );
+            let grid = grid_1d(m, tile_ranges::WORKGROUP_SIZE[0]);
+            dispatch(&mut enc, &self.ranges, &bg, grid);
+        }
         Ok(Intersections {
             encoder: enc,
             isect_from_sorted,
@@ -557,40 +549,45 @@ impl Rasterizer {
             SLOT_STRIDE * fwd.num_intersections.max(1) as u64 * 4,
         );
         let pose_partials = ctx.storage_buffer("pose_partials", POSE_STRIDE * n.max(1) as u64 * 4);
-        let bg = ctx.bind(
-            &self.raster_bwd,
-            &[
-                &fwd.camera,
-                &fwd.ranges,
-                &fwd.isect_from_sorted,
-                &fwd.gaussian_from_isect,
-                &fwd.projected,
-                &fwd.final_t,
-                &fwd.last_contrib,
-                v_render,
-                &slots,
-                &fwd.backdrop,
-            ],
-        );
         if fwd.num_intersections > 0 {
+            let _span = tracing::trace_span!("rasterize_backward").entered();
+            let bg = ctx.bind(
+                &self.raster_bwd,
+                &rasterize_backward::Bindings {
+                    cam: &fwd.camera,
+                    ranges: &fwd.ranges,
+                    isect_from_sorted: &fwd.isect_from_sorted,
+                    gaussian_from_isect: &fwd.gaussian_from_isect,
+                    projected: &fwd.projected,
+                    final_t: &fwd.final_t,
+                    last_contrib: &fwd.last_contrib,
+                    v_render,
+                    slots: &slots,
+                    backdrop: &fwd.backdrop,
+                },
+            );
             if self.atomic_backward {
                 enc.clear_buffer(&slots, 0, None);
             }
             dispatch(enc, &self.raster_bwd, &bg, (fwd.tiles.0, fwd.tiles.1, 1));
         }
-        let bg = ctx.bind(
-            &self.project_bwd,
-            &[
-                &fwd.camera,
-                &map.params,
-                &fwd.tile_counts,
-                &fwd.first_isect_from_gaussian,
-                &slots,
-                &map.grads,
-                &pose_partials,
-            ],
-        );
-        dispatch(enc, &self.project_bwd, &bg, grid_1d(n, 256));
+        {
+            let _span = tracing::trace_span!("project_backward").entered();
+            let bg = ctx.bind(
+                &self.project_bwd,
+                &project_backward::Bindings {
+                    cam: &fwd.camera,
+                    params: &map.params,
+                    tile_counts: &fwd.tile_counts,
+                    first_isect_from_gaussian: &fwd.first_isect_from_gaussian,
+                    slots: &slots,
+                    grads: &map.grads,
+                    pose_partials: &pose_partials,
+                },
+            );
+            let grid = grid_1d(n, project_backward::WORKGROUP_SIZE[0]);
+            dispatch(enc, &self.project_bwd, &bg, grid);
+        }
         Ok(self
             .reduce
             .encode(ctx, enc, &pose_partials, n.max(1), POSE_STRIDE as u32, 6))
@@ -599,67 +596,17 @@ impl Rasterizer {
 
 #[cfg(test)]
 mod tests {
-    use crate::gpu::shader::compose;
+    use crate::gpu::kernels::rasterize_backward::KERNEL;
 
-    /// Each definition set gives its own accumulation (every set also validates:
-    /// gpu::shader's tests).
+    /// Each definition set gives its own accumulation (every set validated at build time).
     #[test]
     fn backward_variants_accumulate_as_named() {
-        let variant = |defs: &[&str]| compose("rasterize_backward", defs).unwrap().source;
+        let variant = |defs: &[&str]| KERNEL.variant(defs).unwrap().source;
         let slots = variant(&[]);
         let atomic = variant(&["FLOAT_ATOMICS"]);
         let subgroup = variant(&["FLOAT_ATOMICS", "SUBGROUPS"]);
         assert!(!slots.contains("atomicAdd(&slots") && slots.contains("red2[lid] = sum"));
         assert!(atomic.contains("atomicAdd(&slots") && !atomic.contains("subgroupAdd("));
         assert!(subgroup.contains("subgroupAdd(") && subgroup.contains("sg_lane == 0u"));
-    }
-
-    /// The Rust side of the rasterizer's GPU interface agrees with the WGSL side, read by naga
-    /// from the shaders themselves: shared constants, and `CameraUniform` against `Camera`
-    /// member by member (offset and size under WGSL's uniform layout rules).
-    #[test]
-    fn rust_and_wgsl_layouts_agree() {
-        use super::{CameraUniform, POSE_STRIDE, PROJ_STRIDE, SLOT_STRIDE, TILE_SIZE};
-        let module =
-            naga::front::wgsl::parse_str(crate::gpu::shader::file("common").unwrap()).unwrap();
-        let constant = |name: &str| -> u64 {
-            let (_, c) = module
-                .constants
-                .iter()
-                .find(|(_, c)| c.name.as_deref() == Some(name))
-                .unwrap_or_else(|| panic!("common.wgsl has no const {name}"));
-            match module.global_expressions[c.init] {
-                naga::Expression::Literal(naga::Literal::U32(v)) => v as u64,
-                ref e => panic!("{name} is not a u32 literal: {e:?}"),
-            }
-        };
-        assert_eq!(constant("TILE_SIZE"), TILE_SIZE as u64);
-        assert_eq!(constant("NUM_PARAMS"), crate::splat::NUM_PARAMS as u64);
-        assert_eq!(constant("SLOT_STRIDE"), SLOT_STRIDE);
-        assert_eq!(constant("PROJ_STRIDE"), PROJ_STRIDE);
-        assert_eq!(constant("POSE_STRIDE"), POSE_STRIDE);
-
-        crate::gpu::shader::assert_wgsl_layout!(
-            CameraUniform,
-            "common",
-            "Camera",
-            [
-                viewmat,
-                focal,
-                principal,
-                img_size,
-                tile_bounds,
-                background,
-                clamp_lim,
-                num_gaussians,
-                capacity,
-            ]
-        );
-        crate::gpu::shader::assert_wgsl_layout!(
-            super::IsectParams,
-            "intersections_common",
-            "IsectParams",
-            [num_gaussians, num_isects, tiles_x, num_tiles]
-        );
     }
 }

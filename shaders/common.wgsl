@@ -28,6 +28,11 @@ const NUM_PARAMS: u32 = 14u;
 //   [2] = (r, g, b, unused)
 const PROJ_STRIDE: u32 = 3u;
 
+// Planes of the forward render (r, g, b, depth, alpha) and of the backward pass's input
+// dL/d(r, g, b, depth), each H·W f32, plane k at k·H·W (rasterize*.wgsl).
+const RENDER_PLANES: u32 = 5u;
+const GRAD_PLANES: u32 = 4u;
+
 // Per-intersection gradient slot written by rasterize_backward, reduced by project_backward:
 //   v_mean2d (2), v_conic (3), v_colour (3), v_opacity (1, activated), v_depth (1)
 const SLOT_STRIDE: u32 = 10u;

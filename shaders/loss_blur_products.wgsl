@@ -20,8 +20,8 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
     }
     let x = i32(p % lp.width);
     let row = p - u32(x);
-    var acc: array<f32, 15>;
-    for (var k = 0u; k < 15u; k++) {
+    var acc: array<f32, PRODUCT_PLANES>;
+    for (var k = 0u; k < PRODUCT_PLANES; k++) {
         acc[k] = 0.0;
     }
     for (var t = 0u; t < 11u; t++) {
@@ -40,7 +40,7 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
             }
         }
     }
-    for (var k = 0u; k < 15u; k++) {
+    for (var k = 0u; k < PRODUCT_PLANES; k++) {
         products_h[k * hw + p] = acc[k];
     }
 }

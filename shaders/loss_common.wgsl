@@ -34,6 +34,12 @@ struct LossParams {
     _pad2: f32,
 }
 
+// Planes between the passes (above) and floats per pixel_terms row: the host sizes its
+// buffers by these.
+const PRODUCT_PLANES: u32 = 15u;  // 5 products × 3 channels
+const PARTIAL_PLANES: u32 = 9u;   // 3 partials × 3 channels
+const PIXEL_TERMS: u32 = 3u;      // loss, e_a, e_b
+
 const C1: f32 = 0.0001;   // (0.01 · 1)²
 const C2: f32 = 0.0009;   // (0.03 · 1)²
 

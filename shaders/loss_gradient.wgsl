@@ -42,6 +42,6 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
         v_d = lp.w_depth * sign(render[3u * hw + p] - dt) * lp.inv_valid_depth;
     }
     v_render[3u * hw + p] = v_d;
-    pixel_terms[3u * p + 1u] = e_a;
-    pixel_terms[3u * p + 2u] = e_b;
+    pixel_terms[PIXEL_TERMS * p + 1u] = e_a;
+    pixel_terms[PIXEL_TERMS * p + 2u] = e_b;
 }

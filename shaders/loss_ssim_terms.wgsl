@@ -54,5 +54,5 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
     if (dt > 0.0) {
         loss += lp.w_depth * abs(render[3u * hw + p] - dt) * lp.inv_valid_depth;
     }
-    pixel_terms[3u * p] = loss;
+    pixel_terms[PIXEL_TERMS * p] = loss;
 }

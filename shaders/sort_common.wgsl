@@ -12,7 +12,7 @@
 //   0 params    uniform SortParams
 //   1 keys_in   storage read  u32[n]
 //   2 vals_in   storage read  u32[n]            (scatter only)
-//   3 hist      storage rw    u32[16 * num_blocks]
+//   3 hist      storage rw    u32[RADIX * num_blocks]
 //   4 keys_out  storage rw    u32[n]            (scatter only)
 //   5 vals_out  storage rw    u32[n]            (scatter only)
 
@@ -32,5 +32,10 @@ struct SortParams {
 @group(0) @binding(4) var<storage, read_write> keys_out: array<u32>;
 @group(0) @binding(5) var<storage, read_write> vals_out: array<u32>;
 
-var<workgroup> local_hist: array<atomic<u32>, 16>;
+// Bits of the key per pass and the digits they make; the one-hot packing of sort_scatter.wgsl
+// (16 lanes of 8 bits in a vec4<u32>) holds exactly these 16.
+const RADIX_BITS: u32 = 4u;
+const RADIX: u32 = 16u;
+
+var<workgroup> local_hist: array<atomic<u32>, RADIX>;
 var<workgroup> ranks: array<vec4<u32>, WG_1D>;

@@ -13,7 +13,7 @@ fn main(@builtin(local_invocation_index) lid: u32, @builtin(workgroup_id) wid: v
     var digit = 0u;
     if (valid) {
         key = keys_in[idx];
-        digit = (key >> sp.shift) & 15u;
+        digit = (key >> sp.shift) & (RADIX - 1u);
     }
     let lane = digit >> 2u;
     let bit = select(0u, 1u << ((digit & 3u) * 8u), valid);

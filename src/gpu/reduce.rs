@@ -28,6 +28,7 @@ impl Reduce {
         stride: u32,
         cols: u32,
     ) -> wgpu::Buffer {
+        let _span = tracing::trace_span!("reduce", rows).entered();
         let blocks = rows.div_ceil(BLOCK).max(1);
         let out = ctx.storage_buffer("reduce_out", (blocks * stride) as u64 * 4);
         let params = ctx.uniform_buffer(

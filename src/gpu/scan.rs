@@ -29,6 +29,7 @@ impl Scan {
         data: &wgpu::Buffer,
         n: u32,
     ) -> wgpu::Buffer {
+        let _span = tracing::trace_span!("scan", n).entered();
         let blocks = n.div_ceil(BLOCK).max(1);
         let sums = ctx.storage_buffer("scan_sums", blocks as u64 * 4);
         let params = ctx.uniform_buffer(

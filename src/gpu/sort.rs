@@ -1,12 +1,12 @@
 //! Stable radix sort of (u32 key, u32 value) pairs on the GPU (`shaders/sort_*.wgsl`).
 
-use super::kernels::{sort_common::SortParams, sort_count, sort_scatter};
+use super::kernels::sort_common::{SortParams, RADIX, RADIX_BITS};
+use super::kernels::{sort_count, sort_scatter};
 use super::{dispatch, grid_1d, GpuContext, Scan};
 
 /// Keys per workgroup (sort_common.wgsl ranks them in 8-bit lanes: at most 256).
 const BLOCK: u32 = sort_count::WORKGROUP_SIZE[0];
 const _: () = assert!(BLOCK == sort_scatter::WORKGROUP_SIZE[0] && BLOCK <= 256);
-const RADIX_BITS: u32 = 4;
 
 /// Stage: sorts `keys[..n]`/`vals[..n]` by the low `bits` bits of the keys, stably.
 pub struct RadixSort {
@@ -44,12 +44,13 @@ impl RadixSort {
         n: u32,
         bits: u32,
     ) -> Sorted {
+        let _span = tracing::trace_span!("radix_sort", n, bits).entered();
         let passes = bits.div_ceil(RADIX_BITS).max(1);
         if n == 0 {
             return Sorted::Input;
         }
         let blocks = n.div_ceil(BLOCK);
-        let hist = ctx.storage_buffer("sort_hist", 16 * blocks as u64 * 4);
+        let hist = ctx.storage_buffer("sort_hist", (RADIX * blocks) as u64 * 4);
         let grid = grid_1d(blocks, 1);
         for pass in 0..passes {
             let (ki, vi, ko, vo) = if pass % 2 == 0 {
@@ -75,7 +76,7 @@ impl RadixSort {
                 },
             );
             dispatch(enc, &self.count, &bg, grid);
-            self.scan.encode(ctx, enc, &hist, 16 * blocks);
+            self.scan.encode(ctx, enc, &hist, RADIX * blocks);
             let bg = ctx.bind(
                 &self.scatter,
                 &sort_scatter::Bindings {

@@ -5,7 +5,7 @@ use std::sync::Arc;
 
 use crate::gpu::kernels::{
     loss_blur_h, loss_blur_products,
-    loss_common::LossParams,
+    loss_common::{LossParams, PARTIAL_PLANES, PIXEL_TERMS, PRODUCT_PLANES},
     loss_gradient, loss_ssim_terms,
     pyramid::{self, PyramidParams},
 };
@@ -190,7 +190,7 @@ impl LossStage {
         let hw = (target.width * target.height) as u64;
         let u = self.uniform(target, 0, weights, exposure);
         let pixels = target.width * target.height;
-        let blurred = ctx.storage_buffer("ssim_maps", 15 * hw * 4);
+        let blurred = ctx.storage_buffer("ssim_maps", PRODUCT_PLANES as u64 * hw * 4);
         {
             let _span = tracing::trace_span!("loss_blur_products").entered();
             let bg = ctx.bind(
@@ -205,8 +205,8 @@ impl LossStage {
             let grid = grid_1d(pixels, loss_blur_products::WORKGROUP_SIZE[0]);
             dispatch(enc, &self.blur_products, &bg, grid);
         }
-        let partials = ctx.storage_buffer("ssim_partials", 9 * hw * 4);
-        let pixel_terms = ctx.storage_buffer("pixel_terms", 3 * hw * 4);
+        let partials = ctx.storage_buffer("ssim_partials", PARTIAL_PLANES as u64 * hw * 4);
+        let pixel_terms = ctx.storage_buffer("pixel_terms", PIXEL_TERMS as u64 * hw * 4);
         {
             let _span = tracing::trace_span!("loss_ssim_terms").entered();
             let bg = ctx.bind(
@@ -223,7 +223,7 @@ impl LossStage {
             let grid = grid_1d(pixels, loss_ssim_terms::WORKGROUP_SIZE[0]);
             dispatch(enc, &self.ssim_terms, &bg, grid);
         }
-        let blurred_partials = self.blur_h(enc, target, weights, &partials, 9);
+        let blurred_partials = self.blur_h(enc, target, weights, &partials, PARTIAL_PLANES);
         let v_render = ctx.storage_buffer("v_render", GRAD_PLANES as u64 * hw * 4);
         {
             let _span = tracing::trace_span!("loss_gradient").entered();
@@ -241,9 +241,14 @@ impl LossStage {
             let grid = grid_1d(pixels, loss_gradient::WORKGROUP_SIZE[0]);
             dispatch(enc, &self.gradient, &bg, grid);
         }
-        let sums = self
-            .reduce
-            .encode(ctx, enc, &pixel_terms, (hw as u32).max(1), 3, 3);
+        let sums = self.reduce.encode(
+            ctx,
+            enc,
+            &pixel_terms,
+            (hw as u32).max(1),
+            PIXEL_TERMS,
+            PIXEL_TERMS,
+        );
         LossOutput { v_render, sums }
     }
 }

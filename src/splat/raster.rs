@@ -18,9 +18,9 @@ use super::map::GaussianMap;
 
 pub const TILE_SIZE: u32 = common::TILE_SIZE;
 /// Planes of the forward output: r, g, b, depth, alpha.
-pub const RENDER_PLANES: u32 = 5;
+pub const RENDER_PLANES: u32 = common::RENDER_PLANES;
 /// Planes of the backward input: dL/d r, g, b, depth.
-pub const GRAD_PLANES: u32 = 4;
+pub const GRAD_PLANES: u32 = common::GRAD_PLANES;
 /// Floats per intersection in the backward slot buffer.
 const SLOT_STRIDE: u64 = common::SLOT_STRIDE as u64;
 /// vec4s per projected Gaussian.

@@ -93,6 +93,21 @@ pub trait Bindings {
 
 include!(concat!(env!("OUT_DIR"), "/kernels.rs"));
 
+/// The kernel that binds the most storage buffers, and how many: the adapter must offer them.
+pub fn widest() -> (&'static str, u32) {
+    ALL.iter()
+        .map(|k| {
+            let storage = k
+                .slots
+                .iter()
+                .filter(|s| matches!(s.kind, BufferKind::Storage { .. }))
+                .count();
+            (k.name, storage as u32)
+        })
+        .max_by_key(|&(_, n)| n)
+        .unwrap_or(("none", 0))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -138,6 +153,7 @@ mod tests {
     #[test]
     fn every_kernel_has_one_entry_point_main() {
         assert!(ALL.len() >= 20, "only {} kernels", ALL.len());
+        assert_eq!(widest(), ("rasterize_backward", 9));
         for kernel in ALL {
             assert!(!kernel.variants.is_empty(), "{}", kernel.name);
             for v in kernel.variants {

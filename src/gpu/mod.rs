@@ -34,10 +34,6 @@ pub enum GpuError {
     InvalidInput(String),
 }
 
-/// Storage buffers the widest stage binds (rasterize_backward.wgsl: eight plus the far
-/// field's backdrop); WebGPU guarantees 8, Vulkan, Metal and D3D12 adapters offer more.
-const MIN_STORAGE_BUFFERS: u32 = 9;
-
 /// Options for picking the adapter.
 #[derive(Clone, Debug, Default)]
 pub struct GpuOptions {
@@ -107,10 +103,12 @@ impl GpuContext {
         // Take the adapter's buffer and workgroup limits: maps of a few million Gaussians need
         // more than WebGPU's 128 MiB default binding size.
         let al = adapter.limits();
-        if al.max_storage_buffers_per_shader_stage < MIN_STORAGE_BUFFERS {
+        // The widest kernel (rasterize_backward: nine) binds more storage buffers than the 8
+        // WebGPU guarantees; Vulkan, Metal and D3D12 adapters offer more.
+        let (widest, needed) = kernels::widest();
+        if al.max_storage_buffers_per_shader_stage < needed {
             return Err(GpuError::Device(format!(
-                "{} offers {} storage buffers per shader stage; the rasterizer's backward pass \
-                 binds {MIN_STORAGE_BUFFERS}",
+                "{} offers {} storage buffers per shader stage; {widest}.wgsl binds {needed}",
                 info.name, al.max_storage_buffers_per_shader_stage
             )));
         }

@@ -10,7 +10,7 @@
 //   2 isect_from_sorted    storage read  u32[M]          unsorted entry of each sorted position
 //   3 gaussian_from_isect  storage read  u32[M]          Gaussian of each unsorted entry
 //   4 projected            storage read  vec4<f32>[3 N]  (common.wgsl)
-//   5 render               storage rw    f32[5 * H * W]  planes: r, g, b, depth, alpha (1 − T)
+//   5 render               storage rw    f32[RENDER_PLANES · H · W]  r, g, b, depth, alpha (1 − T)
 //   6 final_t              storage rw    f32[H * W]      transmittance after the last contributor
 //   7 last_contrib         storage rw    u32[H * W]      1 + position (within the tile's range)
 //                                                        of the last blended entry; 0 when none

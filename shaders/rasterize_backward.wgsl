@@ -21,7 +21,7 @@
 //   4 projected            storage read  vec4<f32>[3 N]
 //   5 final_t              storage read  f32[H * W]
 //   6 last_contrib         storage read  u32[H * W]
-//   7 v_render             storage read  f32[4 * H * W]  dL/d(r, g, b, depth) per pixel, planar
+//   7 v_render             storage read  f32[GRAD_PLANES · H · W]  dL/d(r, g, b, depth), planar
 //   8 slots                storage rw    f32[SLOT_STRIDE * M] (atomic<f32> with FLOAT_ATOMICS)
 //   9 backdrop             storage read  f32[3 * H * W]  as rasterize.wgsl's (cam.background.w = 1)
 //

@@ -252,6 +252,8 @@ mod tests {
         assert_eq!(c.origin(4), Some(("root", 6)));
         assert_eq!(c.origin(5), Some(("root", 8)));
         c.check().unwrap();
+        // What the build varies the kernel by: every definition its files test.
+        assert!(c.tested.iter().eq(["FAST"]));
         let fast = compose("root", &["FAST"], &test_files).unwrap();
         assert_eq!(
             fast.source,

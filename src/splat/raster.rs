@@ -191,6 +191,12 @@ fn debug_check(ctx: &GpuContext, out: &RenderOutput) -> Result<(), GpuError> {
     Ok(())
 }
 
+// One workgroup per tile, dispatched over the tile grid: rasterize.wgsl's 16×8 invocations
+// draw two rows each.
+const _: () = assert!(
+    rasterize::WORKGROUP_SIZE[0] == TILE_SIZE && 2 * rasterize::WORKGROUP_SIZE[1] == TILE_SIZE
+);
+
 /// Stage set of the rasterizer; build once per device.
 pub struct Rasterizer {
     ctx: Arc<GpuContext>,

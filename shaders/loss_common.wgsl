@@ -34,6 +34,12 @@ struct LossParams {
     _pad2: f32,
 }
 
+// Planes between the passes (above) and floats per pixel_terms row: the host sizes its
+// buffers by these.
+const PRODUCT_PLANES: u32 = 15u;  // 5 products × 3 channels
+const PARTIAL_PLANES: u32 = 9u;   // 3 partials × 3 channels
+const PIXEL_TERMS: u32 = 3u;      // loss, e_a, e_b
+
 const C1: f32 = 0.0001;   // (0.01 · 1)²
 const C2: f32 = 0.0009;   // (0.03 · 1)²
 
@@ -49,5 +55,5 @@ fn tap(t: u32) -> f32 {
 }
 
 fn pixel_index(gid: vec3<u32>, nwg: vec3<u32>) -> u32 {
-    return linear_id(gid, nwg, 256u);
+    return linear_id(gid, nwg, WG_1D);
 }

@@ -4,7 +4,7 @@
 # Runs `geogs serve` with gRPC on 50051 and REST on 8080, sessions under the /data volume.
 # On a machine with an NVIDIA GPU and the NVIDIA Container Toolkit (`--gpus all`), wgpu uses the
 # driver's Vulkan ICD, which the toolkit mounts for the "graphics" capability; without a GPU it
-# falls back to Mesa lavapipe (CPU Vulkan, slow but correct). tests/cli.rs keeps the ports,
+# falls back to Mesa lavapipe (CPU Vulkan, slow but correct). tests/integration/cli.rs keeps the ports,
 # flags, env and paths of this file, compose.yaml and k8s/ consistent with the server.
 
 FROM rust:1-bookworm AS build

@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Regenerates the Python client's gRPC stubs from proto/ (committed; tests/rest.rs checks they
+# Regenerates the Python client's gRPC stubs from proto/ (committed; tests/integration/rest.rs checks they
 # are current). Usage: scripts/gen_python_stubs.sh [OUT_DIR] (default: the client's source).
 # The virtual proto path makes the generated imports package-relative (geogs_client._proto…).
 set -euo pipefail

@@ -13,7 +13,7 @@
 //! Everything is computed in `f64` in the same operation order as numpy/scipy (including
 //! numpy's pairwise summation and numpy 2.x's buffered reduction of the cropped map), so SSIM
 //! agrees with scikit-image bit for bit and PSNR to within an ulp (numpy ships its own
-//! `log10`). The cross-check in `tests/image_metrics_crosscheck.rs` runs scikit-image itself.
+//! `log10`). The cross-check in `tests/integration/image_metrics_crosscheck.rs` runs scikit-image itself.
 //!
 //! Images are [`ImageF64`]: planar `f64` buffers, so that other code (e.g. GPU renderers) can
 //! compare its own output against this reference implementation.

@@ -845,7 +845,7 @@ fn adopt_backfilled(
 mod tests {
     use super::*;
 
-    /// The presets' values. Contract tests (`tests/run.rs`, the service tests) run on quick
+    /// The presets' values. Contract tests (`tests/integration/run.rs`, the service tests) run on quick
     /// configurations to stay fast, so the figures BENCHMARKS.md measured the presets with
     /// are held here.
     #[test]

@@ -1,4 +1,4 @@
-"""Reference ATE/RPE numbers from evo, for tests/evo_crosscheck.rs.
+"""Reference ATE/RPE numbers from evo, for tests/integration/evo_crosscheck.rs.
 
 usage: evo_metrics.py ape|rpe REF EST --align none|se3|sim3 [--delta D --delta-unit f|m]
        evo_metrics.py stored ZIP      (stats.json of a result archive saved by evo)

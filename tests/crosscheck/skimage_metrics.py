@@ -1,5 +1,5 @@
 #!/usr/bin/env python3
-"""Reference PSNR/SSIM from scikit-image, for tests/image_metrics_crosscheck.rs.
+"""Reference PSNR/SSIM from scikit-image, for tests/integration/image_metrics_crosscheck.rs.
 
 Usage: skimage_metrics.py REF EST [REF EST ...]
 

@@ -1,4 +1,4 @@
-"""The client against a live `geogs serve` (started by the Rust test tests/rest.rs, which passes
+"""The client against a live `geogs serve` (started by the Rust test tests/integration/rest.rs, which passes
 its addresses): streams the embedded sample's first frames and fetches everything back.
 
     GEOGS_TEST_URL=http://127.0.0.1:PORT GEOGS_TEST_SAMPLE=DIR GEOGS_TEST_FRAMES=N python test_live.py

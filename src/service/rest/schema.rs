@@ -98,7 +98,7 @@ impl PoseJson {
     }
 }
 
-/// `…/trajectory?format=json` (written by `Trajectory::to_string`; tests/rest.rs reads it
+/// `…/trajectory?format=json` (written by `Trajectory::to_string`; tests/integration/rest.rs reads it
 /// back as this type).
 #[derive(Serialize, Deserialize, ToSchema)]
 pub struct PoseList {

@@ -216,7 +216,9 @@ mod tests {
         assert!(all.len() >= 10, "{} objects", all.len());
         // `path` → `{"a": {"b": inner}}`.
         let nest = |path: &[String], inner: serde_json::Value| {
-            path.iter().rev().fold(inner, |acc, k| serde_json::json!({ k: acc }))
+            path.iter()
+                .rev()
+                .fold(inner, |acc, k| serde_json::json!({ k: acc }))
         };
         let all_required = [vec!["inject_drift".to_string()]];
         for (path, object) in &all {

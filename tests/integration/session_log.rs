@@ -3,7 +3,7 @@
 //! mid-stream leaves a log that still opens, whose images decode, and from which
 //! `geogs replay` recovers every acknowledged frame.
 
-mod common;
+use crate::common;
 
 use common::Serve;
 

@@ -1,7 +1,7 @@
 //! `geogs run` on a few frames of the embedded sample: the output contract (files and
 //! metrics.json keys) and that the numbers are finite.
 
-mod common;
+use crate::common;
 
 use std::process::Command;
 

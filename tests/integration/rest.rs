@@ -1,7 +1,7 @@
 //! The REST endpoints over loopback beside gRPC, on lavapipe: a live session and the same
 //! session once finished, every endpoint and its errors as problem+json, and the API key.
 
-mod common;
+use crate::common;
 
 use std::net::SocketAddr;
 use std::path::PathBuf;

@@ -2,7 +2,7 @@
 //! bad input gets its status without harming other sessions, vanished clients leave the
 //! session usable.
 
-mod common;
+use crate::common;
 
 use std::net::SocketAddr;
 use std::path::PathBuf;

@@ -1,7 +1,7 @@
 //! ATE and RPE agree with evo (1e-6 relative) on real trajectories from ../shared/data, both
 //! against evo run here and against the result archives evo stored with its test data.
 
-mod common;
+use crate::common;
 
 use std::path::Path;
 use std::process::Command;

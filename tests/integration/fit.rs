@@ -1,7 +1,7 @@
 //! `geogs fit` end to end on a real frame (the bundled 160×120 ICL-NUIM fixture): the
 //! rasterizer, losses and Adam together must converge, and the outputs must be written.
 
-mod common;
+use crate::common;
 
 use std::path::Path;
 use std::process::Command;

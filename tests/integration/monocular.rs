@@ -3,7 +3,7 @@
 //! and the clear errors for a wrong model, a missing model, a missing runtime and a dataset
 //! without depth and no prior.
 
-mod common;
+use crate::common;
 
 use std::path::{Path, PathBuf};
 

@@ -1,6 +1,6 @@
 //! The CLI contract other checks rely on: JSON keys, exit codes, messages naming bad inputs.
 
-mod common;
+use crate::common;
 
 use std::path::Path;
 use std::process::Command;

@@ -19,7 +19,7 @@ use crate::prior::reference::{DatasetReference, ReferenceParams, ReferencePrior}
 use crate::prior::GeometryPrior;
 use crate::trajectory::{Trajectory, TrajectoryFormat};
 
-use super::pipeline::{FrameInput, Pipeline, PipelineConfig, StageTimes};
+use super::pipeline::{ConfigPatch, FrameInput, Pipeline, PipelineConfig, StageTimes};
 
 #[derive(
     Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum, serde::Serialize, serde::Deserialize,
@@ -34,15 +34,43 @@ pub enum Preset {
 }
 
 impl Preset {
-    /// The pipeline's configuration and working camera for frames taken with `k`.
+    /// What the preset changes in the defaults, as a patch: the mechanism `--pipeline-config`
+    /// uses, so a preset is data that `geogs config show` and a file can be compared with.
+    pub fn patch(self) -> ConfigPatch {
+        match self {
+            // Measured on icl_livingroom1 (BENCHMARKS.md): 25 steps per keyframe and no final
+            // adjustment give 26.1 dB; 50 and 500 give 29.9 dB.
+            Preset::Fast => preset_patch(serde_json::json!({
+                "optim": { "iterations_per_keyframe": 50 },
+                "final_iterations": 500
+            })),
+            Preset::Paper => preset_patch(serde_json::json!({})),
+        }
+    }
+
+    /// What monocular runs lay over the preset's patch: the final adjustment also refines the
+    /// keyframes' poses, at 1e-3 decaying to 1e-4 while the map keeps its rate. On
+    /// icl_livingroom1 with the reference prior it lowered the keyframe ATE and raised keyframe
+    /// and held-out PSNR against map-only refinement (BENCHMARKS.md, monocular): a prior's
+    /// poses carry centimetres of error, a depth sensor's tracking does not need this.
+    pub fn monocular_patch() -> ConfigPatch {
+        preset_patch(serde_json::json!({
+            "final_pose_refinement": true,
+            "final_pose_lr": 1e-3,
+            "final_lr_decay": 0.1,
+            "final_map_lr_decay": 1.0
+        }))
+    }
+
+    /// The pipeline's configuration and working camera for frames taken with `k`: the fast
+    /// preset works at most [`FAST_MAX_WIDTH`] pixels wide.
     pub fn configure(self, k: &PinholeIntrinsics) -> (PipelineConfig, PinholeIntrinsics) {
-        let mut cfg = PipelineConfig::default();
+        let cfg = self
+            .patch()
+            .apply(&PipelineConfig::default())
+            .expect("a preset's patch applies (tested)");
         match self {
             Preset::Fast => {
-                // Measured on icl_livingroom1 (BENCHMARKS.md): 25 steps per keyframe and no
-                // final adjustment give 26.1 dB; 50 and 500 give 29.9 dB.
-                cfg.optim.iterations_per_keyframe = 50;
-                cfg.final_iterations = 500;
                 let w = k.width.min(FAST_MAX_WIDTH);
                 let h = ((k.height as f64 * w as f64 / k.width as f64).round() as u32).max(1);
                 (cfg, k.scaled_to(w, h))
@@ -51,16 +79,11 @@ impl Preset {
         }
     }
 
-    /// The same for monocular frames of `width × height` (no camera known yet): only the
-    /// working size of the returned camera is meaningful. The final adjustment also refines
-    /// the keyframes' poses there, at 1e-3 decaying to 1e-4 while the map keeps its rate: on
-    /// icl_livingroom1 with the reference prior (seeds 0 and 1) it lowered the keyframe ATE
-    /// and raised keyframe and held-out PSNR against map-only refinement (BENCHMARKS.md,
-    /// monocular). A prior's poses carry centimetres of error; a depth sensor's tracking does
-    /// not need this.
+    /// The same for monocular frames of `width × height` (no camera known yet), with
+    /// [`Self::monocular_patch`]: only the working size of the returned camera is meaningful.
     pub fn configure_size(self, width: u32, height: u32) -> (PipelineConfig, PinholeIntrinsics) {
         let (w, h) = (width as f64, height as f64);
-        let (mut cfg, k) = self.configure(&PinholeIntrinsics::new(
+        let (cfg, k) = self.configure(&PinholeIntrinsics::new(
             w,
             w,
             w / 2.0,
@@ -68,12 +91,18 @@ impl Preset {
             width,
             height,
         ));
-        cfg.final_pose_refinement = true;
-        cfg.final_pose_lr = Some(1e-3);
-        cfg.final_lr_decay = 0.1;
-        cfg.final_map_lr_decay = Some(1.0);
+        let cfg = Self::monocular_patch()
+            .apply(&cfg)
+            .expect("the monocular patch applies (tested)");
         (cfg, k)
     }
+}
+
+/// A preset's patch from its JSON, checked as a `--pipeline-config` file is (unknown keys and
+/// wrong types are errors; the presets' test holds every preset to it).
+fn preset_patch(value: serde_json::Value) -> ConfigPatch {
+    ConfigPatch::from_json(&value.to_string())
+        .unwrap_or_else(|e| panic!("a preset's patch is not a valid configuration: {e}"))
 }
 
 /// What a run's configuration is derived from: the camera (RGB-D) or, monocular, only the
@@ -866,6 +895,20 @@ mod tests {
         let (cfg, work) = Preset::Fast.configure_size(640, 480);
         assert!(cfg.final_pose_refinement);
         assert_eq!(cfg.final_pose_lr, Some(1e-3));
+        assert_eq!(
+            (cfg.final_lr_decay, cfg.final_map_lr_decay),
+            (0.1, Some(1.0))
+        );
+        assert_eq!(cfg.final_iterations, 500);
         assert_eq!((work.width, work.height), (FAST_MAX_WIDTH, 120));
+        // Each patch is a valid `--pipeline-config` file and changes only what it names.
+        for preset in [Preset::Fast, Preset::Paper] {
+            let text = serde_json::to_string(&preset.patch()).unwrap();
+            assert!(ConfigPatch::from_json(&text).is_ok(), "{text}");
+        }
+        assert_eq!(
+            serde_json::to_value(Preset::Paper.configure(&k).0).unwrap(),
+            serde_json::to_value(&default).unwrap()
+        );
     }
 }

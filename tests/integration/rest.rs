@@ -823,6 +823,32 @@ fn openapi_document_validates_and_covers_every_route() {
             "render lacks {p}: {params:?}"
         );
     }
+    // The events are typed: the stream's schema is the tagged union of the six events.
+    let events = &api["paths"]["/v1/sessions/{id}/events"]["get"]["responses"]["200"];
+    let schema = &events["content"]["text/event-stream"]["schema"]["$ref"];
+    assert_eq!(schema, "#/components/schemas/SessionEventJson", "{events}");
+    let union = &api["components"]["schemas"]["SessionEventJson"]["oneOf"];
+    let mut tags: Vec<&str> = union
+        .as_array()
+        .unwrap_or_else(|| panic!("{union}"))
+        .iter()
+        .map(|v| v["properties"]["event"]["enum"][0].as_str().unwrap())
+        .collect();
+    tags.sort();
+    assert_eq!(
+        tags,
+        [
+            "end",
+            "frame",
+            "keyframe",
+            "keyframes_updated",
+            "lagged",
+            "loop"
+        ]
+    );
+    for name in ["FrameEventJson", "LoopEventJson", "EndEventJson"] {
+        assert!(api["components"]["schemas"][name].is_object(), "{name}");
+    }
     let Some(py) = common::python_with("openapi_spec_validator") else {
         return;
     };

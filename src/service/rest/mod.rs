@@ -28,8 +28,8 @@ use super::session::{Session, SessionManager};
 use crate::geometry::Se3;
 use crate::trajectory::TrajectoryFormat;
 use schema::{
-    FrameList, FrameResultJson, FramesQuery, ListQuery, PoseJson, ProblemBody, Ready, RenderQuery,
-    SessionDetail, SessionList, SessionSummary, TrajectoryQuery,
+    FrameList, FrameResultJson, FramesQuery, ListQuery, ProblemBody, Ready, RenderQuery,
+    SessionDetail, SessionEventJson, SessionList, SessionSummary, TrajectoryQuery,
 };
 
 /// axum's `Query`, its rejection (a malformed number, a duplicate field, …) answered as
@@ -710,83 +710,66 @@ async fn log_mcap(AuthorizedSession(s): AuthorizedSession) -> Result<Response, P
 /// after a keyframe frame, `lagged` when this watcher fell behind and skipped events, and
 /// `end` (the session's final state) last. A finished session sends `end` at once.
 #[utoipa::path(get, path = "/v1/sessions/{id}/events", tag = "results", params(("id" = String, Path, description = "The session id")), security(("bearer" = [])), responses(
-    (status = 200, description = "Server-sent events: frame, keyframes_updated, loop, keyframe, lagged, end (JSON data)", content_type = "text/event-stream"),
+    (status = 200, description = "Server-sent events: frame, keyframes_updated, loop, keyframe, lagged, end; each event's `event:` is the tag of SessionEventJson and its `data:` the JSON of that variant's payload", body = SessionEventJson, content_type = "text/event-stream"),
     (status = 401, description = "No token or API key", body = ProblemBody, content_type = "application/problem+json"), (status = 403, description = "A token of another session", body = ProblemBody, content_type = "application/problem+json"), (status = 404, description = "No such session", body = ProblemBody, content_type = "application/problem+json")))]
 async fn events(AuthorizedSession(s): AuthorizedSession) -> Result<Response, Problem> {
     use axum::response::sse::{Event, KeepAlive, Sse};
     use tokio::sync::broadcast::error::RecvError;
+    use SessionEventJson as E;
     let (tx, rx) = mpsc::channel::<Result<Event, std::convert::Infallible>>(16);
     let watch = s.watch();
     let state = s.snapshot().state;
     tokio::spawn(async move {
-        let json =
-            |name: &str, v: serde_json::Value| Ok(Event::default().event(name).data(v.to_string()));
+        // Sends `ev`; false once the watcher has gone.
+        let send = |ev: E| {
+            let tx = tx.clone();
+            async move {
+                let (name, data) = ev.name_and_data();
+                tx.send(Ok(Event::default().event(name).data(data)))
+                    .await
+                    .is_ok()
+            }
+        };
         let Some(mut rx) = watch else {
-            let _ = tx
-                .send(json("end", serde_json::json!({"state": state})))
-                .await;
+            send(E::End(schema::EndEventJson { state })).await;
             return;
         };
         loop {
-            let ev = match rx.recv().await {
+            let events = match rx.recv().await {
                 Ok(super::session::SessionEvent::Frame(r)) => {
-                    let o = r.output;
-                    let mut v = serde_json::to_value(PoseJson::new(o.timestamp, &o.t_cw))
-                        .expect("a pose serialises");
-                    let extra = serde_json::json!({
-                        "sequence": r.sequence,
-                        "keyframe": o.keyframe,
-                        "tracking": o.tracking,
-                        "gaussians": r.gaussians,
-                        "map_full": r.map_full,
-                        "queue_depth": r.queue_depth,
-                        "processing_ms": r.processing_ms,
-                        "anchor_index": r.anchor_index,
-                        "mapping_lag": r.mapping_lag,
-                    });
-                    if let (Some(a), serde_json::Value::Object(b)) = (v.as_object_mut(), extra) {
-                        a.extend(b);
-                    }
-                    if tx.send(json("frame", v)).await.is_err() {
-                        return;
-                    }
+                    let mut events = vec![E::Frame(schema::FrameEventJson::from(r.as_ref()))];
                     // Mapping behind tracking moved keyframes (and the frames that follow them).
-                    let revised = FrameResultJson::from(r.as_ref()).keyframes_updated;
-                    if let Some(u) = revised {
-                        let u = serde_json::to_value(u).expect("poses serialise");
-                        if tx.send(json("keyframes_updated", u)).await.is_err() {
-                            return;
-                        }
+                    if let Some(u) = FrameResultJson::from(r.as_ref()).keyframes_updated {
+                        events.push(E::KeyframesUpdated(u));
                     }
                     if let Some(ms) = r.loop_correction_ms {
-                        let l = serde_json::json!({
-                            "sequence": r.sequence,
-                            "correction_ms": ms,
-                            "loops": r.loops,
-                        });
-                        if tx.send(json("loop", l)).await.is_err() {
-                            return;
-                        }
+                        events.push(E::Loop(schema::LoopEventJson {
+                            sequence: r.sequence,
+                            correction_ms: ms,
+                            loops: r.loops,
+                        }));
                     }
-                    if !o.keyframe {
-                        continue;
+                    if r.output.keyframe {
+                        events.push(E::Keyframe(schema::KeyframeEventJson {
+                            sequence: r.sequence,
+                            gaussians: r.gaussians,
+                        }));
                     }
-                    json(
-                        "keyframe",
-                        serde_json::json!({"sequence": r.sequence, "gaussians": r.gaussians}),
-                    )
+                    events
                 }
                 Ok(super::session::SessionEvent::Ended(state)) => {
-                    let _ = tx
-                        .send(json("end", serde_json::json!({"state": state})))
-                        .await;
+                    send(E::End(schema::EndEventJson { state })).await;
                     return;
                 }
-                Err(RecvError::Lagged(n)) => json("lagged", serde_json::json!({"skipped": n})),
+                Err(RecvError::Lagged(n)) => {
+                    vec![E::Lagged(schema::LaggedEventJson { skipped: n })]
+                }
                 Err(RecvError::Closed) => return,
             };
-            if tx.send(ev).await.is_err() {
-                return;
+            for ev in events {
+                if !send(ev).await {
+                    return;
+                }
             }
         }
     });
@@ -798,6 +781,57 @@ async fn events(AuthorizedSession(s): AuthorizedSession) -> Result<Response, Pro
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Each event is named by its tag and carries its payload's fields as the data, the
+    /// frame's pose flattened beside them (the wire format the ad-hoc JSON had).
+    #[test]
+    fn events_are_named_by_their_tag_with_their_payload_as_data() {
+        let (name, data) =
+            SessionEventJson::Lagged(schema::LaggedEventJson { skipped: 3 }).name_and_data();
+        assert_eq!(
+            (name.as_str(), data.as_str()),
+            ("lagged", r#"{"skipped":3}"#)
+        );
+        let end = SessionEventJson::End(schema::EndEventJson {
+            state: super::super::session::SessionState::Closed,
+        });
+        assert_eq!(end.name_and_data().1, r#"{"state":"closed"}"#);
+        let frame = SessionEventJson::Frame(schema::FrameEventJson {
+            pose: schema::PoseJson::new(1.5, &Se3::IDENTITY),
+            sequence: 7,
+            keyframe: true,
+            tracking: "keyframe".into(),
+            gaussians: 10,
+            map_full: false,
+            queue_depth: 1,
+            processing_ms: 2.0,
+            anchor_index: 4,
+            mapping_lag: 0,
+        });
+        let (name, data) = frame.name_and_data();
+        let v: serde_json::Value = serde_json::from_str(&data).unwrap();
+        assert_eq!(name, "frame");
+        let mut keys: Vec<&str> = v.as_object().unwrap().keys().map(|k| k.as_str()).collect();
+        keys.sort();
+        assert_eq!(
+            keys,
+            [
+                "anchor_index",
+                "gaussians",
+                "keyframe",
+                "map_full",
+                "mapping_lag",
+                "position",
+                "processing_ms",
+                "quaternion_xyzw",
+                "queue_depth",
+                "sequence",
+                "timestamp",
+                "tracking"
+            ]
+        );
+        assert_eq!(v["timestamp"], 1.5);
+    }
 
     fn enc(accept: &str) -> Option<Encoding> {
         let mut h = HeaderMap::new();

@@ -354,6 +354,100 @@ impl From<&FrameReport> for FrameResultJson {
     }
 }
 
+/// One server-sent event of `…/events`: the SSE `event:` line is the tag below and the
+/// `data:` line the JSON of its payload (one type per event, so the document names every
+/// field a watcher reads).
+#[derive(Serialize, ToSchema)]
+#[serde(tag = "event", content = "data", rename_all = "snake_case")]
+pub enum SessionEventJson {
+    /// Per processed frame.
+    Frame(FrameEventJson),
+    /// After a `frame`, when mapping (behind tracking) moved keyframes.
+    KeyframesUpdated(KeyframesUpdatedJson),
+    /// When mapping closed a loop (poses and map corrected).
+    Loop(LoopEventJson),
+    /// After a keyframe's `frame`.
+    Keyframe(KeyframeEventJson),
+    /// This watcher fell behind and skipped events.
+    Lagged(LaggedEventJson),
+    /// The session's final state; the last event.
+    End(EndEventJson),
+}
+
+impl SessionEventJson {
+    /// The SSE event name and its data (JSON text).
+    pub fn name_and_data(&self) -> (String, String) {
+        let v = serde_json::to_value(self).expect("an event serialises");
+        let name = v["event"].as_str().expect("tagged").to_string();
+        (name, v["data"].to_string())
+    }
+}
+
+/// `frame`: the frame's pose camera-to-world and how the session stands after it.
+#[derive(Serialize, ToSchema)]
+pub struct FrameEventJson {
+    #[serde(flatten)]
+    pub pose: PoseJson,
+    pub sequence: u64,
+    pub keyframe: bool,
+    /// How the pose was found (as `FrameResult.tracking`).
+    pub tracking: String,
+    pub gaussians: u64,
+    pub map_full: bool,
+    pub queue_depth: u32,
+    pub processing_ms: f64,
+    /// The keyframe this frame's pose follows (its frame index).
+    pub anchor_index: u64,
+    /// Keyframes tracked but not yet mapped after this frame.
+    pub mapping_lag: u32,
+}
+
+impl From<&FrameReport> for FrameEventJson {
+    fn from(r: &FrameReport) -> Self {
+        Self {
+            pose: PoseJson::new(r.output.timestamp, &r.output.t_cw),
+            sequence: r.sequence,
+            keyframe: r.output.keyframe,
+            tracking: r.tracking_name(),
+            gaussians: r.gaussians,
+            map_full: r.map_full,
+            queue_depth: r.queue_depth,
+            processing_ms: r.processing_ms,
+            anchor_index: r.anchor_index as u64,
+            mapping_lag: r.mapping_lag,
+        }
+    }
+}
+
+/// `loop`: the correction's time and the session's loop counts after it.
+#[derive(Serialize, ToSchema)]
+pub struct LoopEventJson {
+    pub sequence: u64,
+    pub correction_ms: f64,
+    pub loops: crate::service::session::LoopCounts,
+}
+
+/// `keyframe`: the map's size after the keyframe.
+#[derive(Serialize, ToSchema)]
+pub struct KeyframeEventJson {
+    pub sequence: u64,
+    pub gaussians: u64,
+}
+
+/// `lagged`: how many events this watcher missed.
+#[derive(Serialize, ToSchema)]
+pub struct LaggedEventJson {
+    pub skipped: u64,
+}
+
+/// `end`: the session's final state.
+#[derive(Serialize, ToSchema)]
+pub struct EndEventJson {
+    /// `closed`, `failed` or `interrupted`.
+    #[schema(value_type = String, example = "closed")]
+    pub state: crate::service::session::SessionState,
+}
+
 /// `…/frames`: kept results from `from` on.
 #[derive(Serialize, Deserialize, ToSchema)]
 pub struct FrameList {

@@ -17,7 +17,9 @@ pub struct OptimConfig {
     /// 0.8·L1 + 0.2·(1 − SSIM) + w·L1_depth, w starting at 0.01 (reference code; λ_SSIM = 0.2
     /// as 3DGS).
     pub loss: LossWeights,
-    /// Per step the depth weight is multiplied by this (reference code: 0.9).
+    /// Per step the depth weight is multiplied by this (reference code: 0.9). Here the weight
+    /// restarts at each new keyframe and decays over the window's steps; in the reference code
+    /// each keyframe has its own weight, decayed by its own steps and never reset.
     pub depth_weight_decay: f32,
     /// Map learning rates (3DGS's, means from the reference code).
     pub lr: LearningRates,
@@ -26,7 +28,10 @@ pub struct OptimConfig {
     /// Affine exposure learning rate (reference code: 5e-4).
     pub exposure_lr: f64,
     /// Coarse-to-fine pyramid levels (reference code: 2) and how many steps each coarser level
-    /// is used before dropping to the next finer one (reference code: 5).
+    /// is used before dropping to the next finer one (reference code: 5). Here the level
+    /// restarts for the whole window at each new keyframe; in the reference code it is per
+    /// keyframe (one keyframe trains per step): a new keyframe trains at half resolution for its
+    /// first 5 steps, then at full resolution for good.
     pub pyramid_levels: usize,
     pub steps_per_level: usize,
     /// Optimisation steps per new keyframe (reference code: 150).

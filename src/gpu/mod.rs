@@ -41,8 +41,8 @@ pub struct GpuOptions {
     pub disable_float_atomics: bool,
     /// Ignore subgroup operations even when the adapter offers them.
     pub disable_subgroups: bool,
-    /// Use subgroup reductions even on CPU adapters, where they measured slower (lavapipe:
-    /// backward 380–450 ms vs 300–390 ms with plain float atomics, BENCHMARKS.md).
+    /// Use subgroup reductions even on CPU adapters, where they are slower than plain float
+    /// atomics (lavapipe: BENCHMARKS.md, Rasterizer).
     pub force_subgroups: bool,
 }
 

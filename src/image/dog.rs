@@ -18,8 +18,11 @@
 //! that the sample fires, hence the final clamp. Choices, and where they differ from the
 //! reference code (rlgao/GeoGS_SLAM_code, `utils.get_dog_norm`):
 //!
-//! - **Norm over channels: L1** (Σ_k |·|). The paper writes ‖·‖ without a subscript; the
-//!   reference code takes `vector_norm(ord=1)` over channels and its gain 8 is tuned for that.
+//! - **Norm over channels: L1** (Σ_k |·|). The paper writes ‖·‖ without a subscript. The
+//!   reference code's blur kernel has shape [1, C, k, k], so its convolution sums the channels
+//!   and its `vector_norm(ord=1)` runs over that single channel: |Σ_k DoG(f_k)|, at most ours
+//!   and smaller where the channels' DoGs differ in sign (for depth, C = 1, they agree). Its
+//!   gain 8 is kept.
 //! - **Kernels**: g_σ(d) ∝ exp(−d²/2σ²) for |d| ≤ r = ⌈3σ⌉, normalised, separable
 //!   (σ1 = 0.5 → 5 taps, σ2 = 1.5 → 11 taps, the supports of the reference's `6σ+1` rule;
 //!   σ = 0 is the identity). The reference's coordinate range `arange(-size//2, size//2+1)`

@@ -1,7 +1,9 @@
 //! Sparse optical flow for keyframe selection (paper §III-B; the policy is `slam::keyframe`):
 //! Shi–Tomasi corners, detected on the last keyframe, tracked into a frame with pyramidal
-//! Lucas–Kanade. A frame becomes a keyframe when their mean displacement exceeds 50 px at
-//! 640 px width in the reference code, scaled linearly with the frame width here.
+//! Lucas–Kanade. A frame becomes a keyframe when their mean displacement exceeds a threshold:
+//! the reference code runs the test on the frame as read from disk (640×480 on TUM, larger on
+//! Replica and Waymo) with a fixed 50 px; here the threshold is 50 px at 640 px width and
+//! scales linearly with the width the flow runs at, so that it means the same motion on TUM.
 //!
 //! Conventions: intensities are `f32` (luma in [0, 1] from [`GrayImage::from_rgb8`]), pixel
 //! centres sit at integer coordinates (OpenCV's convention), points are `[x, y]`. Filters repeat

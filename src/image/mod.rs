@@ -72,8 +72,8 @@ impl DepthImage {
     /// each target pixel averages the valid source depths of its footprint when they agree
     /// within 2 % of their nearest (one surface), and takes the nearest of them otherwise (an
     /// edge: no surface is invented between the two). Plain nearest sampling would shift the
-    /// depth by a fraction of a pixel against the colour, which biases tracking (measured on
-    /// ICL at 160×120: +8 % translation per frame with nearest, see `slam::odometry`).
+    /// depth by a fraction of a pixel against the colour, which biases tracking (it
+    /// overestimates each frame's translation on ICL at 160×120).
     pub fn resize_area(&self, width: u32, height: u32) -> DepthImage {
         if (width, height) == (self.width, self.height) {
             return self.clone();

@@ -2,11 +2,9 @@
 //! frame when it arrives, against the keyframes before it; a frame between two keyframes can
 //! still see surfaces that neither of them sees (a slow pan past furniture, a turn behind an
 //! occluder). Nothing supervises those surfaces: later optimisation, fitting other views,
-//! moves their Gaussians freely, and held-out views there render badly. On ICL living room 1
-//! (fast preset, depth loss 0.05) frames 46–80 see up to 9.7 % of their measured pixels in no
-//! keyframe, every other frame at most 3.6 %, and views 50–75 render at 19–23.5 dB
-//! (BENCHMARKS.md, Far field, "keyframes by backfill", which also says why it is off by
-//! default).
+//! moves their Gaussians freely, and held-out views there render badly (on ICL living room 1,
+//! the slow pan in its second quarter: BENCHMARKS.md, Far field, "keyframes by backfill",
+//! which also says why it is off by default).
 //!
 //! So, with depth, the frames since the last keyframe are kept; when the next keyframe is
 //! chosen (or the session finishes), the kept frame that the window's keyframes and the new one

@@ -63,8 +63,10 @@ fn uniform(seed: u64, i: u64) -> f32 {
 }
 
 /// New Gaussians where `uniform < P` at pixels with valid prior depth that the map does not
-/// already cover in front of them. The size follows the reference code,
-/// `clamp(1/√P, 1, W·max_size_fraction) · ‖X‖ / f` (paper: ‖X‖/f + ε), isotropic.
+/// already cover in front of them. The size is `clamp(1/√P, 1, W·max_size_fraction) · ‖X‖ / f`
+/// (paper: ‖X‖/f + ε), isotropic, with P the placement probability given here (render term
+/// subtracted, clamped to [0, 1]); the reference code takes P before the render term and the
+/// clamp (it can exceed 1), so its new Gaussians are smaller where the map already renders.
 #[allow(clippy::too_many_arguments)]
 pub fn sample_gaussians(
     probability: &[f32],

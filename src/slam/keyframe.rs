@@ -96,7 +96,8 @@ struct KeyframeRef {
 /// - the first frame is a keyframe;
 /// - later frames are compared with the **last keyframe** (not the previous frame): corners
 ///   detected once on the keyframe are tracked into the frame, and the frame is a keyframe when
-///   their mean displacement exceeds `threshold_px × width / reference_width` (50 px at 640 px);
+///   their mean displacement exceeds `threshold_px × width / reference_width` (50 px at 640 px;
+///   the reference code keeps 50 px at every width);
 /// - when the displacement cannot be measured — fewer than `min_tracked` corners on the keyframe
 ///   or surviving tracking, or a frame of another size — the frame is a keyframe. Losing the
 ///   tracks means the view has moved too far (or blurred too much) for the flow to relate it to

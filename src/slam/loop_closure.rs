@@ -50,9 +50,8 @@ pub struct LoopClosureConfig {
     pub loop_sigma: (f64, f64),
     /// Standard deviations (m, rad) of a monocular loop edge: the prior's prediction refined
     /// photometrically on the prior's own depth is no more exact than a window's relative poses,
-    /// so it is weighted as an odometry edge. With `loop_sigma` instead, the monocular revisit
-    /// of ICL living room ended at keyframe ATE 17.35 mm; with this, 13.63 mm (BENCHMARKS,
-    /// "Loop closure", 2026-12-20 morning).
+    /// so it is weighted as an odometry edge (with `loop_sigma` instead, the monocular revisit
+    /// of ICL living room ended further from the reference: BENCHMARKS.md, Loop closure).
     pub mono_loop_sigma: (f64, f64),
     /// Monocular (Sim(3) graph): standard deviations of log-scale on odometry edges (how far
     /// the scale of consecutive keyframes may drift apart) and on loop edges.

@@ -517,8 +517,8 @@ mod tests {
     }
 
     /// Real frames of the embedded sample: the relative pose between frames 0 and 6 found by the
-    /// alignment matches Open3D's within millimetres, from identity (measured: 0.6 mm and 0.04°
-    /// for a 15 cm motion; without the depth-edge test on gradients, 3.6 mm and 0.31°).
+    /// alignment matches Open3D's within millimetres, from identity (figures: BENCHMARKS.md,
+    /// Pipeline).
     #[test]
     fn aligns_real_rgbd_frames_to_the_reference_relative_pose() {
         let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))

@@ -53,8 +53,9 @@ pub struct PipelineConfig {
     /// Mean optical-flow displacement that makes a keyframe, at `keyframe_reference_width`
     /// (reference: 50 px).
     pub keyframe_threshold_px: f32,
-    /// Image width at which `keyframe_threshold_px` applies; frames of another width scale it
-    /// (the reference code measures flow at 640 × 480).
+    /// Image width at which `keyframe_threshold_px` applies; frames of another width scale it.
+    /// (The reference code measures flow on the native frame with a fixed 50 px, whatever its
+    /// width; at 640 px, TUM's width, the two agree.)
     pub keyframe_reference_width: u32,
     /// Corners and Lucas–Kanade tracking for the keyframe displacement (reference code's).
     pub flow: FlowParams,
@@ -65,9 +66,8 @@ pub struct PipelineConfig {
     /// With a depth sensor, before each new keyframe (and when the session finishes), the
     /// frame since the last keyframe that the keyframes leave most unseen becomes a keyframe
     /// when that is too much. See [`super::backfill`]. Off (`None`) by default: on ICL living
-    /// room 1 it lifts the pan's views by 5–6 dB but, with the constant depth loss it was
-    /// measured with, the run ends below the coverage keyframes' figures (BENCHMARKS.md, Far
-    /// field, "keyframes by backfill").
+    /// room 1 it lifts the pan's views, but the whole run ends below what the coverage
+    /// keyframes give (BENCHMARKS.md, Far field, "keyframes by backfill").
     pub backfill_keyframes: Option<BackfillKeyframes>,
     /// Gaussians the map's GPU tables hold before they first grow (×1.5 each time): 65 536
     /// fits a fast-preset run without a reallocation.
@@ -149,8 +149,8 @@ pub struct PipelineConfig {
 pub struct CoverageKeyframes {
     /// A frame is a keyframe when the map leaves more than this fraction of its measured
     /// pixels uncovered, beyond what it leaves of the last keyframe. 5 %: on ICL living room 1
-    /// (fast preset) the flow criterion fires at 5–12 %, and the 50-frame pan it misses peaks
-    /// at 5.1 % (renders 20–25 dB there).
+    /// (fast preset) it is where the flow criterion's own keyframes start and just below the
+    /// peak of the pan that flow misses (BENCHMARKS.md, Far field).
     pub max_uncovered: f32,
 }
 
@@ -289,13 +289,13 @@ pub struct FrameInput {
 #[serde(rename_all = "snake_case")]
 pub enum TrackingReference {
     /// The last keyframe's sensor RGB-D at its jointly optimised pose (DVO-style
-    /// frame-to-keyframe). Measured on the embedded sample (60 frames, 160×120, 25 steps per
-    /// keyframe): ATE 2.3 mm, against 6.0 mm frame-to-frame and 13.1 mm for `Model`, whose
-    /// render is opaque over only ~30 % of the view with 2.7 cm depth RMSE after so few steps.
+    /// frame-to-keyframe): on the embedded sample it tracks better than frame-to-frame and
+    /// than `Model`, whose render after a few steps per keyframe is opaque over too little of
+    /// the view (BENCHMARKS.md, Pipeline).
     Keyframe,
     /// The map rendered at the constant-velocity prediction (frame-to-model, as GS SLAM
     /// systems track); expected to pay off once the map is well converged (`--preset paper`
-    /// on a GPU; not measured yet).
+    /// on a GPU).
     Model,
 }
 

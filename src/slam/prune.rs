@@ -1,5 +1,8 @@
-//! Pruning (reference code): drop Gaussians that became transparent (opacity < 0.05) or whose
-//! footprint in a view grew beyond half the image width.
+//! Pruning: drop Gaussians that became transparent (opacity < 0.05) or whose footprint (3σ of
+//! the largest axis) in a window view grew beyond half the image width. The reference code
+//! prunes when it adds a keyframe, with opacity ≤ 0.05, a 1σ footprint f·max(s)/‖μ − C‖ ≥ W/2
+//! seen from the new keyframe only, and any Gaussian that is the main contributor of ten or
+//! more of the new keyframe's samples (not done here).
 
 use crate::gpu::GpuError;
 use crate::splat::raster::Camera;

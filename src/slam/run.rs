@@ -38,8 +38,8 @@ impl Preset {
     /// uses, so a preset is data that `geogs config show` and a file can be compared with.
     pub fn patch(self) -> ConfigPatch {
         match self {
-            // Measured on icl_livingroom1 (BENCHMARKS.md): 25 steps per keyframe and no final
-            // adjustment give 26.1 dB; 50 and 500 give 29.9 dB.
+            // Twice the steps a keyframe and a final adjustment: several dB better views on
+            // icl_livingroom1 than 25 and none (BENCHMARKS.md, Pipeline).
             Preset::Fast => preset_patch(serde_json::json!({
                 "optim": { "iterations_per_keyframe": 50 },
                 "final_iterations": 500

@@ -518,8 +518,10 @@ impl Pipeline {
         let (t_first, t_first_prior, first_view, offset) = match &m.shared {
             Some(s) => (self.views[s.view].camera.t_cw, s.prior_only, s.view, 1),
             None => {
-                // The camera comes from the first window and stays fixed (reference code:
-                // fx = fy, averaged over the window).
+                // The camera comes from the first window and stays fixed: f = (fx + fy) / 2
+                // and the principal point, averaged over the window's frames. (The reference
+                // code takes (fx + fy) / 2 of the first frame only and puts the principal point
+                // at the image centre, ((W − 1) / 2, (H − 1) / 2).)
                 let n = priors.len() as f64;
                 let mean = |f: &dyn Fn(&PinholeIntrinsics) -> f64| {
                     priors.iter().map(|p| f(&p.intrinsics)).sum::<f64>() / n

@@ -1,9 +1,7 @@
 //! A partial pipeline configuration (`--pipeline-config`, a server's override, a session
 //! log's record) laid over a preset's: what the file names changes, everything else keeps the
-//! preset's value. Replacing the preset's configuration with the file's (the behaviour until
-//! 2026-12-19) silently dropped what the preset sets (the fast preset's 50 steps a keyframe and
-//! 500 final steps, the monocular presets' final pose refinement) from any file that set only,
-//! say, `loop_closure`.
+//! preset's value, so a file that sets only, say, `loop_closure` keeps the preset's steps and
+//! final pose refinement. Presets are patches too (`slam::run::Preset::patch`).
 
 use super::PipelineConfig;
 

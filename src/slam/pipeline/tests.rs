@@ -449,6 +449,9 @@ fn loop_closure_corrects_injected_drift_on_a_sequence_played_back() {
     let mut deferred = cfg;
     deferred.loop_closure.global_steps_per_keyframe = 2;
     deferred.loop_closure.global_steps_per_frame = 1;
+    // A cap the corrections reach (12 to 18 steps each here), so that it is exercised; with
+    // the default 100 the queue grew to 56 and finishing ran 54 steps.
+    deferred.loop_closure.global_steps_max = 10;
     let max = deferred.loop_closure.global_steps_max;
     let mut queued = Vec::new();
     let mut p = play_back(&ctx, &*ds, k, &order, deferred, &mut |p, out| {
@@ -463,6 +466,11 @@ fn loop_closure_corrects_injected_drift_on_a_sequence_played_back() {
         "no correction was deferred: {queued:?}"
     );
     // A correction queues at most global_steps_max; a frame without one runs exactly one.
+    // (Seen after the frame ran its own step: the cap less one.)
+    assert!(
+        queued.iter().any(|&(closed, n)| closed && n + 1 == max),
+        "the cap: {queued:?}"
+    );
     for w in queued.windows(2) {
         let ((_, before), (closed, after)) = (w[0], w[1]);
         assert!(after <= max);

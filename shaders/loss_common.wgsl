@@ -1,4 +1,4 @@
-// The per-view objective of paper Eq. 9 and its gradient w.r.t. the rendered colour and depth:
+// The per-view objective of paper Eqs. 8–9 and its gradient w.r.t. the rendered colour and depth:
 //   L = w_l1·L1(x, y) + w_ssim·(1 − SSIM(x, y)) + w_depth·L1_depth(D, D*),   x = e^a·C + b,
 // with means over pixels (and channels), the depth term over pixels where D* > 0, and SSIM with
 // an 11×11 Gaussian window (σ = 1.5) and zero padding, as 3DGS trains it.

@@ -1,6 +1,6 @@
 //! Online loop closure for maps with metric depth (paper §III-E): each new keyframe is
 //! described ([`PlaceDescriptor`]), compared with the keyframes of every earlier window (paper
-//! Eq. 10, j < k), the most similar above τ_sim is verified by dense RGB-D registration, and
+//! Eq. 11, j < k), the most similar above τ_sim is verified by dense RGB-D registration, and
 //! verified loops join a pose graph over the keyframes whose optimisation yields the
 //! corrections ΔT_i the pipeline applies to keyframes, frames and Gaussians.
 //!
@@ -32,7 +32,7 @@ pub struct LoopClosureConfig {
     pub similarity_threshold: Option<f32>,
     /// At most this many loops are verified per keyframe (the most similar candidates).
     pub max_loops: usize,
-    /// Candidates are the keyframes of the windows before the query's (paper Eq. 10:
+    /// Candidates are the keyframes of the windows before the query's (paper Eq. 11:
     /// `I_i^j, j < k`), less this many of the most recent of those windows. 0 is the paper's
     /// equation; 1 is the reference code's `ignore_last_submap` and issue 11's wording, which
     /// on the 19-keyframe revisit of ICL living room left a whole window's returns unmatched
@@ -543,7 +543,7 @@ mod tests {
     }
 
     /// Windows of 8 (paper §III-A): 0 … 7, then 7 … 15 (7 shared), 15 … 23. A keyframe new in
-    /// window m is compared with the windows before m (paper Eq. 10), never with its own,
+    /// window m is compared with the windows before m (paper Eq. 11), never with its own,
     /// whose shared first keyframe included.
     #[test]
     fn loop_candidates_come_from_the_earlier_windows() {

@@ -1016,7 +1016,7 @@ impl Pipeline {
 
     /// Loop closure after a new keyframe (its view is the last): detection and verification
     /// against earlier keyframes, then, for a verified loop, the pose graph's corrections
-    /// applied to keyframes, frames and the Gaussians each keyframe spawned (Eq. 13–14), and
+    /// applied to keyframes, frames and the Gaussians each keyframe spawned (Eqs. 14–15), and
     /// a short map-only adjustment over all keyframes. Returns the new keyframe's pose and
     /// whether a correction was applied.
     /// The image the place descriptor describes a keyframe by: the frame as it arrived for a
@@ -1045,7 +1045,7 @@ impl Pipeline {
     }
 
     /// Adds verified `found` loops to the pose graph and, when it changes, applies its
-    /// corrections to keyframe views, frames and Gaussians (Eq. 13–14), then `rescale` (what
+    /// corrections to keyframe views, frames and Gaussians (Eqs. 14–15), then `rescale` (what
     /// else the path keeps in its keyframes' scales), then the global map-only adjustment.
     /// Returns the corrections applied (`None`: nothing changed). The time it takes is what a
     /// correction holds the session's frames up by.

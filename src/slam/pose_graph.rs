@@ -1,7 +1,7 @@
 //! Pose-graph optimisation over keyframes (paper §III-E): odometry edges between consecutive
 //! keyframes, loop edges from verified loop closures, Levenberg–Marquardt on SE(3) (maps with
 //! metric depth) or Sim(3) (monocular maps, whose scale drifts), and the corrections ΔT_i that
-//! [`correct_gaussians`] carries into the map (Eq. 13–14).
+//! [`correct_gaussians`] carries into the map (Eqs. 14–15).
 //!
 //! Nodes are world-from-camera similarities `T_wi`. An edge (i, j) measures `Z_ij = T_wi⁻¹ T_wj`
 //! (camera j seen from camera i); its residual is `r = Log(Z_ij⁻¹ T_wi⁻¹ T_wj)`, ordered
@@ -662,7 +662,7 @@ impl ProfileMatrix {
 }
 
 /// A keyframe's camera-from-world pose after its world-from-camera pose `T_wi` was corrected
-/// by `ΔT` (Eq. 13: `T'_wi = ΔT T_wi`). Under Sim(3) the corrected pose has a scale; a camera
+/// by `ΔT` (Eq. 14: `T'_wi = ΔT T_wi`). Under Sim(3) the corrected pose has a scale; a camera
 /// sees the same image of a scene scaled about its centre, so the rigid camera keeps the
 /// corrected centre and orientation (what it sees is `s` times as far, as the Gaussians it
 /// spawned are `s` times as large).
@@ -671,7 +671,7 @@ pub fn corrected_camera(t_cw: &Se3, correction: &Sim3) -> Se3 {
     Se3::new(t_wc.rotation, t_wc.translation).inverse()
 }
 
-/// Moves every Gaussian with the correction of the keyframe that spawned it (Eq. 14:
+/// Moves every Gaussian with the correction of the keyframe that spawned it (Eq. 15:
 /// `μ' = ΔR μ + Δt`, `R' = ΔR R`; under Sim(3) also `μ' = s ΔR μ + Δt` and its scales times
 /// `s`), so that each stays where its keyframe saw it. `keyframe_of[i]` is Gaussian i's
 /// keyframe (`GaussianMap::keyframes`).

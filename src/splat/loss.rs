@@ -1,4 +1,4 @@
-//! The training objective on the GPU (`shaders/loss_*.wgsl`, paper Eq. 9 per view) and the image
+//! The training objective on the GPU (`shaders/loss_*.wgsl`, paper Eqs. 8–9 per view) and the image
 //! pyramid (`shaders/pyramid.wgsl`) used for coarse-to-fine optimisation.
 
 use std::sync::Arc;

@@ -1,5 +1,5 @@
 //! One optimisation step of the map (and optionally each view's pose and exposure) over a set
-//! of views: the joint photometric + geometric objective of paper Eq. 9, coarse to fine.
+//! of views: the joint photometric + geometric objective of paper Eq. 10 (its terms Eqs. 8–9), coarse to fine.
 //! Per step the GPU is waited on once per view (to size its intersection list) and once at
 //! the end for a few scalars; no image leaves the GPU (the far field's backdrop, gradient and
 //! update run there too, see `far_gpu`).

@@ -47,7 +47,7 @@ pub(super) struct Monocular {
     /// keyframes are aligned against.
     keyframe_rgbd: Vec<RgbdImage>,
     /// Per keyframe: its colour image, which loop verification sends through the prior
-    /// again with the loop keyframe's (the extended window of Eq. 12).
+    /// again with the loop keyframe's (the extended window of Eq. 13).
     keyframe_rgb: Vec<RgbImage>,
     /// Per keyframe: the frame as it arrived, kept where the prior or the place descriptor
     /// predicts from originals ([`GeometryPrior::wants_full_resolution`]).
@@ -672,7 +672,7 @@ impl Pipeline {
     }
 
     /// Loop closure after a window (paper §III-E): each new keyframe's candidates are sent
-    /// through the prior together with it (the extended window of Eq. 12, here one loop
+    /// through the prior together with it (the extended window of Eq. 13, here one loop
     /// keyframe at a time), the prediction is scaled to the loop keyframe's map (and the
     /// query's, for their relative scale), checked photometrically, and verified loops join a
     /// Sim(3) pose graph. Its corrections move keyframes, frames and Gaussians (scale too),

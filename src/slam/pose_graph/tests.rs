@@ -338,7 +338,7 @@ fn bad_graphs_are_errors() {
     );
 }
 
-/// Eq. 13–14: after a correction a Gaussian sits where its keyframe saw it: in the corrected
+/// Eqs. 14–15: after a correction a Gaussian sits where its keyframe saw it: in the corrected
 /// camera's frame at the same place up to the correction's scale, with the same orientation
 /// and its size scaled alike (so every pixel sees the same).
 #[test]

@@ -14,29 +14,17 @@ use geogs::service::client::{stream_dataset, StreamOptions};
 use geogs::service::proto::{self, reconstruction_client::ReconstructionClient};
 use geogs::service::server::{HttpListen, Listeners, RunningServer};
 use geogs::service::{ServiceConfig, SessionManager};
-use geogs::slam::pipeline::{ConfigPatch, Pipeline, PipelineConfig};
+use geogs::slam::pipeline::{ConfigPatch, Pipeline};
 use geogs::slam::run::{prepare_frame, Preset};
 use reqwest::StatusCode;
 
 const FRAMES: usize = 8;
 
 fn sample() -> SequenceDataset {
-    let dir = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/icl_livingroom1_60");
-    let opts = OpenOptions {
-        limit: Some(FRAMES),
-        ..Default::default()
-    };
-    open_sequence(&dir, &opts).unwrap()
+    common::sample(FRAMES)
 }
 
-/// Small enough for lavapipe; keyframes every few frames.
-fn test_pipeline() -> PipelineConfig {
-    let mut cfg = PipelineConfig::default();
-    cfg.optim.iterations_per_keyframe = 6;
-    cfg.final_iterations = 4;
-    cfg.keyframe_threshold_px = 20.0;
-    cfg
-}
+use common::test_pipeline;
 
 struct Server {
     grpc: SocketAddr,

@@ -5,10 +5,9 @@
 use crate::common;
 
 use std::net::SocketAddr;
-use std::path::PathBuf;
 use std::sync::Arc;
 
-use geogs::dataset::{open_sequence, Dataset, OpenOptions, SequenceDataset};
+use geogs::dataset::Dataset;
 use geogs::gpu::GpuContext;
 use geogs::service::client::{
     encode_frame, frame_message, open_message, stream_dataset, StreamOptions,
@@ -21,26 +20,7 @@ use tokio::sync::mpsc;
 use tokio_stream::wrappers::ReceiverStream;
 use tonic::Code;
 
-fn sample(limit: usize) -> SequenceDataset {
-    let dir = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/icl_livingroom1_60");
-    open_sequence(
-        &dir,
-        &OpenOptions {
-            limit: Some(limit),
-            ..Default::default()
-        },
-    )
-    .unwrap()
-}
-
-/// A small pipeline so that tests stay quick on lavapipe; keyframes every ~4 frames.
-fn test_pipeline() -> PipelineConfig {
-    let mut cfg = PipelineConfig::default();
-    cfg.optim.iterations_per_keyframe = 6;
-    cfg.final_iterations = 4;
-    cfg.keyframe_threshold_px = 20.0;
-    cfg
-}
+use common::{sample, test_pipeline};
 
 struct Server {
     addr: SocketAddr,

@@ -72,6 +72,26 @@ pub fn geogs_cmd<S: AsRef<std::ffi::OsStr>>(args: &[S]) -> Command {
     c
 }
 
+/// The first `limit` frames of the embedded 60-frame RGB-D sample.
+pub fn sample(limit: usize) -> geogs::dataset::SequenceDataset {
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/icl_livingroom1_60");
+    let opts = geogs::dataset::OpenOptions {
+        limit: Some(limit),
+        ..Default::default()
+    };
+    geogs::dataset::open_sequence(&dir, &opts).unwrap()
+}
+
+/// A pipeline small enough for lavapipe, with keyframes every few frames: what the service
+/// tests run sessions on.
+pub fn test_pipeline() -> geogs::slam::pipeline::PipelineConfig {
+    let mut cfg = geogs::slam::pipeline::PipelineConfig::default();
+    cfg.optim.iterations_per_keyframe = 6;
+    cfg.final_iterations = 4;
+    cfg.keyframe_threshold_px = 20.0;
+    cfg
+}
+
 /// The GPU for in-process tests, one per test binary (a new context compiles every shader
 /// again), or `None` (with a message) when the machine has no adapter and `GEOGS_REQUIRE_GPU`
 /// is not set.

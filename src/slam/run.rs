@@ -52,7 +52,7 @@ impl Preset {
     /// keyframes' poses, at 1e-3 decaying to 1e-4 while the map keeps its rate. On
     /// icl_livingroom1 with the reference prior it lowered the keyframe ATE and raised keyframe
     /// and held-out PSNR against map-only refinement (BENCHMARKS.md, monocular): a prior's
-    /// poses carry centimetres of error, a depth sensor's tracking does not need this.
+    /// poses carry errors that a depth sensor's tracking does not, so only monocular runs refine them.
     pub fn monocular_patch() -> ConfigPatch {
         preset_patch(serde_json::json!({
             "final_pose_refinement": true,

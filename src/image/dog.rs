@@ -56,29 +56,7 @@ use crate::gpu::kernels::dog_common::{
 use crate::gpu::kernels::{dog_blur_h, dog_combine, dog_v};
 use crate::gpu::{dispatch, grid_1d, GpuContext};
 
-/// Parameters of the placement probability. Defaults: the paper's σ1 = 0.5, σ2 = 1.5 and the
-/// reference code's gain 8 (`init_proba_scaler`), 4-px border and radius-3 disc.
-#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
-#[serde(default, deny_unknown_fields)]
-pub struct DogParams {
-    pub sigma1: f32,
-    pub sigma2: f32,
-    pub gain: f32,
-    pub border: u32,
-    pub disc_radius: u32,
-}
-
-impl Default for DogParams {
-    fn default() -> Self {
-        Self {
-            sigma1: 0.5,
-            sigma2: 1.5,
-            gain: 8.0,
-            border: 4,
-            disc_radius: 3,
-        }
-    }
-}
+pub use crate::config::DogParams;
 
 /// Largest accepted σ (a 301-tap kernel) and disc radius: beyond them a typo, not a setting.
 pub const MAX_SIGMA: f32 = 50.0;

@@ -24,6 +24,8 @@
 
 use super::GrayImage;
 
+pub use crate::config::{CornerParams, LkParams, DEFAULT_MIN_EIGEN};
+
 /// 3×3 derivative with smoothing weights `[side, centre, side]` across the derivative direction
 /// and central differences along it, scaled by `norm` (Sobel: 1, 2, 1/8; Scharr: 3, 10, 1/32, so a
 /// unit ramp gives 1). Clamp-to-edge.
@@ -205,31 +207,6 @@ pub fn shi_tomasi(
     out
 }
 
-/// Corner detector settings ([`shi_tomasi`]'s arguments). Defaults are the reference code's.
-#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
-#[serde(default, deny_unknown_fields)]
-pub struct CornerParams {
-    /// 1000 (0 = no limit).
-    pub max_corners: usize,
-    /// 0.01 of the strongest response.
-    pub quality_level: f32,
-    /// 8 px.
-    pub min_distance: f32,
-    /// 7 px box (OpenCV's own default is 3; 7 is less sensitive to JPEG noise).
-    pub block_size: usize,
-}
-
-impl Default for CornerParams {
-    fn default() -> Self {
-        Self {
-            max_corners: 1000,
-            quality_level: 0.01,
-            min_distance: 8.0,
-            block_size: 7,
-        }
-    }
-}
-
 impl CornerParams {
     pub fn detect(&self, img: &GrayImage) -> Vec<[f32; 2]> {
         shi_tomasi(
@@ -246,51 +223,8 @@ impl CornerParams {
 // Pyramidal Lucas–Kanade
 // ---------------------------------------------------------------------------------------------
 
-/// OpenCV's default `minEigThreshold` (1e-4) converted to this module's units. OpenCV divides the
-/// minimum eigenvalue of Σ∇I∇Iᵀ (gradients in 8-bit grey levels per pixel, held ×32 in fixed point,
-/// scaled by 2⁻²⁰) by the window area; with intensities in [0, 1] the same cut is
-/// 1e-4 · 1024 / 255² ≈ 1.57e-6 on the per-pixel mean tensor.
-pub const DEFAULT_MIN_EIGEN: f32 = 1e-4 * 1024.0 / (255.0 * 255.0);
-
 /// At level 0, a point whose iterations run out while still stepping more than this (px) is lost.
 const MAX_UNCONVERGED_STEP: f32 = 0.5;
-
-/// Pyramidal Lucas–Kanade settings. Defaults follow the reference (`winSize 21`, `maxLevel 3`,
-/// 30 iterations, eps 0.01) plus a forward–backward check.
-#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
-#[serde(default, deny_unknown_fields)]
-pub struct LkParams {
-    /// Window side in px (21); an even value is rounded up to the next odd one, minimum 3.
-    pub window: usize,
-    /// Coarsest pyramid level, OpenCV's `maxLevel`: levels 0..=max_level, 2× apart (3 → four
-    /// levels). Fewer are used where a level would be no larger than the window.
-    pub max_level: usize,
-    /// Iterations per level (30).
-    pub max_iters: usize,
-    /// Stop a level's iterations once the update is at most this long, px (0.01).
-    pub epsilon: f32,
-    /// Minimum eigenvalue of the window's mean gradient tensor below which the window has too
-    /// little texture to track (lost at level 0, skipped at coarser levels, as OpenCV).
-    pub min_eigen: f32,
-    /// Track each result back to the first image and reject it if it does not come back.
-    pub fb_check: bool,
-    /// Forward–backward round-trip error above which a track is rejected, px (1.0).
-    pub fb_threshold: f32,
-}
-
-impl Default for LkParams {
-    fn default() -> Self {
-        Self {
-            window: 21,
-            max_level: 3,
-            max_iters: 30,
-            epsilon: 0.01,
-            min_eigen: DEFAULT_MIN_EIGEN,
-            fb_check: true,
-            fb_threshold: 1.0,
-        }
-    }
-}
 
 impl LkParams {
     fn half_window(&self) -> usize {

@@ -17,35 +17,7 @@ use crate::geometry::{PinholeIntrinsics, Se3};
 use crate::image::DepthImage;
 use ::image::RgbImage;
 
-/// Settings of the backfill test (`PipelineConfig::backfill_keyframes`).
-#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
-#[serde(default, deny_unknown_fields)]
-pub struct BackfillKeyframes {
-    /// A kept frame becomes a keyframe when more than this fraction of its measured pixels is
-    /// seen by no keyframe. 5 %: between ICL living room 1's 3.6 % everywhere but the pan and
-    /// the pan's 9.7 % (module docs).
-    pub max_unseen: f32,
-    /// A keyframe sees a point when its depth there is within this fraction of the point's
-    /// (the sensor's noise and the tracked poses' error at a few metres).
-    pub depth_tolerance: f32,
-    /// At most this many frames are kept between keyframes; past it every other one is dropped,
-    /// so a long gap stays sampled evenly in bounded memory (64 frames of colour and depth:
-    /// 8.6 MB at the fast preset's 160 × 120, 135 MB at 640 × 480).
-    pub max_frames: usize,
-    /// At most this many backfilled keyframes before each new one.
-    pub max_per_keyframe: usize,
-}
-
-impl Default for BackfillKeyframes {
-    fn default() -> Self {
-        Self {
-            max_unseen: 0.05,
-            depth_tolerance: 0.05,
-            max_frames: 64,
-            max_per_keyframe: 2,
-        }
-    }
-}
+pub use crate::config::BackfillKeyframes;
 
 /// A depth map at a pose, the unit of the visibility test.
 #[derive(Clone, Copy)]

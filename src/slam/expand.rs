@@ -10,39 +10,13 @@ use glam::DVec2;
 
 use crate::geometry::{PinholeIntrinsics, Se3};
 use crate::gpu::{GpuContext, GpuError};
-use crate::image::dog::{DogParams, DogStage};
+use crate::image::dog::DogStage;
 use crate::image::DepthImage;
 use crate::splat::loss::Target;
 use crate::splat::raster::{Camera, Rasterizer};
 use crate::splat::{Gaussian, GaussianMap};
 
-/// Sampling parameters; defaults from the reference code (DESIGN.md).
-#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
-#[serde(default, deny_unknown_fields)]
-pub struct ExpandParams {
-    pub dog: DogParams,
-    /// Initial opacity of a new Gaussian (reference code: 0.07).
-    pub initial_opacity: f32,
-    /// A sample is occluded (and rejected) where the map already renders with alpha above this
-    /// and its depth is in front of the sample by more than `occlusion_margin` (relative).
-    pub occlusion_alpha: f32,
-    pub occlusion_margin: f32,
-    /// Upper clamp of the size factor in pixels, as a fraction of the image width (reference
-    /// code: W/10).
-    pub max_size_fraction: f32,
-}
-
-impl Default for ExpandParams {
-    fn default() -> Self {
-        Self {
-            dog: DogParams::default(),
-            initial_opacity: 0.07,
-            occlusion_alpha: 0.5,
-            occlusion_margin: 0.05,
-            max_size_fraction: 0.1,
-        }
-    }
-}
+pub use crate::config::ExpandParams;
 
 /// What the sampler needs of the current map's render from the keyframe's pose.
 pub struct RenderedView<'a> {

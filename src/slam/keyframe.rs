@@ -1,29 +1,10 @@
 //! Keyframe selection by optical-flow displacement (paper §III-B): SLAM policy on top of
 //! `image::flow`'s corners and Lucas–Kanade tracks (reference values in that module's docs).
 
-use crate::image::flow::{lk_track_pyramids, CornerParams, LkParams, Pyramid};
+use crate::image::flow::{lk_track_pyramids, Pyramid};
 use crate::image::GrayImage;
 
-/// Corner detection + tracking settings for displacement measurement.
-#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
-#[serde(default, deny_unknown_fields)]
-pub struct FlowParams {
-    pub corners: CornerParams,
-    pub lk: LkParams,
-    /// Fewer surviving tracks than this (10, as the reference) means the displacement cannot be
-    /// measured.
-    pub min_tracked: usize,
-}
-
-impl Default for FlowParams {
-    fn default() -> Self {
-        Self {
-            corners: CornerParams::default(),
-            lk: LkParams::default(),
-            min_tracked: 10,
-        }
-    }
-}
+pub use crate::config::FlowParams;
 
 /// Number of tracked points and their mean displacement (None below `min_tracked`).
 fn track_mean(

@@ -20,82 +20,9 @@ use crate::geometry::{PinholeIntrinsics, Se3, Sim3};
 use super::odometry::{align, OdometryParams, RgbdImage};
 use super::place::{similarity, GradientThumbnail, PlaceDescriptor};
 use super::pose_graph::{Edge, EdgeKind, Group, Optimized, PoseGraph, PoseGraphOptions};
-use super::sparse_init::{sparse_relative_pose, SparseInitParams};
+use super::sparse_init::sparse_relative_pose;
 
-/// Loop-closure settings.
-#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
-#[serde(default, deny_unknown_fields)]
-pub struct LoopClosureConfig {
-    pub enabled: bool,
-    /// τ_sim of the place descriptor; `None` = the descriptor's own (0.85 for the model-free
-    /// one, calibrated by `geogs bench place`).
-    pub similarity_threshold: Option<f32>,
-    /// At most this many loops are verified per keyframe (the most similar candidates).
-    pub max_loops: usize,
-    /// Candidates are the keyframes of the windows before the query's (paper Eq. 11:
-    /// `I_i^j, j < k`), less this many of the most recent of those windows. 0 is the paper's
-    /// equation; 1 is the reference code's `ignore_last_submap` and issue 11's wording, which
-    /// on the 19-keyframe revisit of ICL living room left a whole window's returns unmatched
-    /// (BENCHMARKS, "Loop closure"). The query's own window is never searched: its keyframes
-    /// are optimised together.
-    pub skip_recent_windows: usize,
-    /// Verification: at least this fraction of the query keyframe's pixels must register.
-    pub min_inlier_fraction: f64,
-    /// Verification: the registered pixels' depth residual RMS (metres) must be below this.
-    pub max_depth_rmse: f64,
-    /// Standard deviations (m, rad) of odometry edges between consecutive keyframes: the
-    /// drift a keyframe may carry relative to the one before it.
-    pub odometry_sigma: (f64, f64),
-    /// Standard deviations (m, rad) of a verified loop edge (a dense registration: mm, 0.1°).
-    pub loop_sigma: (f64, f64),
-    /// Standard deviations (m, rad) of a monocular loop edge: the prior's prediction refined
-    /// photometrically on the prior's own depth is no more exact than a window's relative poses,
-    /// so it is weighted as an odometry edge (with `loop_sigma` instead, the monocular revisit
-    /// of ICL living room ended further from the reference: BENCHMARKS.md, Loop closure).
-    pub mono_loop_sigma: (f64, f64),
-    /// Monocular (Sim(3) graph): standard deviations of log-scale on odometry edges (how far
-    /// the scale of consecutive keyframes may drift apart) and on loop edges.
-    pub scale_sigma: (f64, f64),
-    /// Map-only steps over all keyframes after a correction (the paper's global adjustment),
-    /// per keyframe.
-    pub global_steps_per_keyframe: usize,
-    /// At most this many global-adjustment steps per correction, so that the time a
-    /// correction holds frame intake up stops growing with the session: past it, the steps go
-    /// to the keyframes the correction moved most (see [`global_adjustment_schedule`]). The
-    /// paper's 21.7 ms per keyframe (Table III) is a few steps on average.
-    pub global_steps_max: usize,
-    /// 0: a correction runs its global adjustment before the frame that triggered it returns
-    /// (the paper's order; on a CPU Vulkan device that held one frame up 124 s, BENCHMARKS).
-    /// N > 0: the steps are queued and each later frame runs N of them after its own work
-    /// (the session's finish runs what is left), so a correction holds no frame up by more
-    /// than N steps.
-    pub global_steps_per_frame: usize,
-    /// A coarse relative pose from sparse matches, which verification also starts dense
-    /// registration from (loops whose drift is beyond the dense alignment's reach); `None`
-    /// = from the current estimate only.
-    pub sparse_init: Option<SparseInitParams>,
-}
-
-impl Default for LoopClosureConfig {
-    fn default() -> Self {
-        Self {
-            enabled: true,
-            similarity_threshold: None,
-            max_loops: 1,
-            skip_recent_windows: 0,
-            min_inlier_fraction: 0.3,
-            max_depth_rmse: 0.03,
-            odometry_sigma: (0.02, 0.01),
-            loop_sigma: (0.005, 0.003),
-            mono_loop_sigma: (0.02, 0.01),
-            scale_sigma: (0.02, 0.01),
-            global_steps_per_keyframe: 5,
-            global_steps_max: 100,
-            global_steps_per_frame: 0,
-            sparse_init: Some(SparseInitParams::default()),
-        }
-    }
-}
+pub use crate::config::LoopClosureConfig;
 
 /// Loop candidates for keyframe `query` are the keyframes before the returned index: those of
 /// the windows before the one `query` is new in, less the `skip_recent` most recent of them.
@@ -513,6 +440,7 @@ impl LoopCloser {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::config::SparseInitParams;
     use crate::dataset::Dataset;
     use crate::image::GrayImage;
 

@@ -16,41 +16,7 @@ use glam::DVec3;
 
 use crate::geometry::{PinholeIntrinsics, Se3};
 
-/// Parameters of the alignment (defaults follow Open3D's `OdometryOption` / hybrid Jacobian).
-#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
-#[serde(default, deny_unknown_fields)]
-pub struct OdometryParams {
-    /// Gauss–Newton iterations per pyramid level, coarsest first (Open3D: 20, 10, 5 on 3 levels).
-    pub iterations: Vec<usize>,
-    /// Relative weight of the depth residual; the photometric one gets `1 − λ` (Open3D: 0.968).
-    pub depth_weight: f64,
-    /// Correspondences whose depths differ more than this (metres) are outliers (Open3D: 0.07).
-    pub max_depth_diff: f64,
-    /// Depths outside this range are ignored (metres).
-    pub min_depth: f64,
-    pub max_depth: f64,
-    /// Huber thresholds of the intensity and depth residuals (intensity in [0, 1], metres).
-    pub huber_intensity: f64,
-    pub huber_depth: f64,
-    /// Fewer valid correspondences than this fraction of the level's pixels at the finest
-    /// level means the alignment is not trusted.
-    pub min_inlier_fraction: f64,
-}
-
-impl Default for OdometryParams {
-    fn default() -> Self {
-        Self {
-            iterations: vec![20, 10, 5],
-            depth_weight: 0.968,
-            max_depth_diff: 0.07,
-            min_depth: 0.0,
-            max_depth: 10.0,
-            huber_intensity: 0.1,
-            huber_depth: 0.02,
-            min_inlier_fraction: 0.05,
-        }
-    }
-}
+pub use crate::config::OdometryParams;
 
 /// One RGB-D image: intensity in [0, 1] and depth in metres (0 or non-finite = no depth).
 #[derive(Clone, Debug)]

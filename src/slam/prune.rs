@@ -8,22 +8,7 @@ use crate::gpu::GpuError;
 use crate::splat::raster::Camera;
 use crate::splat::{Gaussian, GaussianMap};
 
-#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
-#[serde(default, deny_unknown_fields)]
-pub struct PruneParams {
-    pub min_opacity: f32,
-    /// Largest on-screen extent (3σ of the largest axis) as a fraction of the image width.
-    pub max_screen_fraction: f32,
-}
-
-impl Default for PruneParams {
-    fn default() -> Self {
-        Self {
-            min_opacity: 0.05,
-            max_screen_fraction: 0.5,
-        }
-    }
-}
+pub use crate::config::PruneParams;
 
 /// Whether `g` should go, judged from the views it is seen in (those where it lies in front).
 pub fn should_prune(g: &Gaussian, views: &[Camera], p: &PruneParams) -> bool {

@@ -11,46 +11,13 @@ use glam::{DVec2, DVec3};
 
 use crate::geometry::umeyama;
 use crate::geometry::{PinholeIntrinsics, Se3};
-use crate::image::flow::{lk_track_pyramids, CornerParams, LkParams, Pyramid};
+use crate::image::flow::{lk_track_pyramids, Pyramid};
 use crate::image::GrayImage;
 use crate::rng::SeededRng;
 
 use super::odometry::RgbdImage;
 
-/// Settings of [`sparse_relative_pose`].
-#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
-#[serde(default, deny_unknown_fields)]
-pub struct SparseInitParams {
-    pub corners: CornerParams,
-    pub lk: LkParams,
-    /// A pair is an inlier when its points agree within this distance (metres).
-    pub inlier_distance: f64,
-    /// Fewer inliers than this and there is no estimate.
-    pub min_inliers: usize,
-    pub ransac_iterations: usize,
-    /// Depths outside this range (metres) are no measurement.
-    pub depth_range: (f64, f64),
-}
-
-impl Default for SparseInitParams {
-    fn default() -> Self {
-        Self {
-            corners: CornerParams {
-                max_corners: 400,
-                ..CornerParams::default()
-            },
-            // Four levels with a 21 px window reach displacements of ~80 px at level 0.
-            lk: LkParams {
-                fb_check: true,
-                ..LkParams::default()
-            },
-            inlier_distance: 0.03,
-            min_inliers: 12,
-            ransac_iterations: 200,
-            depth_range: (0.1, 10.0),
-        }
-    }
-}
+pub use crate::config::SparseInitParams;
 
 /// What the sparse estimate found.
 #[derive(Clone, Copy, Debug)]

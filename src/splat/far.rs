@@ -26,6 +26,8 @@ use crate::gpu::GpuContext;
 
 use super::raster::Camera;
 
+pub use crate::config::FarFieldConfig;
+
 /// The largest automatic width: 2 048 × 1 024 texels (0.18° each) keep the far field and its
 /// Adam state near 100 MiB even for full-resolution cameras.
 pub const MAX_AUTO_WIDTH: u32 = 2048;
@@ -33,33 +35,6 @@ pub const MAX_AUTO_WIDTH: u32 = 2048;
 /// How far (a fraction of the map's width: 1/16 is 22.5°) newly observed colours extend into
 /// unseen texels.
 pub const EXTRAPOLATION: f64 = 1.0 / 16.0;
-
-/// Far-field settings (`PipelineConfig::far_field`).
-#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
-#[serde(default, deny_unknown_fields)]
-pub struct FarFieldConfig {
-    /// Composite a far field behind the map and give pixels without depth to it instead of
-    /// spawning Gaussians at a guessed depth there.
-    pub enabled: bool,
-    /// Texels around the horizon; the height is half. 0 (the default): one texel per pixel
-    /// of the working camera at the horizon (2π·f, at most [`MAX_AUTO_WIDTH`]): finer texels
-    /// than pixels would leave texels between the rays that no observation reaches, which
-    /// then render black from a turned view.
-    pub width: u32,
-    /// Adam's step on a texel's colour (3DGS's colour rate is 2.5e-3; the far field starts
-    /// from observed colours and gets far fewer updates per texel than a Gaussian).
-    pub lr: f32,
-}
-
-impl Default for FarFieldConfig {
-    fn default() -> Self {
-        Self {
-            enabled: true,
-            width: 0,
-            lr: 0.01,
-        }
-    }
-}
 
 /// An equirectangular colour map with its Adam state (sparse: only texels a step touched
 /// move, each with its own step count, as PyTorch's SparseAdam).

@@ -1,4 +1,5 @@
 use super::*;
+use crate::config::BackfillKeyframes;
 use crate::dataset::{open, OpenOptions};
 use crate::gpu::test_util::gpu;
 
@@ -31,29 +32,6 @@ fn sample(
     let mut cfg = PipelineConfig::default();
     cfg.optim.iterations_per_keyframe = 25;
     (ds, k, cfg)
-}
-
-/// The whole configuration, keyframing's flow settings included, survives JSON (what
-/// `--pipeline-config`, metrics.json and the session log carry), and a partial file fills in
-/// the defaults.
-#[test]
-fn pipeline_config_round_trips_and_fills_in_defaults() {
-    let cfg = PipelineConfig::default();
-    let json = serde_json::to_value(&cfg).unwrap();
-    let back: PipelineConfig = serde_json::from_value(json.clone()).unwrap();
-    assert_eq!(serde_json::to_value(&back).unwrap(), json);
-    assert_eq!(json["keyframe_reference_width"], 640);
-    assert_eq!(json["initial_map_capacity"], 65_536);
-    assert_eq!(json["flow"]["lk"]["window"], 21);
-    let partial: PipelineConfig =
-        serde_json::from_str(r#"{"flow":{"lk":{"window":15}},"final_lr_decay":0.1}"#).unwrap();
-    assert_eq!(partial.flow.lk.window, 15);
-    assert_eq!(partial.flow.lk.max_level, cfg.flow.lk.max_level);
-    assert_eq!(partial.flow.corners, cfg.flow.corners);
-    assert_eq!(partial.final_lr_decay, 0.1);
-    assert_eq!(partial.final_pose_lr, None);
-    assert_eq!(partial.final_map_lr_decay, None);
-    assert_eq!(partial.keyframe_threshold_px, cfg.keyframe_threshold_px);
 }
 
 /// Every error names who is at fault: the frame (dropped, the session goes on) or the model

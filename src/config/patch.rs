@@ -1,7 +1,7 @@
 //! A partial pipeline configuration (`--pipeline-config`, a server's override, a session
 //! log's record) laid over a preset's: what the file names changes, everything else keeps the
 //! preset's value, so a file that sets only, say, `loop_closure` keeps the preset's steps and
-//! final pose refinement. Presets are patches too (`slam::run::Preset::patch`).
+//! final pose refinement. Presets are patches too ([`Preset::patch`](super::Preset::patch)).
 
 use super::PipelineConfig;
 
@@ -146,7 +146,7 @@ impl From<ConfigPatch> for serde_json::Value {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::slam::run::Preset;
+    use crate::config::Preset;
 
     /// A typo is an error naming the key, where it is and the key meant (issue 40:
     /// `{"windw": 5}` was accepted and ignored), at the top level and inside a part.

@@ -1,14 +1,6 @@
-//! Hyper-parameters in one typed, serialisable place. Defaults cite where they come from: the
-//! paper (GeoGS-SLAM), its reference code (rlgao/GeoGS_SLAM_code, see DESIGN.md) or 3DGS.
-//! Later stages (keyframing, windows, expansion, loop closure) add their sections here.
-//! The loss weights and learning rates live here too, not in `splat`, so that configuration
-//! depends on nothing; `splat::loss` and `splat::optim` re-export them for their stages.
-
-#[derive(Clone, Debug, Default, PartialEq, serde::Serialize, serde::Deserialize)]
-#[serde(default, deny_unknown_fields)]
-pub struct Config {
-    pub optim: OptimConfig,
-}
+//! The joint photometric + geometric optimisation's hyper-parameters (paper §III-D): loss
+//! weights, learning rates, steps. `splat::loss` and `splat::optim` re-export the weights and
+//! rates for their stages.
 
 /// The joint photometric + geometric optimisation (paper §III-D).
 #[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
@@ -108,22 +100,5 @@ impl LearningRates {
             color: self.color * f,
             opacity: self.opacity * f,
         }
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn defaults_round_trip_and_partial_json_fills_in() {
-        let c = Config::default();
-        let json = serde_json::to_string(&c).unwrap();
-        let back: Config = serde_json::from_str(&json).unwrap();
-        assert_eq!(back, c);
-        let partial: Config = serde_json::from_str(r#"{"optim":{"pose_lr":0.001}}"#).unwrap();
-        assert_eq!(partial.optim.pose_lr, 0.001);
-        assert_eq!(partial.optim.iterations_per_keyframe, 150);
-        assert_eq!(partial.optim.loss.ssim, 0.2);
     }
 }

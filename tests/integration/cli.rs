@@ -231,6 +231,8 @@ fn demo_streams_the_sample_and_fetches_everything_over_rest() {
     pipeline.optim.iterations_per_keyframe = 20;
     pipeline.final_iterations = 10;
     pipeline.keyframe_threshold_px = 20.0;
+    // A quarter of the primitives: the demo's outputs are under test, lavapipe pays per primitive.
+    pipeline.expand.dog.gain = 2.0;
     let cfg = dir.path().join("pipeline.json");
     std::fs::write(&cfg, serde_json::to_string(&pipeline).unwrap()).unwrap();
     let out = dir.path().join("geogs-out");

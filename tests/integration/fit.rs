@@ -1,5 +1,6 @@
-//! `geogs fit` end to end on a real frame (the bundled 160×120 ICL-NUIM fixture): the
-//! rasterizer, losses and Adam together must converge, and the outputs must be written.
+//! `geogs fit` end to end on a real frame (the bundled 160×120 ICL-NUIM fixture, fitted at
+//! 80×60 through `--size`): the rasterizer, losses and Adam together must converge, and the
+//! outputs must be written.
 
 use crate::common;
 
@@ -22,10 +23,14 @@ fn fit_converges_on_a_real_frame() {
     .args([
         "--intrinsics",
         "131.25,131.25,79.875,59.875",
+        // A quarter of the pixels and of the primitives: lavapipe's cost grows with the
+        // intersections (41 dB here, 40 dB at 160×120 with 8 000).
+        "--size",
+        "80x60",
         "--iters",
         "150",
         "--gaussians",
-        "8000",
+        "2000",
         "--json",
         "--out",
     ])
@@ -35,12 +40,12 @@ fn fit_converges_on_a_real_frame() {
     eprintln!("fit: {v}");
     assert!(psnr >= 35.0, "PSNR {psnr} after 150 iterations");
     assert!(v["ssim"].as_f64().unwrap() > 0.85);
-    assert_eq!(v["gaussians"], 8000);
+    assert_eq!(v["gaussians"], 2000);
     assert!(v["ms_per_iter"].as_f64().unwrap() > 0.0);
     let ply = std::fs::read(out.path().join("map.ply")).unwrap();
-    assert!(ply.starts_with(b"ply\nformat binary_little_endian 1.0\nelement vertex 8000\n"));
+    assert!(ply.starts_with(b"ply\nformat binary_little_endian 1.0\nelement vertex 2000\n"));
     let render = image::open(out.path().join("render.png")).unwrap();
-    assert_eq!((render.width(), render.height()), (160, 120));
+    assert_eq!((render.width(), render.height()), (80, 60));
 }
 
 #[test]

@@ -11,12 +11,13 @@ fn sample() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/icl_livingroom1_60")
 }
 
-/// A quick pipeline (windows of 2 keyframes, few steps) so that the runs stay short on
-/// lavapipe: a partial file, laid over the monocular preset's configuration.
+/// A quick pipeline (windows of 2 keyframes, few steps, a quarter of the primitives) so that
+/// the runs stay short on lavapipe: a partial file, laid over the monocular preset's
+/// configuration.
 fn quick_config(dir: &Path) -> PathBuf {
     let path = dir.join("pipeline.json");
     let cfg = r#"{"window": 2, "keyframe_threshold_px": 15.0, "final_iterations": 4,
-                  "optim": {"iterations_per_keyframe": 4}}"#;
+                  "optim": {"iterations_per_keyframe": 4}, "expand": {"dog": {"gain": 2.0}}}"#;
     std::fs::write(&path, cfg).unwrap();
     path
 }

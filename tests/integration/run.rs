@@ -33,7 +33,7 @@ fn run_writes_the_contracted_outputs() {
     let reference = out.path().join("reference.tum");
     std::fs::write(&reference, moved).unwrap();
     // What is checked is the output contract, not the fast preset's quality (its values are
-    // held by `slam::run::tests::presets_hold_their_documented_values`): a few steps.
+    // held by `config::presets::tests::presets_hold_their_documented_values`): a few steps.
     let quick = out.path().join("quick.json");
     std::fs::write(
         &quick,

@@ -989,7 +989,7 @@ fn loops_close_over_the_service_and_reach_results_state_and_log() {
     let Some(ctx) = common::gpu() else {
         return;
     };
-    let ds = sample(41);
+    let ds = common::half_sample(41);
     let order: Vec<usize> = (0..=40)
         .step_by(10)
         .chain((0..=30).rev().step_by(10))
@@ -1460,7 +1460,7 @@ fn results_do_not_wait_for_mapping_and_revisions_reach_the_client() {
         return;
     };
     let n = 10;
-    let ds: Arc<dyn Dataset + Send + Sync> = Arc::new(sample(n));
+    let ds: Arc<dyn Dataset + Send + Sync> = Arc::new(common::half_sample(n));
     let mut cfg = test_pipeline();
     cfg.optim.iterations_per_keyframe = 10;
     // Keyframes every few frames: a keyframe past the limit waits for the mapper, and the

@@ -8,7 +8,8 @@ use crate::slam::run::prepare_frame;
 
 /// The embedded sample's first `n` frames at 80×60 (as the server prepares them), its camera
 /// there, and a quick configuration: 10 steps per keyframe, a low flow threshold (several
-/// keyframes in a few frames), no loop closure, no final adjustment.
+/// keyframes in a few frames), no loop closure, no final adjustment, a quarter of the
+/// primitives (DoG gain 2: lavapipe pays per primitive).
 fn sample(n: usize) -> (Vec<FrameInput>, PinholeIntrinsics, PipelineConfig) {
     let dir =
         std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/icl_livingroom1_60");
@@ -29,6 +30,7 @@ fn sample(n: usize) -> (Vec<FrameInput>, PinholeIntrinsics, PipelineConfig) {
     cfg.keyframe_threshold_px = 15.0;
     cfg.loop_closure.enabled = false;
     cfg.final_iterations = 0;
+    cfg.expand.dog.gain = 2.0;
     (frames, k, cfg)
 }
 

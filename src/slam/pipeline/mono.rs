@@ -1061,6 +1061,8 @@ mod tests {
             ..Default::default()
         };
         cfg.optim.iterations_per_keyframe = 15;
+        // A quarter of the primitives (DoG gain 2 instead of 8): lavapipe pays per primitive.
+        cfg.expand.dog.gain = 2.0;
         cfg
     }
 
@@ -1210,6 +1212,9 @@ mod tests {
             ..Default::default()
         };
         let mut cfg = quick();
+        // The guard is what is tested; the forward-only sample's loop corrections would only
+        // add their global adjustment's time.
+        cfg.loop_closure.enabled = false;
         set(&mut cfg);
         // At 160×120: at 80×60 the photometric pre-alignment is too coarse for its guard.
         let p = run_at(&ds, Box::new(reference_prior(&ds, params)), cfg, (160, 120));
@@ -1340,6 +1345,8 @@ mod loop_tests {
         cfg.final_iterations = 0;
         cfg.loop_closure.global_steps_per_keyframe = 1;
         cfg.inject_drift = Some(DriftInjection { rate: 0.2, seed: 3 });
+        // A quarter of the primitives (DoG gain 2 instead of 8): lavapipe pays per primitive.
+        cfg.expand.dog.gain = 2.0;
         (ds, cfg)
     }
 

@@ -31,6 +31,8 @@ fn sample(
     let k = ds.intrinsics().unwrap().scaled_to(160, 120);
     let mut cfg = PipelineConfig::default();
     cfg.optim.iterations_per_keyframe = 25;
+    // A quarter of the primitives (DoG gain 2 instead of 8): lavapipe pays per primitive.
+    cfg.expand.dog.gain = 2.0;
     (ds, k, cfg)
 }
 

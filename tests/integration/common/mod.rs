@@ -82,6 +82,74 @@ pub fn sample(limit: usize) -> geogs::dataset::SequenceDataset {
     geogs::dataset::open_sequence(&dir, &opts).unwrap()
 }
 
+/// The first `limit` frames of the embedded sample at half its size (160×120: colour
+/// averaged, depth subsampled, intrinsics halved), for sessions whose behaviour is under test
+/// rather than their maps: lavapipe's cost grows with the pixels and the map.
+pub fn half_sample(limit: usize) -> HalfSize {
+    HalfSize(sample(limit))
+}
+
+/// A dataset served at half its size; see [`half_sample`].
+pub struct HalfSize(pub geogs::dataset::SequenceDataset);
+
+impl geogs::dataset::Dataset for HalfSize {
+    fn kind(&self) -> geogs::dataset::DatasetKind {
+        self.0.kind()
+    }
+    fn root(&self) -> &Path {
+        self.0.root()
+    }
+    fn len(&self) -> usize {
+        self.0.len()
+    }
+    fn frame(&self, i: usize) -> Result<geogs::dataset::Frame, geogs::dataset::DatasetError> {
+        let mut f = self.0.frame(i)?;
+        let (w, h) = (f.rgb.width() / 2, f.rgb.height() / 2);
+        f.rgb = ::image::imageops::resize(&f.rgb, w, h, ::image::imageops::FilterType::Triangle);
+        f.depth = f.depth.map(|d| {
+            let data = (0..w * h)
+                .map(|p| d.get(2 * (p % w), 2 * (p / w)))
+                .collect();
+            geogs::image::DepthImage::new(w, h, data)
+        });
+        f.intrinsics = f.intrinsics.map(|k| k.scaled_to(w, h));
+        Ok(f)
+    }
+    fn timestamp(&self, i: usize) -> f64 {
+        self.0.timestamp(i)
+    }
+    fn has_timestamps(&self) -> bool {
+        self.0.has_timestamps()
+    }
+    fn source_index(&self, i: usize) -> usize {
+        self.0.source_index(i)
+    }
+    fn intrinsics(&self) -> Option<geogs::geometry::PinholeIntrinsics> {
+        self.0
+            .intrinsics()
+            .map(|k| k.scaled_to(k.width / 2, k.height / 2))
+    }
+    fn has_depth(&self) -> bool {
+        self.0.has_depth()
+    }
+    fn depth_scale(&self) -> Option<f64> {
+        self.0.depth_scale()
+    }
+    fn has_poses(&self) -> bool {
+        self.0.has_poses()
+    }
+    fn reference_pose_cw(&self, i: usize) -> Option<geogs::geometry::Se3> {
+        self.0.reference_pose_cw(i)
+    }
+    /// The stored (full-size) files: only what [`Self::frame`] returns is halved.
+    fn rgb_path(&self, i: usize) -> &Path {
+        self.0.rgb_path(i)
+    }
+    fn depth_path(&self, i: usize) -> Option<&Path> {
+        self.0.depth_path(i)
+    }
+}
+
 /// A pipeline small enough for lavapipe, with keyframes every few frames: what the service
 /// tests run sessions on.
 pub fn test_pipeline() -> geogs::slam::pipeline::PipelineConfig {
@@ -89,6 +157,9 @@ pub fn test_pipeline() -> geogs::slam::pipeline::PipelineConfig {
     cfg.optim.iterations_per_keyframe = 6;
     cfg.final_iterations = 4;
     cfg.keyframe_threshold_px = 20.0;
+    // A quarter of the primitives (DoG gain 2 instead of 8): the sessions' behaviour is under
+    // test, not the map's quality, and lavapipe's cost grows with the map.
+    cfg.expand.dog.gain = 2.0;
     cfg
 }
 

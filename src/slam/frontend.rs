@@ -60,6 +60,18 @@ impl FrameLog {
         }
     }
 
+    /// Frame `from` became keyframe `view`: it and every later frame are anchored at it from
+    /// now, at their current poses.
+    pub(super) fn reanchor(&mut self, from: usize, view: usize) {
+        let Some(base) = self.frames.get(from).map(|f| f.t_cw) else {
+            return;
+        };
+        self.frames[from].keyframe = true;
+        for (f, a) in self.frames[from..].iter().zip(&mut self.anchors[from..]) {
+            *a = (view, f.t_cw * base.inverse());
+        }
+    }
+
     /// Scales every offset by its keyframe's Sim(3) correction (the offset is in the
     /// keyframe's scale); [`follow`](Self::follow) must come after.
     pub(super) fn rescale(&mut self, scales: &[f64]) {
@@ -185,6 +197,14 @@ impl DepthTracker {
     /// The keyframe just made (view `view`, frame `frame`) is the tracking reference from now.
     pub fn keyframe_made(&mut self, rgbd: RgbdImage, view: usize, frame: usize) {
         self.keyframe = Some(ReferenceKeyframe { rgbd, view, frame });
+    }
+
+    /// Frame `frame` (not handed to mapping yet: a held keyframe) is the tracking reference
+    /// from now; frames tracked against it stay anchored at the last keyframe mapping has.
+    pub fn hold_reference(&mut self, rgbd: RgbdImage, frame: usize) {
+        if let Some(k) = &mut self.keyframe {
+            (k.rgbd, k.frame) = (rgbd, frame);
+        }
     }
 
     /// The reference keyframe's view index (`None` before the first keyframe).

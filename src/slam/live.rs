@@ -15,7 +15,12 @@
 //! before, composed with that keyframe's mapped pose). What differs behind a busy mapper:
 //! the coverage keyframe test needs the map and is skipped while the mapper holds it (the
 //! optical-flow test, the paper's, always runs), and past `max_pending` keyframes the
-//! [`Overload`] policy applies.
+//! [`Overload`] policy applies. Under [`Overload::SkipKeyframes`] a keyframe wanted while
+//! mapping is behind is *held*: answered as a frame, it becomes tracking's reference at once
+//! (so tracking never drifts from an ever older keyframe), and it goes to mapping as soon as
+//! mapping has room (or at the end), when it and the frames tracked against it are anchored
+//! at it and [`KeyframesUpdated`] lists it; a newer wanted keyframe replaces a held one, which
+//! stays a frame (counted in [`LivePipeline::keyframes_skipped`]).
 
 use std::sync::mpsc::{self, Receiver, Sender, TryRecvError};
 use std::sync::{Arc, Mutex, MutexGuard};
@@ -71,7 +76,8 @@ pub struct LiveOutput {
     pub updates: Vec<KeyframesUpdated>,
     /// Keyframes tracked but not yet mapped, after this frame.
     pub mapping_lag: usize,
-    /// The optical-flow test wanted a keyframe that [`Overload::SkipKeyframes`] refused.
+    /// The optical-flow test wanted a keyframe here that [`Overload::SkipKeyframes`] did not
+    /// make at once: the frame is held (see the module docs).
     pub keyframe_skipped: bool,
 }
 
@@ -100,6 +106,9 @@ pub struct LivePipeline {
     sent: usize,
     mapped: usize,
     skipped: usize,
+    /// The keyframe [`Overload::SkipKeyframes`] holds until mapping has room (its
+    /// `reference` is set when it is handed over).
+    held: Option<KeyframeJob>,
     snapshot: MapperSnapshot,
     /// Why mapping stopped, once it has.
     stopped: Option<String>,
@@ -192,6 +201,7 @@ impl LivePipeline {
             sent: 0,
             mapped: 0,
             skipped: 0,
+            held: None,
             snapshot,
             stopped: None,
             tracking_ms: 0.0,
@@ -229,9 +239,19 @@ impl LivePipeline {
         self.tracking_ms += t0.ms();
 
         let t1 = StageTimer::start("keyframe_selection");
-        let behind = self.sent - self.mapped >= self.cfg.max_pending.max(1);
-        let allow = !(behind && self.cfg.overload == Overload::SkipKeyframes);
-        let (mut is_keyframe, wanted) = self.tracker.flow_keyframe(&gray, allow);
+        let skip = self.cfg.overload == Overload::SkipKeyframes;
+        if !self.behind() {
+            if let Some(job) = self.held.take() {
+                self.hand_over(job)?;
+            }
+        }
+        let behind = self.behind();
+        let allow = !(behind && skip);
+        // Under skip_keyframes a wanted keyframe is made or held: either way the flow test
+        // measures from it on.
+        let (mut is_keyframe, _) = self.tracker.flow_keyframe(&gray, true);
+        let hold = is_keyframe && !allow;
+        is_keyframe &= allow;
         if !is_keyframe && allow && self.sent == self.mapped {
             // The map is the mapper's: test coverage only if it is idle now, never wait.
             if let Ok(p) = self.shared.try_lock() {
@@ -242,10 +262,9 @@ impl LivePipeline {
             }
         }
         self.selection_ms += t1.ms();
-        let skipped = wanted && !allow;
-        self.skipped += usize::from(skipped);
-        if skipped {
-            tracing::debug!(index, lag = self.sent - self.mapped, "keyframe skipped");
+        let skipped = hold;
+        if hold {
+            tracing::debug!(index, lag = self.sent - self.mapped, "keyframe held");
         }
         let out = FrameOutput {
             index,
@@ -260,26 +279,16 @@ impl LivePipeline {
                 // Overload::Block: back-pressure until mapping takes this keyframe's place.
                 updates.extend(self.wait_for_report()?);
             }
-            let reference = self.tracker.reference_view().map(|v| {
-                let t_ref = self.log.frames()[self.keyframes[v].0].t_cw;
-                (v, t_cw * t_ref.inverse())
-            });
             let job = KeyframeJob {
                 index,
                 timestamp: frame.timestamp,
-                reference,
+                reference: self.reference_for(t_cw),
                 rgb: frame.rgb,
                 full_rgb: frame.full_rgb,
                 depth,
                 rgbd: current.clone(),
             };
-            let sent = self.jobs.as_ref().is_some_and(|j| j.send(job).is_ok());
-            if !sent {
-                return Err(self.stopped_error());
-            }
-            let view = self.keyframes.len();
-            self.keyframes.push((index, frame.timestamp));
-            self.sent += 1;
+            let view = self.send(job)?;
             self.tracker.keyframe_made(current.clone(), view, index);
             self.log.push(out, view, t_cw);
         } else {
@@ -289,6 +298,22 @@ impl LivePipeline {
                 .expect("frame 0 is a keyframe");
             let t_ref = self.log.frames()[self.keyframes[view].0].t_cw;
             self.log.push(out, view, t_ref);
+            if hold {
+                if let Some(replaced) = self.held.take() {
+                    tracing::debug!(frame = replaced.index, "held keyframe replaced");
+                    self.skipped += 1;
+                }
+                self.tracker.hold_reference(current.clone(), index);
+                self.held = Some(KeyframeJob {
+                    index,
+                    timestamp: frame.timestamp,
+                    reference: None,
+                    rgb: frame.rgb,
+                    full_rgb: frame.full_rgb,
+                    depth,
+                    rgbd: current.clone(),
+                });
+            }
         }
         self.tracker.set_previous(current);
         Ok(LiveOutput {
@@ -297,6 +322,46 @@ impl LivePipeline {
             mapping_lag: self.sent - self.mapped,
             keyframe_skipped: skipped,
         })
+    }
+
+    /// Whether mapping has `max_pending` keyframes waiting.
+    fn behind(&self) -> bool {
+        self.sent - self.mapped >= self.cfg.max_pending.max(1)
+    }
+
+    /// A keyframe at `t_cw`: tracking's reference keyframe (view index) and its pose relative
+    /// to it, as the mapper composes them (`None` for the first).
+    fn reference_for(&self, t_cw: Se3) -> Option<(usize, Se3)> {
+        self.tracker.reference_view().map(|v| {
+            let t_ref = self.log.frames()[self.keyframes[v].0].t_cw;
+            (v, t_cw * t_ref.inverse())
+        })
+    }
+
+    /// Hands `job` to the mapper; its view index.
+    fn send(&mut self, job: KeyframeJob) -> Result<usize, PipelineError> {
+        let (index, timestamp) = (job.index, job.timestamp);
+        let sent = self.jobs.as_ref().is_some_and(|j| j.send(job).is_ok());
+        if !sent {
+            return Err(self.stopped_error());
+        }
+        let view = self.keyframes.len();
+        self.keyframes.push((index, timestamp));
+        self.sent += 1;
+        Ok(view)
+    }
+
+    /// Hands the held keyframe to mapping, tracked from the last keyframe mapping had; it and
+    /// the frames tracked against it are anchored at it from now.
+    fn hand_over(&mut self, mut job: KeyframeJob) -> Result<(), PipelineError> {
+        let index = job.index;
+        job.reference = self.reference_for(self.log.frames()[index].t_cw);
+        let rgbd = job.rgbd.clone();
+        tracing::debug!(frame = index, "held keyframe handed to mapping");
+        let view = self.send(job)?;
+        self.log.reanchor(index, view);
+        self.tracker.keyframe_made(rgbd, view, index);
+        Ok(())
     }
 
     /// The keyframe revisions that have arrived (without waiting); an error once mapping
@@ -400,7 +465,8 @@ impl LivePipeline {
         self.sent - self.mapped
     }
 
-    /// Frames whose keyframe [`Overload::SkipKeyframes`] refused.
+    /// Keyframes [`Overload::SkipKeyframes`] held and then replaced by a newer one before
+    /// mapping had room: they stay frames.
     pub fn keyframes_skipped(&self) -> usize {
         self.skipped
     }
@@ -440,12 +506,15 @@ impl LivePipeline {
     /// arrived meanwhile and mapping's error, if it failed. The final adjustment
     /// ([`Pipeline::finish`]) is the caller's.
     pub fn finish(mut self) -> (Pipeline, Vec<KeyframesUpdated>, Option<PipelineError>) {
+        let mut error = None;
+        if let Some(job) = self.held.take() {
+            error = self.hand_over(job).err();
+        }
         self.jobs = None;
         if let Some(t) = self.thread.take() {
             let _ = t.join();
         }
         let mut updates = Vec::new();
-        let mut error = None;
         while let Ok(r) = self.reports.try_recv() {
             match self.apply(r) {
                 Ok(u) => updates.push(u),

@@ -86,15 +86,18 @@ fn a_mapper_that_keeps_up_gives_the_inline_result() {
 }
 
 /// While the mapper is busy (its pipeline held here), every frame is still answered at
-/// once, in order; with `skip_keyframes` the keyframes tracking wants meanwhile are counted
-/// and refused, and the next one is made once mapping has caught up. The revision of the
-/// first keyframe then arrives and the frames anchored at it follow.
+/// once, in order; with `skip_keyframes` a keyframe tracking wants meanwhile is held (a newer
+/// one replaces it, counted) and goes to mapping as soon as mapping has room: it and the
+/// frames tracked against it are then anchored at it. The revision of the first keyframe
+/// arrives and the frames anchored at it follow.
 #[test]
 fn frames_are_answered_while_mapping_is_busy() {
     let Some(ctx) = gpu(&Default::default()) else {
         return;
     };
-    let (frames, k, cfg) = sample(12);
+    // Frames answered while the mapper is held, then one more after it.
+    let n = 14;
+    let (frames, k, cfg) = sample(n + 1);
     let live_cfg = LiveConfig {
         max_pending: 1,
         overload: Overload::SkipKeyframes,
@@ -103,8 +106,8 @@ fn frames_are_answered_while_mapping_is_busy() {
         .unwrap_or_else(|s| panic!("{}", s.why));
     let shared = live.shared.clone();
     let busy = shared.lock().unwrap();
-    let mut skipped = 0;
-    for (i, f) in frames[..8].iter().enumerate() {
+    let mut held = Vec::new();
+    for (i, f) in frames[..n].iter().enumerate() {
         let t0 = Instant::now();
         let out = live.process(copy(f)).unwrap();
         assert_eq!(out.frame.index, i);
@@ -115,10 +118,19 @@ fn frames_are_answered_while_mapping_is_busy() {
         assert_eq!(out.mapping_lag, 1);
         assert_eq!(out.frame.keyframe, i == 0);
         assert!(t0.elapsed() < Duration::from_secs(20));
-        skipped += usize::from(out.keyframe_skipped);
+        if out.keyframe_skipped {
+            held.push(i);
+        }
+        // Frames stay anchored at the keyframe mapping has.
+        assert_eq!(live.anchor_frame(i), Some(0));
     }
-    assert!(skipped > 0, "the flow test wanted no keyframe in 8 frames");
-    assert_eq!(live.keyframes_skipped(), skipped);
+    assert!(
+        held.len() >= 2,
+        "the flow test wanted {held:?} in {n} frames"
+    );
+    // Every held keyframe but the newest was replaced.
+    assert_eq!(live.keyframes_skipped(), held.len() - 1);
+    assert_eq!(live.keyframes(), 1);
     let before: Vec<Se3> = live.frames().iter().map(|f| f.t_cw).collect();
     drop(busy);
     drop(shared);
@@ -127,13 +139,30 @@ fn frames_are_answered_while_mapping_is_busy() {
     assert_eq!(updates[0].mapped_frame, 0);
     // The first keyframe is the world frame: its pose stays, and so do its frames'.
     assert_eq!(live.frames()[0].t_cw, before[0]);
-    // The next frame is a keyframe again (its displacement from frame 0 kept growing).
-    let out = live.process(copy(&frames[8])).unwrap();
-    assert!(out.frame.keyframe && !out.keyframe_skipped);
+    // Mapping has room again: the newest held frame becomes the next keyframe, with the
+    // frames since anchored at it, at the poses they had.
+    let h = *held.last().unwrap();
+    let out = live.process(copy(&frames[n])).unwrap();
+    assert!(!out.frame.keyframe);
+    assert_eq!(live.keyframes(), 2);
+    assert_eq!(live.keyframe_poses()[1].0, h);
+    for i in 0..=n {
+        let anchor = if i < h { 0 } else { h };
+        assert_eq!(live.anchor_frame(i), Some(anchor), "frame {i}");
+    }
+    for (f, b) in live.frames().iter().zip(&before) {
+        assert!((f.t_cw.translation - b.translation).length() < 1e-12);
+    }
+    assert!(live.frames()[h].keyframe);
     let (p, _, error) = live.finish();
     assert!(error.is_none());
-    assert_eq!(p.frames().len(), 9);
-    assert_eq!(p.keyframe_poses().len(), 2);
+    assert_eq!(p.frames().len(), n + 1);
+    // The last frame, if held in turn, is mapped at the end.
+    assert_eq!(
+        p.keyframe_poses().len(),
+        2 + usize::from(out.keyframe_skipped)
+    );
+    assert_eq!(p.keyframe_poses()[1].0, h);
 }
 
 /// Under `block`, the keyframe past `max_pending` waits for the mapper (back-pressure),

@@ -19,9 +19,10 @@ pub enum Overload {
     /// every keyframe is mapped, frames after it wait.
     #[default]
     Block,
-    /// Keyframes are not made while mapping is that far behind: tracking goes on against the
-    /// last keyframe and the next keyframe is made once mapping has caught up (fewer, more
-    /// distant keyframes; each refused one is counted).
+    /// Tracking goes on: a keyframe wanted while mapping is that far behind is answered as a
+    /// frame and held as tracking's reference, and handed to mapping once it has room (or at
+    /// the end); a newer one replaces a held one, which stays a frame (counted). Fewer
+    /// keyframes, none of them late.
     SkipKeyframes,
 }
 

@@ -181,12 +181,10 @@ impl DepthTracker {
         Ok((predicted, TrackingSource::Lost))
     }
 
-    /// The optical-flow keyframe test (`allow`: whether a keyframe may be made now; when not,
-    /// the reference stays the last keyframe, so the displacement keeps growing until one
-    /// may). Returns the decision and whether the selector wanted a keyframe.
-    pub fn flow_keyframe(&mut self, gray: &GrayImage, allow: bool) -> (bool, bool) {
-        let wanted = self.selector.observe_if(gray, allow).is_keyframe;
-        (wanted && allow, wanted)
+    /// The optical-flow keyframe test: whether the frame is one (later frames are then
+    /// measured from it).
+    pub fn flow_keyframe(&mut self, gray: &GrayImage) -> bool {
+        self.selector.observe(gray).is_keyframe
     }
 
     /// Makes the frame a keyframe chosen by another criterion (coverage).

@@ -153,12 +153,6 @@ impl KeyframeSelector {
 
     /// [`is_keyframe`](Self::is_keyframe) with the measurement behind the decision.
     pub fn observe(&mut self, frame: &GrayImage) -> KeyframeDecision {
-        self.observe_if(frame, true)
-    }
-
-    /// [`observe`](Self::observe), the reference moving to `frame` only if `allow` (a session
-    /// that may not add a keyframe now measures later frames from the same keyframe).
-    pub fn observe_if(&mut self, frame: &GrayImage, allow: bool) -> KeyframeDecision {
         let threshold_px = self.threshold_for_width(frame.width);
         let min_tracked = self.params.min_tracked.max(1);
         let lk = &self.params.lk;
@@ -179,7 +173,7 @@ impl KeyframeSelector {
             },
         };
         let is_keyframe = reason != KeyframeReason::BelowThreshold;
-        if is_keyframe && allow {
+        if is_keyframe {
             self.set_reference(pyramid);
         }
         KeyframeDecision {

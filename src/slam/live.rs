@@ -249,7 +249,7 @@ impl LivePipeline {
         let allow = !(behind && skip);
         // Under skip_keyframes a wanted keyframe is made or held: either way the flow test
         // measures from it on.
-        let (mut is_keyframe, _) = self.tracker.flow_keyframe(&gray, true);
+        let mut is_keyframe = self.tracker.flow_keyframe(&gray);
         let hold = is_keyframe && !allow;
         is_keyframe &= allow;
         if !is_keyframe && allow && self.sent == self.mapped {

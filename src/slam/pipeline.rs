@@ -514,7 +514,7 @@ impl Pipeline {
         self.totals.tracking_ms += t0.ms();
 
         let t1 = StageTimer::start("keyframe_selection");
-        let (mut is_keyframe, _) = self.tracker.flow_keyframe(&gray, true);
+        let mut is_keyframe = self.tracker.flow_keyframe(&gray);
         if !is_keyframe && self.is_uncovered(index, t_cw, &depth)? {
             self.tracker.mark_keyframe(&gray);
             is_keyframe = true;

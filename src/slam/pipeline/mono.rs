@@ -203,7 +203,7 @@ impl Pipeline {
         self.received += 1;
         let gray = GrayImage::from_rgb8(&frame.rgb);
         let t1 = StageTimer::start("keyframe_selection");
-        let keyframe = self.tracker.flow_keyframe(&gray, true).0;
+        let keyframe = self.tracker.flow_keyframe(&gray);
         self.totals.keyframe_selection_ms += t1.ms();
         let mono = self.mono.as_ref().expect("monocular pipeline");
         if !keyframe && mono.pending.is_empty() && !self.views.is_empty() {

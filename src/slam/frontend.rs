@@ -205,6 +205,13 @@ impl DepthTracker {
         }
     }
 
+    /// The held reference ([`hold_reference`](Self::hold_reference)) became keyframe `view`.
+    pub fn reference_is_keyframe(&mut self, view: usize) {
+        if let Some(k) = &mut self.keyframe {
+            k.view = view;
+        }
+    }
+
     /// The reference keyframe's view index (`None` before the first keyframe).
     pub fn reference_view(&self) -> Option<usize> {
         self.keyframe.as_ref().map(|k| k.view)

@@ -356,11 +356,11 @@ impl LivePipeline {
     fn hand_over(&mut self, mut job: KeyframeJob) -> Result<(), PipelineError> {
         let index = job.index;
         job.reference = self.reference_for(self.log.frames()[index].t_cw);
-        let rgbd = job.rgbd.clone();
         tracing::debug!(frame = index, "held keyframe handed to mapping");
         let view = self.send(job)?;
         self.log.reanchor(index, view);
-        self.tracker.keyframe_made(rgbd, view, index);
+        // Tracking's reference is the held frame already.
+        self.tracker.reference_is_keyframe(view);
         Ok(())
     }
 

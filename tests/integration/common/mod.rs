@@ -82,8 +82,8 @@ pub fn sample(limit: usize) -> geogs::dataset::SequenceDataset {
     geogs::dataset::open_sequence(&dir, &opts).unwrap()
 }
 
-/// The first `limit` frames of the embedded sample at half its size (160×120: colour
-/// averaged, depth subsampled, intrinsics halved), for sessions whose behaviour is under test
+/// The first `limit` frames of the embedded sample at half its size (160×120, resampled as
+/// `geogs run`'s working frames, intrinsics halved), for sessions whose behaviour is under test
 /// rather than their maps: lavapipe's cost grows with the pixels and the map.
 pub fn half_sample(limit: usize) -> HalfSize {
     HalfSize(sample(limit))
@@ -105,13 +105,9 @@ impl geogs::dataset::Dataset for HalfSize {
     fn frame(&self, i: usize) -> Result<geogs::dataset::Frame, geogs::dataset::DatasetError> {
         let mut f = self.0.frame(i)?;
         let (w, h) = (f.rgb.width() / 2, f.rgb.height() / 2);
-        f.rgb = ::image::imageops::resize(&f.rgb, w, h, ::image::imageops::FilterType::Triangle);
-        f.depth = f.depth.map(|d| {
-            let data = (0..w * h)
-                .map(|p| d.get(2 * (p % w), 2 * (p / w)))
-                .collect();
-            geogs::image::DepthImage::new(w, h, data)
-        });
+        // Resampled as `geogs run` prepares its working frames.
+        let small = geogs::slam::run::prepare_frame(f.timestamp, f.rgb, f.depth, w, h);
+        (f.rgb, f.depth) = (small.rgb, small.depth);
         f.intrinsics = f.intrinsics.map(|k| k.scaled_to(w, h));
         Ok(f)
     }

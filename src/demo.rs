@@ -18,11 +18,11 @@ use crate::dataset::{Dataset, SequenceDataset};
 use crate::eval::ate::{ate, AlignMode, AteOptions};
 use crate::eval::image_metrics::{psnr, ImageF64};
 use crate::gpu::GpuContext;
+use crate::run::Preset;
 use crate::service::client::{stream_dataset, StreamEvent, StreamOptions};
 use crate::service::server::{HttpListen, Listeners};
 use crate::service::{ServiceConfig, SessionManager};
 use crate::slam::pipeline::ConfigPatch;
-use crate::slam::run::Preset;
 use crate::trajectory::{Trajectory, TrajectoryFormat};
 
 pub struct DemoOptions {

@@ -16,6 +16,7 @@ pub mod image;
 pub mod outputs;
 pub mod prior;
 pub mod rng;
+pub mod run;
 pub mod service;
 pub mod skips;
 pub mod slam;

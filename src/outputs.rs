@@ -4,6 +4,11 @@
 
 use std::path::{Path, PathBuf};
 
+use anyhow::Context as _;
+
+use crate::slam::pipeline::Pipeline;
+use crate::trajectory::{Trajectory, TrajectoryFormat};
+
 /// A run's or a session's output folder and the name of everything in it.
 #[derive(Clone, Debug)]
 pub struct OutputDir(PathBuf);
@@ -69,4 +74,41 @@ impl OutputDir {
     pub fn finishable(&self) -> PathBuf {
         self.0.join(Self::FINISHABLE)
     }
+}
+
+/// Writes a pipeline's results into `out`: `trajectory.tum` (every frame), `keyframes.tum`
+/// `map.ply` (3DGS layout), `far_field.png` (when the pipeline has one) and `camera.json` (the
+/// working camera, which renders of the saved map need; a monocular run's is the prior's
+/// estimate).
+pub fn write_outputs(pipeline: &Pipeline, out: &Path) -> anyhow::Result<()> {
+    std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
+    let files = crate::outputs::OutputDir::new(out);
+    let frames = pipeline.frames();
+    let times: Vec<f64> = frames.iter().map(|f| f.timestamp).collect();
+    let poses: Vec<_> = frames.iter().map(|f| f.t_cw).collect();
+    Trajectory::from_poses_cw(times, &poses).write(&files.trajectory(), TrajectoryFormat::Tum)?;
+    let kfs = pipeline.keyframe_poses();
+    let kf_traj = Trajectory::from_poses_cw(
+        kfs.iter().map(|k| k.1).collect(),
+        &kfs.iter().map(|k| k.2).collect::<Vec<_>>(),
+    );
+    kf_traj.write(&files.keyframes(), TrajectoryFormat::Tum)?;
+    crate::splat::ply::save_ply(&files.map(), &pipeline.map().read()?)?;
+    let far_path = files.far_field();
+    match pipeline.far_field() {
+        Some(far) => far
+            .snapshot()?
+            .to_image()
+            .save(&far_path)
+            .with_context(|| format!("cannot write {}", far_path.display()))?,
+        // An earlier run's panorama in a reused folder would be composited into this map.
+        None if far_path.exists() => std::fs::remove_file(&far_path)
+            .with_context(|| format!("cannot remove {}", far_path.display()))?,
+        None => {}
+    }
+    std::fs::write(
+        files.camera(),
+        serde_json::to_string_pretty(pipeline.intrinsics())?,
+    )?;
+    Ok(())
 }

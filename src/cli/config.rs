@@ -9,7 +9,7 @@ use anyhow::Result;
 use clap::{Args, Subcommand};
 
 use geogs::geometry::PinholeIntrinsics;
-use geogs::slam::run::{effective_config, ConfigInput, Preset};
+use geogs::run::{effective_config, ConfigInput, Preset};
 
 use super::{parse_size, read_pipeline_config};
 

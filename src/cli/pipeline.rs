@@ -16,8 +16,8 @@ pub struct RunArgs {
     frames: DatasetArgs,
     /// `fast` (CPU-friendly: at most 160 px wide, fewer steps) or `paper` (the paper's settings at
     /// the dataset's resolution).
-    #[arg(long, value_enum, default_value_t = geogs::slam::run::Preset::Fast)]
-    preset: geogs::slam::run::Preset,
+    #[arg(long, value_enum, default_value_t = geogs::run::Preset::Fast)]
+    preset: geogs::run::Preset,
     /// Output folder: trajectory.tum, keyframes.tum, map.ply, far_field.png, renders/,
     /// metrics.json.
     #[arg(long, default_value = "out/run")]
@@ -30,7 +30,7 @@ pub struct RunArgs {
     /// `reference[:scale=S,trans=M,rot_deg=D,depth=F,seed=N]` (evaluation only: the
     /// dataset's reference depth and poses, degraded and seeded).
     #[arg(long, default_value = "depth")]
-    prior: geogs::slam::run::PriorSpec,
+    prior: geogs::run::PriorSpec,
     /// ONNX Runtime execution provider for `--prior vggt:…`.
     #[arg(long, value_enum, default_value_t = geogs::prior::runtime::ExecutionProvider::Cpu)]
     ort_provider: geogs::prior::runtime::ExecutionProvider,
@@ -89,8 +89,8 @@ pub struct DemoArgs {
     #[command(flatten)]
     frames: DatasetArgs,
     /// `fast` (CPU-friendly) or `paper`, as for `geogs run`.
-    #[arg(long, value_enum, default_value_t = geogs::slam::run::Preset::Fast)]
-    preset: geogs::slam::run::Preset,
+    #[arg(long, value_enum, default_value_t = geogs::run::Preset::Fast)]
+    preset: geogs::run::Preset,
     /// Output folder: trajectory, renders, map.ply, log.mcap, summary.json.
     #[arg(long, default_value = "geogs-out")]
     out: PathBuf,
@@ -247,7 +247,7 @@ pub fn run(args: RunArgs) -> Result<()> {
         .transpose()?;
     let ctx = geogs::gpu::GpuContext::new(&Default::default())?;
     let ds = std::sync::Arc::new(ds);
-    let opts = geogs::slam::run::RunOptions {
+    let opts = geogs::run::RunOptions {
         preset,
         prior,
         provider: ort_provider,
@@ -260,7 +260,7 @@ pub fn run(args: RunArgs) -> Result<()> {
         reference,
     };
     let progress = super::progress::TerminalProgress::unless(json, "run");
-    let r = geogs::slam::run::run_dataset(ctx, ds, &opts, &out, &progress)?;
+    let r = geogs::run::run_dataset(ctx, ds, &opts, &out, &progress)?;
     drop(progress);
     if json {
         println!("{}", serde_json::to_string(&r)?);
@@ -390,6 +390,7 @@ fn bench_raster(cmd: BenchCommand) -> Result<()> {
         disable_float_atomics: no_float_atomics,
         disable_subgroups: false,
         force_subgroups,
+        ..Default::default()
     })?;
     let report = geogs::bench::raster(ctx, &data, repeats.max(1), &cases, kernels)?;
     if json {

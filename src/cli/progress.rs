@@ -45,7 +45,7 @@ fn frame_style() -> ProgressStyle {
     .expect("valid template")
 }
 
-impl geogs::slam::run::Progress for TerminalProgress {
+impl geogs::run::Progress for TerminalProgress {
     fn started(&self, total: Option<usize>) {
         if let (Some(bar), Some(n)) = (&self.bar, total) {
             bar.set_length(n as u64);
@@ -93,7 +93,7 @@ impl TerminalProgress {
         keyframes: &mut usize,
     ) {
         *keyframes += usize::from(r.keyframe);
-        use geogs::slam::run::Progress;
+        use geogs::run::Progress;
         self.frame(
             r.sequence as usize,
             Some(total),
@@ -201,7 +201,7 @@ impl<'a> tracing_subscriber::fmt::MakeWriter<'a> for LogWriter {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use geogs::slam::run::Progress;
+    use geogs::run::Progress;
 
     /// A forged line (issue 36: `GET /v1/sessions/x%0A2026-… ERROR geogs: FORGED-LINE`) stays
     /// inside the event that carried it; the event's own newline and the formatter's colours

@@ -189,8 +189,8 @@ pub struct StreamArgs {
     #[arg(long)]
     rate: Option<f64>,
     /// The session's preset: `fast` or `paper`.
-    #[arg(long, value_enum, default_value_t = geogs::slam::run::Preset::Fast)]
-    preset: geogs::slam::run::Preset,
+    #[arg(long, value_enum, default_value_t = geogs::run::Preset::Fast)]
+    preset: geogs::run::Preset,
     /// A label for the session, shown in listings and logs.
     #[arg(long)]
     name: Option<String>,
@@ -209,6 +209,9 @@ pub struct StreamArgs {
     /// Keyframes tracked but not yet mapped before `--overload` applies (0: the server's, 2).
     #[arg(long, default_value_t = 0)]
     max_pending_keyframes: u32,
+    /// `--overload skip-keyframes`: keyframes held for mapping at most (0: the server's, 4).
+    #[arg(long, default_value_t = 0)]
+    max_held_keyframes: u32,
     /// The server's API key, if it has one.
     #[arg(long, env = "GEOGS_API_KEY", hide_env_values = true)]
     api_key: Option<String>,
@@ -387,6 +390,7 @@ pub fn stream(args: StreamArgs) -> anyhow::Result<()> {
         monocular: args.monocular,
         overload: args.overload,
         max_pending_keyframes: args.max_pending_keyframes,
+        max_held_keyframes: args.max_held_keyframes,
         ..Default::default()
     };
     let rt = tokio::runtime::Runtime::new()?;
@@ -421,6 +425,7 @@ pub fn stream(args: StreamArgs) -> anyhow::Result<()> {
                 "keyframe": r.keyframe,
                 "tracking": r.tracking,
                 "mapping_lag": r.mapping_lag,
+                "keyframes_held": r.keyframes_held,
                 "keyframes_revised": r.keyframes_updated.as_ref().map_or(0, |u| u.keyframes.len()),
                 "processing_ms": r.processing_ms,
             });
@@ -447,7 +452,25 @@ pub fn stream(args: StreamArgs) -> anyhow::Result<()> {
             "mapping_lag_max": lags.iter().copied().fold(0.0, f64::max),
             "mapping_lag_mean": lags.iter().sum::<f64>() / lags.len().max(1) as f64,
             "keyframes_skipped": summary.results.last().map_or(0, |r| r.keyframes_skipped),
+            "keyframes_held_max": summary.results.iter().map(|r| r.keyframes_held).max().unwrap_or(0),
+            // Keyframes the session has after close (held keyframes mapped late included;
+            // `keyframes` counts the results that said so when answered).
+            "keyframes_final": summary.session.keyframes,
             "gaussians": summary.session.gaussians,
+            // Per keyframe, and the mapping slices' device time in total (proto Stages).
+            "stages": summary.session.stages.as_ref().map(|t| serde_json::json!({
+                "tracking_ms": t.tracking_ms,
+                "keyframe_selection_ms": t.keyframe_selection_ms,
+                "map_expansion_ms": t.map_expansion_ms,
+                "joint_optimization_ms": t.joint_optimization_ms,
+                "prior_ms": t.prior_ms,
+                "final_adjustment_ms": t.final_adjustment_ms,
+                "loop_detection_ms": t.loop_detection_ms,
+                "pose_graph_ms": t.pose_graph_ms,
+                "global_adjustment_ms": t.global_adjustment_ms,
+                "mapping_device_ms": t.mapping_device_ms,
+                "mapping_wait_ms": t.mapping_wait_ms,
+            })),
             "log_path": summary.session.log_path,
         });
         if show_token {

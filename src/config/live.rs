@@ -20,9 +20,10 @@ pub enum Overload {
     #[default]
     Block,
     /// Tracking goes on: a keyframe wanted while mapping is that far behind is answered as a
-    /// frame and held as tracking's reference, and handed to mapping once it has room (or at
-    /// the end); a newer one replaces a held one, which stays a frame (counted). Fewer
-    /// keyframes, none of them late.
+    /// frame and held (the newest held is tracking's reference); held keyframes go to mapping
+    /// in order as it has room (the rest at the end). Past `max_held` the newest held one is
+    /// replaced and stays a frame (counted). No answer waits; under a sustained overload,
+    /// fewer keyframes.
     SkipKeyframes,
 }
 
@@ -36,6 +37,11 @@ pub struct LiveConfig {
     /// while tracking runs ahead by more than a keyframe's mapping.
     pub max_pending: usize,
     pub overload: Overload,
+    /// Keyframes [`Overload::SkipKeyframes`] holds for mapping at most (so at most
+    /// `max_pending + max_held` keyframes are unmapped). 4: a burst of keyframes (a fast turn)
+    /// is mapped late rather than thinned, as the in-line pipeline would map it; on a GPU
+    /// that keeps up nothing is held.
+    pub max_held: usize,
 }
 
 impl Default for LiveConfig {
@@ -43,6 +49,42 @@ impl Default for LiveConfig {
         Self {
             max_pending: 2,
             overload: Overload::Block,
+            max_held: 4,
+        }
+    }
+}
+
+/// How the users of one device share it (`gpu::turns`): mapping runs in slices that take
+/// turns and give way to tracking.
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct TurnsConfig {
+    /// Mapping slices (optimisation steps) that may run at once across sessions. 1: the
+    /// device's queue runs one submission at a time anyway, and on lavapipe each slice has
+    /// every core; sessions' steps alternate.
+    pub mapping_slices: usize,
+    /// How long a slice waits for tracking in progress before it starts anyway (ms). 50: a
+    /// frame's tracking at 160×120 on lavapipe takes tens of ms, so a frame in progress
+    /// finishes first; a steady stream of frames slows mapping, never stops it.
+    pub max_yield_ms: f64,
+}
+
+impl Default for TurnsConfig {
+    fn default() -> Self {
+        Self {
+            mapping_slices: 1,
+            max_yield_ms: 50.0,
+        }
+    }
+}
+
+impl TurnsConfig {
+    /// No waiting: for users of one device that are not sessions of one server (tests run
+    /// in parallel on a shared test device), whose steps must not hold each other up.
+    pub fn unshared() -> Self {
+        Self {
+            mapping_slices: usize::MAX,
+            max_yield_ms: 0.0,
         }
     }
 }

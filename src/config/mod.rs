@@ -26,7 +26,7 @@
 //! [`PinholeIntrinsics`](crate::geometry::PinholeIntrinsics)). Behaviour stays with the code
 //! that uses it (inherent `impl` blocks there: `CornerParams::detect`, `DogParams::validate`,
 //! …), and the modules where these types used to live re-export them, so
-//! `slam::pipeline::PipelineConfig`, `slam::run::Preset`, `splat::loss::LossWeights` and the
+//! `slam::pipeline::PipelineConfig`, `run::Preset`, `splat::loss::LossWeights` and the
 //! like still work. What the server itself is given (`service::ServiceConfig`) is not here:
 //! it holds loaded models and connection limits, not plain data.
 
@@ -37,7 +37,7 @@ mod patch;
 mod pipeline;
 mod presets;
 
-pub use live::{LiveConfig, Overload};
+pub use live::{LiveConfig, Overload, TurnsConfig};
 pub use optim::{LearningRates, LossWeights, OptimConfig};
 pub use parts::{
     BackfillKeyframes, CornerParams, DogParams, ExpandParams, FarFieldConfig, FlowParams, LkParams,

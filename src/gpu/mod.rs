@@ -13,6 +13,7 @@ mod reduce;
 mod scan;
 pub mod shader;
 mod sort;
+pub mod turns;
 
 pub use reduce::Reduce;
 pub use scan::Scan;
@@ -44,6 +45,8 @@ pub struct GpuOptions {
     /// Use subgroup reductions even on CPU adapters, where they are slower than plain float
     /// atomics (lavapipe: BENCHMARKS.md, Rasterizer).
     pub force_subgroups: bool,
+    /// How the device's users take turns (mapping slices, tracking first).
+    pub turns: turns::TurnsConfig,
 }
 
 /// A device and queue plus what the stages need to know about the adapter.
@@ -60,6 +63,8 @@ pub struct GpuContext {
     /// device: each session's stages would otherwise compile the same shaders again (on
     /// lavapipe an LLVM JIT compile each) while a long-running server's memory grew.
     pipelines: std::sync::Mutex<std::collections::HashMap<(String, String), wgpu::ComputePipeline>>,
+    /// Turns of every session's mapping and tracking on this device.
+    turns: turns::Turns,
 }
 
 impl GpuContext {
@@ -137,7 +142,13 @@ impl GpuContext {
             subgroups,
             limits,
             pipelines: Default::default(),
+            turns: turns::Turns::new(opts.turns),
         }))
+    }
+
+    /// The device's turns: mapping slices wait on them, tracking holds them up.
+    pub fn turns(&self) -> &turns::Turns {
+        &self.turns
     }
 
     /// A one-line description of the adapter, for benchmark output.
@@ -425,6 +436,11 @@ pub(crate) mod test_util {
 
     /// A context of its own, for a test that counts what a device compiled.
     pub fn fresh_gpu(opts: &GpuOptions) -> Option<Arc<GpuContext>> {
+        // Tests in parallel share the device; they are not one server's sessions.
+        let opts = &GpuOptions {
+            turns: turns::TurnsConfig::unshared(),
+            ..opts.clone()
+        };
         match GpuContext::new(opts) {
             Ok(g) => Some(g),
             Err(e) => {

@@ -10,7 +10,7 @@ use tokio::sync::{mpsc, Semaphore};
 use tokio_stream::wrappers::ReceiverStream;
 
 use crate::dataset::Dataset;
-use crate::slam::run::Preset;
+use crate::run::Preset;
 
 use super::proto;
 use super::proto::reconstruction_client::ReconstructionClient;
@@ -34,6 +34,8 @@ pub struct StreamOptions {
     /// default, block), and after how many keyframes (0: the server's default).
     pub overload: Option<crate::slam::live::Overload>,
     pub max_pending_keyframes: u32,
+    /// Keyframes held for mapping at most under skip_keyframes (0: the server's).
+    pub max_held_keyframes: u32,
 }
 
 impl Default for StreamOptions {
@@ -49,6 +51,7 @@ impl Default for StreamOptions {
             monocular: false,
             overload: None,
             max_pending_keyframes: 0,
+            max_held_keyframes: 0,
         }
     }
 }
@@ -163,6 +166,7 @@ pub async fn stream_dataset(
             Some(crate::slam::live::Overload::SkipKeyframes) => proto::Overload::SkipKeyframes,
         } as i32,
         max_pending_keyframes: opts.max_pending_keyframes,
+        max_held_keyframes: opts.max_held_keyframes,
         ..Default::default()
     });
     if let Some(key) = &opts.api_key {

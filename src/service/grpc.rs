@@ -11,8 +11,8 @@ use tonic::{Request, Response, Status, Streaming};
 use tracing::Instrument;
 
 use crate::geometry::PinholeIntrinsics;
+use crate::run::Preset;
 use crate::slam::live::{LiveConfig, Overload};
-use crate::slam::run::Preset;
 
 use super::frames::decode_frame;
 use super::proto;
@@ -70,7 +70,9 @@ pub fn preset_from_proto(p: i32) -> Result<Option<Preset>, Status> {
 }
 
 /// The session's mapping-behind-tracking settings from `CreateSessionRequest`.
-fn live_from_proto(overload: i32, max_pending: u32) -> Result<LiveConfig, Status> {
+fn live_from_proto(r: &proto::CreateSessionRequest) -> Result<LiveConfig, Status> {
+    let (overload, max_pending, max_held) =
+        (r.overload, r.max_pending_keyframes, r.max_held_keyframes);
     let overload = match proto::Overload::try_from(overload) {
         Ok(proto::Overload::Unspecified | proto::Overload::Block) => Overload::Block,
         Ok(proto::Overload::SkipKeyframes) => Overload::SkipKeyframes,
@@ -81,19 +83,17 @@ fn live_from_proto(overload: i32, max_pending: u32) -> Result<LiveConfig, Status
         }
     };
     let default = LiveConfig::default();
-    let max_pending = match max_pending {
-        0 => default.max_pending,
-        n @ 1..=64 => n as usize,
-        n => {
-            return Err(Status::invalid_argument(format!(
-                "max_pending_keyframes {n}: give 1 to 64 (0: the default, {})",
-                default.max_pending
-            )))
-        }
+    let bounded = |n: u32, name: &str, default: usize| match n {
+        0 => Ok(default),
+        1..=64 => Ok(n as usize),
+        n => Err(Status::invalid_argument(format!(
+            "{name} {n}: give 1 to 64 (0: the default, {default})"
+        ))),
     };
     Ok(LiveConfig {
-        max_pending,
+        max_pending: bounded(max_pending, "max_pending_keyframes", default.max_pending)?,
         overload,
+        max_held: bounded(max_held, "max_held_keyframes", default.max_held)?,
     })
 }
 
@@ -164,6 +164,19 @@ pub fn info_to_proto(s: &SessionSnapshot, audience: Audience) -> proto::SessionI
             max_frame_bytes: s.max_frame_bytes as u64,
             idle_timeout_s: s.idle_timeout.as_secs() as u32,
         }),
+        stages: s.stages.as_ref().filter(|_| owner).map(|t| proto::Stages {
+            tracking_ms: t.tracking_ms,
+            keyframe_selection_ms: t.keyframe_selection_ms,
+            map_expansion_ms: t.map_expansion_ms,
+            joint_optimization_ms: t.joint_optimization_ms,
+            prior_ms: t.prior_ms,
+            final_adjustment_ms: t.final_adjustment_ms,
+            loop_detection_ms: t.loop_detection_ms,
+            pose_graph_ms: t.pose_graph_ms,
+            global_adjustment_ms: t.global_adjustment_ms,
+            mapping_device_ms: t.mapping_device_ms,
+            mapping_wait_ms: t.mapping_wait_ms,
+        }),
     }
 }
 
@@ -202,6 +215,8 @@ fn result_to_proto(r: &FrameReport) -> proto::FrameResult {
         anchor_index: r.anchor_index as u64,
         mapping_lag: r.mapping_lag,
         keyframes_skipped: r.keyframes_skipped,
+        keyframes_held: r.keyframes_held,
+        keyframes_from_held: r.keyframes_from_held.iter().map(|&i| i as u64).collect(),
     }
 }
 
@@ -463,6 +478,7 @@ impl Reconstruction for ReconstructionService {
             }
         };
         let limits = r.limits.unwrap_or_default();
+        let live = live_from_proto(&r)?;
         let opts = SessionOptions {
             request_id: r.request_id,
             name: r.name,
@@ -472,7 +488,7 @@ impl Reconstruction for ReconstructionService {
             max_gaussians: Some(limits.max_gaussians),
             max_frame_bytes: Some(limits.max_frame_bytes as usize),
             idle_timeout: Some(Duration::from_secs(limits.idle_timeout_s as u64)),
-            live: live_from_proto(r.overload, r.max_pending_keyframes)?,
+            live,
         };
         let (session, _created) = self.manager.create_for(client.as_deref(), opts)?;
         let resp = proto::CreateSessionResponse {

@@ -98,6 +98,10 @@ pub struct Gauges {
     pub queued_frames: usize,
     pub gaussians: u64,
     pub draining: bool,
+    /// The device's turns (gpu::turns), since start.
+    pub turns: crate::gpu::turns::TurnStats,
+    /// (session id, device time of its mapping slices in s) for the sessions in memory.
+    pub session_device_s: Vec<(String, f64)>,
 }
 
 impl Metrics {
@@ -190,6 +194,44 @@ impl Metrics {
             "1 while the server drains after SIGTERM.",
         );
         let _ = writeln!(o, "geogs_draining {}", u8::from(g.draining));
+        let turns = [
+            (
+                "geogs_mapping_slices_total",
+                "Mapping slices (optimisation steps that update a map) run on the device.",
+                g.turns.slices as f64,
+            ),
+            (
+                "geogs_mapping_device_seconds_total",
+                "Device time the mapping slices held, all sessions.",
+                g.turns.mapping_s,
+            ),
+            (
+                "geogs_mapping_wait_seconds_total",
+                "Time mapping slices waited for their turn (other sessions' slices, tracking).",
+                g.turns.waited_s,
+            ),
+            (
+                "geogs_mapping_slices_yielded_out_total",
+                "Mapping slices that started during tracking after waiting the longest yield.",
+                g.turns.yielded_out as f64,
+            ),
+        ];
+        for (name, help, v) in turns {
+            head(&mut o, name, "counter", help);
+            let _ = writeln!(o, "{name} {v}");
+        }
+        head(
+            &mut o,
+            "geogs_session_mapping_device_seconds",
+            "gauge",
+            "Device time of each in-memory session's mapping slices.",
+        );
+        for (id, s) in &g.session_device_s {
+            let _ = writeln!(
+                o,
+                "geogs_session_mapping_device_seconds{{session=\"{id}\"}} {s}"
+            );
+        }
         head(
             &mut o,
             "geogs_frame_processing_seconds",

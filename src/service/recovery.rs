@@ -7,7 +7,7 @@ use std::path::{Path, PathBuf};
 use std::time::{Duration, SystemTime};
 
 use crate::geometry::PinholeIntrinsics;
-use crate::slam::run::Preset;
+use crate::run::Preset;
 
 use super::recorder::read_header;
 use super::session::SessionPrior;

@@ -8,8 +8,8 @@ use std::sync::Arc;
 use anyhow::{Context, Result};
 
 use crate::gpu::GpuContext;
+use crate::run::{run_frames, Preset, RunReport, RunSetup};
 use crate::slam::pipeline::ConfigPatch;
-use crate::slam::run::{run_frames, Preset, RunReport, RunSetup};
 
 use super::frames::decode_frame;
 use super::recorder::read_frames;
@@ -26,7 +26,7 @@ pub fn replay(
     ctx: Arc<GpuContext>,
     log: &Path,
     out: &Path,
-    progress: &dyn crate::slam::run::Progress,
+    progress: &dyn crate::run::Progress,
 ) -> Result<Replay> {
     let l = read_frames(log)?;
     if l.session["prior"]

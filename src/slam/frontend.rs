@@ -98,8 +98,9 @@ impl FrameLog {
 /// The last keyframe as a tracking reference.
 struct ReferenceKeyframe {
     rgbd: RgbdImage,
-    /// Its view index (the mapper's numbering) and frame index (its pose is its frame's in
-    /// the [`FrameLog`], which follows the mapper).
+    /// The view index (the mapper's numbering) frames are anchored at: this keyframe's, or
+    /// while keyframes are held for mapping, the newest keyframe mapping has. Its frame index
+    /// (its pose is its frame's in the [`FrameLog`], which follows the mapper).
     view: usize,
     frame: usize,
 }
@@ -205,15 +206,16 @@ impl DepthTracker {
         }
     }
 
-    /// The held reference ([`hold_reference`](Self::hold_reference)) became keyframe `view`.
-    pub fn reference_is_keyframe(&mut self, view: usize) {
+    /// A held keyframe became keyframe `view`: frames are anchored there from now (the
+    /// reference image stays the newest held frame's, [`hold_reference`](Self::hold_reference)).
+    pub fn anchor_at(&mut self, view: usize) {
         if let Some(k) = &mut self.keyframe {
             k.view = view;
         }
     }
 
-    /// The reference keyframe's view index (`None` before the first keyframe).
-    pub fn reference_view(&self) -> Option<usize> {
+    /// The view index frames are anchored at (`None` before the first keyframe).
+    pub fn anchor_view(&self) -> Option<usize> {
         self.keyframe.as_ref().map(|k| k.view)
     }
 

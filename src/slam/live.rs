@@ -17,11 +17,13 @@
 //! optical-flow test, the paper's, always runs), and past `max_pending` keyframes the
 //! [`Overload`] policy applies. Under [`Overload::SkipKeyframes`] a keyframe wanted while
 //! mapping is behind is *held*: answered as a frame, it becomes tracking's reference at once
-//! (so tracking never drifts from an ever older keyframe), and it goes to mapping as soon as
-//! mapping has room (or at the end), when it and the frames tracked against it are anchored
-//! at it and [`KeyframesUpdated`] lists it; a newer wanted keyframe replaces a held one, which
-//! stays a frame (counted in [`LivePipeline::keyframes_skipped`]).
+//! (so tracking never drifts from an ever older keyframe), and held keyframes go to mapping in
+//! order as it has room (the rest at the end), when each and the frames tracked since are
+//! anchored at it and [`KeyframesUpdated`] lists it. Past `max_held` held keyframes a newer
+//! wanted one replaces the newest held, which stays a frame (counted in
+//! [`LivePipeline::keyframes_skipped`]).
 
+use std::collections::VecDeque;
 use std::sync::mpsc::{self, Receiver, Sender, TryRecvError};
 use std::sync::{Arc, Mutex, MutexGuard};
 use std::thread::JoinHandle;
@@ -74,8 +76,14 @@ pub struct LiveOutput {
     pub frame: FrameOutput,
     /// Keyframe revisions that arrived since the previous answer (oldest first).
     pub updates: Vec<KeyframesUpdated>,
-    /// Keyframes tracked but not yet mapped, after this frame.
+    /// Keyframes handed to mapping but not mapped yet, after this frame.
     pub mapping_lag: usize,
+    /// Keyframes held for mapping after this frame ([`Overload::SkipKeyframes`]).
+    pub keyframes_held: usize,
+    /// Held keyframes handed to mapping at this frame (frame indices, oldest first): each is
+    /// a keyframe from now, and it and the frames after it answered before this one are
+    /// anchored at it, at their poses (see [`FrameLog::reanchor`]).
+    pub keyframes_from_held: Vec<usize>,
     /// The optical-flow test wanted a keyframe here that [`Overload::SkipKeyframes`] did not
     /// make at once: the frame is held (see the module docs).
     pub keyframe_skipped: bool,
@@ -93,6 +101,8 @@ struct Report {
 /// An RGB-D session with mapping behind tracking (see the module docs).
 pub struct LivePipeline {
     shared: Arc<Mutex<Pipeline>>,
+    /// The device, whose turns a frame's tracking holds (mapping slices give way to it).
+    ctx: Arc<crate::gpu::GpuContext>,
     tracker: DepthTracker,
     log: FrameLog,
     intrinsics: PinholeIntrinsics,
@@ -106,9 +116,9 @@ pub struct LivePipeline {
     sent: usize,
     mapped: usize,
     skipped: usize,
-    /// The keyframe [`Overload::SkipKeyframes`] holds until mapping has room (its
-    /// `reference` is set when it is handed over).
-    held: Option<KeyframeJob>,
+    /// The keyframes [`Overload::SkipKeyframes`] holds until mapping has room, oldest first
+    /// (each one's `reference` is set when it is handed over).
+    held: VecDeque<KeyframeJob>,
     snapshot: MapperSnapshot,
     /// Why mapping stopped, once it has.
     stopped: Option<String>,
@@ -168,6 +178,7 @@ impl LivePipeline {
             return Err(StaysInline { pipeline, why });
         }
         let intrinsics = *pipeline.intrinsics();
+        let ctx = pipeline.gpu().clone();
         // What status shows before the first keyframe is mapped.
         let snapshot = MapperSnapshot {
             map_full: pipeline.map_full(),
@@ -190,6 +201,7 @@ impl LivePipeline {
             .expect("spawning the mapper thread");
         Ok(Self {
             shared,
+            ctx,
             tracker,
             log,
             intrinsics,
@@ -201,7 +213,7 @@ impl LivePipeline {
             sent: 0,
             mapped: 0,
             skipped: 0,
-            held: None,
+            held: VecDeque::new(),
             snapshot,
             stopped: None,
             tracking_ms: 0.0,
@@ -228,6 +240,9 @@ impl LivePipeline {
             });
         }
         let depth = super::pipeline::checked_depth(&frame, index)?;
+        // Mapping slices (this session's and others') give way while the frame is tracked.
+        let ctx = self.ctx.clone();
+        let tracking_turn = ctx.turns().tracking();
         let t0 = StageTimer::start("tracking");
         let gray = GrayImage::from_rgb8(&frame.rgb);
         let current = RgbdImage::new(w, h, gray.data.clone(), depth.data.clone());
@@ -240,11 +255,15 @@ impl LivePipeline {
 
         let t1 = StageTimer::start("keyframe_selection");
         let skip = self.cfg.overload == Overload::SkipKeyframes;
-        if !self.behind() {
-            if let Some(job) = self.held.take() {
-                self.hand_over(job)?;
-            }
+        let mut from_held = Vec::new();
+        while !self.behind() {
+            let Some(job) = self.held.pop_front() else {
+                break;
+            };
+            from_held.push(job.index);
+            self.hand_over(job)?;
         }
+        // Held keyframes remain only while mapping is behind: a new one joins them.
         let behind = self.behind();
         let allow = !(behind && skip);
         // Under skip_keyframes a wanted keyframe is made or held: either way the flow test
@@ -262,6 +281,7 @@ impl LivePipeline {
             }
         }
         self.selection_ms += t1.ms();
+        drop(tracking_turn);
         let skipped = hold;
         if hold {
             tracing::debug!(index, lag = self.sent - self.mapped, "keyframe held");
@@ -292,19 +312,17 @@ impl LivePipeline {
             self.tracker.keyframe_made(current.clone(), view, index);
             self.log.push(out, view, t_cw);
         } else {
-            let view = self
-                .tracker
-                .reference_view()
-                .expect("frame 0 is a keyframe");
+            let view = self.tracker.anchor_view().expect("frame 0 is a keyframe");
             let t_ref = self.log.frames()[self.keyframes[view].0].t_cw;
             self.log.push(out, view, t_ref);
             if hold {
-                if let Some(replaced) = self.held.take() {
+                if self.held.len() >= self.cfg.max_held.max(1) {
+                    let replaced = self.held.pop_back().expect("held is full");
                     tracing::debug!(frame = replaced.index, "held keyframe replaced");
                     self.skipped += 1;
                 }
                 self.tracker.hold_reference(current.clone(), index);
-                self.held = Some(KeyframeJob {
+                self.held.push_back(KeyframeJob {
                     index,
                     timestamp: frame.timestamp,
                     reference: None,
@@ -320,6 +338,8 @@ impl LivePipeline {
             frame: out,
             updates,
             mapping_lag: self.sent - self.mapped,
+            keyframes_held: self.held.len(),
+            keyframes_from_held: from_held,
             keyframe_skipped: skipped,
         })
     }
@@ -332,7 +352,7 @@ impl LivePipeline {
     /// A keyframe at `t_cw`: tracking's reference keyframe (view index) and its pose relative
     /// to it, as the mapper composes them (`None` for the first).
     fn reference_for(&self, t_cw: Se3) -> Option<(usize, Se3)> {
-        self.tracker.reference_view().map(|v| {
+        self.tracker.anchor_view().map(|v| {
             let t_ref = self.log.frames()[self.keyframes[v].0].t_cw;
             (v, t_cw * t_ref.inverse())
         })
@@ -351,16 +371,17 @@ impl LivePipeline {
         Ok(view)
     }
 
-    /// Hands the held keyframe to mapping, tracked from the last keyframe mapping had; it and
-    /// the frames tracked against it are anchored at it from now.
+    /// Hands the oldest held keyframe to mapping, tracked from the last keyframe mapping had;
+    /// it and the frames since are anchored at it from now.
     fn hand_over(&mut self, mut job: KeyframeJob) -> Result<(), PipelineError> {
         let index = job.index;
         job.reference = self.reference_for(self.log.frames()[index].t_cw);
         tracing::debug!(frame = index, "held keyframe handed to mapping");
         let view = self.send(job)?;
         self.log.reanchor(index, view);
-        // Tracking's reference is the held frame already.
-        self.tracker.reference_is_keyframe(view);
+        // Tracking's reference image is the newest held frame already; frames from now are
+        // anchored at the newest keyframe mapping has.
+        self.tracker.anchor_at(view);
         Ok(())
     }
 
@@ -465,6 +486,11 @@ impl LivePipeline {
         self.sent - self.mapped
     }
 
+    /// Keyframes held for mapping now ([`Overload::SkipKeyframes`]).
+    pub fn keyframes_held(&self) -> usize {
+        self.held.len()
+    }
+
     /// Keyframes [`Overload::SkipKeyframes`] held and then replaced by a newer one before
     /// mapping had room: they stay frames.
     pub fn keyframes_skipped(&self) -> usize {
@@ -507,8 +533,11 @@ impl LivePipeline {
     /// ([`Pipeline::finish`]) is the caller's.
     pub fn finish(mut self) -> (Pipeline, Vec<KeyframesUpdated>, Option<PipelineError>) {
         let mut error = None;
-        if let Some(job) = self.held.take() {
-            error = self.hand_over(job).err();
+        while let Some(job) = self.held.pop_front() {
+            if let Err(e) = self.hand_over(job) {
+                error = Some(e);
+                break;
+            }
         }
         self.jobs = None;
         if let Some(t) = self.thread.take() {

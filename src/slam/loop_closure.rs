@@ -548,7 +548,7 @@ mod tests {
 
     fn working(ds: &crate::dataset::SequenceDataset, i: usize) -> (::image::RgbImage, RgbdImage) {
         let f = ds.frame(i).unwrap();
-        let p = crate::slam::run::prepare_frame(0.0, f.rgb, f.depth, 160, 120);
+        let p = crate::slam::pipeline::prepare_frame(0.0, f.rgb, f.depth, 160, 120);
         let gray = GrayImage::from_rgb8(&p.rgb).data;
         let depth = p.depth.unwrap().data;
         (p.rgb.clone(), RgbdImage::new(160, 120, gray, depth))

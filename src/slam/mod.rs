@@ -14,7 +14,6 @@ pub mod pipeline;
 pub mod place;
 pub mod pose_graph;
 pub mod prune;
-pub mod run;
 pub mod scale;
 pub mod sparse_init;
 pub mod tracking;

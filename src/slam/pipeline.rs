@@ -103,7 +103,7 @@ pub struct FrameInput {
     pub rgb: RgbImage,
     pub depth: Option<DepthImage>,
     /// The frame as it arrived, when `rgb` is a reduced copy of it
-    /// ([`prepare_frame`](crate::slam::run::prepare_frame)): the learned models (VGGT, MegaLoc)
+    /// ([`prepare_frame`](crate::slam::pipeline::prepare_frame)): the learned models (VGGT, MegaLoc)
     /// see it, as upstream feeds them the original images; their answers come back at `rgb`'s
     /// resolution.
     pub full_rgb: Option<Arc<RgbImage>>,
@@ -141,6 +141,30 @@ pub struct FrameOutput {
     pub loop_closed: bool,
 }
 
+/// Brings a frame to the working resolution `w × h`: colour with a triangle filter, depth by
+/// [`DepthImage::resize_area`] (which keeps the two aligned). The server and `geogs run` share
+/// this, so that a streamed session reproduces an offline run.
+pub fn prepare_frame(
+    timestamp: f64,
+    rgb: RgbImage,
+    depth: Option<DepthImage>,
+    w: u32,
+    h: u32,
+) -> FrameInput {
+    let (rgb, full_rgb) = if rgb.dimensions() == (w, h) {
+        (rgb, None)
+    } else {
+        let small = ::image::imageops::resize(&rgb, w, h, ::image::imageops::FilterType::Triangle);
+        (small, Some(Arc::new(rgb)))
+    };
+    FrameInput {
+        timestamp,
+        rgb,
+        depth: depth.map(|d| d.resize_area(w, h)),
+        full_rgb,
+    }
+}
+
 /// Mean milliseconds per keyframe of the stages (named like the paper's Table III rows).
 #[derive(Clone, Debug, Default, serde::Serialize)]
 pub struct StageTimes {
@@ -157,6 +181,11 @@ pub struct StageTimes {
     pub loop_detection_ms: f64,
     pub pose_graph_ms: f64,
     pub global_adjustment_ms: f64,
+    /// The device time of the pipeline's mapping slices (optimisation steps that update the
+    /// map, `gpu::turns`) and the time they waited for their turn, in total (not per keyframe):
+    /// what this session cost the shared device.
+    pub mapping_device_ms: f64,
+    pub mapping_wait_ms: f64,
 }
 
 /// `t_cw` moved by one step of the drift random walk (see [`DriftInjection`]): the step's
@@ -350,6 +379,11 @@ impl Pipeline {
         &self.map
     }
 
+    /// The device the pipeline runs on.
+    pub fn gpu(&self) -> &Arc<GpuContext> {
+        &self.ctx
+    }
+
     pub fn intrinsics(&self) -> &PinholeIntrinsics {
         &self.intrinsics
     }
@@ -423,6 +457,8 @@ impl Pipeline {
                 .as_ref()
                 .map_or(0.0, |l| l.stats.pose_graph_ms / n),
             global_adjustment_ms: self.totals.global_adjustment_ms / n,
+            mapping_device_ms: self.trainer.turn_times.device_s * 1e3,
+            mapping_wait_ms: self.trainer.turn_times.waited_s * 1e3,
         }
     }
 
@@ -538,7 +574,7 @@ impl Pipeline {
             // pose as it is now.
             let reference = self
                 .tracker
-                .reference_view()
+                .anchor_view()
                 .map(|v| (v, t_cw * self.views[v].camera.t_cw.inverse()));
             let job = KeyframeJob {
                 index,

@@ -130,7 +130,7 @@ mod tests {
 
     fn working(ds: &dyn Dataset, i: usize) -> RgbdImage {
         let f = ds.frame(i).unwrap();
-        let p = crate::slam::run::prepare_frame(0.0, f.rgb, f.depth, 160, 120);
+        let p = crate::slam::pipeline::prepare_frame(0.0, f.rgb, f.depth, 160, 120);
         let gray = GrayImage::from_rgb8(&p.rgb).data;
         RgbdImage::new(160, 120, gray, p.depth.unwrap().data)
     }

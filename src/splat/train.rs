@@ -97,6 +97,17 @@ pub struct Trainer {
     /// Composited behind the map in every step's render when present; learns in the steps
     /// that update the map, from target pixels without depth.
     pub far_field: Option<GpuFarField>,
+    /// This trainer's mapping slices so far (gpu::turns): the device time they held and the
+    /// time they waited for their turn.
+    pub turn_times: TurnTimes,
+}
+
+/// Device time of one user's mapping slices (gpu::turns), summed.
+#[derive(Clone, Copy, Debug, Default, PartialEq, serde::Serialize)]
+pub struct TurnTimes {
+    pub slices: u64,
+    pub device_s: f64,
+    pub waited_s: f64,
 }
 
 impl Trainer {
@@ -107,6 +118,7 @@ impl Trainer {
             pyramid: PyramidStage::new(ctx.clone()),
             adam: Adam::new(ctx.clone(), lr),
             far_field: None,
+            turn_times: TurnTimes::default(),
             ctx,
         }
     }
@@ -150,6 +162,13 @@ impl Trainer {
         update_map: bool,
     ) -> Result<StepStats, GpuError> {
         let ctx = self.ctx.clone();
+        // A step that updates the map is one mapping slice; one that moves only poses is
+        // tracking, which mapping gives way to (gpu::turns).
+        let (_slice, _tracking) = if update_map {
+            (Some(ctx.turns().mapping()), None)
+        } else {
+            (None, Some(ctx.turns().tracking()))
+        };
         let mut enc = ctx.device.create_command_encoder(&Default::default());
         map.clear_grads(&mut enc);
         ctx.queue.submit([enc.finish()]);
@@ -201,6 +220,11 @@ impl Trainer {
                     .optimizer
                     .step_exposure(v.exposure, [sums[1] as f64, sums[2] as f64]);
             }
+        }
+        if let Some(slice) = &_slice {
+            self.turn_times.slices += 1;
+            self.turn_times.device_s += slice.held().as_secs_f64();
+            self.turn_times.waited_s += slice.waited().as_secs_f64();
         }
         Ok(stats)
     }

@@ -10,12 +10,13 @@ use std::sync::Arc;
 use geogs::dataset::{open_sequence, Dataset, OpenOptions, SequenceDataset};
 use geogs::eval::image_metrics::{psnr, ImageF64};
 use geogs::gpu::GpuContext;
+use geogs::run::Preset;
 use geogs::service::client::{stream_dataset, StreamOptions};
 use geogs::service::proto::{self, reconstruction_client::ReconstructionClient};
 use geogs::service::server::{HttpListen, Listeners, RunningServer};
 use geogs::service::{ServiceConfig, SessionManager};
+use geogs::slam::pipeline::prepare_frame;
 use geogs::slam::pipeline::{ConfigPatch, Pipeline};
-use geogs::slam::run::{prepare_frame, Preset};
 use reqwest::StatusCode;
 
 const FRAMES: usize = 8;
@@ -479,6 +480,24 @@ fn rest_serves_a_live_and_a_finished_session() {
         assert!(again.contains("event: end"), "{again}");
         let info: serde_json::Value = get(&http, s.clone(), tok).await.json().await.unwrap();
         assert_eq!(info["state"], "closed", "{info}");
+        // The session's mapping slices held the device, and both its status and /metrics
+        // say for how long.
+        let device_ms = info["stages_ms_per_keyframe"]["mapping_device_ms"]
+            .as_f64()
+            .unwrap();
+        assert!(device_ms > 0.0, "{info}");
+        let metrics = get(&http, format!("{base}/metrics"), None)
+            .await
+            .text()
+            .await
+            .unwrap();
+        let gauge = format!("geogs_session_mapping_device_seconds{{session=\"{id}\"}} ");
+        let line = metrics.lines().find(|l| l.starts_with(&gauge));
+        let seconds: f64 = line.and_then(|l| l[gauge.len()..].parse().ok()).unwrap();
+        assert!(
+            (seconds - device_ms / 1e3).abs() < 1e-9,
+            "{line:?} vs {device_ms} ms"
+        );
         let tum = get(&http, format!("{s}/trajectory"), tok)
             .await
             .text()
@@ -567,6 +586,11 @@ fn check_metrics(text: &str, frames: usize) {
         text.contains(&format!("geogs_frames_processed_total {frames}\n")),
         "{text}"
     );
+    // Each session's mapping device time is a gauge.
+    assert!(
+        text.contains("geogs_session_mapping_device_seconds{session=\""),
+        "{text}"
+    );
     let Some(py) = common::python_with("prometheus_client") else {
         return;
     };
@@ -576,6 +600,9 @@ from prometheus_client.parser import text_string_to_metric_families
 fams = {f.name: f for f in text_string_to_metric_families(sys.stdin.read())}
 assert fams["geogs_frame_processing_seconds"].type == "histogram", fams.keys()
 assert fams["geogs_sessions"].type == "gauge"
+dev = fams["geogs_session_mapping_device_seconds"].samples
+assert dev and "session" in dev[0].labels, dev
+assert fams["geogs_mapping_slices"].type == "counter"
 n = sum(s.value for s in fams["geogs_frame_processing_seconds"].samples if s.name.endswith("_count"))
 print(int(n))
 "#;

@@ -9,13 +9,14 @@ use std::sync::Arc;
 
 use geogs::dataset::Dataset;
 use geogs::gpu::GpuContext;
+use geogs::run::Preset;
 use geogs::service::client::{
     encode_frame, frame_message, open_message, stream_dataset, StreamOptions,
 };
 use geogs::service::proto::{self, reconstruction_client::ReconstructionClient};
 use geogs::service::{ServiceConfig, SessionManager};
+use geogs::slam::pipeline::prepare_frame;
 use geogs::slam::pipeline::{ConfigPatch, Pipeline, PipelineConfig};
-use geogs::slam::run::{prepare_frame, Preset};
 use tokio::sync::mpsc;
 use tokio_stream::wrappers::ReceiverStream;
 use tonic::Code;
@@ -1526,6 +1527,10 @@ fn results_do_not_wait_for_mapping_and_revisions_reach_the_client() {
         }
         assert_eq!(summary.session.state, proto::SessionState::Closed as i32);
         assert_eq!(summary.session.keyframes as usize, keyframes.len());
+        // The session's mapping held the device, and says for how long.
+        let stages = summary.session.stages.expect("the owner sees the stages");
+        assert!(stages.mapping_device_ms > 0.0, "{stages:?}");
+        assert!(stages.joint_optimization_ms > 0.0, "{stages:?}");
         let dir = server.data.path().join(&summary.session_id);
         let lines = |f: &str| {
             std::fs::read_to_string(dir.join(f))

@@ -132,6 +132,14 @@ def main():
     e = expect_error(400, lambda: session.render(pose=[0, 0, 0, 0, 0, 0, 0]))
     assert "quaternion" in e.detail
     expect_error("NOT_FOUND", lambda: list(client.session("0" * 32, "x").stream(frames[:1])))
+    # The overload settings reach the server, which checks them.
+    e = expect_error("INVALID_ARGUMENT", lambda: client.create_session(overload="skip_keyframes", max_held_keyframes=65))
+    assert "max_held_keyframes" in e.detail, e.detail
+    try:
+        client.create_session(overload="drop")
+        raise AssertionError("an unknown overload is refused")
+    except ValueError:
+        pass
     session.delete()
     expect_error(404, lambda: session.info())
     print("python client: ok")

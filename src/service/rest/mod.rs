@@ -807,6 +807,7 @@ mod tests {
             processing_ms: 2.0,
             anchor_index: 4,
             mapping_lag: 0,
+            keyframes_from_held: Vec::new(),
         });
         let (name, data) = frame.name_and_data();
         let v: serde_json::Value = serde_json::from_str(&data).unwrap();

@@ -41,7 +41,7 @@ pub struct SessionSummary {
     pub prior: crate::service::session::SessionPrior,
     /// `fast` or `paper`.
     #[schema(value_type = String, example = "fast")]
-    pub preset: crate::slam::run::Preset,
+    pub preset: crate::run::Preset,
     pub frames_received: u64,
     pub frames_processed: u64,
     pub keyframes: u64,
@@ -145,6 +145,10 @@ pub struct Stages {
     pub loop_detection_ms: f64,
     pub pose_graph_ms: f64,
     pub global_adjustment_ms: f64,
+    /// In total: the device time of the session's mapping slices (optimisation steps that
+    /// update the map) and the time they waited for their turn on the shared device.
+    pub mapping_device_ms: f64,
+    pub mapping_wait_ms: f64,
 }
 
 impl From<&StageTimes> for Stages {
@@ -159,6 +163,8 @@ impl From<&StageTimes> for Stages {
             loop_detection_ms: t.loop_detection_ms,
             pose_graph_ms: t.pose_graph_ms,
             global_adjustment_ms: t.global_adjustment_ms,
+            mapping_device_ms: t.mapping_device_ms,
+            mapping_wait_ms: t.mapping_wait_ms,
         }
     }
 }
@@ -289,12 +295,20 @@ pub struct FrameResultJson {
     /// The keyframe this frame's pose follows (its frame index).
     #[serde(default)]
     pub anchor_index: u64,
-    /// Keyframes tracked but not yet mapped after this frame.
+    /// Keyframes handed to mapping but not yet mapped after this frame.
     #[serde(default)]
     pub mapping_lag: u32,
-    /// Frames whose keyframe the session's overload policy refused so far.
+    /// Held keyframes a newer one replaced before mapping had room, so far (the session's
+    /// overload policy `skip_keyframes`): they stay frames.
     #[serde(default)]
     pub keyframes_skipped: u64,
+    /// Keyframes held for mapping after this frame (`skip_keyframes`).
+    #[serde(default)]
+    pub keyframes_held: u32,
+    /// Held keyframes that became keyframes at this frame (as gRPC's
+    /// `FrameResult.keyframes_from_held`).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub keyframes_from_held: Vec<u64>,
 }
 
 /// Revised keyframe poses (gRPC `KeyframesUpdated`).
@@ -350,6 +364,8 @@ impl From<&FrameReport> for FrameResultJson {
             anchor_index: r.anchor_index as u64,
             mapping_lag: r.mapping_lag,
             keyframes_skipped: r.keyframes_skipped,
+            keyframes_held: r.keyframes_held,
+            keyframes_from_held: r.keyframes_from_held.iter().map(|&i| i as u64).collect(),
         }
     }
 }
@@ -398,8 +414,12 @@ pub struct FrameEventJson {
     pub processing_ms: f64,
     /// The keyframe this frame's pose follows (its frame index).
     pub anchor_index: u64,
-    /// Keyframes tracked but not yet mapped after this frame.
+    /// Keyframes handed to mapping but not yet mapped after this frame.
     pub mapping_lag: u32,
+    /// Held keyframes that became keyframes at this frame (as `FrameResult`'s): the frames
+    /// from each on follow it.
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub keyframes_from_held: Vec<u64>,
 }
 
 impl From<&FrameReport> for FrameEventJson {
@@ -415,6 +435,7 @@ impl From<&FrameReport> for FrameEventJson {
             processing_ms: r.processing_ms,
             anchor_index: r.anchor_index as u64,
             mapping_lag: r.mapping_lag,
+            keyframes_from_held: r.keyframes_from_held.iter().map(|&i| i as u64).collect(),
         }
     }
 }

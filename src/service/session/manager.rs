@@ -9,9 +9,9 @@ use std::time::Instant;
 use tokio::sync::mpsc;
 
 use crate::gpu::GpuContext;
+use crate::run::Preset;
 use crate::service::metrics::{Gauges, Metrics};
 use crate::service::throttle::{LogThrottle, RateLimiter};
-use crate::slam::run::Preset;
 
 use super::validate::{options_difference, validate_intrinsics, validate_labels};
 use super::worker::Worker;
@@ -360,21 +360,28 @@ impl SessionManager {
         ];
         let mut counts = [0usize; 6];
         let (mut queued, mut gaussians) = (0usize, 0u64);
+        let mut session_device_s = Vec::new();
         for s in self.sessions.lock().unwrap().values() {
             let st = s.status.lock().unwrap();
             if let Some(i) = states.iter().position(|(k, _)| *k == st.state) {
                 counts[i] += 1;
             }
             gaussians += st.gaussians;
+            if let Some(t) = &st.stages {
+                session_device_s.push((s.id.clone(), t.mapping_device_ms / 1e3));
+            }
             if let Some(q) = s.queue.lock().unwrap().as_ref() {
                 queued += q.max_capacity() - q.capacity();
             }
         }
+        session_device_s.sort_by(|a, b| a.0.cmp(&b.0));
         Gauges {
             sessions: states.iter().map(|s| s.1).zip(counts).collect(),
             queued_frames: queued,
             gaussians,
             draining: self.is_draining(),
+            turns: self.ctx.turns().stats(),
+            session_device_s,
         }
     }
 

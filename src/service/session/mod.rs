@@ -13,9 +13,9 @@ use tokio::sync::{mpsc, oneshot};
 
 use crate::geometry::{PinholeIntrinsics, Se3};
 use crate::prior::vggt::VggtModel;
+use crate::run::Preset;
 use crate::slam::cut::{CutShort, SkippedSteps};
 use crate::slam::pipeline::{ConfigPatch, FrameInput, FrameOutput, StageTimes};
-use crate::slam::run::Preset;
 
 use super::metrics::Metrics;
 
@@ -234,10 +234,15 @@ pub struct FrameReport {
     pub keyframes_updated: Option<std::sync::Arc<KeyframeRevision>>,
     /// The frame index of the keyframe this frame's pose follows.
     pub anchor_index: usize,
-    /// Keyframes tracked but not mapped yet after this frame.
+    /// Keyframes handed to mapping but not mapped yet after this frame.
     pub mapping_lag: u32,
-    /// Frames whose keyframe the overload policy refused so far.
+    /// Held keyframes a newer one replaced, so far (`Overload::SkipKeyframes`).
     pub keyframes_skipped: u64,
+    /// Keyframes held for mapping after this frame (`Overload::SkipKeyframes`).
+    pub keyframes_held: u32,
+    /// Held keyframes that became keyframes at this frame (frame indices): the frames from
+    /// each on are anchored at it.
+    pub keyframes_from_held: Vec<usize>,
 }
 
 /// Revised keyframe poses, several mapper reports merged (each keyframe at its latest pose).
@@ -347,7 +352,8 @@ pub struct SessionSnapshot {
 /// What a stream's forwarder hears from the session's worker, in order.
 #[derive(Debug)]
 pub enum Reply {
-    Result(Result<FrameReport, SessionError>),
+    /// Boxed: a report is large beside a gap.
+    Result(Result<Box<FrameReport>, SessionError>),
     /// Answers that could not be held for a client that stopped reading.
     Gap(ResultsGap),
 }
@@ -447,9 +453,9 @@ impl ReplySender {
             }
         }
         let answer = if p.gap.is_none() {
-            match self.tx.try_send(Reply::Result(answer)) {
+            match self.tx.try_send(Reply::Result(answer.map(Box::new))) {
                 Ok(()) | Err(TrySendError::Closed(_)) => return,
-                Err(TrySendError::Full(Reply::Result(a))) => a,
+                Err(TrySendError::Full(Reply::Result(a))) => a.map(|r| *r),
                 Err(TrySendError::Full(Reply::Gap(_))) => unreachable!("a result was sent"),
             }
         } else {

@@ -1,7 +1,7 @@
 //! Checks of what clients choose: request ids and names, repeated create requests, cameras.
 
 use crate::geometry::{PinholeIntrinsics, Se3};
-use crate::slam::run::Preset;
+use crate::run::Preset;
 
 use super::{SessionError, SessionOptions, MAX_NAME_LEN, MAX_REQUEST_ID_LEN, MIN_REQUEST_ID_LEN};
 

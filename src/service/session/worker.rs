@@ -11,6 +11,7 @@ use tokio::sync::mpsc;
 
 use crate::geometry::Se3;
 use crate::gpu::GpuContext;
+use crate::outputs::write_outputs;
 use crate::prior::vggt::{VggtModel, VggtPrior};
 use crate::service::metrics::Metrics;
 use crate::service::proto::foxglove::log::Level;
@@ -18,8 +19,8 @@ use crate::service::recorder::Recorder;
 use crate::slam::cut::SkippedSteps;
 use crate::slam::live::{LiveOutput, LivePipeline, MapperSnapshot};
 use crate::slam::loop_closure::{LoopConstraint, LoopStats};
+use crate::slam::pipeline::prepare_frame;
 use crate::slam::pipeline::{Cause, ConfigPatch, FrameOutput, Pipeline, TrackingSource};
-use crate::slam::run::{prepare_frame, write_outputs};
 use crate::trajectory::Trajectory;
 
 use super::view::{resolve, Control};
@@ -341,6 +342,14 @@ impl Worker {
                 let mut s = session.status.lock().unwrap();
                 s.gaussians = snap.gaussians as u64;
                 s.map_full = snap.map_full;
+                // Mapping's stages (its device time among them) as they stand; tracking's
+                // come with each frame.
+                let mut stages = snap.stages.clone();
+                if let Some(t) = &s.stages {
+                    (stages.tracking_ms, stages.keyframe_selection_ms) =
+                        (t.tracking_ms, t.keyframe_selection_ms);
+                }
+                s.stages = Some(stages);
             });
             let live = self.session.requested.live;
             let pipeline =
@@ -373,6 +382,8 @@ impl Worker {
                             frame: output,
                             updates: Vec::new(),
                             mapping_lag: 0,
+                            keyframes_held: 0,
+                            keyframes_from_held: Vec::new(),
                             keyframe_skipped: false,
                         },
                         backfilled,
@@ -442,6 +453,8 @@ impl Worker {
                     anchor_index: anchor_index.unwrap_or(output.index),
                     mapping_lag: answer.mapping_lag as u32,
                     keyframes_skipped: figures.keyframes_skipped,
+                    keyframes_held: answer.keyframes_held as u32,
+                    keyframes_from_held: answer.keyframes_from_held.clone(),
                 })
             }
             // Bad input the checks above did not catch: the pipeline left the session as it
@@ -616,6 +629,8 @@ impl Worker {
             let mut s = self.session.status.lock().unwrap();
             s.unfinished = unfinished;
             s.gaussians = p.map().len() as u64;
+            // With the mapping done at close and the final adjustment.
+            s.stages = Some(p.stage_times());
             // Finishing can backfill keyframes among the last frames.
             if !p.is_monocular() {
                 s.keyframes = p.keyframe_poses().len() as u64;

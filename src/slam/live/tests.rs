@@ -3,8 +3,8 @@ use std::time::{Duration, Instant};
 use super::*;
 use crate::dataset::{open, OpenOptions};
 use crate::gpu::test_util::gpu;
+use crate::slam::pipeline::prepare_frame;
 use crate::slam::pipeline::PipelineConfig;
-use crate::slam::run::prepare_frame;
 
 /// The embedded sample's first `n` frames at 80×60 (as the server prepares them), its camera
 /// there, and a quick configuration: 10 steps per keyframe, a low flow threshold (several
@@ -101,6 +101,7 @@ fn frames_are_answered_while_mapping_is_busy() {
     let live_cfg = LiveConfig {
         max_pending: 1,
         overload: Overload::SkipKeyframes,
+        max_held: 1,
     };
     let mut live = LivePipeline::start(Pipeline::new(ctx, k, cfg), live_cfg, false)
         .unwrap_or_else(|s| panic!("{}", s.why));
@@ -144,6 +145,7 @@ fn frames_are_answered_while_mapping_is_busy() {
     let h = *held.last().unwrap();
     let out = live.process(copy(&frames[n])).unwrap();
     assert!(!out.frame.keyframe);
+    assert_eq!(out.keyframes_from_held, [h]);
     assert_eq!(live.keyframes(), 2);
     assert_eq!(live.keyframe_poses()[1].0, h);
     for i in 0..=n {
@@ -165,6 +167,75 @@ fn frames_are_answered_while_mapping_is_busy() {
     assert_eq!(p.keyframe_poses()[1].0, h);
 }
 
+/// Under `skip_keyframes` with room for several held keyframes, the ones wanted while the
+/// mapper is busy wait in order (past `max_held` the newest held is replaced), go to mapping
+/// oldest first as it has room, and the rest are mapped at the end: nothing is answered late
+/// and the burst is not thinned to one.
+#[test]
+fn held_keyframes_are_mapped_in_order() {
+    let Some(ctx) = gpu(&Default::default()) else {
+        return;
+    };
+    let n = 16;
+    let (frames, k, mut cfg) = sample(n + 1);
+    // A keyframe every few frames.
+    cfg.keyframe_threshold_px = 5.0;
+    let max_held = 3;
+    let live_cfg = LiveConfig {
+        max_pending: 1,
+        overload: Overload::SkipKeyframes,
+        max_held,
+    };
+    let mut live = LivePipeline::start(Pipeline::new(ctx, k, cfg), live_cfg, false)
+        .unwrap_or_else(|s| panic!("{}", s.why));
+    let shared = live.shared.clone();
+    let busy = shared.lock().unwrap();
+    let mut wanted = Vec::new();
+    for (i, f) in frames[..n].iter().enumerate() {
+        let out = live.process(copy(f)).unwrap();
+        if out.keyframe_skipped {
+            wanted.push(i);
+        }
+        assert_eq!(out.keyframes_held, wanted.len().min(max_held));
+        assert_eq!(out.mapping_lag, 1);
+    }
+    assert!(
+        wanted.len() > max_held,
+        "the flow test wanted {wanted:?} in {n} frames: lower its threshold"
+    );
+    assert_eq!(live.keyframes_skipped(), wanted.len() - max_held);
+    // The oldest held stay; the newest slot took each newer one.
+    let kept = [wanted[0], wanted[1], *wanted.last().unwrap()];
+    drop(busy);
+    drop(shared);
+    live.wait_until_mapped().unwrap();
+    // Room for one: the oldest held goes to mapping; frames since are anchored at it.
+    let out = live.process(copy(&frames[n])).unwrap();
+    assert_eq!(out.keyframes_from_held, [kept[0]]);
+    assert_eq!(live.keyframes(), 2);
+    assert_eq!(live.keyframe_poses()[1].0, kept[0]);
+    assert_eq!(
+        out.keyframes_held,
+        max_held - 1 + usize::from(out.keyframe_skipped)
+    );
+    for i in 0..=n {
+        let anchor = if i < kept[0] { 0 } else { kept[0] };
+        assert_eq!(live.anchor_frame(i), Some(anchor), "frame {i}");
+    }
+    let (p, _, error) = live.finish();
+    assert!(error.is_none(), "{error:?}");
+    let mut expected = vec![0];
+    expected.extend(kept);
+    if out.keyframe_skipped {
+        expected.push(n);
+    }
+    let made: Vec<usize> = p.keyframe_poses().iter().map(|k| k.0).collect();
+    assert_eq!(made, expected);
+    for f in p.frames() {
+        assert_eq!(f.keyframe, expected.contains(&f.index), "frame {}", f.index);
+    }
+}
+
 /// Under `block`, the keyframe past `max_pending` waits for the mapper (back-pressure),
 /// and no more than `max_pending` keyframes are ever waiting.
 #[test]
@@ -176,6 +247,7 @@ fn block_waits_for_the_mapper_past_the_limit() {
     let live_cfg = LiveConfig {
         max_pending: 1,
         overload: Overload::Block,
+        ..Default::default()
     };
     let mut live = LivePipeline::start(Pipeline::new(ctx, k, cfg), live_cfg, false)
         .unwrap_or_else(|s| panic!("{}", s.why));

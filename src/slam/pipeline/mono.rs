@@ -960,7 +960,7 @@ mod tests {
         let mut p = Pipeline::monocular(ctx, w, h, cfg, prior);
         for i in 0..ds.len() {
             let f = ds.frame(i).unwrap();
-            let input = crate::slam::run::prepare_frame(f.timestamp, f.rgb, None, w, h);
+            let input = crate::slam::pipeline::prepare_frame(f.timestamp, f.rgb, None, w, h);
             let out = p.process(input).unwrap();
             assert_eq!(out.index, i);
         }
@@ -1092,7 +1092,7 @@ mod tests {
             for i in 0..ds.len() {
                 let f = ds.frame(i).unwrap();
                 let input =
-                    crate::slam::run::prepare_frame(f.timestamp, f.rgb, None, SIZE.0, SIZE.1);
+                    crate::slam::pipeline::prepare_frame(f.timestamp, f.rgb, None, SIZE.0, SIZE.1);
                 let resolved_before = !p.views.is_empty();
                 let out = p.process(input).unwrap();
                 if out.tracking == TrackingSource::Pending && resolved_before {

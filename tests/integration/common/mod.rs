@@ -106,7 +106,7 @@ impl geogs::dataset::Dataset for HalfSize {
         let mut f = self.0.frame(i)?;
         let (w, h) = (f.rgb.width() / 2, f.rgb.height() / 2);
         // Resampled as `geogs run` prepares its working frames.
-        let small = geogs::slam::run::prepare_frame(f.timestamp, f.rgb, f.depth, w, h);
+        let small = geogs::slam::pipeline::prepare_frame(f.timestamp, f.rgb, f.depth, w, h);
         (f.rgb, f.depth) = (small.rgb, small.depth);
         f.intrinsics = f.intrinsics.map(|k| k.scaled_to(w, h));
         Ok(f)
@@ -168,7 +168,13 @@ pub fn gpu() -> Option<std::sync::Arc<geogs::gpu::GpuContext>> {
     if let Some(g) = SHARED.get() {
         return Some(g.clone());
     }
-    match geogs::gpu::GpuContext::new(&Default::default()) {
+    // Tests in parallel share the device; they are not one server's sessions, so their
+    // steps take no turns (gpu::turns has tests of its own).
+    let opts = geogs::gpu::GpuOptions {
+        turns: geogs::gpu::turns::TurnsConfig::unshared(),
+        ..Default::default()
+    };
+    match geogs::gpu::GpuContext::new(&opts) {
         Ok(g) => Some(SHARED.get_or_init(|| g).clone()),
         Err(e) => {
             assert!(

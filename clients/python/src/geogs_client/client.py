@@ -73,10 +73,15 @@ class FrameResult:
     # RGB-D sessions map behind tracking: keyframe poses mapping revised since the previous
     # result, as {keyframe frame index: camera-to-world 7-tuple}; this frame's pose follows
     # keyframe `anchor_index` (see `follow`); keyframes waiting for the mapper after it.
+    # Under overload "skip_keyframes": keyframes held for mapping after this frame, and the
+    # held ones that became keyframes here (frame indices: the frames from each on, answered
+    # before, follow it from now).
     keyframes_updated: dict = field(default_factory=dict)
     anchor_index: int = 0
     mapping_lag: int = 0
     keyframes_skipped: int = 0
+    keyframes_held: int = 0
+    keyframes_from_held: list = field(default_factory=list)
 
 
 def follow(pose, anchor_before, anchor_after) -> tuple:
@@ -175,21 +180,33 @@ class Client:
         intrinsics: Optional[Intrinsics] = None,
         size: Optional[tuple] = None,
         request_id: Optional[str] = None,
+        overload: Optional[str] = None,
+        max_pending_keyframes: int = 0,
+        max_held_keyframes: int = 0,
     ) -> "Session":
         """A new session. `prior`: ``depth`` (RGB-D) or ``vggt`` (uncalibrated monocular, needs a
         server with a VGGT model); `preset`: ``fast`` or ``paper``. `request_id` makes the call
-        idempotent (random by default); it returns the token, so keep it secret."""
+        idempotent (random by default); it returns the token, so keep it secret. RGB-D sessions
+        map behind tracking: `overload` (``block``, the server's default, or
+        ``skip_keyframes``) says what happens past `max_pending_keyframes` keyframes waiting for
+        the mapper, `max_held_keyframes` how many ``skip_keyframes`` holds (0: the server's)."""
         presets = {"fast": pb.PRESET_FAST, "paper": pb.PRESET_PAPER}
         priors = {"depth": pb.PRIOR_DEPTH_SENSOR, "vggt": pb.PRIOR_VGGT}
+        overloads = {None: pb.OVERLOAD_UNSPECIFIED, "block": pb.OVERLOAD_BLOCK, "skip_keyframes": pb.OVERLOAD_SKIP_KEYFRAMES}
         if preset not in presets:
             raise ValueError(f"preset must be one of {sorted(presets)}, got {preset!r}")
         if prior not in priors:
             raise ValueError(f"prior must be one of {sorted(priors)}, got {prior!r}")
+        if overload not in overloads:
+            raise ValueError(f"overload must be 'block' or 'skip_keyframes', got {overload!r}")
         req = pb.CreateSessionRequest(
             request_id=request_id or uuid.uuid4().hex + uuid.uuid4().hex,
             prior=priors[prior],
             preset=presets[preset],
             name=name,
+            overload=overloads[overload],
+            max_pending_keyframes=max_pending_keyframes,
+            max_held_keyframes=max_held_keyframes,
         )
         if intrinsics is not None:
             if size is None:
@@ -498,6 +515,8 @@ def _result(r) -> FrameResult:
         anchor_index=r.anchor_index,
         mapping_lag=r.mapping_lag,
         keyframes_skipped=r.keyframes_skipped,
+        keyframes_held=r.keyframes_held,
+        keyframes_from_held=list(r.keyframes_from_held),
     )
 
 
@@ -526,6 +545,8 @@ def _result_json(f: dict) -> FrameResult:
         anchor_index=f.get("anchor_index", 0),
         mapping_lag=f.get("mapping_lag", 0),
         keyframes_skipped=f.get("keyframes_skipped", 0),
+        keyframes_held=f.get("keyframes_held", 0),
+        keyframes_from_held=list(f.get("keyframes_from_held", [])),
     )
 
 

@@ -78,7 +78,7 @@ class SessionLimits(_message.Message):
     def __init__(self, max_gaussians: _Optional[int] = ..., max_frame_bytes: _Optional[int] = ..., idle_timeout_s: _Optional[int] = ...) -> None: ...
 
 class CreateSessionRequest(_message.Message):
-    __slots__ = ("request_id", "prior", "intrinsics", "preset", "limits", "name", "overload", "max_pending_keyframes")
+    __slots__ = ("request_id", "prior", "intrinsics", "preset", "limits", "name", "overload", "max_pending_keyframes", "max_held_keyframes")
     REQUEST_ID_FIELD_NUMBER: _ClassVar[int]
     PRIOR_FIELD_NUMBER: _ClassVar[int]
     INTRINSICS_FIELD_NUMBER: _ClassVar[int]
@@ -87,6 +87,7 @@ class CreateSessionRequest(_message.Message):
     NAME_FIELD_NUMBER: _ClassVar[int]
     OVERLOAD_FIELD_NUMBER: _ClassVar[int]
     MAX_PENDING_KEYFRAMES_FIELD_NUMBER: _ClassVar[int]
+    MAX_HELD_KEYFRAMES_FIELD_NUMBER: _ClassVar[int]
     request_id: str
     prior: Prior
     intrinsics: Intrinsics
@@ -95,7 +96,8 @@ class CreateSessionRequest(_message.Message):
     name: str
     overload: Overload
     max_pending_keyframes: int
-    def __init__(self, request_id: _Optional[str] = ..., prior: _Optional[_Union[Prior, str]] = ..., intrinsics: _Optional[_Union[Intrinsics, _Mapping]] = ..., preset: _Optional[_Union[Preset, str]] = ..., limits: _Optional[_Union[SessionLimits, _Mapping]] = ..., name: _Optional[str] = ..., overload: _Optional[_Union[Overload, str]] = ..., max_pending_keyframes: _Optional[int] = ...) -> None: ...
+    max_held_keyframes: int
+    def __init__(self, request_id: _Optional[str] = ..., prior: _Optional[_Union[Prior, str]] = ..., intrinsics: _Optional[_Union[Intrinsics, _Mapping]] = ..., preset: _Optional[_Union[Preset, str]] = ..., limits: _Optional[_Union[SessionLimits, _Mapping]] = ..., name: _Optional[str] = ..., overload: _Optional[_Union[Overload, str]] = ..., max_pending_keyframes: _Optional[int] = ..., max_held_keyframes: _Optional[int] = ...) -> None: ...
 
 class CreateSessionResponse(_message.Message):
     __slots__ = ("session_id", "session_token", "session")
@@ -200,7 +202,7 @@ class Pose(_message.Message):
     def __init__(self, tx: _Optional[float] = ..., ty: _Optional[float] = ..., tz: _Optional[float] = ..., qx: _Optional[float] = ..., qy: _Optional[float] = ..., qz: _Optional[float] = ..., qw: _Optional[float] = ...) -> None: ...
 
 class FrameResult(_message.Message):
-    __slots__ = ("sequence", "timestamp", "index", "pose", "keyframe", "tracking", "gaussians", "queue_depth", "dropped", "processing_ms", "map_full", "loops", "loop_closed", "loop_correction_ms", "keyframes_updated", "anchor_index", "mapping_lag", "keyframes_skipped")
+    __slots__ = ("sequence", "timestamp", "index", "pose", "keyframe", "tracking", "gaussians", "queue_depth", "dropped", "processing_ms", "map_full", "loops", "loop_closed", "loop_correction_ms", "keyframes_updated", "anchor_index", "mapping_lag", "keyframes_skipped", "keyframes_held", "keyframes_from_held")
     SEQUENCE_FIELD_NUMBER: _ClassVar[int]
     TIMESTAMP_FIELD_NUMBER: _ClassVar[int]
     INDEX_FIELD_NUMBER: _ClassVar[int]
@@ -219,6 +221,8 @@ class FrameResult(_message.Message):
     ANCHOR_INDEX_FIELD_NUMBER: _ClassVar[int]
     MAPPING_LAG_FIELD_NUMBER: _ClassVar[int]
     KEYFRAMES_SKIPPED_FIELD_NUMBER: _ClassVar[int]
+    KEYFRAMES_HELD_FIELD_NUMBER: _ClassVar[int]
+    KEYFRAMES_FROM_HELD_FIELD_NUMBER: _ClassVar[int]
     sequence: int
     timestamp: float
     index: int
@@ -237,7 +241,9 @@ class FrameResult(_message.Message):
     anchor_index: int
     mapping_lag: int
     keyframes_skipped: int
-    def __init__(self, sequence: _Optional[int] = ..., timestamp: _Optional[float] = ..., index: _Optional[int] = ..., pose: _Optional[_Union[Pose, _Mapping]] = ..., keyframe: _Optional[bool] = ..., tracking: _Optional[str] = ..., gaussians: _Optional[int] = ..., queue_depth: _Optional[int] = ..., dropped: _Optional[int] = ..., processing_ms: _Optional[float] = ..., map_full: _Optional[bool] = ..., loops: _Optional[_Union[LoopClosure, _Mapping]] = ..., loop_closed: _Optional[bool] = ..., loop_correction_ms: _Optional[float] = ..., keyframes_updated: _Optional[_Union[KeyframesUpdated, _Mapping]] = ..., anchor_index: _Optional[int] = ..., mapping_lag: _Optional[int] = ..., keyframes_skipped: _Optional[int] = ...) -> None: ...
+    keyframes_held: int
+    keyframes_from_held: _containers.RepeatedScalarFieldContainer[int]
+    def __init__(self, sequence: _Optional[int] = ..., timestamp: _Optional[float] = ..., index: _Optional[int] = ..., pose: _Optional[_Union[Pose, _Mapping]] = ..., keyframe: _Optional[bool] = ..., tracking: _Optional[str] = ..., gaussians: _Optional[int] = ..., queue_depth: _Optional[int] = ..., dropped: _Optional[int] = ..., processing_ms: _Optional[float] = ..., map_full: _Optional[bool] = ..., loops: _Optional[_Union[LoopClosure, _Mapping]] = ..., loop_closed: _Optional[bool] = ..., loop_correction_ms: _Optional[float] = ..., keyframes_updated: _Optional[_Union[KeyframesUpdated, _Mapping]] = ..., anchor_index: _Optional[int] = ..., mapping_lag: _Optional[int] = ..., keyframes_skipped: _Optional[int] = ..., keyframes_held: _Optional[int] = ..., keyframes_from_held: _Optional[_Iterable[int]] = ...) -> None: ...
 
 class KeyframesUpdated(_message.Message):
     __slots__ = ("keyframes", "loop_closed", "mapped_indices")
@@ -296,7 +302,7 @@ class ResultsGap(_message.Message):
     def __init__(self, from_sequence: _Optional[int] = ..., to_sequence: _Optional[int] = ..., count: _Optional[int] = ...) -> None: ...
 
 class SessionInfo(_message.Message):
-    __slots__ = ("session_id", "request_id", "name", "state", "prior", "preset", "intrinsics", "frames_received", "frames_processed", "frames_dropped", "keyframes", "gaussians", "created_at", "last_activity_at", "log_path", "error", "limits", "map_full", "loops", "finishable")
+    __slots__ = ("session_id", "request_id", "name", "state", "prior", "preset", "intrinsics", "frames_received", "frames_processed", "frames_dropped", "keyframes", "gaussians", "created_at", "last_activity_at", "log_path", "error", "limits", "map_full", "loops", "finishable", "stages")
     SESSION_ID_FIELD_NUMBER: _ClassVar[int]
     REQUEST_ID_FIELD_NUMBER: _ClassVar[int]
     NAME_FIELD_NUMBER: _ClassVar[int]
@@ -317,6 +323,7 @@ class SessionInfo(_message.Message):
     MAP_FULL_FIELD_NUMBER: _ClassVar[int]
     LOOPS_FIELD_NUMBER: _ClassVar[int]
     FINISHABLE_FIELD_NUMBER: _ClassVar[int]
+    STAGES_FIELD_NUMBER: _ClassVar[int]
     session_id: str
     request_id: str
     name: str
@@ -337,7 +344,34 @@ class SessionInfo(_message.Message):
     map_full: bool
     loops: LoopClosure
     finishable: bool
-    def __init__(self, session_id: _Optional[str] = ..., request_id: _Optional[str] = ..., name: _Optional[str] = ..., state: _Optional[_Union[SessionState, str]] = ..., prior: _Optional[_Union[Prior, str]] = ..., preset: _Optional[_Union[Preset, str]] = ..., intrinsics: _Optional[_Union[Intrinsics, _Mapping]] = ..., frames_received: _Optional[int] = ..., frames_processed: _Optional[int] = ..., frames_dropped: _Optional[int] = ..., keyframes: _Optional[int] = ..., gaussians: _Optional[int] = ..., created_at: _Optional[float] = ..., last_activity_at: _Optional[float] = ..., log_path: _Optional[str] = ..., error: _Optional[str] = ..., limits: _Optional[_Union[SessionLimits, _Mapping]] = ..., map_full: _Optional[bool] = ..., loops: _Optional[_Union[LoopClosure, _Mapping]] = ..., finishable: _Optional[bool] = ...) -> None: ...
+    stages: Stages
+    def __init__(self, session_id: _Optional[str] = ..., request_id: _Optional[str] = ..., name: _Optional[str] = ..., state: _Optional[_Union[SessionState, str]] = ..., prior: _Optional[_Union[Prior, str]] = ..., preset: _Optional[_Union[Preset, str]] = ..., intrinsics: _Optional[_Union[Intrinsics, _Mapping]] = ..., frames_received: _Optional[int] = ..., frames_processed: _Optional[int] = ..., frames_dropped: _Optional[int] = ..., keyframes: _Optional[int] = ..., gaussians: _Optional[int] = ..., created_at: _Optional[float] = ..., last_activity_at: _Optional[float] = ..., log_path: _Optional[str] = ..., error: _Optional[str] = ..., limits: _Optional[_Union[SessionLimits, _Mapping]] = ..., map_full: _Optional[bool] = ..., loops: _Optional[_Union[LoopClosure, _Mapping]] = ..., finishable: _Optional[bool] = ..., stages: _Optional[_Union[Stages, _Mapping]] = ...) -> None: ...
+
+class Stages(_message.Message):
+    __slots__ = ("tracking_ms", "keyframe_selection_ms", "map_expansion_ms", "joint_optimization_ms", "prior_ms", "final_adjustment_ms", "loop_detection_ms", "pose_graph_ms", "global_adjustment_ms", "mapping_device_ms", "mapping_wait_ms")
+    TRACKING_MS_FIELD_NUMBER: _ClassVar[int]
+    KEYFRAME_SELECTION_MS_FIELD_NUMBER: _ClassVar[int]
+    MAP_EXPANSION_MS_FIELD_NUMBER: _ClassVar[int]
+    JOINT_OPTIMIZATION_MS_FIELD_NUMBER: _ClassVar[int]
+    PRIOR_MS_FIELD_NUMBER: _ClassVar[int]
+    FINAL_ADJUSTMENT_MS_FIELD_NUMBER: _ClassVar[int]
+    LOOP_DETECTION_MS_FIELD_NUMBER: _ClassVar[int]
+    POSE_GRAPH_MS_FIELD_NUMBER: _ClassVar[int]
+    GLOBAL_ADJUSTMENT_MS_FIELD_NUMBER: _ClassVar[int]
+    MAPPING_DEVICE_MS_FIELD_NUMBER: _ClassVar[int]
+    MAPPING_WAIT_MS_FIELD_NUMBER: _ClassVar[int]
+    tracking_ms: float
+    keyframe_selection_ms: float
+    map_expansion_ms: float
+    joint_optimization_ms: float
+    prior_ms: float
+    final_adjustment_ms: float
+    loop_detection_ms: float
+    pose_graph_ms: float
+    global_adjustment_ms: float
+    mapping_device_ms: float
+    mapping_wait_ms: float
+    def __init__(self, tracking_ms: _Optional[float] = ..., keyframe_selection_ms: _Optional[float] = ..., map_expansion_ms: _Optional[float] = ..., joint_optimization_ms: _Optional[float] = ..., prior_ms: _Optional[float] = ..., final_adjustment_ms: _Optional[float] = ..., loop_detection_ms: _Optional[float] = ..., pose_graph_ms: _Optional[float] = ..., global_adjustment_ms: _Optional[float] = ..., mapping_device_ms: _Optional[float] = ..., mapping_wait_ms: _Optional[float] = ...) -> None: ...
 
 class GetSessionRequest(_message.Message):
     __slots__ = ("session_id", "session_token")

@@ -14,12 +14,12 @@ use crate::eval::ate::{ate, AlignMode, AteOptions};
 use crate::eval::image_metrics::{psnr, ssim, ImageF64};
 use crate::geometry::PinholeIntrinsics;
 use crate::gpu::GpuContext;
-use crate::image::DepthImage;
 use crate::prior::reference::{DatasetReference, ReferenceParams, ReferencePrior};
 use crate::prior::GeometryPrior;
 use crate::trajectory::{Trajectory, TrajectoryFormat};
 
-use super::pipeline::{FrameInput, Pipeline, PipelineConfig, StageTimes};
+use crate::outputs::write_outputs;
+use crate::slam::pipeline::{prepare_frame, FrameInput, Pipeline, PipelineConfig, StageTimes};
 
 pub use crate::config::{Preset, FAST_MAX_WIDTH};
 
@@ -37,7 +37,7 @@ pub enum ConfigInput {
 pub fn effective_config(
     preset: Preset,
     input: ConfigInput,
-    patch: Option<&super::pipeline::ConfigPatch>,
+    patch: Option<&crate::slam::pipeline::ConfigPatch>,
 ) -> Result<(PipelineConfig, PinholeIntrinsics)> {
     let (cfg, k) = match input {
         ConfigInput::Camera(k) => preset.configure(&k),
@@ -93,67 +93,6 @@ impl PriorSpec {
             }),
             Self::Vggt(m) => serde_json::json!({ "name": "vggt", "model": m }),
         }
-    }
-}
-
-/// Writes a pipeline's results into `out`: `trajectory.tum` (every frame), `keyframes.tum`
-/// `map.ply` (3DGS layout), `far_field.png` (when the pipeline has one) and `camera.json` (the
-/// working camera, which renders of the saved map need; a monocular run's is the prior's
-/// estimate).
-pub fn write_outputs(pipeline: &Pipeline, out: &Path) -> Result<()> {
-    std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
-    let files = crate::outputs::OutputDir::new(out);
-    let frames = pipeline.frames();
-    let times: Vec<f64> = frames.iter().map(|f| f.timestamp).collect();
-    let poses: Vec<_> = frames.iter().map(|f| f.t_cw).collect();
-    Trajectory::from_poses_cw(times, &poses).write(&files.trajectory(), TrajectoryFormat::Tum)?;
-    let kfs = pipeline.keyframe_poses();
-    let kf_traj = Trajectory::from_poses_cw(
-        kfs.iter().map(|k| k.1).collect(),
-        &kfs.iter().map(|k| k.2).collect::<Vec<_>>(),
-    );
-    kf_traj.write(&files.keyframes(), TrajectoryFormat::Tum)?;
-    crate::splat::ply::save_ply(&files.map(), &pipeline.map().read()?)?;
-    let far_path = files.far_field();
-    match pipeline.far_field() {
-        Some(far) => far
-            .snapshot()?
-            .to_image()
-            .save(&far_path)
-            .with_context(|| format!("cannot write {}", far_path.display()))?,
-        // An earlier run's panorama in a reused folder would be composited into this map.
-        None if far_path.exists() => std::fs::remove_file(&far_path)
-            .with_context(|| format!("cannot remove {}", far_path.display()))?,
-        None => {}
-    }
-    std::fs::write(
-        files.camera(),
-        serde_json::to_string_pretty(pipeline.intrinsics())?,
-    )?;
-    Ok(())
-}
-
-/// Brings a frame to the working resolution `w × h`: colour with a triangle filter, depth by
-/// [`DepthImage::resize_area`] (which keeps the two aligned). The server and `geogs run` share
-/// this, so that a streamed session reproduces an offline run.
-pub fn prepare_frame(
-    timestamp: f64,
-    rgb: RgbImage,
-    depth: Option<DepthImage>,
-    w: u32,
-    h: u32,
-) -> FrameInput {
-    let (rgb, full_rgb) = if rgb.dimensions() == (w, h) {
-        (rgb, None)
-    } else {
-        let small = ::image::imageops::resize(&rgb, w, h, ::image::imageops::FilterType::Triangle);
-        (small, Some(Arc::new(rgb)))
-    };
-    FrameInput {
-        timestamp,
-        rgb,
-        depth: depth.map(|d| d.resize_area(w, h)),
-        full_rgb,
     }
 }
 
@@ -397,7 +336,7 @@ pub struct RunOptions {
     pub provider: crate::prior::runtime::ExecutionProvider,
     /// Laid over the preset's pipeline configuration (`--pipeline-config`; the working size
     /// still follows the preset).
-    pub config: Option<super::pipeline::ConfigPatch>,
+    pub config: Option<crate::slam::pipeline::ConfigPatch>,
     /// Evaluation: drift added to the keyframes (`--inject-drift`), over the configuration.
     pub inject_drift: Option<crate::slam::pipeline::DriftInjection>,
     /// The ablation without loop closure (`--no-loop-closure`), over the configuration.

@@ -293,6 +293,15 @@ pub fn serve(args: ServeArgs) -> anyhow::Result<()> {
     }
     let cfg = args.service_config(vggt, megaloc)?;
     let ctx = geogs::gpu::GpuContext::new(&Default::default())?;
+    // Before listening: a new server's first frame would otherwise wait for every kernel's
+    // first compile.
+    let t0 = std::time::Instant::now();
+    let (_, kernels) = geogs::slam::warm_up::warm_up(&ctx).context("warming up the GPU kernels")?;
+    tracing::info!(
+        kernels,
+        ms = t0.elapsed().as_secs_f64() * 1e3,
+        "GPU kernels compiled"
+    );
     if cfg.api_key.is_none() {
         eprintln!(
             "warning: no --api-key (or GEOGS_API_KEY): anyone who reaches this server can create \

@@ -18,4 +18,5 @@ pub mod scale;
 pub mod sparse_init;
 pub mod tracking;
 pub mod view;
+pub mod warm_up;
 pub mod window;

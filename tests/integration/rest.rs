@@ -472,6 +472,11 @@ fn rest_serves_a_live_and_a_finished_session() {
         assert!(text.contains("event: frame"), "{text}");
         assert!(text.contains(&format!("\"sequence\":{FRAMES}")), "{text}");
         assert!(text.contains("\"state\":\"closed\""), "{text}");
+        // Before `end`: every keyframe's final pose (no frame result carries them).
+        let last = text
+            .rfind("event: keyframes_updated")
+            .expect("a final revision");
+        assert!(last < text.rfind("event: end").unwrap(), "{text}");
         let again = get(&http, format!("{s}/events"), tok)
             .await
             .text()

@@ -708,7 +708,9 @@ async fn log_mcap(AuthorizedSession(s): AuthorizedSession) -> Result<Response, P
 /// (their new poses, as `FrameResultJson.keyframes_updated`), `loop` when mapping closed a
 /// loop (poses and map corrected: the correction's time and the loop counts), `keyframe`
 /// after a keyframe frame, `lagged` when this watcher fell behind and skipped events, and
-/// `end` (the session's final state) last. A finished session sends `end` at once.
+/// `end` (the session's final state) last, after a last `keyframes_updated` with every
+/// keyframe's final pose when the session closed (keyframes mapped at close included; its
+/// `mapped_indices` lists those). A finished session sends `end` at once.
 #[utoipa::path(get, path = "/v1/sessions/{id}/events", tag = "results", params(("id" = String, Path, description = "The session id")), security(("bearer" = [])), responses(
     (status = 200, description = "Server-sent events: frame, keyframes_updated, loop, keyframe, lagged, end; each event's `event:` is the tag of SessionEventJson and its `data:` the JSON of that variant's payload", body = SessionEventJson, content_type = "text/event-stream"),
     (status = 401, description = "No token or API key", body = ProblemBody, content_type = "application/problem+json"), (status = 403, description = "A token of another session", body = ProblemBody, content_type = "application/problem+json"), (status = 404, description = "No such session", body = ProblemBody, content_type = "application/problem+json")))]
@@ -756,6 +758,11 @@ async fn events(AuthorizedSession(s): AuthorizedSession) -> Result<Response, Pro
                         }));
                     }
                     events
+                }
+                Ok(super::session::SessionEvent::KeyframesUpdated(u)) => {
+                    vec![E::KeyframesUpdated(schema::KeyframesUpdatedJson::from(
+                        u.as_ref(),
+                    ))]
                 }
                 Ok(super::session::SessionEvent::Ended(state)) => {
                     send(E::End(schema::EndEventJson { state })).await;

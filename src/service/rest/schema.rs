@@ -5,7 +5,7 @@ use serde::{Deserialize, Serialize};
 use utoipa::openapi::security::{HttpAuthScheme, HttpBuilder, SecurityScheme};
 use utoipa::{IntoParams, Modify, OpenApi, ToSchema};
 
-use crate::service::session::FrameReport;
+use crate::service::session::{FrameReport, KeyframeRevision};
 
 use crate::geometry::{PinholeIntrinsics, Se3};
 use crate::service::session::SessionSnapshot;
@@ -320,6 +320,23 @@ pub struct KeyframesUpdatedJson {
     pub mapped_indices: Vec<u64>,
 }
 
+impl From<&KeyframeRevision> for KeyframesUpdatedJson {
+    fn from(u: &KeyframeRevision) -> Self {
+        Self {
+            keyframes: u
+                .keyframes
+                .iter()
+                .map(|&(index, timestamp, t_cw)| KeyframePoseJson {
+                    index: index as u64,
+                    pose: PoseJson::new(timestamp, &t_cw),
+                })
+                .collect(),
+            loop_closed: u.loop_closed,
+            mapped_indices: u.mapped.iter().map(|&i| i as u64).collect(),
+        }
+    }
+}
+
 /// A keyframe's frame index with its pose.
 #[derive(Serialize, Deserialize, ToSchema)]
 pub struct KeyframePoseJson {
@@ -349,18 +366,7 @@ impl From<&FrameReport> for FrameResultJson {
             keyframes_updated: r
                 .keyframes_updated
                 .as_deref()
-                .map(|u| KeyframesUpdatedJson {
-                    keyframes: u
-                        .keyframes
-                        .iter()
-                        .map(|&(index, timestamp, t_cw)| KeyframePoseJson {
-                            index: index as u64,
-                            pose: PoseJson::new(timestamp, &t_cw),
-                        })
-                        .collect(),
-                    loop_closed: u.loop_closed,
-                    mapped_indices: u.mapped.iter().map(|&i| i as u64).collect(),
-                }),
+                .map(KeyframesUpdatedJson::from),
             anchor_index: r.anchor_index as u64,
             mapping_lag: r.mapping_lag,
             keyframes_skipped: r.keyframes_skipped,

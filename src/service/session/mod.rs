@@ -580,6 +580,9 @@ pub struct Session {
 #[derive(Clone, Debug)]
 pub enum SessionEvent {
     Frame(Box<FrameReport>),
+    /// Keyframe poses revised after the last frame's result: at close, every keyframe's final
+    /// pose (held keyframes mapped at close included), before `Ended`.
+    KeyframesUpdated(std::sync::Arc<KeyframeRevision>),
     /// The session closed or failed; no event follows.
     Ended(SessionState),
 }

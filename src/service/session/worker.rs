@@ -593,7 +593,8 @@ impl Worker {
     }
 
     fn finish_pipeline(&mut self) -> Result<(), SessionError> {
-        self.take_back_live();
+        let reported = self.session.status.lock().unwrap().loops.corrections as usize;
+        let mut mapped_at_close = self.take_back_live();
         if let Some(SessionPipeline::Inline(p)) = self.pipeline.as_mut() {
             let failed = self.session.status.lock().unwrap().state == SessionState::Failed;
             if !failed {
@@ -626,6 +627,20 @@ impl Worker {
             let Some(SessionPipeline::Inline(p)) = self.pipeline.as_ref() else {
                 unreachable!("checked above")
             };
+            // What no frame result carried: every keyframe's final pose, to event watchers.
+            let keyframes = p.keyframe_poses();
+            if !keyframes.is_empty() {
+                mapped_at_close.splice(0..0, self.held_updates.drain(..).map(|u| u.mapped_frame));
+                let revision = KeyframeRevision {
+                    keyframes,
+                    loop_closed: p.loop_stats().map_or(0, |l| l.corrections) > reported,
+                    mapped: mapped_at_close,
+                };
+                let _ = self
+                    .session
+                    .events
+                    .send(SessionEvent::KeyframesUpdated(Arc::new(revision)));
+            }
             let mut s = self.session.status.lock().unwrap();
             s.unfinished = unfinished;
             s.gaussians = p.map().len() as u64;
@@ -666,9 +681,10 @@ impl Worker {
     /// Ends mapping behind tracking: the mapper maps the keyframes it still has, the
     /// pipeline takes the tracking side back, and the session log gets what was mapped since
     /// the last frame. A mapping error fails the session (its outputs are still written).
-    fn take_back_live(&mut self) {
+    /// The frame indices of the keyframes mapped meanwhile.
+    fn take_back_live(&mut self) -> Vec<usize> {
         if !matches!(self.pipeline, Some(SessionPipeline::Live(_))) {
-            return;
+            return Vec::new();
         }
         let Some(SessionPipeline::Live(live)) = self.pipeline.take() else {
             unreachable!("checked above")
@@ -685,9 +701,10 @@ impl Worker {
         let reported = self.session.status.lock().unwrap().loops.corrections as usize;
         let made = p.loop_stats().map_or(0, |l| l.corrections) - reported;
         self.pipeline = Some(SessionPipeline::Inline(Box::new(p)));
+        let mapped = updates.iter().map(|u| u.mapped_frame).collect();
         if let Some(e) = error {
             self.fail(e);
-            return;
+            return mapped;
         }
         let logged = if made > 0 {
             self.record_final_correction(made)
@@ -699,6 +716,7 @@ impl Worker {
         if let Err(e) = logged {
             self.fail(e);
         }
+        mapped
     }
 
     /// Logs the keyframes and map after mapping caught up at close.

@@ -3,8 +3,9 @@
 # RATE frames/s, then 4 concurrent sessions at RATE/2 each, each `geogs stream --json` summary
 # (answered fps, latency p50/p95/p99 from when each frame was due, mapping lag, close time),
 # and the ATE of every session's final trajectory next to `geogs run` on the same frames.
-# usage: scripts/bench_service.sh [FRAMES] [RATE] [BIN]   (defaults 60, 10, target/release/geogs
-# built here; prints JSON lines; record them in BENCHMARKS.md with the machine)
+# usage: [OVERLOAD=skip-keyframes|block] scripts/bench_service.sh [FRAMES] [RATE] [BIN]
+# (defaults skip-keyframes, 60, 10, target/release/geogs built here; prints JSON lines; record
+# them in BENCHMARKS.md with the machine)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 n=${1:-60}
@@ -34,12 +35,13 @@ summary() { # the stream's summary line, with its session's ATE
   id=$(echo "$s" | python3 -c 'import json,sys; print(json.load(sys.stdin)["session_id"])')
   echo "$s" | python3 -c "import json,sys; d=json.load(sys.stdin); d['ate_m']=$(ate "$tmp/sessions/$id/trajectory.tum"); d.pop('log_path',None); print(json.dumps(d))"
 }
-$bin stream --limit "$n" --rate "$rate" --server "$url" --json >"$tmp/one.jsonl"
+overload=${OVERLOAD:-skip-keyframes}
+$bin stream --limit "$n" --rate "$rate" --server "$url" --json --overload "$overload" >"$tmp/one.jsonl"
 summary "$tmp/one.jsonl"
 pids=()
 half=$(echo "$rate / 2" | bc -l)
 for i in 1 2 3 4; do
-  $bin stream --limit "$n" --rate "$half" --server "$url" --json >"$tmp/s$i.jsonl" &
+  $bin stream --limit "$n" --rate "$half" --server "$url" --json --overload "$overload" >"$tmp/s$i.jsonl" &
   pids+=($!)
 done
 wait "${pids[@]}"

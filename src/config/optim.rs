@@ -28,6 +28,13 @@ pub struct OptimConfig {
     pub steps_per_level: usize,
     /// Optimisation steps per new keyframe (reference code: 150).
     pub iterations_per_keyframe: usize,
+    /// Past keyframes (before the window, drawn uniformly, a new draw each step) that join
+    /// each step of the window's optimisation, map only, their poses fixed: regions of closed
+    /// windows are refit. 0: the window alone (this project until issue 38). The reference
+    /// code trains one keyframe per step, the newest with probability 0.2, else one drawn
+    /// uniformly from all keyframes so far (`scene_model.py`); here the window keeps training
+    /// together and the draw is added to it.
+    pub past_keyframes_per_step: usize,
 }
 
 impl Default for OptimConfig {
@@ -41,6 +48,7 @@ impl Default for OptimConfig {
             pyramid_levels: 2,
             steps_per_level: 5,
             iterations_per_keyframe: 150,
+            past_keyframes_per_step: 0,
         }
     }
 }

@@ -265,6 +265,8 @@ pub struct Pipeline {
     loop_closer: Option<LoopCloser>,
     /// `inject_drift`'s random walk.
     drift: Option<(SeededRng, f64)>,
+    /// Draws the past keyframes that join the window's steps (`optim.past_keyframes_per_step`).
+    revisit_rng: SeededRng,
     /// What the map leaves uncovered of the last keyframe at its own optimised pose: the
     /// coverage test counts only what frames lack beyond it, so a region the map cannot cover
     /// (nothing sampled there) does not make every later frame a keyframe.
@@ -319,6 +321,7 @@ impl Pipeline {
                 LoopCloser::new(cfg.loop_closure.clone(), cfg.window, cfg.odometry.clone())
             }),
             drift: cfg.inject_drift.map(|d| (SeededRng::new(d.seed), d.rate)),
+            revisit_rng: SeededRng::new(0x6765_6f67),
             coverage_floor: 0.0,
             kept: KeptFrames::default(),
             deferred_global: Default::default(),
@@ -840,17 +843,21 @@ impl Pipeline {
         view.optimize_pose = kf != 0;
         self.views.push(view);
         self.keyframes.push(KeyframeInfo { frame, timestamp });
-        let o = &self.cfg.optim;
+        let o = self.cfg.optim.clone();
         let mut weights = o.loss;
         let levels = o.pyramid_levels.max(1);
+        // Past keyframes join at the window's front (swapped in and back out), poses fixed.
+        let past = o.past_keyframes_per_step.min(first);
         for it in 0..o.iterations_per_keyframe {
             if self.cut.is_cut() {
                 self.skipped.keyframe_steps += o.iterations_per_keyframe - it;
                 break;
             }
             let level = (levels - 1).saturating_sub(it / o.steps_per_level.max(1));
+            let swaps = self.draw_past_views(first, past);
             self.trainer
-                .step(&self.map, &mut self.views[first..], level, &weights)?;
+                .step(&self.map, &mut self.views[first - past..], level, &weights)?;
+            self.restore_past_views(&swaps);
             weights.depth *= o.depth_weight_decay;
         }
         let cams: Vec<Camera> = self.views[first..].iter().map(|v| v.camera).collect();
@@ -858,6 +865,29 @@ impl Pipeline {
         self.refresh_frame_poses(first);
         self.totals.joint_optimization_ms += t1.ms();
         Ok(self.views[kf as usize].camera.t_cw)
+    }
+
+    /// Moves `n` distinct past views (drawn uniformly from before `first`) to
+    /// `views[first - n..first]` with their poses fixed; the swaps made (undone by
+    /// [`restore_past_views`](Self::restore_past_views)).
+    fn draw_past_views(&mut self, first: usize, n: usize) -> Vec<(usize, usize, bool)> {
+        let mut swaps = Vec::with_capacity(n);
+        for slot in (first - n..first).rev() {
+            // Uniform over the views not placed yet (`slot` and those before it).
+            let j = (self.revisit_rng.uniform() * (slot + 1) as f64) as usize;
+            let j = j.min(slot);
+            self.views.swap(j, slot);
+            let fixed = std::mem::replace(&mut self.views[slot].optimize_pose, false);
+            swaps.push((j, slot, fixed));
+        }
+        swaps
+    }
+
+    fn restore_past_views(&mut self, swaps: &[(usize, usize, bool)]) {
+        for &(j, slot, optimize_pose) in swaps.iter().rev() {
+            self.views[slot].optimize_pose = optimize_pose;
+            self.views.swap(j, slot);
+        }
     }
 
     /// Loop closure after a new keyframe (its view is the last): detection and verification

@@ -823,3 +823,69 @@ fn a_cut_stops_optimisation_and_counts_what_it_skipped() {
     assert_eq!(s.keyframe_steps, 4 * added, "{s:?}");
     assert_eq!(p.frames().len(), ds.len(), "every frame tracked");
 }
+
+/// Past keyframes that join a window's steps (`optim.past_keyframes_per_step`) are distinct,
+/// drawn uniformly from before the window, with their poses fixed for the step, and go back
+/// to their places after it; with the option on, a run maps as before otherwise.
+#[test]
+fn past_keyframes_join_a_step_and_go_back() {
+    let Some(ctx) = gpu(&Default::default()) else {
+        return;
+    };
+    let (ds, k, mut cfg) = sample(14);
+    cfg.optim.iterations_per_keyframe = 3;
+    cfg.optim.past_keyframes_per_step = 2;
+    cfg.window = 2;
+    cfg.keyframe_threshold_px = 8.0;
+    cfg.final_iterations = 0;
+    cfg.loop_closure.enabled = false;
+    let mut p = Pipeline::new(ctx, k, cfg);
+    for i in 0..ds.len() {
+        let f = ds.frame(i).unwrap();
+        let (rgb, depth) = half(&f.rgb, f.depth.as_ref().unwrap());
+        p.process(FrameInput {
+            timestamp: f.timestamp,
+            rgb,
+            depth: Some(depth),
+            full_rgb: None,
+        })
+        .unwrap();
+    }
+    let n = p.views.len();
+    assert!(n >= 5, "{n} keyframes: lower the flow threshold");
+    // Each keyframe's frame has its view's pose: the views are in keyframe order.
+    for (view, info) in p.views.iter().zip(&p.keyframes) {
+        let d = view.camera.t_cw.translation - p.frames()[info.frame].t_cw.translation;
+        assert!(d.length() < 1e-9, "keyframe at frame {}", info.frame);
+    }
+    let first = n - 1;
+    let poses: Vec<Se3> = p.views.iter().map(|v| v.camera.t_cw).collect();
+    let flags: Vec<bool> = p.views.iter().map(|v| v.optimize_pose).collect();
+    let mut counts = vec![0usize; first];
+    let draws = 600;
+    for _ in 0..draws {
+        let swaps = p.draw_past_views(first, 2);
+        let drawn: Vec<usize> = p.views[first - 2..first]
+            .iter()
+            .map(|v| poses.iter().position(|q| *q == v.camera.t_cw).unwrap())
+            .collect();
+        assert!(drawn[0] != drawn[1] && drawn.iter().all(|&j| j < first));
+        assert!(p.views[first - 2..first].iter().all(|v| !v.optimize_pose));
+        drawn.iter().for_each(|&j| counts[j] += 1);
+        p.restore_past_views(&swaps);
+        assert!(p
+            .views
+            .iter()
+            .map(|v| v.camera.t_cw)
+            .eq(poses.iter().copied()));
+        assert!(p
+            .views
+            .iter()
+            .map(|v| v.optimize_pose)
+            .eq(flags.iter().copied()));
+    }
+    let expected = (2 * draws) as f64 / first as f64;
+    for c in &counts {
+        assert!((*c as f64 - expected).abs() < 0.25 * expected, "{counts:?}");
+    }
+}

@@ -2,7 +2,9 @@
 //! step each) that take turns in the order they asked, and give way to tracking, so that one
 //! session's mapping never starves another's frames.
 //!
-//! Tracking holds a [`TrackingTurn`] while it works on a frame. A mapping slice
+//! Tracking holds a [`TrackingTurn`] while it works on a frame (a live RGB-D session's
+//! tracking and keyframe test, `slam::live`; every pose-only optimisation step, such as a
+//! monocular session's photometric tracking; in-line RGB-D tracking takes none). A mapping slice
 //! ([`Turns::mapping`]) starts when fewer than `mapping_slices` slices run, every slice that
 //! asked before it has started, and no tracking is in progress, or once it has waited
 //! `max_yield` for tracking (a steady stream of frames slows mapping down, never stops it).
@@ -78,7 +80,7 @@ impl Turns {
     /// dropped.
     pub fn mapping(&self) -> MappingTurn<'_> {
         let asked = Instant::now();
-        let max_yield = Duration::from_secs_f64(self.cfg.max_yield_ms.max(0.0) / 1e3);
+        let max_yield = Duration::from_secs_f64(self.cfg.max_yield_ms.clamp(0.0, 60_000.0) / 1e3);
         let slices = self.cfg.mapping_slices.max(1);
         let mut st = self.lock();
         let ticket = st.next_ticket;

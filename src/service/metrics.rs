@@ -197,7 +197,8 @@ impl Metrics {
         let turns = [
             (
                 "geogs_mapping_slices_total",
-                "Mapping slices (optimisation steps that update a map) run on the device.",
+                "Mapping slices (optimisation steps that update a map) run on the device since \
+                 start (the start-up's kernel warm-up included).",
                 g.turns.slices as f64,
             ),
             (

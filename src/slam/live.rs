@@ -81,8 +81,8 @@ pub struct LiveOutput {
     /// Keyframes held for mapping after this frame ([`Overload::SkipKeyframes`]).
     pub keyframes_held: usize,
     /// Held keyframes handed to mapping at this frame (frame indices, oldest first): each is
-    /// a keyframe from now, and it and the frames after it answered before this one are
-    /// anchored at it, at their poses (see [`FrameLog::reanchor`]).
+    /// a keyframe from now, and it and the frames after it answered before this one (up to
+    /// the next in this list) are anchored at it, at their poses (see [`FrameLog::reanchor`]).
     pub keyframes_from_held: Vec<usize>,
     /// The optical-flow test wanted a keyframe here that [`Overload::SkipKeyframes`] did not
     /// make at once: the frame is held (see the module docs).

@@ -855,9 +855,13 @@ impl Pipeline {
             }
             let level = (levels - 1).saturating_sub(it / o.steps_per_level.max(1));
             let swaps = self.draw_past_views(first, past);
-            self.trainer
-                .step(&self.map, &mut self.views[first - past..], level, &weights)?;
+            let stepped =
+                self.trainer
+                    .step(&self.map, &mut self.views[first - past..], level, &weights);
+            // Back in place even after a failed step: the outputs of a failed session are
+            // still written, keyframe by view index.
             self.restore_past_views(&swaps);
+            stepped?;
             weights.depth *= o.depth_weight_decay;
         }
         let cams: Vec<Camera> = self.views[first..].iter().map(|v| v.camera).collect();

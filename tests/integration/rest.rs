@@ -472,11 +472,15 @@ fn rest_serves_a_live_and_a_finished_session() {
         assert!(text.contains("event: frame"), "{text}");
         assert!(text.contains(&format!("\"sequence\":{FRAMES}")), "{text}");
         assert!(text.contains("\"state\":\"closed\""), "{text}");
-        // Before `end`: every keyframe's final pose (no frame result carries them).
+        // After the last frame and before `end`: every keyframe's final pose (no frame result
+        // carries them).
         let last = text
             .rfind("event: keyframes_updated")
             .expect("a final revision");
-        assert!(last < text.rfind("event: end").unwrap(), "{text}");
+        assert!(last > text.rfind("event: frame").unwrap(), "{text}");
+        let data = text[last..].lines().nth(1).unwrap();
+        let data: serde_json::Value =
+            serde_json::from_str(data.trim_start_matches("data:").trim()).unwrap();
         let again = get(&http, format!("{s}/events"), tok)
             .await
             .text()
@@ -485,6 +489,11 @@ fn rest_serves_a_live_and_a_finished_session() {
         assert!(again.contains("event: end"), "{again}");
         let info: serde_json::Value = get(&http, s.clone(), tok).await.json().await.unwrap();
         assert_eq!(info["state"], "closed", "{info}");
+        assert_eq!(
+            data["keyframes"].as_array().unwrap().len() as u64,
+            info["keyframes"].as_u64().unwrap(),
+            "the final revision lists every keyframe: {data}"
+        );
         // The session's mapping slices held the device, and both its status and /metrics
         // say for how long.
         let device_ms = info["stages_ms_per_keyframe"]["mapping_device_ms"]

@@ -255,14 +255,7 @@ impl LivePipeline {
 
         let t1 = StageTimer::start("keyframe_selection");
         let skip = self.cfg.overload == Overload::SkipKeyframes;
-        let mut from_held = Vec::new();
-        while !self.behind() {
-            let Some(job) = self.held.pop_front() else {
-                break;
-            };
-            from_held.push(job.index);
-            self.hand_over(job)?;
-        }
+        let from_held = self.hand_over_held(false)?;
         // Held keyframes remain only while mapping is behind: a new one joins them.
         let behind = self.behind();
         let allow = !(behind && skip);
@@ -369,6 +362,20 @@ impl LivePipeline {
         self.keyframes.push((index, timestamp));
         self.sent += 1;
         Ok(view)
+    }
+
+    /// Hands held keyframes to mapping, oldest first, while it has room (`all`: every one, at
+    /// the end); their frame indices.
+    fn hand_over_held(&mut self, all: bool) -> Result<Vec<usize>, PipelineError> {
+        let mut handed = Vec::new();
+        while all || !self.behind() {
+            let Some(job) = self.held.pop_front() else {
+                break;
+            };
+            handed.push(job.index);
+            self.hand_over(job)?;
+        }
+        Ok(handed)
     }
 
     /// Hands the oldest held keyframe to mapping, tracked from the last keyframe mapping had;
@@ -532,13 +539,7 @@ impl LivePipeline {
     /// arrived meanwhile and mapping's error, if it failed. The final adjustment
     /// ([`Pipeline::finish`]) is the caller's.
     pub fn finish(mut self) -> (Pipeline, Vec<KeyframesUpdated>, Option<PipelineError>) {
-        let mut error = None;
-        while let Some(job) = self.held.pop_front() {
-            if let Err(e) = self.hand_over(job) {
-                error = Some(e);
-                break;
-            }
-        }
+        let mut error = self.hand_over_held(true).err();
         self.jobs = None;
         if let Some(t) = self.thread.take() {
             let _ = t.join();

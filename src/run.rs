@@ -12,6 +12,7 @@ use ::image::RgbImage;
 use crate::dataset::Dataset;
 use crate::eval::ate::{ate, AlignMode, AteOptions};
 use crate::eval::image_metrics::{psnr, ssim, ImageF64};
+use crate::eval::lpips::Lpips;
 use crate::geometry::PinholeIntrinsics;
 use crate::gpu::GpuContext;
 use crate::prior::reference::{DatasetReference, ReferenceParams, ReferencePrior};
@@ -137,6 +138,9 @@ pub struct RunReport {
     /// when the pipeline worked at a smaller one).
     pub psnr_full_res: Option<f64>,
     pub full_resolution: [u32; 2],
+    /// The paper's image figures, as its reference code evaluates: every keyframe at the
+    /// prior's resolution (training views: not to be mistaken for held-out figures).
+    pub paper_protocol: Option<PaperProtocol>,
     pub wall_s: f64,
     pub preset: Preset,
     pub resolution: [u32; 2],
@@ -197,6 +201,18 @@ impl std::fmt::Display for RunReport {
                 f,
                 "  full-res PSNR  {p:.2} dB (keyframes at {}x{})",
                 self.full_resolution[0], self.full_resolution[1]
+            )?;
+        }
+        if let Some(p) = &self.paper_protocol {
+            let lpips = match p.lpips {
+                Some(v) => format!("LPIPS {v:.4}"),
+                None => "LPIPS not computed (no --lpips model)".into(),
+            };
+            writeln!(
+                f,
+                "  paper protocol PSNR {:.2} dB  SSIM {:.4}  {lpips} (all {} keyframes at {}x{}: \
+                 training views)",
+                p.psnr, p.ssim, p.views, p.resolution[0], p.resolution[1]
             )?;
         }
         writeln!(f, "  wall           {:.1} s", self.wall_s)?;
@@ -312,6 +328,13 @@ pub fn run_dataset(
         }
         None => None,
     };
+    // Loaded before the run, so that a wrong model fails in a second, not after the run.
+    let lpips = match &opts.lpips {
+        Some(path) => Some(
+            Lpips::load(path, provider).with_context(|| format!("--lpips {}", path.display()))?,
+        ),
+        None => None,
+    };
     let setup = RunSetup {
         cfg,
         camera: k,
@@ -324,6 +347,7 @@ pub fn run_dataset(
             .reference
             .as_ref()
             .map_or("dataset".into(), |p| p.display().to_string()),
+        lpips,
     };
     run_frames(ctx, setup, frames, &reference, out, progress)
 }
@@ -352,6 +376,8 @@ pub struct RunOptions {
     /// The trajectory file that replaced the dataset's reference poses (`--reference`), named
     /// in the report; the caller has applied it to the dataset.
     pub reference: Option<std::path::PathBuf>,
+    /// An LPIPS export (`--lpips`, clients/export_lpips_onnx.py) for the paper's protocol.
+    pub lpips: Option<std::path::PathBuf>,
 }
 
 impl RunOptions {
@@ -367,6 +393,7 @@ impl RunOptions {
             no_coverage_keyframes: false,
             megaloc: None,
             reference: None,
+            lpips: None,
         }
     }
 }
@@ -388,6 +415,8 @@ pub struct RunSetup {
     /// What the ATE is measured against, for the report: `dataset` (its own trajectory) or
     /// the `--reference` file that replaced it.
     pub reference_name: String,
+    /// LPIPS for the paper's protocol (`--lpips`); `None`: the report says it was not computed.
+    pub lpips: Option<Lpips>,
 }
 
 impl RunSetup {
@@ -402,6 +431,7 @@ impl RunSetup {
             place: None,
             frame_numbers: None,
             reference_name: "dataset".into(),
+            lpips: None,
         }
     }
 }
@@ -436,6 +466,92 @@ fn ate_of(
         },
     )?;
     Ok(Some((res.stats.rmse, res.scale)))
+}
+
+/// The width the paper evaluates at: its prior's input (VGGT takes 518 px wide images).
+pub const PAPER_EVAL_WIDTH: u32 = 518;
+
+/// The image figures as the paper reports them (its reference code's `eval/eval.py`): PSNR,
+/// SSIM and LPIPS (AlexNet, `normalize=True`) over every keyframe, rendered at the prior's
+/// resolution against the keyframe's image resized to it. These are training views — the
+/// map was fitted to exactly these images — so they flatter; the held-out figures are the
+/// ones that say how the map looks from elsewhere.
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct PaperProtocol {
+    /// Width × height: 518 wide, the height as VGGT's preprocessing makes it (a multiple of
+    /// 14 nearest the aspect).
+    pub resolution: [u32; 2],
+    /// Keyframes evaluated (all of them).
+    pub views: usize,
+    pub psnr: f64,
+    pub ssim: f64,
+    /// Mean LPIPS; `None`: not computed (no `--lpips` model), never 0.
+    pub lpips: Option<f64>,
+    /// The LPIPS export and what its backbone is.
+    pub lpips_model: Option<String>,
+    /// Per-keyframe exposure applied to the renders: none (the pipeline learns no exposure;
+    /// the reference code applies its per-keyframe affine colour correction here).
+    pub exposure: &'static str,
+}
+
+/// VGGT's size for an image of `width × height` resized to [`PAPER_EVAL_WIDTH`]: the height in
+/// proportion, rounded to a multiple of 14 (its patch size).
+pub fn paper_resolution(width: u32, height: u32) -> [u32; 2] {
+    let h = height as f64 * PAPER_EVAL_WIDTH as f64 / width as f64;
+    [PAPER_EVAL_WIDTH, ((h / 14.0).round() as u32).max(1) * 14]
+}
+
+/// [`PaperProtocol`] over `sources` (keyframe index, its image at the dataset's resolution);
+/// `None` without keyframes.
+fn paper_protocol(
+    pipeline: &Pipeline,
+    sources: Vec<(usize, RgbImage)>,
+    lpips: Option<&Lpips>,
+) -> Result<Option<PaperProtocol>> {
+    let Some((_, first)) = sources.first() else {
+        return Ok(None);
+    };
+    let [w, h] = paper_resolution(first.width(), first.height());
+    let poses: std::collections::HashMap<usize, _> = pipeline
+        .keyframe_poses()
+        .iter()
+        .map(|(i, _, t)| (*i, *t))
+        .collect();
+    let mut pairs = Vec::with_capacity(sources.len());
+    for (frame, image) in sources {
+        let t_cw = *poses
+            .get(&frame)
+            .with_context(|| format!("keyframe {frame} has no pose"))?;
+        // Bicubic, as VGGT's preprocessing (PIL's bicubic is Catmull–Rom).
+        let target = ::image::imageops::resize(&image, w, h, ::image::imageops::CatmullRom);
+        pairs.push((target, pipeline.render_at(t_cw, w, h)?));
+    }
+    let (psnr, ssim) = mean_quality(&pairs).expect("pairs");
+    let lpips_mean = match lpips {
+        Some(model) => {
+            let mut sum = 0.0;
+            for (target, render) in &pairs {
+                sum += model.distance(target, render).context("LPIPS")?;
+            }
+            Some(sum / pairs.len() as f64)
+        }
+        None => None,
+    };
+    Ok(Some(PaperProtocol {
+        resolution: [w, h],
+        views: pairs.len(),
+        psnr,
+        ssim,
+        lpips: lpips_mean,
+        lpips_model: lpips.map(|m| {
+            format!(
+                "{} ({})",
+                m.path().display(),
+                m.backbone().unwrap_or("backbone not recorded")
+            )
+        }),
+        exposure: "none (no exposure is learned)",
+    }))
 }
 
 /// Mean PSNR and SSIM of image pairs (None for no pairs).
@@ -501,6 +617,7 @@ pub fn run_frames(
         place,
         frame_numbers,
         reference_name,
+        lpips,
     } = setup;
     let number = |i: usize| frame_numbers.as_ref().map_or(i, |n| n[i]);
     let (w, h) = (k.width, k.height);
@@ -600,11 +717,14 @@ pub fn run_frames(
     let kfs = pipeline.keyframe_poses();
 
     let mut train = Vec::new();
+    // Each keyframe's image at the dataset's resolution, for the paper's protocol.
+    let mut paper_sources = Vec::new();
     for (frame, render) in pipeline.render_keyframes()? {
         render.save(out.join(format!("renders/{:05}.png", number(frame))))?;
         let image = working
             .remove(&frame)
             .with_context(|| format!("keyframe {frame} was not flagged when it was processed"))?;
+        paper_sources.push((frame, originals.get(&frame).unwrap_or(&image).clone()));
         train.push((image, render));
     }
     let (psnr_kf, ssim_kf, psnr_kf_min) = quality(&train).unwrap_or((f64::NAN, f64::NAN, f64::NAN));
@@ -625,6 +745,7 @@ pub fn run_frames(
         }
     }
     let full_q = mean_quality(&full_pairs);
+    let paper = paper_protocol(&pipeline, paper_sources, lpips.as_ref())?;
 
     let all: Vec<_> = frames.iter().map(|f| (f.index, f.t_cw)).collect();
     let kf_poses: Vec<_> = kfs.iter().map(|(i, _, t)| (*i, *t)).collect();
@@ -676,6 +797,7 @@ pub fn run_frames(
         heldout_views: held.len(),
         psnr_full_res: full_q.map(|q| q.0),
         full_resolution: full,
+        paper_protocol: paper,
         wall_s,
         preset,
         resolution: [w, h],

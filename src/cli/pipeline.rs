@@ -70,6 +70,11 @@ pub struct RunArgs {
     /// an estimate rather than ground truth (see scripts/icp_reference.py).
     #[arg(long, value_name = "FILE")]
     reference: Option<PathBuf>,
+    /// Evaluation: an LPIPS export (clients/export_lpips_onnx.py) for the paper's protocol
+    /// (every keyframe at 518 px wide: PSNR, SSIM, LPIPS); without it LPIPS is reported as
+    /// not computed.
+    #[arg(long, value_name = "MODEL.onnx")]
+    lpips: Option<PathBuf>,
 }
 
 #[derive(Args)]
@@ -205,6 +210,7 @@ pub fn run(args: RunArgs) -> Result<()> {
         no_coverage_keyframes,
         models,
         reference,
+        lpips,
     } = args;
     let mut megaloc = None;
     for m in &models {
@@ -258,6 +264,7 @@ pub fn run(args: RunArgs) -> Result<()> {
         no_coverage_keyframes,
         megaloc,
         reference,
+        lpips,
     };
     let progress = super::progress::TerminalProgress::unless(json, "run");
     let r = geogs::run::run_dataset(ctx, ds, &opts, &out, &progress)?;

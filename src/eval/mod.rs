@@ -3,3 +3,4 @@
 
 pub mod ate;
 pub mod image_metrics;
+pub mod lpips;

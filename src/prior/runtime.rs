@@ -653,20 +653,36 @@ impl OnnxModel {
         tensor: TensorF32,
         outputs: &[&str],
     ) -> Result<Vec<TensorF32>, RuntimeError> {
+        self.run_f32_inputs(vec![(input, tensor)], outputs)
+    }
+
+    /// [`OnnxModel::run_f32`] with several named inputs.
+    pub fn run_f32_inputs(
+        &self,
+        inputs: Vec<(&str, TensorF32)>,
+        outputs: &[&str],
+    ) -> Result<Vec<TensorF32>, RuntimeError> {
         let fail = |reason: String| RuntimeError::Inference {
             path: self.path.clone(),
             reason,
         };
-        let expected: usize = tensor.shape.iter().product();
-        if expected != tensor.data.len() {
-            return Err(fail(format!(
-                "input {input} has shape {:?} but {} values",
-                tensor.shape,
-                tensor.data.len()
-            )));
+        let mut values = Vec::with_capacity(inputs.len());
+        for (input, tensor) in inputs {
+            let expected: usize = tensor.shape.iter().product();
+            if expected != tensor.data.len() {
+                return Err(fail(format!(
+                    "input {input} has shape {:?} but {} values",
+                    tensor.shape,
+                    tensor.data.len()
+                )));
+            }
+            let value =
+                Tensor::from_array((tensor.shape, tensor.data)).map_err(|e| fail(e.to_string()))?;
+            values.push((
+                input.to_owned(),
+                ort::session::SessionInputValue::from(value),
+            ));
         }
-        let value =
-            Tensor::from_array((tensor.shape, tensor.data)).map_err(|e| fail(e.to_string()))?;
         let selector = outputs
             .iter()
             .fold(OutputSelector::no_default(), |s, o| s.with(*o));
@@ -676,7 +692,7 @@ impl OnnxModel {
         // A panic elsewhere while holding the lock leaves the session itself intact.
         let mut session = self.session.lock().unwrap_or_else(|p| p.into_inner());
         let results = session
-            .run_with_options(ort::inputs![input => value], &options)
+            .run_with_options(values, &options)
             .map_err(|e| fail(e.to_string()))?;
         outputs
             .iter()

@@ -84,6 +84,21 @@ fn run_writes_the_contracted_outputs() {
     let coverage = v["far_field_coverage"].as_f64().unwrap();
     assert!((0.0..=1.0).contains(&coverage), "{coverage}");
     assert!(v["psnr_keyframe_min"].as_f64().unwrap() <= v["psnr"].as_f64().unwrap());
+    // The paper's protocol: every keyframe at VGGT's 518-wide size of the 320x240 sample;
+    // without `--lpips` its LPIPS is null (not computed), never 0.
+    let paper = &v["paper_protocol"];
+    assert_eq!(
+        paper["resolution"],
+        serde_json::json!([518, 392]),
+        "{paper}"
+    );
+    assert_eq!(paper["views"], v["keyframes"]);
+    assert!(paper["psnr"].as_f64().unwrap() > 10.0, "{paper}");
+    assert!(paper["ssim"].as_f64().unwrap() > 0.0, "{paper}");
+    assert!(
+        paper["lpips"].is_null() && paper["lpips_model"].is_null(),
+        "{paper}"
+    );
     for stage in [
         "tracking_ms",
         "keyframe_selection_ms",
@@ -127,6 +142,78 @@ fn run_writes_the_contracted_outputs() {
         let number: usize = n.trim_end_matches(".png").parse().unwrap();
         assert!(number % 2 == 0 && number <= 10, "{names:?}");
     }
+}
+
+/// `--lpips` adds LPIPS to the paper's protocol (the committed test model: the `lpips`
+/// package's graph with a random backbone), and the text report says which figures those are.
+#[test]
+fn run_reports_lpips_with_a_model() {
+    // The runtime comes from the project's venv (a recorded skip without it).
+    if common::python_with("onnxruntime").is_none() {
+        return;
+    }
+    let out = tempfile::tempdir().unwrap();
+    let quick = out.path().join("quick.json");
+    std::fs::write(
+        &quick,
+        r#"{"optim": {"iterations_per_keyframe": 2}, "final_iterations": 2}"#,
+    )
+    .unwrap();
+    let model = concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/tests/fixtures/lpips/lpips_alex_random.onnx"
+    );
+    let args = |json: bool| {
+        let mut cmd = geogs_cmd(&["run", "--limit", "2", "--lpips", model]);
+        cmd.arg("--pipeline-config")
+            .arg(&quick)
+            .arg("--out")
+            .arg(out.path());
+        if json {
+            cmd.arg("--json");
+        }
+        cmd
+    };
+    let Some(v) = run_json(args(true)) else {
+        return;
+    };
+    let paper = &v["paper_protocol"];
+    let lpips = paper["lpips"].as_f64().unwrap();
+    assert!(lpips > 0.0 && lpips < 1.0, "{paper}");
+    assert!(
+        paper["lpips_model"]
+            .as_str()
+            .unwrap()
+            .contains("random AlexNet"),
+        "{paper}"
+    );
+    let text = args(false).output().unwrap();
+    assert!(text.status.success());
+    let text = String::from_utf8_lossy(&text.stdout);
+    assert!(
+        text.contains("paper protocol") && text.contains("training views"),
+        "{text}"
+    );
+}
+
+#[test]
+fn run_refuses_a_missing_lpips_model_before_running() {
+    let out = geogs_cmd(&["run", "--limit", "2", "--lpips", "/nonexistent/lpips.onnx"])
+        .arg("--out")
+        .arg(tempfile::tempdir().unwrap().path())
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success());
+    if stderr.contains("no GPU adapter") && std::env::var("GEOGS_REQUIRE_GPU").as_deref() != Ok("1")
+    {
+        geogs::skips::skipped(&stderr);
+        return;
+    }
+    assert!(
+        stderr.contains("--lpips /nonexistent/lpips.onnx") && stderr.contains("does not exist"),
+        "{stderr}"
+    );
 }
 
 #[test]

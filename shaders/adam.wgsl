@@ -1,6 +1,9 @@
 // Adam on the Gaussian parameters (Kingma & Ba, with bias correction), one learning rate per
 // parameter component (the groups of the map: means, scales, rotations, colours, opacities).
 // Non-finite gradients are treated as zero so one bad pixel cannot poison the map.
+// Sparse (`sparse` = 1): a Gaussian none of whose components received a gradient this step
+// (seen by no view of it) keeps its values and moments, as the sparse Adam of the reference
+// code leaves Gaussians outside the view alone; dense Adam moves them on stale momentum.
 //
 // Bindings:
 //   0 params  uniform AdamParams
@@ -20,7 +23,7 @@ struct AdamParams {
     bias1: f32,                // 1 − β1^t
     bias2: f32,                // 1 − β2^t
     eps: f32,
-    _pad: u32,
+    sparse: u32,               // 1: skip Gaussians without any gradient
 }
 
 @group(0) @binding(0) var<uniform> ap: AdamParams;
@@ -40,6 +43,16 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
     let lr = ap.lr[c / 4u][c % 4u];
     if (lr == 0.0) {
         return;
+    }
+    if (ap.sparse == 1u) {
+        var seen = false;
+        for (var k = 0u; k < NUM_PARAMS; k++) {
+            let gk = grads[k * ap.capacity + i];
+            seen = seen || (gk != 0.0 && is_finite(gk));
+        }
+        if (!seen) {
+            return;
+        }
     }
     var g = grads[e];
     // Also reject gradients whose square overflows: an infinite second moment would freeze

@@ -13,7 +13,7 @@
 //!   ([`PruneParams`]), the far field ([`FarFieldConfig`]), loop closure
 //!   ([`LoopClosureConfig`], [`SparseInitParams`]).
 //! - `optim`: the joint optimisation ([`OptimConfig`], [`LossWeights`],
-//!   [`LearningRates`]).
+//!   [`LearningRates`], [`MapAdamConfig`]).
 //! - `patch`: [`ConfigPatch`], a JSON merge patch over a [`PipelineConfig`] (what
 //!   `--pipeline-config` reads), and [`ConfigPatchError`] (unknown keys are errors that name
 //!   the line, the column and the nearest valid key).
@@ -38,7 +38,7 @@ mod pipeline;
 mod presets;
 
 pub use live::{LiveConfig, Overload, TurnsConfig};
-pub use optim::{LearningRates, LossWeights, OptimConfig};
+pub use optim::{LearningRates, LossWeights, MapAdamConfig, OptimConfig};
 pub use parts::{
     BackfillKeyframes, CornerParams, DogParams, ExpandParams, FarFieldConfig, FlowParams, LkParams,
     LoopClosureConfig, OdometryParams, PruneParams, SparseInitParams, DEFAULT_MIN_EIGEN,

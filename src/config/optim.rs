@@ -35,6 +35,31 @@ pub struct OptimConfig {
     /// uniformly from all keyframes so far (`scene_model.py`); here the window keeps training
     /// together and the draw is added to it.
     pub past_keyframes_per_step: usize,
+    /// The map's Adam: moments and whether it is sparse.
+    pub map_adam: MapAdamConfig,
+}
+
+/// The map's Adam. Defaults: 3DGS's dense Adam (β 0.9, 0.999). The reference code uses a
+/// sparse Adam over the Gaussians in view with β (0.5, 0.99) (`scene/optimizers.py`); here
+/// "in view" is "received a gradient this step" (a Gaussian every view sees fully occluded
+/// stays put, where the reference code's visibility mask would still decay its moments).
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct MapAdamConfig {
+    pub beta1: f32,
+    pub beta2: f32,
+    /// Update only the Gaussians that received a gradient this step.
+    pub sparse: bool,
+}
+
+impl Default for MapAdamConfig {
+    fn default() -> Self {
+        Self {
+            beta1: 0.9,
+            beta2: 0.999,
+            sparse: false,
+        }
+    }
 }
 
 impl Default for OptimConfig {
@@ -49,6 +74,7 @@ impl Default for OptimConfig {
             steps_per_level: 5,
             iterations_per_keyframe: 150,
             past_keyframes_per_step: 0,
+            map_adam: MapAdamConfig::default(),
         }
     }
 }

@@ -35,6 +35,8 @@ pub struct Adam {
     pub beta2: f32,
     /// 3DGS uses 1e-15: gradients of far-away Gaussians are tiny but must still move them.
     pub eps: f32,
+    /// Update only the Gaussians that received a gradient this step (`shaders/adam.wgsl`).
+    pub sparse: bool,
     step: u32,
 }
 
@@ -47,6 +49,7 @@ impl Adam {
             beta1: 0.9,
             beta2: 0.999,
             eps: 1e-15,
+            sparse: false,
             step: 0,
         }
     }
@@ -68,7 +71,7 @@ impl Adam {
             bias1: (1.0 - (self.beta1 as f64).powf(t)) as f32,
             bias2: (1.0 - (self.beta2 as f64).powf(t)) as f32,
             eps: self.eps,
-            _pad: 0,
+            sparse: self.sparse as u32,
         };
         let ctx = &*self.ctx;
         let params = ctx.uniform_buffer("adam_params", &u);
@@ -234,6 +237,84 @@ mod tests {
                 assert!(a[c].is_finite());
             }
         }
+    }
+
+    /// Sparse Adam with the reference code's betas: Gaussians without a gradient in a step
+    /// keep values and moments; the others follow Adam with the global step's bias correction
+    /// (an f64 reference written out here).
+    #[test]
+    fn sparse_adam_leaves_gaussians_without_gradient_alone() {
+        let Some(ctx) = gpu(&Default::default()) else {
+            return;
+        };
+        let n = 200;
+        let gs: Vec<Gaussian> = (0..n)
+            .map(|i| Gaussian {
+                mean: [i as f32 * 0.01, 0.5, 2.0],
+                log_scale: [-3.0; 3],
+                rotation: [0.0, 0.0, 0.0, 1.0],
+                color: [0.5; 3],
+                opacity_logit: 0.0,
+            })
+            .collect();
+        let mut map = GaussianMap::new(ctx.clone(), 256);
+        map.add(&gs, 0);
+        let lr = LearningRates {
+            mean: 0.1,
+            log_scale: 0.01,
+            rotation: 0.001,
+            color: 0.02,
+            opacity: 0.3,
+        };
+        let mut adam = Adam::new(ctx.clone(), lr);
+        (adam.beta1, adam.beta2, adam.sparse) = (0.5, 0.99, true);
+        let per: [f32; 16] = bytemuck::cast(per_component(&lr));
+        let (b1, b2) = (0.5f64, 0.99f64);
+        let mut m = vec![[0f64; 14]; n];
+        let mut v = vec![[0f64; 14]; n];
+        let mut expect: Vec<[f64; 14]> =
+            gs.iter().map(|g| g.to_array().map(|x| x as f64)).collect();
+        let cap = map.capacity() as usize;
+        // Gaussian i sits out step s when (i + s) % 3 == 0; Gaussian 1 only gets a NaN (no
+        // gradient either).
+        let sits_out = |i: usize, s: usize| (i + s) % 3 == 0 || i == 1;
+        for step in 0..4 {
+            let mut grads = vec![0f32; NUM_PARAMS * cap];
+            for i in (0..n).filter(|&i| !sits_out(i, step)) {
+                for c in 0..NUM_PARAMS {
+                    grads[c * cap + i] = ((i * 5 + c * 3 + step) % 7) as f32 - 3.0;
+                }
+            }
+            grads[2 * cap + 1] = f32::NAN;
+            ctx.queue
+                .write_buffer(&map.grads, 0, bytemuck::cast_slice(&grads));
+            let mut enc = ctx.device.create_command_encoder(&Default::default());
+            adam.encode(&mut enc, &map);
+            ctx.queue.submit([enc.finish()]);
+            let t = (step + 1) as f64;
+            for i in (0..n).filter(|&i| !sits_out(i, step)) {
+                for c in 0..NUM_PARAMS {
+                    let g = grads[c * cap + i] as f64;
+                    m[i][c] = b1 * m[i][c] + (1.0 - b1) * g;
+                    v[i][c] = b2 * v[i][c] + (1.0 - b2) * g * g;
+                    let (mh, vh) = (m[i][c] / (1.0 - b1.powf(t)), v[i][c] / (1.0 - b2.powf(t)));
+                    expect[i][c] -= per[c] as f64 * mh / (vh.sqrt() + 1e-15);
+                }
+            }
+        }
+        let got = map.read().unwrap();
+        for i in 0..n {
+            let a = got[i].to_array();
+            for c in 0..NUM_PARAMS {
+                assert!(
+                    (a[c] as f64 - expect[i][c]).abs() < 1e-5,
+                    "i={i} c={c}: {} vs {}",
+                    a[c],
+                    expect[i][c]
+                );
+            }
+        }
+        assert_eq!(got[1].to_array(), gs[1].to_array(), "never had a gradient");
     }
 
     #[test]

@@ -128,9 +128,13 @@ async fn client_side(
 ) -> Result<DemoSummary> {
     let t0 = Instant::now();
     let ds = opts.dataset.clone();
+    // A recorded sequence sent as fast as the link allows: back-pressure maps every keyframe
+    // in line, as `geogs run` does, and flags each in its own result (the keyframes below and
+    // the held-out view are chosen from those flags).
     let stream = StreamOptions {
         preset: opts.preset,
         name: "geogs demo".into(),
+        overload: Some(crate::slam::live::Overload::Block),
         ..Default::default()
     };
     let streamed = stream_dataset(&grpc_url, ds.clone(), &stream, on_event).await?;

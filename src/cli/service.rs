@@ -203,7 +203,7 @@ pub struct StreamArgs {
     #[arg(long)]
     json: bool,
     /// RGB-D sessions: what happens when mapping falls `--max-pending-keyframes` behind
-    /// tracking (default: the server's, block).
+    /// tracking (default: the server's, skip-keyframes).
     #[arg(long, value_enum)]
     overload: Option<geogs::slam::live::Overload>,
     /// Keyframes tracked but not yet mapped before `--overload` applies (0: the server's, 2).

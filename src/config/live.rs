@@ -16,14 +16,17 @@
 #[serde(rename_all = "snake_case")]
 pub enum Overload {
     /// The next keyframe waits until mapping has taken one (back-pressure on the stream):
-    /// every keyframe is mapped, frames after it wait.
-    #[default]
+    /// every keyframe is mapped, frames after it wait (a stream is answered at the mapping
+    /// rate: for offline uploads that must map every keyframe in line).
     Block,
     /// Tracking goes on: a keyframe wanted while mapping is that far behind is answered as a
     /// frame and held (the newest held is tracking's reference); held keyframes go to mapping
     /// in order as it has room (the rest at the end). Past `max_held` the newest held one is
     /// replaced and stays a frame (counted). No answer waits; under a sustained overload,
-    /// fewer keyframes.
+    /// fewer keyframes. The default: a live stream is answered at its frame rate (issue 37:
+    /// at 10 fps on lavapipe, p95 78 ms and the closed trajectory within 1.22× of the
+    /// in-line run's ATE, BENCHMARKS.md › Service; `Block` answered 0.56 frames/s).
+    #[default]
     SkipKeyframes,
 }
 
@@ -48,7 +51,7 @@ impl Default for LiveConfig {
     fn default() -> Self {
         Self {
             max_pending: 2,
-            overload: Overload::Block,
+            overload: Overload::SkipKeyframes,
             max_held: 4,
         }
     }

@@ -31,7 +31,7 @@ pub struct StreamOptions {
     /// A monocular session (the server's VGGT prior): images only, no depth, no intrinsics.
     pub monocular: bool,
     /// What the session does when mapping falls behind tracking (`None`: the server's
-    /// default, block), and after how many keyframes (0: the server's default).
+    /// default, skip-keyframes), and after how many keyframes (0: the server's default).
     pub overload: Option<crate::slam::live::Overload>,
     pub max_pending_keyframes: u32,
     /// Keyframes held for mapping at most under skip_keyframes (0: the server's).

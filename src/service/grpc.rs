@@ -74,7 +74,8 @@ fn live_from_proto(r: &proto::CreateSessionRequest) -> Result<LiveConfig, Status
     let (overload, max_pending, max_held) =
         (r.overload, r.max_pending_keyframes, r.max_held_keyframes);
     let overload = match proto::Overload::try_from(overload) {
-        Ok(proto::Overload::Unspecified | proto::Overload::Block) => Overload::Block,
+        Ok(proto::Overload::Unspecified) => LiveConfig::default().overload,
+        Ok(proto::Overload::Block) => Overload::Block,
         Ok(proto::Overload::SkipKeyframes) => Overload::SkipKeyframes,
         Err(_) => {
             return Err(Status::invalid_argument(format!(
@@ -583,5 +584,41 @@ impl Reconstruction for ReconstructionService {
             Response::new(info_to_proto(&s.snapshot(), Audience::Owner)),
             &id,
         ))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A client that names no overload gets results at the frame rate (skip-keyframes); one
+    /// that asks for back-pressure gets it; the bounds are checked.
+    #[test]
+    fn overload_defaults_to_skipping_keyframes() {
+        let req = |overload: proto::Overload, held: u32| proto::CreateSessionRequest {
+            overload: overload as i32,
+            max_held_keyframes: held,
+            ..Default::default()
+        };
+        let live = live_from_proto(&req(proto::Overload::Unspecified, 0)).unwrap();
+        assert_eq!(live.overload, Overload::SkipKeyframes);
+        assert_eq!(live, LiveConfig::default());
+        let live = live_from_proto(&req(proto::Overload::Block, 0)).unwrap();
+        assert_eq!(live.overload, Overload::Block);
+        assert_eq!(
+            live_from_proto(&req(proto::Overload::SkipKeyframes, 7))
+                .unwrap()
+                .max_held,
+            7
+        );
+        let e = live_from_proto(&req(proto::Overload::Unspecified, 65)).unwrap_err();
+        assert_eq!(e.code(), tonic::Code::InvalidArgument);
+        assert!(e.message().contains("max_held_keyframes 65"), "{e:?}");
+        let mut bad = req(proto::Overload::Unspecified, 0);
+        bad.overload = 9;
+        assert!(live_from_proto(&bad)
+            .unwrap_err()
+            .message()
+            .contains("unknown overload 9"));
     }
 }

@@ -1008,7 +1008,17 @@ fn loops_close_over_the_service_and_reach_results_state_and_log() {
         })
         .await;
         let mut c = server.client().await;
-        let s = create(&mut c, "loops").await;
+        // Back-pressure: every frame is a keyframe and each must be mapped in line for the
+        // loops to close where this test expects them (skip-keyframes would hold them).
+        let s = c
+            .create_session(proto::CreateSessionRequest {
+                request_id: rid("loops"),
+                overload: proto::Overload::Block as i32,
+                ..Default::default()
+            })
+            .await
+            .unwrap()
+            .into_inner();
         let mut msgs = vec![open_message(&s.session_id, &s.session_token)];
         for (n, &i) in order.iter().enumerate() {
             let mut f = encode_frame(&ds, i).unwrap();
@@ -1470,8 +1480,12 @@ fn results_do_not_wait_for_mapping_and_revisions_reach_the_client() {
     runtime().block_on(async {
         let patch = ConfigPatch::whole(&cfg);
         let server = Server::start(ctx, |c| c.pipeline_override = Some(patch)).await;
+        // Back-pressure (`block`): keyframes past the limit wait, none is held, so every
+        // keyframe is flagged in its own result (the held keyframes of the default are tested
+        // in `slam::live`).
         let opts = StreamOptions {
             window: 16,
+            overload: Some(geogs::slam::live::Overload::Block),
             ..Default::default()
         };
         let summary = stream_dataset(&server.url(), ds, &opts, |_| {})

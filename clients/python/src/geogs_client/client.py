@@ -187,8 +187,8 @@ class Client:
         """A new session. `prior`: ``depth`` (RGB-D) or ``vggt`` (uncalibrated monocular, needs a
         server with a VGGT model); `preset`: ``fast`` or ``paper``. `request_id` makes the call
         idempotent (random by default); it returns the token, so keep it secret. RGB-D sessions
-        map behind tracking: `overload` (``block``, the server's default, or
-        ``skip_keyframes``) says what happens past `max_pending_keyframes` keyframes waiting for
+        map behind tracking: `overload` (``skip_keyframes``, the server's default, or
+        ``block``) says what happens past `max_pending_keyframes` keyframes waiting for
         the mapper, `max_held_keyframes` how many ``skip_keyframes`` holds (0: the server's)."""
         presets = {"fast": pb.PRESET_FAST, "paper": pb.PRESET_PAPER}
         priors = {"depth": pb.PRIOR_DEPTH_SENSOR, "vggt": pb.PRIOR_VGGT}

@@ -175,6 +175,11 @@ pub struct ExpandParams {
     /// Upper clamp of the size factor in pixels, as a fraction of the image width (reference
     /// code: W/10).
     pub max_size_fraction: f32,
+    /// The run's sampling seed: 0 (the default) draws each keyframe's pixels from its index
+    /// alone, so runs repeat exactly; another value draws other pixels from the same
+    /// probabilities. Maps are sensitive to such draws (BENCHMARKS.md, Pipeline, 2026-12-21
+    /// session 6): ablations compare means over seeds.
+    pub seed: u64,
 }
 
 impl Default for ExpandParams {
@@ -185,6 +190,7 @@ impl Default for ExpandParams {
             occlusion_alpha: 0.5,
             occlusion_margin: 0.05,
             max_size_fraction: 0.1,
+            seed: 0,
         }
     }
 }

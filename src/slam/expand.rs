@@ -36,6 +36,15 @@ fn uniform(seed: u64, i: u64) -> f32 {
     (x >> 40) as f32 / (1u64 << 24) as f32
 }
 
+/// The sampler's seed for `keyframe` in a run seeded `run_seed` ([`ExpandParams::seed`]):
+/// the keyframe's index for seed 0, mixed with the run's otherwise.
+pub fn keyframe_seed(run_seed: u64, keyframe: u32) -> u64 {
+    match run_seed {
+        0 => keyframe as u64,
+        s => (keyframe as u64) ^ s.wrapping_mul(0xD6E8_FEB8_6659_FD93).rotate_left(29),
+    }
+}
+
 /// New Gaussians where `uniform < P` at pixels with valid prior depth that the map does not
 /// already cover in front of them. The size is `clamp(1/√P, 1, W·max_size_fraction) · ‖X‖ / f`
 /// (paper: ‖X‖/f + ε), isotropic, with P the placement probability given here (render term
@@ -175,7 +184,7 @@ impl Expander {
             &camera.intrinsics,
             &camera.t_cw,
             &self.params,
-            keyframe as u64,
+            keyframe_seed(self.params.seed, keyframe),
         );
         let new = keep_evenly(new, budget);
         map.add(&new, keyframe);
@@ -269,6 +278,40 @@ mod tests {
         );
         assert!(g.iter().all(|x| x.log_scale[0] >= want - 1.0));
         assert!((g[0].opacity() - 0.07).abs() < 1e-6);
+    }
+
+    /// The run seed redraws the pixels from the same probabilities; seed 0 keeps each
+    /// keyframe's draw as it was (runs before the seed existed repeat exactly).
+    #[test]
+    fn the_run_seed_redraws_pixels_from_the_same_probabilities() {
+        let (rgb, depth, k) = frame(40, 30);
+        let n = 40 * 30;
+        let draw = |seed: u64| -> Vec<[f32; 3]> {
+            sample_gaussians(
+                &vec![0.3; n],
+                &rgb,
+                &depth,
+                None,
+                &k,
+                &Se3::IDENTITY,
+                &Default::default(),
+                seed,
+            )
+            .iter()
+            .map(|g| g.mean)
+            .collect()
+        };
+        assert_eq!(keyframe_seed(0, 5), 5);
+        assert_eq!(draw(keyframe_seed(0, 5)), draw(5));
+        let (a, b) = (draw(keyframe_seed(1, 5)), draw(keyframe_seed(2, 5)));
+        assert_ne!(a, draw(5));
+        assert_ne!(a, b);
+        assert_ne!(keyframe_seed(1, 5), keyframe_seed(1, 6));
+        // Each a draw of P = 0.3 over the border-free pixels: counts within a few σ of 0.3·n.
+        for d in [&a, &b] {
+            let frac = d.len() as f64 / n as f64;
+            assert!((0.25..0.35).contains(&frac), "{frac}");
+        }
     }
 
     #[test]

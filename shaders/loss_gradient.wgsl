@@ -4,7 +4,8 @@
 //   1 render, 2 target_planes  (loss_inputs.wgsl)
 //   3 blurred_h    storage read  the 9 partial planes blurred horizontally (loss_blur_v.wgsl)
 //   4 v_render     storage rw    4 planes: dL/d(r, g, b, depth)
-//   5 pixel_terms  storage rw    writes the exposure columns (e_a, e_b)
+//   5 pixel_terms  storage rw    writes the exposure columns (e_a, e_b) and the depth
+//                                scale and offset's (d_s, d_o)
 
 #import common
 #import loss_common
@@ -39,9 +40,13 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
     let dt = target_planes[3u * hw + p];
     var v_d = 0.0;
     if (dt > 0.0) {
-        v_d = lp.w_depth * sign(render[3u * hw + p] - dt) * lp.inv_valid_depth;
+        let target_depth = lp.depth_scale * dt + lp.depth_offset;
+        v_d = lp.w_depth * sign(render[3u * hw + p] - target_depth) * lp.inv_valid_depth;
     }
     v_render[3u * hw + p] = v_d;
     pixel_terms[PIXEL_TERMS * p + 1u] = e_a;
     pixel_terms[PIXEL_TERMS * p + 2u] = e_b;
+    // The target s·D* + o moves against the render: dL/ds = −v_d·D*, dL/do = −v_d.
+    pixel_terms[PIXEL_TERMS * p + 3u] = -v_d * dt;
+    pixel_terms[PIXEL_TERMS * p + 4u] = -v_d;
 }

@@ -5,7 +5,7 @@
 //   1 render, 2 target_planes  (loss_inputs.wgsl)
 //   3 blurred_h    storage read  pass 1's 15 planes (loss_blur_v.wgsl)
 //   4 partials     storage rw    9 planes: plane 3c + (0 ∂S/∂μx, 1 ∂S/∂E_xx, 2 ∂S/∂E_xy)
-//   5 pixel_terms  storage rw    3 per pixel (loss, e_a, e_b): writes the loss column
+//   5 pixel_terms  storage rw    5 per pixel (loss, e_a, e_b, d_s, d_o): writes the loss column
 
 #import common
 #import loss_common
@@ -52,7 +52,8 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
     }
     let dt = target_planes[3u * hw + p];
     if (dt > 0.0) {
-        loss += lp.w_depth * abs(render[3u * hw + p] - dt) * lp.inv_valid_depth;
+        let target_depth = lp.depth_scale * dt + lp.depth_offset;
+        loss += lp.w_depth * abs(render[3u * hw + p] - target_depth) * lp.inv_valid_depth;
     }
     pixel_terms[PIXEL_TERMS * p] = loss;
 }

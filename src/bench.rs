@@ -124,6 +124,7 @@ pub fn raster(
                 &views[0].pyramid[0],
                 &weights,
                 (0.0, 0.0),
+                (1.0, 0.0),
             );
             ctx.queue.submit([enc.finish()]);
             ctx.wait()?;

@@ -19,6 +19,11 @@ pub struct OptimConfig {
     pub pose_lr: f64,
     /// Affine exposure learning rate (reference code: 5e-4).
     pub exposure_lr: f64,
+    /// Learn each keyframe's target depth as `s·D* + o` in the geometric loss at this rate
+    /// (`None`: the depth as given). The reference code learns `depth·s_k + o_k` per keyframe
+    /// at 1e-4, so the map is not pulled towards a prior's bias; a depth sensor has none to
+    /// speak of.
+    pub depth_affine_lr: Option<f64>,
     /// Coarse-to-fine pyramid levels (reference code: 2) and how many steps each coarser level
     /// is used before dropping to the next finer one (reference code: 5). Here the level
     /// restarts for the whole window at each new keyframe; in the reference code it is per
@@ -70,6 +75,7 @@ impl Default for OptimConfig {
             lr: LearningRates::default(),
             pose_lr: 1e-4,
             exposure_lr: 5e-4,
+            depth_affine_lr: None,
             pyramid_levels: 2,
             steps_per_level: 5,
             iterations_per_keyframe: 150,

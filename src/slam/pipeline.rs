@@ -842,7 +842,8 @@ impl Pipeline {
         let t1 = StageTimer::start("joint_optimization");
         // The window refines poses at the joint-optimisation rate; the first keyframe is fixed.
         let mut view = View::new(view.camera, view.pyramid)
-            .with_learning_rates(self.cfg.optim.pose_lr, self.cfg.optim.exposure_lr);
+            .with_learning_rates(self.cfg.optim.pose_lr, self.cfg.optim.exposure_lr)
+            .with_depth_affine(self.cfg.optim.depth_affine_lr);
         view.optimize_pose = kf != 0;
         self.views.push(view);
         self.keyframes.push(KeyframeInfo { frame, timestamp });

@@ -84,22 +84,23 @@ impl Target {
 }
 
 /// Result buffers of one view's loss: the gradient image for the rasterizer's backward pass and
-/// three sums (loss, dL/da, dL/db) that stay on the GPU until read.
+/// five sums (loss, dL/da, dL/db, dL/ds, dL/do) that stay on the GPU until read.
 pub struct LossOutput {
     pub v_render: wgpu::Buffer,
     pub sums: wgpu::Buffer,
 }
 
 impl LossOutput {
-    /// (loss, dL/da, dL/db); waits for the GPU.
-    pub fn read(&self, ctx: &GpuContext) -> Result<[f32; 3], GpuError> {
-        let v: Vec<f32> = ctx.read_buffer(&self.sums, 3)?;
-        Ok([v[0], v[1], v[2]])
+    /// (loss, dL/da, dL/db, dL/ds, dL/do): exposure, then depth scale and offset; waits for
+    /// the GPU.
+    pub fn read(&self, ctx: &GpuContext) -> Result<[f32; 5], GpuError> {
+        let v: Vec<f32> = ctx.read_buffer(&self.sums, 5)?;
+        Ok([v[0], v[1], v[2], v[3], v[4]])
     }
 }
 
 /// Stage: the objective and its gradient w.r.t. the rendered colour and depth, for a view with
-/// affine exposure `x = e^a·C + b`.
+/// affine exposure `x = e^a·C + b` and the target depth as `s·D* + o`.
 pub struct LossStage {
     ctx: Arc<GpuContext>,
     blur_products: wgpu::ComputePipeline,
@@ -127,6 +128,7 @@ impl LossStage {
         planes: u32,
         w: &LossWeights,
         exposure: (f32, f32),
+        depth_affine: (f32, f32),
     ) -> wgpu::Buffer {
         let u = LossParams {
             width: t.width,
@@ -143,8 +145,8 @@ impl LossStage {
             },
             exp_a: exposure.0.exp(),
             b: exposure.1,
-            _pad1: 0.0,
-            _pad2: 0.0,
+            depth_scale: depth_affine.0,
+            depth_offset: depth_affine.1,
         };
         self.ctx.uniform_buffer("loss_params", &u)
     }
@@ -160,7 +162,7 @@ impl LossStage {
     ) -> wgpu::Buffer {
         let ctx = &*self.ctx;
         let hw = (t.width * t.height) as u64;
-        let u = self.uniform(t, planes, w, (0.0, 0.0));
+        let u = self.uniform(t, planes, w, (0.0, 0.0), (1.0, 0.0));
         let out = ctx.storage_buffer("blur_out", planes as u64 * hw * 4);
         let _span = tracing::trace_span!("loss_blur_h").entered();
         let bg = ctx.bind(
@@ -177,7 +179,8 @@ impl LossStage {
     }
 
     /// Records the loss of `render` (the rasterizer's planar output, r g b depth …, at the
-    /// target's size) against `target`.
+    /// target's size) against `target`, with the view's exposure (a, b) and depth scale and
+    /// offset (s, o; (1, 0) leaves the target depth as it is).
     pub fn encode(
         &self,
         enc: &mut wgpu::CommandEncoder,
@@ -185,10 +188,11 @@ impl LossStage {
         target: &Target,
         weights: &LossWeights,
         exposure: (f32, f32),
+        depth_affine: (f32, f32),
     ) -> LossOutput {
         let ctx = &*self.ctx;
         let hw = (target.width * target.height) as u64;
-        let u = self.uniform(target, 0, weights, exposure);
+        let u = self.uniform(target, 0, weights, exposure, depth_affine);
         let pixels = target.width * target.height;
         let blurred = ctx.storage_buffer("ssim_maps", PRODUCT_PLANES as u64 * hw * 4);
         {
@@ -340,15 +344,15 @@ mod tests {
     }
 
     #[test]
-    fn loss_and_gradient_match_reference_with_exposure() {
+    fn loss_and_gradient_match_reference_with_exposure_and_depth_affine() {
         let Some(ctx) = gpu(&Default::default()) else {
             return;
         };
         let stage = LossStage::new(ctx.clone());
-        for (seed, w, h, exposure) in [
-            (1u64, 37u32, 29u32, (0.0f32, 0.0f32)),
-            (2, 24, 16, (0.3, -0.05)),
-            (3, 13, 11, (-0.2, 0.1)),
+        for (seed, w, h, exposure, depth_affine) in [
+            (1u64, 37u32, 29u32, (0.0f32, 0.0f32), (1.0f32, 0.0f32)),
+            (2, 24, 16, (0.3, -0.05), (1.1, -0.05)),
+            (3, 13, 11, (-0.2, 0.1), (0.9, 0.2)),
         ] {
             let hw = (w * h) as usize;
             let mut rng = Lcg::new(seed);
@@ -376,9 +380,9 @@ mod tests {
             let t = Target::from_planes(&ctx, w, h, &target);
             let rb = ctx.storage_buffer_init("render", &render);
             let mut enc = ctx.device.create_command_encoder(&Default::default());
-            let out = stage.encode(&mut enc, &rb, &t, &weights, exposure);
+            let out = stage.encode(&mut enc, &rb, &t, &weights, exposure, depth_affine);
             ctx.queue.submit([enc.finish()]);
-            let [loss, v_a, v_b] = out.read(&ctx).unwrap();
+            let [loss, v_a, v_b, v_s, v_o] = out.read(&ctx).unwrap();
             let v: Vec<f32> = ctx.read_buffer(&out.v_render, 4 * hw).unwrap();
 
             let (ea, b) = ((exposure.0 as f64).exp(), exposure.1 as f64);
@@ -390,7 +394,15 @@ mod tests {
                 .map(|p| std::array::from_fn(|k| target[k * hw + p] as f64))
                 .collect();
             let d: Vec<f64> = (0..hw).map(|p| render[3 * hw + p] as f64).collect();
-            let dt: Vec<f64> = (0..hw).map(|p| target[3 * hw + p] as f64).collect();
+            let raw: Vec<f64> = (0..hw).map(|p| target[3 * hw + p] as f64).collect();
+            // The reference sees the target depth as the view rescales it (holes stay holes).
+            let rescaled = |s: f64, o: f64| -> Vec<f64> {
+                raw.iter()
+                    .map(|&z| if z > 0.0 { s * z + o } else { 0.0 })
+                    .collect()
+            };
+            let (s0, o0) = (depth_affine.0 as f64, depth_affine.1 as f64);
+            let dt = rescaled(s0, o0);
             let rw = r::LossWeights {
                 l1: 0.8,
                 ssim: 0.2,
@@ -448,6 +460,22 @@ mod tests {
             assert!(
                 (v_b as f64 - fd_b).abs() < 1e-3 * fd_b.abs().max(1e-2),
                 "dL/db {v_b} vs fd {fd_b}"
+            );
+            // The depth scale and offset: central differences of the f64 loss (its depth term
+            // is piecewise linear in s and o; no pixel sits on a kink at these values).
+            let loss_at_depth = |s: f64, o: f64| {
+                r::loss_terms(&x, &y, &d, &rescaled(s, o), w as usize, h as usize, rw).total
+            };
+            let fd_s = (loss_at_depth(s0 + eps, o0) - loss_at_depth(s0 - eps, o0)) / (2.0 * eps);
+            let fd_o = (loss_at_depth(s0, o0 + eps) - loss_at_depth(s0, o0 - eps)) / (2.0 * eps);
+            assert!(fd_s.abs() > 1e-3 && fd_o.abs() > 1e-4, "{fd_s} {fd_o}");
+            assert!(
+                (v_s as f64 - fd_s).abs() < 1e-3 * fd_s.abs().max(1e-2),
+                "dL/ds {v_s} vs fd {fd_s}"
+            );
+            assert!(
+                (v_o as f64 - fd_o).abs() < 1e-3 * fd_o.abs().max(1e-2),
+                "dL/do {v_o} vs fd {fd_o}"
             );
         }
     }

@@ -136,6 +136,7 @@ impl<const N: usize> CpuAdam<N> {
 pub struct ViewOptimizer {
     pose: CpuAdam<6>,
     exposure: CpuAdam<2>,
+    depth_affine: CpuAdam<2>,
 }
 
 impl ViewOptimizer {
@@ -143,7 +144,19 @@ impl ViewOptimizer {
         Self {
             pose: CpuAdam::new([pose_lr; 6]),
             exposure: CpuAdam::new([exposure_lr; 2]),
+            depth_affine: CpuAdam::new([0.0; 2]),
         }
+    }
+
+    /// The depth scale and offset's learning rate (Adam's moments kept).
+    pub fn set_depth_affine_lr(&mut self, lr: f64) {
+        self.depth_affine.lr = [lr; 2];
+    }
+
+    /// One Adam step of the target depth's scale and offset `(s, o)` from dL/d(s, o).
+    pub fn step_depth_affine(&mut self, affine: (f32, f32), grad: [f64; 2]) -> (f32, f32) {
+        let d = self.depth_affine.delta(grad);
+        (affine.0 - d[0] as f32, affine.1 - d[1] as f32)
     }
 
     /// Changes the pose learning rate, keeping Adam's moments (a schedule, not a restart).

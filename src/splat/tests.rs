@@ -656,6 +656,71 @@ fn multi_view_optimisation_reduces_loss_and_pose_error() {
     assert!(err1 < 0.7 * err0, "pose error {err0:.4} -> {err1:.4}");
 }
 
+/// A prior's depth with a scale bias: a view that learns its depth scale and offset (map and
+/// pose fixed, only the geometric term) recovers the factor that makes the target depth the
+/// map's, through the loss kernel's sums and the view's Adam.
+#[test]
+fn a_view_learns_the_scale_of_a_biased_target_depth() {
+    let Some(ctx) = gpu(&Default::default()) else {
+        return;
+    };
+    use super::loss::{LossWeights, Target};
+    use super::train::{Trainer, View};
+    let (w, h) = (48u32, 36u32);
+    let hw = (w * h) as usize;
+    let k = intrinsics(w, h);
+    let truth = random_scene(23, 250, &Se3::IDENTITY);
+    let (raster, map) = setup(&ctx, &truth);
+    let cam = Camera {
+        t_cw: Se3::IDENTITY,
+        intrinsics: k,
+        background: BG,
+    };
+    let mut planes = raster.forward(&map, &cam).unwrap().read(&ctx).unwrap();
+    // The target's depth: the render's depth plane 20 % short (a biased prior) where the map
+    // covers the pixel at all (s = 1.25, o = 0 then fits exactly).
+    for p in 0..hw {
+        let (z, a) = (planes[3 * hw + p], planes[4 * hw + p]);
+        planes[3 * hw + p] = if a > 0.2 { z * 0.8 } else { 0.0 };
+    }
+    let mut trainer = Trainer::new(ctx.clone(), Default::default());
+    let target = Target::from_planes(&ctx, w, h, &planes[..4 * hw]);
+    assert!(target.valid_depth > 100, "{}", target.valid_depth);
+    let mut views = vec![View::new(cam, trainer.pyramid(target, 1).unwrap())
+        .with_learning_rates(0.0, 0.0)
+        .with_depth_affine(Some(1e-2))];
+    let weights = LossWeights {
+        l1: 0.0,
+        ssim: 0.0,
+        depth: 1.0,
+    };
+    let first = trainer
+        .step_with(&map, &mut views, 0, &weights, false)
+        .unwrap()
+        .losses[0];
+    let mut last = first;
+    for _ in 0..80 {
+        last = trainer
+            .step_with(&map, &mut views, 0, &weights, false)
+            .unwrap()
+            .losses[0];
+    }
+    let (s, o) = views[0].depth_affine;
+    // s·0.8·D + o = D over depths spread around the scene's: s near 1.25 with o small, or a
+    // pair that fits as well (the loss says which).
+    assert!(
+        last < 0.2 * first,
+        "loss {first} -> {last}, (s, o) = ({s}, {o})"
+    );
+    assert!(s > 1.1, "(s, o) = ({s}, {o})");
+    // Fixed, the same view learns nothing.
+    let mut fixed = vec![View::new(cam, views.pop().unwrap().pyramid)];
+    trainer
+        .step_with(&map, &mut fixed, 0, &weights, false)
+        .unwrap();
+    assert_eq!(fixed[0].depth_affine, (1.0, 0.0));
+}
+
 /// The far field learns through the trainer's real path (render over its backdrop, loss,
 /// gradient and sparse Adam on the GPU): with no Gaussians, a target without depth pulls the backdrop to
 /// its colours and the loss falls; the same target with depth everywhere teaches it nothing.

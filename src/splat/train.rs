@@ -22,8 +22,12 @@ pub struct View {
     pub camera: Camera,
     pub pyramid: Vec<Target>,
     pub exposure: (f32, f32),
+    /// The target depth as the loss sees it: `s·D* + o` (learned per keyframe where the
+    /// prior's depth may be biased; (1, 0) otherwise).
+    pub depth_affine: (f32, f32),
     pub optimize_pose: bool,
     pub optimize_exposure: bool,
+    pub optimize_depth_affine: bool,
     optimizer: ViewOptimizer,
 }
 
@@ -39,8 +43,10 @@ impl View {
             camera,
             pyramid,
             exposure: (0.0, 0.0),
+            depth_affine: (1.0, 0.0),
             optimize_pose: false,
             optimize_exposure: false,
+            optimize_depth_affine: false,
             optimizer: ViewOptimizer::new(
                 OptimConfig::default().pose_lr,
                 OptimConfig::default().exposure_lr,
@@ -55,6 +61,13 @@ impl View {
 
     pub fn with_learning_rates(mut self, pose: f64, exposure: f64) -> Self {
         self.optimizer = ViewOptimizer::new(pose, exposure);
+        self
+    }
+
+    /// Learns the target depth's scale and offset at `lr` (`None`: keeps them fixed).
+    pub fn with_depth_affine(mut self, lr: Option<f64>) -> Self {
+        self.optimize_depth_affine = lr.is_some();
+        self.optimizer.set_depth_affine_lr(lr.unwrap_or(0.0));
         self
     }
 
@@ -181,9 +194,14 @@ impl Trainer {
             let fwd = self.raster.forward_over(map, &camera, backdrop.as_ref())?;
             intersections += fwd.num_intersections as u64;
             let mut enc = ctx.device.create_command_encoder(&Default::default());
-            let loss = self
-                .loss
-                .encode(&mut enc, &fwd.render, target, weights, view.exposure);
+            let loss = self.loss.encode(
+                &mut enc,
+                &fwd.render,
+                target,
+                weights,
+                view.exposure,
+                view.depth_affine,
+            );
             let pose = self.raster.backward(&mut enc, map, &fwd, &loss.v_render)?;
             // The far field learns in the steps that update the map, from its view's pixels
             // without depth.
@@ -202,7 +220,7 @@ impl Trainer {
             ctx.queue.submit([enc.finish()]);
         }
         let wanted: Vec<(&wgpu::Buffer, usize)> =
-            results.iter().flat_map(|(l, p)| [(l, 3), (p, 6)]).collect();
+            results.iter().flat_map(|(l, p)| [(l, 5), (p, 6)]).collect();
         let scalars = ctx.read_scalars(&wanted)?;
         let mut stats = StepStats {
             losses: Vec::with_capacity(views.len()),
@@ -219,6 +237,11 @@ impl Trainer {
                 v.exposure = v
                     .optimizer
                     .step_exposure(v.exposure, [sums[1] as f64, sums[2] as f64]);
+            }
+            if v.optimize_depth_affine {
+                v.depth_affine = v
+                    .optimizer
+                    .step_depth_affine(v.depth_affine, [sums[3] as f64, sums[4] as f64]);
             }
         }
         if let Some(slice) = &_slice {

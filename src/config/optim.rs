@@ -44,10 +44,14 @@ pub struct OptimConfig {
     pub map_adam: MapAdamConfig,
 }
 
-/// The map's Adam. Defaults: 3DGS's dense Adam (β 0.9, 0.999). The reference code uses a
-/// sparse Adam over the Gaussians in view with β (0.5, 0.99) (`scene/optimizers.py`); here
-/// "in view" is "received a gradient this step" (a Gaussian every view sees fully occluded
-/// stays put, where the reference code's visibility mask would still decay its moments).
+/// The map's Adam. Defaults: the reference code's sparse Adam over the Gaussians in view with
+/// β (0.5, 0.99) (`scene/optimizers.py`); here "in view" is "received a gradient this step" (a
+/// Gaussian every view sees fully occluded stays put, where the reference code's visibility
+/// mask would still decay its moments). On ICL living room 1 (211 frames, fast) it gave
+/// held-out 31.00 / 31.32 dB against 29.41–30.46 dB over four runs of 3DGS's dense Adam (β 0.9,
+/// 0.999), ATE 10.13 / 10.17 mm against 10.31–10.32 (BENCHMARKS.md, Pipeline, 2026-12-21
+/// session 6). Monocular runs keep the dense Adam until their seeds are measured
+/// ([`Preset::monocular_patch`](crate::config::Preset::monocular_patch)).
 #[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct MapAdamConfig {
@@ -60,9 +64,9 @@ pub struct MapAdamConfig {
 impl Default for MapAdamConfig {
     fn default() -> Self {
         Self {
-            beta1: 0.9,
-            beta2: 0.999,
-            sparse: false,
+            beta1: 0.5,
+            beta2: 0.99,
+            sparse: true,
         }
     }
 }

@@ -41,8 +41,13 @@ impl Preset {
     /// icl_livingroom1 with the reference prior it lowered the keyframe ATE and raised keyframe
     /// and held-out PSNR against map-only refinement (BENCHMARKS.md, monocular): a prior's
     /// poses carry errors that a depth sensor's tracking does not, so only monocular runs refine them.
+    ///
+    /// Monocular runs also keep 3DGS's dense Adam (β 0.9, 0.999) for the map: the sparse Adam
+    /// the default became on RGB-D evidence (`MapAdamConfig`) is not measured on the
+    /// monocular seeds yet.
     pub fn monocular_patch() -> ConfigPatch {
         preset_patch(serde_json::json!({
+            "optim": { "map_adam": { "beta1": 0.9, "beta2": 0.999, "sparse": false } },
             "final_pose_refinement": true,
             "final_pose_lr": 1e-3,
             "final_lr_decay": 0.1,
@@ -117,6 +122,12 @@ mod tests {
         assert_eq!((work.width, work.height), (640, 480));
         let (cfg, work) = Preset::Fast.configure_size(640, 480);
         assert!(cfg.final_pose_refinement);
+        assert!(!cfg.optim.map_adam.sparse, "monocular keeps the dense Adam");
+        assert_eq!(
+            (cfg.optim.map_adam.beta1, cfg.optim.map_adam.beta2),
+            (0.9, 0.999)
+        );
+        assert!(Preset::Fast.configure(&k).0.optim.map_adam.sparse);
         assert_eq!(cfg.final_pose_lr, Some(1e-3));
         assert_eq!(
             (cfg.final_lr_decay, cfg.final_map_lr_decay),

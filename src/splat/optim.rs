@@ -181,6 +181,21 @@ mod tests {
     use crate::gpu::test_util::gpu;
     use crate::splat::Gaussian;
 
+    /// A map holding `gs` and the rates both Adam tests step it with (one per group, far
+    /// apart so that a component read from the wrong group shows).
+    fn map_and_rates(ctx: &Arc<GpuContext>, gs: &[Gaussian]) -> (GaussianMap, LearningRates) {
+        let mut map = GaussianMap::new(ctx.clone(), 256);
+        map.add(gs, 0);
+        let lr = LearningRates {
+            mean: 0.1,
+            log_scale: 0.01,
+            rotation: 0.001,
+            color: 0.02,
+            opacity: 0.3,
+        };
+        (map, lr)
+    }
+
     #[test]
     fn gpu_adam_matches_cpu_adam_and_ignores_nan() {
         let Some(ctx) = gpu(&Default::default()) else {
@@ -199,15 +214,7 @@ mod tests {
                 }
             })
             .collect();
-        let mut map = GaussianMap::new(ctx.clone(), 256);
-        map.add(&gs, 0);
-        let lr = LearningRates {
-            mean: 0.1,
-            log_scale: 0.01,
-            rotation: 0.001,
-            color: 0.02,
-            opacity: 0.3,
-        };
+        let (map, lr) = map_and_rates(&ctx, &gs);
         let mut adam = Adam::new(ctx.clone(), lr);
         let per: [f32; 16] = bytemuck::cast(per_component(&lr));
         let mut cpu: Vec<CpuAdam<14>> = (0..n)
@@ -270,15 +277,7 @@ mod tests {
                 opacity_logit: 0.0,
             })
             .collect();
-        let mut map = GaussianMap::new(ctx.clone(), 256);
-        map.add(&gs, 0);
-        let lr = LearningRates {
-            mean: 0.1,
-            log_scale: 0.01,
-            rotation: 0.001,
-            color: 0.02,
-            opacity: 0.3,
-        };
+        let (map, lr) = map_and_rates(&ctx, &gs);
         let mut adam = Adam::new(ctx.clone(), lr);
         (adam.beta1, adam.beta2, adam.sparse) = (0.5, 0.99, true);
         let per: [f32; 16] = bytemuck::cast(per_component(&lr));

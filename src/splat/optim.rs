@@ -153,6 +153,10 @@ impl ViewOptimizer {
         self.depth_affine.lr = [lr; 2];
     }
 
+    pub fn depth_affine_lr(&self) -> f64 {
+        self.depth_affine.lr[0]
+    }
+
     /// One Adam step of the target depth's scale and offset `(s, o)` from dL/d(s, o).
     pub fn step_depth_affine(&mut self, affine: (f32, f32), grad: [f64; 2]) -> (f32, f32) {
         let d = self.depth_affine.delta(grad);

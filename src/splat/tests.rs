@@ -686,9 +686,10 @@ fn a_view_learns_the_scale_of_a_biased_target_depth() {
     let mut trainer = Trainer::new(ctx.clone(), Default::default());
     let target = Target::from_planes(&ctx, w, h, &planes[..4 * hw]);
     assert!(target.valid_depth > 100, "{}", target.valid_depth);
+    // In either order with the other rates.
     let mut views = vec![View::new(cam, trainer.pyramid(target, 1).unwrap())
-        .with_learning_rates(0.0, 0.0)
-        .with_depth_affine(Some(1e-2))];
+        .with_depth_affine(Some(1e-2))
+        .with_learning_rates(0.0, 0.0)];
     let weights = LossWeights {
         l1: 0.0,
         ssim: 0.0,

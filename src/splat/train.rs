@@ -59,8 +59,12 @@ impl View {
         self.optimizer.set_pose_lr(lr);
     }
 
+    /// Sets the pose and exposure learning rates (fresh moments); the depth scale and
+    /// offset's rate stays as [`View::with_depth_affine`] set it.
     pub fn with_learning_rates(mut self, pose: f64, exposure: f64) -> Self {
+        let depth_affine_lr = self.optimizer.depth_affine_lr();
         self.optimizer = ViewOptimizer::new(pose, exposure);
+        self.optimizer.set_depth_affine_lr(depth_affine_lr);
         self
     }
 

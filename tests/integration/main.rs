@@ -16,3 +16,4 @@ mod rest;
 mod run;
 mod service;
 mod session_log;
+mod viewer;

@@ -5,6 +5,7 @@
 //! `service::session`, nothing of kernels.
 
 pub mod schema;
+pub mod viewer;
 
 use std::io::Write;
 use std::sync::Arc;
@@ -103,6 +104,7 @@ pub fn router(manager: Arc<SessionManager>) -> Router {
                 async move { Json(api.as_ref().clone()) }
             }),
         )
+        .merge(viewer::routes())
         .fallback(|| async { Problem::new(StatusCode::NOT_FOUND, "no such endpoint") })
         .method_not_allowed_fallback(|| async {
             Problem::new(
@@ -124,6 +126,7 @@ fn api_routes() -> OpenApiRouter<AppState> {
         .routes(routes!(get_session, delete_session))
         .routes(routes!(trajectory))
         .routes(routes!(frames))
+        .routes(routes!(latest_frame))
         .routes(routes!(render))
         .routes(routes!(map_ply))
         .routes(routes!(far_field_png))
@@ -326,6 +329,36 @@ async fn frames(
         oldest_kept,
         next_from,
     }))
+}
+
+/// The newest frame the session took up, as it arrived but reduced to at most 160 pixels wide,
+/// as JPEG: the viewer's "latest frame". Kept in memory only (409 before the first frame and
+/// for sessions from before a restart).
+#[utoipa::path(get, path = "/v1/sessions/{id}/frames/latest.jpg", tag = "results", params(("id" = String, Path, description = "The session id")), security(("bearer" = [])), responses(
+    (status = 200, description = "The latest frame, at most 160 pixels wide", content_type = "image/jpeg"),
+    (status = 401, description = "No token or API key", body = ProblemBody, content_type = "application/problem+json"), (status = 403, description = "A token of another session", body = ProblemBody, content_type = "application/problem+json"), (status = 404, description = "No such session", body = ProblemBody, content_type = "application/problem+json"), (status = 409, description = "No frame yet (or a session from before a restart)", body = ProblemBody, content_type = "application/problem+json")))]
+async fn latest_frame(AuthorizedSession(s): AuthorizedSession) -> Result<Response, Problem> {
+    let Some(img) = s.latest_frame() else {
+        return Err(Problem::new(
+            StatusCode::CONFLICT,
+            "the session has no frame in memory (none yet, or it is from before a restart)",
+        ));
+    };
+    let jpeg = tokio::task::spawn_blocking(move || {
+        let mut out = std::io::Cursor::new(Vec::new());
+        ::image::codecs::jpeg::JpegEncoder::new_with_quality(&mut out, 85)
+            .encode_image(img.as_ref())
+            .map(|_| out.into_inner())
+    })
+    .await
+    .map_err(|e| Problem::new(StatusCode::INTERNAL_SERVER_ERROR, e.to_string()))?
+    .map_err(|e| {
+        Problem::new(
+            StatusCode::INTERNAL_SERVER_ERROR,
+            format!("encoding the frame: {e}"),
+        )
+    })?;
+    Ok(([(header::CONTENT_TYPE, "image/jpeg")], jpeg).into_response())
 }
 
 /// Comma-separated finite numbers, exactly `n` of them.

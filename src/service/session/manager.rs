@@ -248,6 +248,7 @@ impl SessionManager {
                 stages: None,
                 loops: Default::default(),
                 unfinished: None,
+                latest_frame: None,
             }),
             queue: Mutex::new(Some(tx)),
             control: Some(control_tx),

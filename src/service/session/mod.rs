@@ -16,6 +16,7 @@ use crate::prior::vggt::VggtModel;
 use crate::run::Preset;
 use crate::slam::cut::{CutShort, SkippedSteps};
 use crate::slam::pipeline::{ConfigPatch, FrameInput, FrameOutput, StageTimes};
+use ::image::RgbImage;
 
 use super::metrics::Metrics;
 
@@ -537,7 +538,14 @@ struct Status {
     loops: LoopCounts,
     /// The shutdown deadline cut its optimisation short: what was left undone.
     unfinished: Option<SkippedSteps>,
+    /// The newest frame the worker took up, reduced to at most [`THUMBNAIL_WIDTH`] wide (the viewer's
+    /// "latest frame"); `None` before the first frame and for sessions recovered after a
+    /// restart.
+    latest_frame: Option<Arc<RgbImage>>,
 }
+
+/// The width of [`Session::latest_frame`]'s thumbnail, at most.
+pub const THUMBNAIL_WIDTH: u32 = 160;
 
 pub struct Session {
     pub id: String,
@@ -669,6 +677,7 @@ impl Session {
                 stages: None,
                 loops: LoopCounts::default(),
                 unfinished: r.unfinished,
+                latest_frame: None,
             }),
             queue: Mutex::new(None),
             control: None,
@@ -769,6 +778,23 @@ impl Session {
     /// The camera the session's frames must have, once known.
     pub fn intrinsics(&self) -> Option<PinholeIntrinsics> {
         self.status.lock().unwrap().intrinsics
+    }
+
+    /// The newest frame the worker took up, as a thumbnail (at most [`THUMBNAIL_WIDTH`] wide).
+    pub fn latest_frame(&self) -> Option<Arc<RgbImage>> {
+        self.status.lock().unwrap().latest_frame.clone()
+    }
+
+    /// Keeps `rgb` (the frame the worker takes up) as the session's latest frame, reduced.
+    pub(crate) fn set_latest_frame(&self, rgb: &RgbImage) {
+        let (w, h) = rgb.dimensions();
+        let thumb = if w > THUMBNAIL_WIDTH {
+            let th = ((h as u64 * THUMBNAIL_WIDTH as u64) / w.max(1) as u64).max(1) as u32;
+            ::image::imageops::thumbnail(rgb, THUMBNAIL_WIDTH, th)
+        } else {
+            rgb.clone()
+        };
+        self.status.lock().unwrap().latest_frame = Some(Arc::new(thumb));
     }
 
     pub fn snapshot(&self) -> SessionSnapshot {

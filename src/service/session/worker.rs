@@ -372,6 +372,7 @@ impl Worker {
         }
         let f = frame.input;
         let input = prepare_frame(f.timestamp, f.rgb, f.depth, work.width, work.height);
+        self.session.set_latest_frame(&input.rgb);
         let answered = match self.pipeline.as_mut().expect("created above") {
             SessionPipeline::Inline(p) => {
                 let backfilled = p.backfilled_keyframes();

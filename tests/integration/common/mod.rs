@@ -311,3 +311,31 @@ pub fn spawn_serve(
         stderr: log,
     })
 }
+
+/// `program` (or `$env_var`) if it runs with `--version`; `None` (with a named skip) when
+/// absent, a failure when `GEOGS_REQUIRE_BROWSER=1` or under CI (`CI=true`): the viewer's
+/// tests need Chromium and Node, which `scripts/setup.sh` installs.
+pub fn viewer_tool(env_var: &str, programs: &[&str], what: &str) -> Option<PathBuf> {
+    let candidates: Vec<PathBuf> = match std::env::var_os(env_var) {
+        Some(p) => vec![PathBuf::from(p)],
+        None => programs.iter().map(PathBuf::from).collect(),
+    };
+    for c in candidates {
+        let ok = Command::new(&c)
+            .arg("--version")
+            .output()
+            .is_ok_and(|o| o.status.success());
+        if ok {
+            return Some(c);
+        }
+    }
+    let ci = std::env::var("CI").is_ok_and(|v| v == "true" || v == "1");
+    assert!(
+        !(required("GEOGS_REQUIRE_BROWSER") || ci),
+        "GEOGS_REQUIRE_BROWSER=1 (or CI) but no {what} ({programs:?}, or ${env_var}): run scripts/setup.sh"
+    );
+    geogs::skips::skipped(&format!(
+        "no {what} ({programs:?}, or ${env_var}); scripts/setup.sh installs it"
+    ));
+    None
+}

@@ -13,6 +13,8 @@ COPY Cargo.toml Cargo.lock build.rs ./
 COPY proto proto
 COPY shaders shaders
 COPY src src
+# The browser viewer's built bundle, embedded in the binary (no Node in the image).
+COPY viewer/dist viewer/dist
 RUN --mount=type=cache,target=/usr/local/cargo/registry \
     --mount=type=cache,target=/src/target \
     cargo build --release --locked --bin geogs && cp target/release/geogs /usr/local/bin/geogs

@@ -32,6 +32,20 @@ pub struct DemoOptions {
     pub preset: Preset,
     /// Laid over the preset's pipeline configuration (tests use a short one).
     pub pipeline: Option<ConfigPatch>,
+    /// Keep the server up after the demo (`geogs demo --serve`): this is called with the
+    /// summary, then the server serves (the viewer at `/viewer/` among the rest) until Ctrl-C
+    /// or SIGTERM.
+    pub serve: Option<ServeAfter>,
+}
+
+/// What `geogs demo --serve` does once the demo has run, before serving on: it gets the
+/// summary and the session's token (the viewer asks for it; a secret, kept out of URLs).
+pub type ServeAfter = Arc<dyn Fn(&DemoSummary, &str) + Send + Sync>;
+
+/// The viewer's address for session `id` on the REST listener `http` (the session id in the
+/// fragment, which the browser does not send).
+pub fn viewer_url(http: SocketAddr, id: &str) -> String {
+    format!("http://{http}/viewer/#session={id}")
 }
 
 /// What the demo measured and wrote (also `summary.json`).
@@ -111,8 +125,12 @@ pub fn run(
         let server = listeners.spawn(manager, crate::service::DEFAULT_DRAIN_TIMEOUT);
         let http = server.http_addr.expect("REST is on");
         let result = client_side(opts, server.grpc_url(), server.grpc_addr, http, on_event).await;
+        if let (Ok((summary, token)), Some(serve)) = (&result, &opts.serve) {
+            serve(summary, token);
+            crate::service::server::stop_signal().await;
+        }
         let stopped = server.stop().await;
-        let summary = result?;
+        let (summary, _token) = result?;
         stopped?;
         Ok(summary)
     })
@@ -125,7 +143,7 @@ async fn client_side(
     grpc: SocketAddr,
     http: SocketAddr,
     on_event: impl FnMut(StreamEvent<'_>) + Send,
-) -> Result<DemoSummary> {
+) -> Result<(DemoSummary, String)> {
     let t0 = Instant::now();
     let ds = opts.dataset.clone();
     // A recorded sequence sent as fast as the link allows: back-pressure maps every keyframe
@@ -251,7 +269,7 @@ async fn client_side(
         &summary.files.summary,
         serde_json::to_string_pretty(&summary)?,
     )?;
-    Ok(summary)
+    Ok((summary, streamed.session_token))
 }
 
 /// PSNR of `render` against frame `i`'s image, at the render's size (the dataset's).

@@ -105,6 +105,10 @@ pub struct DemoArgs {
     /// Print the summary as one JSON object instead of text.
     #[arg(long)]
     json: bool,
+    /// Keep the server up afterwards and print the browser viewer's address for the session
+    /// (until Ctrl-C).
+    #[arg(long)]
+    serve: bool,
 }
 
 #[derive(Subcommand)]
@@ -417,40 +421,83 @@ pub fn demo(args: DemoArgs) -> anyhow::Result<()> {
         .transpose()?;
     let ctx = geogs::gpu::GpuContext::new(&Default::default())?;
     let n = geogs::dataset::Dataset::len(&ds);
+    let json = args.json;
+    let progress = super::progress::TerminalProgress::unless(json, "demo");
+    // Shared with --serve's callback, which ends the progress line before printing.
+    let shown = std::sync::Arc::new(std::sync::Mutex::new(Some(progress)));
+    let to_end = shown.clone();
     let opts = geogs::demo::DemoOptions {
         dataset: std::sync::Arc::new(ds),
         out: args.out,
         preset: args.preset,
         pipeline,
+        serve: args.serve.then(|| {
+            let serve: geogs::demo::ServeAfter = std::sync::Arc::new(move |s, token| {
+                drop(to_end.lock().unwrap().take());
+                print_demo_summary(s, json);
+                let url = geogs::demo::viewer_url(s.http, &s.session_id);
+                // On stderr with --json, so that stdout stays one JSON object.
+                let text = format!(
+                    "geogs demo: the viewer is at {url}\n\
+                     geogs demo: session token (paste it into the viewer's key field; it is \
+                     a secret, keep it out of URLs): {token}\n\
+                     geogs demo: serving until Ctrl-C"
+                );
+                if json {
+                    eprintln!("{text}");
+                } else {
+                    println!("{text}");
+                }
+            });
+            serve
+        }),
     };
-    let json = args.json;
-    let progress = super::progress::TerminalProgress::unless(json, "demo");
     if !json {
-        progress.eprintln(&format!(
-            "geogs demo: serving gRPC and REST on loopback, streaming {n} frames as one session"
-        ));
+        if let Some(p) = shown.lock().unwrap().as_ref() {
+            p.eprintln(&format!(
+                "geogs demo: serving gRPC and REST on loopback, streaming {n} frames as one session"
+            ));
+        }
     }
     let mut keyframes = 0;
-    let s = geogs::demo::run(ctx, &opts, |event| match event {
-        StreamEvent::Result(r) => {
-            progress.stream_result(r, n, &mut keyframes);
-            if !json && r.keyframe {
-                progress.eprintln(&format!(
-                    "  frame {:3}/{n}  keyframe  gaussians {}  {:.0} ms",
-                    r.sequence + 1,
-                    r.gaussians,
-                    r.processing_ms
-                ));
+    let s = geogs::demo::run(ctx, &opts, |event| {
+        let shown = shown.lock().unwrap();
+        let Some(progress) = shown.as_ref() else {
+            return;
+        };
+        match event {
+            StreamEvent::Result(r) => {
+                progress.stream_result(r, n, &mut keyframes);
+                if !json && r.keyframe {
+                    progress.eprintln(&format!(
+                        "  frame {:3}/{n}  keyframe  gaussians {}  {:.0} ms",
+                        r.sequence + 1,
+                        r.gaussians,
+                        r.processing_ms
+                    ));
+                }
+            }
+            StreamEvent::Closing => {
+                progress.waiting("closing the session (final adjustment), then fetching over REST")
             }
         }
-        StreamEvent::Closing => {
-            progress.waiting("closing the session (final adjustment), then fetching over REST")
-        }
     })?;
-    drop(progress);
+    drop(shown.lock().unwrap().take());
+    // With --serve the summary was printed before serving.
+    if opts.serve.is_none() {
+        print_demo_summary(&s, json);
+    }
+    Ok(())
+}
+
+/// The demo's summary on stdout: one JSON object with `json`, else text.
+fn print_demo_summary(s: &geogs::demo::DemoSummary, json: bool) {
     if json {
-        println!("{}", serde_json::to_string(&s)?);
-        return Ok(());
+        println!(
+            "{}",
+            serde_json::to_string(s).expect("the summary serialises")
+        );
+        return;
     }
     let f = &s.files;
     let ate = s.ate_rmse_m.map_or("no reference".to_string(), |a| {
@@ -492,7 +539,6 @@ pub fn demo(args: DemoArgs) -> anyhow::Result<()> {
         summary = f.summary.display(),
         log = f.log.display(),
     );
-    Ok(())
 }
 
 pub fn fit(args: FitArgs) -> Result<()> {

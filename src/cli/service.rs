@@ -327,18 +327,7 @@ pub fn serve(args: ServeArgs) -> anyhow::Result<()> {
         }
         let drain_s = args.drain_timeout_s;
         let shutdown = async move {
-            #[cfg(unix)]
-            {
-                let mut term =
-                    tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate())
-                        .expect("SIGTERM handler");
-                tokio::select! {
-                    _ = tokio::signal::ctrl_c() => {},
-                    _ = term.recv() => {},
-                }
-            }
-            #[cfg(not(unix))]
-            let _ = tokio::signal::ctrl_c().await;
+            geogs::service::server::stop_signal().await;
             eprintln!(
                 "geogs serve: draining (within {drain_s} s open streams end and optimisation is cut short, then every session is finished as it stands)"
             );

@@ -305,6 +305,96 @@ fn demo_streams_the_sample_and_fetches_everything_over_rest() {
     }
 }
 
+/// `geogs demo --serve`: after the demo the server stays up, the printed viewer address
+/// serves the page and the session, and SIGTERM ends it with exit 0.
+#[test]
+fn demo_serve_keeps_the_viewer_up_until_sigterm() {
+    use std::io::{BufRead, BufReader, Read, Write};
+    let dir = tempfile::tempdir().unwrap();
+    let mut pipeline = common::test_pipeline();
+    pipeline.optim.iterations_per_keyframe = 2;
+    pipeline.final_iterations = 1;
+    let cfg = dir.path().join("pipeline.json");
+    std::fs::write(&cfg, serde_json::to_string(&pipeline).unwrap()).unwrap();
+    let mut child = Command::new(env!("CARGO_BIN_EXE_geogs"))
+        .args([
+            "demo",
+            "--limit",
+            "3",
+            "--serve",
+            "--json",
+            "--pipeline-config",
+        ])
+        .arg(&cfg)
+        .arg("--out")
+        .arg(dir.path().join("out"))
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut stderr = BufReader::new(child.stderr.take().unwrap());
+    let mut log = String::new();
+    let url = loop {
+        let mut line = String::new();
+        if stderr.read_line(&mut line).unwrap() == 0 {
+            let _ = child.wait();
+            if log.contains("no GPU adapter") && std::env::var("GEOGS_REQUIRE_GPU").is_err() {
+                geogs::skips::skipped(&log);
+                return;
+            }
+            panic!("geogs demo --serve ended without a viewer line:\n{log}");
+        }
+        log.push_str(&line);
+        if let Some(rest) = line.trim().strip_prefix("geogs demo: the viewer is at ") {
+            break rest.split_whitespace().next().unwrap().to_string();
+        }
+    };
+    let mut line = String::new();
+    stderr.read_line(&mut line).unwrap();
+    let token = line
+        .trim()
+        .rsplit_once("keep it out of URLs): ")
+        .map(|(_, t)| t.to_string())
+        .unwrap_or_else(|| panic!("no token line: {line}"));
+    assert!(!url.contains(&token));
+    // The summary is on stdout as one JSON object, before serving.
+    let mut summary = String::new();
+    BufReader::new(child.stdout.take().unwrap())
+        .read_line(&mut summary)
+        .unwrap();
+    let v: serde_json::Value = serde_json::from_str(&summary).unwrap();
+    let id = v["session_id"].as_str().unwrap();
+    assert!(url.ends_with(&format!("/viewer/#session={id}")), "{url}");
+    let addr = url
+        .strip_prefix("http://")
+        .and_then(|u| u.split('/').next())
+        .unwrap();
+    let get = |path: &str| {
+        let mut c = std::net::TcpStream::connect(addr).unwrap();
+        write!(
+            c,
+            "GET {path} HTTP/1.1\r\nHost: {addr}\r\nAuthorization: Bearer {token}\r\n\
+             Connection: close\r\n\r\n"
+        )
+        .unwrap();
+        let mut text = String::new();
+        c.read_to_string(&mut text).unwrap();
+        text
+    };
+    let page = get("/viewer/");
+    assert!(page.starts_with("HTTP/1.1 200"), "{page}");
+    assert!(page.contains("GeoGS viewer"), "{page}");
+    let session = get(&format!("/v1/sessions/{id}"));
+    assert!(session.starts_with("HTTP/1.1 200"), "{session}");
+    assert!(session.contains("\"state\":\"closed\""), "{session}");
+    let term = Command::new("kill")
+        .args(["-TERM", &child.id().to_string()])
+        .status()
+        .unwrap();
+    assert!(term.success());
+    assert!(child.wait().unwrap().success(), "exit 0 after SIGTERM");
+}
+
 /// The server's arguments in `file`: the JSON array of strings after `prefix` (CMD, command:,
 /// args:) that starts with "serve", e.g. `CMD ["serve", "--grpc", …]`.
 fn args_line(file: &str, text: &str, prefix: &str) -> Vec<String> {

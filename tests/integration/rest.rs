@@ -410,6 +410,26 @@ fn rest_serves_a_live_and_a_finished_session() {
             diff <= 1.0,
             "live far field off the offline one by {diff} levels"
         );
+        // The latest frame, reduced to 160 wide: the last frame streamed.
+        let r = get(&http, format!("{s}/frames/latest.jpg"), tok).await;
+        assert_eq!(r.status(), 200);
+        assert_eq!(r.headers()[reqwest::header::CONTENT_TYPE], "image/jpeg");
+        let bytes = r.bytes().await.unwrap();
+        let thumb = ::image::load_from_memory_with_format(&bytes, ::image::ImageFormat::Jpeg)
+            .unwrap()
+            .to_rgb8();
+        let last = ds.frame(ds.len() - 1).unwrap().rgb;
+        let small = ::image::imageops::resize(&last, 160, 120, ::image::imageops::Triangle);
+        assert_eq!(thumb.dimensions(), (160, 120));
+        let p = psnr_rgb(&thumb, &small);
+        assert!(p > 25.0, "the thumbnail is the last frame: {p} dB");
+        let first = ::image::imageops::resize(
+            &ds.frame(0).unwrap().rgb,
+            160,
+            120,
+            ::image::imageops::Triangle,
+        );
+        assert!(psnr_rgb(&thumb, &first) < p, "not the first frame");
         let log = get(&http, format!("{s}/log.mcap"), tok)
             .await
             .bytes()
@@ -814,6 +834,7 @@ fn openapi_document_validates_and_covers_every_route() {
         "/v1/sessions/{id}",
         "/v1/sessions/{id}/trajectory",
         "/v1/sessions/{id}/frames",
+        "/v1/sessions/{id}/frames/latest.jpg",
         "/v1/sessions/{id}/render",
         "/v1/sessions/{id}/map.ply",
         "/v1/sessions/{id}/far_field.png",

@@ -42,6 +42,13 @@ pub struct OptimConfig {
     pub past_keyframes_per_step: usize,
     /// The map's Adam: moments and whether it is sparse.
     pub map_adam: MapAdamConfig,
+    /// Each keyframe keeps its own schedule, counted in the map steps it has trained in (the
+    /// reference code's, issue 38 item 6): its depth weight is `loss.depth ·
+    /// depth_weight_decay^steps`, never reset, and it trains at the coarse pyramid level for
+    /// its own first `steps_per_level` steps, so a new keyframe starts coarse while the
+    /// window's older ones stay at full resolution. Off: the whole window restarts both at each
+    /// new keyframe (this project until issue 38).
+    pub per_keyframe_schedules: bool,
 }
 
 /// The map's Adam. Defaults: the reference code's sparse Adam over the Gaussians in view with
@@ -85,6 +92,7 @@ impl Default for OptimConfig {
             iterations_per_keyframe: 150,
             past_keyframes_per_step: 0,
             map_adam: MapAdamConfig::default(),
+            per_keyframe_schedules: false,
         }
     }
 }

@@ -849,7 +849,6 @@ impl Pipeline {
         self.keyframes.push(KeyframeInfo { frame, timestamp });
         let o = self.cfg.optim.clone();
         let mut weights = o.loss;
-        let levels = o.pyramid_levels.max(1);
         // Past keyframes join at the window's front (swapped in and back out), poses fixed.
         let past = o.past_keyframes_per_step.min(first);
         for it in 0..o.iterations_per_keyframe {
@@ -857,11 +856,14 @@ impl Pipeline {
                 self.skipped.keyframe_steps += o.iterations_per_keyframe - it;
                 break;
             }
-            let level = (levels - 1).saturating_sub(it / o.steps_per_level.max(1));
             let swaps = self.draw_past_views(first, past);
-            let stepped =
-                self.trainer
-                    .step(&self.map, &mut self.views[first - past..], level, &weights);
+            let views = &mut self.views[first - past..];
+            // The window's schedule restarts at each keyframe, or each view keeps its own.
+            let schedule: Vec<_> = views
+                .iter()
+                .map(|v| view_schedule(&o, it, weights, v.steps_trained))
+                .collect();
+            let stepped = self.trainer.step_each(&self.map, views, &schedule, true);
             // Back in place even after a failed step: the outputs of a failed session are
             // still written, keyframe by view index.
             self.restore_past_views(&swaps);
@@ -1361,6 +1363,28 @@ pub struct Mapped {
 pub struct KeyframeMoves {
     pub first: Option<usize>,
     pub rescales: Vec<Vec<f64>>,
+}
+
+/// A view's pyramid level and loss weights in step `it` of a keyframe's optimisation:
+/// the window's (level from `it`, `window` weights decayed with `it`), or with
+/// `per_keyframe_schedules` the view's own after `steps_trained` steps (reference code).
+fn view_schedule(
+    o: &crate::config::OptimConfig,
+    it: usize,
+    window: crate::splat::loss::LossWeights,
+    steps_trained: u32,
+) -> (usize, crate::splat::loss::LossWeights) {
+    let level_after = |steps: usize| {
+        (o.pyramid_levels.max(1) - 1).saturating_sub(steps / o.steps_per_level.max(1))
+    };
+    if !o.per_keyframe_schedules {
+        return (level_after(it), window);
+    }
+    let mut w = o.loss;
+    w.depth *= o
+        .depth_weight_decay
+        .powi(steps_trained.min(i32::MAX as u32) as i32);
+    (level_after(steps_trained as usize), w)
 }
 
 #[cfg(test)]

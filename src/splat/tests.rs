@@ -715,11 +715,17 @@ fn a_view_learns_the_scale_of_a_biased_target_depth() {
     );
     assert!(s > 1.1, "(s, o) = ({s}, {o})");
     // Fixed, the same view learns nothing.
+    // Steps that leave the map fixed are not the view's map steps (its own schedule).
+    assert_eq!(views[0].steps_trained, 0);
     let mut fixed = vec![View::new(cam, views.pop().unwrap().pyramid)];
     trainer
         .step_with(&map, &mut fixed, 0, &weights, false)
         .unwrap();
     assert_eq!(fixed[0].depth_affine, (1.0, 0.0));
+    trainer
+        .step_with(&map, &mut fixed, 0, &weights, true)
+        .unwrap();
+    assert_eq!(fixed[0].steps_trained, 1, "a map step counts");
 }
 
 /// The far field learns through the trainer's real path (render over its backdrop, loss,

@@ -28,6 +28,9 @@ pub struct View {
     pub optimize_pose: bool,
     pub optimize_exposure: bool,
     pub optimize_depth_affine: bool,
+    /// Map-updating steps this view has trained in: its own schedule (depth weight, pyramid
+    /// level) when `optim.per_keyframe_schedules` is on.
+    pub steps_trained: u32,
     optimizer: ViewOptimizer,
 }
 
@@ -47,6 +50,7 @@ impl View {
             optimize_pose: false,
             optimize_exposure: false,
             optimize_depth_affine: false,
+            steps_trained: 0,
             optimizer: ViewOptimizer::new(
                 OptimConfig::default().pose_lr,
                 OptimConfig::default().exposure_lr,
@@ -178,6 +182,25 @@ impl Trainer {
         weights: &LossWeights,
         update_map: bool,
     ) -> Result<StepStats, GpuError> {
+        let schedule = vec![(level, *weights); views.len()];
+        self.step_each(map, views, &schedule, update_map)
+    }
+
+    /// As [`Trainer::step_with`] with each view's own pyramid level and loss weights
+    /// (`schedule[i]` for `views[i]`); a map-updating step counts in each view's
+    /// `steps_trained`.
+    pub fn step_each(
+        &mut self,
+        map: &GaussianMap,
+        views: &mut [View],
+        schedule: &[(usize, LossWeights)],
+        update_map: bool,
+    ) -> Result<StepStats, GpuError> {
+        assert_eq!(
+            schedule.len(),
+            views.len(),
+            "one level and weights per view"
+        );
         let ctx = self.ctx.clone();
         // A step that updates the map is one mapping slice; one that moves only poses is
         // tracking, which mapping gives way to (gpu::turns).
@@ -191,7 +214,8 @@ impl Trainer {
         ctx.queue.submit([enc.finish()]);
         let mut results = Vec::with_capacity(views.len());
         let mut intersections = 0u64;
-        for view in views.iter() {
+        for (view, (level, weights)) in views.iter().zip(schedule) {
+            let level = *level;
             let camera = view.camera_at(level);
             let target = &view.pyramid[level.min(view.pyramid.len() - 1)];
             let backdrop = self.far_field.as_ref().map(|f| f.backdrop(&camera));
@@ -233,6 +257,7 @@ impl Trainer {
         for (v, pair) in views.iter_mut().zip(scalars.chunks(2)) {
             let (sums, pose) = (&pair[0], &pair[1]);
             stats.losses.push(sums[0]);
+            v.steps_trained += update_map as u32;
             if v.optimize_pose {
                 let g: [f64; 6] = std::array::from_fn(|k| pose[k] as f64);
                 v.camera.t_cw = v.optimizer.step_pose(&v.camera.t_cw, g);

@@ -889,3 +889,27 @@ fn past_keyframes_join_a_step_and_go_back() {
         assert!((*c as f64 - expected).abs() < 0.25 * expected, "{counts:?}");
     }
 }
+
+/// The window's schedule restarts with each keyframe; per keyframe, a view's own steps decide
+/// its level and depth weight (a new keyframe coarse beside full-resolution ones).
+#[test]
+fn per_keyframe_schedules_follow_each_views_own_steps() {
+    let mut o = crate::config::OptimConfig::default();
+    let window = crate::splat::loss::LossWeights {
+        depth: 0.5,
+        ..o.loss
+    };
+    assert_eq!(view_schedule(&o, 0, window, 40), (1, window));
+    assert_eq!(view_schedule(&o, 5, window, 0), (0, window));
+    o.per_keyframe_schedules = true;
+    let (level, w) = view_schedule(&o, 7, window, 2);
+    assert_eq!(
+        level, 1,
+        "2 own steps: still coarse at step 7 of the window"
+    );
+    assert!((w.depth - o.loss.depth * 0.81).abs() < 1e-9, "{}", w.depth);
+    assert_eq!((w.l1, w.ssim), (o.loss.l1, o.loss.ssim));
+    let (level, w) = view_schedule(&o, 0, window, 40);
+    assert_eq!(level, 0, "an older keyframe stays at full resolution");
+    assert!((w.depth - o.loss.depth * 0.9f32.powi(40)).abs() < 1e-9);
+}

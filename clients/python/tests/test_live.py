@@ -74,6 +74,11 @@ def main():
 
     # Keyframe 0 at its own pose, and a held-out frame at its estimated pose (4x4 matrix form).
     image0 = np.asarray(Image.open(sample / "image" / "00000.jpg").convert("RGB"))
+    # The latest frame, as the viewer shows it: the last one streamed, 160 wide.
+    thumb = np.asarray(session.latest_frame())
+    assert thumb.shape == (120, 160, 3), thumb.shape
+    last = np.asarray(Image.open(sample / "image" / f"{n - 1:05d}.jpg").convert("RGB").resize((160, 120), Image.BILINEAR))
+    assert psnr(thumb, last) > 25.0, psnr(thumb, last)
     kf0 = session.render(keyframe=0)
     assert kf0.shape == (240, 320, 3) and kf0.dtype == np.uint8
     mid = (keyframes[0] + (keyframes[1] if len(keyframes) > 1 else n - 1)) // 2

@@ -420,6 +420,12 @@ class Session:
         r = self.client._http("GET", f"/v1/sessions/{self.id}/render?" + urllib.parse.urlencode(q), self.token, accept)
         return Image.open(io.BytesIO(r.read()))
 
+    def latest_frame(self) -> Image.Image:
+        """The newest frame the session took up, reduced to at most 160 pixels wide (JPEG, as
+        the viewer shows it); a 409 `GeogsError` before the first frame."""
+        r = self.client._http("GET", f"/v1/sessions/{self.id}/frames/latest.jpg", self.token, "image/jpeg")
+        return Image.open(io.BytesIO(r.read())).convert("RGB")
+
     def map_ply(self, path: Union[str, Path]) -> Path:
         """Saves the map as a 3DGS PLY (streamed to the file)."""
         return self._download("map.ply", path)

@@ -133,7 +133,7 @@ function resize() {
   if (exact) {
     // The camera's own pixel grid, one canvas pixel each, as `/render` draws it.
     [w, h] = [k.width, k.height];
-    renderer.setPixelRatio(1);
+    setPixelRatio(1);
     canvas.style.width = `${w}px`;
     canvas.style.height = `${h}px`;
   } else {
@@ -148,7 +148,7 @@ function resize() {
       canvas.style.width = `${w}px`;
       canvas.style.height = `${h}px`;
     }
-    renderer.setPixelRatio(window.devicePixelRatio || 1);
+    setPixelRatio(window.devicePixelRatio || 1);
   }
   const size = renderer.getSize(new THREE.Vector2());
   if (size.x === w && size.y === h && !resize.projectionStale) return;
@@ -167,6 +167,14 @@ function resize() {
   markDirty();
 }
 resize.projectionStale = true;
+
+/** Changes the renderer's pixel ratio only when it differs: setting it resizes (and clears)
+ * the drawing buffer. */
+function setPixelRatio(r) {
+  if (renderer.getPixelRatio() === r) return;
+  renderer.setPixelRatio(r);
+  resize.projectionStale = true;
+}
 
 // ---- messages -------------------------------------------------------------------------------
 

@@ -18,12 +18,18 @@ function servicePixel(p) {
   return [(k.fx * c.x) / c.z + k.cx, (k.fy * c.y) / c.z + k.cy];
 }
 
-test("a world point lands on the pixel the service renders it at", () => {
+/** A three.js camera placed at `pose` as the viewer places it. */
+function placedCamera() {
   const cam = new THREE.PerspectiveCamera();
   const placed = cameraFromPose(pose);
   cam.position.fromArray(placed.position);
   cam.quaternion.fromArray(placed.quaternion);
   cam.updateMatrixWorld(true);
+  return cam;
+}
+
+test("a world point lands on the pixel the service renders it at", () => {
+  const cam = placedCamera();
   cam.projectionMatrix.set(...projectionFromIntrinsics(k, 0.01, 100));
   cam.projectionMatrixInverse.copy(cam.projectionMatrix).invert();
   for (const c of [[0, 0, 2], [0.5, -0.3, 1.5], [-0.7, 0.4, 3]]) {
@@ -39,11 +45,7 @@ test("a world point lands on the pixel the service renders it at", () => {
 });
 
 test("a point behind the service camera is behind the three.js camera", () => {
-  const cam = new THREE.PerspectiveCamera();
-  const placed = cameraFromPose(pose);
-  cam.position.fromArray(placed.position);
-  cam.quaternion.fromArray(placed.quaternion);
-  cam.updateMatrixWorld(true);
+  const cam = placedCamera();
   const d = rotate(pose.quaternion_xyzw, [0, 0, -1]);
   const p = new THREE.Vector3(d[0], d[1], d[2]).add(new THREE.Vector3(...pose.position));
   assert.ok(p.applyMatrix4(cam.matrixWorldInverse).z > 0);

@@ -344,21 +344,33 @@ async fn latest_frame(AuthorizedSession(s): AuthorizedSession) -> Result<Respons
             "the session has no frame in memory (none yet, or it is from before a restart)",
         ));
     };
-    let jpeg = tokio::task::spawn_blocking(move || {
+    let jpeg = encoded(
+        move |out| {
+            ::image::codecs::jpeg::JpegEncoder::new_with_quality(out, 85).encode_image(img.as_ref())
+        },
+        "the frame",
+    )
+    .await?;
+    Ok(([(header::CONTENT_TYPE, "image/jpeg")], jpeg).into_response())
+}
+
+/// An image encoded by `encode` on a blocking thread; a failure is a 500 naming `what`.
+async fn encoded(
+    encode: impl FnOnce(&mut std::io::Cursor<Vec<u8>>) -> ::image::ImageResult<()> + Send + 'static,
+    what: &'static str,
+) -> Result<Vec<u8>, Problem> {
+    tokio::task::spawn_blocking(move || {
         let mut out = std::io::Cursor::new(Vec::new());
-        ::image::codecs::jpeg::JpegEncoder::new_with_quality(&mut out, 85)
-            .encode_image(img.as_ref())
-            .map(|_| out.into_inner())
+        encode(&mut out).map(|_| out.into_inner())
     })
     .await
     .map_err(|e| Problem::new(StatusCode::INTERNAL_SERVER_ERROR, e.to_string()))?
     .map_err(|e| {
         Problem::new(
             StatusCode::INTERNAL_SERVER_ERROR,
-            format!("encoding the frame: {e}"),
+            format!("encoding {what}: {e}"),
         )
-    })?;
-    Ok(([(header::CONTENT_TYPE, "image/jpeg")], jpeg).into_response())
+    })
 }
 
 /// Comma-separated finite numbers, exactly `n` of them.
@@ -692,19 +704,11 @@ async fn far_field_png(AuthorizedSession(s): AuthorizedSession) -> Result<Respon
             format!("reading the far field from the GPU: {e}"),
         )),
         Some(Some(Ok(img))) => {
-            let png = tokio::task::spawn_blocking(move || {
-                let mut out = std::io::Cursor::new(Vec::new());
-                img.write_to(&mut out, ::image::ImageFormat::Png)
-                    .map(|_| out.into_inner())
-            })
-            .await
-            .map_err(|e| Problem::new(StatusCode::INTERNAL_SERVER_ERROR, e.to_string()))?
-            .map_err(|e| {
-                Problem::new(
-                    StatusCode::INTERNAL_SERVER_ERROR,
-                    format!("encoding the far field: {e}"),
-                )
-            })?;
+            let png = encoded(
+                move |out| img.write_to(out, ::image::ImageFormat::Png),
+                "the far field",
+            )
+            .await?;
             Ok(([(header::CONTENT_TYPE, PNG)], png).into_response())
         }
         Some(None) => Err(Problem::new(

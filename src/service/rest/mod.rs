@@ -331,7 +331,7 @@ async fn frames(
     }))
 }
 
-/// The newest frame the session took up, as it arrived but reduced to at most 160 pixels wide,
+/// The newest frame the session took up, at its working resolution reduced to at most 160 wide,
 /// as JPEG: the viewer's "latest frame". Kept in memory only (409 before the first frame and
 /// for sessions from before a restart).
 #[utoipa::path(get, path = "/v1/sessions/{id}/frames/latest.jpg", tag = "results", params(("id" = String, Path, description = "The session id")), security(("bearer" = [])), responses(

@@ -332,12 +332,22 @@ fn demo_serve_keeps_the_viewer_up_until_sigterm() {
         .stderr(std::process::Stdio::piped())
         .spawn()
         .unwrap();
+    // A failing assertion below must not leave the server serving.
+    struct KillOnDrop(std::process::Child);
+    impl Drop for KillOnDrop {
+        fn drop(&mut self) {
+            let _ = self.0.kill();
+            let _ = self.0.wait();
+        }
+    }
     let mut stderr = BufReader::new(child.stderr.take().unwrap());
+    let stdout = child.stdout.take().unwrap();
+    let mut child = KillOnDrop(child);
     let mut log = String::new();
     let url = loop {
         let mut line = String::new();
         if stderr.read_line(&mut line).unwrap() == 0 {
-            let _ = child.wait();
+            let _ = child.0.wait();
             if log.contains("no GPU adapter") && std::env::var("GEOGS_REQUIRE_GPU").is_err() {
                 geogs::skips::skipped(&log);
                 return;
@@ -359,9 +369,7 @@ fn demo_serve_keeps_the_viewer_up_until_sigterm() {
     assert!(!url.contains(&token));
     // The summary is on stdout as one JSON object, before serving.
     let mut summary = String::new();
-    BufReader::new(child.stdout.take().unwrap())
-        .read_line(&mut summary)
-        .unwrap();
+    BufReader::new(stdout).read_line(&mut summary).unwrap();
     let v: serde_json::Value = serde_json::from_str(&summary).unwrap();
     let id = v["session_id"].as_str().unwrap();
     assert!(url.ends_with(&format!("/viewer/#session={id}")), "{url}");
@@ -388,11 +396,11 @@ fn demo_serve_keeps_the_viewer_up_until_sigterm() {
     assert!(session.starts_with("HTTP/1.1 200"), "{session}");
     assert!(session.contains("\"state\":\"closed\""), "{session}");
     let term = Command::new("kill")
-        .args(["-TERM", &child.id().to_string()])
+        .args(["-TERM", &child.0.id().to_string()])
         .status()
         .unwrap();
     assert!(term.success());
-    assert!(child.wait().unwrap().success(), "exit 0 after SIGTERM");
+    assert!(child.0.wait().unwrap().success(), "exit 0 after SIGTERM");
 }
 
 /// The server's arguments in `file`: the JSON array of strings after `prefix` (CMD, command:,

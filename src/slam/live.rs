@@ -37,8 +37,11 @@ use super::loop_closure::{LoopConstraint, LoopStats};
 use super::odometry::RgbdImage;
 use super::pipeline::{
     FrameInput, FrameOutput, KeyframeJob, KeyframeMoves, Mapped, Pipeline, PipelineError,
-    StageTimer, StageTimes, TrackingReference,
+    PriorRecord, StageTimer, StageTimes, TrackingReference,
 };
+
+mod mono;
+pub use mono::LiveMonocular;
 
 pub use crate::config::{LiveConfig, Overload};
 
@@ -85,8 +88,11 @@ pub struct LiveOutput {
     /// the next in this list) are anchored at it, at their poses (see [`FrameLog::reanchor`]).
     pub keyframes_from_held: Vec<usize>,
     /// The optical-flow test wanted a keyframe here that [`Overload::SkipKeyframes`] did not
-    /// make at once: the frame is held (see the module docs).
+    /// make at once: the frame is held (see the module docs; monocular: answered as a frame,
+    /// see [`LiveMonocular`]).
     pub keyframe_skipped: bool,
+    /// Monocular: what the prior predicted for keyframes resolved since the previous answer.
+    pub priors: Vec<PriorRecord>,
 }
 
 /// What the mapper thread reports per keyframe.
@@ -139,10 +145,10 @@ pub struct StaysInline {
 /// Why a pipeline cannot run its mapping behind tracking (`None`: it can).
 pub fn cannot_run_behind(p: &Pipeline) -> Option<&'static str> {
     let c = p.cfg();
-    if p.is_monocular() {
-        Some("monocular sessions resolve frames per window of keyframes")
-    } else if c.tracking_reference != TrackingReference::Keyframe {
+    if c.tracking_reference != TrackingReference::Keyframe {
         Some("tracking against the map needs the map at every frame")
+    } else if p.is_monocular() {
+        (p.received() > 0).then_some("the pipeline has already taken frames")
     } else if c.tracking_iterations > 0 {
         Some("photometric tracking refinement needs the map at every frame")
     } else if c.backfill_keyframes.is_some() {
@@ -152,6 +158,96 @@ pub fn cannot_run_behind(p: &Pipeline) -> Option<&'static str> {
     } else {
         None
     }
+}
+
+/// A session whose frames are answered apart from mapping: RGB-D ([`LivePipeline`]) or
+/// monocular ([`LiveMonocular`]); see their docs for what an answer means.
+pub trait Live: Send {
+    /// Answers the next frame; a bad frame is rejected with an error and changes nothing.
+    fn process(&mut self, frame: FrameInput) -> Result<LiveOutput, PipelineError>;
+    /// Waits until mapping has everything handed to it, returning the revisions.
+    fn wait_until_mapped(&mut self) -> Result<Vec<KeyframesUpdated>, PipelineError>;
+    /// The frames with their current poses (monocular: the resolved ones).
+    fn frames(&self) -> &[FrameOutput];
+    fn keyframe_poses(&self) -> Vec<(usize, f64, Se3)>;
+    fn anchor_frame(&self, index: usize) -> Option<usize>;
+    fn mapping_lag(&self) -> usize;
+    fn keyframes_skipped(&self) -> usize;
+    fn intrinsics(&self) -> &PinholeIntrinsics;
+    fn snapshot(&self) -> &MapperSnapshot;
+    fn stage_times(&self) -> StageTimes;
+    /// The pipeline itself: waits for the mapper's current work.
+    fn pipeline(&self) -> MutexGuard<'_, Pipeline>;
+    /// Lets the mapper finish what it has and returns the pipeline (its final adjustment is
+    /// the caller's), with the revisions that arrived meanwhile and mapping's error.
+    fn finish(self: Box<Self>) -> (Pipeline, Vec<KeyframesUpdated>, Option<PipelineError>);
+}
+
+macro_rules! impl_live {
+    ($t:ty) => {
+        impl Live for $t {
+            fn process(&mut self, frame: FrameInput) -> Result<LiveOutput, PipelineError> {
+                <$t>::process(self, frame)
+            }
+            fn wait_until_mapped(&mut self) -> Result<Vec<KeyframesUpdated>, PipelineError> {
+                <$t>::wait_until_mapped(self)
+            }
+            fn frames(&self) -> &[FrameOutput] {
+                <$t>::frames(self)
+            }
+            fn keyframe_poses(&self) -> Vec<(usize, f64, Se3)> {
+                <$t>::keyframe_poses(self)
+            }
+            fn anchor_frame(&self, index: usize) -> Option<usize> {
+                <$t>::anchor_frame(self, index)
+            }
+            fn mapping_lag(&self) -> usize {
+                <$t>::mapping_lag(self)
+            }
+            fn keyframes_skipped(&self) -> usize {
+                <$t>::keyframes_skipped(self)
+            }
+            fn intrinsics(&self) -> &PinholeIntrinsics {
+                <$t>::intrinsics(self)
+            }
+            fn snapshot(&self) -> &MapperSnapshot {
+                <$t>::snapshot(self)
+            }
+            fn stage_times(&self) -> StageTimes {
+                <$t>::stage_times(self)
+            }
+            fn pipeline(&self) -> MutexGuard<'_, Pipeline> {
+                <$t>::pipeline(self)
+            }
+            fn finish(
+                self: Box<Self>,
+            ) -> (Pipeline, Vec<KeyframesUpdated>, Option<PipelineError>) {
+                <$t>::finish(*self)
+            }
+        }
+    };
+}
+impl_live!(LivePipeline);
+impl_live!(LiveMonocular);
+
+/// Starts mapping behind tracking for a fresh `pipeline` of either kind ([`LivePipeline`] or
+/// [`LiveMonocular`]), calling `on_mapped` on the mapper thread after each keyframe it maps
+/// (monocular: after each window); `record_maps`: snapshots carry the map.
+pub fn start(
+    pipeline: Pipeline,
+    cfg: LiveConfig,
+    record_maps: bool,
+    on_mapped: Option<OnMapped>,
+) -> Result<Box<dyn Live>, StaysInline> {
+    if let Some(why) = cannot_run_behind(&pipeline) {
+        let pipeline = Box::new(pipeline);
+        return Err(StaysInline { pipeline, why });
+    }
+    if pipeline.is_monocular() {
+        let live = LiveMonocular::start(pipeline, cfg, record_maps, on_mapped);
+        return Ok(Box::new(live));
+    }
+    LivePipeline::start_with(pipeline, cfg, record_maps, on_mapped).map(|l| Box::new(l) as _)
 }
 
 impl LivePipeline {
@@ -173,7 +269,10 @@ impl LivePipeline {
         record_maps: bool,
         on_mapped: Option<OnMapped>,
     ) -> Result<Self, StaysInline> {
-        if let Some(why) = cannot_run_behind(&pipeline) {
+        if let Some(why) = cannot_run_behind(&pipeline).or(pipeline
+            .is_monocular()
+            .then_some("monocular sessions map behind tracking as LiveMonocular"))
+        {
             let pipeline = Box::new(pipeline);
             return Err(StaysInline { pipeline, why });
         }
@@ -334,6 +433,7 @@ impl LivePipeline {
             keyframes_held: self.held.len(),
             keyframes_from_held: from_held,
             keyframe_skipped: skipped,
+            priors: Vec::new(),
         })
     }
 
@@ -565,6 +665,26 @@ impl LivePipeline {
     }
 }
 
+/// The mapped side as it stands (`record_maps`: with the map read back).
+fn mapper_snapshot(p: &Pipeline, record_maps: bool) -> Result<MapperSnapshot, PipelineError> {
+    let map = if record_maps {
+        Some(p.map().read()?)
+    } else {
+        None
+    };
+    Ok(MapperSnapshot {
+        keyframes_mapped: p.keyframe_poses().len(),
+        gaussians: p.map().len(),
+        map_full: p.map_full(),
+        stages: p.stage_times(),
+        loop_stats: p.loop_stats().cloned(),
+        place_descriptor: p.place_descriptor(),
+        loops: p.loops().to_vec(),
+        keyframes: p.keyframe_poses(),
+        map,
+    })
+}
+
 /// The mapper thread: maps each keyframe it is handed and reports it. Ends when the sender
 /// is dropped (after the keyframes queued) or at the first error (reported).
 fn run_mapper(
@@ -588,27 +708,12 @@ fn run_mapper(
             let per_frame = p.cfg().loop_closure.global_steps_per_frame;
             p.run_deferred_global_steps(slices * per_frame)?;
             let mapped = p.map_keyframe(job)?;
-            let map = if record_maps {
-                Some(p.map().read()?)
-            } else {
-                None
-            };
             Ok(Report {
                 mapped,
                 frame,
                 poses: p.view_poses(),
                 moves: p.take_keyframe_moves().unwrap_or_default(),
-                snapshot: MapperSnapshot {
-                    keyframes_mapped: p.keyframe_poses().len(),
-                    gaussians: p.map().len(),
-                    map_full: p.map_full(),
-                    stages: p.stage_times(),
-                    loop_stats: p.loop_stats().cloned(),
-                    place_descriptor: p.place_descriptor(),
-                    loops: p.loops().to_vec(),
-                    keyframes: p.keyframe_poses(),
-                    map,
-                },
+                snapshot: mapper_snapshot(&p, record_maps)?,
             })
         }))
         .unwrap_or_else(|_| {

@@ -8,7 +8,7 @@
 
 mod mono;
 
-pub use mono::PriorRecord;
+pub use mono::{PriorRecord, ProvisionalReference};
 
 pub use crate::config::{ConfigPatch, ConfigPatchError};
 pub use crate::config::{
@@ -500,6 +500,33 @@ impl Pipeline {
             self.process_depth(frame, index)?
         };
         // After the frame's own work, so that its result is not held up by them.
+        self.run_deferred_global_steps(self.cfg.loop_closure.global_steps_per_frame)?;
+        Ok(out)
+    }
+
+    /// [`process`](Self::process) for a monocular frame whose optical-flow keyframe test ran
+    /// elsewhere (`gray`: its intensity), as mapping behind tracking does: the same work as
+    /// `process` after that test.
+    pub(in crate::slam) fn process_decided(
+        &mut self,
+        frame: FrameInput,
+        gray: GrayImage,
+        keyframe: bool,
+    ) -> Result<FrameOutput, PipelineError> {
+        let index = self.received;
+        let _span = tracing::debug_span!("frame", index).entered();
+        let (w, h) = frame.rgb.dimensions();
+        let (kw, kh) = (self.intrinsics.width, self.intrinsics.height);
+        if (w, h) != (kw, kh) {
+            return Err(PipelineError::WrongSize {
+                index,
+                got_w: w,
+                got_h: h,
+                w: kw,
+                h: kh,
+            });
+        }
+        let out = self.process_monocular_as(frame, gray, keyframe)?;
         self.run_deferred_global_steps(self.cfg.loop_closure.global_steps_per_frame)?;
         Ok(out)
     }

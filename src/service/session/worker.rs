@@ -1,7 +1,7 @@
 //! The pipeline side of a session: one thread per session that owns its pipeline and its
-//! log, and works through the session's queue of frames. RGB-D sessions track on this thread
-//! and map on a thread of their own ([`LivePipeline`]), so that a frame's answer does not wait
-//! for the mapping of earlier keyframes.
+//! log, and works through the session's queue of frames. Sessions track on this thread and
+//! map on a thread of their own ([`Live`]: RGB-D keyframes, or monocular windows), so that a
+//! frame's answer does not wait for the mapping of earlier keyframes.
 
 use std::sync::atomic::Ordering;
 use std::sync::Arc;
@@ -17,7 +17,7 @@ use crate::service::metrics::Metrics;
 use crate::service::proto::foxglove::log::Level;
 use crate::service::recorder::Recorder;
 use crate::slam::cut::SkippedSteps;
-use crate::slam::live::{LiveOutput, LivePipeline, MapperSnapshot};
+use crate::slam::live::{Live, LiveOutput, MapperSnapshot};
 use crate::slam::loop_closure::{LoopConstraint, LoopStats};
 use crate::slam::pipeline::prepare_frame;
 use crate::slam::pipeline::{Cause, ConfigPatch, FrameOutput, Pipeline, TrackingSource};
@@ -29,11 +29,11 @@ use super::{
     SessionError, SessionEvent, SessionPrior, SessionState,
 };
 
-/// A session's pipeline: RGB-D sessions map behind tracking (frames are answered as soon as
-/// they are tracked); monocular ones resolve frames per window, in line.
+/// A session's pipeline: mapping behind tracking (frames are answered as soon as they are
+/// tracked) until the session closes, in line after.
 pub(super) enum SessionPipeline {
     Inline(Box<Pipeline>),
-    Live(Box<LivePipeline>),
+    Live(Box<dyn Live>),
 }
 
 impl SessionPipeline {
@@ -353,8 +353,8 @@ impl Worker {
             });
             let live = self.session.requested.live;
             let pipeline =
-                match LivePipeline::start_with(pipeline, live, record_maps, Some(on_mapped)) {
-                    Ok(live) => SessionPipeline::Live(Box::new(live)),
+                match crate::slam::live::start(pipeline, live, record_maps, Some(on_mapped)) {
+                    Ok(live) => SessionPipeline::Live(live),
                     Err(inline) => {
                         tracing::debug!(why = inline.why, "mapping in line with tracking");
                         SessionPipeline::Inline(inline.pipeline)
@@ -386,6 +386,7 @@ impl Worker {
                             keyframes_held: 0,
                             keyframes_from_held: Vec::new(),
                             keyframe_skipped: false,
+                            priors: Vec::new(),
                         },
                         backfilled,
                     )
@@ -514,7 +515,14 @@ impl Worker {
         let p = match p {
             SessionPipeline::Inline(p) => p,
             SessionPipeline::Live(l) => {
-                rec.frame_pose(out.timestamp, &out.t_cw)?;
+                for r in &answer.priors {
+                    rec.prior(r.timestamp, &r.depth, &r.intrinsics)?;
+                }
+                // A provisional pose is not logged: the trajectory written at close has the
+                // frame's resolved one.
+                if out.tracking != TrackingSource::Pending {
+                    rec.frame_pose(out.timestamp, &out.t_cw)?;
+                }
                 if !answer.updates.is_empty() {
                     let snap = l.snapshot();
                     if answer.updates.iter().any(|u| u.loop_closed) {

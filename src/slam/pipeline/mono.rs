@@ -71,6 +71,32 @@ pub struct PriorRecord {
     pub intrinsics: PinholeIntrinsics,
 }
 
+/// The newest resolved keyframe as a monocular frame's reference: its intensity and
+/// confident prior depth, its pose, the camera the prior gave, and the photometric alignment's
+/// parameters.
+#[derive(Clone)]
+pub struct ProvisionalReference {
+    /// Its frame index.
+    pub frame: usize,
+    pub rgbd: RgbdImage,
+    pub t_cw: Se3,
+    pub intrinsics: PinholeIntrinsics,
+    pub odometry: OdometryParams,
+}
+
+impl ProvisionalReference {
+    /// `gray`'s pose aligned photometrically against this keyframe from `init`; `None` when
+    /// the alignment fails.
+    pub fn align(&self, gray: &GrayImage, init: Se3) -> Option<Se3> {
+        let k = &self.intrinsics;
+        let n = (k.width * k.height) as usize;
+        let current = RgbdImage::new(k.width, k.height, gray.data.clone(), vec![0.0; n]);
+        align(&self.rgbd, &current, k, init * self.t_cw.inverse(), &self.odometry)
+            .ok()
+            .map(|r| r.t_cur_ref * self.t_cw)
+    }
+}
+
 struct PendingFrame {
     index: usize,
     timestamp: f64,
@@ -199,12 +225,23 @@ impl Pipeline {
         frame: FrameInput,
     ) -> Result<FrameOutput, PipelineError> {
         // `process` checked the size.
-        let index = self.received;
-        self.received += 1;
         let gray = GrayImage::from_rgb8(&frame.rgb);
         let t1 = StageTimer::start("keyframe_selection");
         let keyframe = self.tracker.flow_keyframe(&gray);
         self.totals.keyframe_selection_ms += t1.ms();
+        self.process_monocular_as(frame, gray, keyframe)
+    }
+
+    /// [`process_monocular`](Self::process_monocular) of a frame whose keyframe test ran
+    /// elsewhere (mapping behind tracking: `slam::live`), with `gray` its intensity.
+    pub(in crate::slam) fn process_monocular_as(
+        &mut self,
+        frame: FrameInput,
+        gray: GrayImage,
+        keyframe: bool,
+    ) -> Result<FrameOutput, PipelineError> {
+        let index = self.received;
+        self.received += 1;
         let mono = self.mono.as_ref().expect("monocular pipeline");
         if !keyframe && mono.pending.is_empty() && !self.views.is_empty() {
             // Nothing waits for a prediction: track against the last keyframe now.
@@ -279,6 +316,28 @@ impl Pipeline {
             .expect("monocular pipeline")
             .last_provisional = Some(t_cw);
         Ok(t_cw)
+    }
+
+    /// What a frame's provisional pose is aligned against: the newest resolved keyframe
+    /// (`None` before the first window is resolved).
+    pub(in crate::slam) fn provisional_reference(&self) -> Option<ProvisionalReference> {
+        let m = self.mono.as_ref()?;
+        let view = self.views.len().checked_sub(1)?;
+        Some(ProvisionalReference {
+            frame: self.keyframes[view].frame,
+            rgbd: m.keyframe_rgbd[view].clone(),
+            t_cw: self.views[view].camera.t_cw,
+            intrinsics: self.intrinsics,
+            odometry: photometric(&self.cfg.odometry),
+        })
+    }
+
+    /// Takes back prior records a caller took but did not log (they stay for the next).
+    pub(in crate::slam) fn restore_prior_records(&mut self, mut records: Vec<PriorRecord>) {
+        if let Some(m) = self.mono.as_mut() {
+            records.append(&mut m.records);
+            m.records = records;
+        }
     }
 
     /// Predicts the waiting keyframes' window, if any, and resolves every pending frame (the

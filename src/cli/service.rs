@@ -68,6 +68,16 @@ pub struct ServeArgs {
     /// loop closure (instead of the model-free descriptor). Repeatable.
     #[arg(long = "model", value_name = "NAME=PATH")]
     models: Vec<ModelSpec>,
+    /// Evaluation only: offer monocular sessions on the reference prior (PRIOR_REFERENCE)
+    /// made from this dataset's reference depth and poses, as `geogs run --prior reference`
+    /// (session frame i is its frame i: stream the same dataset, `geogs stream
+    /// --reference-prior`).
+    #[arg(long, value_name = "DATASET")]
+    reference_prior: Option<String>,
+    /// The reference prior's degradation, as after `--prior reference:` of `geogs run`
+    /// (`scale=S,trans=M,rot_deg=D,depth=F,seed=N`; empty: its defaults).
+    #[arg(long, default_value = "", requires = "reference_prior")]
+    reference_prior_params: String,
     /// ONNX Runtime execution provider for the models (a provider the library lacks is an
     /// error, never a silent fallback).
     #[arg(long, value_enum, default_value_t = geogs::prior::runtime::ExecutionProvider::Cpu)]
@@ -223,9 +233,36 @@ pub struct StreamArgs {
     /// only, without the dataset's depth and intrinsics.
     #[arg(long)]
     monocular: bool,
+    /// A monocular session on the server's reference prior (evaluation: `geogs serve
+    /// --reference-prior` of this same dataset): images only.
+    #[arg(long, conflicts_with = "monocular")]
+    reference_prior: bool,
 }
 
 impl ServeArgs {
+    /// `--reference-prior`: the dataset opened and the parameters parsed (errors name the flag).
+    fn reference_prior(
+        &self,
+    ) -> anyhow::Result<Option<geogs::service::session::ReferencePriorSource>> {
+        let Some(spec) = &self.reference_prior else {
+            return Ok(None);
+        };
+        let params: geogs::prior::reference::ReferenceParams = self
+            .reference_prior_params
+            .parse()
+            .map_err(|e| anyhow::anyhow!("--reference-prior-params: {e}"))?;
+        let (_, ds) = super::open_spec(Some(spec.clone()), 1, None).context("--reference-prior")?;
+        let dataset: std::sync::Arc<dyn geogs::dataset::Dataset + Send + Sync> =
+            std::sync::Arc::new(ds);
+        // The same checks a session's prior makes, now rather than at its first frame.
+        geogs::prior::reference::DatasetReference::new(dataset.clone())
+            .map_err(|e| anyhow::anyhow!("--reference-prior: {e}"))?;
+        Ok(Some(geogs::service::session::ReferencePriorSource {
+            dataset,
+            params,
+        }))
+    }
+
     /// The server's configuration from the flags (`--max-connections` lowered to fit the
     /// open-file limit).
     fn service_config(
@@ -263,6 +300,7 @@ impl ServeArgs {
                 .map(read_pipeline_config)
                 .transpose()?,
             vggt,
+            reference_prior: self.reference_prior()?,
             megaloc,
             api_key: self.api_key.clone().filter(|k| !k.is_empty()),
             max_render_pixels: self.max_render_pixels,
@@ -386,6 +424,7 @@ pub fn stream(args: StreamArgs) -> anyhow::Result<()> {
         close: !args.no_close,
         api_key: args.api_key.filter(|k| !k.is_empty()),
         monocular: args.monocular,
+        reference_prior: args.reference_prior,
         overload: args.overload,
         max_pending_keyframes: args.max_pending_keyframes,
         max_held_keyframes: args.max_held_keyframes,

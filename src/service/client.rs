@@ -30,6 +30,9 @@ pub struct StreamOptions {
     pub api_key: Option<String>,
     /// A monocular session (the server's VGGT prior): images only, no depth, no intrinsics.
     pub monocular: bool,
+    /// A monocular session on the server's evaluation-only reference prior (`geogs serve
+    /// --reference-prior`, made from this same dataset): images only.
+    pub reference_prior: bool,
     /// What the session does when mapping falls behind tracking (`None`: the server's
     /// default, skip-keyframes), and after how many keyframes (0: the server's default).
     pub overload: Option<crate::slam::live::Overload>,
@@ -49,6 +52,7 @@ impl Default for StreamOptions {
             close: true,
             api_key: None,
             monocular: false,
+            reference_prior: false,
             overload: None,
             max_pending_keyframes: 0,
             max_held_keyframes: 0,
@@ -155,7 +159,9 @@ pub async fn stream_dataset(
             Preset::Paper => proto::Preset::Paper,
         } as i32,
         name: opts.name.clone(),
-        prior: if opts.monocular {
+        prior: if opts.reference_prior {
+            proto::Prior::Reference
+        } else if opts.monocular {
             proto::Prior::Vggt
         } else {
             proto::Prior::Unspecified
@@ -192,7 +198,7 @@ pub async fn stream_dataset(
         .ok();
     let producer = {
         let (ds, window, rate) = (ds.clone(), window.clone(), opts.rate);
-        let opts_monocular = opts.monocular;
+        let opts_monocular = opts.monocular || opts.reference_prior;
         let sent_at = sent_at.clone();
         tokio::spawn(async move {
             let period = rate.map(|r| Duration::from_secs_f64(1.0 / r.max(1e-3)));

@@ -138,6 +138,7 @@ pub fn info_to_proto(s: &SessionSnapshot, audience: Audience) -> proto::SessionI
         prior: match s.prior {
             SessionPrior::DepthSensor => proto::Prior::DepthSensor,
             SessionPrior::Vggt => proto::Prior::Vggt,
+            SessionPrior::Reference => proto::Prior::Reference,
         } as i32,
         preset: preset_to_proto(s.preset) as i32,
         intrinsics: s.intrinsics.as_ref().map(intrinsics_to_proto),
@@ -471,6 +472,7 @@ impl Reconstruction for ReconstructionService {
         let prior = match proto::Prior::try_from(r.prior) {
             Ok(proto::Prior::Unspecified | proto::Prior::DepthSensor) => SessionPrior::DepthSensor,
             Ok(proto::Prior::Vggt) => SessionPrior::Vggt,
+            Ok(proto::Prior::Reference) => SessionPrior::Reference,
             Err(_) => {
                 return Err(Status::invalid_argument(format!(
                     "unknown prior {}",

@@ -219,9 +219,7 @@ macro_rules! impl_live {
             fn pipeline(&self) -> MutexGuard<'_, Pipeline> {
                 <$t>::pipeline(self)
             }
-            fn finish(
-                self: Box<Self>,
-            ) -> (Pipeline, Vec<KeyframesUpdated>, Option<PipelineError>) {
+            fn finish(self: Box<Self>) -> (Pipeline, Vec<KeyframesUpdated>, Option<PipelineError>) {
                 <$t>::finish(*self)
             }
         }

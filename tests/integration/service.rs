@@ -753,9 +753,10 @@ fn listings_leak_no_secret_and_request_ids_are_checked() {
 }
 
 /// A monocular session (PRIOR_VGGT, no depth, no intrinsics) on a test-built model with
-/// VGGT's contract: frames are answered (pending until their window's prior runs), close
-/// writes every frame's pose, and the log records the prior's depth and camera. A server
-/// without a model refuses such sessions with FAILED_PRECONDITION.
+/// VGGT's contract: frames are answered at once (pending until their window's prior runs,
+/// which maps behind them), resolved keyframes come as revisions, close writes every frame's
+/// pose, and the log records the prior's depth and camera. A server without a model refuses
+/// such sessions with FAILED_PRECONDITION.
 #[test]
 fn monocular_session_runs_on_the_vggt_prior() {
     let Some(ctx) = common::gpu() else {
@@ -817,7 +818,8 @@ fn monocular_session_runs_on_the_vggt_prior() {
         assert_eq!(results.len(), ds.len());
         let sources: Vec<&str> = results.iter().map(|r| r.tracking.as_str()).collect();
         assert!(sources.contains(&"pending"), "{sources:?}");
-        assert!(sources.contains(&"prior"), "{sources:?}");
+        // No answer waits for a window's prior: keyframes are answered before it runs.
+        assert!(!sources.contains(&"prior"), "{sources:?}");
         // A frame of another size is refused and changes nothing.
         let mut small = encode_frame(&ds, 0).unwrap();
         small.sequence = 100;
@@ -868,6 +870,112 @@ fn monocular_session_runs_on_the_vggt_prior() {
         assert_eq!(topics.get("/prior/depth"), Some(&keyframes), "{topics:?}");
         assert_eq!(topics.get("/prior/calibration"), Some(&keyframes));
         assert!(!topics.contains_key("/camera/depth"));
+        server.stop().await;
+    });
+}
+
+/// A monocular session on the evaluation-only reference prior (PRIOR_REFERENCE, the server's
+/// dataset) maps behind tracking: every frame is answered, in order, none with the window's
+/// prior (keyframes are answered before it runs); the resolved keyframes come as revisions
+/// (`mapped_indices`, every one a keyframe answered earlier); close writes every frame's pose
+/// and the log holds the prior's depth for every keyframe. A server without a reference
+/// dataset refuses such sessions with FAILED_PRECONDITION.
+#[test]
+fn reference_prior_sessions_map_behind_tracking() {
+    let Some(ctx) = common::gpu() else {
+        return;
+    };
+    let ds = sample(12);
+    runtime().block_on(async {
+        let bare = Server::start(ctx.clone(), |_| {}).await;
+        let err = bare
+            .client()
+            .await
+            .create_session(proto::CreateSessionRequest {
+                request_id: rid("reference-refused"),
+                prior: proto::Prior::Reference as i32,
+                ..Default::default()
+            })
+            .await
+            .unwrap_err();
+        assert_eq!(err.code(), Code::FailedPrecondition);
+        assert!(
+            err.message().contains("--reference-prior"),
+            "{}",
+            err.message()
+        );
+        bare.stop().await;
+
+        let server = Server::start(ctx, |c| {
+            c.reference_prior = Some(geogs::service::session::ReferencePriorSource {
+                dataset: Arc::new(sample(12)),
+                params: Default::default(),
+            });
+            let mut p = test_pipeline();
+            p.window = 2;
+            p.keyframe_threshold_px = 15.0;
+            c.pipeline_override = Some(ConfigPatch::whole(&p));
+        })
+        .await;
+        let mut c = server.client().await;
+        let created = c
+            .create_session(proto::CreateSessionRequest {
+                request_id: rid("reference"),
+                prior: proto::Prior::Reference as i32,
+                ..Default::default()
+            })
+            .await
+            .unwrap()
+            .into_inner();
+        let mut msgs = vec![open_message(&created.session_id, &created.session_token)];
+        for i in 0..ds.len() {
+            let mut f = encode_frame(&ds, i).unwrap();
+            (f.depth, f.intrinsics) = (None, None);
+            msgs.push(frame_message(f));
+        }
+        let (results, status) = exchange(&mut c, msgs).await;
+        assert!(status.is_none(), "{status:?}");
+        let indices: Vec<u64> = results.iter().map(|r| r.index).collect();
+        assert_eq!(indices, (0..ds.len() as u64).collect::<Vec<_>>());
+        let sources: Vec<&str> = results.iter().map(|r| r.tracking.as_str()).collect();
+        assert!(sources.contains(&"pending"), "{sources:?}");
+        assert!(!sources.contains(&"prior"), "{sources:?}");
+        let keyframes: Vec<u64> = results
+            .iter()
+            .filter(|r| r.keyframe)
+            .map(|r| r.index)
+            .collect();
+        for r in &results {
+            if let Some(u) = &r.keyframes_updated {
+                for m in &u.mapped_indices {
+                    assert!(keyframes.contains(m) && *m <= r.index, "{m} at {}", r.index);
+                }
+            }
+        }
+        let closed = c
+            .close_session(proto::CloseSessionRequest {
+                session_id: created.session_id.clone(),
+                session_token: created.session_token.clone(),
+                ..Default::default()
+            })
+            .await
+            .unwrap()
+            .into_inner();
+        assert_eq!(closed.state, proto::SessionState::Closed as i32);
+        assert_eq!(closed.keyframes as usize, keyframes.len());
+        assert!(keyframes.len() >= 3, "{keyframes:?}");
+        let dir = server.data.path().join(&created.session_id);
+        let traj = std::fs::read_to_string(dir.join("trajectory.tum")).unwrap();
+        assert_eq!(
+            traj.lines().filter(|l| !l.starts_with('#')).count(),
+            ds.len()
+        );
+        let bytes = std::fs::read(dir.join("session.mcap")).unwrap();
+        let depths = mcap::MessageStream::new(&bytes)
+            .unwrap()
+            .filter(|m| m.as_ref().unwrap().channel.topic == "/prior/depth")
+            .count();
+        assert_eq!(depths, keyframes.len());
         server.stop().await;
     });
 }

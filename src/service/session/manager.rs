@@ -142,6 +142,12 @@ impl SessionManager {
                     .into(),
             ));
         }
+        if opts.prior == SessionPrior::Reference && self.cfg.reference_prior.is_none() {
+            return Err(SessionError::FailedPrecondition(
+                "this server offers no reference prior (an evaluation tool: start it with                  `geogs serve --reference-prior DATASET`)"
+                    .into(),
+            ));
+        }
         if let Some(k) = &opts.intrinsics {
             validate_intrinsics(k, self.cfg.max_frame_pixels)?;
         }
@@ -265,6 +271,7 @@ impl SessionManager {
             session: session.clone(),
             config_override: self.cfg.pipeline_override.clone(),
             vggt: self.cfg.vggt.clone(),
+            reference_prior: self.cfg.reference_prior.clone(),
             megaloc: self.cfg.megaloc.clone(),
             pipeline: None,
             held_updates: Vec::new(),

@@ -57,6 +57,9 @@ pub struct ServiceConfig {
     /// The VGGT model monocular sessions share (`--model vggt=PATH`); without it they are
     /// refused.
     pub vggt: Option<Arc<VggtModel>>,
+    /// The evaluation-only reference prior PRIOR_REFERENCE sessions use; without it they are
+    /// refused.
+    pub reference_prior: Option<ReferencePriorSource>,
     /// The MegaLoc model sessions recognise places with (`--model megaloc=PATH`); without
     /// it, the model-free descriptor.
     pub megaloc: Option<Arc<crate::prior::megaloc::MegaLocModel>>,
@@ -91,6 +94,7 @@ impl Default for ServiceConfig {
             queue_capacity: 8,
             pipeline_override: None,
             vggt: None,
+            reference_prior: None,
             megaloc: None,
             api_key: None,
             max_render_pixels: 2048 * 2048,
@@ -149,6 +153,33 @@ pub enum SessionPrior {
     DepthSensor,
     /// Monocular RGB: VGGT predicts poses, camera, depth and confidence per window.
     Vggt,
+    /// Monocular RGB on the evaluation-only reference prior of the server's dataset
+    /// (`geogs serve --reference-prior DIR`).
+    Reference,
+}
+
+impl SessionPrior {
+    /// Frames come without depth; the prior gives the camera.
+    pub fn is_monocular(self) -> bool {
+        self != Self::DepthSensor
+    }
+}
+
+/// The evaluation-only reference prior a server offers (`geogs serve --reference-prior`):
+/// session frame i's reference is `dataset`'s frame i.
+#[derive(Clone)]
+pub struct ReferencePriorSource {
+    pub dataset: Arc<dyn crate::dataset::Dataset + Send + Sync>,
+    pub params: crate::prior::reference::ReferenceParams,
+}
+
+impl std::fmt::Debug for ReferencePriorSource {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("ReferencePriorSource")
+            .field("dataset", &self.dataset.root())
+            .field("params", &self.params)
+            .finish()
+    }
 }
 
 /// Longest client-chosen text echoed back in an error: a status message must stay far below
@@ -766,7 +797,7 @@ impl Session {
         if let Some(size) = self.expected_size() {
             return Ok(Some(size));
         }
-        if self.requested.prior == SessionPrior::Vggt {
+        if self.requested.prior.is_monocular() {
             return Ok(None);
         }
         match &frame.intrinsics {
@@ -940,7 +971,7 @@ impl Session {
     /// size (the prior predicts depth and camera; any sent along are recorded, not used).
     fn check_camera(&self, s: &Status, frame: &DecodedFrame) -> Result<Camera, SessionError> {
         let (w, h) = frame.input.rgb.dimensions();
-        if self.requested.prior == SessionPrior::Vggt {
+        if self.requested.prior.is_monocular() {
             return match s.frame_size {
                 Some(size) if size != (w, h) => Err(SessionError::InvalidArgument(format!(
                     "image is {w}x{h}, the session's frames are {}x{}",

@@ -12,7 +12,9 @@ use tokio::sync::mpsc;
 use crate::geometry::Se3;
 use crate::gpu::GpuContext;
 use crate::outputs::write_outputs;
+use crate::prior::reference::{DatasetReference, ReferencePrior};
 use crate::prior::vggt::{VggtModel, VggtPrior};
+use crate::prior::GeometryPrior;
 use crate::service::metrics::Metrics;
 use crate::service::proto::foxglove::log::Level;
 use crate::service::recorder::Recorder;
@@ -90,6 +92,7 @@ pub(super) struct Worker {
     pub(super) session: Arc<Session>,
     pub(super) config_override: Option<ConfigPatch>,
     pub(super) vggt: Option<Arc<VggtModel>>,
+    pub(super) reference_prior: Option<super::ReferencePriorSource>,
     pub(super) megaloc: Option<Arc<crate::prior::megaloc::MegaLocModel>>,
     pub(super) pipeline: Option<SessionPipeline>,
     /// Keyframe revisions that arrived while a control request waited for mapping: the next
@@ -294,7 +297,17 @@ impl Worker {
                     let (w, h) = frame.input.rgb.dimensions();
                     let (cfg, work) = preset.configure_size(w, h);
                     let model = self.vggt.clone().expect("create() checks the model");
-                    (cfg, work, Some(VggtPrior::new(model)))
+                    let prior: Box<dyn GeometryPrior> = Box::new(VggtPrior::new(model));
+                    (cfg, work, Some(prior))
+                }
+                (SessionPrior::Reference, _) => {
+                    let (w, h) = frame.input.rgb.dimensions();
+                    let (cfg, work) = preset.configure_size(w, h);
+                    let r = self.reference_prior.clone().expect("create() checks it");
+                    let source = DatasetReference::new(r.dataset).map_err(SessionError::Failed)?;
+                    let prior: Box<dyn GeometryPrior> =
+                        Box::new(ReferencePrior::new(Box::new(source), r.params));
+                    (cfg, work, Some(prior))
                 }
                 (SessionPrior::DepthSensor, Some(k)) => {
                     let (cfg, work) = preset.configure(&k);
@@ -320,9 +333,7 @@ impl Worker {
                 }
             }
             let mut pipeline = match prior {
-                Some(p) => {
-                    Pipeline::monocular(self.ctx.clone(), work.width, work.height, cfg, Box::new(p))
-                }
+                Some(p) => Pipeline::monocular(self.ctx.clone(), work.width, work.height, cfg, p),
                 None => Pipeline::new(self.ctx.clone(), work, cfg),
             };
             if let Some(m) = &self.megaloc {
@@ -612,8 +623,21 @@ impl Worker {
                 if let Err(e) = p.finish() {
                     return Err(self.fail(e));
                 }
-                // A monocular session's last window is resolved here, and may close a loop
-                // that no frame result reports.
+                // A monocular session's last window is resolved here (its prior's
+                // predictions, and those mapping made after the last result, are logged
+                // now), and may close a loop that no frame result reports.
+                let priors = p.take_prior_records();
+                if let Some(rec) = self.recorder.as_mut() {
+                    let logged = priors
+                        .iter()
+                        .try_for_each(|r| rec.prior(r.timestamp, &r.depth, &r.intrinsics));
+                    if let Err(e) = logged {
+                        return Err(self.fail(e));
+                    }
+                }
+                let Some(SessionPipeline::Inline(p)) = self.pipeline.as_mut() else {
+                    unreachable!("checked above")
+                };
                 let made = corrections(p) - before;
                 if made > 0 {
                     if let Err(e) = self.record_final_correction(made) {

@@ -226,7 +226,11 @@ impl LiveMonocular {
         drop(tracking_turn);
         if skipped {
             self.skipped += 1;
-            tracing::debug!(index, untaken, "keyframe answered as a frame: mapping behind");
+            tracing::debug!(
+                index,
+                untaken,
+                "keyframe answered as a frame: mapping behind"
+            );
         }
         if keyframe {
             while self.sent_keyframes - self.taken_keyframes >= self.cfg.max_pending.max(1)
@@ -345,7 +349,11 @@ impl LiveMonocular {
         for (j, k) in keyframes.iter().enumerate().skip(known) {
             updates.push(KeyframesUpdated {
                 mapped_frame: k.0,
-                keyframes: if j == known { moved.clone() } else { Vec::new() },
+                keyframes: if j == known {
+                    moved.clone()
+                } else {
+                    Vec::new()
+                },
                 loop_closed: r.loop_closed && j == known,
             });
         }
@@ -526,9 +534,12 @@ fn run_mapper(
             )))
         });
         drop(p);
-        if let (Some(f), Ok(Report {
-            snapshot: Some(s), ..
-        })) = (&on_mapped, &result)
+        if let (
+            Some(f),
+            Ok(Report {
+                snapshot: Some(s), ..
+            }),
+        ) = (&on_mapped, &result)
         {
             f(s);
         }

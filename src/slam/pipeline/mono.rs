@@ -91,9 +91,15 @@ impl ProvisionalReference {
         let k = &self.intrinsics;
         let n = (k.width * k.height) as usize;
         let current = RgbdImage::new(k.width, k.height, gray.data.clone(), vec![0.0; n]);
-        align(&self.rgbd, &current, k, init * self.t_cw.inverse(), &self.odometry)
-            .ok()
-            .map(|r| r.t_cur_ref * self.t_cw)
+        align(
+            &self.rgbd,
+            &current,
+            k,
+            init * self.t_cw.inverse(),
+            &self.odometry,
+        )
+        .ok()
+        .map(|r| r.t_cur_ref * self.t_cw)
     }
 }
 

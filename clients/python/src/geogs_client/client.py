@@ -184,14 +184,16 @@ class Client:
         max_pending_keyframes: int = 0,
         max_held_keyframes: int = 0,
     ) -> "Session":
-        """A new session. `prior`: ``depth`` (RGB-D) or ``vggt`` (uncalibrated monocular, needs a
-        server with a VGGT model); `preset`: ``fast`` or ``paper``. `request_id` makes the call
-        idempotent (random by default); it returns the token, so keep it secret. RGB-D sessions
-        map behind tracking: `overload` (``skip_keyframes``, the server's default, or
-        ``block``) says what happens past `max_pending_keyframes` keyframes waiting for
-        the mapper, `max_held_keyframes` how many ``skip_keyframes`` holds (0: the server's)."""
+        """A new session. `prior`: ``depth`` (RGB-D), ``vggt`` (uncalibrated monocular, needs a
+        server with a VGGT model) or ``reference`` (monocular on the evaluation-only reference
+        prior of a server started with ``--reference-prior``); `preset`: ``fast`` or ``paper``.
+        `request_id` makes the call idempotent (random by default); it returns the token, so
+        keep it secret. Sessions map behind tracking: `overload` (``skip_keyframes``, the
+        server's default, or ``block``) says what happens past `max_pending_keyframes`
+        keyframes waiting for the mapper, `max_held_keyframes` how many ``skip_keyframes``
+        holds (0: the server's)."""
         presets = {"fast": pb.PRESET_FAST, "paper": pb.PRESET_PAPER}
-        priors = {"depth": pb.PRIOR_DEPTH_SENSOR, "vggt": pb.PRIOR_VGGT}
+        priors = {"depth": pb.PRIOR_DEPTH_SENSOR, "vggt": pb.PRIOR_VGGT, "reference": pb.PRIOR_REFERENCE}
         overloads = {None: pb.OVERLOAD_UNSPECIFIED, "block": pb.OVERLOAD_BLOCK, "skip_keyframes": pb.OVERLOAD_SKIP_KEYFRAMES}
         if preset not in presets:
             raise ValueError(f"preset must be one of {sorted(presets)}, got {preset!r}")

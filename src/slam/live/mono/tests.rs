@@ -125,7 +125,11 @@ fn a_monocular_mapper_that_keeps_up_gives_the_inline_result() {
     }
     assert!(at_once >= 1, "no frame tracked at once");
     let kfs = live.keyframe_poses();
-    assert!(kfs.len() >= 6, "{} keyframes resolved: two windows", kfs.len());
+    assert!(
+        kfs.len() >= 6,
+        "{} keyframes resolved: two windows",
+        kfs.len()
+    );
     let mapped: Vec<usize> = revised.iter().map(|u| u.mapped_frame).collect();
     assert_eq!(mapped, kfs.iter().map(|k| k.0).collect::<Vec<_>>());
     let (mut p, late, error) = live.finish();
@@ -221,7 +225,10 @@ fn a_monocular_frame_of_the_wrong_size_is_refused() {
     live.process(copy(&frames[0])).unwrap();
     let wrong = prepare_frame(0.5, frames[1].rgb.clone(), None, 40, 30);
     let e = live.process(wrong).unwrap_err();
-    assert!(matches!(e, PipelineError::WrongSize { index: 1, .. }), "{e}");
+    assert!(
+        matches!(e, PipelineError::WrongSize { index: 1, .. }),
+        "{e}"
+    );
     let out = live.process(copy(&frames[1])).unwrap();
     assert_eq!(out.frame.index, 1);
     let (p, _, error) = live.finish();

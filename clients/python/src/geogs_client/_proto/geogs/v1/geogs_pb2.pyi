@@ -12,6 +12,7 @@ class Prior(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
     PRIOR_UNSPECIFIED: _ClassVar[Prior]
     PRIOR_DEPTH_SENSOR: _ClassVar[Prior]
     PRIOR_VGGT: _ClassVar[Prior]
+    PRIOR_REFERENCE: _ClassVar[Prior]
 
 class Preset(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
     __slots__ = ()
@@ -37,6 +38,7 @@ class SessionState(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
 PRIOR_UNSPECIFIED: Prior
 PRIOR_DEPTH_SENSOR: Prior
 PRIOR_VGGT: Prior
+PRIOR_REFERENCE: Prior
 PRESET_UNSPECIFIED: Preset
 PRESET_FAST: Preset
 PRESET_PAPER: Preset

@@ -279,9 +279,61 @@ fn block_waits_for_the_mapper_past_the_limit() {
     assert_eq!(p.keyframe_poses().len(), keyframes);
 }
 
+/// One device shared as a server shares it (turns across sessions): a session that only
+/// tracks keeps answering while another session's mapper works through a long keyframe, and
+/// that mapper's slices gave way to its tracking (they waited).
+#[test]
+fn a_tracking_session_keeps_answering_beside_a_mapping_one() {
+    if gpu(&Default::default()).is_none() {
+        return;
+    }
+    // A device of their own, with the server's turns (test contexts share none).
+    let ctx = crate::gpu::GpuContext::new(&Default::default()).unwrap();
+    let (frames, k, cfg) = sample(12);
+    let mut heavy_cfg = cfg.clone();
+    heavy_cfg.optim.iterations_per_keyframe = 100_000;
+    let mut heavy = Pipeline::new(ctx.clone(), k, heavy_cfg);
+    let cut = crate::slam::cut::CutShort::default();
+    heavy.share_cut(cut.clone());
+    let mut heavy = LivePipeline::start(heavy, LiveConfig::default(), false)
+        .unwrap_or_else(|s| panic!("{}", s.why));
+    heavy.process(copy(&frames[0])).unwrap();
+    // Tracking only: after frame 0, no frame moves far enough to be a keyframe.
+    let mut light_cfg = cfg;
+    light_cfg.keyframe_threshold_px = 1e6;
+    light_cfg.coverage_keyframes = None;
+    let mut light = LivePipeline::start(
+        Pipeline::new(ctx, k, light_cfg),
+        LiveConfig::default(),
+        false,
+    )
+    .unwrap_or_else(|s| panic!("{}", s.why));
+    let t0 = Instant::now();
+    for (i, f) in frames.iter().enumerate() {
+        let out = light.process(copy(f)).unwrap();
+        assert_eq!((out.frame.index, out.frame.keyframe), (i, i == 0));
+    }
+    let took = t0.elapsed();
+    assert_eq!(heavy.mapping_lag(), 1, "the long keyframe is still mapping");
+    cut.cut();
+    let (heavy, _, error) = heavy.finish();
+    assert!(error.is_none(), "{error:?}");
+    let stages = heavy.stage_times();
+    eprintln!(
+        "{} frames tracked in {took:?} beside a mapper that held the device {:.0} ms and waited {:.0} ms",
+        frames.len(),
+        stages.mapping_device_ms,
+        stages.mapping_wait_ms
+    );
+    assert!(stages.mapping_wait_ms > 0.0, "{stages:?}");
+    let (light, _, error) = light.finish();
+    assert!(error.is_none());
+    assert_eq!(light.frames().len(), frames.len());
+}
+
 /// Sessions the split cannot serve say why, and give the pipeline back.
 #[test]
-fn monocular_and_map_tracking_pipelines_stay_inline() {
+fn pipelines_tracking_against_the_map_stay_inline() {
     let Some(ctx) = gpu(&Default::default()) else {
         return;
     };

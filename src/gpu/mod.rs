@@ -65,6 +65,9 @@ pub struct GpuContext {
     pipelines: std::sync::Mutex<std::collections::HashMap<(String, String), wgpu::ComputePipeline>>,
     /// Turns of every session's mapping and tracking on this device.
     turns: turns::Turns,
+    /// Times the host waited for the device (readbacks and [`wait`](Self::wait)): each is a
+    /// round trip a real GPU idles through.
+    host_waits: std::sync::atomic::AtomicU64,
 }
 
 impl GpuContext {
@@ -143,7 +146,26 @@ impl GpuContext {
             limits,
             pipelines: Default::default(),
             turns: turns::Turns::new(opts.turns),
+            host_waits: Default::default(),
         }))
+    }
+
+    /// Times the host has waited for this device so far.
+    pub fn host_waits(&self) -> u64 {
+        self.host_waits.load(std::sync::atomic::Ordering::Relaxed)
+    }
+
+    /// Forgets the waits since `mark` (a [`host_waits`](Self::host_waits) reading): the unit
+    /// tests' own readbacks (the rasterizer's `debug_check`) are not the pipeline's.
+    #[cfg(test)]
+    pub(crate) fn forget_waits_since(&self, mark: u64) {
+        self.host_waits
+            .store(mark, std::sync::atomic::Ordering::Relaxed);
+    }
+
+    fn count_wait(&self) {
+        self.host_waits
+            .fetch_add(1, std::sync::atomic::Ordering::Relaxed);
     }
 
     /// The device's turns: mapping slices wait on them, tracking holds them up.
@@ -219,6 +241,7 @@ impl GpuContext {
         slice.map_async(wgpu::MapMode::Read, move |r| {
             let _ = tx.send(r);
         });
+        self.count_wait();
         self.device
             .poll(wgpu::PollType::wait_indefinitely())
             .map_err(|e| GpuError::Poll(e.to_string()))?;
@@ -266,6 +289,7 @@ impl GpuContext {
 
     /// Blocks until all submitted work is done (for timing).
     pub fn wait(&self) -> Result<(), GpuError> {
+        self.count_wait();
         self.device
             .poll(wgpu::PollType::wait_indefinitely())
             .map(|_| ())

@@ -239,7 +239,8 @@ impl Rasterizer {
 
     /// Renders `map` from `camera`: [`project`](Self::project) (and depth sort),
     /// [`intersect`](Self::intersect) (the tile-sorted intersection list), then the tile
-    /// rasterization. Waits once for the GPU, to size the intersection list; in the unit tests,
+    /// rasterization. Waits once for the GPU, to size the intersection list ([`forward_many`]
+    /// waits once for several views); in the unit tests,
     /// small renders also check the intersection list (`debug_check`).
     pub fn forward(&self, map: &GaussianMap, camera: &Camera) -> Result<RenderOutput, GpuError> {
         self.forward_over(map, camera, None)
@@ -256,21 +257,61 @@ impl Rasterizer {
         camera: &Camera,
         backdrop: Option<&wgpu::Buffer>,
     ) -> Result<RenderOutput, GpuError> {
+        let mut out = self.forward_many(map, &[(camera, backdrop)])?;
+        Ok(out.pop().expect("one view, one render"))
+    }
+
+    /// [`forward_over`](Self::forward_over) for several views of one map, waiting for the GPU
+    /// once for all their intersection counts (instead of once per view): every view is
+    /// projected first, then each is intersected and rasterized. The renders are the ones
+    /// `forward_over` gives each view.
+    pub fn forward_many(
+        &self,
+        map: &GaussianMap,
+        views: &[(&Camera, Option<&wgpu::Buffer>)],
+    ) -> Result<Vec<RenderOutput>, GpuError> {
         let _span = tracing::trace_span!(
             "rasterize_forward",
             gaussians = map.len(),
-            width = camera.width(),
-            height = camera.height()
+            views = views.len()
         )
         .entered();
+        let projections: Vec<Projection> = views
+            .iter()
+            .map(|(camera, backdrop)| self.project(map, camera, backdrop.is_some()))
+            .collect();
+        let counts: Vec<(&wgpu::Buffer, u64)> = projections
+            .iter()
+            .filter(|p| p.num_gaussians > 0)
+            .map(|p| (&p.total_isects, 4))
+            .collect();
+        let mut counts =
+            bytemuck::pod_collect_to_vec::<u8, u32>(&self.ctx.read_ranges(&counts)?).into_iter();
+        projections
+            .into_iter()
+            .zip(views)
+            .map(|(projection, (camera, backdrop))| {
+                let m = if projection.num_gaussians == 0 {
+                    0
+                } else {
+                    counts.next().expect("a count per projected view")
+                };
+                self.rasterize_projected(map, projection, camera, *backdrop, m)
+            })
+            .collect()
+    }
+
+    /// The forward pass after [`project`](Self::project), with the view's intersection count.
+    fn rasterize_projected(
+        &self,
+        map: &GaussianMap,
+        projection: Projection,
+        camera: &Camera,
+        backdrop: Option<&wgpu::Buffer>,
+        m: u32,
+    ) -> Result<RenderOutput, GpuError> {
         let ctx = &*self.ctx;
         let (w, h) = (camera.width(), camera.height());
-        let projection = self.project(map, camera, backdrop.is_some());
-        let m = if projection.num_gaussians == 0 {
-            0
-        } else {
-            ctx.read_buffer::<u32>(&projection.total_isects, 1)?[0]
-        };
         let isects = self.intersect(&projection, camera, m)?;
 
         let hw = (w * h) as u64;
@@ -336,7 +377,9 @@ impl Rasterizer {
         // binaries and the integration tests that spawn them.
         #[cfg(test)]
         if m <= DEBUG_CHECK_MAX_ISECTS {
+            let mark = ctx.host_waits();
             debug_check(ctx, &out)?;
+            ctx.forget_waits_since(mark);
         }
         Ok(out)
     }

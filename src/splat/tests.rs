@@ -656,6 +656,60 @@ fn multi_view_optimisation_reduces_loss_and_pose_error() {
     assert!(err1 < 0.7 * err0, "pose error {err0:.4} -> {err1:.4}");
 }
 
+/// Several views of one map rendered together give each the render `forward_over` gives it,
+/// bit for bit, after one host wait for all their intersection counts; a training step over
+/// three views waits twice (the counts, then the step's scalars), not once per view.
+#[test]
+fn views_rendered_together_wait_once_for_their_counts() {
+    if gpu(&Default::default()).is_none() {
+        return;
+    }
+    use super::loss::{LossWeights, Target};
+    use super::train::{Trainer, View};
+    // A device of its own: the test contexts' wait counts are shared by parallel tests.
+    let ctx = GpuContext::new(&Default::default()).unwrap();
+    let (w, h) = (64, 48);
+    let k = intrinsics(w, h);
+    let gs = random_scene(31, 300, &Se3::IDENTITY);
+    let (raster, map) = setup(&ctx, &gs);
+    let cams: Vec<Camera> = [0u64, 32, 33]
+        .iter()
+        .map(|s| Camera {
+            t_cw: if *s == 0 { Se3::IDENTITY } else { pose(*s) },
+            intrinsics: k,
+            background: BG,
+        })
+        .collect();
+    let (planes, _) = backdrop(31, (w * h) as usize);
+    let buf = ctx.storage_buffer_init("backdrop", &planes);
+    let inputs = [(&cams[0], None), (&cams[1], Some(&buf)), (&cams[2], None)];
+    let before = ctx.host_waits();
+    let together = raster.forward_many(&map, &inputs).unwrap();
+    assert_eq!(ctx.host_waits() - before, 1, "one wait for three views");
+    for ((cam, b), out) in inputs.iter().zip(&together) {
+        let alone = raster.forward_over(&map, cam, *b).unwrap();
+        assert_eq!(out.num_intersections, alone.num_intersections);
+        assert!(out.num_intersections > 0);
+        assert_eq!(out.read(&ctx).unwrap(), alone.read(&ctx).unwrap());
+    }
+    let mut trainer = Trainer::new(ctx.clone(), Default::default());
+    let mut views: Vec<View> = together
+        .iter()
+        .zip(&cams)
+        .map(|(out, cam)| {
+            let planes = out.read(&ctx).unwrap();
+            let target = Target::from_planes(&ctx, w, h, &planes[..(4 * w * h) as usize]);
+            View::new(*cam, trainer.pyramid(target, 1).unwrap())
+        })
+        .collect();
+    views[1].optimize_pose = true;
+    let before = ctx.host_waits();
+    trainer
+        .step(&map, &mut views, 0, &LossWeights::default())
+        .unwrap();
+    assert_eq!(ctx.host_waits() - before, 2, "a step over three views");
+}
+
 /// A prior's depth with a scale bias: a view that learns its depth scale and offset (map and
 /// pose fixed, only the geometric term) recovers the factor that makes the target depth the
 /// map's, through the loss kernel's sums and the view's Adam.

@@ -1,7 +1,7 @@
 //! One optimisation step of the map (and optionally each view's pose and exposure) over a set
 //! of views: the joint photometric + geometric objective of paper Eq. 10 (its terms Eqs. 8–9), coarse to fine.
-//! Per step the GPU is waited on once per view (to size its intersection list) and once at
-//! the end for a few scalars; no image leaves the GPU (the far field's backdrop, gradient and
+//! Per step the GPU is waited on twice: once for every view's intersection count (to size
+//! their intersection lists, `Rasterizer::forward_many`) and once at the end for a few scalars; no image leaves the GPU (the far field's backdrop, gradient and
 //! update run there too, see `far_gpu`).
 
 use std::sync::Arc;
@@ -214,12 +214,28 @@ impl Trainer {
         ctx.queue.submit([enc.finish()]);
         let mut results = Vec::with_capacity(views.len());
         let mut intersections = 0u64;
-        for (view, (level, weights)) in views.iter().zip(schedule) {
+        // Every view's projection first, then one wait for all their intersection counts.
+        let cameras: Vec<_> = views
+            .iter()
+            .zip(schedule)
+            .map(|(view, (level, _))| view.camera_at(*level))
+            .collect();
+        let backdrops: Vec<_> = cameras
+            .iter()
+            .map(|c| self.far_field.as_ref().map(|f| f.backdrop(c)))
+            .collect();
+        let inputs: Vec<_> = cameras
+            .iter()
+            .zip(&backdrops)
+            .map(|(c, b)| (c, b.as_ref()))
+            .collect();
+        let renders = self.raster.forward_many(map, &inputs)?;
+        for (((view, (level, weights)), camera), fwd) in
+            views.iter().zip(schedule).zip(&cameras).zip(renders)
+        {
             let level = *level;
-            let camera = view.camera_at(level);
+            let camera = *camera;
             let target = &view.pyramid[level.min(view.pyramid.len() - 1)];
-            let backdrop = self.far_field.as_ref().map(|f| f.backdrop(&camera));
-            let fwd = self.raster.forward_over(map, &camera, backdrop.as_ref())?;
             intersections += fwd.num_intersections as u64;
             let mut enc = ctx.device.create_command_encoder(&Default::default());
             let loss = self.loss.encode(

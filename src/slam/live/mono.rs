@@ -55,12 +55,21 @@ struct Report {
     first: usize,
     frames: Vec<(FrameOutput, usize)>,
     resolved: usize,
-    /// Keyframes resolved so far (frame index, timestamp, pose) and the first whose pose
-    /// changed (`None`: none did), with the newest as the provisional reference.
-    keyframes: Option<(usize, Vec<(usize, f64, Se3)>, Option<ProvisionalReference>)>,
+    /// Where keyframes moved or were resolved (`None`: none did).
+    keyframes: Option<KeyframeChange>,
     loop_closed: bool,
     priors: Vec<PriorRecord>,
     snapshot: Option<MapperSnapshot>,
+}
+
+/// The resolved keyframes after a frame that moved or resolved some.
+struct KeyframeChange {
+    /// The first whose pose changed.
+    first: usize,
+    /// Every resolved keyframe: (frame index, timestamp, pose).
+    keyframes: Vec<(usize, f64, Se3)>,
+    /// The newest, as the provisional reference.
+    reference: Option<ProvisionalReference>,
 }
 
 /// A monocular session with mapping behind tracking (see the module docs).
@@ -337,7 +346,12 @@ impl LiveMonocular {
         if let Some(s) = r.snapshot {
             self.snapshot = s;
         }
-        let Some((first, keyframes, reference)) = r.keyframes else {
+        let Some(KeyframeChange {
+            first,
+            keyframes,
+            reference,
+        }) = r.keyframes
+        else {
             return Ok(Vec::new());
         };
         let known = self.keyframes.len();
@@ -522,7 +536,11 @@ fn run_mapper(
                 first,
                 frames: changed,
                 resolved,
-                keyframes: moved.then(|| (kf_first, kfs, p.provisional_reference())),
+                keyframes: moved.then(|| KeyframeChange {
+                    first: kf_first,
+                    keyframes: kfs,
+                    reference: p.provisional_reference(),
+                }),
                 loop_closed,
                 priors: p.take_prior_records(),
                 snapshot,

@@ -10,3 +10,7 @@ D=../shared/data
 ./target/release/geogs fit "$D/single_rgbd_frames/TUM_color.png" --depth "$D/single_rgbd_frames/TUM_depth.png" \
     --depth-scale 5000 --intrinsics 525,525,319.5,239.5 --size 320x240 --iters 500 --gaussians 30000 \
     --out out/fit_tum --json
+# Service latency (issue 37): RGB-D, 1 session at 10 fps and 4 at 5 fps; monocular on the
+# reference prior, 1 session at 10 fps (each with the ATE next to `geogs run`).
+scripts/bench_service.sh 60 10 ./target/release/geogs
+PRIOR=reference SESSIONS=1 scripts/bench_service.sh 60 10 ./target/release/geogs

@@ -62,7 +62,16 @@ pub fn raster(
     repeats: usize,
     cases: &[(u32, u32, usize)],
     kernels: bool,
+    fresh_buffers: bool,
 ) -> Result<RasterBench> {
+    // The trainers' buffers: kept across steps (the default), or created every step.
+    let new_trainer = |ctx: &Arc<GpuContext>| {
+        if fresh_buffers {
+            Trainer::with_fresh_buffers(ctx.clone(), LearningRates::default())
+        } else {
+            Trainer::new(ctx.clone(), LearningRates::default())
+        }
+    };
     let repeats = repeats.max(1);
     let rgb_path = data.join("image/00000.jpg");
     let rgb0 = load_rgb(&rgb_path)
@@ -81,7 +90,7 @@ pub fn raster(
         map.add(&gs, 0);
         let mut step_map = GaussianMap::new(ctx.clone(), n as u32);
         step_map.add(&gs, 0);
-        let mut trainer = Trainer::new(ctx.clone(), LearningRates::default());
+        let mut trainer = new_trainer(&ctx);
         let pyramid = trainer.pyramid(Target::upload(&ctx, &rgb, Some(&depth))?, 1)?;
         let camera = Camera {
             t_cw: Se3::IDENTITY,
@@ -92,7 +101,7 @@ pub fn raster(
         let weights = LossWeights::default();
         // A second trainer with a far field seen from this frame (where the frame has no
         // depth it learns; its cost is the same everywhere).
-        let mut far_trainer = Trainer::new(ctx.clone(), LearningRates::default());
+        let mut far_trainer = new_trainer(&ctx);
         let mut far = GpuFarField::new(
             ctx.clone(),
             FarField::for_camera(&FarFieldConfig::default(), &k),
@@ -110,6 +119,8 @@ pub fn raster(
         let mut far_t = vec![];
         let mut intersections = 0;
         for _ in 0..repeats {
+            // A round of the trainer's workspaces, as each step starts one.
+            trainer.recycle();
             let t0 = Instant::now();
             let fwd = trainer.raster.forward(&map, &camera)?;
             ctx.wait()?;

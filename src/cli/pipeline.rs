@@ -134,6 +134,10 @@ pub enum BenchCommand {
         /// Also time one step's kernels on the device, by dispatch site (timestamp queries).
         #[arg(long)]
         kernels: bool,
+        /// The trainer creates its buffers every step (as before the grow-only workspaces),
+        /// to compare.
+        #[arg(long)]
+        fresh_buffers: bool,
         /// Print one JSON object instead of a table.
         #[arg(long)]
         json: bool,
@@ -370,6 +374,7 @@ fn bench_raster(cmd: BenchCommand) -> Result<()> {
         no_float_atomics,
         force_subgroups,
         kernels,
+        fresh_buffers,
         json,
     } = cmd
     else {
@@ -403,7 +408,7 @@ fn bench_raster(cmd: BenchCommand) -> Result<()> {
         force_subgroups,
         ..Default::default()
     })?;
-    let report = geogs::bench::raster(ctx, &data, repeats.max(1), &cases, kernels)?;
+    let report = geogs::bench::raster(ctx, &data, repeats.max(1), &cases, kernels, fresh_buffers)?;
     if json {
         println!("{}", serde_json::to_string(&report)?);
     } else {

@@ -14,10 +14,12 @@ mod scan;
 pub mod shader;
 mod sort;
 pub mod turns;
+pub mod workspace;
 
 pub use reduce::Reduce;
 pub use scan::Scan;
 pub use sort::{bits_for, RadixSort, Sorted};
+pub use workspace::Workspace;
 
 #[derive(Debug, thiserror::Error)]
 pub enum GpuError {

@@ -162,7 +162,7 @@ mod tests {
         let input = ctx.storage_buffer_init("ones", &vec![1u32; n as usize]);
         let profile = KernelProfile::start(&ctx).unwrap();
         let mut enc = ctx.device.create_command_encoder(&Default::default());
-        let _out = scan.encode(&ctx, &mut enc, &input, n);
+        let _out = scan.encode(&ctx, &crate::gpu::Workspace::fresh(), &mut enc, &input, n);
         ctx.queue.submit([enc.finish()]);
         let (times, untimed) = profile.finish(&ctx).unwrap();
         assert_eq!(untimed, 0);

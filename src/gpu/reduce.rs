@@ -1,7 +1,7 @@
 //! Deterministic column sums of an f32 table on the GPU (`shaders/reduce.wgsl`).
 
 use super::kernels::reduce::{self, ReduceParams};
-use super::{dispatch, grid_1d, GpuContext};
+use super::{dispatch, grid_1d, GpuContext, Workspace};
 
 /// Rows per workgroup, one per invocation.
 const BLOCK: u32 = reduce::WORKGROUP_SIZE[0];
@@ -19,9 +19,11 @@ impl Reduce {
     }
 
     /// Records the reduction; the returned buffer's first `cols` floats will be the sums.
+    #[allow(clippy::too_many_arguments)]
     pub fn encode(
         &self,
         ctx: &GpuContext,
+        ws: &Workspace,
         enc: &mut wgpu::CommandEncoder,
         input: &wgpu::Buffer,
         rows: u32,
@@ -30,8 +32,9 @@ impl Reduce {
     ) -> wgpu::Buffer {
         let _span = tracing::trace_span!("reduce", rows).entered();
         let blocks = rows.div_ceil(BLOCK).max(1);
-        let out = ctx.storage_buffer("reduce_out", (blocks * stride) as u64 * 4);
-        let params = ctx.uniform_buffer(
+        let out = ws.storage(ctx, "reduce_out", (blocks * stride) as u64 * 4);
+        let params = ws.uniform(
+            ctx,
             "reduce_params",
             &ReduceParams {
                 rows,
@@ -52,7 +55,7 @@ impl Reduce {
         if blocks == 1 {
             out
         } else {
-            self.encode(ctx, enc, &out, blocks, stride, cols)
+            self.encode(ctx, ws, enc, &out, blocks, stride, cols)
         }
     }
 }
@@ -76,7 +79,7 @@ mod tests {
                 .collect();
             let buf = ctx.storage_buffer_init("t", &data);
             let mut enc = ctx.device.create_command_encoder(&Default::default());
-            let out = reduce.encode(&ctx, &mut enc, &buf, rows, stride, 6);
+            let out = reduce.encode(&ctx, &Workspace::fresh(), &mut enc, &buf, rows, stride, 6);
             ctx.queue.submit([enc.finish()]);
             let got: Vec<f32> = ctx.read_buffer(&out, 6).unwrap();
             for c in 0..6 {

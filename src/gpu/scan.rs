@@ -1,7 +1,7 @@
 //! Exclusive prefix sum of u32 on the GPU (`shaders/scan_*.wgsl`).
 
 use super::kernels::{scan_add, scan_blocks, scan_common::ScanParams};
-use super::{dispatch, GpuContext};
+use super::{dispatch, GpuContext, Workspace};
 
 /// Elements per workgroup, one per invocation.
 const BLOCK: u32 = scan_blocks::WORKGROUP_SIZE[0];
@@ -25,14 +25,16 @@ impl Scan {
     pub fn encode(
         &self,
         ctx: &GpuContext,
+        ws: &Workspace,
         enc: &mut wgpu::CommandEncoder,
         data: &wgpu::Buffer,
         n: u32,
     ) -> wgpu::Buffer {
         let _span = tracing::trace_span!("scan", n).entered();
         let blocks = n.div_ceil(BLOCK).max(1);
-        let sums = ctx.storage_buffer("scan_sums", blocks as u64 * 4);
-        let params = ctx.uniform_buffer(
+        let sums = ws.storage(ctx, "scan_sums", blocks as u64 * 4);
+        let params = ws.uniform(
+            ctx,
             "scan_params",
             &ScanParams {
                 n,
@@ -57,7 +59,7 @@ impl Scan {
         if blocks == 1 {
             return sums;
         }
-        let total = self.encode(ctx, enc, &sums, blocks);
+        let total = self.encode(ctx, ws, enc, &sums, blocks);
         let bg = ctx.bind(
             &self.add,
             &scan_add::Bindings {
@@ -88,7 +90,7 @@ mod tests {
                 .collect();
             let buf = ctx.storage_buffer_init("data", &data);
             let mut enc = ctx.device.create_command_encoder(&Default::default());
-            let total = scan.encode(&ctx, &mut enc, &buf, n);
+            let total = scan.encode(&ctx, &Workspace::fresh(), &mut enc, &buf, n);
             ctx.queue.submit([enc.finish()]);
             let got: Vec<u32> = ctx.read_buffer(&buf, n as usize).unwrap();
             let mut acc = 0u32;

@@ -2,7 +2,7 @@
 
 use super::kernels::sort_common::{SortParams, RADIX, RADIX_BITS};
 use super::kernels::{sort_count, sort_scatter};
-use super::{dispatch, grid_1d, GpuContext, Scan};
+use super::{dispatch, grid_1d, GpuContext, Scan, Workspace};
 
 /// Keys per workgroup (sort_common.wgsl ranks them in 8-bit lanes: at most 256).
 const BLOCK: u32 = sort_count::WORKGROUP_SIZE[0];
@@ -36,6 +36,7 @@ impl RadixSort {
     pub fn encode(
         &self,
         ctx: &GpuContext,
+        ws: &Workspace,
         enc: &mut wgpu::CommandEncoder,
         keys: &wgpu::Buffer,
         vals: &wgpu::Buffer,
@@ -50,7 +51,7 @@ impl RadixSort {
             return Sorted::Input;
         }
         let blocks = n.div_ceil(BLOCK);
-        let hist = ctx.storage_buffer("sort_hist", (RADIX * blocks) as u64 * 4);
+        let hist = ws.storage(ctx, "sort_hist", (RADIX * blocks) as u64 * 4);
         let grid = grid_1d(blocks, 1);
         for pass in 0..passes {
             let (ki, vi, ko, vo) = if pass % 2 == 0 {
@@ -58,7 +59,8 @@ impl RadixSort {
             } else {
                 (keys_scratch, vals_scratch, keys, vals)
             };
-            let params = ctx.uniform_buffer(
+            let params = ws.uniform(
+                ctx,
                 "sort_params",
                 &SortParams {
                     n,
@@ -76,7 +78,7 @@ impl RadixSort {
                 },
             );
             dispatch(enc, &self.count, &bg, grid);
-            self.scan.encode(ctx, enc, &hist, RADIX * blocks);
+            self.scan.encode(ctx, ws, enc, &hist, RADIX * blocks);
             let bg = ctx.bind(
                 &self.scatter,
                 &sort_scatter::Bindings {
@@ -137,7 +139,17 @@ mod tests {
             let ks = ctx.storage_buffer("ks", n as u64 * 4);
             let vs = ctx.storage_buffer("vs", n as u64 * 4);
             let mut enc = ctx.device.create_command_encoder(&Default::default());
-            let which = sorter.encode(&ctx, &mut enc, &kb, &vb, &ks, &vs, n, bits);
+            let which = sorter.encode(
+                &ctx,
+                &Workspace::fresh(),
+                &mut enc,
+                &kb,
+                &vb,
+                &ks,
+                &vs,
+                n,
+                bits,
+            );
             ctx.queue.submit([enc.finish()]);
             let (rk, rv) = match which {
                 Sorted::Input => (&kb, &vb),

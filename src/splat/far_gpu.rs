@@ -11,7 +11,7 @@ use std::sync::Arc;
 use ::image::RgbImage;
 
 use crate::gpu::kernels::{far_accumulate, far_adam, far_backdrop, far_common::FarParams};
-use crate::gpu::{dispatch, grid_1d, GpuContext, GpuError};
+use crate::gpu::{dispatch, grid_1d, GpuContext, GpuError, Workspace};
 
 use super::far::FarField;
 use super::loss::Target;
@@ -38,6 +38,8 @@ pub struct GpuFarField {
     backdrop: wgpu::ComputePipeline,
     accumulate: wgpu::ComputePipeline,
     adam: wgpu::ComputePipeline,
+    /// Its per-view buffers (backdrops, parameters), kept across the trainer's steps.
+    ws: Workspace,
 }
 
 impl GpuFarField {
@@ -59,6 +61,7 @@ impl GpuFarField {
             adam: ctx.stage_pipeline(&far_adam::KERNEL),
             host,
             host_stale: false,
+            ws: Workspace::pooled(),
             ctx,
         };
         s.push();
@@ -92,7 +95,8 @@ impl GpuFarField {
             let v = r.row(i);
             [v.x as f32, v.y as f32, v.z as f32, 0.0]
         };
-        self.ctx.uniform_buffer(
+        self.ws.uniform(
+            &self.ctx,
             "far_params",
             &FarParams {
                 r_wc0: row(0),
@@ -111,11 +115,18 @@ impl GpuFarField {
         )
     }
 
-    /// The backdrop `camera` sees (planar r, g, b, `3 × H × W`), computed on the device.
+    /// Starts a round of its workspace: the backdrops it gave before are done with (the
+    /// trainer's step).
+    pub fn recycle(&self) {
+        self.ws.recycle();
+    }
+
+    /// The backdrop `camera` sees (planar r, g, b, `3 × H × W`), computed on the device;
+    /// valid until the next [`recycle`](Self::recycle).
     pub fn backdrop(&self, camera: &Camera) -> wgpu::Buffer {
         let _span = tracing::trace_span!("far_backdrop").entered();
         let hw = camera.width() * camera.height();
-        let out = self.ctx.storage_buffer("backdrop", 3 * 4 * hw as u64);
+        let out = self.ws.storage(&self.ctx, "backdrop", 3 * 4 * hw as u64);
         let u = self.uniform(camera);
         let bg = self.ctx.bind(
             &self.backdrop,
@@ -170,7 +181,8 @@ impl GpuFarField {
         let _span = tracing::trace_span!("far_adam").entered();
         let n = self.width() * self.height();
         // The camera part of the uniform is unused here.
-        let u = self.ctx.uniform_buffer(
+        let u = self.ws.uniform(
+            &self.ctx,
             "far_params",
             &FarParams {
                 lr: self.host.lr,

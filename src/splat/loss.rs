@@ -9,7 +9,7 @@ use crate::gpu::kernels::{
     loss_gradient, loss_ssim_terms,
     pyramid::{self, PyramidParams},
 };
-use crate::gpu::{dispatch, grid_1d, GpuContext, GpuError, Reduce};
+use crate::gpu::{dispatch, grid_1d, GpuContext, GpuError, Reduce, Workspace};
 use crate::image::DepthImage;
 
 use super::raster::GRAD_PLANES;
@@ -108,16 +108,39 @@ pub struct LossStage {
     ssim_terms: wgpu::ComputePipeline,
     gradient: wgpu::ComputePipeline,
     reduce: Reduce,
+    /// Fresh buffers, or (the trainer's) kept across steps.
+    ws: Workspace,
 }
 
 impl LossStage {
+    /// A loss stage that creates its buffers for each loss.
     pub fn new(ctx: Arc<GpuContext>) -> Self {
+        Self::with_workspace(ctx, Workspace::fresh())
+    }
+
+    /// A loss stage for an optimisation loop (see [`Rasterizer::pooled`](super::raster::Rasterizer::pooled)).
+    pub fn pooled(ctx: Arc<GpuContext>) -> Self {
+        Self::with_workspace(ctx, Workspace::pooled())
+    }
+
+    /// Starts a round of a pooled stage: the losses it gave before are done with.
+    pub fn recycle(&self) {
+        self.ws.recycle();
+    }
+
+    /// Buffers its workspace has created.
+    pub fn buffers_created(&self) -> u64 {
+        self.ws.created()
+    }
+
+    fn with_workspace(ctx: Arc<GpuContext>, ws: Workspace) -> Self {
         Self {
             blur_products: ctx.stage_pipeline(&loss_blur_products::KERNEL),
             blur_h: ctx.stage_pipeline(&loss_blur_h::KERNEL),
             ssim_terms: ctx.stage_pipeline(&loss_ssim_terms::KERNEL),
             gradient: ctx.stage_pipeline(&loss_gradient::KERNEL),
             reduce: Reduce::new(&ctx),
+            ws,
             ctx,
         }
     }
@@ -148,7 +171,7 @@ impl LossStage {
             depth_scale: depth_affine.0,
             depth_offset: depth_affine.1,
         };
-        self.ctx.uniform_buffer("loss_params", &u)
+        self.ws.uniform(&self.ctx, "loss_params", &u)
     }
 
     /// Horizontal blur of `planes` planes (the vertical pass is fused into the consumer).
@@ -163,7 +186,7 @@ impl LossStage {
         let ctx = &*self.ctx;
         let hw = (t.width * t.height) as u64;
         let u = self.uniform(t, planes, w, (0.0, 0.0), (1.0, 0.0));
-        let out = ctx.storage_buffer("blur_out", planes as u64 * hw * 4);
+        let out = self.ws.storage(ctx, "blur_out", planes as u64 * hw * 4);
         let _span = tracing::trace_span!("loss_blur_h").entered();
         let bg = ctx.bind(
             &self.blur_h,
@@ -194,7 +217,9 @@ impl LossStage {
         let hw = (target.width * target.height) as u64;
         let u = self.uniform(target, 0, weights, exposure, depth_affine);
         let pixels = target.width * target.height;
-        let blurred = ctx.storage_buffer("ssim_maps", PRODUCT_PLANES as u64 * hw * 4);
+        let blurred = self
+            .ws
+            .storage(ctx, "ssim_maps", PRODUCT_PLANES as u64 * hw * 4);
         {
             let _span = tracing::trace_span!("loss_blur_products").entered();
             let bg = ctx.bind(
@@ -209,8 +234,12 @@ impl LossStage {
             let grid = grid_1d(pixels, loss_blur_products::WORKGROUP_SIZE[0]);
             dispatch(enc, &self.blur_products, &bg, grid);
         }
-        let partials = ctx.storage_buffer("ssim_partials", PARTIAL_PLANES as u64 * hw * 4);
-        let pixel_terms = ctx.storage_buffer("pixel_terms", PIXEL_TERMS as u64 * hw * 4);
+        let partials = self
+            .ws
+            .storage(ctx, "ssim_partials", PARTIAL_PLANES as u64 * hw * 4);
+        let pixel_terms = self
+            .ws
+            .storage(ctx, "pixel_terms", PIXEL_TERMS as u64 * hw * 4);
         {
             let _span = tracing::trace_span!("loss_ssim_terms").entered();
             let bg = ctx.bind(
@@ -228,7 +257,9 @@ impl LossStage {
             dispatch(enc, &self.ssim_terms, &bg, grid);
         }
         let blurred_partials = self.blur_h(enc, target, weights, &partials, PARTIAL_PLANES);
-        let v_render = ctx.storage_buffer("v_render", GRAD_PLANES as u64 * hw * 4);
+        let v_render = self
+            .ws
+            .storage(ctx, "v_render", GRAD_PLANES as u64 * hw * 4);
         {
             let _span = tracing::trace_span!("loss_gradient").entered();
             let bg = ctx.bind(
@@ -247,6 +278,7 @@ impl LossStage {
         }
         let sums = self.reduce.encode(
             ctx,
+            &self.ws,
             enc,
             &pixel_terms,
             (hw as u32).max(1),

@@ -38,6 +38,8 @@ pub struct Adam {
     /// Update only the Gaussians that received a gradient this step (`shaders/adam.wgsl`).
     pub sparse: bool,
     step: u32,
+    /// The parameter block, created at the first step.
+    params: Option<wgpu::Buffer>,
 }
 
 impl Adam {
@@ -51,6 +53,7 @@ impl Adam {
             eps: 1e-15,
             sparse: false,
             step: 0,
+            params: None,
         }
     }
 
@@ -74,7 +77,15 @@ impl Adam {
             sparse: self.sparse as u32,
         };
         let ctx = &*self.ctx;
-        let params = ctx.uniform_buffer("adam_params", &u);
+        // One parameter block, rewritten each step (no buffer created per step).
+        let params = match &self.params {
+            Some(b) => {
+                ctx.queue.write_buffer(b, 0, bytemuck::bytes_of(&u));
+                b.clone()
+            }
+            None => ctx.uniform_buffer("adam_params", &u),
+        };
+        self.params = Some(params.clone());
         let _span = tracing::trace_span!("adam").entered();
         let bg = ctx.bind(
             &self.pipeline,

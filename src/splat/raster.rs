@@ -11,7 +11,7 @@ use crate::gpu::kernels::{
     project_forward, rasterize, rasterize_backward, tile_ranges,
 };
 use crate::gpu::{
-    bits_for, dispatch, grid_1d, GpuContext, GpuError, RadixSort, Reduce, Scan, Sorted,
+    bits_for, dispatch, grid_1d, GpuContext, GpuError, RadixSort, Reduce, Scan, Sorted, Workspace,
 };
 
 use super::map::GaussianMap;
@@ -213,10 +213,34 @@ pub struct Rasterizer {
     sort: RadixSort,
     scan: Scan,
     reduce: Reduce,
+    /// Where its buffers come from: fresh, or (the trainer's) kept across steps.
+    ws: Workspace,
 }
 
 impl Rasterizer {
+    /// A rasterizer that creates its buffers for each render.
     pub fn new(ctx: Arc<GpuContext>) -> Self {
+        Self::with_workspace(ctx, Workspace::fresh())
+    }
+
+    /// A rasterizer for an optimisation loop: its buffers are kept from one round to the
+    /// next ([`recycle`](Self::recycle) starts a round; renders of the round before are then
+    /// overwritten).
+    pub fn pooled(ctx: Arc<GpuContext>) -> Self {
+        Self::with_workspace(ctx, Workspace::pooled())
+    }
+
+    /// Starts a round of a pooled rasterizer: the renders it gave before are done with.
+    pub fn recycle(&self) {
+        self.ws.recycle();
+    }
+
+    /// Buffers its workspace has created (see [`Workspace::created`]).
+    pub fn buffers_created(&self) -> u64 {
+        self.ws.created()
+    }
+
+    fn with_workspace(ctx: Arc<GpuContext>, ws: Workspace) -> Self {
         Self {
             project: ctx.stage_pipeline(&project_forward::KERNEL),
             gather: ctx.stage_pipeline(&gather_counts::KERNEL),
@@ -229,6 +253,7 @@ impl Rasterizer {
             sort: RadixSort::new(&ctx),
             scan: Scan::new(&ctx),
             reduce: Reduce::new(&ctx),
+            ws,
             ctx,
         }
     }
@@ -315,9 +340,11 @@ impl Rasterizer {
         let isects = self.intersect(&projection, camera, m)?;
 
         let hw = (w * h) as u64;
-        let render = ctx.storage_buffer("render", RENDER_PLANES as u64 * hw * 4);
-        let final_t = ctx.storage_buffer("final_t", hw * 4);
-        let last_contrib = ctx.storage_buffer("last_contrib", hw * 4);
+        let render = self
+            .ws
+            .storage(ctx, "render", RENDER_PLANES as u64 * hw * 4);
+        let final_t = self.ws.storage(ctx, "final_t", hw * 4);
+        let last_contrib = self.ws.storage(ctx, "last_contrib", hw * 4);
         let backdrop = match backdrop {
             Some(b) => {
                 if b.size() < 3 * hw * 4 {
@@ -330,7 +357,7 @@ impl Rasterizer {
                 b.clone()
             }
             // Never read (background.w = 0), but every binding needs a buffer.
-            None => ctx.storage_buffer("no_backdrop", 16),
+            None => self.ws.storage(ctx, "no_backdrop", 16),
         };
         let mut enc = isects.encoder;
         let (tiles_x, tiles_y) = camera.tiles();
@@ -392,16 +419,17 @@ impl Rasterizer {
         let n = map.len() as u32;
         let (tiles_x, tiles_y) = camera.tiles();
         let camera_uniform =
-            ctx.uniform_buffer("camera", &camera.uniform(n, map.capacity(), backdrop));
+            self.ws
+                .uniform(ctx, "camera", &camera.uniform(n, map.capacity(), backdrop));
         let n64 = n.max(1) as u64;
-        let projected = ctx.storage_buffer("projected", n64 * PROJ_STRIDE * 16);
-        let tile_rect = ctx.storage_buffer("tile_rect", n64 * 8);
-        let tile_counts = ctx.storage_buffer("tile_counts", n64 * 4);
-        let depth_keys = ctx.storage_buffer("depth_keys", n64 * 4);
-        let depth_ids = ctx.storage_buffer("depth_ids", n64 * 4);
-        let keys_scratch = ctx.storage_buffer("depth_keys_scratch", n64 * 4);
-        let ids_scratch = ctx.storage_buffer("depth_ids_scratch", n64 * 4);
-        let isect_offsets = ctx.storage_buffer("isect_offsets", n64 * 4);
+        let projected = self.ws.storage(ctx, "projected", n64 * PROJ_STRIDE * 16);
+        let tile_rect = self.ws.storage(ctx, "tile_rect", n64 * 8);
+        let tile_counts = self.ws.storage(ctx, "tile_counts", n64 * 4);
+        let depth_keys = self.ws.storage(ctx, "depth_keys", n64 * 4);
+        let depth_ids = self.ws.storage(ctx, "depth_ids", n64 * 4);
+        let keys_scratch = self.ws.storage(ctx, "depth_keys_scratch", n64 * 4);
+        let ids_scratch = self.ws.storage(ctx, "depth_ids_scratch", n64 * 4);
+        let isect_offsets = self.ws.storage(ctx, "isect_offsets", n64 * 4);
 
         let mut enc = ctx.device.create_command_encoder(&Default::default());
         {
@@ -423,6 +451,7 @@ impl Rasterizer {
         }
         let gaussian_from_depth = match self.sort.encode(
             ctx,
+            &self.ws,
             &mut enc,
             &depth_keys,
             &depth_ids,
@@ -434,7 +463,8 @@ impl Rasterizer {
             Sorted::Input => depth_ids,
             Sorted::Scratch => ids_scratch,
         };
-        let params = ctx.uniform_buffer(
+        let params = self.ws.uniform(
+            ctx,
             "isect_params",
             &IsectParams {
                 num_gaussians: n,
@@ -457,7 +487,7 @@ impl Rasterizer {
             let grid = grid_1d(n, gather_counts::WORKGROUP_SIZE[0]);
             dispatch(&mut enc, &self.gather, &bg, grid);
         }
-        let total_isects = self.scan.encode(ctx, &mut enc, &isect_offsets, n);
+        let total_isects = self.scan.encode(ctx, &self.ws, &mut enc, &isect_offsets, n);
         ctx.queue.submit([enc.finish()]);
         Projection {
             num_gaussians: n,
@@ -498,19 +528,21 @@ impl Rasterizer {
         let (tiles_x, tiles_y) = camera.tiles();
         let num_tiles = tiles_x * tiles_y;
         let m64 = m.max(1) as u64;
-        let tile_from_isect = ctx.storage_buffer("tile_from_isect", m64 * 4);
-        let isect_ids = ctx.storage_buffer("isect_ids", m64 * 4);
-        let gaussian_from_isect = ctx.storage_buffer("gaussian_from_isect", m64 * 4);
-        let keys_scratch = ctx.storage_buffer("tile_from_isect_scratch", m64 * 4);
-        let ids_scratch = ctx.storage_buffer("isect_ids_scratch", m64 * 4);
+        let tile_from_isect = self.ws.storage(ctx, "tile_from_isect", m64 * 4);
+        let isect_ids = self.ws.storage(ctx, "isect_ids", m64 * 4);
+        let gaussian_from_isect = self.ws.storage(ctx, "gaussian_from_isect", m64 * 4);
+        let keys_scratch = self.ws.storage(ctx, "tile_from_isect_scratch", m64 * 4);
+        let ids_scratch = self.ws.storage(ctx, "isect_ids_scratch", m64 * 4);
         let first_isect_from_gaussian =
-            ctx.storage_buffer("first_isect_from_gaussian", n.max(1) as u64 * 4);
-        let ranges = ctx.storage_buffer("ranges", num_tiles as u64 * 8);
+            self.ws
+                .storage(ctx, "first_isect_from_gaussian", n.max(1) as u64 * 4);
+        let ranges = self.ws.storage(ctx, "ranges", num_tiles as u64 * 8);
 
         let mut enc = ctx.device.create_command_encoder(&Default::default());
         // Tiles without intersections keep [0, 0): cleared explicitly, not by allocation.
         enc.clear_buffer(&ranges, 0, None);
-        let params = ctx.uniform_buffer(
+        let params = self.ws.uniform(
+            ctx,
             "isect_params",
             &IsectParams {
                 num_gaussians: n,
@@ -542,6 +574,7 @@ impl Rasterizer {
         // The sort carries each entry's own index, so its values become isect_from_sorted.
         let (tile_from_sorted, isect_from_sorted) = match self.sort.encode(
             ctx,
+            &self.ws,
             &mut enc,
             &tile_from_isect,
             &isect_ids,
@@ -593,11 +626,14 @@ impl Rasterizer {
             ));
         }
         let n = fwd.num_gaussians;
-        let slots = ctx.storage_buffer(
+        let slots = self.ws.storage(
+            ctx,
             "slots",
             SLOT_STRIDE * fwd.num_intersections.max(1) as u64 * 4,
         );
-        let pose_partials = ctx.storage_buffer("pose_partials", POSE_STRIDE * n.max(1) as u64 * 4);
+        let pose_partials =
+            self.ws
+                .storage(ctx, "pose_partials", POSE_STRIDE * n.max(1) as u64 * 4);
         if fwd.num_intersections > 0 {
             let _span = tracing::trace_span!("rasterize_backward").entered();
             let bg = ctx.bind(
@@ -637,9 +673,15 @@ impl Rasterizer {
             let grid = grid_1d(n, project_backward::WORKGROUP_SIZE[0]);
             dispatch(enc, &self.project_bwd, &bg, grid);
         }
-        Ok(self
-            .reduce
-            .encode(ctx, enc, &pose_partials, n.max(1), POSE_STRIDE as u32, 6))
+        Ok(self.reduce.encode(
+            ctx,
+            &self.ws,
+            enc,
+            &pose_partials,
+            n.max(1),
+            POSE_STRIDE as u32,
+            6,
+        ))
     }
 }
 

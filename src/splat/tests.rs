@@ -710,6 +710,88 @@ fn views_rendered_together_wait_once_for_their_counts() {
     assert_eq!(ctx.host_waits() - before, 2, "a step over three views");
 }
 
+/// The trainer's buffers kept from step to step (`gpu::workspace`; in these tests a reused
+/// buffer is filled with 0xFF first, so a kernel that relied on zeroed memory would change the
+/// result) give the steps of a trainer that creates them anew, bit for bit: losses, poses and
+/// the map; and once the steps repeat, no buffer is created.
+#[test]
+fn kept_buffers_give_the_steps_of_fresh_ones() {
+    kept_buffers_match(Default::default());
+    // The slot reduction's path (no float atomics) writes its slots without clearing them.
+    kept_buffers_match(GpuOptions {
+        disable_float_atomics: true,
+        ..Default::default()
+    });
+}
+
+fn kept_buffers_match(opts: GpuOptions) {
+    let Some(ctx) = gpu(&opts) else {
+        return;
+    };
+    use super::loss::{LossWeights, Target};
+    use super::train::{Trainer, View};
+    let k = intrinsics(48, 36);
+    let truth = random_scene(41, 250, &Se3::IDENTITY);
+    let (raster, truth_map) = setup(&ctx, &truth);
+    let poses = [Se3::IDENTITY, Se3::exp([0.05, -0.02, 0.0, 0.0, 0.03, 0.0])];
+    let run = |mut trainer: Trainer| {
+        let mut views: Vec<View> = poses
+            .iter()
+            .map(|t_cw| {
+                let cam = Camera {
+                    t_cw: *t_cw,
+                    intrinsics: k,
+                    background: BG,
+                };
+                let planes = raster
+                    .forward(&truth_map, &cam)
+                    .unwrap()
+                    .read(&ctx)
+                    .unwrap();
+                let target = Target::from_planes(&ctx, 48, 36, &planes[..4 * 48 * 36]);
+                View::new(cam, trainer.pyramid(target, 2).unwrap()).with_learning_rates(2e-3, 0.0)
+            })
+            .collect();
+        views[1].camera.t_cw = Se3::exp([0.01, 0.01, -0.01, 0.0, 0.0, 0.0]) * poses[1];
+        views[1].optimize_pose = true;
+        let mut start = truth.clone();
+        for g in &mut start {
+            g.color = [0.5, 0.5, 0.5];
+        }
+        let mut map = GaussianMap::new(ctx.clone(), start.len() as u32);
+        map.add(&start, 0);
+        let mut losses = Vec::new();
+        let mut created = Vec::new();
+        for i in 0..6 {
+            let level = if i < 2 { 1 } else { 0 };
+            let s = trainer
+                .step(&map, &mut views, level, &LossWeights::default())
+                .unwrap();
+            losses.push(s.losses);
+            created.push(trainer.buffers_created());
+        }
+        let pose = views[1].camera.t_cw;
+        (losses, pose, map.read().unwrap(), created)
+    };
+    let lr = super::optim::LearningRates {
+        color: 1e-2,
+        ..Default::default()
+    };
+    let (kept_losses, kept_pose, kept_map, created) = run(Trainer::new(ctx.clone(), lr));
+    let (fresh_losses, fresh_pose, fresh_map, none) =
+        run(Trainer::with_fresh_buffers(ctx.clone(), lr));
+    assert_eq!(kept_losses, fresh_losses);
+    assert_eq!(kept_pose, fresh_pose);
+    assert_eq!(kept_map.len(), fresh_map.len());
+    for (a, b) in kept_map.iter().zip(&fresh_map) {
+        assert_eq!(format!("{a:?}"), format!("{b:?}"));
+    }
+    assert_eq!(none, [0; 6]);
+    // Steps 1–2 at the coarse level, 3–6 at full resolution: new sizes once, then none.
+    assert!(created[0] > 0 && created[2] >= created[1], "{created:?}");
+    assert_eq!(created[3..], [created[2]; 3], "{created:?}");
+}
+
 /// A prior's depth with a scale bias: a view that learns its depth scale and offset (map and
 /// pose fixed, only the geometric term) recovers the factor that makes the target depth the
 /// map's, through the loss kernel's sums and the view's Adam.

@@ -134,14 +134,41 @@ pub struct TurnTimes {
 impl Trainer {
     pub fn new(ctx: Arc<GpuContext>, lr: LearningRates) -> Self {
         Self {
-            raster: Rasterizer::new(ctx.clone()),
-            loss: LossStage::new(ctx.clone()),
+            // Buffers kept from step to step (gpu::workspace), recycled at each step's start.
+            raster: Rasterizer::pooled(ctx.clone()),
+            loss: LossStage::pooled(ctx.clone()),
             pyramid: PyramidStage::new(ctx.clone()),
             adam: Adam::new(ctx.clone(), lr),
             far_field: None,
             turn_times: TurnTimes::default(),
             ctx,
         }
+    }
+
+    /// A trainer whose stages create their buffers anew every step (the reference its
+    /// kept buffers are checked against, and `geogs bench raster --fresh-buffers`).
+    pub fn with_fresh_buffers(ctx: Arc<GpuContext>, lr: LearningRates) -> Self {
+        Self {
+            raster: Rasterizer::new(ctx.clone()),
+            loss: LossStage::new(ctx.clone()),
+            ..Self::new(ctx, lr)
+        }
+    }
+
+    /// Starts a round of the stages' workspaces: renders, losses and backdrops from before
+    /// are done with (each step does this first; a caller that renders and steps by hand
+    /// calls it per round).
+    pub fn recycle(&self) {
+        self.raster.recycle();
+        self.loss.recycle();
+        if let Some(f) = &self.far_field {
+            f.recycle();
+        }
+    }
+
+    /// Buffers the stages' workspaces have created so far (constant once steps repeat).
+    pub fn buffers_created(&self) -> u64 {
+        self.raster.buffers_created() + self.loss.buffers_created()
     }
 
     /// The map's learning rates (Adam's).
@@ -209,6 +236,7 @@ impl Trainer {
         } else {
             (None, Some(ctx.turns().tracking()))
         };
+        self.recycle();
         let mut enc = ctx.device.create_command_encoder(&Default::default());
         map.clear_grads(&mut enc);
         ctx.queue.submit([enc.finish()]);

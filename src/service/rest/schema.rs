@@ -36,7 +36,7 @@ pub struct SessionSummary {
     /// `created`, `active`, `closing`, `closed`, `failed` or `interrupted`.
     #[schema(value_type = String, example = "active")]
     pub state: crate::service::session::SessionState,
-    /// `depth_sensor` or `vggt`.
+    /// `depth_sensor`, `vggt` or `reference` (the evaluation prior, `--reference-prior`).
     #[schema(value_type = String, example = "depth_sensor")]
     pub prior: crate::service::session::SessionPrior,
     /// `fast` or `paper`.

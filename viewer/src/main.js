@@ -233,6 +233,7 @@ async function openSession(id) {
   try {
     await refreshDetail();
   } catch (e) {
+    if (id !== state.id) return;
     setState("refused");
     show(explain(e, `Opening session ${id}`));
     state.id = null;
@@ -242,6 +243,8 @@ async function openSession(id) {
   $("view-controls").hidden = false;
   $("downloads").hidden = false;
   await Promise.all([refreshTrajectory(true), loadMap(), refreshThumbnail()]);
+  // Another session was opened meanwhile: that one's opening goes on.
+  if (id !== state.id || !state.detail) return;
   const live = ["created", "active", "closing"].includes(state.detail.state);
   setState(live ? "live" : "finished");
   if (live) follow(id);

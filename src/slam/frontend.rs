@@ -84,14 +84,16 @@ impl FrameLog {
 
     /// The next frame's pose by constant velocity from the last two.
     pub(super) fn constant_velocity(&self) -> Se3 {
-        match self.frames.len() {
-            0 => Se3::IDENTITY,
-            1 => self.frames[0].t_cw,
-            n => {
-                let (a, b) = (self.frames[n - 2].t_cw, self.frames[n - 1].t_cw);
-                (b * a.inverse()) * b
-            }
-        }
+        constant_velocity(&self.frames)
+    }
+}
+
+/// The pose after `frames` by constant velocity from their last two.
+pub(super) fn constant_velocity(frames: &[FrameOutput]) -> Se3 {
+    match frames {
+        [] => Se3::IDENTITY,
+        [only] => only.t_cw,
+        [.., a, b] => (b.t_cw * a.t_cw.inverse()) * b.t_cw,
     }
 }
 

@@ -325,17 +325,8 @@ impl LivePipeline {
         let mut updates = self.poll()?;
         let index = self.log.len();
         let _span = tracing::debug_span!("frame", index).entered();
-        let k = self.intrinsics;
+        super::pipeline::checked_size(&frame, &self.intrinsics, index)?;
         let (w, h) = frame.rgb.dimensions();
-        if (w, h) != (k.width, k.height) {
-            return Err(PipelineError::WrongSize {
-                index,
-                got_w: w,
-                got_h: h,
-                w: k.width,
-                h: k.height,
-            });
-        }
         let depth = super::pipeline::checked_depth(&frame, index)?;
         // Mapping slices (this session's and others') give way while the frame is tracked.
         let ctx = self.ctx.clone();

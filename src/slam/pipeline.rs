@@ -483,17 +483,7 @@ impl Pipeline {
         // `received` counts accepted frames on both paths (RGB-D: equal to `frames.len()`).
         let index = self.received;
         let _span = tracing::debug_span!("frame", index).entered();
-        let (w, h) = frame.rgb.dimensions();
-        let (kw, kh) = (self.intrinsics.width, self.intrinsics.height);
-        if (w, h) != (kw, kh) {
-            return Err(PipelineError::WrongSize {
-                index,
-                got_w: w,
-                got_h: h,
-                w: kw,
-                h: kh,
-            });
-        }
+        checked_size(&frame, &self.intrinsics, index)?;
         let out = if self.mono.is_some() {
             self.process_monocular(frame)?
         } else {
@@ -515,17 +505,7 @@ impl Pipeline {
     ) -> Result<FrameOutput, PipelineError> {
         let index = self.received;
         let _span = tracing::debug_span!("frame", index).entered();
-        let (w, h) = frame.rgb.dimensions();
-        let (kw, kh) = (self.intrinsics.width, self.intrinsics.height);
-        if (w, h) != (kw, kh) {
-            return Err(PipelineError::WrongSize {
-                index,
-                got_w: w,
-                got_h: h,
-                w: kw,
-                h: kh,
-            });
-        }
+        checked_size(&frame, &self.intrinsics, index)?;
         let out = self.process_monocular_as(frame, gray, keyframe)?;
         self.run_deferred_global_steps(self.cfg.loop_closure.global_steps_per_frame)?;
         Ok(out)
@@ -1316,6 +1296,25 @@ impl Pipeline {
 }
 
 /// The frame's sensor depth, checked against its size.
+/// Refuses frame `index` unless it has the working size of `k`.
+pub(super) fn checked_size(
+    frame: &FrameInput,
+    k: &PinholeIntrinsics,
+    index: usize,
+) -> Result<(), PipelineError> {
+    let (w, h) = frame.rgb.dimensions();
+    if (w, h) != (k.width, k.height) {
+        return Err(PipelineError::WrongSize {
+            index,
+            got_w: w,
+            got_h: h,
+            w: k.width,
+            h: k.height,
+        });
+    }
+    Ok(())
+}
+
 pub(super) fn checked_depth(frame: &FrameInput, index: usize) -> Result<DepthImage, PipelineError> {
     let (w, h) = frame.rgb.dimensions();
     let depth = frame

@@ -182,17 +182,7 @@ impl LiveMonocular {
         let mut updates = self.poll()?;
         let index = self.frames.len();
         let _span = tracing::debug_span!("frame", index).entered();
-        let k = self.intrinsics;
-        let (w, h) = frame.rgb.dimensions();
-        if (w, h) != (k.width, k.height) {
-            return Err(PipelineError::WrongSize {
-                index,
-                got_w: w,
-                got_h: h,
-                w: k.width,
-                h: k.height,
-            });
-        }
+        crate::slam::pipeline::checked_size(&frame, &self.intrinsics, index)?;
         let ctx = self.ctx.clone();
         let tracking_turn = ctx.turns().tracking();
         let t1 = StageTimer::start("keyframe_selection");
@@ -209,19 +199,18 @@ impl LiveMonocular {
         // Every keyframe so far resolved: the mapper will track this frame against the newest
         // at once, and this is that alignment, from the same prediction.
         let caught_up = !keyframe && self.keyframes.len() == self.sent_keyframes;
+        let predicted = crate::slam::frontend::constant_velocity(&self.frames);
         let (t_cw, tracking, anchor) = match &self.reference {
             None => (last, TrackingSource::Pending, index),
             Some(r) if caught_up => {
-                let init = self.constant_velocity();
+                let init = predicted;
                 match r.align(&gray, init) {
                     Some(t) => (t, TrackingSource::Keyframe, r.frame),
                     None => (init, TrackingSource::Lost, r.frame),
                 }
             }
             Some(r) => {
-                let init = self
-                    .last_provisional
-                    .unwrap_or_else(|| self.constant_velocity());
+                let init = self.last_provisional.unwrap_or(predicted);
                 match r.align(&gray, init) {
                     Some(t) => {
                         self.last_provisional = Some(t);
@@ -285,17 +274,6 @@ impl LiveMonocular {
             keyframe_skipped: skipped,
             priors: std::mem::take(&mut self.priors),
         })
-    }
-
-    fn constant_velocity(&self) -> Se3 {
-        match self.frames.len() {
-            0 => Se3::IDENTITY,
-            1 => self.frames[0].t_cw,
-            n => {
-                let (a, b) = (self.frames[n - 2].t_cw, self.frames[n - 1].t_cw);
-                (b * a.inverse()) * b
-            }
-        }
     }
 
     /// The keyframe revisions that have arrived (without waiting); an error once mapping

@@ -7,9 +7,10 @@ cargo build --release --quiet
 D=../shared/data
 ./target/release/geogs bench raster --repeats 5 --json
 ./target/release/geogs bench raster --repeats 5 --force-subgroups --json
-# Fixed per-step costs on small cases (issue 37): the trainer's kept buffers against fresh ones.
+# Fixed per-step costs on small cases (issue 37): the trainer's buffers created per step (the
+# default) against kept across steps (`optim.keep_buffers`).
 ./target/release/geogs bench raster --case 64x48:500 --case 160x120:5000 --repeats 20 --json
-./target/release/geogs bench raster --case 64x48:500 --case 160x120:5000 --repeats 20 --fresh-buffers --json
+./target/release/geogs bench raster --case 64x48:500 --case 160x120:5000 --repeats 20 --keep-buffers --json
 ./target/release/geogs fit "$D/single_rgbd_frames/TUM_color.png" --depth "$D/single_rgbd_frames/TUM_depth.png" \
     --depth-scale 5000 --intrinsics 525,525,319.5,239.5 --size 320x240 --iters 500 --gaussians 30000 \
     --out out/fit_tum --json

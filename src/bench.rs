@@ -62,12 +62,12 @@ pub fn raster(
     repeats: usize,
     cases: &[(u32, u32, usize)],
     kernels: bool,
-    fresh_buffers: bool,
+    keep_buffers: bool,
 ) -> Result<RasterBench> {
-    // The trainers' buffers: kept across steps (the default), or created every step.
+    // The trainers' buffers: created every step (the default), or kept across steps.
     let new_trainer = |ctx: &Arc<GpuContext>| {
-        if fresh_buffers {
-            Trainer::with_fresh_buffers(ctx.clone(), LearningRates::default())
+        if keep_buffers {
+            Trainer::with_kept_buffers(ctx.clone(), LearningRates::default())
         } else {
             Trainer::new(ctx.clone(), LearningRates::default())
         }

@@ -134,10 +134,9 @@ pub enum BenchCommand {
         /// Also time one step's kernels on the device, by dispatch site (timestamp queries).
         #[arg(long)]
         kernels: bool,
-        /// The trainer creates its buffers every step (as before the grow-only workspaces),
-        /// to compare.
+        /// The trainer keeps its buffers from step to step (`optim.keep_buffers`), to compare.
         #[arg(long)]
-        fresh_buffers: bool,
+        keep_buffers: bool,
         /// Print one JSON object instead of a table.
         #[arg(long)]
         json: bool,
@@ -374,7 +373,7 @@ fn bench_raster(cmd: BenchCommand) -> Result<()> {
         no_float_atomics,
         force_subgroups,
         kernels,
-        fresh_buffers,
+        keep_buffers,
         json,
     } = cmd
     else {
@@ -408,7 +407,7 @@ fn bench_raster(cmd: BenchCommand) -> Result<()> {
         force_subgroups,
         ..Default::default()
     })?;
-    let report = geogs::bench::raster(ctx, &data, repeats.max(1), &cases, kernels, fresh_buffers)?;
+    let report = geogs::bench::raster(ctx, &data, repeats.max(1), &cases, kernels, keep_buffers)?;
     if json {
         println!("{}", serde_json::to_string(&report)?);
     } else {

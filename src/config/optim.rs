@@ -49,6 +49,12 @@ pub struct OptimConfig {
     /// window's older ones stay at full resolution. Off: the whole window restarts both at each
     /// new keyframe (this project until issue 38).
     pub per_keyframe_schedules: bool,
+    /// The trainer keeps its buffers from step to step (`gpu::workspace`: no buffer created
+    /// per step once the steps repeat) instead of creating them per step. Off: no gain that
+    /// lavapipe can measure (BENCHMARKS.md, Rasterizer, 2026-12-22), and it holds a step's
+    /// buffers for every view of the window between steps; for a real GPU's measurement
+    /// (`geogs bench raster --keep-buffers`).
+    pub keep_buffers: bool,
 }
 
 /// The map's Adam. Defaults: the reference code's sparse Adam over the Gaussians in view with
@@ -93,6 +99,7 @@ impl Default for OptimConfig {
             past_keyframes_per_step: 0,
             map_adam: MapAdamConfig::default(),
             per_keyframe_schedules: false,
+            keep_buffers: false,
         }
     }
 }

@@ -288,7 +288,11 @@ pub struct Pipeline {
 
 impl Pipeline {
     pub fn new(ctx: Arc<GpuContext>, intrinsics: PinholeIntrinsics, cfg: PipelineConfig) -> Self {
-        let mut trainer = Trainer::new(ctx.clone(), cfg.optim.lr);
+        let mut trainer = if cfg.optim.keep_buffers {
+            Trainer::with_kept_buffers(ctx.clone(), cfg.optim.lr)
+        } else {
+            Trainer::new(ctx.clone(), cfg.optim.lr)
+        };
         let a = cfg.optim.map_adam;
         (trainer.adam.beta1, trainer.adam.beta2, trainer.adam.sparse) =
             (a.beta1, a.beta2, a.sparse);

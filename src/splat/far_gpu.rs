@@ -87,7 +87,7 @@ impl GpuFarField {
         self.host.lr
     }
 
-    fn uniform(&self, camera: &Camera) -> wgpu::Buffer {
+    fn uniform(&self, ws: &Workspace, camera: &Camera) -> wgpu::Buffer {
         let k = &camera.intrinsics;
         let r = glam::DMat3::from_quat(camera.t_cw.rotation.inverse());
         // Rows of R_wc: WGSL dots each with the camera ray.
@@ -95,7 +95,7 @@ impl GpuFarField {
             let v = r.row(i);
             [v.x as f32, v.y as f32, v.z as f32, 0.0]
         };
-        self.ws.uniform(
+        ws.uniform(
             &self.ctx,
             "far_params",
             &FarParams {
@@ -121,13 +121,27 @@ impl GpuFarField {
         self.ws.recycle();
     }
 
-    /// The backdrop `camera` sees (planar r, g, b, `3 × H × W`), computed on the device;
-    /// valid until the next [`recycle`](Self::recycle).
+    /// The backdrop `camera` sees (planar r, g, b, `3 × H × W`), computed on the device.
     pub fn backdrop(&self, camera: &Camera) -> wgpu::Buffer {
+        self.backdrop_in(&Workspace::fresh(), camera)
+    }
+
+    /// Buffers its step workspace has created so far.
+    pub fn buffers_created(&self) -> u64 {
+        self.ws.created()
+    }
+
+    /// [`backdrop`](Self::backdrop) for an optimisation step: in buffers kept across steps,
+    /// valid until the next [`recycle`](Self::recycle).
+    pub fn backdrop_for_step(&self, camera: &Camera) -> wgpu::Buffer {
+        self.backdrop_in(&self.ws, camera)
+    }
+
+    fn backdrop_in(&self, ws: &Workspace, camera: &Camera) -> wgpu::Buffer {
         let _span = tracing::trace_span!("far_backdrop").entered();
         let hw = camera.width() * camera.height();
-        let out = self.ws.storage(&self.ctx, "backdrop", 3 * 4 * hw as u64);
-        let u = self.uniform(camera);
+        let out = ws.storage(&self.ctx, "backdrop", 3 * 4 * hw as u64);
+        let u = self.uniform(ws, camera);
         let bg = self.ctx.bind(
             &self.backdrop,
             &far_backdrop::Bindings {
@@ -159,7 +173,7 @@ impl GpuFarField {
             (target.width, target.height),
             (camera.width(), camera.height())
         );
-        let u = self.uniform(camera);
+        let u = self.uniform(&self.ws, camera);
         let bg = self.ctx.bind(
             &self.accumulate,
             &far_accumulate::Bindings {

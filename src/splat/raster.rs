@@ -141,6 +141,12 @@ struct Intersections {
     ranges: wgpu::Buffer,
 }
 
+/// A view projected by [`Rasterizer::project_many`], with its intersection count.
+pub struct Projected {
+    projection: Projection,
+    m: u32,
+}
+
 /// Renders with at most this many intersections are checked in the library's unit tests (the
 /// check reads the list back: cheap for test-sized images, not for benchmarks).
 #[cfg(test)]
@@ -295,6 +301,22 @@ impl Rasterizer {
         map: &GaussianMap,
         views: &[(&Camera, Option<&wgpu::Buffer>)],
     ) -> Result<Vec<RenderOutput>, GpuError> {
+        self.project_many(map, views)?
+            .into_iter()
+            .zip(views)
+            .map(|(p, (camera, backdrop))| self.rasterize(map, p, camera, *backdrop))
+            .collect()
+    }
+
+    /// The first half of [`forward_many`](Self::forward_many): every view projected and its
+    /// intersection count read, with one wait. [`rasterize`](Self::rasterize) finishes each
+    /// view when its turn comes, so that only one view's intersection list and render exist
+    /// at a time (an optimisation step's loss and backward pass consume each before the next).
+    pub fn project_many(
+        &self,
+        map: &GaussianMap,
+        views: &[(&Camera, Option<&wgpu::Buffer>)],
+    ) -> Result<Vec<Projected>, GpuError> {
         let _span = tracing::trace_span!(
             "rasterize_forward",
             gaussians = map.len(),
@@ -312,29 +334,29 @@ impl Rasterizer {
             .collect();
         let mut counts =
             bytemuck::pod_collect_to_vec::<u8, u32>(&self.ctx.read_ranges(&counts)?).into_iter();
-        projections
+        Ok(projections
             .into_iter()
-            .zip(views)
-            .map(|(projection, (camera, backdrop))| {
+            .map(|projection| {
                 let m = if projection.num_gaussians == 0 {
                     0
                 } else {
                     counts.next().expect("a count per projected view")
                 };
-                self.rasterize_projected(map, projection, camera, *backdrop, m)
+                Projected { projection, m }
             })
-            .collect()
+            .collect())
     }
 
-    /// The forward pass after [`project`](Self::project), with the view's intersection count.
-    fn rasterize_projected(
+    /// The rest of the forward pass of a view [`project_many`](Self::project_many) projected
+    /// (the same camera and backdrop).
+    pub fn rasterize(
         &self,
         map: &GaussianMap,
-        projection: Projection,
+        projected: Projected,
         camera: &Camera,
         backdrop: Option<&wgpu::Buffer>,
-        m: u32,
     ) -> Result<RenderOutput, GpuError> {
+        let Projected { projection, m } = projected;
         let ctx = &*self.ctx;
         let (w, h) = (camera.width(), camera.height());
         let isects = self.intersect(&projection, camera, m)?;

@@ -777,9 +777,9 @@ fn kept_buffers_match(opts: GpuOptions) {
         color: 1e-2,
         ..Default::default()
     };
-    let (kept_losses, kept_pose, kept_map, created) = run(Trainer::new(ctx.clone(), lr));
-    let (fresh_losses, fresh_pose, fresh_map, none) =
-        run(Trainer::with_fresh_buffers(ctx.clone(), lr));
+    let (kept_losses, kept_pose, kept_map, created) =
+        run(Trainer::with_kept_buffers(ctx.clone(), lr));
+    let (fresh_losses, fresh_pose, fresh_map, none) = run(Trainer::new(ctx.clone(), lr));
     assert_eq!(kept_losses, fresh_losses);
     assert_eq!(kept_pose, fresh_pose);
     assert_eq!(kept_map.len(), fresh_map.len());

@@ -1,8 +1,9 @@
 //! One optimisation step of the map (and optionally each view's pose and exposure) over a set
 //! of views: the joint photometric + geometric objective of paper Eq. 10 (its terms Eqs. 8–9), coarse to fine.
 //! Per step the GPU is waited on twice: once for every view's intersection count (to size
-//! their intersection lists, `Rasterizer::forward_many`) and once at the end for a few scalars; no image leaves the GPU (the far field's backdrop, gradient and
-//! update run there too, see `far_gpu`).
+//! their intersection lists, `Rasterizer::project_many`) and once at the end for a few
+//! scalars; no image leaves the GPU (the far field's backdrop, gradient and update run there
+//! too, see `far_gpu`).
 
 use std::sync::Arc;
 
@@ -134,9 +135,8 @@ pub struct TurnTimes {
 impl Trainer {
     pub fn new(ctx: Arc<GpuContext>, lr: LearningRates) -> Self {
         Self {
-            // Buffers kept from step to step (gpu::workspace), recycled at each step's start.
-            raster: Rasterizer::pooled(ctx.clone()),
-            loss: LossStage::pooled(ctx.clone()),
+            raster: Rasterizer::new(ctx.clone()),
+            loss: LossStage::new(ctx.clone()),
             pyramid: PyramidStage::new(ctx.clone()),
             adam: Adam::new(ctx.clone(), lr),
             far_field: None,
@@ -145,12 +145,12 @@ impl Trainer {
         }
     }
 
-    /// A trainer whose stages create their buffers anew every step (the reference its
-    /// kept buffers are checked against, and `geogs bench raster --fresh-buffers`).
-    pub fn with_fresh_buffers(ctx: Arc<GpuContext>, lr: LearningRates) -> Self {
+    /// A trainer whose rasterizer and loss keep their buffers from step to step
+    /// (`gpu::workspace`, recycled at each step's start; `optim.keep_buffers`).
+    pub fn with_kept_buffers(ctx: Arc<GpuContext>, lr: LearningRates) -> Self {
         Self {
-            raster: Rasterizer::new(ctx.clone()),
-            loss: LossStage::new(ctx.clone()),
+            raster: Rasterizer::pooled(ctx.clone()),
+            loss: LossStage::pooled(ctx.clone()),
             ..Self::new(ctx, lr)
         }
     }
@@ -168,7 +168,9 @@ impl Trainer {
 
     /// Buffers the stages' workspaces have created so far (constant once steps repeat).
     pub fn buffers_created(&self) -> u64 {
-        self.raster.buffers_created() + self.loss.buffers_created()
+        self.raster.buffers_created()
+            + self.loss.buffers_created()
+            + self.far_field.as_ref().map_or(0, |f| f.buffers_created())
     }
 
     /// The map's learning rates (Adam's).
@@ -250,19 +252,24 @@ impl Trainer {
             .collect();
         let backdrops: Vec<_> = cameras
             .iter()
-            .map(|c| self.far_field.as_ref().map(|f| f.backdrop(c)))
+            .map(|c| self.far_field.as_ref().map(|f| f.backdrop_for_step(c)))
             .collect();
         let inputs: Vec<_> = cameras
             .iter()
             .zip(&backdrops)
             .map(|(c, b)| (c, b.as_ref()))
             .collect();
-        let renders = self.raster.forward_many(map, &inputs)?;
-        for (((view, (level, weights)), camera), fwd) in
-            views.iter().zip(schedule).zip(&cameras).zip(renders)
+        let projected = self.raster.project_many(map, &inputs)?;
+        for ((((view, (level, weights)), camera), p), backdrop) in views
+            .iter()
+            .zip(schedule)
+            .zip(&cameras)
+            .zip(projected)
+            .zip(&backdrops)
         {
             let level = *level;
             let camera = *camera;
+            let fwd = self.raster.rasterize(map, p, &camera, backdrop.as_ref())?;
             let target = &view.pyramid[level.min(view.pyramid.len() - 1)];
             intersections += fwd.num_intersections as u64;
             let mut enc = ctx.device.create_command_encoder(&Default::default());

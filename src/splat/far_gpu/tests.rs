@@ -67,6 +67,34 @@ fn backdrop_equals_the_cpu_oracle() {
     }
 }
 
+/// A step's backdrops come from buffers kept across steps (the same ones after a recycle,
+/// equal to a render's), while a render's backdrop is its own: renders between or after steps
+/// (REST, a finished session's views) never grow the kept buffers.
+#[test]
+fn step_backdrops_are_kept_and_render_backdrops_are_not() {
+    let Some(ctx) = gpu(&Default::default()) else {
+        return;
+    };
+    let f = painted();
+    let g = GpuFarField::new(ctx.clone(), f);
+    let cam = camera(Se3::exp([0.3, -0.2, 1.0, 0.2, 2.9, -0.1]));
+    let n = 3 * (W * H) as usize;
+    let rendered: Vec<f32> = ctx.read_buffer(&g.backdrop(&cam), n).unwrap();
+    for _ in 0..5 {
+        g.backdrop(&cam);
+    }
+    assert_eq!(g.buffers_created(), 0);
+    let first = g.backdrop_for_step(&cam);
+    assert_eq!(ctx.read_buffer::<f32>(&first, n).unwrap(), rendered);
+    let created = g.buffers_created();
+    assert!(created > 0);
+    g.recycle();
+    let again = g.backdrop_for_step(&cam);
+    assert_eq!(again, first);
+    assert_eq!(g.buffers_created(), created);
+    assert_eq!(ctx.read_buffer::<f32>(&again, n).unwrap(), rendered);
+}
+
 /// Inputs of one view's gradient: dL/dC (positive, so no texel's sum cancels), a
 /// transmittance that is 0 on some pixels, and a target with depth on its left quarter.
 fn view_inputs(ctx: &GpuContext) -> (Vec<f32>, Vec<f32>, Target) {

@@ -2,6 +2,7 @@
 // samples it). Per source f (the colour image, the depth map, the rendered colour):
 //   D_f(p) = Σ_k | (G̃_σ1 ∗ f_k)(p) − (G̃_σ2 ∗ f_k)(p) |   L1 over the planes k of f;
 //                                                        0 where f is invalid at p
+//            (sum_first = 1: | Σ_k … |, the planes summed before the norm)
 //   B_f(p) = D_f(p) inside the image shrunk by `border` pixels on every side, else 0
 //   S_f(p) = clamp((1/N) Σ_{dx²+dy² ≤ R(R+1)} B_f(p + (dx, dy)), 0, 1)
 //            the mean over the disc of radius R + ½ (N taps), zero outside the image
@@ -40,7 +41,7 @@ struct DogParams {
     border: u32,
     disc_radius: u32,
     use_depth: u32,        // combine: add the depth term
-    _pad0: u32,
+    sum_first: u32,        // 1: D_f = |Σ_k DoG_k| instead of Σ_k |DoG_k|
     gain: f32,
     inv_disc_count: f32,   // 1 / N
     _pad1: f32,

@@ -43,8 +43,14 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
             }
         }
         // The centre pixel is valid, so both denominators hold at least g(0)² > 0.
+        var signed = 0.0;
         for (var k = 0u; k < dp.planes; k++) {
-            val += abs(num1[k] / den1 - num2[k] / den2);
+            let d = num1[k] / den1 - num2[k] / den2;
+            val += abs(d);
+            signed += d;
+        }
+        if (dp.sum_first == 1u) {
+            val = abs(signed);
         }
     }
     terms[dp.term * hw + p] = val;

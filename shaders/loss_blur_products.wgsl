@@ -29,8 +29,9 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
         if (xs >= 0 && xs < i32(lp.width)) {
             let q = row + u32(xs);
             let w = tap(t);
+            let xq = exposed(q, hw);
             for (var c = 0u; c < 3u; c++) {
-                let xv = lp.exp_a * render[c * hw + q] + lp.b;
+                let xv = xq[c];
                 let yv = target_planes[c * hw + q];
                 acc[5u * c] += w * xv;
                 acc[5u * c + 1u] += w * yv;

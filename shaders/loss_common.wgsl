@@ -1,7 +1,8 @@
 // The per-view objective of paper Eqs. 8–9 and its gradient w.r.t. the rendered colour and depth:
-//   L = w_l1·L1(x, y) + w_ssim·(1 − SSIM(x, y)) + w_depth·L1_depth(D, s·D* + o),   x = e^a·C + b,
+//   L = w_l1·L1(x, y) + w_ssim·(1 − SSIM(x, y)) + w_depth·L1_depth(D, s·D* + o),   x = M·C + t,
 // with means over pixels (and channels), the depth term over pixels where D* > 0 (s, o: the
-// view's depth scale and offset, 1 and 0 unless learned, issue 38 item 3), and SSIM with
+// view's depth scale and offset, 1 and 0 unless learned, issue 38 item 3), M·C + t the view's
+// exposure (a 3×4 affine colour correction, issue 38 item 2; identity unless learned), and SSIM with
 // an 11×11 Gaussian window (σ = 1.5) and zero padding, as 3DGS trains it.
 //
 // SSIM's gradient: with μ = G∗x, E_xx = G∗x², E_xy = G∗(xy) and S(μx, μy, E_xx, E_yy, E_xy)
@@ -15,8 +16,8 @@
 //   loss_ssim_terms     their vertical blur, SSIM's partials (9 planes) and each pixel's loss
 //   loss_blur_h         the horizontal blur of those partials
 //   loss_gradient       their vertical blur and dL/d(render), dL/d(exposure) per pixel
-// pixel_terms rows (loss, e_a, e_b, d_s, d_o) are summed by reduce.wgsl into
-// (loss, dL/da, dL/db, dL/ds, dL/do).
+// pixel_terms rows (loss, e_00 … e_23, d_s, d_o) are summed by reduce.wgsl into
+// (loss, dL/dE row by row (E = [M | t], 3×4), dL/ds, dL/do).
 // Binding 0 of every pass is the uniform below; the others are named in each file.
 
 #import common
@@ -30,8 +31,7 @@ struct LossParams {
     w_ssim: f32,
     w_depth: f32,
     inv_valid_depth: f32,   // 1 / #(D* > 0), or 0
-    exp_a: f32,             // e^a
-    b: f32,
+    exposure: array<vec4<f32>, 3>,  // row c: (M[c][0], M[c][1], M[c][2], t[c])
     depth_scale: f32,       // s
     depth_offset: f32,      // o
 }
@@ -40,7 +40,7 @@ struct LossParams {
 // buffers by these.
 const PRODUCT_PLANES: u32 = 15u;  // 5 products × 3 channels
 const PARTIAL_PLANES: u32 = 9u;   // 3 partials × 3 channels
-const PIXEL_TERMS: u32 = 5u;      // loss, e_a, e_b, d_s, d_o
+const PIXEL_TERMS: u32 = 15u;     // loss, e_00 … e_23 (12), d_s, d_o
 
 const C1: f32 = 0.0001;   // (0.01 · 1)²
 const C2: f32 = 0.0009;   // (0.03 · 1)²

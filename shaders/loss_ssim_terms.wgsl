@@ -24,8 +24,9 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
     }
     let inv_n = 1.0 / (3.0 * f32(hw));
     var loss = 0.0;
+    let xp = exposed(p, hw);
     for (var c = 0u; c < 3u; c++) {
-        let x = lp.exp_a * render[c * hw + p] + lp.b;
+        let x = xp[c];
         let y = target_planes[c * hw + p];
         let mx = blur_v_at(5u * c, p, hw);
         let my = blur_v_at(5u * c + 1u, p, hw);

@@ -16,6 +16,10 @@
 //                                                        of the last blended entry; 0 when none
 //   8 backdrop             storage read  f32[3 * H * W]  per-pixel background r, g, b (planar),
 //                                                        read only when cam.background.w = 1
+//   9 main_gaussian        storage rw    u32[H * W]      the Gaussian of the largest blending
+//                                                        weight αᵢTᵢ (the pixel's main
+//                                                        contributor; the first on ties);
+//                                                        NO_GAUSSIAN where none blended
 //
 // Per pixel: α = min(0.99, o·exp(−power)); entries with power < 0 or α < 1/255 are skipped;
 // the entry that would take T below 1e-4 ends the pixel and is not blended (as 3DGS).
@@ -33,10 +37,14 @@
 @group(0) @binding(6) var<storage, read_write> final_t: array<f32>;
 @group(0) @binding(7) var<storage, read_write> last_contrib: array<u32>;
 @group(0) @binding(8) var<storage, read> backdrop: array<f32>;
+@group(0) @binding(9) var<storage, read_write> main_gaussian: array<u32>;
+
+const NO_GAUSSIAN: u32 = 0xffffffffu;
 
 var<workgroup> s_xy_z_o: array<vec4<f32>, 256>;
 var<workgroup> s_conic: array<vec4<f32>, 256>;
 var<workgroup> s_color: array<vec4<f32>, 256>;
+var<workgroup> s_id: array<u32, 256>;
 var<workgroup> done_count: atomic<u32>;
 var<workgroup> all_done: u32;
 
@@ -74,6 +82,10 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_id) lid
     var depth1 = 0.0;
     var last0 = 0u;
     var last1 = 0u;
+    var best_w0 = 0.0;
+    var best_w1 = 0.0;
+    var main0 = NO_GAUSSIAN;
+    var main1 = NO_GAUSSIAN;
     for (var batch = start; batch < end; batch += 256u) {
         workgroupBarrier();
         if (lid == 0u) {
@@ -89,6 +101,7 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_id) lid
                 s_xy_z_o[k] = projected[PROJ_STRIDE * g];
                 s_conic[k] = projected[PROJ_STRIDE * g + 1u];
                 s_color[k] = projected[PROJ_STRIDE * g + 2u];
+                s_id[k] = g;
             }
         }
         workgroupBarrier();
@@ -115,6 +128,10 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_id) lid
                             depth0 += xyzo.z * w;
                             t0 = test_t;
                             last0 = batch - start + j + 1u;
+                            if (w > best_w0) {
+                                best_w0 = w;
+                                main0 = s_id[j];
+                            }
                         }
                     }
                 }
@@ -134,6 +151,10 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_id) lid
                             depth1 += xyzo.z * w;
                             t1 = test_t;
                             last1 = batch - start + j + 1u;
+                            if (w > best_w1) {
+                                best_w1 = w;
+                                main1 = s_id[j];
+                            }
                         }
                     }
                 }
@@ -146,11 +167,11 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_id) lid
     let hw = cam.img_size.x * cam.img_size.y;
     if (inside0) {
         let p0 = py0 * cam.img_size.x + px;
-        write_pixel(p0, hw, color0 + t0 * background_at(p0, hw), depth0, t0, last0);
+        write_pixel(p0, hw, color0 + t0 * background_at(p0, hw), depth0, t0, last0, main0);
     }
     if (inside1) {
         let p1 = py1 * cam.img_size.x + px;
-        write_pixel(p1, hw, color1 + t1 * background_at(p1, hw), depth1, t1, last1);
+        write_pixel(p1, hw, color1 + t1 * background_at(p1, hw), depth1, t1, last1, main1);
     }
 }
 
@@ -162,7 +183,7 @@ fn background_at(p: u32, hw: u32) -> vec3<f32> {
     return b;
 }
 
-fn write_pixel(p: u32, hw: u32, c: vec3<f32>, depth: f32, t: f32, last: u32) {
+fn write_pixel(p: u32, hw: u32, c: vec3<f32>, depth: f32, t: f32, last: u32, main_g: u32) {
     render[p] = c.x;
     render[hw + p] = c.y;
     render[2u * hw + p] = c.z;
@@ -170,4 +191,5 @@ fn write_pixel(p: u32, hw: u32, c: vec3<f32>, depth: f32, t: f32, last: u32) {
     render[4u * hw + p] = 1.0 - t;
     final_t[p] = t;
     last_contrib[p] = last;
+    main_gaussian[p] = main_g;
 }

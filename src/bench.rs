@@ -134,7 +134,7 @@ pub fn raster(
                 &fwd.render,
                 &views[0].pyramid[0],
                 &weights,
-                (0.0, 0.0),
+                &crate::splat::exposure::IDENTITY_ROWS,
                 (1.0, 0.0),
             );
             ctx.queue.submit([enc.finish()]);

@@ -9,6 +9,7 @@ use anyhow::{Context, Result};
 
 use ::image::RgbImage;
 
+use crate::config::ExposureModel;
 use crate::dataset::Dataset;
 use crate::eval::ate::{ate, AlignMode, AteOptions};
 use crate::eval::image_metrics::{psnr, ssim, ImageF64};
@@ -123,8 +124,8 @@ pub struct RunReport {
     /// Mean over keyframes of their render against their image (training views: flatters).
     pub psnr: f64,
     pub ssim: f64,
-    /// The lowest keyframe PSNR (renders are in the map's own exposure, no per-view
-    /// compensation).
+    /// The lowest keyframe PSNR (each keyframe's render with its learned exposure, the
+    /// identity unless `optim.exposure` learns one).
     pub psnr_keyframe_min: f64,
     /// Fraction of the far field's directions that observations initialised (`None`: no far
     /// field; `far_field.png` beside `map.ply` holds it).
@@ -489,8 +490,8 @@ pub struct PaperProtocol {
     pub lpips: Option<f64>,
     /// The LPIPS export and what its backbone is.
     pub lpips_model: Option<String>,
-    /// Per-keyframe exposure applied to the renders: none (the pipeline learns no exposure;
-    /// the reference code applies its per-keyframe affine colour correction here).
+    /// Per-keyframe exposure applied to the renders (`optim.exposure`; the reference code
+    /// applies its per-keyframe affine colour correction here).
     pub exposure: &'static str,
 }
 
@@ -524,7 +525,8 @@ fn paper_protocol(
             .with_context(|| format!("keyframe {frame} has no pose"))?;
         // Bicubic, as VGGT's preprocessing (PIL's bicubic is Catmull–Rom).
         let target = ::image::imageops::resize(&image, w, h, ::image::imageops::CatmullRom);
-        pairs.push((target, pipeline.render_at(t_cw, w, h)?));
+        let exposure = pipeline.exposure_of_frame(frame);
+        pairs.push((target, pipeline.render_at_exposed(t_cw, w, h, &exposure)?));
     }
     let (psnr, ssim) = mean_quality(&pairs).expect("pairs");
     let lpips_mean = match lpips {
@@ -550,7 +552,11 @@ fn paper_protocol(
                 m.backbone().unwrap_or("backbone not recorded")
             )
         }),
-        exposure: "none (no exposure is learned)",
+        exposure: match pipeline.config().optim.exposure {
+            ExposureModel::None => "none (no exposure is learned)",
+            ExposureModel::Gain => "each keyframe's learned gain e^a·C + b",
+            ExposureModel::Affine => "each keyframe's learned 3x4 affine M·C + t",
+        },
     }))
 }
 
@@ -732,7 +738,8 @@ pub fn run_frames(
     for f in frames.iter().filter(|f| !f.keyframe) {
         if let Some(image) = heldout.remove(&f.index) {
             // Beside the keyframes' renders, named the same way (the frames never overlap).
-            let render = pipeline.render_at(f.t_cw, w, h)?;
+            let exposure = pipeline.exposure_of_frame(f.index);
+            let render = pipeline.render_at_exposed(f.t_cw, w, h, &exposure)?;
             render.save(out.join(format!("renders/{:05}.png", number(f.index))))?;
             held.push((image, render));
         }
@@ -741,7 +748,9 @@ pub fn run_frames(
     let mut full_pairs = Vec::new();
     for (frame, _, t_cw) in &kfs {
         if let Some(o) = originals.remove(frame) {
-            full_pairs.push((o, pipeline.render_at(*t_cw, full[0], full[1])?));
+            let exposure = pipeline.exposure_of_frame(*frame);
+            let render = pipeline.render_at_exposed(*t_cw, full[0], full[1], &exposure)?;
+            full_pairs.push((o, render));
         }
     }
     let full_q = mean_quality(&full_pairs);

@@ -38,7 +38,7 @@ mod pipeline;
 mod presets;
 
 pub use live::{LiveConfig, Overload, TurnsConfig};
-pub use optim::{LearningRates, LossWeights, MapAdamConfig, OptimConfig};
+pub use optim::{ExposureModel, LearningRates, LossWeights, MapAdamConfig, OptimConfig};
 pub use parts::{
     BackfillKeyframes, CornerParams, DogParams, ExpandParams, FarFieldConfig, FlowParams, LkParams,
     LoopClosureConfig, OdometryParams, PruneParams, SparseInitParams, DEFAULT_MIN_EIGEN,

@@ -19,6 +19,12 @@ pub struct OptimConfig {
     pub pose_lr: f64,
     /// Affine exposure learning rate (reference code: 5e-4).
     pub exposure_lr: f64,
+    /// What colour correction each keyframe learns on its render (issue 38 item 2): none (this
+    /// project until issue 38), a gain `e^a·C + b`, or the reference code's 3×4 affine
+    /// `M·C + t` (`scene/keyframe.py`). Keyframe renders in evaluation are corrected by
+    /// their keyframe's; a held-out view's is the mean of its neighbouring keyframes' (the
+    /// reference code's `harmonize_test_exposure`).
+    pub exposure: ExposureModel,
     /// Learn each keyframe's target depth as `s·D* + o` in the geometric loss at this rate
     /// (`None`: the depth as given). The reference code learns `depth·s_k + o_k` per keyframe
     /// at 1e-4, so the map is not pulled towards a prior's bias; a depth sensor has none to
@@ -57,6 +63,16 @@ pub struct OptimConfig {
     pub keep_buffers: bool,
 }
 
+/// A keyframe's learned colour correction ([`OptimConfig::exposure`]).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum ExposureModel {
+    #[default]
+    None,
+    Gain,
+    Affine,
+}
+
 /// The map's Adam. Defaults: the reference code's sparse Adam over the Gaussians in view with
 /// β (0.5, 0.99) (`scene/optimizers.py`); here "in view" is "received a gradient this step" (a
 /// Gaussian every view sees fully occluded stays put, where the reference code's visibility
@@ -92,6 +108,7 @@ impl Default for OptimConfig {
             lr: LearningRates::default(),
             pose_lr: 1e-4,
             exposure_lr: 5e-4,
+            exposure: ExposureModel::None,
             depth_affine_lr: None,
             pyramid_levels: 2,
             steps_per_level: 5,

@@ -180,6 +180,12 @@ pub struct ExpandParams {
     /// probabilities. Maps are sensitive to such draws (BENCHMARKS.md, Pipeline, 2026-12-21
     /// session 6): ablations compare means over seeds.
     pub seed: u64,
+    /// Replace coarse Gaussians (issue 38 item 5): an existing Gaussian that is the main
+    /// contributor (largest blending weight) at this many of the keyframe's drawn pixels or
+    /// more is removed before the new ones are added and the occlusion test is made on the
+    /// render without it. The reference code does so at 10 (`scene_model.py`,
+    /// `add_new_gaussians`); `None`: never (this project until issue 38).
+    pub replace_coarse_at: Option<u32>,
 }
 
 impl Default for ExpandParams {
@@ -191,6 +197,7 @@ impl Default for ExpandParams {
             occlusion_margin: 0.05,
             max_size_fraction: 0.1,
             seed: 0,
+            replace_coarse_at: None,
         }
     }
 }
@@ -205,6 +212,11 @@ pub struct DogParams {
     pub gain: f32,
     pub border: u32,
     pub disc_radius: u32,
+    /// The colour DoG as `|Σ_k DoG(f_k)|` (channels summed before the norm, the reference
+    /// code's `get_dog_norm`: its Gaussian kernel is repeated over the channels of one output)
+    /// instead of `Σ_k |DoG(f_k)|` (the paper's per-image norm, this project's default). The
+    /// sum cancels at edges where channels change in opposite directions.
+    pub sum_channels_first: bool,
 }
 
 impl Default for DogParams {
@@ -215,6 +227,7 @@ impl Default for DogParams {
             gain: 8.0,
             border: 4,
             disc_radius: 3,
+            sum_channels_first: false,
         }
     }
 }

@@ -127,8 +127,10 @@ fn valid_depth(v: f32) -> bool {
 pub mod reference {
     use super::{gaussian_taps, valid_depth, DogParams};
 
-    /// D_f: the L1 norm over `channels` planes of `(G̃_σ1 − G̃_σ2) ∗ f` (normalised convolution).
-    /// With `depth`, only pixels whose plane 0 is > 0 and finite count and D is 0 elsewhere.
+    /// D_f: the L1 norm over `channels` planes of `(G̃_σ1 − G̃_σ2) ∗ f` (normalised convolution),
+    /// or with `sum_first` the magnitude of their sum. With `depth`, only pixels whose plane 0
+    /// is > 0 and finite count and D is 0 elsewhere.
+    #[allow(clippy::too_many_arguments)]
     pub fn dog_norm(
         planes: &[f32],
         channels: usize,
@@ -137,6 +139,7 @@ pub mod reference {
         depth: bool,
         sigma1: f64,
         sigma2: f64,
+        sum_first: bool,
     ) -> Vec<f64> {
         let hw = width * height;
         assert!(planes.len() >= channels * hw, "dog_norm: too few values");
@@ -167,9 +170,12 @@ pub mod reference {
             for x in 0..width {
                 let p = y * width + x;
                 if valid(p) {
-                    out[p] = (0..channels)
-                        .map(|c| (blur(&g1, c, x, y) - blur(&g2, c, x, y)).abs())
-                        .sum();
+                    let d = (0..channels).map(|c| blur(&g1, c, x, y) - blur(&g2, c, x, y));
+                    out[p] = if sum_first {
+                        d.sum::<f64>().abs()
+                    } else {
+                        d.map(f64::abs).sum()
+                    };
                 }
             }
         }
@@ -233,7 +239,8 @@ pub mod reference {
     ) -> Vec<f64> {
         let (s1, s2) = (params.sigma1 as f64, params.sigma2 as f64);
         let term = |planes: &[f32], channels: usize, is_depth: bool| {
-            let d = dog_norm(planes, channels, width, height, is_depth, s1, s2);
+            let sum_first = params.sum_channels_first;
+            let d = dog_norm(planes, channels, width, height, is_depth, s1, s2, sum_first);
             placement_term(
                 &d,
                 width,
@@ -355,7 +362,7 @@ impl DogStage {
             border: params.border,
             disc_radius: params.disc_radius,
             use_depth: depth.is_some() as u32,
-            _pad0: 0,
+            sum_first: params.sum_channels_first as u32,
             gain: params.gain,
             inv_disc_count: 1.0 / params.disc_count() as f32,
             _pad1: 0.0,
@@ -529,10 +536,37 @@ mod tests {
         }
         // The raw DoG is zero in flat areas right up to the image border (normalised
         // convolution), and symmetric about the edge.
-        let d = r::dog_norm(&img, 3, w, h, false, 0.5, 1.5);
+        let d = r::dog_norm(&img, 3, w, h, false, 0.5, 1.5, false);
         assert!(d[0].abs() < 1e-12 && d[w - 1].abs() < 1e-12);
         assert!((d[5 * w + 15] - d[5 * w + 16]).abs() < 1e-12);
         assert!(d[5 * w + 15] > 0.3);
+    }
+
+    #[test]
+    fn channels_summed_first_cancel_at_an_edge_of_opposite_changes() {
+        // Red turns to green at x = 16 (r falls as g rises): per channel the edge is there,
+        // summed over channels it cancels. A grey edge responds the same either way.
+        let (w, h) = (32usize, 24usize);
+        let hw = w * h;
+        let mut img = vec![0f32; 3 * hw];
+        for p in 0..hw {
+            let right = p % w >= 16;
+            img[p] = if right { 0.0 } else { 0.8 };
+            img[hw + p] = if right { 0.8 } else { 0.0 };
+        }
+        let at = 5 * w + 15;
+        let l1 = r::dog_norm(&img, 3, w, h, false, 0.5, 1.5, false);
+        let summed = r::dog_norm(&img, 3, w, h, false, 0.5, 1.5, true);
+        assert!(
+            l1[at] > 0.3 && summed[at] < 1e-12,
+            "{} {}",
+            l1[at],
+            summed[at]
+        );
+        let grey = grey(w, h, |x, _| if x < 16 { 0.2 } else { 0.8 });
+        let l1 = r::dog_norm(&grey, 3, w, h, false, 0.5, 1.5, false);
+        let summed = r::dog_norm(&grey, 3, w, h, false, 0.5, 1.5, true);
+        assert!((l1[at] - summed[at]).abs() < 1e-12);
     }
 
     #[test]
@@ -542,7 +576,7 @@ mod tests {
         let flat_depth: Vec<f32> = (0..w * h)
             .map(|p| if hole(p % w, p / w) { 0.0 } else { 2.0 })
             .collect();
-        let d = r::dog_norm(&flat_depth, 1, w, h, true, 0.5, 1.5);
+        let d = r::dog_norm(&flat_depth, 1, w, h, true, 0.5, 1.5, false);
         assert!(d.iter().all(|v| v.abs() < 1e-12));
         let grey_img = grey(w, h, |_, _| 0.3);
         let p = DogParams::default();
@@ -626,6 +660,7 @@ mod tests {
                     gain: 2.0,
                     border: 1,
                     disc_radius: 2,
+                    sum_channels_first: false,
                 },
                 true,
                 0.5,
@@ -655,6 +690,18 @@ mod tests {
             ),
             (7, (1, 1), d, true, 1.0),
             (8, (5, 3), d, false, 1.0),
+            // The reference code's norm: the channels summed first.
+            (
+                10,
+                (37, 29),
+                DogParams {
+                    gain: 1.0,
+                    sum_channels_first: true,
+                    ..d
+                },
+                true,
+                0.0,
+            ),
             // An empty image records nothing and returns an empty probability map.
             (9, (0, 3), d, true, 1.0),
         ];

@@ -13,7 +13,7 @@ use crate::gpu::{GpuContext, GpuError};
 use crate::image::dog::DogStage;
 use crate::image::DepthImage;
 use crate::splat::loss::Target;
-use crate::splat::raster::{Camera, Rasterizer};
+use crate::splat::raster::{Camera, Rasterizer, NO_GAUSSIAN};
 use crate::splat::{Gaussian, GaussianMap};
 
 pub use crate::config::ExpandParams;
@@ -71,12 +71,9 @@ pub fn sample_gaussians(
     let f = 0.5 * (k.fx + k.fy);
     let logit = (params.initial_opacity / (1.0 - params.initial_opacity)).ln();
     let mut out = Vec::new();
-    for p in 0..n {
+    for p in drawn_pixels(probability, depth, seed) {
         let prob = probability[p];
         let z = depth.data[p];
-        if !(prob > 0.0) || !(z > 0.0) || !z.is_finite() || uniform(seed, p as u64) >= prob {
-            continue;
-        }
         if let Some(r) = rendered {
             let a = r.alpha[p];
             if a > params.occlusion_alpha && r.depth[p] / a < z * (1.0 - params.occlusion_margin) {
@@ -102,6 +99,37 @@ pub fn sample_gaussians(
         });
     }
     out
+}
+
+/// The pixels drawn for new Gaussians before the occlusion test: `uniform < P` where the
+/// prior depth is valid, in pixel order.
+pub fn drawn_pixels(probability: &[f32], depth: &DepthImage, seed: u64) -> Vec<usize> {
+    (0..probability.len())
+        .filter(|&p| {
+            let (prob, z) = (probability[p], depth.data[p]);
+            prob > 0.0 && z > 0.0 && z.is_finite() && uniform(seed, p as u64) < prob
+        })
+        .collect()
+}
+
+/// The Gaussians to replace (issue 38 item 5, the reference code's `add_new_gaussians`): those
+/// that are the main contributor (`main_gaussian`, per pixel, [`NO_GAUSSIAN`] for none) of at
+/// least `at` of the `drawn` pixels, i.e. coarse Gaussians where finer ones are about to be
+/// spawned. One flag per Gaussian of a map of `len`.
+pub fn coarse_main_contributors(
+    main_gaussian: &[u32],
+    drawn: &[usize],
+    len: usize,
+    at: u32,
+) -> Vec<bool> {
+    let mut count = vec![0u32; len];
+    for &p in drawn {
+        let g = main_gaussian[p];
+        if g != NO_GAUSSIAN && (g as usize) < len {
+            count[g as usize] += 1;
+        }
+    }
+    count.into_iter().map(|c| c >= at).collect()
 }
 
 /// The prior's depth for expansion, dense: pixels without a measurement (beyond the sensor's
@@ -171,7 +199,20 @@ impl Expander {
         ctx.queue.submit([enc.finish()]);
         let hw = (w * h) as usize;
         let p: Vec<f32> = ctx.read_buffer(&prob, hw)?;
-        let planes = fwd.read(ctx)?;
+        let mut planes = fwd.read(ctx)?;
+        let seed = keyframe_seed(self.params.seed, keyframe);
+        if let (Some(at), false) = (self.params.replace_coarse_at, map.is_empty()) {
+            let drawn = drawn_pixels(&p, depth, seed);
+            let main = fwd.read_main_gaussians(ctx)?;
+            let coarse = coarse_main_contributors(&main, &drawn, map.len(), at);
+            let removed = map.remove(&coarse)?;
+            if removed > 0 {
+                tracing::debug!(removed, keyframe, "coarse Gaussians replaced");
+                // The occlusion test sees the map without them (P keeps the first render's
+                // penalty, as the reference code's).
+                planes = raster.forward(map, camera)?.read(ctx)?;
+            }
+        }
         let rendered = RenderedView {
             depth: &planes[3 * hw..4 * hw],
             alpha: &planes[4 * hw..5 * hw],
@@ -184,7 +225,7 @@ impl Expander {
             &camera.intrinsics,
             &camera.t_cw,
             &self.params,
-            keyframe_seed(self.params.seed, keyframe),
+            seed,
         );
         let new = keep_evenly(new, budget);
         map.add(&new, keyframe);
@@ -456,6 +497,89 @@ mod tests {
             .unwrap();
         assert!(third <= 7, "{third}");
         assert_eq!(map.len(), first + second + third);
+    }
+
+    #[test]
+    fn main_contributors_of_enough_drawn_pixels_are_coarse() {
+        // Pixels 0..6: Gaussian 1 is the main contributor at 0..4, 2 at 4 and 5; pixel 6 has none.
+        let main = [1, 1, 1, 1, 2, 2, NO_GAUSSIAN];
+        let all: Vec<usize> = (0..7).collect();
+        assert_eq!(
+            coarse_main_contributors(&main, &all, 3, 4),
+            [false, true, false]
+        );
+        assert_eq!(
+            coarse_main_contributors(&main, &all, 3, 2),
+            [false, true, true]
+        );
+        // Only drawn pixels count.
+        assert_eq!(
+            coarse_main_contributors(&main, &[0, 4, 6], 3, 2),
+            [false, false, false]
+        );
+    }
+
+    #[test]
+    fn a_coarse_gaussian_over_the_view_is_replaced_by_finer_ones() {
+        let Some(ctx) = gpu(&Default::default()) else {
+            return;
+        };
+        let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/icl_mini");
+        let rgb = crate::image::load_rgb(&dir.join("image/00000.png")).unwrap();
+        let depth = crate::image::load_depth(&dir.join("depth/00000.png"), 1000.0).unwrap();
+        let k = PinholeIntrinsics::new(131.25, 131.25, 79.875, 59.875, 160, 120);
+        let target = Target::upload(&ctx, &rgb, Some(&depth)).unwrap();
+        let raster = Rasterizer::new(ctx.clone());
+        let cam = Camera {
+            t_cw: Se3::IDENTITY,
+            intrinsics: k,
+            background: [0.0; 3],
+        };
+        // One grey, nearly opaque Gaussian half a metre in front of the camera, a metre wide:
+        // it covers the view in front of every surface, so every drawn pixel is occluded.
+        let blob = Gaussian {
+            mean: [0.0, 0.0, 0.5],
+            log_scale: [0.0; 3],
+            rotation: [0.0, 0.0, 0.0, 1.0],
+            color: [0.5; 3],
+            opacity_logit: 6.0,
+        };
+        let near = *depth
+            .data
+            .iter()
+            .filter(|z| **z > 0.0)
+            .min_by(|a, b| a.total_cmp(b))
+            .unwrap();
+        assert!(near > 0.6, "the fixture's nearest depth is {near} m");
+        let run = |replace_coarse_at| {
+            let mut map = GaussianMap::new(ctx.clone(), 256);
+            map.add(&[blob], 0);
+            let params = ExpandParams {
+                replace_coarse_at,
+                ..Default::default()
+            };
+            let added = Expander::new(ctx.clone(), params)
+                .expand(
+                    &raster,
+                    &mut map,
+                    &target,
+                    &rgb,
+                    &depth,
+                    &cam,
+                    1,
+                    usize::MAX,
+                )
+                .unwrap();
+            let kept_blob = map.read().unwrap().contains(&blob);
+            (added, kept_blob, map.len())
+        };
+        let (added, kept, len) = run(None);
+        assert!(kept && len == 1 + added, "{added} added, {len} in the map");
+        assert!(added < 50, "{added} spawned behind the blob");
+        let (added, kept, len) = run(Some(10));
+        assert!(!kept, "the blob was kept");
+        assert_eq!(len, added);
+        assert!(added > 500, "{added} spawned where the blob was");
     }
 
     #[test]

@@ -26,6 +26,7 @@ use crate::image::DepthImage;
 use crate::image::GrayImage;
 use crate::prior::{GeometryPrior, PriorError};
 use crate::rng::SeededRng;
+use crate::splat::exposure::{Exposure, ExposureModel};
 use crate::splat::loss::Target;
 use crate::splat::raster::{Camera, Rasterizer};
 use crate::splat::train::{Trainer, View};
@@ -856,6 +857,8 @@ impl Pipeline {
             .with_learning_rates(self.cfg.optim.pose_lr, self.cfg.optim.exposure_lr)
             .with_depth_affine(self.cfg.optim.depth_affine_lr);
         view.optimize_pose = kf != 0;
+        view.exposure = Exposure::identity(self.cfg.optim.exposure);
+        view.optimize_exposure = self.cfg.optim.exposure != ExposureModel::None;
         self.views.push(view);
         self.keyframes.push(KeyframeInfo { frame, timestamp });
         let o = self.cfg.optim.clone();
@@ -1251,23 +1254,58 @@ impl Pipeline {
         Ok(())
     }
 
-    /// Renders every keyframe from its current pose (RGB, clamped), for evaluation and export.
+    /// The configuration the pipeline runs with.
+    pub fn config(&self) -> &PipelineConfig {
+        &self.cfg
+    }
+
+    /// Renders every keyframe from its current pose (RGB, clamped) with its exposure, for
+    /// evaluation and export.
     pub fn render_keyframes(&self) -> Result<Vec<(usize, RgbImage)>, GpuError> {
         self.keyframes
             .iter()
             .zip(&self.views)
-            .map(|(k, v)| Ok((k.frame, self.render(&v.camera)?)))
+            .map(|(k, v)| Ok((k.frame, self.render_exposed(&v.camera, &v.exposure)?)))
             .collect()
     }
 
     /// Renders the map from `t_cw` with the session's camera brought to `width × height`
-    /// (held-out views, or keyframes at the dataset's own resolution).
+    /// (held-out views, or keyframes at the dataset's own resolution), in the map's own
+    /// colours.
     pub fn render_at(&self, t_cw: Se3, width: u32, height: u32) -> Result<RgbImage, GpuError> {
-        self.render(&Camera {
+        self.render_at_exposed(t_cw, width, height, &Exposure::default())
+    }
+
+    /// As [`render_at`](Self::render_at), the render corrected by `exposure`
+    /// ([`exposure_of_frame`](Self::exposure_of_frame) for the frame's own).
+    pub fn render_at_exposed(
+        &self,
+        t_cw: Se3,
+        width: u32,
+        height: u32,
+        exposure: &Exposure,
+    ) -> Result<RgbImage, GpuError> {
+        let camera = Camera {
             t_cw,
             intrinsics: self.intrinsics.scaled_to(width, height),
             background: [0.0; 3],
-        })
+        };
+        self.render_exposed(&camera, exposure)
+    }
+
+    /// The exposure a frame's render gets in evaluation: a keyframe's own; for another frame
+    /// the mean of the keyframes before and after it (one of them at the ends), as the
+    /// reference code's `harmonize_test_exposure` gives its held-out views. The identity
+    /// unless `optim.exposure` learns one.
+    pub fn exposure_of_frame(&self, frame: usize) -> Exposure {
+        let at = self.keyframes.partition_point(|k| k.frame < frame);
+        match (at.checked_sub(1), self.keyframes.get(at)) {
+            (_, Some(k)) if k.frame == frame => self.views[at].exposure,
+            (Some(before), Some(_)) => self.views[before].exposure.mean(&self.views[at].exposure),
+            (Some(before), None) => self.views[before].exposure,
+            (None, Some(_)) => self.views[at].exposure,
+            (None, None) => Exposure::default(),
+        }
     }
 
     /// Renders the map from `t_cw` with any camera (colour and depth), as users see it.
@@ -1294,8 +1332,16 @@ impl Pipeline {
         crate::slam::view::render_view(&self.raster, &self.map, backdrop, camera)
     }
 
-    fn render(&self, camera: &Camera) -> Result<RgbImage, GpuError> {
-        Ok(self.render_full(camera)?.rgb)
+    fn render_exposed(&self, camera: &Camera, exposure: &Exposure) -> Result<RgbImage, GpuError> {
+        let backdrop = self.far_field().map(|f| f.backdrop(camera));
+        Ok(crate::slam::view::render_view_exposed(
+            &self.raster,
+            &self.map,
+            backdrop,
+            camera,
+            exposure,
+        )?
+        .rgb)
     }
 }
 

@@ -1,6 +1,7 @@
 //! Rendering a map for users: colour and depth from any pose and camera, from a live
 //! pipeline or from a session's saved outputs (`map.ply`, `camera.json`, `keyframes.tum`).
-//! Renders are in the map's own exposure: no per-view exposure compensation is applied.
+//! Renders are in the map's own colours unless a keyframe's learned exposure is asked for
+//! (`render_view_exposed`, evaluation of training views).
 
 use std::path::Path;
 use std::sync::Arc;
@@ -10,6 +11,7 @@ use ::image::RgbImage;
 use crate::geometry::{PinholeIntrinsics, Se3};
 use crate::gpu::{GpuContext, GpuError};
 use crate::outputs::OutputDir;
+use crate::splat::exposure::Exposure;
 use crate::splat::far::FarField;
 use crate::splat::map::GaussianMap;
 use crate::splat::ply::{read_ply, PlyError};
@@ -32,16 +34,29 @@ pub fn render_view(
     backdrop: Option<wgpu::Buffer>,
     camera: &Camera,
 ) -> Result<RenderedView, GpuError> {
+    render_view_exposed(raster, map, backdrop, camera, &Exposure::default())
+}
+
+/// As [`render_view`], the colour corrected by `exposure` before it is clamped (as the loss
+/// saw the view's render in training).
+pub fn render_view_exposed(
+    raster: &Rasterizer,
+    map: &GaussianMap,
+    backdrop: Option<wgpu::Buffer>,
+    camera: &Camera,
+    exposure: &Exposure,
+) -> Result<RenderedView, GpuError> {
     let (w, h) = (camera.width(), camera.height());
     let hw = (w * h) as usize;
     let planes = raster
         .forward_over(map, camera, backdrop.as_ref())?
         .read(raster.context())?;
+    let identity = exposure.is_identity();
     let rgb = RgbImage::from_fn(w, h, |x, y| {
         let p = (y * w + x) as usize;
-        ::image::Rgb(std::array::from_fn(|c| {
-            (planes[c * hw + p].clamp(0.0, 1.0) * 255.0).round() as u8
-        }))
+        let c: [f32; 3] = std::array::from_fn(|c| planes[c * hw + p]);
+        let c = if identity { c } else { exposure.apply(c) };
+        ::image::Rgb(c.map(|v| (v.clamp(0.0, 1.0) * 255.0).round() as u8))
     });
     let depth = expected_depth(&planes, hw);
     Ok(RenderedView { rgb, depth })

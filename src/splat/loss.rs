@@ -12,6 +12,7 @@ use crate::gpu::kernels::{
 use crate::gpu::{dispatch, grid_1d, GpuContext, GpuError, Reduce, Workspace};
 use crate::image::DepthImage;
 
+use super::exposure::{AffineRows, IDENTITY_ROWS};
 use super::raster::GRAD_PLANES;
 
 pub use crate::config::LossWeights;
@@ -84,23 +85,47 @@ impl Target {
 }
 
 /// Result buffers of one view's loss: the gradient image for the rasterizer's backward pass and
-/// five sums (loss, dL/da, dL/db, dL/ds, dL/do) that stay on the GPU until read.
+/// the [`LOSS_SUMS`] sums of [`LossSums`] that stay on the GPU until read.
 pub struct LossOutput {
     pub v_render: wgpu::Buffer,
     pub sums: wgpu::Buffer,
 }
 
+/// Floats in [`LossOutput::sums`].
+pub const LOSS_SUMS: usize = PIXEL_TERMS as usize;
+
+/// A view's loss and the gradients of its own parameters.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct LossSums {
+    pub loss: f32,
+    /// dL/dE of the exposure `E = [M | t]`, row by row.
+    pub v_exposure: [f32; 12],
+    /// dL/d(s, o) of the target depth `s·D* + o`.
+    pub v_depth_affine: [f32; 2],
+}
+
+impl LossSums {
+    /// From the [`LOSS_SUMS`] floats of [`LossOutput::sums`].
+    pub fn from_slice(v: &[f32]) -> Self {
+        assert_eq!(v.len(), LOSS_SUMS, "the loss's sums");
+        Self {
+            loss: v[0],
+            v_exposure: std::array::from_fn(|k| v[1 + k]),
+            v_depth_affine: [v[13], v[14]],
+        }
+    }
+}
+
 impl LossOutput {
-    /// (loss, dL/da, dL/db, dL/ds, dL/do): exposure, then depth scale and offset; waits for
-    /// the GPU.
-    pub fn read(&self, ctx: &GpuContext) -> Result<[f32; 5], GpuError> {
-        let v: Vec<f32> = ctx.read_buffer(&self.sums, 5)?;
-        Ok([v[0], v[1], v[2], v[3], v[4]])
+    /// The sums; waits for the GPU.
+    pub fn read(&self, ctx: &GpuContext) -> Result<LossSums, GpuError> {
+        let v: Vec<f32> = ctx.read_buffer(&self.sums, LOSS_SUMS)?;
+        Ok(LossSums::from_slice(&v))
     }
 }
 
 /// Stage: the objective and its gradient w.r.t. the rendered colour and depth, for a view with
-/// affine exposure `x = e^a·C + b` and the target depth as `s·D* + o`.
+/// exposure `x = M·C + t` ([`super::exposure`]) and the target depth as `s·D* + o`.
 pub struct LossStage {
     ctx: Arc<GpuContext>,
     blur_products: wgpu::ComputePipeline,
@@ -150,7 +175,7 @@ impl LossStage {
         t: &Target,
         planes: u32,
         w: &LossWeights,
-        exposure: (f32, f32),
+        exposure: &AffineRows,
         depth_affine: (f32, f32),
     ) -> wgpu::Buffer {
         let u = LossParams {
@@ -166,10 +191,10 @@ impl LossStage {
             } else {
                 0.0
             },
-            exp_a: exposure.0.exp(),
-            b: exposure.1,
+            exposure: *exposure,
             depth_scale: depth_affine.0,
             depth_offset: depth_affine.1,
+            ..bytemuck::Zeroable::zeroed()
         };
         self.ws.uniform(&self.ctx, "loss_params", &u)
     }
@@ -185,7 +210,7 @@ impl LossStage {
     ) -> wgpu::Buffer {
         let ctx = &*self.ctx;
         let hw = (t.width * t.height) as u64;
-        let u = self.uniform(t, planes, w, (0.0, 0.0), (1.0, 0.0));
+        let u = self.uniform(t, planes, w, &IDENTITY_ROWS, (1.0, 0.0));
         let out = self.ws.storage(ctx, "blur_out", planes as u64 * hw * 4);
         let _span = tracing::trace_span!("loss_blur_h").entered();
         let bg = ctx.bind(
@@ -202,15 +227,16 @@ impl LossStage {
     }
 
     /// Records the loss of `render` (the rasterizer's planar output, r g b depth …, at the
-    /// target's size) against `target`, with the view's exposure (a, b) and depth scale and
-    /// offset (s, o; (1, 0) leaves the target depth as it is).
+    /// target's size) against `target`, with the view's exposure `E = [M | t]`
+    /// ([`IDENTITY_ROWS`] leaves the render as it is) and depth scale and offset (s, o; (1, 0)
+    /// leaves the target depth as it is).
     pub fn encode(
         &self,
         enc: &mut wgpu::CommandEncoder,
         render: &wgpu::Buffer,
         target: &Target,
         weights: &LossWeights,
-        exposure: (f32, f32),
+        exposure: &AffineRows,
         depth_affine: (f32, f32),
     ) -> LossOutput {
         let ctx = &*self.ctx;
@@ -381,10 +407,17 @@ mod tests {
             return;
         };
         let stage = LossStage::new(ctx.clone());
+        let gain = |a: f32, b: f32| crate::splat::exposure::Exposure::Gain { a, b }.rows();
+        let affine: AffineRows = [
+            [1.1, 0.05, -0.02, 0.03],
+            [-0.04, 0.9, 0.06, -0.05],
+            [0.02, -0.03, 1.05, 0.01],
+        ];
         for (seed, w, h, exposure, depth_affine) in [
-            (1u64, 37u32, 29u32, (0.0f32, 0.0f32), (1.0f32, 0.0f32)),
-            (2, 24, 16, (0.3, -0.05), (1.1, -0.05)),
-            (3, 13, 11, (-0.2, 0.1), (0.9, 0.2)),
+            (1u64, 37u32, 29u32, IDENTITY_ROWS, (1.0f32, 0.0f32)),
+            (2, 24, 16, gain(0.3, -0.05), (1.1, -0.05)),
+            (3, 13, 11, gain(-0.2, 0.1), (0.9, 0.2)),
+            (4, 21, 17, affine, (1.0, 0.0)),
         ] {
             let hw = (w * h) as usize;
             let mut rng = Lcg::new(seed);
@@ -412,16 +445,26 @@ mod tests {
             let t = Target::from_planes(&ctx, w, h, &target);
             let rb = ctx.storage_buffer_init("render", &render);
             let mut enc = ctx.device.create_command_encoder(&Default::default());
-            let out = stage.encode(&mut enc, &rb, &t, &weights, exposure, depth_affine);
+            let out = stage.encode(&mut enc, &rb, &t, &weights, &exposure, depth_affine);
             ctx.queue.submit([enc.finish()]);
-            let [loss, v_a, v_b, v_s, v_o] = out.read(&ctx).unwrap();
+            let sums = out.read(&ctx).unwrap();
+            let [v_s, v_o] = sums.v_depth_affine;
             let v: Vec<f32> = ctx.read_buffer(&out.v_render, 4 * hw).unwrap();
 
-            let (ea, b) = ((exposure.0 as f64).exp(), exposure.1 as f64);
+            let e: [[f64; 4]; 3] = exposure.map(|row| row.map(|x| x as f64));
             let c: Vec<[f64; 3]> = (0..hw)
                 .map(|p| std::array::from_fn(|k| render[k * hw + p] as f64))
                 .collect();
-            let x: Vec<[f64; 3]> = c.iter().map(|px| px.map(|v| ea * v + b)).collect();
+            let exposed = |e: &[[f64; 4]; 3]| -> Vec<[f64; 3]> {
+                c.iter()
+                    .map(|px| {
+                        std::array::from_fn(|r| {
+                            e[r][0] * px[0] + e[r][1] * px[1] + e[r][2] * px[2] + e[r][3]
+                        })
+                    })
+                    .collect()
+            };
+            let x = exposed(&e);
             let y: Vec<[f64; 3]> = (0..hw)
                 .map(|p| std::array::from_fn(|k| target[k * hw + p] as f64))
                 .collect();
@@ -443,8 +486,9 @@ mod tests {
             let terms = r::loss_terms(&x, &y, &d, &dt, w as usize, h as usize, rw);
             let grads = r::loss_gradients(&x, &y, &d, &dt, w as usize, h as usize, rw);
             assert!(
-                (loss as f64 - terms.total).abs() < 1e-5,
-                "loss {loss} vs {}",
+                (sums.loss as f64 - terms.total).abs() < 1e-5,
+                "loss {} vs {}",
+                sums.loss,
                 terms.total
             );
             let scale = grads
@@ -452,47 +496,48 @@ mod tests {
                 .iter()
                 .flatten()
                 .fold(0.0f64, |m, g| m.max(g.abs()));
-            let (mut ref_a, mut ref_b) = (0.0, 0.0);
+            // dL/dC = Mᵀ·dL/dx per pixel; dL/dE[r][k] = Σ_p dL/dx_r·(C, 1)_k.
+            let mut ref_e = [[0f64; 4]; 3];
             for p in 0..hw {
                 for k in 0..3 {
-                    let want = grads.color[p][k] * ea;
+                    let want: f64 = (0..3).map(|r| grads.color[p][r] * e[r][k]).sum();
                     assert!(
                         (v[k * hw + p] as f64 - want).abs() < 1e-4 * scale,
                         "v_color[{p}][{k}]"
                     );
-                    ref_a += grads.color[p][k] * ea * c[p][k];
-                    ref_b += grads.color[p][k];
+                }
+                for (r, row) in ref_e.iter_mut().enumerate() {
+                    for (k, g) in row.iter_mut().enumerate() {
+                        *g += grads.color[p][r] * if k < 3 { c[p][k] } else { 1.0 };
+                    }
                 }
                 assert!(
                     (v[3 * hw + p] as f64 - grads.depth[p]).abs() < 1e-7,
                     "v_depth[{p}]"
                 );
             }
-            assert!(
-                (v_a as f64 - ref_a).abs() < 1e-4 * ref_a.abs().max(1e-2),
-                "dL/da {v_a} vs {ref_a}"
-            );
-            assert!(
-                (v_b as f64 - ref_b).abs() < 1e-4 * ref_b.abs().max(1e-2),
-                "dL/db {v_b} vs {ref_b}"
-            );
-            // And directly: central differences of the f64 loss in the exposure parameters.
-            let loss_at = |a: f64, b: f64| {
-                let x: Vec<[f64; 3]> = c.iter().map(|px| px.map(|v| a.exp() * v + b)).collect();
-                r::loss_terms(&x, &y, &d, &dt, w as usize, h as usize, rw).total
-            };
-            let (a0, b0) = (exposure.0 as f64, exposure.1 as f64);
+            // And directly: central differences of the f64 loss in each entry of E.
             let eps = 1e-6;
-            let fd_a = (loss_at(a0 + eps, b0) - loss_at(a0 - eps, b0)) / (2.0 * eps);
-            let fd_b = (loss_at(a0, b0 + eps) - loss_at(a0, b0 - eps)) / (2.0 * eps);
-            assert!(
-                (v_a as f64 - fd_a).abs() < 1e-3 * fd_a.abs().max(1e-2),
-                "dL/da {v_a} vs fd {fd_a}"
-            );
-            assert!(
-                (v_b as f64 - fd_b).abs() < 1e-3 * fd_b.abs().max(1e-2),
-                "dL/db {v_b} vs fd {fd_b}"
-            );
+            for r in 0..3 {
+                for k in 0..4 {
+                    let got = sums.v_exposure[4 * r + k] as f64;
+                    let want = ref_e[r][k];
+                    assert!(
+                        (got - want).abs() < 1e-4 * want.abs().max(1e-2),
+                        "seed {seed}: dL/dE[{r}][{k}] {got} vs {want}"
+                    );
+                    let at = |delta: f64| {
+                        let mut e2 = e;
+                        e2[r][k] += delta;
+                        r::loss_terms(&exposed(&e2), &y, &d, &dt, w as usize, h as usize, rw).total
+                    };
+                    let fd = (at(eps) - at(-eps)) / (2.0 * eps);
+                    assert!(
+                        (got - fd).abs() < 1e-3 * fd.abs().max(1e-2),
+                        "seed {seed}: dL/dE[{r}][{k}] {got} vs fd {fd}"
+                    );
+                }
+            }
             // The depth scale and offset: central differences of the f64 loss (its depth term
             // is piecewise linear in s and o; no pixel sits on a kink at these values).
             let loss_at_depth = |s: f64, o: f64| {

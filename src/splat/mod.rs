@@ -1,6 +1,7 @@
 //! Gaussian splatting: the map, the differentiable rasterizer, losses, Adam, and the f64 CPU
 //! reference that the GPU kernels are tested against.
 
+pub mod exposure;
 pub mod far;
 pub mod far_gpu;
 pub mod fit;

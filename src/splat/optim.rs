@@ -10,6 +10,7 @@ use crate::gpu::kernels::common::{
 };
 use crate::gpu::{dispatch, grid_1d, GpuContext};
 
+use super::exposure::{gain_gradient, Exposure};
 use super::map::{GaussianMap, NUM_PARAMS};
 
 pub use crate::config::LearningRates;
@@ -141,12 +142,13 @@ impl<const N: usize> CpuAdam<N> {
 }
 
 /// Per-view camera refinement: `T_cw ← Exp(−Δ)·T_cw` with Δ from Adam on dL/d(ρ, θ), and the
-/// affine exposure (a, b). Defaults: MonoGS's pose rates are per component; the reference code
-/// uses 1e-4 for the pose and 5e-4 for exposure.
+/// exposure (a gain (a, b) or a 3×4 affine, [`Exposure`]). Defaults: MonoGS's pose rates are
+/// per component; the reference code uses 1e-4 for the pose and 5e-4 for exposure.
 #[derive(Clone, Debug)]
 pub struct ViewOptimizer {
     pose: CpuAdam<6>,
-    exposure: CpuAdam<2>,
+    gain: CpuAdam<2>,
+    affine: CpuAdam<12>,
     depth_affine: CpuAdam<2>,
 }
 
@@ -154,7 +156,8 @@ impl ViewOptimizer {
     pub fn new(pose_lr: f64, exposure_lr: f64) -> Self {
         Self {
             pose: CpuAdam::new([pose_lr; 6]),
-            exposure: CpuAdam::new([exposure_lr; 2]),
+            gain: CpuAdam::new([exposure_lr; 2]),
+            affine: CpuAdam::new([exposure_lr; 12]),
             depth_affine: CpuAdam::new([0.0; 2]),
         }
     }
@@ -184,15 +187,31 @@ impl ViewOptimizer {
         Se3::exp(d.map(|x| -x)) * *t_cw
     }
 
-    pub fn step_exposure(&mut self, exposure: (f32, f32), grad: [f64; 2]) -> (f32, f32) {
-        let d = self.exposure.delta(grad);
-        (exposure.0 - d[0] as f32, exposure.1 - d[1] as f32)
+    /// One Adam step of the exposure from dL/dE (`v_rows`, the loss's gradient of `E = [M | t]`
+    /// row by row), in the exposure's own parameters.
+    pub fn step_exposure(&mut self, exposure: Exposure, v_rows: &[f32; 12]) -> Exposure {
+        match exposure {
+            Exposure::Gain { a, b } => {
+                let d = self.gain.delta(gain_gradient(a, v_rows));
+                Exposure::Gain {
+                    a: a - d[0] as f32,
+                    b: b - d[1] as f32,
+                }
+            }
+            Exposure::Affine(rows) => {
+                let d = self.affine.delta(v_rows.map(|v| v as f64));
+                Exposure::Affine(std::array::from_fn(|r| {
+                    std::array::from_fn(|k| rows[r][k] - d[4 * r + k] as f32)
+                }))
+            }
+        }
     }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::config::ExposureModel;
     use crate::gpu::test_util::gpu;
     use crate::splat::Gaussian;
 
@@ -367,8 +386,22 @@ mod tests {
             "{}",
             t.translation.length()
         );
-        let e = opt.step_exposure((0.0, 0.0), [1.0, -1.0]);
-        assert!(e.0 < 0.0 && e.1 > 0.0);
+        // dL/dM[c][c] = 1 and dL/dt[c] = −1: the gain falls, the offset rises; the affine's
+        // entries move against their own gradients.
+        let mut v = [0f32; 12];
+        for c in 0..3 {
+            v[4 * c + c] = 1.0;
+            v[4 * c + 3] = -1.0;
+        }
+        let Exposure::Gain { a, b } = opt.step_exposure(Exposure::default(), &v) else {
+            panic!("a gain stays a gain")
+        };
+        assert!(a < 0.0 && b > 0.0);
+        let e = opt.step_exposure(Exposure::identity(ExposureModel::Affine), &v);
+        let Exposure::Affine(rows) = e else {
+            panic!("an affine stays affine")
+        };
+        assert!(rows[1][1] < 1.0 && rows[1][3] > 0.0 && rows[1][0] == 0.0);
     }
 
     /// A schedule changes the step size, not Adam's state: after the same gradients, a rate

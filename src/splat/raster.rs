@@ -88,6 +88,9 @@ pub struct RenderOutput {
     pub render: wgpu::Buffer,
     pub final_t: wgpu::Buffer,
     pub last_contrib: wgpu::Buffer,
+    /// u32 per pixel: the Gaussian of the largest blending weight, [`NO_GAUSSIAN`] where
+    /// none blended (expansion's coarse-Gaussian replacement reads it).
+    pub main_gaussian: wgpu::Buffer,
     pub num_intersections: u32,
     pub num_gaussians: u32,
     map_generation: u64,
@@ -103,7 +106,15 @@ pub struct RenderOutput {
     tiles: (u32, u32),
 }
 
+/// [`RenderOutput::main_gaussian`] where no Gaussian blended.
+pub const NO_GAUSSIAN: u32 = u32::MAX;
+
 impl RenderOutput {
+    /// Each pixel's main contributor (see [`RenderOutput::main_gaussian`]).
+    pub fn read_main_gaussians(&self, ctx: &GpuContext) -> Result<Vec<u32>, GpuError> {
+        ctx.read_buffer(&self.main_gaussian, (self.width * self.height) as usize)
+    }
+
     /// Reads the planes back (r, g, b, depth, alpha), for export and tests.
     pub fn read(&self, ctx: &GpuContext) -> Result<Vec<f32>, GpuError> {
         ctx.read_buffer(
@@ -367,6 +378,7 @@ impl Rasterizer {
             .storage(ctx, "render", RENDER_PLANES as u64 * hw * 4);
         let final_t = self.ws.storage(ctx, "final_t", hw * 4);
         let last_contrib = self.ws.storage(ctx, "last_contrib", hw * 4);
+        let main_gaussian = self.ws.storage(ctx, "main_gaussian", hw * 4);
         let backdrop = match backdrop {
             Some(b) => {
                 if b.size() < 3 * hw * 4 {
@@ -397,6 +409,7 @@ impl Rasterizer {
                     final_t: &final_t,
                     last_contrib: &last_contrib,
                     backdrop: &backdrop,
+                    main_gaussian: &main_gaussian,
                 },
             );
             dispatch(&mut enc, &self.raster, &bg, (tiles_x, tiles_y, 1));
@@ -409,6 +422,7 @@ impl Rasterizer {
             render,
             final_t,
             last_contrib,
+            main_gaussian,
             num_intersections: m,
             num_gaussians: projection.num_gaussians,
             map_generation: map.generation(),

@@ -143,6 +143,9 @@ pub struct RefImage {
     /// 1/255 or 0.99, or some `test_T` is within it of 1e-4 (only Gaussians up to and including
     /// the one that stopped the pixel are considered).
     pub near_cutoff: Vec<bool>,
+    /// The Gaussian (map index) of the largest blending weight `αᵢTᵢ`, the first in depth
+    /// order on ties; `None` where nothing blended.
+    pub main_gaussian: Vec<Option<usize>>,
 }
 
 impl RefImage {
@@ -387,6 +390,8 @@ fn project_impl(
 
 /// A visible Gaussian prepared for compositing.
 struct Splat {
+    /// The Gaussian's index in the map.
+    id: usize,
     p: Projected,
     /// Conservative half extents: beyond them `o·exp(−power)` is below 1/255 by a relative
     /// ~1%, far outside the near-cutoff window, so skipping there changes no output or flag.
@@ -405,9 +410,10 @@ fn sorted_splats(projected: &[Option<Projected>]) -> Vec<Splat> {
         o => o,
     });
     v.into_iter()
-        .map(|(_, p)| {
+        .map(|(id, p)| {
             let l = 2.0 * ((255.0 * p.opacity).ln() + 0.01);
             Splat {
+                id,
                 p,
                 bound: [(l * p.cov2d[0]).sqrt(), (l * p.cov2d[2]).sqrt()],
             }
@@ -465,6 +471,7 @@ pub fn rasterize<'a>(
         alpha: vec![0.0; n],
         transmittance: vec![0.0; n],
         near_cutoff: vec![false; n],
+        main_gaussian: vec![None; n],
     };
     for j in 0..height {
         for i in 0..width {
@@ -474,6 +481,7 @@ pub fn rasterize<'a>(
             let mut color = [0.0; 3];
             let mut depth = 0.0;
             let mut near = false;
+            let mut best = (0.0, None);
             for s in &splats {
                 let dx = px[0] - s.p.mean2d[0];
                 let dy = px[1] - s.p.mean2d[1];
@@ -502,6 +510,9 @@ pub fn rasterize<'a>(
                 }
                 depth += s.p.depth * w;
                 t = test_t;
+                if w > best.0 {
+                    best = (w, Some(s.id));
+                }
             }
             for (col, b) in color.iter_mut().zip(bg.at(idx)) {
                 *col += t * b;
@@ -511,6 +522,7 @@ pub fn rasterize<'a>(
             img.alpha[idx] = 1.0 - t;
             img.transmittance[idx] = t;
             img.near_cutoff[idx] = near;
+            img.main_gaussian[idx] = best.1;
         }
     }
     img

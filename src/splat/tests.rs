@@ -9,7 +9,7 @@ use crate::gpu::test_util::gpu;
 use crate::gpu::{GpuContext, GpuOptions};
 
 use super::map::{Gaussian, GaussianMap};
-use super::raster::{Camera, Rasterizer, GRAD_PLANES};
+use super::raster::{Camera, Rasterizer, GRAD_PLANES, NO_GAUSSIAN};
 use super::reference::{self as r, RefGaussians};
 
 /// Deterministic pseudo-random numbers in [0, 1).
@@ -161,13 +161,23 @@ fn forward_matches_reference_on_random_scenes() {
             )
         };
         let got = out.read(&ctx).unwrap();
+        let main = out.read_main_gaussians(&ctx).unwrap();
         let mut max_err = 0.0f64;
         let mut compared = 0;
+        let mut main_differs = 0;
         for p in 0..hw {
             if want.near_cutoff[p] {
                 continue;
             }
             compared += 1;
+            let got_main = (main[p] != NO_GAUSSIAN).then_some(main[p] as usize);
+            assert_eq!(
+                got_main.is_some(),
+                want.main_gaussian[p].is_some(),
+                "seed {seed}, pixel {p}: whether any Gaussian blended"
+            );
+            // f32 against f64 weights may order a near tie differently.
+            main_differs += (got_main != want.main_gaussian[p]) as usize;
             for c in 0..3 {
                 max_err = max_err.max((got[c * hw + p] as f64 - want.color[p][c]).abs());
             }
@@ -181,6 +191,10 @@ fn forward_matches_reference_on_random_scenes() {
         assert!(
             max_err < 1e-4,
             "seed {seed}: max per-pixel error {max_err:e}"
+        );
+        assert!(
+            main_differs * 100 <= compared,
+            "seed {seed}: the main contributor differs at {main_differs} of {compared} pixels"
         );
         assert!(out.num_intersections > 0);
     }

@@ -11,18 +11,20 @@ use crate::config::OptimConfig;
 use crate::geometry::PinholeIntrinsics;
 use crate::gpu::{GpuContext, GpuError};
 
+use super::exposure::Exposure;
 use super::far_gpu::GpuFarField;
-use super::loss::{LossStage, LossWeights, PyramidStage, Target};
+use super::loss::{LossStage, LossSums, LossWeights, PyramidStage, Target, LOSS_SUMS};
 use super::map::GaussianMap;
 use super::optim::{Adam, LearningRates, ViewOptimizer};
 use super::raster::{Camera, Rasterizer};
 
 /// A training view: camera at full resolution, its target pyramid (level l is 2ˡ smaller),
-/// the affine exposure (a, b) and what may be optimised.
+/// its exposure and what may be optimised.
 pub struct View {
     pub camera: Camera,
     pub pyramid: Vec<Target>,
-    pub exposure: (f32, f32),
+    /// The colour correction of its render in the loss (the identity unless learned).
+    pub exposure: Exposure,
     /// The target depth as the loss sees it: `s·D* + o` (learned per keyframe where the
     /// prior's depth may be biased; (1, 0) otherwise).
     pub depth_affine: (f32, f32),
@@ -46,7 +48,7 @@ impl View {
         Self {
             camera,
             pyramid,
-            exposure: (0.0, 0.0),
+            exposure: Exposure::default(),
             depth_affine: (1.0, 0.0),
             optimize_pose: false,
             optimize_exposure: false,
@@ -278,7 +280,7 @@ impl Trainer {
                 &fwd.render,
                 target,
                 weights,
-                view.exposure,
+                &view.exposure.rows(),
                 view.depth_affine,
             );
             let pose = self.raster.backward(&mut enc, map, &fwd, &loss.v_render)?;
@@ -298,30 +300,31 @@ impl Trainer {
             }
             ctx.queue.submit([enc.finish()]);
         }
-        let wanted: Vec<(&wgpu::Buffer, usize)> =
-            results.iter().flat_map(|(l, p)| [(l, 5), (p, 6)]).collect();
+        let wanted: Vec<(&wgpu::Buffer, usize)> = results
+            .iter()
+            .flat_map(|(l, p)| [(l, LOSS_SUMS), (p, 6)])
+            .collect();
         let scalars = ctx.read_scalars(&wanted)?;
         let mut stats = StepStats {
             losses: Vec::with_capacity(views.len()),
             intersections,
         };
         for (v, pair) in views.iter_mut().zip(scalars.chunks(2)) {
-            let (sums, pose) = (&pair[0], &pair[1]);
-            stats.losses.push(sums[0]);
+            let (sums, pose) = (LossSums::from_slice(&pair[0]), &pair[1]);
+            stats.losses.push(sums.loss);
             v.steps_trained += update_map as u32;
             if v.optimize_pose {
                 let g: [f64; 6] = std::array::from_fn(|k| pose[k] as f64);
                 v.camera.t_cw = v.optimizer.step_pose(&v.camera.t_cw, g);
             }
             if v.optimize_exposure {
-                v.exposure = v
-                    .optimizer
-                    .step_exposure(v.exposure, [sums[1] as f64, sums[2] as f64]);
+                v.exposure = v.optimizer.step_exposure(v.exposure, &sums.v_exposure);
             }
             if v.optimize_depth_affine {
+                let [s, o] = sums.v_depth_affine;
                 v.depth_affine = v
                     .optimizer
-                    .step_depth_affine(v.depth_affine, [sums[3] as f64, sums[4] as f64]);
+                    .step_depth_affine(v.depth_affine, [s as f64, o as f64]);
             }
         }
         if let Some(slice) = &_slice {

@@ -913,3 +913,70 @@ fn per_keyframe_schedules_follow_each_views_own_steps() {
     assert_eq!(level, 0, "an older keyframe stays at full resolution");
     assert!((w.depth - o.loss.depth * 0.9f32.powi(40)).abs() < 1e-9);
 }
+
+/// With `optim.exposure` on, keyframes whose images were darkened learn a darkening
+/// correction and the others do not; evaluation renders use each keyframe's own, and a frame
+/// between two keyframes gets their mean.
+#[test]
+fn keyframes_learn_the_exposure_of_darkened_images() {
+    let Some(ctx) = gpu(&Default::default()) else {
+        return;
+    };
+    let (ds, k, mut cfg) = sample(6);
+    cfg.keyframe_threshold_px = 8.0;
+    cfg.loop_closure.enabled = false;
+    cfg.final_iterations = 0;
+    cfg.optim.iterations_per_keyframe = 6;
+    cfg.optim.exposure = ExposureModel::Affine;
+    // Fast enough to move in a few dozen steps (the reference rate, 5e-4, needs hundreds).
+    // Measured: gains 0.93–0.97 on the darkened keyframes, 1.03–1.06 on the others.
+    cfg.optim.exposure_lr = 3e-2;
+    let dark = |i: usize| i % 2 == 1;
+    let mut p = Pipeline::new(ctx, k, cfg);
+    for i in 0..ds.len() {
+        let f = ds.frame(i).unwrap();
+        let (mut rgb, depth) = half(&f.rgb, f.depth.as_ref().unwrap());
+        if dark(i) {
+            rgb.pixels_mut()
+                .for_each(|px| px.0 = px.0.map(|v| (v as f32 * 0.75).round() as u8));
+        }
+        p.process(FrameInput {
+            timestamp: f.timestamp,
+            rgb,
+            depth: Some(depth),
+            full_rgb: None,
+        })
+        .unwrap();
+    }
+    let gain = |e: &Exposure| {
+        let r = e.rows();
+        (r[0][0] + r[1][1] + r[2][2]) / 3.0
+    };
+    let (mut darkened, mut plain) = (Vec::new(), Vec::new());
+    for (view, info) in p.views.iter().zip(&p.keyframes) {
+        assert!(matches!(view.exposure, Exposure::Affine(_)));
+        if dark(info.frame) {
+            darkened.push(gain(&view.exposure));
+        } else {
+            plain.push(gain(&view.exposure));
+        }
+    }
+    let mean = |v: &[f32]| v.iter().sum::<f32>() / v.len().max(1) as f32;
+    eprintln!("gains: darkened {darkened:?}, plain {plain:?}");
+    assert!(
+        !darkened.is_empty() && !plain.is_empty(),
+        "keyframes of both kinds"
+    );
+    assert!(
+        mean(&darkened) < mean(&plain) - 0.05,
+        "darkened {darkened:?} vs plain {plain:?}"
+    );
+    // A frame between two keyframes gets their mean; a keyframe its own.
+    let (a, b) = (&p.keyframes[0], &p.keyframes[1]);
+    if b.frame > a.frame + 1 {
+        let between = p.exposure_of_frame(a.frame + 1);
+        let want = p.views[0].exposure.mean(&p.views[1].exposure);
+        assert_eq!(between, want);
+    }
+    assert_eq!(p.exposure_of_frame(b.frame), p.views[1].exposure);
+}

@@ -11,6 +11,8 @@
 //   2 grads   storage read f32[NUM_PARAMS * capacity]
 //   3 m       storage rw  f32[NUM_PARAMS * capacity]  first moment
 //   4 v       storage rw  f32[NUM_PARAMS * capacity]  second moment
+//   5 mean_rate storage read f32[capacity]            factor on the mean's rate per Gaussian
+//                                                      (1 unless adam_rate_decay.wgsl lowers it)
 
 #import common
 
@@ -31,6 +33,7 @@ struct AdamParams {
 @group(0) @binding(2) var<storage, read> grads: array<f32>;
 @group(0) @binding(3) var<storage, read_write> m1: array<f32>;
 @group(0) @binding(4) var<storage, read_write> m2: array<f32>;
+@group(0) @binding(5) var<storage, read> mean_rate: array<f32>;
 
 @compute @workgroup_size(WG_1D)
 fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
@@ -40,7 +43,10 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
     if (c >= NUM_PARAMS || i >= ap.count) {
         return;
     }
-    let lr = ap.lr[c / 4u][c % 4u];
+    var lr = ap.lr[c / 4u][c % 4u];
+    if (c >= PARAM_MEAN && c < PARAM_MEAN + 3u) {
+        lr *= mean_rate[i];
+    }
     if (lr == 0.0) {
         return;
     }

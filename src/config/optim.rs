@@ -88,6 +88,11 @@ pub struct MapAdamConfig {
     pub beta2: f32,
     /// Update only the Gaussians that received a gradient this step.
     pub sparse: bool,
+    /// Per step a Gaussian is seen (receives a gradient), its position rate is multiplied by
+    /// this, never below a tenth of `lr.mean` (the reference code: 0.99998, `position_lr_decay`
+    /// in `config/base.yaml`). `None`: constant (this project until issue 38): over the
+    /// 211-frame fast run's ~2 300 map steps the reference's decay lowers a rate by ≤ 4.5 %.
+    pub mean_rate_decay: Option<f32>,
 }
 
 impl Default for MapAdamConfig {
@@ -96,6 +101,7 @@ impl Default for MapAdamConfig {
             beta1: 0.5,
             beta2: 0.99,
             sparse: true,
+            mean_rate_decay: None,
         }
     }
 }

@@ -297,6 +297,7 @@ impl Pipeline {
         let a = cfg.optim.map_adam;
         (trainer.adam.beta1, trainer.adam.beta2, trainer.adam.sparse) =
             (a.beta1, a.beta2, a.sparse);
+        trainer.adam.mean_rate_decay = a.mean_rate_decay;
         trainer.far_field = cfg.far_field.enabled.then(|| {
             GpuFarField::new(
                 ctx.clone(),

@@ -67,6 +67,9 @@ pub struct GaussianMap {
     pub(crate) grads: wgpu::Buffer,
     pub(crate) adam_m: wgpu::Buffer,
     pub(crate) adam_v: wgpu::Buffer,
+    /// f32 per slot: each Gaussian's factor on the position learning rate (1 when added;
+    /// lowered by `optim.map_adam.mean_rate_decay`, `shaders/adam_rate_decay.wgsl`).
+    pub(crate) mean_rate: wgpu::Buffer,
     keyframe: Vec<u32>,
     /// Bumped whenever buffers or indices change, so stale forward passes are detected.
     generation: u64,
@@ -84,6 +87,7 @@ impl GaussianMap {
             grads: table(&ctx, "grads", capacity),
             adam_m: table(&ctx, "adam_m", capacity),
             adam_v: table(&ctx, "adam_v", capacity),
+            mean_rate: ctx.storage_buffer("mean_rate", capacity as u64 * 4),
             ctx,
             capacity,
             len: 0,
@@ -147,6 +151,11 @@ impl GaussianMap {
             }
             *buf = new;
         }
+        let rate = self.ctx.storage_buffer("mean_rate", new_cap as u64 * 4);
+        if col > 0 {
+            enc.copy_buffer_to_buffer(&self.mean_rate, 0, &rate, 0, col);
+        }
+        self.mean_rate = rate;
         self.ctx.queue.submit([enc.finish()]);
         self.capacity = new_cap;
     }
@@ -172,6 +181,11 @@ impl GaussianMap {
                     .write_buffer(buf, offset, bytemuck::cast_slice(&zeros));
             }
         }
+        self.ctx.queue.write_buffer(
+            &self.mean_rate,
+            self.len as u64 * 4,
+            bytemuck::cast_slice(&vec![1f32; gaussians.len()]),
+        );
         self.keyframe
             .extend(std::iter::repeat_n(keyframe, gaussians.len()));
         self.len += n;
@@ -248,10 +262,20 @@ impl GaussianMap {
                 .queue
                 .write_buffer(buf, 0, bytemuck::cast_slice(&out));
         }
+        let rate: Vec<f32> = self.ctx.read_buffer(&self.mean_rate, self.len())?;
+        let kept: Vec<f32> = keep.iter().map(|&i| rate[i]).collect();
+        self.ctx
+            .queue
+            .write_buffer(&self.mean_rate, 0, bytemuck::cast_slice(&kept));
         self.keyframe = keep.iter().map(|&i| self.keyframe[i]).collect();
         self.len = keep.len() as u32;
         self.generation += 1;
         Ok(removed)
+    }
+
+    /// Each Gaussian's factor on the position learning rate (tests, diagnostics).
+    pub fn read_mean_rates(&self) -> Result<Vec<f32>, GpuError> {
+        self.ctx.read_buffer(&self.mean_rate, self.len())
     }
 
     /// Records zeroing of the gradient table (start of an optimisation step).
@@ -287,6 +311,8 @@ mod tests {
         let second: Vec<Gaussian> = (200..700).map(g).collect();
         map.add(&second, 1);
         assert!(map.capacity() >= 700);
+        // The position-rate factors moved with the growth (a fresh buffer holds zeros).
+        assert!(map.read_mean_rates().unwrap().iter().all(|r| *r == 1.0));
         let back = map.read().unwrap();
         assert_eq!(back.len(), 700);
         for (i, b) in back.iter().enumerate() {

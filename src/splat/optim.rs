@@ -5,6 +5,7 @@ use std::sync::Arc;
 
 use crate::geometry::Se3;
 use crate::gpu::kernels::adam::{self, AdamParams};
+use crate::gpu::kernels::adam_rate_decay::{self, RateDecayParams};
 use crate::gpu::kernels::common::{
     PARAM_COLOR, PARAM_LOG_SCALE, PARAM_MEAN, PARAM_OPACITY, PARAM_ROTATION,
 };
@@ -38,23 +39,33 @@ pub struct Adam {
     pub eps: f32,
     /// Update only the Gaussians that received a gradient this step (`shaders/adam.wgsl`).
     pub sparse: bool,
+    /// Per step a Gaussian is seen, its position rate is multiplied by this, down to
+    /// [`MEAN_RATE_FLOOR`] of the initial (`None`: constant; the reference code: 0.99998).
+    pub mean_rate_decay: Option<f32>,
     step: u32,
     /// The parameter block, created at the first step.
     params: Option<wgpu::Buffer>,
+    decay: wgpu::ComputePipeline,
 }
+
+/// The lowest factor the position-rate decay takes a Gaussian's rate to (the reference
+/// code's `lr_init · 0.1`).
+pub const MEAN_RATE_FLOOR: f32 = 0.1;
 
 impl Adam {
     pub fn new(ctx: Arc<GpuContext>, lr: LearningRates) -> Self {
         Self {
             pipeline: ctx.stage_pipeline(&adam::KERNEL),
-            ctx,
             lr,
             beta1: 0.9,
             beta2: 0.999,
             eps: 1e-15,
             sparse: false,
+            mean_rate_decay: None,
             step: 0,
             params: None,
+            decay: ctx.stage_pipeline(&adam_rate_decay::KERNEL),
+            ctx,
         }
     }
 
@@ -96,10 +107,31 @@ impl Adam {
                 grads: &map.grads,
                 m1: &map.adam_m,
                 m2: &map.adam_v,
+                mean_rate: &map.mean_rate,
             },
         );
         let grid = grid_1d(NUM_PARAMS as u32 * map.capacity(), adam::WORKGROUP_SIZE[0]);
         dispatch(enc, &self.pipeline, &bg, grid);
+        // After the update: this step used the rate it had (the reference code's order).
+        if let Some(decay) = self.mean_rate_decay {
+            let u = RateDecayParams {
+                count: map.len() as u32,
+                capacity: map.capacity(),
+                decay,
+                floor: MEAN_RATE_FLOOR,
+            };
+            let params = ctx.uniform_buffer("rate_decay_params", &u);
+            let bg = ctx.bind(
+                &self.decay,
+                &adam_rate_decay::Bindings {
+                    rp: &params,
+                    grads: &map.grads,
+                    mean_rate: &map.mean_rate,
+                },
+            );
+            let grid = grid_1d(map.len() as u32, adam_rate_decay::WORKGROUP_SIZE[0]);
+            dispatch(enc, &self.decay, &bg, grid);
+        }
     }
 }
 
@@ -402,6 +434,55 @@ mod tests {
             panic!("an affine stays affine")
         };
         assert!(rows[1][1] < 1.0 && rows[1][3] > 0.0 && rows[1][0] == 0.0);
+    }
+
+    /// The position-rate decay lowers the rate of the Gaussians that were seen, step by step
+    /// down to the floor, and only theirs; it survives a removal and an addition, and the
+    /// mean's step follows the lowered rate.
+    #[test]
+    fn seen_gaussians_position_rates_decay_to_the_floor() {
+        let Some(ctx) = gpu(&Default::default()) else {
+            return;
+        };
+        let g = |x: f32| Gaussian {
+            mean: [x, 0.0, 1.0],
+            log_scale: [-2.0; 3],
+            rotation: [0.0, 0.0, 0.0, 1.0],
+            color: [0.5; 3],
+            opacity_logit: 0.0,
+        };
+        let (mut map, lr) = map_and_rates(&ctx, &[g(0.0), g(1.0), g(2.0)]);
+        let mut adam = Adam::new(ctx.clone(), lr);
+        adam.sparse = true;
+        adam.mean_rate_decay = Some(0.5);
+        let cap = map.capacity() as usize;
+        let mut grads = vec![0f32; NUM_PARAMS * cap];
+        // Gaussians 0 and 2 get a gradient on the mean's x; 1 none.
+        grads[PARAM_MEAN as usize * cap] = 1.0;
+        grads[PARAM_MEAN as usize * cap + 2] = 1.0;
+        let mut xs = vec![];
+        for _ in 0..5 {
+            ctx.queue
+                .write_buffer(&map.grads, 0, bytemuck::cast_slice(&grads));
+            let mut enc = ctx.device.create_command_encoder(&Default::default());
+            adam.encode(&mut enc, &map);
+            ctx.queue.submit([enc.finish()]);
+            xs.push(map.read().unwrap()[0].mean[0]);
+        }
+        let rates = map.read_mean_rates().unwrap();
+        assert_eq!(rates, [MEAN_RATE_FLOOR, 1.0, MEAN_RATE_FLOOR]);
+        // A constant gradient makes Adam's step the rate itself: 1, ½, ¼, ⅛ of lr, then the floor.
+        let steps: Vec<f32> = std::iter::once(-xs[0])
+            .chain(xs.windows(2).map(|w| w[0] - w[1]))
+            .map(|d| d / lr.mean)
+            .collect();
+        for (got, want) in steps.iter().zip([1.0, 0.5, 0.25, 0.125, 0.1]) {
+            assert!((got - want).abs() < 1e-3, "steps {steps:?}");
+        }
+        // Removal keeps each survivor's rate; an addition starts at 1.
+        map.remove(&[true, false, false]).unwrap();
+        map.add(&[g(3.0)], 1);
+        assert_eq!(map.read_mean_rates().unwrap(), [1.0, MEAN_RATE_FLOOR, 1.0]);
     }
 
     /// A schedule changes the step size, not Adam's state: after the same gradients, a rate

@@ -45,7 +45,8 @@ pub use parts::{
 };
 pub use patch::{ConfigPatch, ConfigPatchError};
 pub use pipeline::{
-    CoverageKeyframes, DriftInjection, ExpansionDepth, PipelineConfig, TrackingReference,
+    CoverageKeyframes, DriftInjection, ExpansionDepth, MotionKeyframes, PipelineConfig,
+    TrackingReference,
 };
 pub use presets::{Preset, FAST_MAX_WIDTH};
 

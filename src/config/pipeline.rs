@@ -28,6 +28,12 @@ pub struct PipelineConfig {
     /// flow is below the threshold (`None`: flow alone, as the paper). Flow misses views that
     /// turn back and forth, and objects that come into view without moving the corners much.
     pub coverage_keyframes: Option<CoverageKeyframes>,
+    /// With a depth sensor, a frame whose tracked pose is far from the last keyframe's
+    /// becomes a keyframe even when its flow is below the threshold (`None`: not tested, as
+    /// the paper). Flow misses a camera that orbits what it looks at: on ICL living room 1 the
+    /// camera turns 20° and moves 0.5 m between frames 50 and 95 without a keyframe, and the
+    /// held-out views there render 22–27 dB (BENCHMARKS.md, Pipeline, session 9).
+    pub motion_keyframes: Option<MotionKeyframes>,
     /// With a depth sensor, before each new keyframe (and when the session finishes), the
     /// frame since the last keyframe that the keyframes leave most unseen becomes a keyframe
     /// when that is too much. See [`super::backfill`]. Off (`None`) by default: on ICL living
@@ -129,6 +135,29 @@ impl Default for CoverageKeyframes {
     }
 }
 
+/// The motion test for keyframes ([`PipelineConfig::motion_keyframes`]), on the tracked pose
+/// against the last keyframe's, as MonoGS and ORB-SLAM also make keyframes by the distance
+/// moved relative to the scene depth.
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct MotionKeyframes {
+    /// Degrees turned since the last keyframe. 8°: the flow test's own spacing on ICL living
+    /// room 1 (7–9° between its first six keyframes).
+    pub max_rotation_deg: f64,
+    /// Distance moved since the last keyframe as a fraction of its median depth. 0.08:
+    /// MonoGS's `kf_translation`.
+    pub max_translation: f64,
+}
+
+impl Default for MotionKeyframes {
+    fn default() -> Self {
+        Self {
+            max_rotation_deg: 8.0,
+            max_translation: 0.08,
+        }
+    }
+}
+
 /// A random walk on keyframe poses: per metre travelled since the previous keyframe,
 /// `rate` metres and `10 · rate` degrees of standard deviation, in a random direction. Later
 /// frames are tracked against the drifted keyframe and inherit its error, as they would a
@@ -161,6 +190,7 @@ impl Default for PipelineConfig {
             keyframe_reference_width: 640,
             flow: FlowParams::default(),
             coverage_keyframes: Some(CoverageKeyframes::default()),
+            motion_keyframes: None,
             backfill_keyframes: None,
             initial_map_capacity: 65_536,
             tracking_reference: TrackingReference::Keyframe,

@@ -9,6 +9,7 @@
 //! later moves that keyframe (joint optimisation, loop correction), its frames follow without
 //! being tracked again.
 
+use crate::config::MotionKeyframes;
 use crate::geometry::{PinholeIntrinsics, Se3};
 use crate::image::GrayImage;
 
@@ -190,7 +191,37 @@ impl DepthTracker {
         self.selector.observe(gray).is_keyframe
     }
 
-    /// Makes the frame a keyframe chosen by another criterion (coverage).
+    /// The motion keyframe test ([`MotionKeyframes`]): whether `t_cw` is farther from the
+    /// tracking reference keyframe (its pose as `log` has it) than `m` allows: rotated by
+    /// more than `max_rotation_deg`, or moved by more than `max_translation` of that
+    /// keyframe's median depth. False before the first keyframe.
+    pub fn moved_from_keyframe(&self, log: &FrameLog, t_cw: Se3, m: &MotionKeyframes) -> bool {
+        let Some(kf) = &self.keyframe else {
+            return false;
+        };
+        let Some(at) = log.frames.get(kf.frame) else {
+            return false;
+        };
+        let rel = t_cw * at.t_cw.inverse();
+        if rel.angle().to_degrees() > m.max_rotation_deg {
+            return true;
+        }
+        let mut depths: Vec<f32> = kf
+            .rgbd
+            .depth
+            .iter()
+            .copied()
+            .filter(|z| z.is_finite() && *z > 0.0)
+            .collect();
+        if depths.is_empty() {
+            return false;
+        }
+        let mid = depths.len() / 2;
+        let median = *depths.select_nth_unstable_by(mid, |a, b| a.total_cmp(b)).1 as f64;
+        rel.translation.length() > m.max_translation * median
+    }
+
+    /// Makes the frame a keyframe chosen by another criterion (coverage, motion).
     pub fn mark_keyframe(&mut self, gray: &GrayImage) {
         self.selector.mark_keyframe(gray);
     }
@@ -224,5 +255,60 @@ impl DepthTracker {
     /// The frame just tracked is the fallback reference for the next.
     pub fn set_previous(&mut self, rgbd: RgbdImage) {
         self.previous = Some(rgbd);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use glam::{DQuat, DVec3};
+
+    /// The motion test measures from the reference keyframe's pose as the log has it, turns in
+    /// degrees and distance against that keyframe's median depth.
+    #[test]
+    fn a_frame_far_from_the_keyframe_by_turn_or_distance_is_one() {
+        let k = PinholeIntrinsics::new(50.0, 50.0, 8.0, 6.0, 16, 12);
+        let mut t = DepthTracker::new(
+            k,
+            OdometryParams::default(),
+            TrackingReference::Keyframe,
+            50.0,
+            640,
+            FlowParams::default(),
+        );
+        let m = MotionKeyframes::default();
+        let mut log = FrameLog::default();
+        let at = |t_cw| FrameOutput {
+            index: 0,
+            timestamp: 0.0,
+            t_cw,
+            keyframe: true,
+            tracking: TrackingSource::First,
+            loop_closed: false,
+        };
+        let turned = |deg: f64| Se3 {
+            rotation: DQuat::from_rotation_y(deg.to_radians()),
+            translation: DVec3::ZERO,
+        };
+        let moved = |x: f64| Se3 {
+            rotation: DQuat::IDENTITY,
+            translation: DVec3::new(x, 0.0, 0.0),
+        };
+        assert!(
+            !t.moved_from_keyframe(&log, turned(30.0), &m),
+            "no keyframe yet"
+        );
+        // The keyframe (frame 0) sees a wall 2 m away (one hole, which does not count).
+        let kf_pose = moved(1.0);
+        log.push(at(kf_pose), 0, kf_pose);
+        let mut depth = vec![2.0f32; 16 * 12];
+        depth[0] = 0.0;
+        t.keyframe_made(RgbdImage::new(16, 12, vec![0.5; 16 * 12], depth), 0, 0);
+        let from_kf = |rel: Se3| rel * kf_pose;
+        assert!(!t.moved_from_keyframe(&log, from_kf(turned(7.0)), &m));
+        assert!(t.moved_from_keyframe(&log, from_kf(turned(9.0)), &m));
+        // 8 % of 2 m: 16 cm.
+        assert!(!t.moved_from_keyframe(&log, from_kf(moved(0.15)), &m));
+        assert!(t.moved_from_keyframe(&log, from_kf(moved(0.17)), &m));
     }
 }

@@ -113,6 +113,8 @@ pub struct LivePipeline {
     log: FrameLog,
     intrinsics: PinholeIntrinsics,
     cfg: LiveConfig,
+    /// The pipeline's motion keyframe test, which the tracking side makes.
+    cfg_motion: Option<crate::config::MotionKeyframes>,
     /// Frame index and timestamp of every keyframe, by view index.
     keyframes: Vec<(usize, f64)>,
     jobs: Option<Sender<KeyframeJob>>,
@@ -275,6 +277,7 @@ impl LivePipeline {
             return Err(StaysInline { pipeline, why });
         }
         let intrinsics = *pipeline.intrinsics();
+        let cfg_motion = pipeline.cfg().motion_keyframes;
         let ctx = pipeline.gpu().clone();
         // What status shows before the first keyframe is mapped.
         let snapshot = MapperSnapshot {
@@ -303,6 +306,7 @@ impl LivePipeline {
             log,
             intrinsics,
             cfg,
+            cfg_motion,
             keyframes: Vec::new(),
             jobs: Some(jobs),
             reports,
@@ -350,6 +354,14 @@ impl LivePipeline {
         // Under skip_keyframes a wanted keyframe is made or held: either way the flow test
         // measures from it on.
         let mut is_keyframe = self.tracker.flow_keyframe(&gray);
+        if !is_keyframe {
+            if let Some(m) = self.cfg_motion {
+                if self.tracker.moved_from_keyframe(&self.log, t_cw, &m) {
+                    self.tracker.mark_keyframe(&gray);
+                    is_keyframe = true;
+                }
+            }
+        }
         let hold = is_keyframe && !allow;
         is_keyframe &= allow;
         if !is_keyframe && allow && self.sent == self.mapped {

@@ -570,7 +570,9 @@ impl Pipeline {
 
         let t1 = StageTimer::start("keyframe_selection");
         let mut is_keyframe = self.tracker.flow_keyframe(&gray);
-        if !is_keyframe && self.is_uncovered(index, t_cw, &depth)? {
+        if !is_keyframe
+            && (self.moved_far(index, t_cw) || self.is_uncovered(index, t_cw, &depth)?)
+        {
             self.tracker.mark_keyframe(&gray);
             is_keyframe = true;
         }
@@ -621,6 +623,19 @@ impl Pipeline {
         let anchor = self.views.len() - 1;
         self.log.push(out, anchor, self.views[anchor].camera.t_cw);
         Ok(out)
+    }
+
+    /// The motion keyframe test ([`MotionKeyframes`](crate::config::MotionKeyframes)) for a
+    /// frame at `t_cw`.
+    pub(super) fn moved_far(&self, index: usize, t_cw: Se3) -> bool {
+        let Some(m) = self.cfg.motion_keyframes else {
+            return false;
+        };
+        let far = self.tracker.moved_from_keyframe(&self.log, t_cw, &m);
+        if far {
+            tracing::info!(index, "keyframe by motion");
+        }
+        far
     }
 
     /// The coverage keyframe test ([`CoverageKeyframes`]) for a frame at `t_cw`: whether the

@@ -702,6 +702,51 @@ fn frames_the_map_does_not_explain_become_keyframes() {
     );
 }
 
+/// A camera sliding along [`wall_and_sky`]'s wall (1.6 m away, 5 cm a frame) with the flow and
+/// coverage tests out of reach keeps one keyframe; with the motion test each 8 % of the wall's
+/// distance (12.8 cm) it has moved makes one.
+#[test]
+fn a_camera_that_moved_far_from_its_keyframe_makes_one() {
+    let Some(ctx) = gpu(&Default::default()) else {
+        return;
+    };
+    let k = PinholeIntrinsics::new(50.0, 50.0, 32.0, 24.0, 64, 48);
+    let run = |motion: Option<crate::config::MotionKeyframes>| {
+        let mut cfg = PipelineConfig {
+            keyframe_threshold_px: 1e6,
+            coverage_keyframes: None,
+            motion_keyframes: motion,
+            ..Default::default()
+        };
+        cfg.flow.min_tracked = 1;
+        cfg.optim.iterations_per_keyframe = 3;
+        cfg.final_iterations = 0;
+        let mut p = Pipeline::new(ctx.clone(), k, cfg);
+        let mut keyframes = Vec::new();
+        for i in 0..8 {
+            let pose = Se3::new(
+                glam::DQuat::IDENTITY,
+                glam::DVec3::new(-0.05 * i as f64, 0.0, 0.0),
+            );
+            let (rgb, depth, _) = wall_and_sky(pose, &k);
+            let out = p
+                .process(FrameInput {
+                    timestamp: i as f64,
+                    rgb,
+                    depth: Some(depth),
+                    full_rgb: None,
+                })
+                .unwrap();
+            if out.keyframe {
+                keyframes.push(i);
+            }
+        }
+        keyframes
+    };
+    assert_eq!(run(None), vec![0]);
+    assert_eq!(run(Some(Default::default())), vec![0, 3, 6]);
+}
+
 /// A camera sliding along [`wall_and_sky`]'s wall with flow and coverage out of reach keeps
 /// one keyframe; when the session finishes, backfill makes the frame that keyframe leaves most
 /// unseen (the last, about half unseen) a keyframe too, so that it renders as the first does.

@@ -14,7 +14,10 @@ pub enum Preset {
     /// CPU-only machines: at most 160 px wide, 50 steps per keyframe, 500 final-adjustment
     /// steps.
     Fast,
-    /// The paper's / reference code's settings at the dataset's resolution.
+    /// The reference code's behaviour point by point at the dataset's resolution, except
+    /// where this project's deviation measured better (README, method table): the defaults
+    /// plus the reference's per-keyframe 3×4 exposure, its DoG channel sum and its
+    /// position-rate decay, none of them measured yet.
     Paper,
 }
 
@@ -32,7 +35,17 @@ impl Preset {
                 "optim": { "iterations_per_keyframe": 50 },
                 "final_iterations": 500
             })),
-            Preset::Paper => preset_patch(serde_json::json!({})),
+            // The reference's options that no run has measured against this project's
+            // choice; those measured worse stay off (past keyframes a step, the depth scale
+            // and offset, per-keyframe schedules, its learning rates: BENCHMARKS.md,
+            // Pipeline, sessions 7–9).
+            Preset::Paper => preset_patch(serde_json::json!({
+                "optim": {
+                    "exposure": "affine",
+                    "map_adam": { "mean_rate_decay": 0.99998 }
+                },
+                "expand": { "dog": { "sum_channels_first": true } }
+            })),
         }
     }
 
@@ -140,8 +153,17 @@ mod tests {
             let text = serde_json::to_string(&preset.patch()).unwrap();
             assert!(ConfigPatch::from_json(&text).is_ok(), "{text}");
         }
+        let (paper, _) = Preset::Paper.configure(&k);
+        assert_eq!(paper.optim.exposure, crate::config::ExposureModel::Affine);
+        assert_eq!(paper.optim.map_adam.mean_rate_decay, Some(0.99998));
+        assert!(paper.expand.dog.sum_channels_first);
+        // Everything else is the defaults'.
+        let mut rest = paper.clone();
+        rest.optim.exposure = default.optim.exposure;
+        rest.optim.map_adam.mean_rate_decay = default.optim.map_adam.mean_rate_decay;
+        rest.expand.dog.sum_channels_first = default.expand.dog.sum_channels_first;
         assert_eq!(
-            serde_json::to_value(Preset::Paper.configure(&k).0).unwrap(),
+            serde_json::to_value(rest).unwrap(),
             serde_json::to_value(&default).unwrap()
         );
     }

@@ -183,8 +183,12 @@ pub struct ExpandParams {
     /// Replace coarse Gaussians (issue 38 item 5): an existing Gaussian that is the main
     /// contributor (largest blending weight) at this many of the keyframe's drawn pixels or
     /// more is removed before the new ones are added and the occlusion test is made on the
-    /// render without it. The reference code does so at 10 (`scene_model.py`,
-    /// `add_new_gaussians`); `None`: never (this project until issue 38).
+    /// render without it. 10: the reference code's (`scene_model.py`, `add_new_gaussians`).
+    /// On ICL living room 1 (211 frames, fast) held-out +0.69 dB on the mean of two pixel
+    /// draws (−0.20 / +1.58: the draw that left frames 42–75 blurred no longer does), ATE
+    /// +0.08 / +0.11 mm (BENCHMARKS.md, Pipeline, session 9). `None`: never (this project
+    /// until issue 38; monocular runs until their seeds are measured,
+    /// [`Preset::monocular_patch`](crate::config::Preset::monocular_patch)).
     pub replace_coarse_at: Option<u32>,
 }
 
@@ -197,7 +201,7 @@ impl Default for ExpandParams {
             occlusion_margin: 0.05,
             max_size_fraction: 0.1,
             seed: 0,
-            replace_coarse_at: None,
+            replace_coarse_at: Some(10),
         }
     }
 }

@@ -55,12 +55,14 @@ impl Preset {
     /// and held-out PSNR against map-only refinement (BENCHMARKS.md, monocular): a prior's
     /// poses carry errors that a depth sensor's tracking does not, so only monocular runs refine them.
     ///
-    /// Monocular runs also keep 3DGS's dense Adam (β 0.9, 0.999) for the map: the sparse Adam
-    /// the default became on RGB-D evidence (`MapAdamConfig`) is not measured on the
-    /// monocular seeds yet.
+    /// Monocular runs also keep 3DGS's dense Adam (β 0.9, 0.999) for the map and no
+    /// coarse-Gaussian replacement: the sparse Adam and the replacement the defaults took on
+    /// RGB-D evidence (`MapAdamConfig`, `ExpandParams::replace_coarse_at`) are not measured on
+    /// the monocular seeds yet.
     pub fn monocular_patch() -> ConfigPatch {
         preset_patch(serde_json::json!({
             "optim": { "map_adam": { "beta1": 0.9, "beta2": 0.999, "sparse": false } },
+            "expand": { "replace_coarse_at": null },
             "final_pose_refinement": true,
             "final_pose_lr": 1e-3,
             "final_lr_decay": 0.1,
@@ -141,6 +143,14 @@ mod tests {
             (0.9, 0.999)
         );
         assert!(Preset::Fast.configure(&k).0.optim.map_adam.sparse);
+        assert_eq!(
+            cfg.expand.replace_coarse_at, None,
+            "monocular keeps every Gaussian"
+        );
+        assert_eq!(
+            Preset::Fast.configure(&k).0.expand.replace_coarse_at,
+            Some(10)
+        );
         assert_eq!(cfg.final_pose_lr, Some(1e-3));
         assert_eq!(
             (cfg.final_lr_decay, cfg.final_map_lr_decay),

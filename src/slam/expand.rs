@@ -433,7 +433,12 @@ mod tests {
         let target = Target::upload(&ctx, &rgb, Some(&depth)).unwrap();
         let raster = Rasterizer::new(ctx.clone());
         let mut map = GaussianMap::new(ctx.clone(), 256);
-        let expander = Expander::new(ctx.clone(), ExpandParams::default());
+        // What is added, without the replacement of coarse Gaussians (tested below).
+        let params = ExpandParams {
+            replace_coarse_at: None,
+            ..Default::default()
+        };
+        let expander = Expander::new(ctx.clone(), params);
         let cam = Camera {
             t_cw: Se3::IDENTITY,
             intrinsics: k,

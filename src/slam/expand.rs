@@ -421,16 +421,26 @@ mod tests {
         );
     }
 
+    /// Frame 0 of the `icl_mini` fixture (160×120) uploaded, and its camera at the origin.
+    fn mini_frame(ctx: &Arc<GpuContext>) -> (RgbImage, DepthImage, Target, Camera) {
+        let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/icl_mini");
+        let rgb = crate::image::load_rgb(&dir.join("image/00000.png")).unwrap();
+        let depth = crate::image::load_depth(&dir.join("depth/00000.png"), 1000.0).unwrap();
+        let target = Target::upload(ctx, &rgb, Some(&depth)).unwrap();
+        let cam = Camera {
+            t_cw: Se3::IDENTITY,
+            intrinsics: PinholeIntrinsics::new(131.25, 131.25, 79.875, 59.875, 160, 120),
+            background: [0.0; 3],
+        };
+        (rgb, depth, target, cam)
+    }
+
     #[test]
     fn expansion_on_the_gpu_fills_an_empty_map_then_adds_little() {
         let Some(ctx) = gpu(&Default::default()) else {
             return;
         };
-        let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/icl_mini");
-        let rgb = crate::image::load_rgb(&dir.join("image/00000.png")).unwrap();
-        let depth = crate::image::load_depth(&dir.join("depth/00000.png"), 1000.0).unwrap();
-        let k = PinholeIntrinsics::new(131.25, 131.25, 79.875, 59.875, 160, 120);
-        let target = Target::upload(&ctx, &rgb, Some(&depth)).unwrap();
+        let (rgb, depth, target, cam) = mini_frame(&ctx);
         let raster = Rasterizer::new(ctx.clone());
         let mut map = GaussianMap::new(ctx.clone(), 256);
         // What is added, without the replacement of coarse Gaussians (tested below).
@@ -439,11 +449,6 @@ mod tests {
             ..Default::default()
         };
         let expander = Expander::new(ctx.clone(), params);
-        let cam = Camera {
-            t_cw: Se3::IDENTITY,
-            intrinsics: k,
-            background: [0.0; 3],
-        };
         let first = expander
             .expand(
                 &raster,
@@ -529,17 +534,8 @@ mod tests {
         let Some(ctx) = gpu(&Default::default()) else {
             return;
         };
-        let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/icl_mini");
-        let rgb = crate::image::load_rgb(&dir.join("image/00000.png")).unwrap();
-        let depth = crate::image::load_depth(&dir.join("depth/00000.png"), 1000.0).unwrap();
-        let k = PinholeIntrinsics::new(131.25, 131.25, 79.875, 59.875, 160, 120);
-        let target = Target::upload(&ctx, &rgb, Some(&depth)).unwrap();
+        let (rgb, depth, target, cam) = mini_frame(&ctx);
         let raster = Rasterizer::new(ctx.clone());
-        let cam = Camera {
-            t_cw: Se3::IDENTITY,
-            intrinsics: k,
-            background: [0.0; 3],
-        };
         // One grey, nearly opaque Gaussian half a metre in front of the camera, a metre wide:
         // it covers the view in front of every surface, so every drawn pixel is occluded.
         let blob = Gaussian {

@@ -550,6 +550,32 @@ fn wall_and_sky(t_cw: Se3, k: &PinholeIntrinsics) -> (RgbImage, DepthImage, Vec<
     (rgb, DepthImage::new(w, h, depth), far)
 }
 
+/// Feeds `p` frames 0..n of [`wall_and_sky`] seen from `pose(i)`; the frames it made
+/// keyframes of.
+fn keyframes_along_the_wall(
+    p: &mut Pipeline,
+    k: &PinholeIntrinsics,
+    pose: &dyn Fn(usize) -> Se3,
+    n: usize,
+) -> Vec<usize> {
+    let mut keyframes = Vec::new();
+    for i in 0..n {
+        let (rgb, depth, _) = wall_and_sky(pose(i), k);
+        let out = p
+            .process(FrameInput {
+                timestamp: i as f64,
+                rgb,
+                depth: Some(depth),
+                full_rgb: None,
+            })
+            .unwrap();
+        if out.keyframe {
+            keyframes.push(i);
+        }
+    }
+    keyframes
+}
+
 /// PSNR over the pixels where `mask` holds.
 fn masked_psnr(a: &RgbImage, b: &RgbImage, mask: &[bool]) -> f64 {
     let (mut se, mut n) = (0.0, 0usize);
@@ -662,21 +688,7 @@ fn frames_the_map_does_not_explain_become_keyframes() {
         cfg.flow.min_tracked = 1;
         cfg.optim.iterations_per_keyframe = 10;
         let mut p = Pipeline::new(ctx.clone(), k, cfg);
-        let mut reasons = Vec::new();
-        for i in 0..8 {
-            let (rgb, depth, _) = wall_and_sky(pose(i), &k);
-            let out = p
-                .process(FrameInput {
-                    timestamp: i as f64,
-                    rgb,
-                    depth: Some(depth),
-                    full_rgb: None,
-                })
-                .unwrap();
-            if out.keyframe {
-                reasons.push(i);
-            }
-        }
+        let reasons = keyframes_along_the_wall(&mut p, &k, pose, 8);
         let (truth, _, far_px) = wall_and_sky(pose(7), &k);
         let near_px: Vec<bool> = far_px.iter().map(|f| !f).collect();
         let img = p.render_at(p.frames()[7].t_cw, k.width, k.height).unwrap();
@@ -722,26 +734,13 @@ fn a_camera_that_moved_far_from_its_keyframe_makes_one() {
         cfg.optim.iterations_per_keyframe = 3;
         cfg.final_iterations = 0;
         let mut p = Pipeline::new(ctx.clone(), k, cfg);
-        let mut keyframes = Vec::new();
-        for i in 0..8 {
-            let pose = Se3::new(
+        let slide = |i: usize| {
+            Se3::new(
                 glam::DQuat::IDENTITY,
                 glam::DVec3::new(-0.05 * i as f64, 0.0, 0.0),
-            );
-            let (rgb, depth, _) = wall_and_sky(pose, &k);
-            let out = p
-                .process(FrameInput {
-                    timestamp: i as f64,
-                    rgb,
-                    depth: Some(depth),
-                    full_rgb: None,
-                })
-                .unwrap();
-            if out.keyframe {
-                keyframes.push(i);
-            }
-        }
-        keyframes
+            )
+        };
+        keyframes_along_the_wall(&mut p, &k, &slide, 8)
     };
     assert_eq!(run(None), vec![0]);
     assert_eq!(run(Some(Default::default())), vec![0, 3, 6]);
@@ -773,18 +772,7 @@ fn finishing_backfills_a_keyframe_for_frames_no_keyframe_sees() {
         cfg.optim.iterations_per_keyframe = 20;
         cfg.final_iterations = 10;
         let mut p = Pipeline::new(ctx.clone(), k, cfg);
-        for i in 0..12 {
-            let (rgb, depth, _) = wall_and_sky(pose(i), &k);
-            let out = p
-                .process(FrameInput {
-                    timestamp: i as f64,
-                    rgb,
-                    depth: Some(depth),
-                    full_rgb: None,
-                })
-                .unwrap();
-            assert_eq!(out.keyframe, i == 0, "frame {i}");
-        }
+        assert_eq!(keyframes_along_the_wall(&mut p, &k, &pose, 12), vec![0]);
         let candidates = p.backfill_candidates();
         p.finish().unwrap();
         let keyframes: Vec<usize> = p.keyframe_poses().iter().map(|k| k.0).collect();
